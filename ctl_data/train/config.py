@@ -1,0 +1,176 @@
+"""Typed training config of the continual trainer, with named budget presets.
+
+``TrainConfig`` holds every number of SPEC sections 4-7 (architecture, loss weights, optimiser,
+early stopping). A budget is a preset of the epoch/early-stopping fields: ``paper`` is the released
+code's schedule, ``quick`` is a small one for CI and the demo. Both are plain config: the code path
+is the same. Any field can be overridden with ``--set train.dotted.key=value``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from ctl_data.config import parse_overrides
+from ctl_data.errors import ConfigError
+
+METHODS = ("proposed", "ngr", "lwf", "wvn", "imost", "cm")
+RECALL_METHODS = ("proposed", "ngr")
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class EnsembleConfig(_Section):
+    """Probabilistic ensemble T (SPEC 4)."""
+
+    members: int = Field(5, ge=1, description="Ensemble size M.")
+    hidden: list[int] = Field([16, 32, 32, 16], description="Hidden layer widths.")
+    negative_slope: float = Field(0.01, ge=0, description="LeakyReLU slope.")
+    min_variance: float = Field(1e-5, gt=0, description="Added to softplus of the variance head.")
+
+    @field_validator("hidden")
+    @classmethod
+    def _positive(cls, v: list[int]) -> list[int]:
+        if not v or min(v) <= 0:
+            raise ValueError(f"hidden widths must be a non-empty list of positive ints, got {v}")
+        return v
+
+
+class RecallConfig(_Section):
+    """Conditional VAE recall model R (SPEC 5)."""
+
+    hidden: list[int] = Field([24, 48, 48, 24], description="Hidden widths of encoder and decoder.")
+    latent: int = Field(6, ge=1, description="Latent dimension of z.")
+    negative_slope: float = Field(0.01, ge=0, description="LeakyReLU slope.")
+    loss: Literal["infovae", "elbo"] = Field(
+        "infovae", description="infovae = MSE + KL + MMD (released code); elbo = MSE + KL."
+    )
+    kl_weight: float = Field(1.0, ge=0, description="Weight of KL(q(z|phi,v) || N(0, I)).")
+    mmd_weight: float = Field(
+        100.0, ge=0, description="MMD numerator: the MMD sum is weighted mmd_weight / (B (B-1))."
+    )
+    velocity_sampling: Literal["limits", "batch"] = Field(
+        "limits", description="limits = v^r uniform in the robot limits (paper); batch = the "
+        "current batch's v repeated num_recall times (released code).",
+    )
+    num_recall: int = Field(3, ge=1, description="Recalled samples per real sample in a batch.")
+    samples_saved: int = Field(256, ge=0, description="Recalled phi kept per stage for the PCA.")
+
+    @field_validator("hidden")
+    @classmethod
+    def _positive(cls, v: list[int]) -> list[int]:
+        if not v or min(v) <= 0:
+            raise ValueError(f"hidden widths must be a non-empty list of positive ints, got {v}")
+        return v
+
+
+class BudgetConfig(_Section):
+    """Epochs and early stopping of one model's training."""
+
+    max_epochs: int = Field(2000, ge=1, description="Upper bound on epochs.")
+    check_every: int = Field(20, ge=1, description="Validate every this many epochs.")
+    patience: int = Field(300, ge=1, description="Stop after this many checks without a better "
+                          "validation loss.")
+
+
+class MethodConfig(_Section):
+    """Weights and thresholds of the continual update (SPEC 6)."""
+
+    lam: float = Field(0.3, ge=0, description="lambda: weight of adaptation/replay/distillation.")
+    tau: float = Field(1.5, gt=0, description="Recall filter: keep max_out(s2_ale + s2_epi) < tau "
+                       "(normalised units); proposed only, ngr has no filter.")
+    imost_threshold: float = Field(5.0, gt=0, description="IMOST: a batch becomes a new cluster "
+                                   "when its symmetrised KL to every stored cluster exceeds this.")
+
+
+class TrainConfig(_Section):
+    """Everything the continual trainer needs besides the data and the method."""
+
+    budget: str = Field("paper", description="Name of the preset the budgets came from.")
+    lr: float = Field(1e-3, gt=0, description="Adam learning rate (T and R).")
+    batch_size: int = Field(128, ge=2, description="Real samples per step.")
+    threads: int = Field(1, ge=1, description="torch threads per worker process.")
+    ensemble: EnsembleConfig = Field(default_factory=EnsembleConfig)
+    recall: RecallConfig = Field(default_factory=RecallConfig)
+    method: MethodConfig = Field(default_factory=MethodConfig)
+    t_budget: BudgetConfig = Field(default_factory=BudgetConfig, description="Budget of T.")
+    r_budget: BudgetConfig = Field(
+        default_factory=lambda: BudgetConfig(max_epochs=2000, check_every=1, patience=50),
+        description="Budget of R (patience in checks; check_every 1 = epochs).",
+    )
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.model_dump(mode="json")
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {
+        "description": "Released code: up to 2000 epochs, early stopping on validation ensemble "
+        "NLL every 20 epochs with patience 300 checks (T) and 50 epochs (R).",
+        "t_budget": {"max_epochs": 2000, "check_every": 20, "patience": 300},
+        "r_budget": {"max_epochs": 2000, "check_every": 1, "patience": 50},
+    },
+    "quick": {
+        "description": "CI and demo: 30 epochs for T (check every 5, patience 3 checks), 20 "
+        "epochs for R (check every 2, patience 3 checks).",
+        "t_budget": {"max_epochs": 30, "check_every": 5, "patience": 3},
+        "r_budget": {"max_epochs": 20, "check_every": 2, "patience": 3},
+    },
+}
+
+#: Fields whose change makes an old checkpoint unusable (architecture, not schedule).
+ARCHITECTURE_KEYS = ("ensemble", "recall.hidden", "recall.latent", "recall.negative_slope")
+
+
+def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
+    node = data
+    parts = key.split(".")
+    for part in parts[:-1]:
+        child = node.get(part)
+        if not isinstance(child, dict):
+            raise ConfigError(f"--set train.{key}: {part!r} is not a section of the train config")
+        node = child
+    node[parts[-1]] = value
+
+
+def build_train_config(
+    budget: str = "paper", overrides: Sequence[str] | dict[str, Any] = ()
+) -> TrainConfig:
+    """The named preset with ``train.key=value`` overrides applied, validated."""
+    if budget not in PRESETS:
+        raise ConfigError(f"unknown budget {budget!r} (known: {', '.join(PRESETS)})")
+    data = TrainConfig().to_dict()
+    data["budget"] = budget
+    for k, v in PRESETS[budget].items():
+        if k != "description":
+            data[k] = dict(v)
+    flat = overrides if isinstance(overrides, dict) else parse_overrides(overrides)
+    for key, value in flat.items():
+        if not key.startswith("train."):
+            raise ConfigError(f"--set {key}: the trainer only takes train.* keys")
+        _set_dotted(data, key[len("train."):], value)
+    return train_config_from_dict(data, source="--set")
+
+
+def train_config_from_dict(data: dict[str, Any], source: str = "train config") -> TrainConfig:
+    """Validate a stored or assembled train config; errors name the dotted key."""
+    try:
+        return TrainConfig.model_validate(data)
+    except ValidationError as err:
+        first = err.errors()[0]
+        loc = "train." + ".".join(str(p) for p in first["loc"])
+        if first["type"] == "extra_forbidden":
+            raise ConfigError(f"{source}: unknown key {loc!r}") from err
+        raise ConfigError(f"{source}: key {loc!r}: {first['msg']} "
+                          f"(got {first.get('input')!r})") from err
+
+
+def architecture_of(cfg: TrainConfig) -> dict[str, Any]:
+    """The part of a config a checkpoint's weights depend on."""
+    d = cfg.to_dict()
+    return {"ensemble": d["ensemble"],
+            "recall": {k: d["recall"][k] for k in ("hidden", "latent", "negative_slope")}}

@@ -1,0 +1,219 @@
+"""Probabilistic ensemble T (SPEC 4): M Gaussian MLPs as one vectorised module.
+
+Every weight has a leading member axis M and a layer is one ``torch.baddbmm`` over all members, so
+one forward/backward/Adam step trains all M members. Because the loss is the *sum* of the member
+losses and Adam is element-wise, this is exactly M independent models with M independent Adam
+optimisers (same maths as :class:`LoopEnsemble`, the reference used by the benchmark and tests).
+Members differ by their initialisation (independent draws per member) and by their batch order
+(one permutation per member, :func:`member_batches`).
+
+All tensors are in z-scored units (constants fixed at stage 1, :class:`Normaliser`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+class VectorEnsemble(nn.Module):
+    """M MLPs ``[in] -> hidden... -> (mu, s2)`` with batched weights ``(M, fan_in, fan_out)``."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: list[int], members: int = 5,
+                 negative_slope: float = 0.01, min_variance: float = 1e-5) -> None:
+        super().__init__()
+        self.in_dim, self.out_dim, self.members = in_dim, out_dim, members
+        self.hidden = list(hidden)
+        self.negative_slope, self.min_variance = negative_slope, min_variance
+        dims = [in_dim, *hidden]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for a, b in zip(dims[:-1], dims[1:]):
+            w, bias = _member_init(members, a, b)
+            self.weights.append(w)
+            self.biases.append(bias)
+        self.w_mu, self.b_mu = _member_init(members, dims[-1], out_dim)
+        self.w_var, self.b_var = _member_init(members, dims[-1], out_dim)
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``x`` (B, D) shared by all members, or (M, B, D) one batch per member.
+
+        Returns per-member ``mu, s2`` of shape (M, B, out)."""
+        h = x.unsqueeze(0).expand(self.members, -1, -1) if x.dim() == 2 else x
+        for w, b in zip(self.weights, self.biases):
+            h = F.leaky_relu(torch.baddbmm(b, h, w), self.negative_slope)
+        mu = torch.baddbmm(self.b_mu, h, self.w_mu)
+        s2 = F.softplus(torch.baddbmm(self.b_var, h, self.w_var)) + self.min_variance
+        return mu, s2
+
+    def member(self, m: int) -> GaussianMLP:
+        """Member ``m`` as a stand-alone module with a copy of its weights."""
+        net = GaussianMLP(self.in_dim, self.out_dim, self.hidden, self.negative_slope,
+                          self.min_variance)
+        with torch.no_grad():
+            for lin, w, b in zip(net.layers, self.weights, self.biases):
+                lin.weight.copy_(w[m].T)
+                lin.bias.copy_(b[m, 0])
+            net.mu.weight.copy_(self.w_mu[m].T)
+            net.mu.bias.copy_(self.b_mu[m, 0])
+            net.var.weight.copy_(self.w_var[m].T)
+            net.var.bias.copy_(self.b_var[m, 0])
+        return net
+
+    def n_bytes(self) -> int:
+        return sum(p.numel() * p.element_size() for p in self.parameters())
+
+
+def _member_init(members: int, fan_in: int, fan_out: int) -> tuple[nn.Parameter, nn.Parameter]:
+    """nn.Linear's default init, drawn independently for every member."""
+    bound = 1.0 / math.sqrt(fan_in)
+    w = torch.empty(members, fan_in, fan_out).uniform_(-bound, bound)
+    b = torch.empty(members, 1, fan_out).uniform_(-bound, bound)
+    return nn.Parameter(w), nn.Parameter(b)
+
+
+class GaussianMLP(nn.Module):
+    """One member as an ordinary module (the reference implementation)."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: list[int],
+                 negative_slope: float = 0.01, min_variance: float = 1e-5) -> None:
+        super().__init__()
+        dims = [in_dim, *hidden]
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.mu = nn.Linear(dims[-1], out_dim)
+        self.var = nn.Linear(dims[-1], out_dim)
+        self.negative_slope, self.min_variance = negative_slope, min_variance
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        h = x
+        for lin in self.layers:
+            h = F.leaky_relu(lin(h), self.negative_slope)
+        return self.mu(h), F.softplus(self.var(h)) + self.min_variance
+
+
+class LoopEnsemble(nn.Module):
+    """Reference: a Python list of M :class:`GaussianMLP` (one optimiser each when trained)."""
+
+    def __init__(self, members: list[GaussianMLP]) -> None:
+        super().__init__()
+        self.nets = nn.ModuleList(members)
+
+    @classmethod
+    def from_vectorised(cls, ens: VectorEnsemble) -> LoopEnsemble:
+        return cls([ens.member(m) for m in range(ens.members)])
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        outs = [net(x if x.dim() == 2 else x[m]) for m, net in enumerate(self.nets)]
+        return torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs])
+
+
+# ---------------------------------------------------------------- losses and moments
+
+def gaussian_nll(mu: Tensor, s2: Tensor, y: Tensor) -> Tensor:
+    """0.5 (log 2 pi s2 + (y - mu)^2 / s2), mean over samples and outputs (last two axes).
+
+    For per-member inputs (M, B, O) the result has shape (M,)."""
+    return (0.5 * (LOG_2PI + torch.log(s2) + (y - mu) ** 2 / s2)).mean(dim=(-2, -1))
+
+
+def gaussian_kl(mu_p: Tensor, s2_p: Tensor, mu_q: Tensor, s2_q: Tensor) -> Tensor:
+    """Element-wise KL(N(mu_p, s2_p) || N(mu_q, s2_q)) of diagonal Gaussians."""
+    return 0.5 * (torch.log(s2_q / s2_p) + (s2_p + (mu_p - mu_q) ** 2) / s2_q - 1.0)
+
+
+def kl_per_member(mu_p: Tensor, s2_p: Tensor, mu_q: Tensor, s2_q: Tensor) -> Tensor:
+    """KL(p || q) summed over outputs, mean over samples: shape (M,) for (M, B, O) inputs."""
+    return gaussian_kl(mu_p, s2_p, mu_q, s2_q).sum(-1).mean(-1)
+
+
+def symmetrised_kl(mu_p: Tensor, s2_p: Tensor, mu_q: Tensor, s2_q: Tensor) -> Tensor:
+    """0.5 KL(p||q) + 0.5 KL(q||p), summed over outputs, mean over samples.
+
+    The paper calls this term Jensen-Shannon; it is the symmetrised KL (SPEC 6)."""
+    return 0.5 * (kl_per_member(mu_p, s2_p, mu_q, s2_q) + kl_per_member(mu_q, s2_q, mu_p, s2_p))
+
+
+@dataclass
+class Moments:
+    """Ensemble prediction: mu = mean_m mu_m, s2_ale = mean_m s2_m, s2_epi = var_m mu_m."""
+
+    mu: Tensor
+    s2_ale: Tensor
+    s2_epi: Tensor
+
+    @property
+    def s2(self) -> Tensor:
+        return self.s2_ale + self.s2_epi
+
+
+def ensemble_moments(mu_m: Tensor, s2_m: Tensor) -> Moments:
+    """Moments over the member axis 0. s2_epi is the *population* variance (divide by M), as
+    the paper's 1/M sum; not the unbiased 1/(M-1) estimate."""
+    mu = mu_m.mean(0)
+    return Moments(mu=mu, s2_ale=s2_m.mean(0), s2_epi=((mu_m - mu) ** 2).mean(0))
+
+
+def ensemble_nll(mom: Moments, y: Tensor) -> Tensor:
+    """Ensemble NLL with s2 = s2_ale + s2_epi, mean over samples and outputs (SPEC 7)."""
+    return gaussian_nll(mom.mu, mom.s2, y)
+
+
+@torch.no_grad()
+def predict(model: VectorEnsemble, x: Tensor, chunk: int = 65536) -> Moments:
+    """Ensemble moments over ``x`` (N, D), in chunks to bound memory."""
+    parts = [ensemble_moments(*model(x[i:i + chunk])) for i in range(0, len(x), chunk)]
+    if not parts:
+        empty = torch.empty(0, model.out_dim)
+        return Moments(empty, empty, empty)
+    return Moments(torch.cat([p.mu for p in parts]), torch.cat([p.s2_ale for p in parts]),
+                   torch.cat([p.s2_epi for p in parts]))
+
+
+def member_batches(n: int, members: int, batch_size: int,
+                   generator: torch.Generator | None = None) -> Iterator[Tensor]:
+    """Index batches (M, b): each member its own permutation of range(n) per epoch."""
+    perms = torch.stack([torch.randperm(n, generator=generator) for _ in range(members)])
+    for s in range(0, n, batch_size):
+        yield perms[:, s:s + batch_size]
+
+
+# ---------------------------------------------------------------- normalisation
+
+@dataclass
+class Normaliser:
+    """z-score constants of inputs x = [phi, v] and targets y, fixed at stage 1 from d1."""
+
+    x_mean: np.ndarray
+    x_std: np.ndarray
+    y_mean: np.ndarray
+    y_std: np.ndarray
+
+    @classmethod
+    def fit(cls, x: np.ndarray, y: np.ndarray) -> Normaliser:
+        def std(a: np.ndarray) -> np.ndarray:
+            s = a.std(0)
+            return np.where(s > 1e-8, s, 1.0).astype(np.float32)  # constant columns stay put
+        return cls(x.mean(0).astype(np.float32), std(x), y.mean(0).astype(np.float32), std(y))
+
+    def x(self, x: np.ndarray) -> Tensor:
+        return torch.from_numpy(((x - self.x_mean) / self.x_std).astype(np.float32))
+
+    def y(self, y: np.ndarray) -> Tensor:
+        return torch.from_numpy(((y - self.y_mean) / self.y_std).astype(np.float32))
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {k: [float(v) for v in getattr(self, k)]
+                for k in ("x_mean", "x_std", "y_mean", "y_std")}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, list[float]]) -> Normaliser:
+        return cls(*(np.asarray(d[k], dtype=np.float32)
+                     for k in ("x_mean", "x_std", "y_mean", "y_std")))
