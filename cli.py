@@ -100,6 +100,45 @@ def info(bag: Annotated[Path, typer.Argument(help="Bag: .mcap file, rosbag2 fold
         typer.echo(f"  {t.name:<{width}}  {t.msgtype:<{twidth}}  {t.count:>8}  {t.rate_hz:>9.2f}")
 
 
+@data_app.command()
+@domain_errors
+def extract(
+    bags: Annotated[list[Path], typer.Argument(help="Bags (.mcap, rosbag2 folder, ROS 1 .bag).")],
+    pipeline: PipelineOpt = "sim",
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", help="Output folder (one bag), or parent of one folder per bag."),
+    ] = None,
+    stages: Annotated[
+        str | None,
+        typer.Option(help="Comma-separated: traction, elevation, visual, snapshots, contacts "
+                     "(default: every stage the bag has inputs for)."),
+    ] = None,
+    workers: Annotated[int, typer.Option(min=1, help="Bags processed in parallel.")] = 1,
+    set_: SetOpt = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
+) -> None:
+    """Extract traction labels, terrain maps and wheel-contact samples from bags."""
+    from ctl_data.config import load_pipeline
+    from ctl_data.extract import bag_id, extract_many, parse_stages
+
+    cfg = load_pipeline(pipeline, set_ or [])
+    chosen = parse_stages(stages)
+    dest = out or (Path("extracted") / bag_id(bags[0]) if len(bags) == 1 else Path("extracted"))
+    results = extract_many(bags, cfg, dest, chosen, workers=workers, progress=not quiet,
+                           log=None if quiet else typer.echo)
+    for r in results:
+        what = ", ".join(r.ran) or "nothing"
+        line = f"{r.out_dir}: ran {what}"
+        if r.cached:
+            line += f"; up to date: {', '.join(r.cached)}"
+        if not r.ran:
+            line += " (same inputs and config: nothing to do)"
+        typer.echo(line)
+        for stage, why in r.skipped.items():
+            typer.echo(f"  skipped {stage}: {why}")
+
+
 def main() -> None:  # pragma: no cover - convenience for `python cli.py`
     data_app(prog_name="ctl-data")
 

@@ -206,3 +206,10 @@ def tf_transforms(msg: Any) -> list[tuple[str, str, np.ndarray]]:
         m[:3, 3] = (tr.x, tr.y, tr.z)
         out.append((t.header.frame_id.lstrip("/"), t.child_frame_id.lstrip("/"), m))
     return out
+
+
+def odometry_pose(msg: Any) -> tuple[float, float, float, float, float, float, float]:
+    """nav_msgs/Odometry -> full pose (x, y, z, qx, qy, qz, qw) of the child in the parent frame."""
+    p = msg.pose.pose.position
+    q = msg.pose.pose.orientation
+    return (float(p.x), float(p.y), float(p.z), float(q.x), float(q.y), float(q.z), float(q.w))
