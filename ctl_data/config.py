@@ -143,6 +143,20 @@ class GeoTravConfig(_Section):
         (0.4, 0.3, 0.3), description="Weights of slope, step, roughness penalties."
     )
 
+    @field_validator("window")
+    @classmethod
+    def _odd_window(cls, v: int) -> int:
+        if v < 3 or v % 2 == 0:
+            raise ValueError(f"window must be an odd number of cells >= 3, got {v}")
+        return v
+
+    @field_validator("weights")
+    @classmethod
+    def _weights(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if min(v) < 0 or sum(v) <= 0:
+            raise ValueError(f"weights must be >= 0 with a positive sum, got {v}")
+        return v
+
 
 class ElevationConfig(_Section):
     """Elevation grid map (SPEC section 2)."""
@@ -156,11 +170,20 @@ class ElevationConfig(_Section):
     )
     voxel_size: float = Field(0.05, ge=0, description="Voxel down-sampling size, m (0: off).")
     voxel_min_points: int = Field(30000, ge=0, description="Down-sample clouds larger than this.")
-    noise_model: Literal["stereo", "lidar"] = Field("stereo", description="Point noise model.")
+    noise_model: Literal["stereo", "lidar"] = Field(
+        "stereo", description="Point noise: stereo s2 = a + b r^2, lidar s2 = a + b r."
+    )
     noise_a: float = Field(1e-4, ge=0, description="Variance constant term, m^2.")
     noise_b: float = Field(4e-4, ge=0, description="Variance range term: s2 = a + b r^2.")
     outlier_sigma: float = Field(2.5, gt=0, description="Mahalanobis gate on cell height.")
     max_variance: float = Field(0.01, gt=0, description="is_valid needs variance below this.")
+    outlier_variance: float = Field(
+        0.01, ge=0, description="Added to a cell's variance when most of one cloud's points in it "
+        "are outliers, so the map can follow a real height change, m^2.",
+    )
+    drift_variance: float = Field(
+        0.0, ge=0, description="Added per second to every observed cell's variance (0: off), m^2/s."
+    )
     geo_trav: GeoTravConfig = Field(default_factory=GeoTravConfig)
 
 
