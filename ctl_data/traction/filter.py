@@ -1,0 +1,237 @@
+"""The traction EKF (filterpy's ExtendedKalmanFilter) and an extended RTS smoother over its pass.
+
+State (7): ``[x, y, psi, vx, wz, xi_x, xi_z]``. Prediction with the command ``u = (v, w)`` held
+over the step is paper Eq. 1 plus ``vx = xi_x v``, ``wz = xi_z w``; traction is a random walk.
+The measurement is the resampled odometry ``x, y, psi, vx, wz`` (H selects those rows; the
+yaw innovation is wrapped to [-pi, pi), i.e. the measured yaw is unwrapped against the
+prediction). Inside the command dead-band the traction of that axis is unobservable: a
+pseudo-measurement ``xi = 1`` with variance ``r_xi`` pulls it home (``deadband_pull``).
+
+Zero-innovation rows (``zero_innovation_rows``, default off): the released code measures all
+seven states, feeding the traction rows their own current estimate outside the dead-band. Such a
+row carries no information about the terrain, yet every step it shrinks the traction variance
+as if ``xi`` had been observed with variance ``r_xi`` (and slightly damps the gain from the
+velocity rows). The variance is part of the label (the ensemble is trained on it downstream),
+so we leave the fake information out by default; the flag restores the released behaviour.
+
+The filter itself is filterpy's :class:`~filterpy.kalman.ExtendedKalmanFilter` driven through
+its own ``predict`` / ``update``; we only precompute the per-case H and R matrices and keep the
+callbacks allocation-free. The smoother is Rauch-Tung-Striebel with the stored Jacobians
+``F_k`` and priors: the gains are solved for all steps at once, the backward recursion is a
+tight loop of two 7x7 products per step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from ctl_data.config import TractionConfig
+
+N_STATE = 7
+XI_X, XI_Z = 5, 6
+
+
+@dataclass(frozen=True)
+class FilterPass:
+    """Everything the smoother needs, per state k (k = 0 is the initial state)."""
+
+    x_prior: np.ndarray  # (n, 7)
+    p_prior: np.ndarray  # (n, 7, 7)
+    x_post: np.ndarray  # (n, 7)
+    p_post: np.ndarray  # (n, 7, 7)
+    jac: np.ndarray  # (n, 7, 7): F_k, the Jacobian of the step k-1 -> k (identity at k = 0)
+
+
+class TractionEKF(ExtendedKalmanFilter):  # type: ignore[misc]
+    """filterpy's EKF with the unicycle-with-traction motion model (paper Eq. 1)."""
+
+    def __init__(self, dt: float) -> None:
+        super().__init__(dim_x=N_STATE, dim_z=5)
+        self.dt = dt
+
+    def predict_x(self, u: tuple[float, float] = (0.0, 0.0)) -> None:
+        """Eq. 1, written into ``self.x`` in place (filterpy's predict copies it to x_prior)."""
+        v, w = u
+        x = self.x
+        xx, xz, psi = x[XI_X, 0], x[XI_Z, 0], x[2, 0]
+        d = self.dt * xx * v
+        x[0, 0] += d * math.cos(psi)
+        x[1, 0] += d * math.sin(psi)
+        x[2, 0] = psi + self.dt * xz * w
+        x[3, 0] = xx * v
+        x[4, 0] = xz * w
+
+    def set_jacobian(self, v: float, w: float) -> None:
+        """F = d f / d x at the current (posterior) state, written into ``self.F`` in place."""
+        f = self.F
+        x = self.x[:, 0]
+        xx, psi = x[XI_X], x[2]
+        c, s = math.cos(psi), math.sin(psi)
+        dt = self.dt
+        f[0, 2] = -dt * xx * v * s
+        f[0, 5] = dt * v * c
+        f[1, 2] = dt * xx * v * c
+        f[1, 5] = dt * v * s
+        f[2, 6] = dt * w
+        f[3, 5] = v
+        f[4, 6] = w
+
+
+    def update_rows(self, z: np.ndarray, rows: _Rows) -> None:
+        """filterpy's ``update`` (Joseph form) for a measurement that selects state rows.
+
+        Same equations and the same attributes (``y, S, K, x, P, z``) as
+        :meth:`ExtendedKalmanFilter.update` with ``H = rows.h``, ``R = rows.r`` and the wrapped
+        yaw residual, without its per-call validation, ``scipy.linalg.inv`` and deep copies,
+        which are two thirds of its time on a 7-state filter (tests check the two agree).
+        """
+        idx = rows.rows
+        p = self.P
+        pht = p[:, idx]
+        self.S = pht[idx] + rows.r
+        self.K = k = np.linalg.solve(self.S, pht.T).T
+        y = z - self.x[idx]
+        y[2, 0] = _wrap(y[2, 0])
+        self.y = y
+        self.x = self.x + k @ y
+        ikh = self._I.copy()
+        ikh[:, idx] -= k
+        self.P = ikh @ p @ ikh.T + (k * rows.r_diag) @ k.T
+        self.z = z.copy()
+
+
+def jacobian(x: np.ndarray, u: tuple[float, float], dt: float) -> np.ndarray:
+    """Analytic F at state ``x`` (7,) and command ``u`` (for tests and the reference)."""
+    ekf = TractionEKF(dt)
+    ekf.F = _base_jacobian()
+    ekf.x = np.asarray(x, float).reshape(N_STATE, 1).copy()
+    ekf.set_jacobian(*u)
+    return np.array(ekf.F)
+
+
+def motion(x: np.ndarray, u: tuple[float, float], dt: float) -> np.ndarray:
+    """One prediction step of the motion model on state ``x`` (7,)."""
+    ekf = TractionEKF(dt)
+    ekf.x = np.asarray(x, float).reshape(N_STATE, 1).copy()
+    ekf.predict_x(u)
+    return np.array(ekf.x[:, 0])
+
+
+def _base_jacobian() -> np.ndarray:
+    f = np.zeros((N_STATE, N_STATE))
+    for i in (0, 1, 2, XI_X, XI_Z):
+        f[i, i] = 1.0
+    return f
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _residual(z: np.ndarray, hx: np.ndarray) -> np.ndarray:
+    y = z - hx
+    y[2, 0] = _wrap(y[2, 0])
+    return y
+
+
+class _Rows:
+    """Measurement matrices for one combination of (observable_x, observable_z)."""
+
+    def __init__(self, cfg: TractionConfig, obs_x: bool, obs_z: bool) -> None:
+        rows = [0, 1, 2, 3, 4]
+        r = list(cfg.r)
+        self.pseudo: list[tuple[int, int, bool]] = []  # (row in z, state, pull to 1?)
+        for state, obs in ((XI_X, obs_x), (XI_Z, obs_z)):
+            pull = not obs and cfg.deadband_pull
+            if pull or (obs and cfg.zero_innovation_rows):
+                self.pseudo.append((len(rows), state, pull))
+                rows.append(state)
+                r.append(cfg.r_xi)
+        self.h = np.zeros((len(rows), N_STATE))
+        self.h[np.arange(len(rows)), rows] = 1.0
+        self.r = np.diag(r)
+        self.r_diag = np.array(r)
+        self.z = np.zeros((len(rows), 1))
+        self.rows = np.array(rows)
+
+    def jac(self, x: np.ndarray) -> np.ndarray:
+        return self.h
+
+    def hx(self, x: np.ndarray) -> np.ndarray:
+        return x[self.rows]
+
+
+def run_ekf(
+    meas: np.ndarray,
+    cmd: np.ndarray,
+    observable: np.ndarray,
+    cfg: TractionConfig,
+    reference: bool = False,
+) -> FilterPass:
+    """Filter one segment: ``meas`` (n, 5) odometry x, y, psi, vx, wz; ``cmd`` (n, 2) held
+    commands (``cmd[k]`` drives the step k-1 -> k); ``observable`` (n, 2) bool per axis.
+
+    ``reference=True`` calls filterpy's own generic ``update`` (slower; same numbers)."""
+    n = len(meas)
+    dt = 1.0 / cfg.rate_hz
+    ekf = TractionEKF(dt)
+    ekf.Q = np.diag(cfg.q)
+    ekf.P = np.diag(cfg.p0)
+    ekf.x = np.array([*meas[0], 1.0, 1.0]).reshape(N_STATE, 1)
+    base = _base_jacobian()
+    cases = {(a, b): _Rows(cfg, a, b) for a in (False, True) for b in (False, True)}
+
+    x_prior = np.empty((n, N_STATE))
+    x_post = np.empty((n, N_STATE))
+    p_prior = np.empty((n, N_STATE, N_STATE))
+    p_post = np.empty((n, N_STATE, N_STATE))
+    jac = np.empty((n, N_STATE, N_STATE))
+    x_prior[0] = x_post[0] = ekf.x[:, 0]
+    p_prior[0] = p_post[0] = ekf.P
+    jac[0] = np.eye(N_STATE)
+    cmd_list = cmd.tolist()
+    obs_list = observable.tolist()
+    for k in range(1, n):
+        u = cmd_list[k]
+        ekf.F = jac[k]  # written in place: the stored Jacobian is the one used
+        ekf.F[...] = base
+        ekf.set_jacobian(u[0], u[1])
+        ekf.predict(u=u)
+        x_prior[k] = ekf.x[:, 0]
+        p_prior[k] = ekf.P
+        rows = cases[obs_list[k][0], obs_list[k][1]]
+        z = rows.z
+        z[:5, 0] = meas[k]
+        for i, state, pull in rows.pseudo:
+            z[i, 0] = 1.0 if pull else ekf.x[state, 0]
+        if reference:
+            ExtendedKalmanFilter.update(ekf, z, rows.jac, rows.hx, R=rows.r, residual=_residual)
+        else:
+            ekf.update_rows(z, rows)
+        x_post[k] = ekf.x[:, 0]
+        p_post[k] = ekf.P
+    return FilterPass(x_prior, p_prior, x_post, p_post, jac)
+
+
+def rts_smooth(fp: FilterPass) -> tuple[np.ndarray, np.ndarray]:
+    """Extended RTS smoother: smoothed states (n, 7) and covariances (n, 7, 7)."""
+    n = len(fp.x_post)
+    xs = fp.x_post.copy()
+    ps = fp.p_post.copy()
+    if n < 2:
+        return xs, ps
+    pf, pp, f = fp.p_post[:-1], fp.p_prior[1:], fp.jac[1:]
+    # Gains C_k = Pf_k F_{k+1}^T Pp_{k+1}^-1 for all k at once (P symmetric -> solve for C^T).
+    gain = np.swapaxes(np.linalg.solve(pp, f @ pf), 1, 2)
+    offset = fp.x_post[:-1] - np.einsum("kij,kj->ki", gain, fp.x_prior[1:])
+    base = pf - gain @ pp @ np.swapaxes(gain, 1, 2)
+    gain_t = np.swapaxes(gain, 1, 2).copy()
+    for k in range(n - 2, -1, -1):
+        g = gain[k]
+        xs[k] = offset[k] + g @ xs[k + 1]
+        ps[k] = base[k] + g @ ps[k + 1] @ gain_t[k]
+    return xs, ps
