@@ -115,10 +115,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "r_budget": {"max_epochs": 2000, "check_every": 1, "patience": 50},
     },
     "quick": {
-        "description": "CI and demo: 30 epochs for T (check every 5, patience 3 checks), 20 "
-        "epochs for R (check every 2, patience 3 checks).",
+        "description": "CI and demo: up to 30 epochs for T (check every 5, patience 3 checks) "
+        "and 60 for R (check every 5, patience 4 checks; R starts slowly: KL/MMD first).",
         "t_budget": {"max_epochs": 30, "check_every": 5, "patience": 3},
-        "r_budget": {"max_epochs": 20, "check_every": 2, "patience": 3},
+        "r_budget": {"max_epochs": 60, "check_every": 5, "patience": 4},
     },
 }
 

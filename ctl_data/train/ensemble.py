@@ -36,7 +36,7 @@ class VectorEnsemble(nn.Module):
         dims = [in_dim, *hidden]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
-        for a, b in zip(dims[:-1], dims[1:]):
+        for a, b in zip(dims[:-1], dims[1:], strict=False):
             w, bias = _member_init(members, a, b)
             self.weights.append(w)
             self.biases.append(bias)
@@ -48,7 +48,7 @@ class VectorEnsemble(nn.Module):
 
         Returns per-member ``mu, s2`` of shape (M, B, out)."""
         h = x.unsqueeze(0).expand(self.members, -1, -1) if x.dim() == 2 else x
-        for w, b in zip(self.weights, self.biases):
+        for w, b in zip(self.weights, self.biases, strict=False):
             h = F.leaky_relu(torch.baddbmm(b, h, w), self.negative_slope)
         mu = torch.baddbmm(self.b_mu, h, self.w_mu)
         s2 = F.softplus(torch.baddbmm(self.b_var, h, self.w_var)) + self.min_variance
@@ -59,7 +59,7 @@ class VectorEnsemble(nn.Module):
         net = GaussianMLP(self.in_dim, self.out_dim, self.hidden, self.negative_slope,
                           self.min_variance)
         with torch.no_grad():
-            for lin, w, b in zip(net.layers, self.weights, self.biases):
+            for lin, w, b in zip(net.layers, self.weights, self.biases, strict=False):
                 lin.weight.copy_(w[m].T)
                 lin.bias.copy_(b[m, 0])
             net.mu.weight.copy_(self.w_mu[m].T)
@@ -87,7 +87,8 @@ class GaussianMLP(nn.Module):
                  negative_slope: float = 0.01, min_variance: float = 1e-5) -> None:
         super().__init__()
         dims = [in_dim, *hidden]
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        pairs = zip(dims[:-1], dims[1:], strict=False)
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in pairs)
         self.mu = nn.Linear(dims[-1], out_dim)
         self.var = nn.Linear(dims[-1], out_dim)
         self.negative_slope, self.min_variance = negative_slope, min_variance

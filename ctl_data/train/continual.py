@@ -1,0 +1,350 @@
+"""The continual loop (paper Algorithm 1) over stages, seeds and methods, with resume and --from.
+
+A run is ``runs/ID/``: ``config.json`` (written before any training), one lineage of stage
+checkpoints per (method, seed), then ``metrics.json`` and ``report.md``. Every (method, seed) is
+an independent job; ``workers > 1`` runs jobs in spawned processes (one torch thread each).
+A stage is finished when its ``meta.json`` exists (written last, atomically), so ``resume`` skips
+finished stages and redoes only the interrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ctl_data import __version__
+from ctl_data.errors import CheckpointError, ConfigError
+from ctl_data.train.checkpoints import (
+    StageCheckpoint,
+    atomic_write_json,
+    build_ensemble,
+    build_recall,
+    lineage,
+    load_stage,
+    save_stage,
+    stage_dir,
+)
+from ctl_data.train.config import (
+    METHODS,
+    RECALL_METHODS,
+    TrainConfig,
+    architecture_of,
+    train_config_from_dict,
+)
+from ctl_data.train.data import Card, Split, env_fingerprint, load_card, load_split, velocity_limits
+from ctl_data.train.ensemble import Normaliser
+from ctl_data.train.methods import (
+    Previous,
+    StageTensors,
+    memory_bytes,
+    sampler_for,
+    train_recall,
+    train_traversability,
+    update_memory,
+)
+from ctl_data.train.metrics import forgetting, nll_matrix, test_nll
+
+Log = Callable[[str], None]
+
+
+def _print(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def parse_seq(text: str) -> list[str]:
+    """``d1..d5`` -> d1, d2, ..., d5; ``d1,d3,d5`` -> a list; both may be mixed with commas."""
+    out: list[str] = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        m = re.fullmatch(r"([A-Za-z_\-]*)(\d+)\.\.([A-Za-z_\-]*)(\d+)", part)
+        if m:
+            if m.group(3) and m.group(3) != m.group(1):
+                raise ConfigError(f"--seq {part!r}: a range needs one prefix (e.g. d1..d5)")
+            a, b = int(m.group(2)), int(m.group(4))
+            if b < a:
+                raise ConfigError(f"--seq {part!r}: range runs backwards")
+            out.extend(f"{m.group(1)}{i}" for i in range(a, b + 1))
+        elif ".." in part:
+            raise ConfigError(f"--seq {part!r}: expected a range like d1..d5")
+        else:
+            out.append(part)
+    if not out:
+        raise ConfigError("--seq: no environments given")
+    return out
+
+
+def parse_methods(text: str) -> list[str]:
+    names = [m.strip() for m in text.split(",") if m.strip()]
+    if names == ["all"]:
+        return list(METHODS)
+    bad = [m for m in names if m not in METHODS]
+    if bad or not names:
+        raise ConfigError(f"--method {text!r}: unknown {', '.join(bad) or 'empty'} "
+                          f"(known: {', '.join(METHODS)}, all)")
+    return names
+
+
+@dataclass
+class RunRequest:
+    data_dir: Path
+    seq: list[str]
+    methods: list[str] | None
+    seeds: list[int]
+    cfg: TrainConfig
+    out: Path = Path("runs")
+    run_id: str | None = None
+    resume: bool = False
+    from_ckpt: Path | None = None
+    workers: int = 1
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for k in sorted(set(old) | set(new)):
+            out += _differences(old.get(k), new.get(k), f"{prefix}{k}.")
+        return out
+    return [] if old == new else [f"{prefix.rstrip('.')}: {old!r} -> {new!r}"]
+
+
+def _check_from(parent: StageCheckpoint, card: Card, methods: list[str] | None,
+                cfg: TrainConfig) -> list[str]:
+    problems = []
+    pm = parent.meta["method"]
+    if methods is not None and methods != [pm]:
+        problems.append(f"method: checkpoint is {pm!r}, asked for {', '.join(methods)}")
+    for key, vals in card.columns.items():
+        old = parent.columns.get(key)
+        if old != vals:
+            problems.append(f"{key}: checkpoint has {len(old or [])} {old}, data has "
+                            f"{len(vals)} {vals}")
+    problems += [f"architecture {d}" for d in _differences(architecture_of(parent.config),
+                                                           architecture_of(cfg))]
+    return problems
+
+
+def _run_plan(req: RunRequest, card: Card) -> dict[str, Any]:
+    """The run's full config (config.json)."""
+    plan: dict[str, Any] = {
+        "software_version": __version__, "data": str(req.data_dir.resolve()), "seq": req.seq,
+        "methods": req.methods, "seeds": req.seeds, "train": req.cfg.to_dict(),
+        "columns": card.columns, "from": None, "start_index": 1, "prior_envs": [],
+    }
+    if req.from_ckpt is not None:
+        parent = load_stage(req.from_ckpt)
+        problems = _check_from(parent, card, req.methods, req.cfg)
+        if problems:
+            raise CheckpointError(f"--from {req.from_ckpt}: incompatible with this run: "
+                                  + "; ".join(problems))
+        chain = lineage(Path(req.from_ckpt))
+        plan.update({"from": str(Path(req.from_ckpt).resolve()), "methods": [parent.meta["method"]],
+                     "seeds": [int(parent.meta["seed"])],
+                     "start_index": int(parent.meta["stage"]) + 1,
+                     "prior_envs": [m["env"] for m in chain]})
+    return plan
+
+
+def run_continual(req: RunRequest, log: Log = _print) -> Path:
+    """Run (or resume) the continual sequence for every method and seed; return the run dir."""
+    card = load_card(req.data_dir)
+    card.check_envs(req.seq)
+    if req.methods is None and req.from_ckpt is None:
+        raise ConfigError("--method is required (unless continuing with --from)")
+    if req.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {req.workers}")
+    plan = _run_plan(req, card)
+    run_id = req.run_id or _latest_or_new(req.out, req.resume)
+    run_dir = req.out / run_id
+    cfg_path = run_dir / "config.json"
+    if cfg_path.exists():
+        if not req.resume:
+            raise ConfigError(f"{run_dir}: run exists; pass --resume to continue it or choose "
+                              "another --run-id")
+        old = json.loads(cfg_path.read_text())
+        diffs = [d for d in _differences({k: v for k, v in old.items() if k != "run_id"}, plan)
+                 if not d.startswith("software_version")]
+        if diffs:
+            raise ConfigError(f"{cfg_path}: cannot resume, incompatible changes: "
+                              + "; ".join(diffs))
+    elif req.resume:
+        raise ConfigError(f"{run_dir}: nothing to resume (no config.json)")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(cfg_path, {"run_id": run_id, **plan})
+    jobs = [{"run_dir": str(run_dir), "method": m, "seed": s, **plan}
+            for m in plan["methods"] for s in plan["seeds"]]
+    log(f"run {run_dir}: {len(jobs)} job(s) ({', '.join(plan['methods'])} x seeds "
+        f"{plan['seeds']}) over {', '.join(req.seq)}, budget {req.cfg.budget}")
+    t0 = time.perf_counter()
+    if req.workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(max_workers=req.workers, mp_context=get_context("spawn")) as ex:
+            for fut in [ex.submit(run_job, j) for j in jobs]:
+                fut.result()
+    else:
+        for j in jobs:
+            run_job(j, log)
+    write_metrics(run_dir)
+    from ctl_data.train.report import write_report
+    write_report(run_dir)
+    log(f"done in {time.perf_counter() - t0:.1f} s: {run_dir / 'metrics.json'}, "
+        f"{run_dir / 'report.md'}")
+    return run_dir
+
+
+def _latest_or_new(out: Path, resume: bool) -> str:
+    if resume:
+        runs = sorted((p for p in out.glob("*/config.json")), key=lambda p: p.stat().st_mtime)
+        if not runs:
+            raise ConfigError(f"{out}: no run to resume (give --run-id)")
+        return runs[-1].parent.name
+    return time.strftime("%Y%m%d-%H%M%S")
+
+
+# ---------------------------------------------------------------- one (method, seed) lineage
+
+def run_job(job: dict[str, Any], log: Log = _print) -> None:
+    cfg = train_config_from_dict(job["train"])
+    torch.set_num_threads(cfg.threads)
+    data_dir, run_dir = Path(job["data"]), Path(job["run_dir"])
+    card = load_card(data_dir)
+    method, seed = job["method"], int(job["seed"])
+    prev = load_stage(job["from"]) if job["from"] else None
+    envs = list(job["prior_envs"])
+    cache: dict[str, Split] = {}
+    for offset, env in enumerate(job["seq"]):
+        index = job["start_index"] + offset
+        envs.append(env)
+        folder = stage_dir(run_dir, method, seed, index, env)
+        tag = f"[{method} seed {seed}] stage {index} {env}"
+        if (folder / "meta.json").exists():
+            log(f"{tag}: finished earlier, kept")
+        else:
+            train_stage(folder, index, env, envs, data_dir, card, cfg, method, seed, prev,
+                        cache, lambda msg, t=tag: log(f"{t}: {msg}"))
+        prev = load_stage(folder)
+
+
+def _seed(seed: int, index: int) -> None:
+    torch.manual_seed(seed * 100_003 + index)
+
+
+def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: Path, card: Card,
+                cfg: TrainConfig, method: str, seed: int, prev: StageCheckpoint | None,
+                cache: dict[str, Split], log: Log) -> dict[str, Any]:
+    """Train T^i (and R^i) of one stage, evaluate on every test split seen, write the checkpoint."""
+    t0 = time.perf_counter()
+    _seed(seed, index)
+    train, val = load_split(data_dir, env, "train", card), load_split(data_dir, env, "val", card)
+    p = train.phi.shape[1]
+    if prev is None:
+        norm = Normaliser.fit(train.x, train.y)
+        low, high, source = velocity_limits(data_dir, card, train.v)
+        limits = {"low": low.tolist(), "high": high.tolist(), "source": source}
+    else:
+        norm, limits = prev.norm, prev.meta["velocity_limits"]
+    data = StageTensors(norm.x(train.x), norm.y(train.y), norm.x(val.x), norm.y(val.y), p)
+    ens = build_ensemble(cfg, train.x.shape[1], train.y.shape[1])
+    previous = Previous()
+    if prev is not None:
+        ens.load_state_dict(prev.ensemble.state_dict())
+        teacher = prev.ensemble.eval().requires_grad_(False)
+        rec_prev = prev.recall.eval().requires_grad_(False) if prev.recall is not None else None
+        previous = Previous(teacher, rec_prev, prev.memory)
+    sampler = sampler_for(cfg, torch.tensor(limits["low"]), torch.tensor(limits["high"]),
+                          torch.from_numpy(norm.x_mean[p:]), torch.from_numpy(norm.x_std[p:]))
+    t_res = train_traversability(ens, data, cfg, method, previous, sampler)
+    rec, r_res, samples = None, None, None
+    if method in RECALL_METHODS:
+        rec = build_recall(cfg, p, train.v.shape[1])
+        if previous.recall is not None:
+            rec.load_state_dict(previous.recall.state_dict())
+        r_res = train_recall(rec, data, cfg, method, previous, sampler)
+        samples = _recall_samples(rec, sampler, data, norm, cfg)
+    memory = update_memory(method, previous.memory, data, cfg)
+    nll: dict[str, float | None] = {}
+    for k_env in dict.fromkeys(envs):
+        if k_env not in card.envs:
+            nll[k_env] = None
+            continue
+        if k_env not in cache:
+            cache[k_env] = load_split(data_dir, k_env, "test", card)
+        s = cache[k_env]
+        nll[k_env] = test_nll(ens, norm, s.x, s.y)
+    meta = {
+        "method": method, "seed": seed, "stage": index, "env": env,
+        "parent": str(prev.folder.resolve()) if prev is not None else None,
+        "config": cfg.to_dict(), "columns": card.columns, "normalisation": norm.to_dict(),
+        "normalised_at": prev.meta["normalised_at"] if prev is not None else env,
+        "velocity_limits": limits,
+        "dataset": {"path": str(data_dir.resolve()), "env": env,
+                    "fingerprint": env_fingerprint(data_dir, env),
+                    "samples": {"train": len(train), "val": len(val)}},
+        "traversability": {"train_losses": t_res.train_losses, "val_losses": t_res.val_losses,
+                           "epochs": t_res.epochs, "best_val_nll": t_res.best_val},
+        "recall": None if r_res is None else {
+            "train_losses": r_res.train_losses, "val_losses": r_res.val_losses,
+            "epochs": r_res.epochs, "best_val_reconstruction": r_res.best_val, **r_res.extra},
+        "memory_bytes": memory_bytes(method, ens, rec, memory),
+        "test_nll": nll, "seconds": round(time.perf_counter() - t0, 3),
+    }
+    save_stage(folder, meta, ens, rec, memory, samples)
+    r_txt = "" if r_res is None else (f" | R {r_res.epochs} ep val {r_res.best_val:.3f}"
+                                      + (f" kept {r_res.extra['recall_kept_fraction']:.2f}"
+                                         if "recall_kept_fraction" in r_res.extra else ""))
+    nll_txt = " ".join(f"{k}={v:.3f}" for k, v in nll.items() if v is not None)
+    log(f"T {t_res.epochs} ep train {t_res.train_losses[-1]:.3f} val {t_res.best_val:.3f}"
+        f"{r_txt} | test nll {nll_txt} ({meta['seconds']:.1f} s)")
+    return meta
+
+
+@torch.no_grad()
+def _recall_samples(rec: Any, sampler: Any, data: StageTensors, norm: Normaliser,
+                    cfg: TrainConfig) -> torch.Tensor:
+    n = cfg.recall.samples_saved
+    if n == 0:
+        return torch.empty(0)
+    rows = torch.randint(len(data.train_x), (max(1, n // cfg.recall.num_recall),))
+    v = sampler.sample(n, data.train_x[rows, data.phi_dim:])[:n]
+    phi = rec.decode(v, torch.randn(len(v), rec.latent))
+    p = data.phi_dim
+    return phi * torch.from_numpy(norm.x_std[:p]) + torch.from_numpy(norm.x_mean[:p])
+
+
+# ---------------------------------------------------------------- metrics over the run
+
+def _last_stages(run_dir: Path, cfg: dict[str, Any]) -> dict[str, dict[str, Path]]:
+    out: dict[str, dict[str, Path]] = {}
+    last = cfg["start_index"] + len(cfg["seq"]) - 1
+    for m in cfg["methods"]:
+        for s in cfg["seeds"]:
+            folder = stage_dir(run_dir, m, s, last, cfg["seq"][-1])
+            if (folder / "meta.json").exists():
+                out.setdefault(m, {})[str(s)] = folder
+    return out
+
+
+def write_metrics(run_dir: Path) -> dict[str, Any]:
+    """Assemble ``metrics.json`` from the finished stage metas of every lineage."""
+    cfg = json.loads((run_dir / "config.json").read_text())
+    envs = list(cfg["prior_envs"]) + list(cfg["seq"])
+    out: dict[str, Any] = {"envs": envs, "methods": {}}
+    for m, seeds in _last_stages(run_dir, cfg).items():
+        entry: dict[str, Any] = {"seeds": {}}
+        for s, folder in seeds.items():
+            chain = lineage(folder)[-len(envs):]
+            nll = nll_matrix(envs, chain)
+            entry["seeds"][s] = {"nll": nll, "fm": forgetting(nll)}
+        out["methods"][m] = entry
+    atomic_write_json(run_dir / "metrics.json", out)
+    return out
+

@@ -1,0 +1,143 @@
+"""Generative recall model R (SPEC 5): a conditional VAE over terrain features given velocity.
+
+Encoder q(z | phi, v), decoder p(phi | v, z). Recall: sample v^r (uniform in the robot's velocity
+limits, the paper; or the current batch's v repeated ``num_recall`` times, the released code),
+z ~ N(0, I), decode phi^r, and label with the previous ensemble T^{i-1}: per member
+xi^r_m ~ N(mu_m, s2_m). Everything is in the z-scored units of stage 1.
+
+Loss (per sample, mean over the batch): reconstruction = squared error summed over phi's
+features; KL(q || N(0, I)) summed over z; InfoVAE adds an RBF-kernel MMD between the posterior
+samples z and prior samples, the kernel sums weighted mmd_weight / (B (B-1)) as the released code
+(bandwidth: 2 * latent, our choice).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from ctl_data.train.config import RecallConfig
+from ctl_data.train.ensemble import Moments, VectorEnsemble, ensemble_moments
+
+
+def _mlp(dims: list[int], slope: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(dims[:-1], dims[1:], strict=False)):
+        layers.append(nn.Linear(a, b))
+        if i < len(dims) - 2:
+            layers.append(nn.LeakyReLU(slope))
+    return nn.Sequential(*layers)
+
+
+class RecallCVAE(nn.Module):
+    """CVAE with encoder [phi, v] -> hidden -> (mu_z, logvar_z), decoder [v, z] -> hidden -> phi."""
+
+    def __init__(self, phi_dim: int, v_dim: int, hidden: list[int], latent: int = 6,
+                 negative_slope: float = 0.01) -> None:
+        super().__init__()
+        self.phi_dim, self.v_dim, self.latent = phi_dim, v_dim, latent
+        self.encoder = _mlp([phi_dim + v_dim, *hidden, 2 * latent], negative_slope)
+        self.decoder = _mlp([v_dim + latent, *hidden, phi_dim], negative_slope)
+
+    def encode(self, phi: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+        mu, logvar = self.encoder(torch.cat([phi, v], -1)).chunk(2, -1)
+        return mu, logvar.clamp(-12.0, 8.0)
+
+    def decode(self, v: Tensor, z: Tensor) -> Tensor:
+        return self.decoder(torch.cat([v, z], -1))
+
+    def forward(self, phi: Tensor, v: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        mu, logvar = self.encode(phi, v)
+        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
+        return self.decode(v, z), z, mu, logvar
+
+    def n_bytes(self) -> int:
+        return sum(p.numel() * p.element_size() for p in self.parameters())
+
+
+def rbf_mmd_sum(a: Tensor, b: Tensor, bandwidth: float) -> Tensor:
+    """sum k(a,a) + sum k(b,b) - 2 sum k(a,b) with k = exp(-|x-y|^2 / bandwidth), off-diagonal
+    terms only in the two self sums."""
+    def k(x: Tensor, y: Tensor) -> Tensor:
+        return torch.exp(-torch.cdist(x, y).pow(2) / bandwidth)
+    kaa, kbb = k(a, a), k(b, b)
+    off = kaa.sum() - kaa.diagonal().sum() + kbb.sum() - kbb.diagonal().sum()
+    return off - 2.0 * k(a, b).sum() * (len(a) - 1) / len(a)
+
+
+def recall_loss(model: RecallCVAE, phi: Tensor, v: Tensor, cfg: RecallConfig) -> Tensor:
+    """CVAE loss: reconstruction + KL (+ MMD for InfoVAE), mean over the batch."""
+    rec, z, mu, logvar = model(phi, v)
+    mse = ((rec - phi) ** 2).sum(-1).mean()
+    kl = (0.5 * (mu**2 + logvar.exp() - 1.0 - logvar)).sum(-1).mean()
+    loss = mse + cfg.kl_weight * kl
+    if cfg.loss == "infovae" and len(z) > 1:
+        b = len(z)
+        prior = torch.randn_like(z)
+        loss = loss + cfg.mmd_weight / (b * (b - 1)) * rbf_mmd_sum(z, prior, 2.0 * model.latent)
+    return loss
+
+
+@torch.no_grad()
+def recall_reconstruction(model: RecallCVAE, phi: Tensor, v: Tensor) -> float:
+    """Validation score of R: squared error of the posterior-mean reconstruction."""
+    mu, _ = model.encode(phi, v)
+    return float(((model.decode(v, mu) - phi) ** 2).sum(-1).mean())
+
+
+@dataclass
+class VelocitySampler:
+    """Draws v^r in z-scored units: uniform in per-column limits (raw units), or batch repeat."""
+
+    low: Tensor
+    high: Tensor
+    mean: Tensor
+    std: Tensor
+    mode: str = "limits"
+    num_recall: int = 3
+
+    def sample(self, n: int, v_batch: Tensor | None = None) -> Tensor:
+        if self.mode == "batch" and v_batch is not None:
+            return v_batch.repeat(self.num_recall, 1)
+        raw = self.low + (self.high - self.low) * torch.rand(n, len(self.low))
+        return (raw - self.mean) / self.std
+
+
+@dataclass
+class RecallBatch:
+    """Recalled inputs x^r = [phi^r, v^r] with the previous ensemble's per-member Gaussians."""
+
+    x: Tensor
+    mu_m: Tensor
+    s2_m: Tensor
+
+    @property
+    def moments(self) -> Moments:
+        return ensemble_moments(self.mu_m, self.s2_m)
+
+    def labels(self) -> Tensor:
+        """xi^r_m ~ N(mu_m, s2_m), one draw per member: (M, B, O)."""
+        return self.mu_m + torch.randn_like(self.mu_m) * self.s2_m.sqrt()
+
+
+@torch.no_grad()
+def recall(model: RecallCVAE, teacher: VectorEnsemble, sampler: VelocitySampler, n: int,
+           v_batch: Tensor | None = None) -> RecallBatch:
+    """Generate a recall batch with R^{i-1} and label it with T^{i-1}."""
+    v = sampler.sample(n, v_batch)
+    z = torch.randn(len(v), model.latent)
+    x = torch.cat([model.decode(v, z), v], -1)
+    mu_m, s2_m = teacher(x)
+    return RecallBatch(x=x, mu_m=mu_m, s2_m=s2_m)
+
+
+def tau_filter(batch: RecallBatch, tau: float) -> Tensor:
+    """Mask of recalled samples with max over outputs of (s2_ale + s2_epi) < tau."""
+    return batch.moments.s2.max(-1).values < tau
+
+
+def phi_part(x: Tensor, phi_dim: int) -> tuple[Tensor, Tensor]:
+    return x[:, :phi_dim], x[:, phi_dim:]
+

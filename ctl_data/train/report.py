@@ -1,0 +1,217 @@
+"""``runs/ID/report.md`` with PNG figures, from ``metrics.json`` and the stage metas.
+
+Tables in the layout of the paper: Table II (adaptation n_{j,j}) and Table III (forgetting
+f_{k,j} per test environment k and stage j), mean +- std over seeds; memory kept per method;
+a heat map of n_{k,j} per method; the PCA of real vs recalled phi per stage (paper Fig. 5) for
+proposed vs ngr. The summary paragraph is computed from the numbers.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ctl_data.errors import CtlError  # noqa: E402
+from ctl_data.train.checkpoints import SAMPLES_FILE, load_tensors, read_meta, stage_dir  # noqa: E402
+from ctl_data.train.data import load_card, load_split  # noqa: E402
+from ctl_data.train.metrics import mean_std  # noqa: E402
+
+MEMORY_FREE = ("wvn", "lwf", "ngr", "proposed")
+
+
+def _fmt(values: list[float | None], digits: int = 2) -> str:
+    m, sd, n = mean_std(values)
+    if m is None or sd is None:
+        return "–"
+    return f"{m:.{digits}f} ± {sd:.{digits}f}" if n > 1 else f"{m:.{digits}f}"
+
+
+def _cell(metrics: dict[str, Any], method: str, key: str, k: int, j: int) -> list[float | None]:
+    return [s[key][k][j] for s in metrics["methods"][method]["seeds"].values()]
+
+
+def _mean(metrics: dict[str, Any], method: str, key: str, k: int, j: int) -> float | None:
+    return mean_std(_cell(metrics, method, key, k, j))[0]
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header),
+            *("| " + " | ".join(r) + " |" for r in rows)]
+
+
+def summary(metrics: dict[str, Any]) -> list[str]:
+    """Plain-language findings computed from the numbers."""
+    envs, methods = metrics["envs"], list(metrics["methods"])
+    last = len(envs) - 1
+    if last < 1 or not methods:
+        return ["Only one stage was run, so there is no forgetting to measure; the table below "
+                "gives the fit on the first environment."]
+    fm_d1 = {m: _mean(metrics, m, "fm", 0, last) for m in methods}
+    known = {m: v for m, v in fm_d1.items() if v is not None}
+    lines = []
+    if known:
+        order = sorted(known, key=lambda m: known[m])
+        lines.append(f"Forgetting on {envs[0]} after the last stage ({envs[last]}), lowest first: "
+                     + ", ".join(f"{m} {known[m]:.2f}" for m in order) + ".")
+        free = [m for m in order if m in MEMORY_FREE]
+        if free:
+            lines.append(f"Among the methods that keep no data ({', '.join(free)}), {free[0]} "
+                         f"forgets least on {envs[0]} and {free[-1]} most.")
+        if "cm" in known:
+            lines.append("Complete memory (cm) " + ("has" if order[0] == "cm" else "does not have")
+                         + " the lowest forgetting, as expected of the upper bound"
+                         + ("." if order[0] == "cm" else f" (lowest: {order[0]})."))
+    mean_fm = {}
+    for m in methods:
+        vals = [_mean(metrics, m, "fm", k, last) for k in range(last)]
+        vals = [v for v in vals if v is not None]
+        if vals:
+            mean_fm[m] = sum(vals) / len(vals)
+    if mean_fm:
+        best = min(mean_fm, key=lambda m: mean_fm[m])
+        lines.append(f"Averaged over every earlier environment after the last stage, {best} "
+                     f"forgets least ({mean_fm[best]:.2f}).")
+    adapt = {m: [_mean(metrics, m, "nll", j, j) for j in range(len(envs))] for m in methods}
+    adapt_mean = {m: np.mean([v for v in a if v is not None]) for m, a in adapt.items()
+                  if any(v is not None for v in a)}
+    if adapt_mean:
+        best = min(adapt_mean, key=lambda m: adapt_mean[m])
+        worst = max(adapt_mean, key=lambda m: adapt_mean[m])
+        lines.append(f"Adaptation (mean n_jj over stages): best {best} {adapt_mean[best]:.2f}, "
+                     f"worst {worst} {adapt_mean[worst]:.2f}; lower NLL is better, and a method "
+                     "can trade adaptation for memory.")
+    return [" ".join(lines)]
+
+
+def write_report(run_dir: str | Path) -> Path:
+    run_dir = Path(run_dir)
+    cfg = json.loads((run_dir / "config.json").read_text())
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    envs, methods = metrics["envs"], list(metrics["methods"])
+    seeds = sorted({s for m in methods for s in metrics["methods"][m]["seeds"]}, key=int)
+    md = [f"# Continual traversability run `{run_dir.name}`", "",
+          f"Data `{cfg['data']}`, sequence {', '.join(envs)}, methods {', '.join(methods)}, "
+          f"{len(seeds)} seed(s), budget `{cfg['train']['budget']}`"
+          + (f", continued from `{cfg['from']}`" if cfg.get("from") else "") + ".", "",
+          "NLL is the ensemble Gaussian NLL (s2 = aleatoric + epistemic) on each environment's "
+          "test split, in the target units z-scored with the first stage's constants; lower is "
+          "better. Forgetting f_kj = max(0, n_kj - min_{i<j} n_ki).", "",
+          "## What this shows", "", *summary(metrics), ""]
+    md += ["## Table II: adaptation n_jj (mean ± std over seeds)", ""]
+    md += _table(["method", *envs], [[m, *(_fmt(_cell(metrics, m, "nll", j, j))
+                                          for j in range(len(envs)))] for m in methods])
+    md += ["", "## Table III: forgetting f_kj on test environment k after stage j", ""]
+    for k in range(len(envs) - 1):
+        md += [f"Test environment {envs[k]}:", ""]
+        md += _table(["method", *(f"after {envs[j]}" for j in range(k + 1, len(envs)))],
+                     [[m, *(_fmt(_cell(metrics, m, "fm", k, j)) for j in range(k + 1, len(envs)))]
+                      for m in methods])
+        md.append("")
+    md += ["## Memory kept between stages (KiB, seed " + (seeds[0] if seeds else "-") + ")", "",
+           "Model parameters plus data/buffers the method carries into the next stage.", ""]
+    mem_rows, kept_rows = [], []
+    for m in methods:
+        metas = _metas(run_dir, cfg, m, int(seeds[0])) if seeds else []
+        mem_rows.append([m, *(f"{x['memory_bytes']['total'] / 1024:.1f}"
+                              f" (data {x['memory_bytes']['data'] / 1024:.1f})" for x in metas)])
+        if m in ("proposed", "ngr"):
+            kept_rows.append([m, *(f"{x['recall'].get('recall_kept_fraction', float('nan')):.2f}"
+                                   if x.get("recall") else "–" for x in metas)])
+    md += _table(["method", *cfg["seq"]], mem_rows)
+    if kept_rows:
+        md += ["", "Fraction of recalled samples used to train R^i (proposed: below tau under "
+               "T^{i-1}; ngr: all):", ""]
+        md += _table(["method", *cfg["seq"]], kept_rows)
+    md += ["", "## Figures", "", "![NLL heat maps](nll_heatmap.png)", ""]
+    _heatmaps(run_dir / "nll_heatmap.png", metrics)
+    pca_note = _pca_figure(run_dir / "recall_pca.png", run_dir, cfg, seeds)
+    md += [pca_note, ""]
+    out = run_dir / "report.md"
+    tmp = out.with_name("report.md.tmp")
+    tmp.write_text("\n".join(md) + "\n")
+    tmp.replace(out)
+    return out
+
+
+def _metas(run_dir: Path, cfg: dict[str, Any], method: str, seed: int) -> list[dict[str, Any]]:
+    out = []
+    for off, env in enumerate(cfg["seq"]):
+        folder = stage_dir(run_dir, method, seed, cfg["start_index"] + off, env)
+        if (folder / "meta.json").exists():
+            out.append(read_meta(folder))
+    return out
+
+
+def _heatmaps(path: Path, metrics: dict[str, Any]) -> None:
+    envs, methods = metrics["envs"], list(metrics["methods"])
+    n = len(envs)
+    fig, axes = plt.subplots(1, max(len(methods), 1), figsize=(3.2 * max(len(methods), 1), 3.2),
+                             squeeze=False)
+    mats = {m: np.array([[_mean(metrics, m, "nll", k, j) if k <= j else np.nan
+                          for j in range(n)] for k in range(n)], dtype=float) for m in methods}
+    finite = [v for a in mats.values() for v in a[np.isfinite(a)]]
+    vmin, vmax = (min(finite), max(finite)) if finite else (0, 1)
+    for ax, m in zip(axes[0], methods, strict=False):
+        im = ax.imshow(mats[m], vmin=vmin, vmax=vmax, cmap="viridis")
+        ax.set_title(m)
+        ax.set_xticks(range(n), envs)
+        ax.set_yticks(range(n), envs)
+        ax.set_xlabel("after stage j")
+        ax.set_ylabel("test env k")
+        for k in range(n):
+            for j in range(k, n):
+                if np.isfinite(mats[m][k, j]):
+                    ax.text(j, k, f"{mats[m][k, j]:.1f}", ha="center", va="center", fontsize=7,
+                            color="w")
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="n_kj (mean over seeds)")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _pca_figure(path: Path, run_dir: Path, cfg: dict[str, Any], seeds: list[str]) -> str:
+    which = [m for m in ("proposed", "ngr") if m in cfg["methods"]]
+    if not which or not seeds:
+        return "(No recall PCA: neither proposed nor ngr was run.)"
+    try:
+        card = load_card(cfg["data"])
+        real = {e: load_split(cfg["data"], e, "test", card).phi for e in cfg["seq"]
+                if e in card.envs}
+    except CtlError as err:
+        return f"(No recall PCA: cannot read the data again: {err})"
+    allreal = np.concatenate(list(real.values()))
+    mean = allreal.mean(0)
+    _, _, vt = np.linalg.svd(allreal - mean, full_matrices=False)
+    proj = vt[:2].T
+    seq = cfg["seq"]
+    fig, axes = plt.subplots(len(which), len(seq), figsize=(2.6 * len(seq), 2.6 * len(which)),
+                             squeeze=False)
+    seed = int(seeds[0])
+    for r, m in enumerate(which):
+        for c, env in enumerate(seq):
+            ax = axes[r][c]
+            for e in seq[: c + 1]:
+                if e in real:
+                    pts = (real[e][:300] - mean) @ proj
+                    ax.scatter(pts[:, 0], pts[:, 1], s=3, alpha=0.4, label=f"real {e}")
+            f = stage_dir(run_dir, m, seed, cfg["start_index"] + c, env) / SAMPLES_FILE
+            if f.exists():
+                rec = (load_tensors(f)["phi"].numpy() - mean) @ proj
+                ax.scatter(rec[:, 0], rec[:, 1], s=3, c="k", marker="x", label="recalled")
+            ax.set_title(f"{m}: R after {env}", fontsize=8)
+            ax.tick_params(labelsize=6)
+            if r == 0 and c == len(seq) - 1:
+                ax.legend(fontsize=5, markerscale=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return ("![PCA of real vs recalled phi](recall_pca.png)\n\nPCA (fitted on the real test "
+            f"phi of all environments) of the real phi seen so far and of phi recalled by R^j "
+            f"after each stage, seed {seed}: recalls that sit on the real clouds of the earlier "
+            "environments are what the rehearsal needs; recalls off them are noise.")
