@@ -139,6 +139,93 @@ def extract(
             typer.echo(f"  skipped {stage}: {why}")
 
 
+# ---------------------------------------------------------------- ctl-train (continual trainer)
+
+TrainSetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override a train config key: train.dotted.key=value "
+                 "(repeatable), e.g. train.method.tau=2.0."),
+]
+
+
+@train_app.command()
+@domain_errors
+def continual(
+    data: Annotated[Path, typer.Option("--data", help="Dataset folder (card.json, env=*/split=*).")],
+    seq: Annotated[str, typer.Option("--seq", help="Environments in order: d1..d5 or d1,d3,d5.")],
+    method: Annotated[
+        str | None,
+        typer.Option("--method", help="proposed, ngr, lwf, wvn, imost, cm, a comma list, or all "
+                     "(default with --from: the checkpoint's)."),
+    ] = None,
+    seeds: Annotated[int, typer.Option("--seeds", min=1, help="Seeds 0..N-1.")] = 10,
+    budget: Annotated[str, typer.Option("--budget", help="paper or quick.")] = "paper",
+    out: Annotated[Path, typer.Option("--out", help="Parent folder of runs.")] = Path("runs"),
+    run_id: Annotated[str | None, typer.Option("--run-id", help="Run folder name.")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run.")] = False,
+    from_: Annotated[
+        Path | None,
+        typer.Option("--from", help="Continue from a stage checkpoint runs/ID/METHOD/seed-S/"
+                     "stage-I-NAME on new data."),
+    ] = None,
+    workers: Annotated[int, typer.Option("--workers", min=1, help="Parallel processes.")] = 1,
+    set_: TrainSetOpt = None,
+) -> None:
+    """Train T (and R) stage by stage over --seq for each method and seed; write checkpoints,
+    metrics.json and report.md."""
+    from ctl_data.train.config import build_train_config
+    from ctl_data.train.continual import RunRequest, parse_methods, parse_seq, run_continual
+
+    cfg = build_train_config(budget, set_ or [])
+    req = RunRequest(data_dir=data, seq=parse_seq(seq),
+                     methods=parse_methods(method) if method else None,
+                     seeds=list(range(seeds)), cfg=cfg, out=out, run_id=run_id, resume=resume,
+                     from_ckpt=from_, workers=workers)
+    run_continual(req, log=typer.echo)
+
+
+@train_app.command()
+@domain_errors
+def evaluate(
+    checkpoint: Annotated[Path, typer.Argument(help="Stage checkpoint folder.")],
+    data: Annotated[Path, typer.Option("--data", help="Dataset folder.")],
+    env: Annotated[str, typer.Option("--env", help="Environments: d1,d2 or d1..d5.")],
+    split: Annotated[str, typer.Option("--split", help="train, val or test.")] = "test",
+) -> None:
+    """Print the ensemble NLL (stage-1 z-scored targets) per environment."""
+    from ctl_data.train.continual import parse_seq
+    from ctl_data.train.evaluate import evaluate_checkpoint
+
+    for name, value in evaluate_checkpoint(checkpoint, data, parse_seq(env), split).items():
+        typer.echo(f"{name}\t{value:.4f}")
+
+
+@train_app.command()
+@domain_errors
+def predict(
+    checkpoint: Annotated[Path, typer.Argument(help="Stage checkpoint folder.")],
+    samples: Annotated[Path, typer.Argument(help="Parquet with the checkpoint's phi/v columns.")],
+    out: Annotated[Path, typer.Option("--out", help="Output Parquet.")] = Path("pred.parquet"),
+) -> None:
+    """Write mu, s2_ale, s2_epi per label (label units) next to the input columns."""
+    from ctl_data.train.evaluate import predict_file
+
+    typer.echo(str(predict_file(checkpoint, samples, out)))
+
+
+@train_app.command()
+@domain_errors
+def compare(
+    run_a: Annotated[Path, typer.Argument(help="First run folder.")],
+    run_b: Annotated[Path, typer.Argument(help="Second run folder.")],
+) -> None:
+    """Print two runs side by side: adaptation and forgetting per method."""
+    from ctl_data.train.evaluate import compare_runs
+
+    for line in compare_runs(run_a, run_b):
+        typer.echo(line)
+
+
 def main() -> None:  # pragma: no cover - convenience for `python cli.py`
     data_app(prog_name="ctl-data")
 

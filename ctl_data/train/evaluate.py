@@ -1,0 +1,100 @@
+"""Using finished checkpoints: NLL per environment, predictions for a samples file, and
+comparing two runs side by side."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ctl_data.errors import CheckpointError, DatasetError
+from ctl_data.train.checkpoints import load_stage
+from ctl_data.train.data import load_card, load_samples, load_split
+from ctl_data.train.ensemble import predict
+from ctl_data.train.metrics import mean_std, test_nll
+
+
+def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path, envs: list[str],
+                        split: str = "test") -> dict[str, float]:
+    """Ensemble NLL (stage-1 z-scored targets) of a checkpoint on each environment's split."""
+    ck = load_stage(checkpoint)
+    card = load_card(data_dir)
+    card.check_envs(envs)
+    diffs = [k for k, v in card.columns.items() if ck.columns.get(k) != v]
+    if diffs:
+        raise CheckpointError(f"{checkpoint}: trained on other columns than {card.path} "
+                              f"({', '.join(diffs)} differ)")
+    out = {}
+    for env in envs:
+        s = load_split(data_dir, env, split, card)
+        out[env] = test_nll(ck.ensemble, ck.norm, s.x, s.y)
+    return out
+
+
+def predict_file(checkpoint: str | Path, samples: str | Path, out: str | Path) -> Path:
+    """Append mu_<o>, s2_ale_<o>, s2_epi_<o> (label units, de-normalised) for each label column
+    (xi_x -> x) to the samples table and write it atomically to ``out``."""
+    ck = load_stage(checkpoint)
+    cols = ck.columns
+    table = load_samples(samples, cols["phi_columns"], cols["v_columns"])
+    x = np.stack([table.column(c).to_numpy(zero_copy_only=False).astype(np.float32)
+                  for c in cols["phi_columns"] + cols["v_columns"]], axis=1)
+    ck.ensemble.eval()
+    mom = predict(ck.ensemble, ck.norm.x(x))
+    scale, shift = ck.norm.y_std, ck.norm.y_mean
+    for i, label in enumerate(cols["label_columns"]):
+        suffix = label.removeprefix("xi_")
+        for name, arr in ((f"mu_{suffix}", mom.mu[:, i].numpy() * scale[i] + shift[i]),
+                          (f"s2_ale_{suffix}", mom.s2_ale[:, i].numpy() * scale[i] ** 2),
+                          (f"s2_epi_{suffix}", mom.s2_epi[:, i].numpy() * scale[i] ** 2)):
+            if name in table.column_names:
+                table = table.drop_columns([name])
+            table = table.append_column(name, pa.array(arr.astype(np.float32)))
+    dest = Path(out)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(dest.name + ".tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, dest)
+    return dest
+
+
+def _load_metrics(run: Path) -> dict:
+    path = run / "metrics.json"
+    if not path.exists():
+        raise DatasetError(f"{run}: no metrics.json (not a finished run)")
+    return json.loads(path.read_text())
+
+
+def compare_runs(run_a: str | Path, run_b: str | Path) -> list[str]:
+    """Lines of a side-by-side table: per method, mean adaptation n_jj and mean forgetting on
+    each earlier environment after the last stage, for both runs."""
+    a, b = _load_metrics(Path(run_a)), _load_metrics(Path(run_b))
+
+    def summary(m: dict, method: str) -> tuple[str, str]:
+        if method not in m["methods"]:
+            return "–", "–"
+        seeds = m["methods"][method]["seeds"].values()
+        n = len(m["envs"])
+        adapt = [np.mean([s["nll"][j][j] for j in range(n) if s["nll"][j][j] is not None])
+                 for s in seeds]
+        fm = [np.mean([s["fm"][k][n - 1] for k in range(n - 1) if s["fm"][k][n - 1] is not None])
+              if n > 1 else None for s in seeds]
+
+        def fmt(vals: list) -> str:
+            mu, sd, _ = mean_std([float(v) for v in vals if v is not None and np.isfinite(v)])
+            return "–" if mu is None else f"{mu:.2f} ± {sd:.2f}"
+        return fmt(adapt), fmt(fm)
+
+    names = list(dict.fromkeys(list(a["methods"]) + list(b["methods"])))
+    head = (f"{'method':<10} {'A adapt n_jj':>15} {'B adapt n_jj':>15} {'A FM last':>15} "
+            f"{'B FM last':>15}")
+    lines = [f"A: {run_a} ({', '.join(a['envs'])})", f"B: {run_b} ({', '.join(b['envs'])})",
+             head, "-" * len(head)]
+    for name in names:
+        (aa, af), (ba, bf) = summary(a, name), summary(b, name)
+        lines.append(f"{name:<10} {aa:>15} {ba:>15} {af:>15} {bf:>15}")
+    return lines
