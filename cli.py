@@ -139,6 +139,39 @@ def extract(
             typer.echo(f"  skipped {stage}: {why}")
 
 
+@train_app.command("encoder")
+@domain_errors
+def train_encoder_cmd(
+    bags: Annotated[list[Path], typer.Argument(help="Bags whose images the encoder learns from")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Encoder folder, e.g. encoders/NAME")],
+    pipeline: PipelineOpt = "sim",
+    method: Annotated[str, typer.Option("--method", help="ae (autoencoder) or pca")] = "ae",
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing encoder")]
+    = False,
+    set_: SetOpt = None,
+) -> None:
+    """Train the frozen latent encoder (patch tokens -> p) on the images of BAGs."""
+    from ctl_data.config import load_pipeline
+    from ctl_data.visual.training import train_encoder
+
+    cfg = load_pipeline(pipeline, set_ or [])
+    rep = train_encoder(cfg, bags, out, method, overwrite=overwrite,  # type: ignore[arg-type]
+                        progress=lambda line: typer.echo(line, err=True))
+    r, bb = rep.result, rep.metadata["backbone"]
+    random = " (random init)" if bb["random_init"] else ""
+    typer.echo(f"Encoder:      {rep.out} ({rep.method}, {bb['token_dim']} -> "
+               f"{rep.metadata['latent_dim']})")
+    typer.echo(f"Backbone:     {bb['backbone']}{random}")
+    typer.echo(f"Tokens:       {rep.n_tokens} ({r.n_train} train, {r.n_val} held out) from "
+               f"{sum(b.images_used for b in rep.bags)} images of {len(rep.bags)} bag(s)")
+    if r.loss_curve:
+        typer.echo(f"Loss:         {r.loss_curve[0]:.4f} (first epoch) -> "
+                   f"{r.loss_curve[-1]:.4f} (last)")
+    typer.echo(f"Reconstruction error (held out): normalised MSE {r.mse:.4f}, "
+               f"variance explained {r.variance_explained:.3f}")
+    typer.echo(f"Weights sha256: {rep.metadata['weights_sha256']}")
+
+
 # ---------------------------------------------------------------- ctl-train (continual trainer)
 
 TrainSetOpt = Annotated[

@@ -187,6 +187,19 @@ class ElevationConfig(_Section):
     geo_trav: GeoTravConfig = Field(default_factory=GeoTravConfig)
 
 
+class EncoderTrainingConfig(_Section):
+    """How `ctl-train encoder` samples patch tokens from bags and fits the latent encoder."""
+
+    every_k: int = Field(5, ge=1, description="Use every k-th image of each bag.")
+    tokens_per_image: int = Field(64, ge=1, description="Patch tokens drawn from each image.")
+    max_tokens: int = Field(100_000, ge=16, description="Token reservoir size (bounds memory).")
+    epochs: int = Field(30, ge=1, description="Autoencoder epochs over the token sample.")
+    batch_size: int = Field(512, ge=1, description="Autoencoder mini-batch, tokens.")
+    lr: float = Field(1e-3, gt=0, description="Adam learning rate (cosine-annealed).")
+    val_fraction: float = Field(0.1, gt=0, lt=1, description="Held-out tokens for the error.")
+    seed: int = Field(0, description="Seed of token sampling, split and training.")
+
+
 class VisualConfig(_Section):
     """DINOv2 features compressed to a few latent dimensions (SPEC section 2)."""
 
@@ -204,6 +217,7 @@ class VisualConfig(_Section):
     fusion: Literal["exponential", "mean"] = Field("exponential", description="Cell fusion.")
     alpha: float = Field(0.3, gt=0, le=1, description="Weight of a new latent (exponential).")
     seed: int = Field(0, description="Seed of the random-vit backbone.")
+    encoder_training: EncoderTrainingConfig = Field(default_factory=EncoderTrainingConfig)
 
     @field_validator("image_size")
     @classmethod

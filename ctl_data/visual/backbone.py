@@ -1,0 +1,397 @@
+"""DINOv2 ViT-S/14 backbone: dense patch tokens of RGB images, with no network access.
+
+Weights come from a local path (``visual.weights``): a Hugging Face snapshot folder
+(``config.json`` + ``model.safetensors``, e.g. ``facebook/dinov2-with-registers-small``) or Meta's
+official ``.pth`` (``dinov2_vits14_reg4_pretrain.pth``), whose keys are mapped here to the
+``transformers`` names. ``visual.backbone: random-vit`` builds the same architecture with a
+seeded random init instead; every output of it is marked ``random_init: true``.
+
+The model config is built in code (never fetched from the hub), and the ``.pth`` is read with
+``torch.load(weights_only=True)`` only, so a weight file can never run code.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from ctl_data.config import VisualConfig  # noqa: E402
+from ctl_data.errors import ConfigError  # noqa: E402
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+
+HOW_TO_GET_WEIGHTS = (
+    "no weights can be downloaded at run time. On a machine with internet, download the Hugging "
+    "Face snapshot facebook/dinov2-with-registers-small (for dinov2_vits14_reg) or "
+    "facebook/dinov2-small (for dinov2_vits14), e.g. `huggingface-cli download "
+    "facebook/dinov2-with-registers-small --local-dir dinov2-reg-small`, or Meta's "
+    "dinov2_vits14_reg4_pretrain.pth, copy it here and set --set visual.weights=/path/to/it; "
+    "or use --set visual.backbone=random-vit for a seeded random init (tests, demos)"
+)
+
+
+@dataclass(frozen=True)
+class VitArch:
+    """Shape of the ViT. ViT-S/14: 384 wide, 12 blocks, 6 heads, 37x37 position grid (518 px)."""
+
+    hidden: int = 384
+    layers: int = 12
+    heads: int = 6
+    patch: int = 14
+    registers: int = 4
+    pos_grid: int = 37
+
+
+# Architecture per backbone id. Tests swap in a tiny one (monkeypatch.setitem) to stay fast.
+ARCHITECTURES: dict[str, VitArch] = {
+    "dinov2_vits14": VitArch(registers=0),
+    "dinov2_vits14_reg": VitArch(registers=4),
+    "random-vit": VitArch(registers=4),
+}
+
+
+def _hf_config(arch: VitArch) -> Any:
+    common = dict(
+        hidden_size=arch.hidden,
+        num_hidden_layers=arch.layers,
+        num_attention_heads=arch.heads,
+        mlp_ratio=4,
+        patch_size=arch.patch,
+        image_size=arch.patch * arch.pos_grid,
+        layer_norm_eps=1e-6,
+        qkv_bias=True,
+        use_swiglu_ffn=False,
+    )
+    if arch.registers:
+        from transformers import Dinov2WithRegistersConfig
+
+        return Dinov2WithRegistersConfig(num_register_tokens=arch.registers, **common)
+    from transformers import Dinov2Config
+
+    return Dinov2Config(**common)
+
+
+def build_model(arch: VitArch, seed: int | None = None) -> torch.nn.Module:
+    """A transformers Dinov2(WithRegisters)Model of ``arch``; random init seeded by ``seed``."""
+    cfg = _hf_config(arch)
+    with torch.random.fork_rng(devices=[]):  # keep the caller's global RNG untouched
+        torch.manual_seed(0 if seed is None else seed)
+        if arch.registers:
+            from transformers import Dinov2WithRegistersModel
+
+            model = Dinov2WithRegistersModel(cfg)
+        else:
+            from transformers import Dinov2Model
+
+            model = Dinov2Model(cfg)
+    return model.eval()
+
+
+# -- weight files ------------------------------------------------------------------------------
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+# Legacy transformers (4.x, and the hub snapshots) -> the attention names of transformers 5.x.
+_LEGACY_TO_NEW = [
+    ("attention.attention.query.", "attention.q_proj."),
+    ("attention.attention.key.", "attention.k_proj."),
+    ("attention.attention.value.", "attention.v_proj."),
+    ("attention.output.dense.", "attention.o_proj."),
+]
+
+
+def _to_model_names(sd: dict[str, torch.Tensor], model_keys: set[str],
+                    origin: dict[str, str]) -> dict[str, torch.Tensor]:
+    """Rename legacy/new transformers keys to whichever spelling the installed model uses."""
+    out = {}
+    for key, val in sd.items():
+        k = key
+        for prefix in ("dinov2_with_registers.", "dinov2."):
+            if k.startswith(prefix):
+                k = k[len(prefix):]
+        if k not in model_keys:
+            for old, new in _LEGACY_TO_NEW:
+                for a, b in ((old, new), (new, old)):
+                    if a in k and k.replace(a, b) in model_keys:
+                        k = k.replace(a, b)
+        out[k] = val
+        origin[k] = origin.get(key, key)
+    return out
+
+
+def meta_to_hf(sd: dict[str, torch.Tensor], hidden: int,
+               origin: dict[str, str] | None = None) -> dict[str, torch.Tensor]:
+    """Meta's official DINOv2 state dict -> legacy transformers names (qkv split into q, k, v).
+
+    ``origin`` (if given) is filled with new name -> Meta name, for error messages.
+    """
+    top = {
+        "cls_token": "embeddings.cls_token",
+        "mask_token": "embeddings.mask_token",
+        "pos_embed": "embeddings.position_embeddings",
+        "register_tokens": "embeddings.register_tokens",
+        "patch_embed.proj.weight": "embeddings.patch_embeddings.projection.weight",
+        "patch_embed.proj.bias": "embeddings.patch_embeddings.projection.bias",
+        "norm.weight": "layernorm.weight",
+        "norm.bias": "layernorm.bias",
+    }
+    block_parts = {
+        "norm1": "norm1", "norm2": "norm2", "mlp.fc1": "mlp.fc1", "mlp.fc2": "mlp.fc2",
+        "attn.proj": "attention.output.dense",
+    }
+    out: dict[str, torch.Tensor] = {}
+    origin = {} if origin is None else origin
+    for key, val in sd.items():
+        if key in top:
+            out[top[key]] = val
+            origin[top[key]] = key
+            continue
+        # blocks.N.rest, or blocks.CHUNK.N.rest (checkpoints saved with block_chunks > 0)
+        m = re.fullmatch(r"blocks\.(?:\d+\.)?(\d+)\.(.+)", key)
+        if m is None:
+            out[key] = val  # unknown: reported as unexpected by the loader
+            origin[key] = key
+            continue
+        i, rest = m.group(1), m.group(2)
+        pre = f"encoder.layer.{i}."
+        if rest in ("ls1.gamma", "ls2.gamma"):
+            out[pre + f"layer_scale{rest[2]}.lambda1"] = val
+            origin[pre + f"layer_scale{rest[2]}.lambda1"] = key
+        elif rest.startswith("attn.qkv."):
+            kind = rest.rsplit(".", 1)[1]  # weight | bias
+            if val.shape[0] != 3 * hidden:
+                raise ConfigError(f"tensor {key}: shape {tuple(val.shape)}, expected first "
+                                  f"dimension {3 * hidden} (q, k, v of width {hidden})")
+            for j, name in enumerate(("query", "key", "value")):
+                out[pre + f"attention.attention.{name}.{kind}"] = val[j * hidden:(j + 1) * hidden]
+                origin[pre + f"attention.attention.{name}.{kind}"] = key
+        else:
+            base, _, kind = rest.rpartition(".")
+            out[pre + f"{block_parts.get(base, base)}.{kind}"] = val
+            origin[pre + f"{block_parts.get(base, base)}.{kind}"] = key
+    return out
+
+
+def hf_to_meta(sd: dict[str, torch.Tensor], layers: int) -> dict[str, torch.Tensor]:
+    """A transformers state dict -> Meta's official key layout (for tests and export)."""
+    legacy = {}
+    for key, val in sd.items():
+        k = key
+        for old, new in _LEGACY_TO_NEW:
+            k = k.replace(new, old)
+        legacy[k] = val
+    top = {
+        "embeddings.cls_token": "cls_token",
+        "embeddings.mask_token": "mask_token",
+        "embeddings.position_embeddings": "pos_embed",
+        "embeddings.register_tokens": "register_tokens",
+        "embeddings.patch_embeddings.projection.weight": "patch_embed.proj.weight",
+        "embeddings.patch_embeddings.projection.bias": "patch_embed.proj.bias",
+        "layernorm.weight": "norm.weight",
+        "layernorm.bias": "norm.bias",
+    }
+    out = {top[k]: v for k, v in legacy.items() if k in top}
+    for i in range(layers):
+        p, q = f"encoder.layer.{i}.", f"blocks.{i}."
+        for kind in ("weight", "bias"):
+            out[q + f"attn.qkv.{kind}"] = torch.cat(
+                [legacy[p + f"attention.attention.{n}.{kind}"] for n in ("query", "key", "value")]
+            )
+            for a, b in (("norm1", "norm1"), ("norm2", "norm2"), ("mlp.fc1", "mlp.fc1"),
+                         ("mlp.fc2", "mlp.fc2"), ("attention.output.dense", "attn.proj")):
+                out[q + f"{b}.{kind}"] = legacy[p + f"{a}.{kind}"]
+        out[q + "ls1.gamma"] = legacy[p + "layer_scale1.lambda1"]
+        out[q + "ls2.gamma"] = legacy[p + "layer_scale2.lambda1"]
+    return out
+
+
+def _read_pth(path: Path) -> dict[str, torch.Tensor]:
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # UnpicklingError for non-tensor objects, OSError, zip errors
+        raise ConfigError(f"visual.weights {path}: not a plain tensor checkpoint (read with "
+                          f"weights_only=True, arbitrary pickled objects are refused): "
+                          f"{str(err).splitlines()[0] if str(err) else type(err).__name__}"
+                          ) from err
+    for wrapper in ("teacher", "model", "state_dict"):
+        if isinstance(obj, dict) and isinstance(obj.get(wrapper), dict):
+            obj = obj[wrapper]
+    if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        raise ConfigError(f"visual.weights {path}: expected a state dict of tensors")
+    sd = {}
+    for k, v in obj.items():
+        for prefix in ("module.", "backbone."):
+            if k.startswith(prefix):
+                k = k[len(prefix):]
+        sd[k] = v
+    return sd
+
+
+def _read_snapshot(folder: Path, arch: VitArch, backbone: str) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    files = sorted(folder.glob("*.safetensors"))
+    if not files:
+        raise ConfigError(f"visual.weights {folder}: folder has no *.safetensors file "
+                          f"(expected a Hugging Face snapshot: config.json + model.safetensors)")
+    cfg_file = folder / "config.json"
+    if cfg_file.exists():
+        try:
+            hf = json.loads(cfg_file.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ConfigError(f"visual.weights {cfg_file}: cannot read: {err}") from err
+        want = {"hidden_size": arch.hidden, "num_hidden_layers": arch.layers,
+                "num_attention_heads": arch.heads, "patch_size": arch.patch}
+        regs = int(hf.get("num_register_tokens", 0) or 0)
+        bad = [f"{k}={hf[k]} (expected {v})" for k, v in want.items() if k in hf and hf[k] != v]
+        if regs != arch.registers:
+            bad.append(f"num_register_tokens={regs} (expected {arch.registers})")
+        if bad:
+            raise ConfigError(f"visual.weights {cfg_file}: does not describe {backbone}: "
+                              f"{', '.join(bad)}; check visual.backbone")
+    sd: dict[str, torch.Tensor] = {}
+    for f in files:
+        try:
+            sd.update(load_file(str(f)))
+        except Exception as err:
+            raise ConfigError(f"visual.weights {f}: cannot read safetensors: {err}") from err
+    return sd
+
+
+def load_weights(model: torch.nn.Module, path: Path, arch: VitArch, backbone: str) -> None:
+    """Load a snapshot folder or Meta .pth into ``model``; shape and key mismatches are errors."""
+    if not path.exists():
+        raise ConfigError(f"visual.weights {path}: no such file or folder; {HOW_TO_GET_WEIGHTS}")
+    origin: dict[str, str] = {}
+    if path.is_dir():
+        sd = _read_snapshot(path, arch, backbone)
+    elif path.suffix == ".safetensors":
+        sd = _load_one(path)
+    else:
+        sd = _read_pth(path)
+        if any(k.startswith("blocks.") for k in sd):
+            sd = meta_to_hf(sd, arch.hidden, origin)
+    own = model.state_dict()
+    sd = _to_model_names(sd, set(own), origin)
+    for key, val in sd.items():
+        if key in own and tuple(val.shape) != tuple(own[key].shape):
+            name = origin.get(key, key)
+            name = name if name == key else f"{name} (-> {key})"
+            raise ConfigError(f"visual.weights {path}: tensor {name} has shape "
+                              f"{tuple(val.shape)}, {backbone} expects {tuple(own[key].shape)}")
+    unexpected = sorted(set(sd) - set(own))
+    missing = sorted(set(own) - set(sd) - {"embeddings.mask_token"})  # mask: training only
+    if unexpected or missing:
+        parts = []
+        if missing:
+            parts.append(f"missing {len(missing)} tensors (e.g. {', '.join(missing[:3])})")
+        if unexpected:
+            parts.append(f"unexpected {len(unexpected)} (e.g. {', '.join(unexpected[:3])})")
+        raise ConfigError(f"visual.weights {path}: not a {backbone} checkpoint: "
+                          f"{'; '.join(parts)}")
+    model.load_state_dict({**own, **{k: v.to(own[k].dtype) for k, v in sd.items()}})
+
+
+def _load_one(path: Path) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    try:
+        return load_file(str(path))
+    except Exception as err:
+        raise ConfigError(f"visual.weights {path}: cannot read safetensors: {err}") from err
+
+
+# -- the backbone ------------------------------------------------------------------------------
+
+class Backbone:
+    """A frozen ViT giving dense patch tokens ``(B, H/14, W/14, D)`` for RGB uint8 images."""
+
+    def __init__(self, model: torch.nn.Module, arch: VitArch, cfg: VisualConfig,
+                 metadata: dict[str, Any]) -> None:
+        self.model = model
+        self.arch = arch
+        self.image_size = tuple(cfg.image_size)
+        self.batch_size = cfg.batch_size
+        self.num_threads = cfg.num_threads
+        self.metadata = metadata
+        torch.set_num_threads(cfg.num_threads)
+
+    @property
+    def token_dim(self) -> int:
+        return self.arch.hidden
+
+    @property
+    def grid_hw(self) -> tuple[int, int]:
+        return self.image_size[0] // self.arch.patch, self.image_size[1] // self.arch.patch
+
+    @classmethod
+    def from_config(cls, cfg: VisualConfig) -> Backbone:
+        """Build the backbone of ``cfg``; :class:`ConfigError` if its weights are not there."""
+        arch = ARCHITECTURES[cfg.backbone]
+        if cfg.backbone == "random-vit":
+            model = build_model(arch, seed=cfg.seed)
+            meta = {"backbone": "random-vit", "random_init": True, "seed": cfg.seed,
+                    "weights": None, "weights_sha256": None}
+        else:
+            if cfg.weights is None:
+                raise ConfigError(f"visual.weights is not set for visual.backbone="
+                                  f"{cfg.backbone}; {HOW_TO_GET_WEIGHTS}")
+            path = Path(cfg.weights).expanduser()
+            model = build_model(arch)
+            load_weights(model, path, arch, cfg.backbone)
+            files = [path] if path.is_file() else sorted(path.glob("*.safetensors"))
+            digest = file_sha256(files[0]) if len(files) == 1 else hashlib.sha256(
+                "".join(file_sha256(f) for f in files).encode()).hexdigest()
+            meta = {"backbone": cfg.backbone, "random_init": False, "seed": None,
+                    "weights": str(path), "weights_sha256": digest}
+        meta["image_size"] = list(cfg.image_size)
+        meta["token_dim"] = arch.hidden
+        return cls(model, arch, cfg, meta)
+
+    def preprocess(self, images: list[np.ndarray]) -> torch.Tensor:
+        """RGB uint8 (H, W, 3) images -> normalised (B, 3, h, w) float tensor at image_size."""
+        h, w = self.image_size
+        batch = np.empty((len(images), h, w, 3), dtype=np.float32)
+        for i, img in enumerate(images):
+            if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+                raise ValueError(f"image {i}: expected (H, W, 3) uint8 RGB, got "
+                                 f"{img.shape} {img.dtype}")
+            shrink = img.shape[0] > h or img.shape[1] > w
+            res = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink
+                             else cv2.INTER_LINEAR)
+            batch[i] = res
+        batch = (batch / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
+        return torch.from_numpy(batch).permute(0, 3, 1, 2).contiguous()
+
+    def patch_tokens(self, images: list[np.ndarray]) -> np.ndarray:
+        """Dense patch tokens (B, Hp, Wp, D) float32, CLS and register tokens dropped."""
+        hp, wp = self.grid_hw
+        out = np.empty((len(images), hp, wp, self.arch.hidden), dtype=np.float32)
+        skip = 1 + self.arch.registers
+        if torch.get_num_threads() != self.num_threads:
+            torch.set_num_threads(self.num_threads)
+        with torch.inference_mode():
+            for s in range(0, len(images), self.batch_size):
+                x = self.preprocess(images[s:s + self.batch_size])
+                seq = self.model(pixel_values=x).last_hidden_state[:, skip:]
+                out[s:s + len(x)] = seq.reshape(len(x), hp, wp, -1).numpy()
+        return out

@@ -1,0 +1,186 @@
+"""Backbone (random-vit, weight loading, Meta key map) and FeatureExtractor sampling."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from ctl_data.config import VisualConfig
+from ctl_data.errors import ConfigError
+from ctl_data.visual import FeatureExtractor, bilinear_sample
+from ctl_data.visual import backbone as bb
+from ctl_data.visual.encoder import fit_encoder
+
+# A tiny ViT with the DINOv2 layout (patch 14 kept: image sizes are multiples of 14).
+TINY_REG = bb.VitArch(hidden=24, layers=2, heads=2, registers=4, pos_grid=4)
+TINY = bb.VitArch(hidden=24, layers=2, heads=2, registers=0, pos_grid=4)
+SIZE = (56, 84)
+
+
+@pytest.fixture()
+def tiny(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(bb.ARCHITECTURES, "random-vit", TINY_REG)
+    monkeypatch.setitem(bb.ARCHITECTURES, "dinov2_vits14_reg", TINY_REG)
+    monkeypatch.setitem(bb.ARCHITECTURES, "dinov2_vits14", TINY)
+
+
+def _images(n: int, hw: tuple[int, int] = (60, 90), seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (*hw, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def _trained_model(arch: bb.VitArch, seed: int = 3) -> torch.nn.Module:
+    """A random model with non-trivial values everywhere (layer scale, biases, norms)."""
+    model = bb.build_model(arch, seed=seed)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+    return model
+
+
+def test_random_vit_is_deterministic_and_shaped(tiny: None) -> None:
+    cfg = VisualConfig(backbone="random-vit", image_size=SIZE, batch_size=2)
+    imgs = _images(3)
+    a = bb.Backbone.from_config(cfg).patch_tokens(imgs)
+    b = bb.Backbone.from_config(cfg).patch_tokens(imgs)
+    assert a.shape == (3, 4, 6, 24) and a.dtype == np.float32
+    np.testing.assert_array_equal(a, b)
+    c = bb.Backbone.from_config(cfg.model_copy(update={"seed": 1})).patch_tokens(imgs)
+    assert np.abs(a - c).max() > 1e-2
+    meta = bb.Backbone.from_config(cfg).metadata
+    assert meta["backbone"] == "random-vit" and meta["random_init"] is True
+
+
+def test_full_vits14_reg_shape() -> None:
+    """The real architecture: 384-d tokens, 4 registers and CLS dropped."""
+    b = bb.Backbone.from_config(VisualConfig(backbone="random-vit", image_size=(28, 42)))
+    assert sum(p.numel() for p in b.model.parameters()) > 21e6
+    assert b.patch_tokens(_images(1, (30, 40)))[0].shape == (2, 3, 384)
+
+
+def test_missing_weights_say_how_to_get_them() -> None:
+    with pytest.raises(ConfigError, match=r"visual\.weights is not set.*"
+                       r"facebook/dinov2-with-registers-small"):
+        bb.Backbone.from_config(VisualConfig(backbone="dinov2_vits14_reg"))
+
+
+def test_weights_path_that_does_not_exist(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"visual\.weights .*nope\.pth: no such file"):
+        bb.Backbone.from_config(VisualConfig(weights=str(tmp_path / "nope.pth")))
+
+
+@pytest.mark.parametrize("arch_name,arch", [("dinov2_vits14_reg", TINY_REG),
+                                            ("dinov2_vits14", TINY)])
+def test_meta_pth_round_trip(tiny: None, tmp_path: Path, arch_name: str, arch: bb.VitArch
+                             ) -> None:
+    model = _trained_model(arch)
+    meta_sd = bb.hf_to_meta(model.state_dict(), arch.layers)
+    assert "blocks.1.attn.qkv.weight" in meta_sd and "blocks.0.ls1.gamma" in meta_sd
+    assert meta_sd["blocks.0.attn.qkv.weight"].shape == (3 * arch.hidden, arch.hidden)
+    assert ("register_tokens" in meta_sd) == bool(arch.registers)
+    assert not any(k.startswith(("encoder.", "embeddings.")) for k in meta_sd)
+    pth = tmp_path / "official.pth"
+    torch.save(meta_sd, pth)
+    cfg = VisualConfig(backbone=arch_name, weights=str(pth), image_size=SIZE)
+    loaded = bb.Backbone.from_config(cfg)
+    assert loaded.metadata["random_init"] is False and loaded.metadata["weights_sha256"]
+    ref = bb.Backbone(model, arch, cfg, {})
+    imgs = _images(2)
+    np.testing.assert_array_equal(loaded.patch_tokens(imgs), ref.patch_tokens(imgs))
+
+
+def test_hf_snapshot_folder_with_legacy_names(tiny: None, tmp_path: Path) -> None:
+    model = _trained_model(TINY_REG)
+    sd = {}
+    for k, v in model.state_dict().items():  # hub snapshots use the transformers 4.x names
+        for old, new in bb._LEGACY_TO_NEW:
+            k = k.replace(new, old)
+        sd[k] = v.contiguous()
+    assert any("attention.attention.query" in k for k in sd)
+    save_file(sd, str(tmp_path / "model.safetensors"))
+    (tmp_path / "config.json").write_text(json.dumps(
+        {"hidden_size": 24, "num_hidden_layers": 2, "num_register_tokens": 4}))
+    cfg = VisualConfig(backbone="dinov2_vits14_reg", weights=str(tmp_path), image_size=SIZE)
+    imgs = _images(1)
+    np.testing.assert_array_equal(bb.Backbone.from_config(cfg).patch_tokens(imgs),
+                                  bb.Backbone(model, TINY_REG, cfg, {}).patch_tokens(imgs))
+    bad = VisualConfig(backbone="dinov2_vits14", weights=str(tmp_path), image_size=SIZE)
+    with pytest.raises(ConfigError, match=r"config\.json: does not describe dinov2_vits14: "
+                                          r"num_register_tokens=4 \(expected 0\)"):
+        bb.Backbone.from_config(bad)
+
+
+def test_wrong_tensor_shape_names_the_tensor(tiny: None, tmp_path: Path) -> None:
+    meta_sd = bb.hf_to_meta(bb.build_model(TINY_REG).state_dict(), TINY_REG.layers)
+    meta_sd["blocks.1.mlp.fc1.weight"] = torch.zeros(10, 24)
+    torch.save(meta_sd, tmp_path / "w.pth")
+    cfg = VisualConfig(weights=str(tmp_path / "w.pth"))
+    with pytest.raises(ConfigError, match=r"tensor blocks\.1\.mlp\.fc1\.weight .*has shape "
+                                          r"\(10, 24\), dinov2_vits14_reg expects \(96, 24\)"):
+        bb.Backbone.from_config(cfg)
+
+
+def test_missing_and_pickled_tensors_refused(tiny: None, tmp_path: Path) -> None:
+    meta_sd = bb.hf_to_meta(bb.build_model(TINY_REG).state_dict(), TINY_REG.layers)
+    del meta_sd["norm.weight"]
+    torch.save(meta_sd, tmp_path / "short.pth")
+    with pytest.raises(ConfigError, match=r"missing 1 tensors \(e\.g\. layernorm\.weight\)"):
+        bb.Backbone.from_config(VisualConfig(weights=str(tmp_path / "short.pth")))
+    torch.save({"cls_token": torch.zeros(1), "where": Path("/tmp")}, tmp_path / "obj.pth")
+    with pytest.raises(ConfigError, match=r"weights_only=True"):
+        bb.Backbone.from_config(VisualConfig(weights=str(tmp_path / "obj.pth")))
+
+
+def test_bilinear_sample_by_hand() -> None:
+    # 2x3 grid of one channel; image 28x42 -> each patch covers 14x14 original pixels.
+    grid = np.array([[0.0, 1.0, 2.0], [10.0, 11.0, 12.0]], np.float32)[:, :, None]
+    hw = (28, 42)
+    # Patch centres are at original pixels (6.5 + 14 j, 6.5 + 14 i).
+    u = np.array([6.5, 20.5, 13.5, 6.5, 0.0, 41.0, 27.5])
+    v = np.array([6.5, 20.5, 13.5, 10.0, 0.0, 27.0, 6.5])
+    # (13.5, 13.5): halfway in x between col 0 and 1, halfway in y: (0+1+10+11)/4 = 5.5
+    # (6.5, 10.0): col 0, gy = 10.5 * 2/28 - 0.5 = 0.25 -> 0 + 0.25 * 10 = 2.5
+    # border pixels clamp to the edge patches; (27.5, 6.5): gx = 28*3/42-0.5 = 1.5 -> 1.5
+    want = np.array([0.0, 11.0, 5.5, 2.5, 0.0, 12.0, 1.5])
+    got = bilinear_sample(grid, u, v, hw)
+    assert got.shape == (7, 1)
+    np.testing.assert_allclose(got[:, 0], want, atol=1e-6)
+    # agrees with torch's bilinear up-sampling (align_corners=False) at pixel centres
+    big = torch.nn.functional.interpolate(torch.from_numpy(grid[None, :, :, 0][None]),
+                                          size=hw, mode="bilinear", align_corners=False)[0, 0]
+    uu, vv = np.meshgrid(np.arange(42), np.arange(28))
+    np.testing.assert_allclose(bilinear_sample(grid, uu.ravel(), vv.ravel(), hw)[:, 0],
+                               big.numpy().ravel(), atol=1e-5)
+
+
+def test_feature_extractor_end_to_end(tiny: None, tmp_path: Path) -> None:
+    cfg = VisualConfig(backbone="random-vit", image_size=SIZE)
+    with pytest.raises(ConfigError, match=r"visual\.encoder is not set.*ctl-train encoder"):
+        FeatureExtractor.from_config(cfg)
+    with pytest.raises(ConfigError, match=r"visual\.encoder .*missing: no such folder"):
+        FeatureExtractor.from_config(cfg.model_copy(update={"encoder": str(tmp_path / "missing")}))
+    backbone = bb.Backbone.from_config(cfg)
+    tokens = backbone.patch_tokens(_images(4)).reshape(-1, 24)
+    enc, _ = fit_encoder(tokens, 3, "pca")
+    enc.save(tmp_path / "enc", {"backbone": dict(backbone.metadata)})
+    fx = FeatureExtractor.from_config(cfg.model_copy(update={"encoder": str(tmp_path / "enc")}))
+    assert fx.latent_dim == 3
+    assert fx.metadata["random_init"] is True and fx.metadata["encoder_sha256"]
+    assert fx.metadata["image_size"] == [56, 84]
+    imgs = _images(2, (36, 64))
+    grids = fx.latent_grids(imgs)
+    assert grids.shape == (2, 4, 6, 3) and grids.dtype == np.float32
+    lat = fx.sample(grids[0], np.array([0.0, 63.0]), np.array([0.0, 35.0]), (36, 64))
+    np.testing.assert_allclose(lat, grids[0][[0, -1], [0, -1]], atol=1e-6)
+    other = cfg.model_copy(update={"encoder": str(tmp_path / "enc"), "seed": 5})
+    with pytest.raises(ConfigError, match=r"random-vit seed 0, the pipeline uses visual\.seed=5"):
+        FeatureExtractor.from_config(other)
+    wrong = cfg.model_copy(update={"encoder": str(tmp_path / "enc"), "latent_dim": 4})
+    with pytest.raises(ConfigError, match=r"has 3 latent dimensions, visual\.latent_dim is 4"):
+        FeatureExtractor.from_config(wrong)
