@@ -1,0 +1,231 @@
+"""The terrain mapper: elevation map + visual latents per cell -> 2 Hz snapshots (SPEC section 2).
+
+The orchestrator (:mod:`ctl_data.extract`) feeds clouds in time order with their poses, calls
+:meth:`TerrainMapper.snapshot` at the snapshot times and :meth:`TerrainMapper.finish` at the end.
+
+Elevation is fused as soon as a cloud arrives (:class:`ctl_data.elevation.ElevationMap`).
+
+Visual latents (only with a :class:`~ctl_data.visual.FeatureExtractor`)
+    Each cloud that comes with an image has its kept points (after the elevation filters and
+    voxel grid, odometry frame) projected into the image through ``base_T_camera`` (base -> the
+    camera's optical frame, z forward, the frame of its CameraInfo) and the pinhole
+    :class:`~ctl_data.bags.decode.CameraModel`; if the image size differs from the CameraInfo
+    size the pixel coordinates are scaled to the image. The (image, pixels, cells) views are
+    buffered up to ``visual.batch_size`` and the backbone runs once per batch; the buffer is
+    flushed before each snapshot and at :meth:`finish`, so memory holds at most one batch of
+    images. Each projected point takes the latent at its pixel (``FeatureExtractor.sample``,
+    bilinear on the patch grid at original-image pixel coordinates). Per cell and image the
+    latents of its points are averaged, then fused into the cell:
+
+    - ``visual.fusion = exponential``: ``f <- (1 - alpha) f + alpha m`` (first view: ``f = m``);
+    - ``visual.fusion = mean``: running mean over every point ever projected into the cell,
+      ``f <- (W f + k m) / (W + k)`` with ``k`` this image's points in the cell.
+
+    Cells no point of an image falls in keep their value (out of view).
+Occlusion
+    With a registered depth cloud (the depth camera's own points, as on the paper's robot and in
+    the simulator) every point is visible from the camera by construction, so no visibility test
+    is made. With a lidar cloud and a separate camera, points hidden behind a nearer surface would
+    take that surface's latent: such a setup needs a z-buffer test this mapper does not do.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pyarrow as pa
+
+from ctl_data.bags.decode import CameraModel, Cloud
+from ctl_data.config import PipelineConfig
+from ctl_data.elevation import STAT_KEYS, ElevationMap, snap_center
+from ctl_data.errors import MessageError, StageError
+from ctl_data.snapshots import BASE_LAYERS, Snapshot, SnapshotStore, feature_layers, submap_cells
+
+if TYPE_CHECKING:
+    from ctl_data.visual import FeatureExtractor
+
+NO_FEATURES = ("no FeatureExtractor given: the visual stage did not run (topics.image unset, "
+               "or the stage not selected), so feat_* layers are absent")
+
+
+@dataclass
+class MapResult:
+    """What :meth:`TerrainMapper.finish` returns."""
+
+    table: pa.Table  # gridmaps rows (schemas/gridmaps.json + feat_* list<float32> columns)
+    stats: dict[str, int]
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def extra_fields(self) -> list[tuple[str, str]]:
+        """The dynamic feature columns, for ``tables.write_table(..., extra_fields=...)``."""
+        return [(n, "list<float32>") for n in self.table.column_names if n.startswith("feat_")]
+
+
+@dataclass
+class _View:
+    """One image and where the cloud's points fall in it, waiting for the backbone."""
+
+    image: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    ix: np.ndarray  # global map cell of each projected point
+    iy: np.ndarray
+
+
+class TerrainMapper:
+    """Elevation + visual-latent map of one bag, and its snapshots."""
+
+    def __init__(self, cfg: PipelineConfig, features: FeatureExtractor | None = None) -> None:
+        self.cfg = cfg
+        self.features = features
+        self.emap = ElevationMap(cfg.elevation)
+        self.p = int(features.latent_dim) if features is not None else 0
+        if features is not None:
+            self.emap.add_layer("feat", (self.p,), np.nan, np.float32)
+            self.emap.add_layer("feat_w", (), 0.0, np.float64)
+        self.cells = submap_cells(cfg.snapshots.size, cfg.elevation.resolution)
+        self.layer_names = [*BASE_LAYERS, *feature_layers(self.p)]
+        self.store = SnapshotStore(self.layer_names)
+        self._pending: list[_View] = []
+        self.counts = {"clouds": 0, "clouds_empty": 0, "points_nan": 0, "images_used": 0,
+                       "images_ignored": 0, "points_projected": 0, "snapshots": 0}
+
+    # -- input ------------------------------------------------------------------------------
+    def add_cloud(self, cloud: Cloud, odom_T_base: np.ndarray, base_T_sensor: np.ndarray,
+                  image: np.ndarray | None = None, camera: CameraModel | None = None,
+                  base_T_camera: np.ndarray | None = None) -> None:
+        """Fuse one sensor-frame cloud (and, with features, buffer its image for latents)."""
+        c = self.counts
+        c["clouds"] += 1
+        c["points_nan"] += int(cloud.n_nonfinite)
+        if len(cloud.xyz) == 0:
+            c["clouds_empty"] += 1
+            return
+        odom_T_base = _matrix(odom_T_base, "odom_T_base", cloud)
+        base_T_sensor = _matrix(base_T_sensor, "base_T_sensor", cloud)
+        integ = self.emap.integrate(cloud.xyz, odom_T_base, base_T_sensor, cloud.stamp_ns)
+        if image is None:
+            return
+        if self.features is None:
+            c["images_ignored"] += 1
+            return
+        if camera is None or base_T_camera is None:
+            raise StageError(f"cloud at stamp {cloud.stamp_ns} ns: an image was given without "
+                             f"its camera model and base_T_camera")
+        base_T_camera = _matrix(base_T_camera, "base_T_camera", cloud)
+        cam_T_odom = np.linalg.inv(odom_T_base @ base_T_camera)
+        pc = integ.points @ cam_T_odom[:3, :3].T + cam_T_odom[:3, 3]
+        u, v, ok = camera.project(pc)
+        img = np.asarray(image)
+        if img.ndim != 3 or img.shape[2] != 3:
+            raise MessageError(f"image paired with the cloud at stamp {cloud.stamp_ns} ns has "
+                               f"shape {img.shape}, expected (H, W, 3)")
+        h, w = img.shape[:2]
+        sx, sy = w / camera.width, h / camera.height
+        self._pending.append(_View(img, (u[ok] + 0.5) * sx - 0.5, (v[ok] + 0.5) * sy - 0.5,
+                                   integ.ix[ok], integ.iy[ok]))
+        c["images_used"] += 1
+        c["points_projected"] += int(np.count_nonzero(ok))
+        if len(self._pending) >= self.cfg.visual.batch_size:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Run the backbone on the buffered images and fuse their latents into the cells."""
+        if not self._pending or self.features is None:
+            self._pending.clear()
+            return
+        grids = self.features.latent_grids([v.image for v in self._pending])
+        for grid, view in zip(grids, self._pending, strict=True):
+            lat = self.features.sample(grid, view.u, view.v, view.image.shape[:2])
+            self._fuse_latents(self.emap.local_index(view.ix, view.iy), np.asarray(lat))
+        self._pending.clear()
+
+    def _fuse_latents(self, flat: np.ndarray, lat: np.ndarray) -> None:
+        keep = flat >= 0  # the window may have moved since the cloud: drop what left it
+        flat, lat = flat[keep], lat[keep].astype(np.float64)
+        if flat.size == 0:
+            return
+        n2 = self.emap.n * self.emap.n
+        cells, inv, k = np.unique(flat, return_inverse=True, return_counts=True)
+        m = np.stack([np.bincount(inv, weights=lat[:, j], minlength=cells.size)
+                      for j in range(lat.shape[1])], 1) / k[:, None]
+        feat = self.emap.layers["feat"].reshape(n2, -1)
+        wsum = self.emap.layers["feat_w"].reshape(n2)
+        f_old, w_old = feat[cells].astype(np.float64), wsum[cells]
+        seen = (w_old > 0)[:, None]
+        if self.cfg.visual.fusion == "exponential":
+            a = self.cfg.visual.alpha
+            new = np.where(seen, (1.0 - a) * np.nan_to_num(f_old) + a * m, m)
+        else:
+            new = np.where(seen, (w_old[:, None] * np.nan_to_num(f_old) + k[:, None] * m)
+                           / (w_old + k)[:, None], m)
+        feat[cells] = new.astype(np.float32)
+        wsum[cells] = w_old + k
+
+    # -- output -----------------------------------------------------------------------------
+    def snapshot(self, stamp_ns: int, odom_T_base: np.ndarray) -> None:
+        """Store the submap centred on the robot (centre snapped to the lattice, see snapshots)."""
+        self._flush()
+        x, y = float(odom_T_base[0, 3]), float(odom_T_base[1, 3])
+        res, n = self.emap.res, self.cells
+        cx, cy = snap_center(x, res, n), snap_center(y, res, n)
+        layers = self.emap.submap(cx, cy, n, n)
+        if self.p:
+            ix_s = int(round(cx / res - n / 2))
+            iy_s = int(round(cy / res - n / 2))
+            feat = self.emap.crop("feat", ix_s, iy_s, n, n)
+            for j, name in enumerate(feature_layers(self.p)):
+                layers[name] = feat[..., j]
+        snap = Snapshot(int(stamp_ns), cx, cy, res, n, n,
+                        {k: np.asarray(v, dtype=np.float32) for k, v in layers.items()})
+        self.store.add(snap)
+        self.counts["snapshots"] += 1
+
+    @property
+    def stats(self) -> dict[str, int]:
+        return {**self.counts, **{k: int(self.emap.stats[k]) for k in STAT_KEYS}}
+
+    def finish(self) -> MapResult:
+        """Flush the last images and return the snapshots table, counts and metadata."""
+        self._flush()
+        st = self.stats
+        topic = self.cfg.topics.cloud
+        where = f"topic {topic}" if topic else "the point-cloud topic"
+        if st["clouds"] == 0:
+            raise StageError(f"no point cloud was received on {where}")
+        if st["clouds_empty"] == st["clouds"]:
+            raise MessageError(f"all {st['clouds']} point clouds on {where} are empty "
+                               f"({st['points_nan']} non-finite points dropped)")
+        if st["points_kept"] == 0:
+            e = self.cfg.elevation
+            raise MessageError(
+                f"no point of the {st['clouds']} clouds on {where} reached the map: "
+                f"{st['points_range']} outside range [{e.min_range}, {e.max_range}] m, "
+                f"{st['points_band']} outside the height band {tuple(e.height_band)} m (base "
+                f"frame), {st['points_outside']} outside the window; check elevation.* and the "
+                f"sensor extrinsics")
+        md: dict[str, Any] = {
+            "layers": self.layer_names,
+            "resolution": self.emap.res,
+            "rows": self.cells,
+            "cols": self.cells,
+            "submap_size": self.cells * self.emap.res,
+            "center_snapping": "even cells: nearest cell corner; odd: centre of robot's cell",
+        }
+        if self.features is not None:
+            md["features"] = dict(self.features.metadata)
+        else:
+            md["features"] = None
+            md["features_absent"] = NO_FEATURES
+        return MapResult(self.store.table(), st, md)
+
+
+def _matrix(m: np.ndarray, name: str, cloud: Cloud) -> np.ndarray:
+    a = np.asarray(m, dtype=np.float64)
+    if a.shape != (4, 4) or not np.all(np.isfinite(a)):
+        raise MessageError(f"cloud at stamp {cloud.stamp_ns} ns (frame {cloud.frame_id!r}): "
+                           f"{name} must be a finite 4x4 transform, got shape {a.shape}")
+    return a

@@ -1,0 +1,116 @@
+"""Snapshots: table layout, schema round trip, lookup at map coordinates, rendering."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from ctl_data.errors import SchemaError
+from ctl_data.snapshots import (
+    BASE_LAYERS,
+    Snapshot,
+    SnapshotStore,
+    feature_layers,
+    lookup,
+    nearest_row,
+    render,
+    submap_cells,
+    wheel_points,
+)
+from ctl_data.tables import read_table, write_table
+
+
+def make_snapshot(stamp: int = 0, cx: float = 1.0, cy: float = -0.5, n: int = 4,
+                  p: int = 0) -> Snapshot:
+    layers = {}
+    for k, name in enumerate([*BASE_LAYERS, *feature_layers(p)]):
+        layers[name] = (np.arange(n * n, dtype=np.float32) + 100 * k).reshape(n, n)
+    layers["is_valid"] = np.ones((n, n), np.float32)
+    return Snapshot(stamp, cx, cy, 0.25, n, n, layers)
+
+
+def test_submap_cells() -> None:
+    assert submap_cells(3.0, 0.25) == 12
+    assert submap_cells(0.1, 0.25) == 1
+
+
+def test_cell_centres_follow_the_schema_formula() -> None:
+    s = make_snapshot(n=4)
+    X, Y = s.cell_centers()
+    r, c = 1, 3
+    assert X[r, c] == pytest.approx(s.center_x + (c - 1.5) * 0.25)
+    assert Y[r, c] == pytest.approx(s.center_y + (r - 1.5) * 0.25)
+    # looking up at each cell centre returns that cell (row-major, x with the column)
+    vals = s.lookup("elevation", X, Y)
+    np.testing.assert_array_equal(vals, s.layers["elevation"])
+
+
+def test_lookup_outside_is_nan_and_invalid() -> None:
+    s = make_snapshot(n=4)
+    x = np.array([s.center_x + 0.49, s.center_x + 0.51, s.center_x - 0.5])
+    y = np.full(3, s.center_y)
+    e = lookup(s, "elevation", x, y)
+    assert np.isfinite(e[0]) and np.isnan(e[1]) and np.isfinite(e[2])
+    v = lookup(s, "is_valid", x, y)
+    np.testing.assert_array_equal(v, [1.0, 0.0, 1.0])
+    assert lookup(s, "geo_trav", s.center_x, s.center_y).shape == ()
+    with pytest.raises(SchemaError, match="no layer 'feat_0'"):
+        lookup(s, "feat_0", 0.0, 0.0)
+
+
+def test_table_round_trip_with_feature_columns(tmp_path: Path) -> None:
+    store = SnapshotStore([*BASE_LAYERS, *feature_layers(3)])
+    for i in range(3):
+        store.add(make_snapshot(stamp=i * 500_000_000, cx=0.25 * i, p=3))
+    table = store.table()
+    assert table.column_names[:6] == ["stamp", "center_x", "center_y", "resolution", "rows",
+                                      "cols"]
+    path = write_table(table, tmp_path / "gridmaps.parquet", "gridmaps",
+                       extra_fields=[(n, "list<float32>") for n in feature_layers(3)])
+    back = read_table(path, "gridmaps")
+    assert back.schema.field("elevation").type == pa.list_(pa.float32())
+    assert back.num_rows == 3
+    row = back.slice(1, 1)
+    s = Snapshot.from_row(row)
+    assert s.center_x == pytest.approx(0.25) and s.rows == 4
+    np.testing.assert_array_equal(s.layers["feat_2"], store.items[1].layers["feat_2"])
+    # the same value through every accepted row form
+    x, y = s.center_x + 0.1, s.center_y - 0.1
+    want = s.lookup("feat_1", x, y)
+    assert lookup(back.to_pylist()[1], "feat_1", x, y) == want
+    assert lookup(back.to_struct_array()[1] if hasattr(back, "to_struct_array")
+                  else pa.StructArray.from_arrays(back.columns, back.column_names)[1],
+                  "feat_1", x, y) == want
+    assert lookup(row, "feat_1", x, y) == want
+    assert nearest_row(back, 600_000_000) == 1
+
+
+def test_store_refuses_missing_layer_and_row_of_wrong_size() -> None:
+    store = SnapshotStore([*BASE_LAYERS, "feat_0"])
+    with pytest.raises(SchemaError, match=r"lacks layer\(s\) \['feat_0'\]"):
+        store.add(make_snapshot())
+    row = {"stamp": 5, "center_x": 0.0, "center_y": 0.0, "resolution": 0.25, "rows": 2,
+           "cols": 2, "elevation": [1.0, 2.0, 3.0]}
+    with pytest.raises(SchemaError, match="layer elevation has 3 values"):
+        Snapshot.from_row(row)
+    with pytest.raises(SchemaError, match="lacks column"):
+        Snapshot.from_row({"stamp": 1})
+    with pytest.raises(SchemaError, match="no snapshots"):
+        nearest_row(SnapshotStore(list(BASE_LAYERS)).table(), 0)
+
+
+def test_empty_store_gives_an_empty_valid_table(tmp_path: Path) -> None:
+    table = SnapshotStore(list(BASE_LAYERS)).table()
+    assert table.num_rows == 0
+    write_table(table, tmp_path / "g.parquet", "gridmaps")
+
+
+def test_wheel_points_and_render(tmp_path: Path) -> None:
+    w = wheel_points(1.0, 2.0, np.pi / 2, [(0.15, 0.2), (0.15, -0.2), (-0.15, 0.2), (-0.15, -0.2)])
+    np.testing.assert_allclose(w[0], [1.0 - 0.2, 2.0 + 0.15])
+    out = tmp_path / "map.png"
+    render(make_snapshot(p=3), out, (1.0, -0.5, 0.3), [(0.15, 0.2)] * 4)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
