@@ -243,9 +243,25 @@ class ContactConfig(_Section):
     state_inputs: list[Literal["vx", "wz", "v_cmd", "w_cmd"]] = Field(
         ["vx", "wz", "v_cmd", "w_cmd"], description="State input v (paper: [vx, wz])."
     )
-    window: float = Field(10.0, gt=0, description="Association window: snapshots this recent, s.")
+    window: float = Field(
+        10.0, gt=0, description="Association window, s: a state at t pairs with a snapshot at s "
+        "when t is within this long of s, on the side given by `association`.",
+    )
+    association: Literal["history", "lookahead", "both"] = Field(
+        "history", description="history: each snapshot with the states of the window before it "
+        "(t in [s - window, s]; the paper and released code: the trajectory history is projected "
+        "into each stored map); lookahead: t in [s, s + window] (the map the robot had before it "
+        "drove there); both: |t - s| <= window.",
+    )
     require_next_valid: bool = Field(True, description="Also need the next state's wheels valid.")
     label: Literal["smoothed", "filtered"] = Field("smoothed", description="Which xi is the label.")
+
+    @field_validator("layers", "state_inputs")
+    @classmethod
+    def _nonempty_unique(cls, v: list[str]) -> list[str]:
+        if not v or len(set(v)) != len(v):
+            raise ValueError(f"expected a non-empty list without repeats, got {v}")
+        return v
 
 
 class DatasetConfig(_Section):
@@ -254,6 +270,10 @@ class DatasetConfig(_Section):
     split: Literal["block", "random"] = Field("block", description="block = time blocks per bag.")
     fractions: tuple[float, float, float] = Field((0.8, 0.1, 0.1), description="train/val/test.")
     block_seconds: float = Field(10.0, gt=0, description="Length of a time block, s.")
+    guard_seconds: float = Field(
+        1.0, ge=0, description="block mode: drop samples whose state is this close to a boundary "
+        "with a block of another split, s (near-identical neighbours must not leak).",
+    )
     seed: int = Field(0, description="Seed of the split.")
 
     @field_validator("fractions")
