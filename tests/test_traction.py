@@ -12,7 +12,7 @@ from ctl_data.config import PipelineConfig, load_pipeline
 from ctl_data.errors import MessageError, StageError
 from ctl_data.tables import read_table, write_table
 from ctl_data.traction import estimate_traction
-from ctl_data.traction.filter import jacobian, motion, run_ekf
+from ctl_data.traction.filter import jacobian, motion, rts_smooth, run_ekf
 
 NS = 1_000_000_000
 
@@ -122,6 +122,30 @@ def test_fast_update_equals_filterpy_update(zero_rows: bool) -> None:
     for a, b in ((fast.x_post, ref.x_post), (fast.p_post, ref.p_post),
                  (fast.x_prior, ref.x_prior), (fast.jac, ref.jac)):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+def _textbook_rts(fp: object) -> tuple[np.ndarray, np.ndarray]:
+    xf, pf, xp, pp, f = (fp.x_post, fp.p_post, fp.x_prior, fp.p_prior, fp.jac)  # type: ignore
+    xs, ps = xf.copy(), pf.copy()
+    for k in range(len(xf) - 2, -1, -1):
+        c = pf[k] @ f[k + 1].T @ np.linalg.inv(pp[k + 1])
+        xs[k] = xf[k] + c @ (xs[k + 1] - xp[k + 1])
+        ps[k] = pf[k] + c @ (ps[k + 1] - pp[k + 1]) @ c.T
+    return xs, ps
+
+
+@pytest.mark.parametrize("n", [2, 3, 17, 100, 333])
+def test_smoother_equals_textbook_rts(cfg: PipelineConfig, n: int) -> None:
+    on, o, cn, c, _ = unicycle_run(duration=40.0)
+    t = np.arange(n) * 0.1
+    meas = np.stack([np.interp(t, on / NS, o[:, i]) for i in (0, 1, 2, 3, 5)], axis=1)
+    u = c[np.searchsorted(cn / NS, t, side="right") - 1]
+    u[n // 3: n // 2] = 0.0
+    fp = run_ekf(meas, u, np.abs(u) >= 0.05, cfg.traction)
+    xs, ps = rts_smooth(fp)
+    xr, pr = _textbook_rts(fp)
+    np.testing.assert_allclose(xs, xr, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(ps, pr, rtol=1e-7, atol=1e-12)
 
 
 # -- accuracy ----------------------------------------------------------------------------------

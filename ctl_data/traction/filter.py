@@ -17,8 +17,8 @@ so we leave the fake information out by default; the flag restores the released 
 The filter itself is filterpy's :class:`~filterpy.kalman.ExtendedKalmanFilter` driven through
 its own ``predict`` / ``update``; we only precompute the per-case H and R matrices and keep the
 callbacks allocation-free. The smoother is Rauch-Tung-Striebel with the stored Jacobians
-``F_k`` and priors: the gains are solved for all steps at once, the backward recursion is a
-tight loop of two 7x7 products per step.
+``F_k`` and priors: the gains are solved for all steps at once, the backward
+recursion is solved by cyclic reduction in batched numpy.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
+from scipy.linalg.lapack import dposv as _posv
 
 from ctl_data.config import TractionConfig
 
@@ -82,25 +83,29 @@ class TractionEKF(ExtendedKalmanFilter):  # type: ignore[misc]
 
 
     def update_rows(self, z: np.ndarray, rows: _Rows) -> None:
-        """filterpy's ``update`` (Joseph form) for a measurement that selects state rows.
+        """filterpy's ``update`` for a measurement that selects state rows, made cheap.
 
-        Same equations and the same attributes (``y, S, K, x, P, z``) as
+        Same gain, state and attributes (``y, S, K, x, P, z``) as
         :meth:`ExtendedKalmanFilter.update` with ``H = rows.h``, ``R = rows.r`` and the wrapped
-        yaw residual, without its per-call validation, ``scipy.linalg.inv`` and deep copies,
-        which are two thirds of its time on a 7-state filter (tests check the two agree).
+        yaw residual, without its per-call validation, ``scipy.linalg.inv`` and deep copies
+        (half of its time on a 7-state filter): ``S`` is solved by Cholesky (LAPACK ``posv``),
+        ``H P`` is a row selection, and the covariance is ``P - K S K^T`` (symmetrised), which
+        equals filterpy's Joseph form for this optimal gain (tests check the two agree).
         """
         idx = rows.rows
         p = self.P
-        pht = p[:, idx]
-        self.S = pht[idx] + rows.r
-        self.K = k = np.linalg.solve(self.S, pht.T).T
+        hp = p[idx]  # H P (P symmetric: = (P H^T)^T)
+        self.S = s = hp[:, idx] + rows.r
+        _, kt, info = _posv(s, hp)
+        if info != 0:  # not positive definite (should not happen): general solve
+            kt = np.linalg.solve(s, hp)
+        self.K = k = kt.T
         y = z - self.x[idx]
         y[2, 0] = _wrap(y[2, 0])
         self.y = y
         self.x = self.x + k @ y
-        ikh = self._I.copy()
-        ikh[:, idx] -= k
-        self.P = ikh @ p @ ikh.T + (k * rows.r_diag) @ k.T
+        p = p - k @ hp
+        self.P = 0.5 * (p + p.T)
         self.z = z.copy()
 
 
@@ -156,7 +161,9 @@ class _Rows:
         self.r = np.diag(r)
         self.r_diag = np.array(r)
         self.z = np.zeros((len(rows), 1))
-        self.rows = np.array(rows)
+        # a contiguous row set is a slice (a view, ten times cheaper than fancy indexing)
+        contiguous = rows == list(range(len(rows)))
+        self.rows: slice | np.ndarray = slice(0, len(rows)) if contiguous else np.array(rows)
 
     def jac(self, x: np.ndarray) -> np.ndarray:
         return self.h
@@ -218,20 +225,59 @@ def run_ekf(
 
 
 def rts_smooth(fp: FilterPass) -> tuple[np.ndarray, np.ndarray]:
-    """Extended RTS smoother: smoothed states (n, 7) and covariances (n, 7, 7)."""
+    """Extended RTS smoother: smoothed states (n, 7) and covariances (n, 7, 7).
+
+    With the gain ``C_k = Pf_k F_{k+1}^T Pp_{k+1}^-1`` the backward pass is the affine recursion
+    ``xs_k = b_k + C_k xs_{k+1}``, ``Ps_k = A_k + C_k Ps_{k+1} C_k^T`` with
+    ``b_k = xf_k - C_k xp_{k+1}`` and ``A_k = Pf_k - C_k Pp_{k+1} C_k^T``, all batched; the
+    recursion itself is solved by cyclic reduction (:func:`_backward`).
+    """
     n = len(fp.x_post)
-    xs = fp.x_post.copy()
-    ps = fp.p_post.copy()
     if n < 2:
-        return xs, ps
+        return fp.x_post.copy(), fp.p_post.copy()
     pf, pp, f = fp.p_post[:-1], fp.p_prior[1:], fp.jac[1:]
-    # Gains C_k = Pf_k F_{k+1}^T Pp_{k+1}^-1 for all k at once (P symmetric -> solve for C^T).
+    # P symmetric: C^T = Pp^-1 F Pf, one batched solve for every step.
     gain = np.swapaxes(np.linalg.solve(pp, f @ pf), 1, 2)
-    offset = fp.x_post[:-1] - np.einsum("kij,kj->ki", gain, fp.x_prior[1:])
+    offset = fp.x_post[:-1] - (gain @ fp.x_prior[1:, :, None])[..., 0]
     base = pf - gain @ pp @ np.swapaxes(gain, 1, 2)
-    gain_t = np.swapaxes(gain, 1, 2).copy()
-    for k in range(n - 2, -1, -1):
-        g = gain[k]
-        xs[k] = offset[k] + g @ xs[k + 1]
-        ps[k] = base[k] + g @ ps[k + 1] @ gain_t[k]
+    xs, ps = _backward(offset, gain, base, fp.x_post[-1], fp.p_post[-1])
+    return np.concatenate([xs, fp.x_post[-1:]]), np.concatenate([ps, fp.p_post[-1:]])
+
+
+def _backward(
+    b: np.ndarray, c: np.ndarray, a: np.ndarray, x_end: np.ndarray, p_end: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Solve ``x_k = b_k + C_k x_{k+1}``, ``P_k = A_k + C_k P_{k+1} C_k^T`` backwards from
+    ``x_m = x_end``, ``P_m = p_end`` (k = 0..m-1).
+
+    Cyclic reduction: fold each pair of steps into one (batched), solve the half-length problem,
+    then fill in the skipped steps (batched). log2(m) levels of numpy work instead of a Python
+    loop of m small products; short problems use the plain loop.
+    """
+    m = len(b)
+    if m <= 16:
+        xs, ps = np.empty_like(b), np.empty_like(a)
+        x, p = x_end, p_end
+        for k in range(m - 1, -1, -1):
+            x = b[k] + c[k] @ x
+            p = a[k] + c[k] @ p @ c[k].T
+            xs[k], ps[k] = x, p
+        return xs, ps
+    if m % 2:  # peel the last step so the rest pairs up
+        x_last = b[-1] + c[-1] @ x_end
+        p_last = a[-1] + c[-1] @ p_end @ c[-1].T
+        xs, ps = _backward(b[:-1], c[:-1], a[:-1], x_last, p_last)
+        return np.concatenate([xs, x_last[None]]), np.concatenate([ps, p_last[None]])
+    ce, co = c[0::2], c[1::2]
+    ce_t = np.swapaxes(ce, 1, 2)
+    b2 = b[0::2] + (ce @ b[1::2, :, None])[..., 0]
+    a2 = a[0::2] + ce @ a[1::2] @ ce_t
+    x_even, p_even = _backward(b2, ce @ co, a2, x_end, p_end)
+    x_next = np.concatenate([x_even[1:], x_end[None]])  # x_{2i+2}
+    p_next = np.concatenate([p_even[1:], p_end[None]])
+    x_odd = b[1::2] + (co @ x_next[:, :, None])[..., 0]
+    p_odd = a[1::2] + co @ p_next @ np.swapaxes(co, 1, 2)
+    xs, ps = np.empty_like(b), np.empty_like(a)
+    xs[0::2], xs[1::2] = x_even, x_odd
+    ps[0::2], ps[1::2] = p_even, p_odd
     return xs, ps
