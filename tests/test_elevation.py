@@ -66,9 +66,11 @@ class BoxScene:
                        self.x0 + t * (self.x1 - self.x0))
         wy = np.select([face == 2, face == 3], [self.y0, self.y1],
                        self.y0 + t * (self.y1 - self.y0))
-        p = np.concatenate([p, np.stack([wx, wy, zw], 1)])
         odom_T_sensor = odom_T_base @ base_T_sensor
         origin = odom_T_sensor[:3, 3]
+        facing = np.array([origin[0] < self.x0, origin[0] > self.x1,
+                           origin[1] < self.y0, origin[1] > self.y1])[face]
+        p = np.concatenate([p, np.stack([wx, wy, zw], 1)[facing]])
         d = p - origin
         r = np.linalg.norm(d, axis=1)
         sigma = np.sqrt(a + b * r**2)

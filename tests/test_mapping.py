@@ -1,0 +1,216 @@
+"""Terrain mapper: elevation + visual latents, batching, snapshots, bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+from test_elevation import BoxScene, camera_mount, pose
+
+from ctl_data.bags.decode import CameraModel, Cloud, pointcloud2
+from ctl_data.config import PipelineConfig
+from ctl_data.errors import MessageError, StageError
+from ctl_data.mapping import TerrainMapper
+from ctl_data.snapshots import Snapshot, lookup
+from ctl_data.tables import read_table, write_table
+
+W, H = 64, 48
+CAMERA = CameraModel("camera_optical", W, H, np.array([[40.0, 0, 31.5], [0, 40.0, 23.5],
+                                                       [0, 0, 1]]))
+
+
+class FakeExtractor:
+    """Latent = the RGB colour / 255 at the pixel (p = 3); counts backbone batches."""
+
+    latent_dim = 3
+    metadata = {"backbone": "fake", "random_vit": False, "encoder_hash": "none"}
+
+    def __init__(self) -> None:
+        self.batches: list[int] = []
+
+    def latent_grids(self, images: list[np.ndarray]) -> np.ndarray:
+        self.batches.append(len(images))
+        return np.stack([im[::4, ::4].astype(np.float32) / 255.0 for im in images])
+
+    def sample(self, grid: np.ndarray, u: np.ndarray, v: np.ndarray,
+               image_hw: tuple[int, int]) -> np.ndarray:
+        hp, wp = grid.shape[:2]
+        gx = np.clip(((u + 0.5) * wp / image_hw[1]).astype(int), 0, wp - 1)
+        gy = np.clip(((v + 0.5) * hp / image_hw[0]).astype(int), 0, hp - 1)
+        return grid[gy, gx]
+
+
+def cfg_with(**sections: Any) -> PipelineConfig:
+    cfg = PipelineConfig()
+    cfg.topics.cloud = "/camera/depth/color/points"
+    for key, value in sections.items():
+        sec, _, name = key.partition("__")
+        setattr(getattr(cfg, sec), name, value)
+    return cfg
+
+
+def scene_cloud(rng: np.random.Generator, robot: np.ndarray, stamp: int = 0) -> Cloud:
+    scene = BoxScene(1.25, 1.75, -0.25, 0.25)
+    return Cloud("camera_optical", stamp, scene.cloud(rng, robot, camera_mount(), n=4000), None, 0)
+
+
+def uniform_image(rgb: tuple[int, int, int]) -> np.ndarray:
+    return np.broadcast_to(np.array(rgb, np.uint8), (H, W, 3)).copy()
+
+
+def test_elevation_only_snapshots_have_no_feature_layers(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    m = TerrainMapper(cfg_with())
+    robot = pose(0.0, 0.0, 0.0)
+    for i in range(3):
+        m.add_cloud(scene_cloud(rng, robot, i), robot, camera_mount())
+        m.snapshot(i * 500_000_000, pose(0.3 * i, 0.0, 0.0))
+    res = m.finish()
+    assert res.table.num_rows == 3
+    assert not [c for c in res.table.column_names if c.startswith("feat_")]
+    assert res.metadata["features"] is None and "visual stage" in res.metadata["features_absent"]
+    assert res.metadata["layers"] == ["elevation", "variance", "is_valid", "geo_trav"]
+    assert res.stats["clouds"] == 3 and res.stats["points_kept"] > 0
+    assert res.table.column("rows")[0].as_py() == 12
+    assert res.table.column("center_x").to_pylist() == pytest.approx([0.0, 0.25, 0.5])
+    path = write_table(res.table, tmp_path / "gridmaps.parquet", "gridmaps",
+                       extra_fields=res.extra_fields)
+    row = read_table(path, "gridmaps").to_pylist()[2]
+    # the box (0.3 m) spans x in [1.25, 1.75): inside the last snapshot, centred at x = 0.5
+    assert lookup(row, "elevation", 1.6, 0.1) == pytest.approx(0.3, abs=0.03)
+    assert lookup(row, "is_valid", 0.9, 0.6) == 1.0
+    assert lookup(row, "geo_trav", 0.9, 0.6) > 0.9
+    assert lookup(row, "geo_trav", 1.6, 0.1) == 0.0  # a 0.3 m step
+
+
+def test_latents_project_into_cells_and_batch() -> None:
+    rng = np.random.default_rng(1)
+    fx = FakeExtractor()
+    m = TerrainMapper(cfg_with(visual__batch_size=2, visual__fusion="mean"), fx)
+    robot = pose(0.0, 0.0, 0.0)
+    left_red = uniform_image((0, 0, 0))
+    left_red[:, : W // 2] = (255, 0, 0)  # image left = robot's left (+y)
+    for i in range(3):
+        m.add_cloud(scene_cloud(rng, robot, i), robot, camera_mount(), left_red, CAMERA,
+                    camera_mount())
+    assert fx.batches == [2]  # third view waits in the buffer
+    m.snapshot(0, robot)  # flushes it
+    assert fx.batches == [2, 1]
+    res = m.finish()
+    assert res.metadata["features"]["backbone"] == "fake"
+    assert res.extra_fields == [("feat_0", "list<float32>"), ("feat_1", "list<float32>"),
+                                ("feat_2", "list<float32>")]
+    s = Snapshot.from_row(res.table.to_pylist()[0])
+    assert s.lookup("feat_0", 1.2, 0.6) == pytest.approx(1.0)  # left of the optical axis
+    assert s.lookup("feat_0", 1.2, -0.6) == pytest.approx(0.0)  # right
+    assert np.isnan(s.lookup("feat_0", -1.2, 0.0))  # behind the camera: never seen
+    assert res.stats["images_used"] == 3 and res.stats["points_projected"] > 0
+
+
+@pytest.mark.parametrize("fusion", ["exponential", "mean"])
+def test_latent_fusion_rules(fusion: str) -> None:
+    rng = np.random.default_rng(2)
+    fx = FakeExtractor()
+    m = TerrainMapper(cfg_with(visual__batch_size=1, visual__fusion=fusion,
+                               visual__alpha=0.25), fx)
+    robot = pose(0.0, 0.0, 0.0)
+    colours = [(255, 0, 0), (0, 0, 0), (0, 0, 0)]
+    for i, c in enumerate(colours):
+        m.add_cloud(scene_cloud(rng, robot, i), robot, camera_mount(), uniform_image(c),
+                    CAMERA, camera_mount())
+    m.snapshot(0, robot)
+    s = Snapshot.from_row(m.finish().table.to_pylist()[0])
+    f = s.lookup("feat_0", 1.3, 0.1)
+    if fusion == "exponential":
+        assert f == pytest.approx(0.75**2, abs=1e-6)
+    else:
+        assert 0.2 < f < 0.5  # about a third: point counts per cell differ between clouds
+
+
+def test_image_size_differs_from_camera_info() -> None:
+    fx = FakeExtractor()
+    m = TerrainMapper(cfg_with(visual__batch_size=1), fx)
+    robot = pose(0.0, 0.0, 0.0)
+    big = np.zeros((2 * H, 2 * W, 3), np.uint8)
+    big[:, :W] = (255, 0, 0)
+    m.add_cloud(scene_cloud(np.random.default_rng(3), robot), robot, camera_mount(), big,
+                CAMERA, camera_mount())
+    m.snapshot(0, robot)
+    s = Snapshot.from_row(m.finish().table.to_pylist()[0])
+    assert s.lookup("feat_0", 1.2, 0.6) == pytest.approx(1.0)
+    assert s.lookup("feat_0", 1.2, -0.6) == pytest.approx(0.0)
+
+
+def test_image_without_extractor_is_ignored_and_counted() -> None:
+    m = TerrainMapper(cfg_with())
+    robot = pose(0.0, 0.0, 0.0)
+    m.add_cloud(scene_cloud(np.random.default_rng(4), robot), robot, camera_mount(),
+                uniform_image((1, 2, 3)), CAMERA, camera_mount())
+    assert m.finish().stats["images_ignored"] == 1
+
+
+def test_image_without_camera_is_an_error() -> None:
+    m = TerrainMapper(cfg_with(), FakeExtractor())
+    robot = pose(0.0, 0.0, 0.0)
+    with pytest.raises(StageError, match="without its camera model"):
+        m.add_cloud(scene_cloud(np.random.default_rng(5), robot), robot, camera_mount(),
+                    uniform_image((1, 2, 3)))
+
+
+def test_bad_transform_is_an_error() -> None:
+    m = TerrainMapper(cfg_with())
+    cloud = scene_cloud(np.random.default_rng(6), np.eye(4), stamp=77)
+    with pytest.raises(MessageError, match="stamp 77 ns.*odom_T_base must be a finite 4x4"):
+        m.add_cloud(cloud, np.eye(3), camera_mount())
+
+
+def test_empty_clouds_are_counted_and_all_empty_is_an_error() -> None:
+    m = TerrainMapper(cfg_with())
+    empty = Cloud("cam", 1, np.zeros((0, 3), np.float32), None, 5)
+    m.add_cloud(empty, np.eye(4), np.eye(4))
+    m.add_cloud(scene_cloud(np.random.default_rng(7), np.eye(4)), np.eye(4), camera_mount())
+    st = m.finish().stats
+    assert st["clouds_empty"] == 1 and st["points_nan"] == 5
+    m2 = TerrainMapper(cfg_with())
+    m2.add_cloud(empty, np.eye(4), np.eye(4))
+    with pytest.raises(MessageError, match="all 1 point clouds on topic "
+                                           "/camera/depth/color/points are empty"):
+        m2.finish()
+
+
+def test_no_clouds_and_all_filtered_are_errors() -> None:
+    with pytest.raises(StageError, match="no point cloud was received on topic"):
+        TerrainMapper(cfg_with()).finish()
+    m = TerrainMapper(cfg_with())
+    far = Cloud("cam", 1, np.full((10, 3), 50.0, np.float32), None, 0)
+    m.add_cloud(far, np.eye(4), np.eye(4))
+    with pytest.raises(MessageError, match="10 outside range"):
+        m.finish()
+
+
+def _pc2(fields: list[str], points: np.ndarray) -> SimpleNamespace:
+    f = [SimpleNamespace(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate(fields)]
+    data = np.frombuffer(points.astype("<f4").tobytes(), np.uint8)
+    return SimpleNamespace(
+        header=SimpleNamespace(frame_id="cam", stamp=SimpleNamespace(sec=3, nanosec=0)),
+        fields=f, is_bigendian=False, width=len(points), height=1,
+        point_step=4 * len(fields), row_step=4 * len(fields) * len(points), data=data)
+
+
+def test_cloud_without_xyz_fields_is_refused() -> None:
+    msg = _pc2(["x", "y", "intensity"], np.zeros((3, 3)))
+    with pytest.raises(MessageError, match="has no z field"):
+        pointcloud2(msg)
+
+
+def test_nan_points_dropped_in_decode_and_counted() -> None:
+    pts = np.array([[1.0, 0.0, -0.5], [np.nan, 0.0, 0.0], [2.0, np.inf, 0.0], [2.0, 0.1, -0.5]])
+    cloud = pointcloud2(_pc2(["x", "y", "z"], pts))
+    assert cloud.n_nonfinite == 2 and len(cloud.xyz) == 2
+    m = TerrainMapper(cfg_with())
+    m.add_cloud(cloud, np.eye(4), np.eye(4))
+    st = m.finish().stats
+    assert st["points_nan"] == 2 and st["points_in"] == 2 and st["points_kept"] == 2
