@@ -139,6 +139,29 @@ def extract(
             typer.echo(f"  skipped {stage}: {why}")
 
 
+@data_app.command("show-map")
+@domain_errors
+def show_map(
+    out_dir: Annotated[Path, typer.Argument(help="Extraction folder (has gridmaps.parquet).")],
+    stamp: Annotated[str, typer.Option("--stamp", "-t", help="Time: seconds, nanoseconds, or "
+                                       "+seconds after the first snapshot.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="PNG to write.")] = Path("map.png"),
+    pipeline: Annotated[
+        str | None,
+        typer.Option("--pipeline", "-p", help="Pipeline for the robot geometry (default: the "
+                     "one stored in DIR/manifest.json)."),
+    ] = None,
+    set_: SetOpt = None,
+) -> None:
+    """Render every layer of the snapshot nearest a stamp, with the robot and its wheels."""
+    from ctl_data.snapshots import show_map as render_map
+
+    snap, wheels = render_map(out_dir, stamp, out, pipeline, set_ or [])
+    what = "robot and wheels" if wheels else "centre only (no states.parquet pose near it)"
+    typer.echo(f"{out}: snapshot at {snap.stamp / 1e9:.3f} s, centre ({snap.center_x:.2f}, "
+               f"{snap.center_y:.2f}) m, {len(snap.layers)} layers, {what}")
+
+
 @train_app.command("encoder")
 @domain_errors
 def train_encoder_cmd(

@@ -114,3 +114,59 @@ def test_wheel_points_and_render(tmp_path: Path) -> None:
     out = tmp_path / "map.png"
     render(make_snapshot(p=3), out, (1.0, -0.5, 0.3), [(0.15, 0.2)] * 4)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _extraction_dir(tmp_path: Path, with_states: bool) -> Path:
+    import json
+
+    import pyarrow.parquet as pq
+
+    from ctl_data.config import PipelineConfig
+
+    d = tmp_path / "out"
+    store = SnapshotStore(list(BASE_LAYERS))
+    for i in range(4):
+        store.add(make_snapshot(stamp=10**9 * (100 + i), cx=0.5 * i))
+    write_table(store.table(), d / "gridmaps.parquet", "gridmaps")
+    (d / "manifest.json").write_text(json.dumps({"pipeline": PipelineConfig().to_dict()}))
+    if with_states:
+        stamps = np.arange(100, 104, 0.1) * 1e9
+        pq.write_table(pa.table({"stamp": stamps.astype(np.int64), "x": np.zeros(40),
+                                 "y": np.zeros(40), "yaw": np.full(40, 0.5)}),
+                       d / "states.parquet")
+    return d
+
+
+def test_show_map_cli(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from cli import data_app
+
+    runner = CliRunner()
+    d = _extraction_dir(tmp_path, with_states=True)
+    png = tmp_path / "m.png"
+    res = runner.invoke(data_app, ["show-map", str(d), "--stamp", "102.2", "--out", str(png)])
+    assert res.exit_code == 0, res.output
+    assert "snapshot at 102.000 s" in res.output and "robot and wheels" in res.output
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    res = runner.invoke(data_app, ["show-map", str(d), "--stamp", "+3", "--out", str(png)])
+    assert "snapshot at 103.000 s" in res.output
+    res = runner.invoke(data_app, ["show-map", str(d), "--stamp", "101000000000", "--out",
+                                   str(png), "--pipeline", "sim"])
+    assert res.exit_code == 0 and "snapshot at 101.000 s" in res.output
+    d2 = _extraction_dir(tmp_path / "b", with_states=False)
+    res = runner.invoke(data_app, ["show-map", str(d2), "--stamp", "100", "--out", str(png)])
+    assert res.exit_code == 0 and "centre only" in res.output
+
+
+def test_show_map_errors(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from cli import data_app
+
+    runner = CliRunner()
+    res = runner.invoke(data_app, ["show-map", str(tmp_path), "--stamp", "1"])
+    assert res.exit_code == 1 and "no gridmaps.parquet" in res.output
+    d = _extraction_dir(tmp_path, with_states=False)
+    res = runner.invoke(data_app, ["show-map", str(d), "--stamp", "soon"])
+    assert res.exit_code == 1 and "--stamp 'soon'" in res.output
