@@ -1,0 +1,212 @@
+"""Visual features: backbone speed, encoder reconstruction, and the terrain-class probe.
+
+    python bench/bench_visual.py                      # everything, 120 s bags
+    python bench/bench_visual.py --only speed         # just frames/s
+    python bench/bench_visual.py --seconds 60 --method pca
+
+Speed: ``Backbone.patch_tokens`` (resize + ImageNet normalisation + ViT) of random-vit (ViT-S/14
+with 4 registers, the FLOPs of dinov2_vits14_reg) at 224x308 on 640x360 RGB frames, with
+``torch.set_num_threads(2)``, for batch sizes 1, 4 (the default visual.batch_size) and 8; best
+of 3 passes. The machine's load average is recorded beside it: other jobs on the same cores
+slow it down.
+
+Encoder: ``ctl-train encoder`` (library call) on the ``mixed`` simulated bag, random-vit
+backbone; held-out normalised MSE and fraction of variance explained.
+
+Probe (cell level): each of the five environments' bags goes through ``ctl-data extract``
+(stages elevation, visual, snapshots; visual.encoder = the mixed encoder) ->
+``gridmaps.parquet``; cells with a latent, deduplicated over snapshots, get the simulator's true
+class at the cell centre (``<bag>.truth.npz``); a logistic regression on (feat_0..2) is trained
+on 70 % of 2 m x 2 m spatial blocks and scored on the rest. Reported per environment and pooled
+over the five (one probe over every class of every environment).
+
+Writes ``bench/results/visual.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from ctl_data.config import VisualConfig, load_pipeline  # noqa: E402
+from ctl_data.tables import read_table  # noqa: E402
+from ctl_data.visual.backbone import Backbone  # noqa: E402
+
+DATA = ROOT / "bench" / "_data"
+RESULTS = ROOT / "bench" / "results"
+ENVS = ("park", "gravel", "sand", "bikepath", "forest")
+
+
+def _textures(n: int, seed: int = 0) -> list[np.ndarray]:
+    """640x360 frames of blocky random texture (the backbone's cost does not depend on them)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        small = rng.integers(0, 256, (45, 80, 3), dtype=np.uint8)
+        img = cv2.resize(small, (640, 360), interpolation=cv2.INTER_LINEAR)
+        out.append(np.clip(img + rng.normal(0, 12, img.shape), 0, 255).astype(np.uint8))
+    return out
+
+
+def bench_speed(frames: int, threads: int) -> dict[str, Any]:
+    imgs = _textures(frames)
+    res: dict[str, Any] = {"image_size": [224, 308], "input": "640x360 RGB", "threads": threads,
+                           "backbone": "random-vit (ViT-S/14, 4 registers)", "frames": frames,
+                           "load_avg_before": list(os.getloadavg())}
+    for bs in (1, 4, 8):
+        bb = Backbone.from_config(VisualConfig(backbone="random-vit", num_threads=threads,
+                                               batch_size=bs))
+        bb.patch_tokens(imgs[:bs])  # warm-up
+        best = float("inf")
+        for _ in range(3):
+            t0 = time.perf_counter()
+            bb.patch_tokens(imgs)
+            best = min(best, time.perf_counter() - t0)
+        res[f"frames_per_s_batch{bs}"] = round(frames / best, 3)
+        print(f"speed: batch {bs}: {frames / best:.2f} frames/s", flush=True)
+    res["load_avg_after"] = list(os.getloadavg())
+    return res
+
+
+def sim_bag(env: str, seconds: float, seed: int) -> Path:
+    """A simulated bag (with camera) of ``env``, written once and reused."""
+    path = DATA / f"visual_{env}_{int(seconds)}s_seed{seed}.mcap"
+    if not path.exists():
+        DATA.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, "-m", "cli", "simulate", "--env", env, "--duration", str(seconds),
+               "--seed", str(seed), "--out", str(path)]
+        subprocess.run(cmd, cwd=ROOT, check=True)
+    return path
+
+
+def truth_of(bag: Path) -> dict[str, Any]:
+    path = bag.with_suffix(".truth.npz")
+    if not path.exists():
+        path = bag.parent / (bag.name + ".truth.npz")
+    with np.load(path, allow_pickle=False) as z:
+        return dict(z)
+
+
+def bench_encoder(bag: Path, method: str, overrides: list[str]) -> tuple[Path, dict[str, Any]]:
+    from ctl_data.visual.training import train_encoder
+
+    cfg = load_pipeline("sim", overrides)
+    out = DATA / "encoders" / f"mixed_{method}_{bag.stem}"
+    t0 = time.perf_counter()
+    rep = train_encoder(cfg, [bag], out, method, overwrite=True,  # type: ignore[arg-type]
+                        progress=lambda line: print(line, flush=True))
+    r = rep.result
+    print(f"encoder: {method}: normalised MSE {r.mse:.4f}, variance explained "
+          f"{r.variance_explained:.3f} ({rep.n_tokens} tokens)", flush=True)
+    return out, {"method": method, "bag": bag.name, "n_tokens": rep.n_tokens,
+                 "images_used": sum(b.images_used for b in rep.bags),
+                 "mse_normalised": round(r.mse, 4),
+                 "variance_explained": round(r.variance_explained, 4),
+                 "loss_first_last": [round(r.loss_curve[0], 4), round(r.loss_curve[-1], 4)]
+                 if r.loss_curve else None,
+                 "weights_sha256": rep.metadata["weights_sha256"],
+                 "wall_s": round(time.perf_counter() - t0, 1),
+                 "timing_s": rep.metadata["timing_s"]}
+
+
+def extract_cells(bag: Path, encoder: Path, overrides: list[str]
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Run extract on ``bag`` and return cell centres, latents and true classes."""
+    from ctl_data.visual.probe import cells_from_gridmaps, truth_class_at
+
+    out = DATA / "extract_visual" / bag.stem
+    cmd = [sys.executable, "-m", "cli", "extract", str(bag), "--out", str(out), "--stages",
+           "elevation,visual,snapshots", "--quiet", "--set", f"visual.encoder={encoder}"]
+    for o in overrides:
+        cmd += ["--set", o]
+    subprocess.run(cmd, cwd=ROOT, check=True)
+    table = read_table(out / "gridmaps.parquet", "gridmaps")
+    p = load_pipeline("sim", overrides).visual.latent_dim
+    xy, lat = cells_from_gridmaps(table, p)
+    cls = truth_class_at(truth_of(bag), xy[:, 0], xy[:, 1])
+    return xy, lat, cls
+
+
+def bench_probe(bags: dict[str, Path], encoder: Path, overrides: list[str], block: float,
+                seed: int) -> dict[str, Any]:
+    from ctl_data.visual.probe import run_probe, spatial_split
+
+    names = [str(n) for n in truth_of(next(iter(bags.values())))["class_names"]]
+    per_env: dict[str, Any] = {}
+    pooled: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    for env, bag in bags.items():
+        xy, lat, cls = extract_cells(bag, encoder, overrides)
+        test = spatial_split(xy, block, 0.3, seed)
+        r = run_probe(lat, cls, test, seed)
+        per_env[env] = {"accuracy": round(r.accuracy, 4), "train_accuracy":
+                        round(r.train_accuracy, 4), "majority_baseline":
+                        round(r.majority_baseline, 4), "n_train": r.n_train, "n_test": r.n_test,
+                        "recall": {names[c]: round(v, 3) for c, v in r.per_class_recall.items()}}
+        print(f"probe: {env}: {r.accuracy:.3f} held-out ({r.n_test} cells; majority "
+              f"{r.majority_baseline:.3f})", flush=True)
+        # pooled probe: blocks are per environment (the worlds are separate)
+        pooled.append((xy + 1e5 * len(pooled), lat, cls))
+    xy = np.concatenate([p[0] for p in pooled])
+    lat = np.concatenate([p[1] for p in pooled])
+    cls = np.concatenate([p[2] for p in pooled])
+    test = spatial_split(xy, block, 0.3, seed)
+    r = run_probe(lat, cls, test, seed)
+    print(f"probe: pooled over the five: {r.accuracy:.3f} ({len(r.classes)} classes)", flush=True)
+    accs = [v["accuracy"] for v in per_env.values()]
+    return {"level": "cell (gridmaps.parquet via ctl-data extract)", "block_m": block,
+            "test_fraction": 0.3, "per_env": per_env, "mean_per_env_accuracy":
+            round(float(np.mean(accs)), 4), "min_per_env_accuracy": round(float(min(accs)), 4),
+            "pooled": {"accuracy": round(r.accuracy, 4), "majority_baseline":
+                       round(r.majority_baseline, 4), "n_classes": len(r.classes),
+                       "n_train": r.n_train, "n_test": r.n_test,
+                       "recall": {names[c]: round(v, 3) for c, v in r.per_class_recall.items()}}}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.
+                                 RawDescriptionHelpFormatter)
+    ap.add_argument("--only", choices=["speed", "encoder", "probe"], action="append")
+    ap.add_argument("--seconds", type=float, default=120.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--method", choices=["ae", "pca"], default="ae")
+    ap.add_argument("--block", type=float, default=2.0, help="Probe split block side, m.")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    args = ap.parse_args()
+    todo = set(args.only or ["speed", "encoder", "probe"])
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / "visual.json"
+    results: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
+    if "speed" in todo:
+        results["speed"] = bench_speed(args.frames, args.threads)
+    encoder = None
+    if "encoder" in todo or "probe" in todo:
+        mixed = sim_bag("mixed", args.seconds, args.seed)
+        encoder, results["encoder"] = bench_encoder(mixed, args.method, args.overrides)
+    if "probe" in todo:
+        assert encoder is not None
+        bags = {env: sim_bag(env, args.seconds, args.seed) for env in ENVS}
+        results["probe"] = bench_probe(bags, encoder, args.overrides, args.block, args.seed)
+        results["probe"]["target"] = ">= 0.85 held-out accuracy"
+    results["command"] = "python bench/bench_visual.py " + " ".join(sys.argv[1:])
+    path.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
