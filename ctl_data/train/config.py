@@ -116,9 +116,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     "quick": {
         "description": "CI and demo: up to 30 epochs for T (check every 5, patience 3 checks) "
-        "and 60 for R (check every 5, patience 4 checks; R starts slowly: KL/MMD first).",
+        "and 60 for R (check every 5, best kept; no early stop, since R's loss sits on a "
+        "plateau for its first 20-30 epochs and a short patience stops it there).",
         "t_budget": {"max_epochs": 30, "check_every": 5, "patience": 3},
-        "r_budget": {"max_epochs": 60, "check_every": 5, "patience": 4},
+        "r_budget": {"max_epochs": 60, "check_every": 5, "patience": 12},
     },
 }
 

@@ -108,7 +108,7 @@ def train_traversability(model: VectorEnsemble, data: StageTensors, cfg: TrainCo
                          method: str, prev: Previous, sampler: VelocitySampler | None
                          ) -> FitResult:
     """Train T^i (already initialised from T^{i-1}) with the method's loss."""
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, foreach=True)
     lam, m, bs = cfg.method.lam, model.members, cfg.batch_size
     teacher = prev.ensemble
     n_recall = cfg.recall.num_recall * bs
@@ -159,7 +159,7 @@ def train_traversability(model: VectorEnsemble, data: StageTensors, cfg: TrainCo
 def train_recall(model: RecallCVAE, data: StageTensors, cfg: TrainConfig, method: str,
                  prev: Previous, sampler: VelocitySampler) -> FitResult:
     """Train R^i (initialised from R^{i-1}) on d^i plus (for i > 1) recalls of R^{i-1}."""
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, foreach=True)
     p, bs = data.phi_dim, cfg.batch_size
     x = data.train_x
     kept, offered = [0], [0]

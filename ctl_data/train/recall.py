@@ -60,8 +60,9 @@ class RecallCVAE(nn.Module):
 def rbf_mmd_sum(a: Tensor, b: Tensor, bandwidth: float) -> Tensor:
     """sum k(a,a) + sum k(b,b) - 2 sum k(a,b) with k = exp(-|x-y|^2 / bandwidth), off-diagonal
     terms only in the two self sums."""
-    def k(x: Tensor, y: Tensor) -> Tensor:
-        return torch.exp(-torch.cdist(x, y).pow(2) / bandwidth)
+    def k(x: Tensor, y: Tensor) -> Tensor:  # |x-y|^2 by one matmul: cheaper than cdist
+        d2 = (x * x).sum(-1, keepdim=True) + (y * y).sum(-1) - 2.0 * x @ y.T
+        return torch.exp(-d2.clamp_min(0.0) / bandwidth)
     kaa, kbb = k(a, a), k(b, b)
     off = kaa.sum() - kaa.diagonal().sum() + kbb.sum() - kbb.diagonal().sum()
     return off - 2.0 * k(a, b).sum() * (len(a) - 1) / len(a)

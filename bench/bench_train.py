@@ -1,0 +1,116 @@
+"""Trainer benchmarks -> bench/results/train.json.
+
+1. Vectorised ensemble (one module, batched weights over M, one Adam) against a Python loop of M
+   separate models with M Adam optimisers: same data, same epochs, same per-member batch order,
+   one torch thread; per-epoch time and the ratio (target >= 3x).
+2. Wall time of ``ctl-train continual --method all --seeds 3 --budget quick`` over d1..d5 of a
+   synthetic dataset (5 envs x ``--n`` samples), with ``--workers``.
+
+    .venv/bin/python bench/bench_train.py [--n 4500] [--workers 2] [--skip-run]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from ctl_data.train.config import build_train_config  # noqa: E402
+from ctl_data.train.continual import RunRequest, run_continual  # noqa: E402
+from ctl_data.train.data import make_synthetic_dataset  # noqa: E402
+from ctl_data.train.ensemble import (  # noqa: E402
+    LoopEnsemble,
+    VectorEnsemble,
+    gaussian_nll,
+    member_batches,
+)
+
+RESULTS = Path(__file__).resolve().parent / "results" / "train.json"
+
+
+def _epoch_vectorised(model: VectorEnsemble, opt: torch.optim.Optimizer, x: torch.Tensor,
+                      y: torch.Tensor, bs: int) -> None:
+    for idx in member_batches(len(x), model.members, bs):
+        loss = gaussian_nll(*model(x[idx]), y[idx]).sum()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+
+def _epoch_loop(nets: LoopEnsemble, opts: list[torch.optim.Optimizer], x: torch.Tensor,
+                y: torch.Tensor, bs: int) -> None:
+    for idx in member_batches(len(x), len(nets.nets), bs):
+        for m, (net, opt) in enumerate(zip(nets.nets, opts, strict=True)):
+            loss = gaussian_nll(*net(x[idx[m]]), y[idx[m]])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+
+def bench_ensemble(n: int = 3600, epochs: int = 10, members: int = 5, bs: int = 128
+                   ) -> dict[str, float]:
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    x, y = torch.randn(n, 20), torch.randn(n, 2)
+    vec = VectorEnsemble(20, 2, [16, 32, 32, 16], members)
+    loop = LoopEnsemble.from_vectorised(vec)
+    opt = torch.optim.Adam(vec.parameters(), lr=1e-3, foreach=True)
+    opts = [torch.optim.Adam(net.parameters(), lr=1e-3, foreach=True) for net in loop.nets]
+    _epoch_vectorised(vec, opt, x, y, bs)  # warm-up
+    _epoch_loop(loop, opts, x, y, bs)
+    t0 = time.perf_counter()
+    for _ in range(epochs):
+        _epoch_vectorised(vec, opt, x, y, bs)
+    t_vec = (time.perf_counter() - t0) / epochs
+    t0 = time.perf_counter()
+    for _ in range(epochs):
+        _epoch_loop(loop, opts, x, y, bs)
+    t_loop = (time.perf_counter() - t0) / epochs
+    return {"samples": n, "members": members, "batch_size": bs, "epochs": epochs,
+            "threads": 1, "vectorised_s_per_epoch": round(t_vec, 5),
+            "loop_s_per_epoch": round(t_loop, 5), "ratio": round(t_loop / t_vec, 2)}
+
+
+def bench_quick_run(n: int, workers: int, seeds: int = 3) -> dict[str, float]:
+    with tempfile.TemporaryDirectory() as tmp:
+        data = make_synthetic_dataset(Path(tmp) / "data", envs=5, n=n, seed=0)
+        cfg = build_train_config("quick")
+        t0 = time.perf_counter()
+        run_continual(RunRequest(data, [f"d{i}" for i in range(1, 6)],
+                                 ["proposed", "ngr", "lwf", "wvn", "imost", "cm"],
+                                 list(range(seeds)), cfg, out=Path(tmp) / "runs",
+                                 run_id="bench", workers=workers), log=lambda _m: None)
+        wall = time.perf_counter() - t0
+    return {"envs": 5, "samples_per_env": n, "methods": 6, "seeds": seeds, "workers": workers,
+            "budget": "quick", "wall_s": round(wall, 1), "target_s": 900}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=4500, help="Samples per synthetic environment.")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--skip-run", action="store_true", help="Only the ensemble benchmark.")
+    args = ap.parse_args()
+    out = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    out["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(),
+                      "torch": torch.__version__}
+    out["ensemble_vectorised_vs_loop"] = bench_ensemble()
+    print(json.dumps(out["ensemble_vectorised_vs_loop"]), flush=True)
+    if not args.skip_run:
+        out["continual_all_seeds3_quick"] = bench_quick_run(args.n, args.workers)
+        print(json.dumps(out["continual_all_seeds3_quick"]), flush=True)
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(out, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

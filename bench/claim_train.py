@@ -1,0 +1,80 @@
+"""The paper's ordering claim on a dataset -> bench/results/train_claim.json.
+
+Runs ``--method all`` over d1..d5 with ``--seeds`` seeds (quick budget unless told) and reports
+forgetting on d1 after d5 (mean +- std over seeds) per method, the mean forgetting over d1..d4
+after d5, mean adaptation, and the memory kept; then states whether (a) cm forgets least on d1
+and (b) proposed forgets least on d1 among the memory-free methods (wvn, lwf, ngr, proposed).
+Without ``--data`` a synthetic dataset (ctl_data.train.data.make_synthetic_dataset) is used.
+
+    .venv/bin/python bench/claim_train.py --seeds 5 --workers 2 [--data datasets/NAME]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from ctl_data.train.config import METHODS, build_train_config  # noqa: E402
+from ctl_data.train.continual import RunRequest, run_continual  # noqa: E402
+from ctl_data.train.data import make_synthetic_dataset  # noqa: E402
+from ctl_data.train.metrics import mean_std  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results" / "train_claim.json"
+FREE = ("wvn", "lwf", "ngr", "proposed")
+
+
+def summarise(metrics: dict) -> dict:
+    n = len(metrics["envs"])
+    out = {}
+    for m, entry in metrics["methods"].items():
+        seeds = list(entry["seeds"].values())
+        fm_d1 = [s["fm"][0][n - 1] for s in seeds]
+        fm_all = [sum(s["fm"][k][n - 1] for k in range(n - 1)) / (n - 1) for s in seeds]
+        adapt = [sum(s["nll"][j][j] for j in range(n)) / n for s in seeds]
+        out[m] = {k: dict(zip(("mean", "std", "n"), mean_std(v), strict=True))
+                  for k, v in (("fm_d1_after_last", fm_d1), ("fm_mean_after_last", fm_all),
+                               ("adaptation_mean", adapt))}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=None)
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--budget", default="quick")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=Path("runs"))
+    ap.add_argument("--n", type=int, default=4500, help="Samples per synthetic environment.")
+    args = ap.parse_args()
+    data = args.data or make_synthetic_dataset(args.out / "synthetic-data", envs=5, n=args.n,
+                                               seed=0)
+    run_id = f"claim-{args.budget}-{time.strftime('%Y%m%d-%H%M%S')}"
+    t0 = time.perf_counter()
+    run_dir = run_continual(RunRequest(data, [f"d{i}" for i in range(1, 6)], list(METHODS),
+                                       list(range(args.seeds)), build_train_config(args.budget),
+                                       out=args.out, run_id=run_id, workers=args.workers),
+                            log=lambda _m: None)
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    table = summarise(metrics)
+    d1 = {m: v["fm_d1_after_last"]["mean"] for m, v in table.items()}
+    free = {m: d1[m] for m in FREE if m in d1}
+    result = {
+        "data": str(data), "synthetic": args.data is None, "budget": args.budget,
+        "seeds": args.seeds, "run_dir": str(run_dir),
+        "wall_s": round(time.perf_counter() - t0, 1), "methods": table,
+        "cm_lowest_fm_d1": min(d1, key=lambda m: d1[m]) == "cm",
+        "proposed_lowest_fm_d1_among_memory_free": min(free, key=lambda m: free[m]) == "proposed",
+        "order_fm_d1": sorted(d1, key=lambda m: d1[m]),
+    }
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
