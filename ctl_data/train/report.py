@@ -122,8 +122,9 @@ def write_report(run_dir: str | Path) -> Path:
         mem_rows.append([m, *(f"{x['memory_bytes']['total'] / 1024:.1f}"
                               f" (data {x['memory_bytes']['data'] / 1024:.1f})" for x in metas)])
         if m in ("proposed", "ngr"):
-            kept_rows.append([m, *(f"{x['recall'].get('recall_kept_fraction', float('nan')):.2f}"
-                                   if x.get("recall") else "–" for x in metas)])
+            kept_rows.append([m, *(f"{x['recall']['recall_kept_fraction']:.2f}"
+                                   if (x.get("recall") or {}).get("recall_kept_fraction")
+                                   is not None else "–" for x in metas)])
     md += _table(["method", *cfg["seq"]], mem_rows)
     if kept_rows:
         md += ["", "Fraction of recalled samples used to train R^i (proposed: below tau under "
@@ -157,20 +158,23 @@ def _heatmaps(path: Path, metrics: dict[str, Any]) -> None:
     mats = {m: np.array([[_mean(metrics, m, "nll", k, j) if k <= j else np.nan
                           for j in range(n)] for k in range(n)], dtype=float) for m in methods}
     finite = [v for a in mats.values() for v in a[np.isfinite(a)]]
-    vmin, vmax = (min(finite), max(finite)) if finite else (0, 1)
+    # clip the colour scale at the 90th percentile: one exploding cell would flatten the rest
+    vmin, vmax = (min(finite), float(np.percentile(finite, 90))) if finite else (0, 1)
     for ax, m in zip(axes[0], methods, strict=False):
         im = ax.imshow(mats[m], vmin=vmin, vmax=vmax, cmap="viridis")
         ax.set_title(m)
         ax.set_xticks(range(n), envs)
         ax.set_yticks(range(n), envs)
         ax.set_xlabel("after stage j")
-        ax.set_ylabel("test env k")
+        if ax is axes[0][0]:
+            ax.set_ylabel("test env k")
         for k in range(n):
             for j in range(k, n):
                 if np.isfinite(mats[m][k, j]):
                     ax.text(j, k, f"{mats[m][k, j]:.1f}", ha="center", va="center", fontsize=7,
                             color="w")
-    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="n_kj (mean over seeds)")
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="n_kj (mean over seeds; colour "
+                 "clipped at the 90th percentile)")
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -193,6 +197,7 @@ def _pca_figure(path: Path, run_dir: Path, cfg: dict[str, Any], seeds: list[str]
     fig, axes = plt.subplots(len(which), len(seq), figsize=(2.6 * len(seq), 2.6 * len(which)),
                              squeeze=False)
     seed = int(seeds[0])
+    spread: dict[str, list[str]] = {m: [] for m in which}
     for r, m in enumerate(which):
         for c, env in enumerate(seq):
             ax = axes[r][c]
@@ -202,8 +207,13 @@ def _pca_figure(path: Path, run_dir: Path, cfg: dict[str, Any], seeds: list[str]
                     ax.scatter(pts[:, 0], pts[:, 1], s=3, alpha=0.4, label=f"real {e}")
             f = stage_dir(run_dir, m, seed, cfg["start_index"] + c, env) / SAMPLES_FILE
             if f.exists():
-                rec = (load_tensors(f)["phi"].numpy() - mean) @ proj
+                phi_r = load_tensors(f)["phi"].numpy()
+                seen = np.concatenate([real[e] for e in seq[: c + 1] if e in real])
+                spread[m].append(f"{np.trace(np.cov(phi_r.T)) / np.trace(np.cov(seen.T)):.2f}")
+                rec = (phi_r - mean) @ proj
                 ax.scatter(rec[:, 0], rec[:, 1], s=3, c="k", marker="x", label="recalled")
+            else:
+                spread[m].append("–")
             ax.set_title(f"{m}: R after {env}", fontsize=8)
             ax.tick_params(labelsize=6)
             if r == 0 and c == len(seq) - 1:
@@ -214,4 +224,7 @@ def _pca_figure(path: Path, run_dir: Path, cfg: dict[str, Any], seeds: list[str]
     return ("![PCA of real vs recalled phi](recall_pca.png)\n\nPCA (fitted on the real test "
             f"phi of all environments) of the real phi seen so far and of phi recalled by R^j "
             f"after each stage, seed {seed}: recalls that sit on the real clouds of the earlier "
-            "environments are what the rehearsal needs; recalls off them are noise.")
+            "environments are what the rehearsal needs; recalls off them are noise.\n\n"
+            "Spread of the recalled phi relative to the real phi seen so far (trace of the "
+            "covariance, recalled / real; near 0 = collapsed recall, near 1 = same spread):\n\n"
+            + "\n".join(_table(["method", *seq], [[m, *spread[m]] for m in which])))
