@@ -229,8 +229,10 @@ def run_job(job: dict[str, Any], log: Log = _print) -> None:
         if (folder / "meta.json").exists():
             log(f"{tag}: finished earlier, kept")
         else:
+            def stage_log(msg: str, t: str = tag) -> None:
+                log(f"{t}: {msg}")
             train_stage(folder, index, env, envs, data_dir, card, cfg, method, seed, prev,
-                        cache, lambda msg, t=tag: log(f"{t}: {msg}"))
+                        cache, stage_log)
         prev = load_stage(folder)
 
 

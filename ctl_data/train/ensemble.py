@@ -59,7 +59,8 @@ class VectorEnsemble(nn.Module):
         net = GaussianMLP(self.in_dim, self.out_dim, self.hidden, self.negative_slope,
                           self.min_variance)
         with torch.no_grad():
-            for lin, w, b in zip(net.layers, self.weights, self.biases, strict=False):
+            for lin, w, b in zip(net.layers, self.weights, self.biases, strict=True):
+                assert isinstance(lin, nn.Linear)
                 lin.weight.copy_(w[m].T)
                 lin.bias.copy_(b[m, 0])
             net.mu.weight.copy_(self.w_mu[m].T)

@@ -129,12 +129,14 @@ def train_traversability(model: VectorEnsemble, data: StageTensors, cfg: TrainCo
             rb = recall(prev.recall, teacher, sampler, n_recall, xb[0, :, data.phi_dim:])
             mu_r, s2_r = model(rb.x)
             return symmetrised_kl(mu_r, s2_r, rb.mu_m, rb.s2_m)
-        if method == "cm" and mem_x is not None:
+        if method == "cm" and mem_x is not None and mem_y is not None:
             idx = torch.randint(len(mem_x), (m, bs))
-            return gaussian_nll(*model(mem_x[idx]), mem_y[idx])
-        if method == "imost" and mem_x is not None:
+            mu_c, s2_c = model(mem_x[idx])
+            return gaussian_nll(mu_c, s2_c, mem_y[idx])
+        if method == "imost" and mem_x is not None and mem_y is not None:
             c = int(torch.randint(len(mem_x), ()))
-            return gaussian_nll(*model(mem_x[c]), mem_y[c])
+            mu_c, s2_c = model(mem_x[c])
+            return gaussian_nll(mu_c, s2_c, mem_y[c])
         return 0.0
 
     def epoch() -> float:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch
 
 from ctl_data.train.ensemble import Normaliser, VectorEnsemble, ensemble_nll, predict
@@ -18,7 +19,7 @@ from ctl_data.train.ensemble import Normaliser, VectorEnsemble, ensemble_nll, pr
 Matrix = list[list[float | None]]
 
 
-def test_nll(model: VectorEnsemble, norm: Normaliser, x, y) -> float:  # type: ignore[no-untyped-def]
+def test_nll(model: VectorEnsemble, norm: Normaliser, x: np.ndarray, y: np.ndarray) -> float:
     """n on raw arrays ``x`` (N, D), ``y`` (N, O), normalised with the stage-1 constants."""
     model.eval()
     with torch.no_grad():
@@ -32,10 +33,10 @@ def forgetting(nll: Matrix) -> Matrix:
     for k in range(size):
         for j in range(k + 1, size):
             cur = nll[k][j]
-            past = [nll[k][i] for i in range(k, j) if nll[k][i] is not None]
+            past = [v for v in (nll[k][i] for i in range(k, j)) if v is not None]
             if cur is None or not past:
                 continue
-            fm[k][j] = max(0.0, cur - min(past))  # type: ignore[type-var]
+            fm[k][j] = max(0.0, cur - min(past))
     return fm
 
 

@@ -70,8 +70,8 @@ def summary(metrics: dict[str, Any]) -> list[str]:
                          + ("." if order[0] == "cm" else f" (lowest: {order[0]})."))
     mean_fm = {}
     for m in methods:
-        vals = [_mean(metrics, m, "fm", k, last) for k in range(last)]
-        vals = [v for v in vals if v is not None]
+        vals = [v for v in (_mean(metrics, m, "fm", k, last) for k in range(last))
+                if v is not None]
         if vals:
             mean_fm[m] = sum(vals) / len(vals)
     if mean_fm:
