@@ -139,6 +139,45 @@ def extract(
             typer.echo(f"  skipped {stage}: {why}")
 
 
+@data_app.command("build-dataset")
+@domain_errors
+def build_dataset_cmd(
+    envs: Annotated[
+        list[str] | None,
+        typer.Argument(help="NAME=PATHS per environment: bags or extracted folders, globs, "
+                       "comma-separated (e.g. d1=bags/park_*.mcap d2=bags/river.mcap)."),
+    ] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder (datasets/NAME).")] = \
+        Path("datasets/dataset"),
+    pipeline: PipelineOpt = "sim",
+    envs_file: Annotated[
+        Path | None, typer.Option("--envs", help="YAML: environment name -> path or paths.")
+    ] = None,
+    work: Annotated[
+        Path | None,
+        typer.Option(help="Folder for extracted bags (default: <out parent>/_extracted/<NAME>)."),
+    ] = None,
+    workers: Annotated[int, typer.Option(min=1, help="Bags extracted in parallel.")] = 1,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing dataset.")] = False,
+    set_: SetOpt = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
+) -> None:
+    """Extract (cached) and split wheel-contact samples into a Hive-partitioned dataset."""
+    from ctl_data.config import load_pipeline
+    from ctl_data.datasets import build_dataset, load_envs_yaml, merge_envs, parse_env_args
+
+    cfg = load_pipeline(pipeline, set_ or [])
+    groups = [parse_env_args(envs or [])]
+    if envs_file is not None:
+        groups.append(load_envs_yaml(envs_file))
+    card = build_dataset(out, merge_envs(*groups), cfg, work=work, workers=workers,
+                         overwrite=overwrite, progress=not quiet,
+                         log=None if quiet else typer.echo)
+    total = sum(e["samples_total"] for e in card["envs"].values())
+    typer.echo(f"{out}: {len(card['envs'])} environment(s), {total} samples "
+               f"(split {card['split']['split']}); card: {out / 'card.json'}")
+
+
 @data_app.command("show-map")
 @domain_errors
 def show_map(

@@ -1,0 +1,317 @@
+"""``build_dataset``: environments of bags / extracted folders -> a Hive-partitioned dataset.
+
+Layout of ``datasets/NAME/``::
+
+    env=<name>/split=<train|val|test>/part-0.parquet   rows of schema ``samples``
+    pipeline.yaml                                     the resolved pipeline (robot limits, ...)
+    card.json                                         written last: the dataset is complete
+
+The dataset is built in a temporary folder beside the target and renamed into place, so a
+reader never sees half a dataset; an existing dataset (a folder with a card) is refused unless
+``overwrite``. Bags are extracted (cached) into ``work`` (default ``<parent>/_extracted/<NAME>/``,
+outside the dataset so that ``NAME/**/*.parquet`` globs see the dataset files only).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import yaml
+
+from ctl_data import __version__
+from ctl_data.config import PipelineConfig, pipeline_from_dict
+from ctl_data.contact import DROP_REASONS
+from ctl_data.datasets.inputs import (
+    check_unique_bags,
+    extracted_folders,
+    resolve_sources,
+)
+from ctl_data.datasets.read import CARD_FORMAT, CARD_VERSION
+from ctl_data.datasets.splits import SPLITS, assign_splits
+from ctl_data.errors import ConfigError, DatasetError
+from ctl_data.tables import atomic_write_json, read_table, schema_version, write_table
+
+LABEL_COLUMNS = ["xi_x", "xi_z"]
+VARIANCE_COLUMNS = ["xi_x_var", "xi_z_var"]
+
+
+def extraction_hash(pipeline: dict[str, Any]) -> str:
+    """Hash of a pipeline without its ``dataset`` section: what the samples depend on."""
+    import hashlib
+
+    try:  # fill defaults of keys added since the folder was written
+        pipeline = pipeline_from_dict(pipeline).to_dict()
+    except ConfigError:
+        pass
+    d = {k: v for k, v in pipeline.items() if k != "dataset"}
+    text = json.dumps(d, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+class _Folder:
+    """An extracted folder: its manifest and samples table."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        mpath = path / "manifest.json"
+        try:
+            self.manifest: dict[str, Any] = json.loads(mpath.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise DatasetError(f"{mpath}: cannot read the extraction manifest: {err}") from err
+        m = self.manifest
+        self.bag_id = str(m.get("bag_id") or path.name)
+        contacts = m.get("products", {}).get("contacts")
+        if not m.get("complete") or not contacts or not (path / contacts["file"]).exists():
+            why = "; ".join(f"{k}: {v}" for k, v in (m.get("skipped") or {}).items())
+            raise DatasetError(f"{path}: no wheel-contact samples (extraction "
+                               f"{'incomplete' if not m.get('complete') else 'has no contacts'}"
+                               f"{': ' + why if why else ''}); run ctl-data extract on its bag")
+        self.samples_file = path / contacts["file"]
+        self.stats: dict[str, Any] = dict(contacts.get("stats") or {})
+        self.pipeline: dict[str, Any] = m.get("pipeline") or {}
+        self.hash = extraction_hash(self.pipeline)
+        self.maps: dict[str, Any] = m.get("products", {}).get("maps") or {}
+
+    def table(self) -> pa.Table:
+        return read_table(self.samples_file, "samples")
+
+
+def _differing(a: dict[str, Any], b: dict[str, Any]) -> str:
+    keys = sorted(k for k in set(a) | set(b) if k != "dataset" and a.get(k) != b.get(k))
+    return f" (differing sections: {', '.join(keys)})" if keys else ""
+
+
+def _check_pipelines(folders: list[_Folder], cfg: PipelineConfig) -> str:
+    first = folders[0]
+    for f in folders[1:]:
+        if f.hash != first.hash:
+            raise DatasetError(
+                f"bags extracted with different pipelines: {first.path} (pipeline hash "
+                f"{first.hash}) and {f.path} (pipeline hash {f.hash})"
+                f"{_differing(first.pipeline, f.pipeline)}; re-extract them with one pipeline "
+                "(give the bags, not the folders, and one --pipeline)")
+    want = extraction_hash(cfg.to_dict())
+    if first.hash != want:
+        raise DatasetError(
+            f"{first.path}: extracted with pipeline hash {first.hash}, but --pipeline gives "
+            f"{want}{_differing(first.pipeline, cfg.to_dict())}; pass the pipeline it was "
+            "extracted with, or give the bags to re-extract")
+    return want
+
+
+def _columns(table: pa.Table, path: Path) -> tuple[list[str], list[str]]:
+    md = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
+    try:
+        return json.loads(md["ctl.phi_columns"]), json.loads(md["ctl.v_columns"])
+    except (KeyError, json.JSONDecodeError) as err:
+        raise DatasetError(f"{path}: samples without ctl.phi_columns / ctl.v_columns metadata"
+                           ) from err
+
+
+def _feature_stats(table: pa.Table, columns: list[str]) -> dict[str, dict[str, float | None]]:
+    out: dict[str, dict[str, float | None]] = {}
+    for c in columns:
+        a = table.column(c).to_numpy().astype(np.float64)
+        a = a[np.isfinite(a)]
+        out[c] = ({"mean": float(a.mean()), "std": float(a.std()), "min": float(a.min()),
+                   "max": float(a.max())} if a.size else
+                  {"mean": None, "std": None, "min": None, "max": None})
+    return out
+
+
+def _visual(folders: list[_Folder]) -> dict[str, Any]:
+    """Backbone and encoder ids from the maps products (same pipeline: same for all)."""
+    feats = [f.maps.get("metadata", {}).get("features") for f in folders]
+    found = [x for x in feats if x]
+    if not found:
+        absent = {f.maps.get("metadata", {}).get("features_absent") for f in folders} - {None}
+        return {"backbone": None, "encoder": None, "random_vit": False,
+                "features_absent": "; ".join(sorted(absent)) or "no visual features"}
+    m = found[0]
+    return {
+        "backbone": {"id": m.get("backbone"), "random_init": bool(m.get("random_init")),
+                     "seed": m.get("seed"), "weights": m.get("weights"),
+                     "weights_sha256": m.get("weights_sha256")},
+        "encoder": {"path": m.get("encoder"), "sha256": m.get("encoder_sha256"),
+                    "method": m.get("encoder_method"), "latent_dim": m.get("latent_dim")},
+        "random_vit": m.get("backbone") == "random-vit" or bool(m.get("random_init")),
+        "bags_with_features": len(found),
+    }
+
+
+def _sum_stats(stats: list[dict[str, Any]]) -> dict[str, int]:
+    """Sum the bags' contact stats; counts first, then drop reasons in the stage's order."""
+    out: dict[str, int] = {}
+    for s in stats:
+        for k, v in s.items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool):
+                out[k] = out.get(k, 0) + int(v)
+    first = ["states", "snapshots", "pairs", "no_snapshot", *DROP_REASONS]
+    return {k: out[k] for k in [*first, *sorted(out)] if k in out}
+
+
+def _prepare_target(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise DatasetError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not (out / "card.json").exists():
+            raise DatasetError(f"{out}: exists and is not a dataset (no card.json); choose "
+                               "another --out or remove it")
+        if not overwrite:
+            raise DatasetError(f"{out}: dataset exists; pass --overwrite to replace it")
+
+
+def _swap_into_place(tmp: Path, out: Path) -> None:
+    old = None
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        os.replace(out, old / out.name)
+    os.replace(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def build_dataset(
+    out: str | Path,
+    envs: dict[str, Sequence[str | Path]],
+    cfg: PipelineConfig,
+    work: str | Path | None = None,
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: bool = False,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Build ``out`` from ``envs`` (name -> bags / extracted folders / globs); return the card."""
+    out = Path(out)
+    say = log or (lambda _m: None)
+    _prepare_target(out, overwrite)  # before any work: fail fast
+    sources = resolve_sources(envs)
+    work_dir = Path(work) if work is not None else out.parent / "_extracted" / out.name
+    paths = extracted_folders(sources, cfg, work_dir, workers=workers, progress=progress, log=log)
+    folders = {env: [_Folder(p) for p in ps] for env, ps in paths.items()}
+    every = [f for fs in folders.values() for f in fs]
+    check_unique_bags({e: [f.path for f in fs] for e, fs in folders.items()},
+                      {f.path: f.bag_id for f in every})
+    ext_hash = _check_pipelines(every, cfg)
+    resolved = cfg  # same extraction sections as every folder (checked), and its dataset split
+    tables: dict[str, pa.Table] = {}
+    phi_cols: list[str] | None = None
+    v_cols: list[str] | None = None
+    env_cards: dict[str, Any] = {}
+    for env, fs in folders.items():
+        parts = []
+        for f in fs:
+            t = f.table()
+            p, v = _columns(t, f.samples_file)
+            if phi_cols is None:
+                phi_cols, v_cols = p, v
+            elif (p, v) != (phi_cols, v_cols):
+                raise DatasetError(f"{f.samples_file}: feature columns differ from "
+                                   f"{every[0].samples_file}")
+            parts.append(t.replace_schema_metadata(None))
+        table = pa.concat_tables(parts)
+        drops = _sum_stats([f.stats for f in fs])
+        if table.num_rows == 0:
+            reasons = ", ".join(f"{k}={v}" for k, v in drops.items() if k not in
+                                ("samples", "states_with_samples"))
+            raise DatasetError(f"environment {env}: 0 samples after drops (bags: "
+                               f"{', '.join(f.bag_id for f in fs)}; {reasons})")
+        idx = pc.sort_indices(table, [("bag_id", "ascending"), ("stamp", "ascending"),
+                                      ("snapshot_stamp", "ascending")])
+        table = table.take(idx)
+        bag_names = sorted({f.bag_id for f in fs})
+        bag_index = np.searchsorted(np.array(bag_names), table.column("bag_id").to_numpy(
+            zero_copy_only=False))
+        res = assign_splits(bag_index, table.column("stamp").to_numpy(),
+                            table.column("snapshot_stamp").to_numpy(), cfg.dataset, env)
+        tables[env] = table.append_column("_split", pa.array(res.split))
+        counts = {s: int((res.split == i).sum()) for i, s in enumerate(SPLITS)}
+        kept = table.filter(pa.array(res.split >= 0))
+        assert phi_cols is not None and v_cols is not None
+        env_cards[env] = {
+            "bags": [{"bag_id": f.bag_id, "bag": f.manifest.get("bag"), "extracted": str(f.path),
+                      "fingerprint": f.manifest.get("fingerprint"),
+                      "samples": int(pc.sum(pc.equal(table.column("bag_id"), f.bag_id)).as_py()
+                                     or 0)} for f in fs],
+            "samples": counts,
+            "samples_total": int(kept.num_rows),
+            "drops": {**drops, **res.drops},
+            "blocks": res.blocks,
+            "features": _feature_stats(kept, phi_cols + v_cols + LABEL_COLUMNS
+                                       + VARIANCE_COLUMNS),
+        }
+        say(f"{env}: {kept.num_rows} samples (" + ", ".join(f"{s} {n}" for s, n in
+                                                          counts.items()) + ")")
+    assert phi_cols is not None and v_cols is not None
+    warnings = [f"environment {e}: split {s} is empty" for e, c in env_cards.items()
+                for i, s in enumerate(SPLITS) if c["samples"][s] == 0
+                and cfg.dataset.fractions[i] > 0]
+    for w in warnings:
+        say(f"warning: {w}")
+    first_md = every[0].manifest
+    contact_md = {k.decode(): v.decode() for k, v in
+                  (read_table(every[0].samples_file, "samples").schema.metadata or {}).items()}
+    card: dict[str, Any] = {
+        "format": CARD_FORMAT,
+        "format_version": CARD_VERSION,
+        "schema": "samples",
+        "schema_version": schema_version("samples"),
+        "ctl_version": __version__,
+        "name": out.name,
+        "pipeline": "pipeline.yaml",
+        "pipeline_name": resolved.name,
+        "pipeline_hash": resolved.hash(),
+        "extraction_hash": ext_hash,
+        "extracted_by_ctl": first_md.get("ctl_version"),
+        "phi_columns": phi_cols,
+        "v_columns": v_cols,
+        "label_columns": LABEL_COLUMNS,
+        "variance_columns": VARIANCE_COLUMNS,
+        "layers": json.loads(contact_md.get("ctl.layers", "[]")),
+        "wheels": json.loads(contact_md.get("ctl.wheels", "[]")),
+        "frame": contact_md.get("ctl.frame"),
+        "label": contact_md.get("ctl.label"),
+        "association": json.loads(contact_md.get("ctl.association", "{}")),
+        "split": cfg.dataset.model_dump(mode="json"),
+        **_visual(every),
+        "partitioning": "hive: env=<name>/split=<train|val|test>/part-0.parquet",
+        "envs": env_cards,
+        "warnings": warnings,
+    }
+    _write(out, tables, card, resolved, phi_cols, v_cols)
+    return card
+
+
+def _write(out: Path, tables: dict[str, pa.Table], card: dict[str, Any],
+           resolved: PipelineConfig, phi_cols: list[str], v_cols: list[str]) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        extra = [(c, "float32") for c in phi_cols] + [(c, "float64") for c in v_cols]
+        for env, table in tables.items():
+            split = table.column("_split").to_numpy()
+            body = table.drop_columns(["_split"])
+            for i, s in enumerate(SPLITS):
+                part = body.filter(pa.array(split == i))
+                write_table(part, tmp / f"env={env}" / f"split={s}" / "part-0.parquet",
+                            "samples", {"env": env, "split": s, "dataset": out.name,
+                                        "pipeline_hash": card["pipeline_hash"],
+                                        "phi_columns": phi_cols, "v_columns": v_cols},
+                            extra_fields=extra)
+        (tmp / "pipeline.yaml").write_text(
+            f"# Resolved pipeline of dataset {out.name} (hash {card['pipeline_hash']}).\n"
+            + yaml.safe_dump(resolved.to_dict(), sort_keys=False))
+        atomic_write_json(tmp / "card.json", card)  # last: marks the dataset complete
+        _swap_into_place(tmp, out)
+    except BaseException:  # Ctrl-C included: leave no temporary folder behind
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

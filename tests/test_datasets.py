@@ -1,0 +1,322 @@
+"""build-dataset on hand-made extracted folders: splits, card, readers, bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import yaml
+from test_contact import make_grids, make_states
+from typer.testing import CliRunner
+
+from cli import data_app
+from ctl_data.config import PipelineConfig, load_pipeline
+from ctl_data.contact import wheel_samples
+from ctl_data.datasets import (
+    build_dataset,
+    load_envs_yaml,
+    load_split,
+    merge_envs,
+    open_dataset,
+    parse_env_args,
+)
+from ctl_data.datasets.splits import block_split, random_split
+from ctl_data.errors import ConfigError, DatasetError
+from ctl_data.tables import atomic_write_json, write_table
+
+NS = 1_000_000_000
+FEATURES = {"backbone": "random-vit", "random_init": True, "seed": 0, "weights": None,
+            "weights_sha256": None, "encoder": "encoders/e1", "encoder_sha256": "abc",
+            "encoder_method": "ae", "latent_dim": 3}
+
+
+def make_folder(root: Path, bag_id: str, seconds: float = 30.0, cfg: PipelineConfig | None = None,
+                speed: float = 0.5, t0: float = 100.0, valid: bool = True) -> Path:
+    """An extracted folder (manifest + samples.parquet) of a straight drive at ``speed``."""
+    cfg = cfg or PipelineConfig()
+    t = t0 + np.arange(int(seconds * 10)) * 0.1
+    x = speed * (t - t0)
+    rng = np.random.default_rng(abs(hash(bag_id)) % 2**32)
+    states = make_states(t, x, 0.0, 0.0, xi_x=0.5 + 0.5 * rng.random(len(t)))
+    snaps = t0 + np.arange(0.0, seconds, 0.5)
+
+    def invalid(k, layers):
+        if not valid:
+            layers["is_valid"][:] = 0.0
+
+    grids = make_grids(snaps, [(speed * (s - t0), 0.0) for s in snaps], layer_fn=invalid)
+    res = wheel_samples(states, grids, cfg, bag_id)
+    folder = root / bag_id
+    write_table(res.table, folder / "samples.parquet", "samples",
+                {"pipeline_hash": cfg.hash(), **res.metadata}, extra_fields=res.extra_fields)
+    atomic_write_json(folder / "manifest.json", {
+        "bag": f"/bags/{bag_id}.mcap", "bag_id": bag_id, "fingerprint": "f" + bag_id,
+        "pipeline": cfg.to_dict(), "pipeline_hash": cfg.hash(), "complete": True,
+        "products": {"contacts": {"key": "k", "file": "samples.parquet",
+                                  "rows": res.table.num_rows, "stats": res.stats},
+                     "maps": {"metadata": {"features": FEATURES}}},
+        "timing_s": {"contacts": 0.1},
+    })
+    return folder
+
+
+@pytest.fixture()
+def folders(tmp_path):
+    ex = tmp_path / "extracted"
+    return {"d1": [make_folder(ex, "park_01"), make_folder(ex, "park_02", t0=500.0)],
+            "d2": [make_folder(ex, "river_01", seconds=40.0)]}
+
+
+def read_all(out: Path) -> pa.Table:
+    import pyarrow.dataset as pads
+
+    return pads.dataset(str(out), format="parquet", partitioning="hive",
+                        ignore_prefixes=[".", "_", "card.json", "pipeline.yaml"]).to_table()
+
+
+def test_build_layout_card_and_readers(tmp_path, folders):
+    cfg = PipelineConfig()
+    out = tmp_path / "datasets" / "ds"
+    card = build_dataset(out, folders, cfg)
+    for env in ("d1", "d2"):
+        for split in ("train", "val", "test"):
+            assert (out / f"env={env}" / f"split={split}" / "part-0.parquet").exists()
+    on_disk = json.loads((out / "card.json").read_text())
+    assert on_disk == json.loads(json.dumps(card))
+    assert list(on_disk["envs"]) == ["d1", "d2"]
+    assert on_disk["phi_columns"][0] == "phi_fl_geo_trav" and len(on_disk["phi_columns"]) == 16
+    assert on_disk["v_columns"] == ["vx", "wz", "v_cmd", "w_cmd"]
+    assert on_disk["label_columns"] == ["xi_x", "xi_z"]
+    assert on_disk["schema_version"] == "1.0" and on_disk["format_version"] == "1.0"
+    assert on_disk["random_vit"] is True and on_disk["backbone"]["id"] == "random-vit"
+    assert on_disk["encoder"]["sha256"] == "abc"
+    assert on_disk["pipeline_hash"] == cfg.hash()
+    d1 = on_disk["envs"]["d1"]
+    assert [b["bag_id"] for b in d1["bags"]] == ["park_01", "park_02"]
+    assert sum(d1["samples"].values()) == d1["samples_total"] > 0
+    assert d1["drops"]["wheel_outside"] > 0 and "split_guard" in d1["drops"]
+    f = d1["features"]["phi_fl_geo_trav"]
+    assert set(f) == {"mean", "std", "min", "max"} and f["min"] <= f["mean"] <= f["max"]
+    # the trainer's pipeline.yaml
+    assert load_pipeline(out / "pipeline.yaml").robot.v_limits == cfg.robot.v_limits
+    # pyarrow.dataset, pandas and DuckDB read it unchanged
+    table = read_all(out)
+    total = sum(e["samples_total"] for e in on_disk["envs"].values())
+    assert table.num_rows == total and {"env", "split", "bag_id", "stamp"} <= set(
+        table.column_names)
+    import pandas as pd
+
+    df = pd.read_parquet(out, ignore_prefixes=[".", "_", "card.json", "pipeline.yaml"])
+    assert len(df) == total and set(df["env"].astype(str)) == {"d1", "d2"}
+    df1 = pd.read_parquet(out / "env=d1")
+    assert len(df1) == d1["samples_total"] and set(df1["split"].astype(str)) <= {
+        "train", "val", "test"}
+    assert open_dataset(out).arrow().count_rows() == total
+    import duckdb
+
+    rows = duckdb.sql(f"SELECT env, split, count(*) FROM read_parquet('{out}/**/*.parquet', "
+                      "hive_partitioning=true) GROUP BY env, split ORDER BY env, split").fetchall()
+    assert {(e, s): n for e, s, n in rows} == {
+        (e, s): n for e, c in on_disk["envs"].items() for s, n in c["samples"].items() if n}
+    # our readers
+    ds = open_dataset(out)
+    assert ds.envs == ["d1", "d2"] and ds.phi_columns == on_disk["phi_columns"]
+    train = load_split(out, "d1", "train")
+    assert train.num_rows == d1["samples"]["train"]
+    # the trainer's reader takes it as it is
+    from ctl_data.train.data import load_split as train_load_split
+
+    sp = train_load_split(out, "d1", "train")
+    assert sp.phi.shape == (d1["samples"]["train"], 16) and sp.v.shape[1] == 4
+    # no temporary folder left behind
+    assert sorted(p.name for p in out.parent.iterdir()) == ["ds"]
+
+
+def test_same_inputs_same_splits_and_block_no_leak(tmp_path, folders):
+    cfg = PipelineConfig()
+    a = build_dataset(tmp_path / "a", folders, cfg)
+    b = build_dataset(tmp_path / "b", dict(reversed(list(folders.items()))), cfg)
+    for env in ("d1", "d2"):
+        for split in ("train", "val", "test"):
+            ta = pq.read_table(tmp_path / "a" / f"env={env}" / f"split={split}" / "part-0.parquet")
+            tb = pq.read_table(tmp_path / "b" / f"env={env}" / f"split={split}" / "part-0.parquet")
+            assert ta.equals(tb)
+        assert a["envs"][env]["samples"] == b["envs"][env]["samples"]
+    table = read_all(tmp_path / "a").to_pandas()
+    table["split"] = table["split"].astype(str)
+    # block mode: every (bag, block) lies in one split, states of different splits are at
+    # least 2 x guard apart, and no snapshot feeds two splits
+    for _key, g in table.groupby(["env", "bag_id"], observed=True):
+        t = (g["stamp"] - g["stamp"].min()) // (10 * NS)
+        assert (g.groupby(t)["split"].nunique() == 1).all()
+        assert (g.groupby("snapshot_stamp")["split"].nunique() == 1).all()
+        g = g.sort_values("stamp")
+        change = g["split"].to_numpy()[1:] != g["split"].to_numpy()[:-1]
+        gaps = np.diff(g["stamp"].to_numpy())[change]
+        assert (gaps >= 2 * NS).all()
+    counts = a["envs"]["d1"]["samples"]
+    total = sum(counts.values())
+    assert counts["val"] > 0 and counts["test"] > 0 and 0.6 < counts["train"] / total < 0.95
+
+
+def test_random_mode_and_seed(tmp_path, folders):
+    cfg = PipelineConfig()
+    cfg.dataset.split = "random"
+    card = build_dataset(tmp_path / "r", folders, cfg)
+    c = card["envs"]["d2"]["samples"]
+    n = sum(c.values())
+    assert abs(c["train"] - 0.8 * n) <= 1 and abs(c["val"] - 0.1 * n) <= 1
+    s0 = random_split(1000, cfg.dataset, "d1").split
+    np.testing.assert_array_equal(s0, random_split(1000, cfg.dataset, "d1").split)
+    cfg.dataset.seed = 1
+    assert (random_split(1000, cfg.dataset, "d1").split != s0).any()
+    assert card["split"]["split"] == "random"
+
+
+def test_block_split_small_inputs_get_every_split():
+    cfg = PipelineConfig().dataset
+    cfg.guard_seconds = 0.0
+    stamp = (np.arange(300) * 0.1 * NS).astype(np.int64)  # 30 s = 3 blocks
+    res = block_split(np.zeros(300, np.int64), stamp, stamp, cfg, "d1")
+    assert sorted(np.unique(res.split).tolist()) == [0, 1, 2]
+    assert res.blocks == {"train": 1, "val": 1, "test": 1}
+
+
+def test_existing_dataset_refused_then_overwritten(tmp_path, folders):
+    cfg = PipelineConfig()
+    out = tmp_path / "ds"
+    build_dataset(out, folders, cfg)
+    with pytest.raises(DatasetError, match=r"ds: dataset exists; pass --overwrite"):
+        build_dataset(out, folders, cfg)
+    card = build_dataset(out, {"d9": folders["d2"]}, cfg, overwrite=True)
+    assert list(card["envs"]) == ["d9"] and not (out / "env=d1").exists()
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "x.txt").write_text("x")
+    with pytest.raises(DatasetError, match=r"junk: exists and is not a dataset \(no card.json\)"):
+        build_dataset(tmp_path / "junk", folders, cfg)
+
+
+def test_mixed_pipelines_refused_naming_both_hashes(tmp_path):
+    ex = tmp_path / "ex"
+    other = PipelineConfig()
+    other.contacts.window = 5.0
+    a, b = make_folder(ex, "a"), make_folder(ex, "b", cfg=other)
+    from ctl_data.datasets.build import extraction_hash
+
+    ha, hb = extraction_hash(PipelineConfig().to_dict()), extraction_hash(other.to_dict())
+    with pytest.raises(DatasetError, match=rf"different pipelines: .*a \(pipeline hash {ha}\) "
+                                           rf"and .*b \(pipeline hash {hb}\) \(differing "
+                                           r"sections: contacts\)"):
+        build_dataset(tmp_path / "ds", {"d1": [a], "d2": [b]}, PipelineConfig())
+    with pytest.raises(DatasetError, match=rf"extracted with pipeline hash {hb}, but --pipeline "
+                                           rf"gives {ha}"):
+        build_dataset(tmp_path / "ds", {"d1": [b]}, PipelineConfig())
+    # only the dataset section differs: the samples are the same, accepted
+    cfg = PipelineConfig()
+    cfg.dataset.seed = 7
+    assert build_dataset(tmp_path / "ds", {"d1": [a]}, cfg)["split"]["seed"] == 7
+
+
+def test_zero_samples_error_has_drop_counts(tmp_path):
+    f = make_folder(tmp_path / "ex", "bad", valid=False)
+    with pytest.raises(DatasetError, match=r"environment d1: 0 samples after drops \(bags: bad; "
+                                           r"states=300, snapshots=60, pairs=\d+, "
+                                           r"no_snapshot=\d+, nan_label=0, wheel_outside=\d+, "
+                                           r"invalid_cell=\d+"):
+        build_dataset(tmp_path / "ds", {"d1": [f]}, PipelineConfig())
+    assert not (tmp_path / "ds").exists()
+
+
+def test_bad_environment_arguments(tmp_path, folders):
+    with pytest.raises(ConfigError, match=r"'d1': expected NAME=PATHS"):
+        parse_env_args(["d1"])
+    with pytest.raises(ConfigError, match=r"'=a.mcap': expected NAME=PATHS"):
+        parse_env_args(["=a.mcap"])
+    with pytest.raises(ConfigError, match=r"environment name 'd/1' must be letters"):
+        parse_env_args(["d/1=a.mcap"])
+    with pytest.raises(ConfigError, match=r"environment 'd1' is given twice"):
+        parse_env_args(["d1=a.mcap", "d1=b.mcap"])
+    assert parse_env_args(["d1=a.mcap,b.mcap", "d2=c"]) == {"d1": ["a.mcap", "b.mcap"],
+                                                           "d2": ["c"]}
+    with pytest.raises(ConfigError, match=r"environment 'd1' is given twice \(arguments and"):
+        merge_envs({"d1": ["a"]}, {"d1": ["b"]})
+    with pytest.raises(ConfigError, match=r"environment d1: '.*park_\*.mcap' matches nothing"):
+        build_dataset(tmp_path / "ds", {"d1": [str(tmp_path / "park_*.mcap")]}, PipelineConfig())
+    with pytest.raises(ConfigError, match=r"environment d1: .*nope.mcap does not exist"):
+        build_dataset(tmp_path / "ds", {"d1": [str(tmp_path / "nope.mcap")]}, PipelineConfig())
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(ConfigError, match=r"notes.txt is neither a bag"):
+        build_dataset(tmp_path / "ds", {"d1": [str(tmp_path / "notes.txt")]}, PipelineConfig())
+    with pytest.raises(ConfigError, match=r"park_01 is given twice \(environment d1 and d2\)"):
+        build_dataset(tmp_path / "ds", {"d1": folders["d1"], "d2": folders["d1"][:1]},
+                      PipelineConfig())
+
+
+def test_envs_yaml(tmp_path, folders):
+    p = tmp_path / "envs.yaml"
+    p.write_text(yaml.safe_dump({"d1": [str(f) for f in folders["d1"]],
+                                 "d2": str(folders["d2"][0])}, sort_keys=False))
+    assert list(load_envs_yaml(p)) == ["d1", "d2"]
+    p.write_text("d1: a.mcap\nd1: b.mcap\n")
+    with pytest.raises(ConfigError, match=r"envs.yaml: environment 'd1' is given twice"):
+        load_envs_yaml(p)
+    p.write_text("- a\n- b\n")
+    with pytest.raises(ConfigError, match=r"expected a mapping of environment name -> paths"):
+        load_envs_yaml(p)
+    p.write_text("d1: [3]\n")
+    with pytest.raises(ConfigError, match=r"environment 'd1': expected a path or a list"):
+        load_envs_yaml(p)
+
+
+def test_readers_refuse_unknown_major_version(tmp_path, folders):
+    out = tmp_path / "ds"
+    build_dataset(out, folders, PipelineConfig())
+    card = json.loads((out / "card.json").read_text())
+    (out / "card.json").write_text(json.dumps({**card, "format_version": "2.0"}))
+    with pytest.raises(DatasetError, match=r"dataset format v2.0, this ctl reads v1.0; rebuild"):
+        open_dataset(out)
+    (out / "card.json").write_text(json.dumps({**card, "format_version": "1.7"}))
+    with pytest.warns(UserWarning, match=r"dataset format v1.7 differs from v1.0 \(minor\)"):
+        open_dataset(out)
+    (out / "card.json").write_text(json.dumps({**card, "schema_version": "3.1"}))
+    with pytest.raises(DatasetError, match=r"samples schema v3.1, this ctl reads v1.0.*rebuild"):
+        open_dataset(out)
+    (out / "card.json").write_text(json.dumps(card))
+    part = out / "env=d1" / "split=val" / "part-0.parquet"
+    t = pq.read_table(part)
+    pq.write_table(t.replace_schema_metadata({**t.schema.metadata,
+                                              b"ctl.schema_version": b"2.0"}), part)
+    with pytest.raises(DatasetError, match=r"part-0.parquet: written with samples schema v2.0"):
+        load_split(out, "d1", "val")
+    with pytest.raises(DatasetError, match=r"no environment 'd7' \(it has: d1, d2\)"):
+        load_split(out, "d7", "val")
+    with pytest.raises(DatasetError, match=r"no dataset card"):
+        open_dataset(tmp_path)
+
+
+def test_cli_build_dataset_from_folders(tmp_path, folders):
+    out = tmp_path / "datasets" / "cli"
+    pipe = tmp_path / "p.yaml"
+    pipe.write_text(yaml.safe_dump(PipelineConfig().to_dict()))
+    r = CliRunner().invoke(data_app, ["build-dataset", "--out", str(out), f"d1={folders['d2'][0]}"])
+    assert r.exit_code == 1 and "but --pipeline gives" in r.output  # default pipeline: sim
+    args = ["build-dataset", "--out", str(out), "-q", "--pipeline", str(pipe),
+            "d1=" + ",".join(str(f) for f in folders["d1"]), f"d2={folders['d2'][0]}"]
+    r = CliRunner().invoke(data_app, args)
+    assert r.exit_code == 0, r.output
+    assert "2 environment(s)" in r.output and (out / "card.json").exists()
+    r = CliRunner().invoke(data_app, args)
+    assert r.exit_code == 1 and "error: " in r.output and "pass --overwrite" in r.output
+    r = CliRunner().invoke(data_app, ["build-dataset", "--out", str(out), "d1"])
+    assert r.exit_code == 1 and "expected NAME=PATHS" in r.output
+    envs = tmp_path / "envs.yaml"
+    envs.write_text(f"d3: {folders['d2'][0]}\n")
+    r = CliRunner().invoke(data_app, ["build-dataset", "--out", str(tmp_path / "y"), "-q",
+                                      "--pipeline", str(pipe), "--envs", str(envs),
+                                      "--set", "dataset.split=random"])
+    assert r.exit_code == 0, r.output
+    assert list(json.loads((tmp_path / "y" / "card.json").read_text())["envs"]) == ["d3"]
