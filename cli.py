@@ -102,6 +102,48 @@ def info(bag: Annotated[Path, typer.Argument(help="Bag: .mcap file, rosbag2 fold
 
 @data_app.command()
 @domain_errors
+def simulate(
+    env: Annotated[str, typer.Option(help="park, gravel, sand, bikepath, forest, mixed.")] = "park",
+    duration: Annotated[str, typer.Option(help="Seconds of driving.")] = "120",
+    seed: Annotated[int, typer.Option(help="Seed of the world, driver and noise.")] = 0,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Output .mcap file.")] = None,
+    all_dir: Annotated[
+        Path | None, typer.Option("--all", help="Write all six environments to DIR/<env>.mcap.")
+    ] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace existing outputs.")] = False,
+    workers: Annotated[int, typer.Option(min=0, help="Render processes (0: up to 2).")] = 0,
+    pipeline: PipelineOpt = "sim",
+    set_: SetOpt = None,
+) -> None:
+    """Simulate a drive and write a bare MCAP bag (+ <bag>.truth.npz ground truth)."""
+    from ctl_data.config import load_pipeline
+    from ctl_data.errors import ConfigError
+    from ctl_data.sim import (
+        SimOptions,
+        check_env,
+        options_from_pipeline,
+        parse_duration,
+        record,
+        record_all,
+    )
+
+    secs = parse_duration(duration)
+    if all_dir is None:
+        check_env(env)
+    if all_dir is None and out is None:
+        raise ConfigError("simulate: give --out FILE.mcap (or --all DIR for every environment)")
+    opts, topics = options_from_pipeline(load_pipeline(pipeline, set_ or []),
+                                         SimOptions(workers=workers))
+    if out is not None and all_dir is None:
+        paths = [record(env, out, secs, seed, overwrite, opts, topics)]
+    else:
+        paths = record_all(all_dir or Path("bags"), secs, seed, overwrite, opts, topics)
+    for p in paths:
+        typer.echo(f"{p}: {secs:g} s simulated (truth: {p.name}.truth.npz)")
+
+
+@data_app.command()
+@domain_errors
 def extract(
     bags: Annotated[list[Path], typer.Argument(help="Bags (.mcap, rosbag2 folder, ROS 1 .bag).")],
     pipeline: PipelineOpt = "sim",
