@@ -110,6 +110,15 @@ class TractionConfig(_Section):
         "traction rows (they only shrink P).",
     )
     stale_cmd_timeout: float = Field(0.5, gt=0, description="Older commands count as zero, s.")
+    actuator_tau_v: float = Field(
+        0.0, ge=0, description="First-order lag of the forward speed behind the command, s "
+        "(0: none, as in the paper). The filter is driven by the lagged command."
+    )
+    actuator_tau_w: float = Field(0.0, ge=0, description="Same for the yaw rate, s.")
+    walk_before_motion: bool = Field(
+        True, description="Traction random-walk step before the motion step (vx_k = xi_k v_k, as "
+        "the label means); false: after it, as filterpy's plain Q (vx_k = xi_(k-1) v_k)."
+    )
     clip_reverse: bool = Field(True, description="Clip measured vx >= 0 (released code).")
     smoother: bool = Field(True, description="Run the RTS smoother over the EKF pass.")
     max_gap: float = Field(1.0, gt=0, description="Odometry gap (s) that splits the recording.")
@@ -183,6 +192,10 @@ class ElevationConfig(_Section):
     )
     drift_variance: float = Field(
         0.0, ge=0, description="Added per second to every observed cell's variance (0: off), m^2/s."
+    )
+    cell_points_cap: int = Field(
+        0, ge=0, description="Per cloud, a cell's points count as at most this many independent "
+        "measurements (its measurement variance is scaled up by n / cap; 0: no cap).",
     )
     geo_trav: GeoTravConfig = Field(default_factory=GeoTravConfig)
 

@@ -28,3 +28,16 @@ visual:
   backbone: dinov2_vits14_reg
   weights: null        # set to a local folder: --set visual.weights=/path/to/dinov2-with-registers-small
   encoder: null        # set to a folder written by `ctl-train encoder`
+
+traction:
+  # The released code's values (SPEC section 1), tuned by its authors on this robot. Set the
+  # actuator lag of your robot if you know it (time constant of the speed / yaw-rate response to
+  # a step command, s): without it, acceleration phases are labelled as slip.
+  rate_hz: 10.0
+  q: [0.05, 0.05, 0.05, 0.05, 0.05, 0.3, 0.3]
+  r: [0.05, 0.05, 0.05, 0.05, 0.05]
+  p0: [0.01, 0.01, 0.01, 0.01, 0.01, 1.0, 1.0]
+  r_xi: 10.0
+  deadband: 0.05
+  actuator_tau_v: 0.0
+  actuator_tau_w: 0.0

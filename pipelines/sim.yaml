@@ -31,3 +31,22 @@ visual:
   backbone: random-vit
   weights: null
   encoder: null
+
+traction:
+  # Tuned on `ctl-data simulate` bags of the five environments (bench/bench_traction.py; numbers
+  # in bench/results/traction.json). Released defaults (Q_xi = 0.3, R = 0.05) follow the
+  # odometry noise too closely for a useful smoother and ignore the actuator lag.
+  rate_hz: 10.0
+  # R ~ the simulator's odometry noise (pos 5 mm, yaw 2 mrad, vx 1 cm/s, wz 5 mrad/s) inflated
+  # to 1e-4 (interpolation, 0.1 s discretisation of Eq. 1).
+  r: [1.0e-4, 1.0e-4, 1.0e-4, 1.0e-4, 1.0e-4]
+  # Q: small on the pose; vx/wz 1e-2 absorbs what Eq. 1 + lag does not model; traction 0.03 per
+  # step: the simulated traction moves quickly (terrain patches, wheel noise with 0.4 s memory).
+  q: [1.0e-4, 1.0e-4, 1.0e-4, 1.0e-2, 1.0e-2, 0.03, 0.03]
+  p0: [0.01, 0.01, 0.01, 0.01, 0.01, 1.0, 1.0]
+  r_xi: 10.0
+  deadband: 0.05
+  # The simulated robot's actuator: first-order lags of 0.25 s (speed) and 0.15 s (yaw rate)
+  # (ctl_data/sim/robot.py). Without them the labels read acceleration as slip (RMSE ~0.1).
+  actuator_tau_v: 0.25
+  actuator_tau_w: 0.15

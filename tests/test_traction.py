@@ -24,12 +24,14 @@ def unicycle_run(
     odom_hz: float = 50.0,
     cmd_hz: float = 10.0,
     noise: tuple[float, float, float, float] = (0.01, 0.005, 0.02, 0.02),
+    lag: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-    """Paper Eq. 1 with piecewise-constant true traction and no actuator lag.
+    """Paper Eq. 1 with piecewise-constant true traction (no actuator lag unless ``lag``).
 
     Commands change every second (v in [0.3, 1] m/s, w in [-0.5, 0.5] rad/s), published at
-    ``cmd_hz``; the robot moves at ``xi * command`` integrated at 1 kHz; odometry (pose and
-    body twist with Gaussian noise: position, yaw, vx, wz std) at ``odom_hz``.
+    ``cmd_hz``; the robot moves at ``xi * command`` (through first-order lags of ``lag`` s, if
+    given) integrated at 1 kHz; odometry (pose and body twist with Gaussian noise: position,
+    yaw, vx, wz std) at ``odom_hz``.
     """
     rng = np.random.default_rng(seed)
     fine = 1000.0
@@ -42,7 +44,14 @@ def unicycle_run(
     hold = (cmd_t // 1.0).astype(int)
     cmd = np.stack([rng.uniform(0.3, 1.0, nh)[hold], rng.uniform(-0.5, 0.5, nh)[hold]], axis=1)
     k = np.searchsorted(cmd_t, t, side="right") - 1
-    v, w = seg_x[seg] * cmd[k, 0], seg_z[seg] * cmd[k, 1]
+    held = cmd[k]
+    if any(lag):
+        from scipy.signal import lfilter
+
+        for i, tau in enumerate(lag):
+            a = np.exp(-1 / (fine * tau))
+            held[:, i] = lfilter([1 - a], [1, -a], held[:, i])
+    v, w = seg_x[seg] * held[:, 0], seg_z[seg] * held[:, 1]
     psi = np.concatenate([[0.0], np.cumsum(w[:-1]) / fine])
     x = np.concatenate([[0.0], np.cumsum(v[:-1] * np.cos(psi[:-1])) / fine])
     y = np.concatenate([[0.0], np.cumsum(v[:-1] * np.sin(psi[:-1])) / fine])
@@ -54,18 +63,20 @@ def unicycle_run(
         np.angle(np.exp(1j * (psi[o] + rng.normal(0, sy, n)))),
         v[o] + rng.normal(0, sv, n), np.zeros(n), w[o] + rng.normal(0, sw, n),
     ], axis=1)
-    truth = {"seg_x": seg_x, "seg_z": seg_z, "seg_s": np.array(seg_s)}
+    truth = {"seg_x": seg_x, "seg_z": seg_z, "seg_s": np.array(seg_s), "t": t[o],
+             "xi_x": seg_x[seg[o]], "xi_z": seg_z[seg[o]]}
     return (np.round(t[o] * NS).astype(np.int64), odom,
             np.round(cmd_t * NS).astype(np.int64), cmd, truth)
 
 
 @pytest.fixture(scope="module")
 def cfg() -> PipelineConfig:
-    return load_pipeline("sim")
+    return _cfg()
 
 
 def _cfg(**traction: object) -> PipelineConfig:
-    c = load_pipeline("sim")
+    """The shipped sim pipeline, without actuator lag (the generated robot has none)."""
+    c = load_pipeline("sim", {"traction.actuator_tau_v": 0.0, "traction.actuator_tau_w": 0.0})
     for k, v in traction.items():
         setattr(c.traction, k, v)
     return c
@@ -171,6 +182,66 @@ def test_piecewise_constant_traction_per_segment_mean(cfg: PipelineConfig, seed:
     ex, ez = _segment_errors(res.table.to_pandas(), truth)
     assert np.max(np.abs(ex)) < 0.02, ex
     assert np.max(np.abs(ez)) < 0.04, ez
+
+
+def _rmse(d: object, truth: dict[str, np.ndarray], col: str) -> float:
+    stamp = d.stamp.to_numpy() / NS  # type: ignore[attr-defined]
+    axis = col[:4]
+    true = np.interp(stamp, truth["t"], truth[axis])
+    cmd = d.v_cmd if axis == "xi_x" else d.w_cmd  # type: ignore[attr-defined]
+    m = np.abs(cmd.to_numpy()) >= (0.2 if axis == "xi_x" else 0.1)
+    return float(np.sqrt(np.mean((d[col].to_numpy()[m] - true[m]) ** 2)))  # type: ignore
+
+
+def test_actuator_lag_model_recovers_traction_of_a_lagging_robot() -> None:
+    on, o, cn, c, truth = unicycle_run(seed=3, duration=60.0, lag=(0.25, 0.15))
+    lagged = _cfg(actuator_tau_v=0.25, actuator_tau_w=0.15)
+    d = estimate_traction(on, o, cn, c, lagged, "generated").table.to_pandas()
+    plain = estimate_traction(on, o, cn, c, _cfg(), "generated").table.to_pandas()
+    for col in ("xi_x", "xi_z"):
+        assert _rmse(d, truth, col) < 0.6 * _rmse(plain, truth, col)
+        assert _rmse(d, truth, col) < 0.8 * _rmse(d, truth, f"{col}_filt")  # smoother helps
+    ex, ez = _segment_errors(d, truth)
+    assert np.max(np.abs(ex)) < 0.03 and np.max(np.abs(ez)) < 0.05
+
+
+def test_walk_before_motion_keeps_the_smoothed_label_in_step() -> None:
+    # A traction step at t = 10 s (state 100): with the walk after the motion step the
+    # smoother's xi_k answers for xi_(k+1), so the step shows up one state early.
+    t = np.arange(0, 20, 0.02)
+    xi = np.where(t >= 10.0 - 1e-9, 0.6, 1.0)
+    v, w = 0.5 * xi, 0.3 * xi
+    psi = np.concatenate([[0.0], np.cumsum(w[:-1]) * 0.02])
+    x = np.concatenate([[0.0], np.cumsum(v[:-1] * np.cos(psi[:-1])) * 0.02])
+    y = np.concatenate([[0.0], np.cumsum(v[:-1] * np.sin(psi[:-1])) * 0.02])
+    odom = np.stack([x, y, np.angle(np.exp(1j * psi)), v, 0 * t, w], axis=1)
+    on = np.round(t * NS).astype(np.int64)
+    cmd = np.tile([0.5, 0.3], (len(on[::5]), 1))
+    centre = {}
+    for walk in (True, False):
+        d = estimate_traction(on, odom, on[::5], cmd, _cfg(walk_before_motion=walk), "g").table
+        # number of states "still at 1": 100 for a label exactly in step with the truth
+        centre[walk] = [float(((d.column(c).to_numpy() - 0.6) / 0.4).sum()) for c in
+                        ("xi_x", "xi_z")]
+    for before, after in zip(centre[True], centre[False], strict=True):
+        assert abs(before - 100) < 0.6
+        assert 0.9 < before - after < 1.1
+
+
+def test_actuator_response_is_a_first_order_lag() -> None:
+    from ctl_data.traction.inputs import actuator_response
+
+    cmd_ns = np.arange(0, 21) * (NS // 10)  # a step to (1, 2) at 0, held until 2 s ...
+    cmd = np.tile([1.0, 2.0], (len(cmd_ns), 1))
+    stamp = np.arange(0, 40) * (NS // 10)  # ... then nothing: stale after 2.5 s
+    a = actuator_response(stamp, cmd_ns, cmd, NS // 2, (0.25, 0.0))
+    t = stamp / NS
+    on = t <= 2.5
+    np.testing.assert_allclose(a[on, 0], 1 - np.exp(-t[on] / 0.25), atol=1e-12)
+    np.testing.assert_allclose(a[on, 1], 2.0)  # tau 0: no lag
+    a25 = 1 - np.exp(-2.5 / 0.25)
+    np.testing.assert_allclose(a[~on, 0], a25 * np.exp(-(t[~on] - 2.5) / 0.25), atol=1e-12)
+    np.testing.assert_allclose(a[~on, 1], 0.0)
 
 
 def test_table_conforms_to_schema_and_round_trips(cfg: PipelineConfig, tmp_path: Path) -> None:

@@ -92,7 +92,8 @@ def _prepare(
     dropped = 0
     stale_ns = int(round(t.stale_cmd_timeout * NS))
     for sl in pieces:
-        seg = resample_segment(odom_ns[sl], odom[sl], vel[sl], cmd_ns, cmd, dt_ns, stale_ns)
+        seg = resample_segment(odom_ns[sl], odom[sl], vel[sl], cmd_ns, cmd, dt_ns, stale_ns,
+                               (t.actuator_tau_v, t.actuator_tau_w))
         if seg is None:
             dropped += 1
         else:
@@ -123,8 +124,9 @@ def _filter_segment(seg: Segment, cfg: PipelineConfig) -> dict[str, np.ndarray]:
     meas = np.concatenate([seg.pose, seg.body_vel], axis=1)
     if t.clip_reverse:
         meas[:, 3] = np.maximum(meas[:, 3], 0.0)
-    observable = np.abs(seg.cmd) >= t.deadband
-    fp: FilterPass = run_ekf(meas, seg.cmd, observable, t)
+    # Observability follows what the wheels are asked to do: the lagged command (if modelled).
+    observable = np.abs(seg.actuated) >= t.deadband
+    fp: FilterPass = run_ekf(meas, seg.actuated, observable, t)
     if t.smoother:
         xs, ps = rts_smooth(fp)
     else:

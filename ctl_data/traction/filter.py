@@ -7,6 +7,15 @@ yaw innovation is wrapped to [-pi, pi), i.e. the measured yaw is unwrapped again
 prediction). Inside the command dead-band the traction of that axis is unobservable: a
 pseudo-measurement ``xi = 1`` with variance ``r_xi`` pulls it home (``deadband_pull``).
 
+Where the random walk enters (``walk_before_motion``, default on): the released code adds Q
+after the motion step, so ``vx_k = xi_(k-1) v_k``: the velocity measured at k informs the
+traction of the step before, the filter happens to line up with the truth, and the smoother
+(consistent with the model) shifts its estimate one step (0.1 s) early. We take the walk first,
+``xi_k = xi_(k-1) + nu_k`` and then ``vx_k = xi_k v_k`` (as the label means), by adding the
+traction part of Q to P before filterpy's ``predict``; Q of the other states is added after as
+usual. The RTS gain ``Pf F^T Pp^-1`` is unchanged (the noise is still independent of x_(k-1)).
+On simulated bags this is what makes the smoother beat the filter on xi_x (bench_traction).
+
 Zero-innovation rows (``zero_innovation_rows``, default off): the released code measures all
 seven states, feeding the traction rows their own current estimate outside the dead-band. Such a
 row carries no information about the terrain, yet every step it shrinks the traction variance
@@ -186,7 +195,12 @@ def run_ekf(
     n = len(meas)
     dt = 1.0 / cfg.rate_hz
     ekf = TractionEKF(dt)
-    ekf.Q = np.diag(cfg.q)
+    q = np.array(cfg.q, dtype=np.float64)
+    walk_first = cfg.walk_before_motion
+    q_xi = q[[XI_X, XI_Z]].copy()
+    if walk_first:  # the traction noise enters through P (below), the rest through Q
+        q[[XI_X, XI_Z]] = 0.0
+    ekf.Q = np.diag(q)
     ekf.P = np.diag(cfg.p0)
     ekf.x = np.array([*meas[0], 1.0, 1.0]).reshape(N_STATE, 1)
     base = _base_jacobian()
@@ -207,6 +221,9 @@ def run_ekf(
         ekf.F = jac[k]  # written in place: the stored Jacobian is the one used
         ekf.F[...] = base
         ekf.set_jacobian(u[0], u[1])
+        if walk_first:
+            ekf.P[XI_X, XI_X] += q_xi[0]
+            ekf.P[XI_Z, XI_Z] += q_xi[1]
         ekf.predict(u=u)
         x_prior[k] = ekf.x[:, 0]
         p_prior[k] = ekf.P

@@ -14,6 +14,10 @@ Pure numpy over the rows the orchestrator decoded; no bag access. What happens t
   Segments shorter than one filter step are dropped and counted.
 - **Commands** are held (zero-order hold) on the filter clock; one older than
   ``traction.stale_cmd_timeout`` (or none yet) counts as zero and the state is ``cmd_stale``.
+- **Actuator lag**: with ``traction.actuator_tau_v / _w`` > 0 the filter is driven by the
+  command passed through a first-order lag (the motor controller's response; evaluated exactly
+  on the piecewise-constant held command), so slow acceleration is not mistaken for slip. The
+  table keeps the held command itself (``v_cmd, w_cmd``).
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ class Segment:
     body_vel: np.ndarray  # (n, 2) body vx, wz
     cmd: np.ndarray  # (n, 2) held v, w (zero when stale)
     cmd_stale: np.ndarray  # (n,) bool
+    actuated: np.ndarray  # (n, 2) the held command through the actuator lag (= cmd if none)
 
 
 def check_shape(ns: np.ndarray, rows: np.ndarray, cols: int, what: str, source: str) -> None:
@@ -123,6 +128,7 @@ def resample_segment(
     cmd: np.ndarray,
     dt_ns: int,
     stale_ns: int,
+    tau: tuple[float, float] = (0.0, 0.0),
 ) -> Segment | None:
     """Interpolate one stretch of odometry onto ``t0 + k dt``; hold commands. None if < 1 step."""
     n = int((ns[-1] - ns[0]) // dt_ns) + 1
@@ -136,7 +142,8 @@ def resample_segment(
                      np.interp(tk, t, yaw)], axis=1)
     body = np.stack([np.interp(tk, t, vel[:, 0]), np.interp(tk, t, vel[:, 1])], axis=1)
     held, stale = hold_commands(stamp, cmd_ns, cmd, stale_ns)
-    return Segment(stamp, pose, body, held, stale)
+    actuated = actuator_response(stamp, cmd_ns, cmd, stale_ns, tau) if any(tau) else held
+    return Segment(stamp, pose, body, held, stale, actuated)
 
 
 def hold_commands(
@@ -149,3 +156,47 @@ def hold_commands(
     fresh = have & (stamp - cmd_ns[safe] <= stale_ns) if len(cmd_ns) else have
     held = np.where(fresh[:, None], cmd[safe] if len(cmd_ns) else 0.0, 0.0)
     return held, ~fresh
+
+
+def actuator_response(
+    stamp: np.ndarray,
+    cmd_ns: np.ndarray,
+    cmd: np.ndarray,
+    stale_ns: int,
+    tau: tuple[float, float],
+) -> np.ndarray:
+    """The held command (zero once stale) through first-order lags ``tau = (tau_v, tau_w)`` s,
+    sampled at ``stamp``; exact for a piecewise-constant input, starting at rest."""
+    # Input events: each command, and a drop to zero where the next one is late (stale).
+    late = np.diff(cmd_ns, append=np.iinfo(np.int64).max) > stale_ns
+    ev_ns = np.concatenate([cmd_ns, cmd_ns[late] + stale_ns])
+    ev_val = np.concatenate([cmd, np.zeros((int(late.sum()), 2))])
+    order = np.argsort(ev_ns, kind="stable")
+    ev_ns, ev_val = ev_ns[order], ev_val[order]
+    # Walk the merged time line: between two instants the input is the last event's value.
+    times = np.concatenate([ev_ns, stamp])
+    is_state = np.concatenate([np.zeros(len(ev_ns), bool), np.ones(len(stamp), bool)])
+    order = np.argsort(times, kind="stable")  # events first at equal stamps (ZOH: side=right)
+    times, is_state = times[order], is_state[order]
+    value = np.concatenate([ev_val, np.zeros((len(stamp), 2))])[order]
+    rate = np.array([1.0 / t if t > 0 else 0.0 for t in tau])  # tau 0: replaced below
+    dts = np.diff(times, prepend=times[0]).astype(np.float64) / NS
+    decay = np.exp(-dts[:, None] * rate[None, :]).tolist()
+    out = np.empty((len(stamp), 2))
+    a = [0.0, 0.0]
+    u = [0.0, 0.0]
+    j = 0
+    for i, (state, val) in enumerate(zip(is_state.tolist(), value.tolist(), strict=True)):
+        e = decay[i]
+        a = [u[0] + (a[0] - u[0]) * e[0], u[1] + (a[1] - u[1]) * e[1]]
+        if state:
+            out[j] = a
+            j += 1
+        else:
+            u = val
+    if not all(tau):
+        held, _ = hold_commands(stamp, cmd_ns, cmd, stale_ns)
+        for i, t in enumerate(tau):
+            if t <= 0:
+                out[:, i] = held[:, i]
+    return out
