@@ -193,10 +193,6 @@ class ElevationConfig(_Section):
     drift_variance: float = Field(
         0.0, ge=0, description="Added per second to every observed cell's variance (0: off), m^2/s."
     )
-    cell_points_cap: int = Field(
-        0, ge=0, description="Per cloud, a cell's points count as at most this many independent "
-        "measurements (its measurement variance is scaled up by n / cap; 0: no cap).",
-    )
     geo_trav: GeoTravConfig = Field(default_factory=GeoTravConfig)
 
 
