@@ -320,3 +320,53 @@ def test_cli_build_dataset_from_folders(tmp_path, folders):
                                       "--set", "dataset.split=random"])
     assert r.exit_code == 0, r.output
     assert list(json.loads((tmp_path / "y" / "card.json").read_text())["envs"]) == ["d3"]
+
+
+def _simulate(tmp: Path, name: str, env: str, seed: int, seconds: int = 6) -> Path:
+    out = tmp / "bags" / f"{name}.mcap"
+    r = CliRunner().invoke(data_app, ["simulate", "--env", env, "--duration", str(seconds),
+                                      "--seed", str(seed), "--out", str(out), "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def test_end_to_end_simulate_extract_build_read(tmp_path):
+    """simulate -> build-dataset (extracts the bags) -> read; geometry only (no encoder)."""
+    _simulate(tmp_path, "park_01", "park", 0)
+    gravel = _simulate(tmp_path, "gravel_01", "gravel", 2)
+    out = tmp_path / "datasets" / "sim"
+    geometry_only = ["--set", "topics.image=null", "--set", "contacts.layers=[geo_trav]",
+                     "--set", "dataset.block_seconds=1", "--set", "dataset.guard_seconds=0.2"]
+    args = ["build-dataset", "--out", str(out), "-q", *geometry_only,
+            f"d1={tmp_path}/bags/park_*.mcap", f"d2={gravel}"]
+    r = CliRunner().invoke(data_app, args)
+    assert r.exit_code == 0, r.output
+    card = open_dataset(out).card
+    assert list(card["envs"]) == ["d1", "d2"]
+    assert card["phi_columns"] == ["phi_fl_geo_trav", "phi_fr_geo_trav", "phi_rl_geo_trav",
+                                   "phi_rr_geo_trav"]
+    assert card["backbone"] is None and "features_absent" in card
+    assert [b["bag_id"] for b in card["envs"]["d1"]["bags"]] == ["park_01"]
+    work = tmp_path / "datasets" / "_extracted" / "sim"
+    assert sorted(p.name for p in work.iterdir()) == ["gravel_01", "park_01"]
+    import duckdb
+
+    n = duckdb.sql(f"SELECT count(*) FROM read_parquet('{out}/**/*.parquet', "
+                   "hive_partitioning=true)").fetchall()[0]
+    assert n[0] == sum(e["samples_total"] for e in card["envs"].values()) > 0
+    t = load_split(out, "d1", "train")
+    assert t.num_rows == card["envs"]["d1"]["samples"]["train"] > 0
+    assert set(t.column("bag_id").to_pylist()) == {"park_01"}
+    # a rerun reuses the extraction (cached) and gives the same files
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*.parquet")}
+    manifest = (work / "park_01" / "manifest.json").read_text()
+    r = CliRunner().invoke(data_app, [*args, "--overwrite"])
+    assert r.exit_code == 0, r.output
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*.parquet")} == before
+    assert json.loads((work / "park_01" / "manifest.json").read_text())["products"] == \
+        json.loads(manifest)["products"]
+    # a bag already extracted with another pipeline, mixed in as a folder: refused
+    r = CliRunner().invoke(data_app, ["build-dataset", "--out", str(tmp_path / "x"), "-q",
+                                      *geometry_only, "--set", "contacts.window=3",
+                                      f"d1={work / 'park_01'}", f"d2={work / 'gravel_01'}"])
+    assert r.exit_code == 1 and "but --pipeline gives" in r.output
