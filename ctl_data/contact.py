@@ -167,8 +167,8 @@ def _valid(grids: _Grids, layers: list[str], j: np.ndarray, wx: np.ndarray, wy: 
     for layer in layers:
         vals[layer] = grids.read(layer, flat)
         ok &= np.isfinite(vals[layer])
-    all_inside = inside.all(axis=1)
-    return all_inside, all_inside & (ok | ~inside).all(axis=1), flat, vals
+    all_inside = np.asarray(inside.all(axis=1))
+    return all_inside, all_inside & np.asarray((ok | ~inside).all(axis=1)), flat, vals
 
 
 def wheel_samples(states: pa.Table, gridmaps: pa.Table, cfg: PipelineConfig,

@@ -226,3 +226,23 @@ def test_many_pairs_vectorised():
     assert 0 < res.stats["samples"] < res.stats["pairs"]
     age = (res.table.column("snapshot_stamp").to_numpy() - res.table.column("stamp").to_numpy())
     assert age.min() >= 0 and age.max() <= 3.5 * NS
+
+
+def test_agrees_with_snapshots_lookup():
+    """The vectorised lookup reads the same cells as ctl_data.snapshots.lookup (the maps one)."""
+    from ctl_data.snapshots import lookup
+
+    rng = np.random.default_rng(0)
+    n = 200
+    t = np.arange(n) * 0.1
+    x, y, yaw = rng.uniform(-0.6, 0.6, n), rng.uniform(-0.6, 0.6, n), rng.uniform(-3, 3, n)
+    states = make_states(t, x, y, yaw)
+    grids = make_grids([t[-1]], [(0.125, -0.125)], rows=13, cols=11)
+    res = wheel_samples(states, grids, cfg_with(require_next_valid=False, window=100.0), "b")
+    assert res.table.num_rows > 100
+    row = grids.to_pylist()[0]
+    for w in ("fl", "fr", "rl", "rr"):
+        wx = res.table.column(f"wheel_{w}_x").to_numpy()
+        wy = res.table.column(f"wheel_{w}_y").to_numpy()
+        np.testing.assert_array_equal(res.table.column(f"phi_{w}_geo_trav").to_numpy(),
+                                      lookup(row, "geo_trav", wx, wy))
