@@ -3,7 +3,7 @@
     python bench/bench_traction.py                 # 120 s bags of the five environments
     python bench/bench_traction.py --seconds 60 --envs park sand --set traction.q=[...]
 
-Accuracy: for each environment a ``ctl-data simulate`` bag (kept in ``bench/_data``), the
+Accuracy: for each environment a simulated bag (kept in ``bench/_data``; see :func:`sim_bag`), the
 traction stage on its ``/odom`` and ``/cmd_vel`` with the ``sim`` pipeline, scored against
 ``/sim/traction`` (geometry_msgs/Vector3Stamped, x = xi_x, y = xi_z) at each state stamp, over
 states with |v_cmd| >= 0.2 (xi_x) and |w_cmd| >= 0.1 (xi_z). Reported: RMSE of the smoothed
@@ -28,7 +28,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core: before numpy loads its BLAS
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -43,19 +46,42 @@ DATA = ROOT / "bench" / "_data"
 RESULTS = ROOT / "bench" / "results"
 ENVS = ["park", "gravel", "sand", "bikepath", "forest"]
 TRUTH_TOPIC = "/sim/traction"
+# The released code: its Q/R, no actuator lag, the random walk after the motion step.
 RELEASED = {"traction.q": [0.05] * 5 + [0.3, 0.3], "traction.r": [0.05] * 5,
-            "traction.p0": [0.01] * 5 + [1.0, 1.0], "traction.r_xi": 10.0}
+            "traction.p0": [0.01] * 5 + [1.0, 1.0], "traction.r_xi": 10.0,
+            "traction.actuator_tau_v": 0.0, "traction.actuator_tau_w": 0.0,
+            "traction.walk_before_motion": False}
+# Ablations of the shipped config: one change each.
+ABLATIONS = {
+    "shipped_no_lag_model": {"traction.actuator_tau_v": 0.0, "traction.actuator_tau_w": 0.0},
+    "shipped_walk_after": {"traction.walk_before_motion": False},
+    "shipped_zero_innov_rows": {"traction.zero_innovation_rows": True},
+    "released_qr_with_lag": {k: v for k, v in RELEASED.items() if k.endswith((".q", ".r"))},
+}
 
 
 # -- data -----------------------------------------------------------------------------------------
-def sim_bag(env: str, seconds: float, seed: int) -> Path:
-    """A simulated bag of ``env`` (written once, then reused)."""
-    path = DATA / f"traction_{env}_{int(seconds)}s_seed{seed}.mcap"
-    if not path.exists():
-        DATA.mkdir(parents=True, exist_ok=True)
-        cmd = [sys.executable, "-m", "cli", "simulate", env, "--seconds", str(seconds),
-               "--seed", str(seed), "--out", str(path), "--no-camera"]
+def sim_bag(env: str, seconds: float, seed: int, full: bool = False) -> Path:
+    """A simulated bag of ``env`` (written once, then reused).
+
+    ``full``: ``ctl-data simulate`` itself (camera and point cloud at 10 Hz). Default: the same
+    recording code (``ctl_data.sim.record``: same world, physics, driver, odometry noise and
+    topics) with the camera rendered only once, because rendering is all the cost and the
+    traction stage reads only /odom, /cmd_vel and /sim/traction.
+    """
+    tag = "full" if full else "nocam"
+    path = DATA / f"traction_{env}_{int(seconds)}s_seed{seed}_{tag}.mcap"
+    if path.exists():
+        return path
+    DATA.mkdir(parents=True, exist_ok=True)
+    if full:
+        cmd = [sys.executable, "-c", "import cli; cli.data_app()", "simulate", "--env", env,
+               "--duration", str(seconds), "--seed", str(seed), "--out", str(path)]
         subprocess.run(cmd, cwd=ROOT, check=True)
+    else:
+        from ctl_data.sim import SimOptions, record
+
+        record(env, path, seconds, seed=seed, options=SimOptions(camera_every=10**9))
     return path
 
 
@@ -125,13 +151,16 @@ def generated_run(seconds: float = 600.0, seed: int = 0) -> tuple[np.ndarray, ..
     return ns, odom, ns[::5], np.stack([v, w], axis=1)[::5]
 
 
-def best_of(fn: Any, repeat: int = 5) -> float:
-    best = float("inf")
+def best_of(fn: Any, repeat: int = 5) -> tuple[float, float]:
+    """Best wall time and best CPU time (process_time: what one core spent, not counting time
+    waiting for a core on a shared machine) of ``repeat`` runs."""
+    wall = cpu = float("inf")
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+        wall = min(wall, time.perf_counter() - t0)
+        cpu = min(cpu, time.process_time() - c0)
+    return wall, cpu
 
 
 def speed(cfg: PipelineConfig) -> dict[str, Any]:
@@ -141,21 +170,30 @@ def speed(cfg: PipelineConfig) -> dict[str, Any]:
     n = len(s.stamp)
     meas = np.concatenate([s.pose, s.body_vel], axis=1)
     obs = np.abs(s.cmd) >= cfg.traction.deadband
-    fp = run_ekf(meas, s.cmd, obs, cfg.traction)
-    total = best_of(lambda: estimate_traction(on, o, cn, c, cfg, "generated"))
-    ekf = best_of(lambda: run_ekf(meas, s.cmd, obs, cfg.traction))
-    ekf_ref = best_of(lambda: run_ekf(meas, s.cmd, obs, cfg.traction, reference=True))
-    rts = best_of(lambda: rts_smooth(fp))
-    return {
-        "steps": n,
-        "steps_per_s_total": round(n / total),
-        "steps_per_s_ekf_plus_smoother": round(n / (ekf + rts)),
-        "us_per_step_ekf": round(ekf / n * 1e6, 1),
-        "us_per_step_ekf_filterpy_generic_update": round(ekf_ref / n * 1e6, 1),
-        "us_per_step_smoother": round(rts / n * 1e6, 1),
-        "steps_per_s_with_filterpy_generic_update": round(n / (ekf_ref + rts)),
-        "seconds_for_10_min_bag": round(total, 3),
+    fp = run_ekf(meas, s.actuated, obs, cfg.traction)
+    out: dict[str, Any] = {"steps": n, "load_average_1min": round(os.getloadavg()[0], 2),
+                           "cpus": os.cpu_count()}
+    runs = {
+        "total": lambda: estimate_traction(on, o, cn, c, cfg, "generated"),
+        "ekf": lambda: run_ekf(meas, s.actuated, obs, cfg.traction),
+        "ekf_filterpy_generic_update": lambda: run_ekf(meas, s.actuated, obs, cfg.traction,
+                                                       reference=True),
+        "smoother": lambda: rts_smooth(fp),
     }
+    for clock in ("cpu", "wall"):
+        t = {name: best_of(fn)[clock == "cpu"] for name, fn in runs.items()}
+        out[clock] = {
+            "steps_per_s_total": round(n / t["total"]),
+            "steps_per_s_ekf_plus_smoother": round(n / (t["ekf"] + t["smoother"])),
+            "steps_per_s_with_filterpy_generic_update": round(
+                n / (t["ekf_filterpy_generic_update"] + t["smoother"])),
+            "us_per_step_ekf": round(t["ekf"] / n * 1e6, 1),
+            "us_per_step_ekf_filterpy_generic_update": round(
+                t["ekf_filterpy_generic_update"] / n * 1e6, 1),
+            "us_per_step_smoother": round(t["smoother"] / n * 1e6, 1),
+            "seconds_for_10_min_bag": round(t["total"], 3),
+        }
+    return out
 
 
 def main() -> int:
@@ -164,29 +202,36 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=120.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--set", dest="overrides", action="append", default=[])
-    ap.add_argument("--no-released", action="store_true", help="skip the released defaults")
+    ap.add_argument("--no-released", action="store_true",
+                    help="skip the released code's config and the ablations")
     ap.add_argument("--no-speed", action="store_true")
+    ap.add_argument("--full-sim", action="store_true",
+                    help="bags from `ctl-data simulate` with the camera (slow to render)")
     args = ap.parse_args()
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     cfg = load_pipeline("sim", args.overrides)
     released = load_pipeline("sim", {**RELEASED})
+    ablations = {name: load_pipeline("sim", [*args.overrides, *(f"{k}={json.dumps(v)}"
+                                                              for k, v in ov.items())])
+                 for name, ov in ABLATIONS.items()}
     report: dict[str, Any] = {"pipeline": "sim", "overrides": args.overrides,
                               "shipped": cfg.traction.model_dump(), "accuracy": {}}
     if not args.no_speed:
         report["speed"] = speed(cfg)
     for env in args.envs:
-        bag = sim_bag(env, args.seconds, args.seed)
+        bag = sim_bag(env, args.seconds, args.seed, args.full_sim)
         arrays = read_arrays(bag, cfg)
         row = {"shipped": score(arrays, cfg, str(bag))}
         if not args.no_released:
-            row["released_defaults"] = score(arrays, released, str(bag))
+            row["released_code"] = score(arrays, released, str(bag))
+            for name, acfg in ablations.items():
+                row[name] = score(arrays, acfg, str(bag))
         report["accuracy"][env] = row
-    print(f"{'env':<9} {'config':<18} {'xi_x smooth':>11} {'xi_x filt':>9} {'gain':>6} "
+    print(f"{'env':<9} {'config':<24} {'xi_x smooth':>11} {'xi_x filt':>9} {'gain':>6} "
           f"{'xi_z smooth':>11} {'xi_z filt':>9} {'gain':>6}")
     for env, rows in report["accuracy"].items():
         for name, r in rows.items():
             x, z = r["xi_x"], r["xi_z"]
-            print(f"{env:<9} {name:<18} {x['rmse_smoothed']:>11.4f} {x['rmse_filtered']:>9.4f} "
+            print(f"{env:<9} {name:<24} {x['rmse_smoothed']:>11.4f} {x['rmse_filtered']:>9.4f} "
                   f"{x['smoother_gain']:>6.1%} {z['rmse_smoothed']:>11.4f} "
                   f"{z['rmse_filtered']:>9.4f} {z['smoother_gain']:>6.1%}")
     if "speed" in report:
