@@ -79,7 +79,9 @@ def parse_stages(text: str | Sequence[str] | None) -> list[str] | None:
     names = [s.strip() for s in items if s.strip()]
     bad = [s for s in names if s not in STAGES]
     if bad:
-        raise ConfigError(f"--stages: unknown stage(s) {', '.join(bad)} (known: {', '.join(STAGES)})")
+        raise ConfigError(
+            f"--stages: unknown stage(s) {', '.join(bad)} (known: {', '.join(STAGES)})"
+        )
     return names
 
 
@@ -516,11 +518,11 @@ def extract_many(
     dests = [out] if len(bags) == 1 else [out / i for i in ids]
     if workers <= 1 or len(bags) == 1:
         return [extract_bag(b, cfg, d, stages, progress=progress, log=log)
-                for b, d in zip(bags, dests)]
+                for b, d in zip(bags, dests, strict=False)]
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     jobs = [(str(b), cfg.to_dict(), str(d), stages, progress, i)
-            for i, (b, d) in enumerate(zip(bags, dests))]
+            for i, (b, d) in enumerate(zip(bags, dests, strict=False))]
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
         return list(ex.map(_extract_worker, jobs))

@@ -17,7 +17,7 @@ import json
 import os
 import tempfile
 import warnings
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +48,7 @@ def _arrow_type(name: str, where: str) -> pa.DataType:
     raise SchemaError(f"{where}: unknown type {name!r}")
 
 
-@lru_cache(maxsize=None)
+@cache
 def schema_spec(name: str) -> dict[str, Any]:
     """The parsed JSON schema ``schemas/<name>.json``."""
     path = SCHEMAS_DIR / f"{name}.json"

@@ -79,7 +79,9 @@ class Bag:
         try:
             self._reader.open()
         except Exception as err:  # rosbags raises many types for broken files
-            raise BagError(f"{self.path}: cannot read bag ({self.storage}): {_reason(err)}") from err
+            raise BagError(
+                f"{self.path}: cannot read bag ({self.storage}): {_reason(err)}"
+            ) from err
         return self
 
     def __exit__(

@@ -1,0 +1,86 @@
+"""`make bench`: run every benchmark in one go on this machine, collect bench/results.json.
+
+Each ``bench/bench_<name>.py`` is run as its own process (so its peak memory is its own,
+measured with ``wait4``) and writes ``bench/results/<name>.json``. This script gathers them into
+``bench/results.json`` with the command, wall time and peak RSS of each, and prints one table.
+Absolute times vary between machines; the ratios are what count.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "bench" / "results"
+# Order matters: later benchmarks reuse the bags and datasets the earlier ones leave in
+# bench/_data (see bench/common.py).
+ORDER = ["sim", "traction", "elevation", "visual", "dataset", "train"]
+
+
+def _run(name: str) -> dict[str, Any]:
+    script = ROOT / "bench" / f"bench_{name}.py"
+    cmd = [sys.executable, str(script.relative_to(ROOT))]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=ROOT)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    rc = os.waitstatus_to_exitcode(status)
+    out: dict[str, Any] = {"command": " ".join(["python"] + cmd[1:]), "exit_code": rc,
+                           "wall_s": round(wall, 2),
+                           "peak_rss_mb": round(usage.ru_maxrss / 1024, 1)}
+    path = RESULTS / f"{name}.json"
+    if rc == 0 and path.exists():
+        out["results"] = json.loads(path.read_text())
+    return out
+
+
+def _flatten(prefix: str, obj: Any, rows: list[tuple[str, Any]]) -> None:
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _flatten(f"{prefix}.{k}" if prefix else str(k), v, rows)
+    elif isinstance(obj, (int, float)) and not isinstance(obj, bool):
+        rows.append((prefix, obj))
+
+
+def main(names: list[str]) -> int:
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    report: dict[str, Any] = {
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+                    "python": platform.python_version()},
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "benchmarks": {},
+    }
+    failed = []
+    for name in names:
+        print(f"== bench {name}", flush=True)
+        res = _run(name)
+        report["benchmarks"][name] = res
+        if res["exit_code"] != 0:
+            failed.append(name)
+    (ROOT / "bench" / "results.json").write_text(json.dumps(report, indent=2) + "\n")
+    print()
+    print(f"{'benchmark / figure':<58} {'value':>14}")
+    print("-" * 73)
+    for name, res in report["benchmarks"].items():
+        print(f"{name + ': wall s / peak RSS MB':<58} {res['wall_s']:>7} / {res['peak_rss_mb']:<6}")
+        rows: list[tuple[str, Any]] = []
+        _flatten("", res.get("results", {}), rows)
+        for key, val in rows:
+            shown = f"{val:.4g}" if isinstance(val, float) else str(val)
+            print(f"  {key[:56]:<56} {shown:>14}")
+    print(f"\nwritten: {ROOT / 'bench' / 'results.json'}")
+    if failed:
+        print(f"failed: {', '.join(failed)}")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:] or ORDER))

@@ -1,0 +1,110 @@
+"""Run the demo: ``python -m ctl_data.demo --out demo [--duration 120 --seeds 3 ...]``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ENVS = ["park", "gravel", "sand", "bikepath", "forest"]
+
+
+def _bin(name: str) -> str:
+    exe = Path(sys.executable).parent / name
+    return str(exe) if exe.exists() else name
+
+
+class Steps:
+    """Runs commands with a visible header; records wall times for the report."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.log: list[dict[str, object]] = []
+        self.t_start = time.perf_counter()
+
+    def run(self, title: str, argv: list[str], done: Path | None = None,
+            stamp: dict[str, object] | None = None) -> None:
+        """Run ``argv``; skip it when ``done`` exists and the last run had the same ``stamp``."""
+        shown = " ".join(shlex.quote(a) for a in [Path(argv[0]).name, *argv[1:]])
+        n = len(self.log) + 1
+        elapsed = time.perf_counter() - self.t_start
+        print(f"\n[{n}] {title}  (demo time {elapsed / 60:.1f} min)\n$ {shown}", flush=True)
+        marker = self.out / ".demo-state" / f"step-{n}.json"
+        if done is not None and stamp is not None and done.exists() and marker.exists() \
+                and json.loads(marker.read_text()) == stamp:
+            print("    (already done with the same settings: skipped)", flush=True)
+            self.log.append({"step": title, "command": shown, "seconds": 0.0, "skipped": True})
+            return
+        t0 = time.perf_counter()
+        rc = subprocess.call(argv)
+        dt = time.perf_counter() - t0
+        if rc != 0:
+            print(f"\ndemo: step [{n}] failed (exit {rc}): {shown}", file=sys.stderr)
+            raise SystemExit(rc)
+        if stamp is not None:
+            marker.parent.mkdir(parents=True, exist_ok=True)
+            marker.write_text(json.dumps(stamp))
+        self.log.append({"step": title, "command": shown, "seconds": round(dt, 1),
+                         "skipped": False})
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m ctl_data.demo", description=__doc__)
+    ap.add_argument("--pipeline", default="pipelines/sim.yaml")
+    ap.add_argument("--out", type=Path, default=Path("demo"))
+    ap.add_argument("--duration", type=float, default=120.0, help="seconds per simulated bag")
+    ap.add_argument("--seed", type=int, default=0, help="simulation seed")
+    ap.add_argument("--seeds", type=int, default=3, help="training seeds")
+    ap.add_argument("--budget", default="quick", help="training budget: quick or paper")
+    ap.add_argument("--methods", default="all")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    bags, enc = out / "bags", out / "encoders" / "mixed"
+    data, runs = out / "datasets" / "demo", out / "runs"
+    work = out / "extracted"
+    steps = Steps(out)
+    ctl_data, ctl_train = _bin("ctl-data"), _bin("ctl-train")
+    pipe = ["--pipeline", args.pipeline]
+    sim_stamp = {"duration": args.duration, "seed": args.seed, "pipeline": args.pipeline}
+
+    bags.mkdir(parents=True, exist_ok=True)
+    steps.run("Simulate five environments and the mixed bag (ROS 2 MCAP + ground truth)",
+              [ctl_data, "simulate", "--all", str(bags), "--duration", f"{args.duration:g}",
+               "--seed", str(args.seed), "--overwrite", "--workers", str(args.workers), *pipe],
+              done=bags / "mixed.mcap", stamp=sim_stamp)
+    enc.parent.mkdir(parents=True, exist_ok=True)
+    steps.run("Train the frozen feature encoder (DINOv2 tokens -> 3 latents) on the mixed bag",
+              [ctl_train, "encoder", str(bags / "mixed.mcap"), "--out", str(enc), "--overwrite",
+               *pipe], done=enc / "encoder.json", stamp={**sim_stamp, "step": "encoder"})
+    env_args = [f"d{i + 1}={bags / e}.mcap" for i, e in enumerate(ENVS)]
+    steps.run("Extract the five bags and build the dataset d1..d5 (cached per bag and stage)",
+              [ctl_data, "build-dataset", *env_args, "--out", str(data), "--work", str(work),
+               "--workers", str(args.workers), "--overwrite", *pipe,
+               "--set", f"visual.encoder={enc}"])
+    steps.run("Continual training: every method, stage by stage over d1..d5",
+              [ctl_train, "continual", "--data", str(data), "--seq", f"d1..d{len(ENVS)}",
+               "--method", args.methods, "--seeds", str(args.seeds), "--budget", args.budget,
+               "--out", str(runs), "--run-id", "demo", "--resume", "--workers",
+               str(args.workers)])
+
+    from ctl_data.demo.report import write_report
+
+    t0 = time.perf_counter()
+    report = write_report(out, ENVS, bags, work, data, runs / "demo", steps.log)
+    total = time.perf_counter() - steps.t_start
+    print(f"\n[{len(steps.log) + 1}] Report written in {time.perf_counter() - t0:.0f} s")
+    print(f"\nDemo finished in {total / 60:.1f} min.")
+    print(f"Report: {report}")
+    print(f"It shows: {report.read_text().split('<!-- summary -->')[1].strip().splitlines()[0]}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
