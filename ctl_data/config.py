@@ -390,7 +390,7 @@ def _format_validation(err: ValidationError, source: str) -> str:
 
 
 def resolve_pipeline_path(path: str | Path | None) -> Path:
-    """A pipeline path as given, or a bare name from ``pipelines/`` (``sim`` -> pipelines/sim.yaml)."""
+    """A pipeline path as given, or a name in ``pipelines/`` (``sim`` -> pipelines/sim.yaml)."""
     if path is None:
         return PIPELINES_DIR / "sim.yaml"
     p = Path(path)
