@@ -20,6 +20,7 @@ Writes ``bench/results/traction.json``.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import subprocess
@@ -87,7 +88,9 @@ def sim_bag(env: str, seconds: float, seed: int, full: bool = False) -> Path:
 
 def read_arrays(bag_path: Path, cfg: PipelineConfig) -> dict[str, np.ndarray]:
     """Odometry, commands and true traction of a bag, cached beside it as .npz."""
-    cache = bag_path.with_suffix(".traction.npz")
+    key = hashlib.sha256(str(bag_path.resolve()).encode()).hexdigest()[:8]
+    cache = DATA / "traction_arrays" / f"{bag_path.stem}_{key}.npz"
+    cache.parent.mkdir(parents=True, exist_ok=True)
     if cache.exists() and cache.stat().st_mtime >= bag_path.stat().st_mtime:
         with np.load(cache) as z:
             return dict(z)
@@ -205,6 +208,9 @@ def main() -> int:
     ap.add_argument("--no-released", action="store_true",
                     help="skip the released code's config and the ablations")
     ap.add_argument("--no-speed", action="store_true")
+    ap.add_argument("--bags", nargs="*", default=[], type=Path,
+                    help="score these simulated bags instead (env = first env name in the file "
+                    "name), e.g. bags written by `ctl-data simulate`")
     ap.add_argument("--full-sim", action="store_true",
                     help="bags from `ctl-data simulate` with the camera (slow to render)")
     args = ap.parse_args()
@@ -217,8 +223,13 @@ def main() -> int:
                               "shipped": cfg.traction.model_dump(), "accuracy": {}}
     if not args.no_speed:
         report["speed"] = speed(cfg)
-    for env in args.envs:
-        bag = sim_bag(env, args.seconds, args.seed, args.full_sim)
+    if args.bags:
+        todo = [(next((e for e in ENVS if e in b.name), b.stem), b) for b in args.bags]
+    else:
+        todo = [(env, sim_bag(env, args.seconds, args.seed, args.full_sim)) for env in args.envs]
+    report["bags"] = {env: str(bag.relative_to(ROOT) if bag.is_relative_to(ROOT) else bag)
+                      for env, bag in todo}
+    for env, bag in todo:
         arrays = read_arrays(bag, cfg)
         row = {"shipped": score(arrays, cfg, str(bag))}
         if not args.no_released:

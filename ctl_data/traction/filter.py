@@ -56,8 +56,19 @@ class FilterPass:
     jac: np.ndarray  # (n, 7, 7): F_k, the Jacobian of the step k-1 -> k (identity at k = 0)
 
 
-class TractionEKF(ExtendedKalmanFilter):  # type: ignore[misc]
+class TractionEKF(ExtendedKalmanFilter):
     """filterpy's EKF with the unicycle-with-traction motion model (paper Eq. 1)."""
+
+    # filterpy's attributes (it has no type hints)
+    x: np.ndarray
+    P: np.ndarray
+    F: np.ndarray
+    Q: np.ndarray
+    S: np.ndarray
+    K: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    _I: np.ndarray
 
     def __init__(self, dt: float) -> None:
         super().__init__(dim_x=N_STATE, dim_z=5)
