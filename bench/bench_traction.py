@@ -68,7 +68,9 @@ def sim_bag(env: str, seconds: float, seed: int, full: bool = False) -> Path:
     ``full``: ``ctl-data simulate`` itself (camera and point cloud at 10 Hz). Default: the same
     recording code (``ctl_data.sim.record``: same world, physics, driver, odometry noise and
     topics) with the camera rendered only once, because rendering is all the cost and the
-    traction stage reads only /odom, /cmd_vel and /sim/traction.
+    traction stage reads only /odom, /cmd_vel and /sim/traction. Checked: for park and gravel
+    (seed 0, 120 s) those three topics are bit-identical to the ``ctl-data simulate`` bags
+    (``--bags`` scores such bags directly).
     """
     tag = "full" if full else "nocam"
     path = DATA / f"traction_{env}_{int(seconds)}s_seed{seed}_{tag}.mcap"
@@ -211,6 +213,7 @@ def main() -> int:
     ap.add_argument("--bags", nargs="*", default=[], type=Path,
                     help="score these simulated bags instead (env = first env name in the file "
                     "name), e.g. bags written by `ctl-data simulate`")
+    ap.add_argument("--out", type=Path, default=RESULTS / "traction.json")
     ap.add_argument("--full-sim", action="store_true",
                     help="bags from `ctl-data simulate` with the camera (slow to render)")
     args = ap.parse_args()
@@ -247,8 +250,8 @@ def main() -> int:
                   f"{z['rmse_filtered']:>9.4f} {z['smoother_gain']:>6.1%}")
     if "speed" in report:
         print(json.dumps(report["speed"], indent=1))
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "traction.json").write_text(json.dumps(report, indent=2) + "\n")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=2) + "\n")
     return 0
 
 
