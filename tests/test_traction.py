@@ -296,6 +296,34 @@ def test_states_before_the_first_command_are_stale() -> None:
     assert not res.cmd_stale[res.stamp >= cn[20]].any()
 
 
+def test_smoother_off_repeats_the_filter() -> None:
+    on, o, cn, c, _ = unicycle_run(duration=10.0)
+    res = estimate_traction(on, o, cn, c, _cfg(smoother=False), "generated")
+    d = res.table.to_pandas()
+    assert res.stats["smoothed"] is False
+    assert (d.xi_x == d.xi_x_filt).all() and (d.xi_z_var == d.xi_z_filt_var).all()
+
+
+def test_zero_innovation_rows_only_shrink_the_variance() -> None:
+    on, o, cn, c, _ = unicycle_run(duration=20.0)
+    plain = estimate_traction(on, o, cn, c, _cfg(), "g").table.to_pandas()
+    rows = estimate_traction(on, o, cn, c, _cfg(zero_innovation_rows=True), "g").table.to_pandas()
+    obs = plain.observable_x.to_numpy()[10:]
+    shrunk = rows.xi_x_filt_var.to_numpy()[10:] < plain.xi_x_filt_var.to_numpy()[10:]
+    assert shrunk[obs].all()
+    assert np.abs(rows.xi_x - plain.xi_x).max() < 0.01  # the estimate itself barely moves
+
+
+def test_reverse_speed_is_clipped_for_the_filter_only() -> None:
+    on, o, cn, c = _straight()
+    o[:, 0], o[:, 3] = -o[:, 0], -0.5  # the robot backs away while commanded forward
+    d = estimate_traction(on, o, cn, c, _cfg(clip_reverse=False), "g").table.to_pandas()
+    assert abs(d.xi_x_filt.iloc[-10:].mean() + 1) < 0.05
+    d = estimate_traction(on, o, cn, c, _cfg(clip_reverse=True), "g").table.to_pandas()
+    assert (d.vx == -0.5).all()  # the table keeps the measured speed
+    assert d.xi_x_filt.iloc[-10:].mean() > -0.7  # the filter saw vx = 0
+
+
 # -- resampling --------------------------------------------------------------------------------
 def test_resampling_interpolates_pose_and_unwraps_yaw() -> None:
     hz = 50.0
