@@ -437,6 +437,13 @@ def test_no_commands_is_refused() -> None:
         estimate_traction(on, o, np.zeros(0, np.int64), np.zeros((0, 2)), _cfg(), "bag.mcap")
 
 
+def test_commands_only_outside_the_odometry_span_are_refused() -> None:
+    on, o, cn, c = _straight()
+    with pytest.raises(StageError, match=r"bag\.mcap: commands never arrive while the robot is "
+                                         r"recorded: none of the 3 messages on /cmd_vel"):
+        estimate_traction(on, o, on[-1] + cn[:3] + NS, c[:3], _cfg(), "bag.mcap")
+
+
 def test_no_odometry_and_bad_shapes_are_refused() -> None:
     _, _, cn, c = _straight()
     with pytest.raises(StageError, match=r"no odometry messages on /odom \(topics\.odom\)"):

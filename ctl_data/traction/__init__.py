@@ -104,6 +104,13 @@ def _prepare(
             f"between gaps > traction.max_gap={t.max_gap:g} s and none is longer than one "
             f"filter step ({dt_ns / NS:g} s)"
         )
+    if all(seg.cmd_stale.all() for seg in segments):
+        raise StageError(
+            f"{source}: commands never arrive while the robot is recorded: none of the "
+            f"{len(cmd_ns)} messages on {topics.cmd} (topics.cmd) is within "
+            f"traction.stale_cmd_timeout={t.stale_cmd_timeout:g} s before an odometry state "
+            f"(commands {cmd_ns[0]}..{cmd_ns[-1]} ns, odometry {odom_ns[0]}..{odom_ns[-1]} ns)"
+        )
     stats: dict[str, Any] = {
         "n_odom": n_odom_in,
         "n_cmd": n_cmd_in,
