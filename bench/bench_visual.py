@@ -87,7 +87,7 @@ def sim_bag(env: str, seconds: float, seed: int) -> Path:
     if not path.exists():
         DATA.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, "-m", "cli", "simulate", "--env", env, "--duration", str(seconds),
-               "--seed", str(seed), "--out", str(path)]
+               "--seed", str(seed), "--out", str(path), "--workers", "1"]
         subprocess.run(cmd, cwd=ROOT, check=True)
     return path
 
