@@ -85,6 +85,9 @@ class CameraSpec:
     coarse: int = 4  # coarse-pass ray spacing (in internal pixels)
     near: float = 0.2  # m, optical z
     far: float = 40.0
+    coarse_ratio: float = 1.06  # geometric step growth of the coarse pass
+    fine_ratio: float = 1.03  # of the fine pass
+    fine_start: float = 0.85  # fine rays start at this fraction of the nearest coarse depth
     cloud_max_range: float = 10.0  # m, optical z
     cloud_stride: int = 2  # cloud from every ray with (i + j) % stride == 0
     depth_noise_c: float = 0.003  # sigma_z = sigma0 + c * z^2
@@ -146,56 +149,70 @@ class Renderer:
 
     # -- marching -------------------------------------------------------------------------------
     def _f(self, o: np.ndarray, d: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """Height of the ray above the surface at depth t (o: (3,), d: (n, 3), t: (n,))."""
-        x = o[0] + t * d[:, 0]
-        y = o[1] + t * d[:, 1]
-        z = o[2] + t * d[:, 2]
-        c = ((x - self.world.origin[0]) * self._inv_res).astype(np.float32)
-        r = ((y - self.world.origin[1]) * self._inv_res).astype(np.float32)
-        return z - sample_cells(self.surface, c, r)
+        """Height of the ray above the surface at depth t (o: (3,) cells/m, d: (3, n), t: (n,)).
+
+        ``o`` and ``d`` are given in cell units for x, y (column, row) and metres for z.
+        """
+        return (o[2] + t * d[2]) - sample_cells(self.surface, o[0] + t * d[0], o[1] + t * d[1])
+
+    def _to_cells(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World origin (3,) and directions (n, 3) -> cell-unit origin and (3, n) float32."""
+        inv = self._inv_res
+        oc = np.array([(o[0] - self.world.origin[0]) * inv, (o[1] - self.world.origin[1]) * inv,
+                       o[2]], np.float32)
+        dc = np.empty((3, len(d)), np.float32)
+        dc[0] = d[:, 0] * inv
+        dc[1] = d[:, 1] * inv
+        dc[2] = d[:, 2]
+        return oc, dc
 
     def _march(self, o: np.ndarray, d: np.ndarray, t0: np.ndarray, ratio: float,
                max_steps: int) -> np.ndarray:
         """First crossing of each ray beyond t0 (geometric steps, false-position refine)."""
-        sp = self.spec
+        far = np.float32(self.spec.far)
         n = len(t0)
         hit = np.full(n, np.inf, np.float32)
-        t_prev = t0.astype(np.float32)
-        f_prev = self._f(o, d, t_prev)
-        under = f_prev <= 0  # already below the surface at t0: take t0 (rare)
-        hit[under] = t_prev[under]
+        tp = t0.astype(np.float32)
+        fp = self._f(o, d, tp)
+        under = fp <= 0  # already below the surface at t0: take t0 (rare)
+        hit[under] = tp[under]
         act = np.nonzero(~under)[0]
-        tp, fp = t_prev[act], f_prev[act]
+        tp, fp, da = tp[act], fp[act], d[:, act]
         lo_t, lo_f, hi_t, hi_f, idx = [], [], [], [], []
+        r32, step0 = np.float32(ratio), np.float32(0.01)
         for _ in range(max_steps):
             if act.size == 0:
                 break
-            tn = tp * ratio + 0.01
-            fn = self._f(o, d[act], tn)
+            tn = tp * r32 + step0
+            fn = self._f(o, da, tn)
             crossed = fn <= 0
-            if crossed.any():
-                lo_t.append(tp[crossed])
-                lo_f.append(fp[crossed])
-                hi_t.append(tn[crossed])
-                hi_f.append(fn[crossed])
-                idx.append(act[crossed])
-            keep = ~crossed & (tn < sp.far)
-            act, tp, fp = act[keep], tn[keep], fn[keep]
+            out = crossed | (tn >= far)
+            if out.any():
+                if crossed.any():
+                    lo_t.append(tp[crossed])
+                    lo_f.append(fp[crossed])
+                    hi_t.append(tn[crossed])
+                    hi_f.append(fn[crossed])
+                    idx.append(act[crossed])
+                keep = ~out
+                act, tp, fp, da = act[keep], tn[keep], fn[keep], da[:, keep]
+            else:
+                tp, fp = tn, fn
         if idx:
             ii = np.concatenate(idx)
             a, fa = np.concatenate(lo_t), np.concatenate(lo_f)
             b, fb = np.concatenate(hi_t), np.concatenate(hi_f)
-            dd = d[ii]
-            for _ in range(3):  # false position (Illinois-free; brackets stay valid)
-                m = b - fb * (b - a) / np.minimum(fb - fa, -1e-9)
-                m = np.clip(m, np.minimum(a, b), np.maximum(a, b))
+            dd = d[:, ii]
+            for _ in range(3):  # false position; the bracket [a, b] stays valid
+                m = b - fb * (b - a) / np.minimum(fb - fa, np.float32(-1e-9))
+                m = np.clip(m, a, b)
                 fm = self._f(o, dd, m)
                 below = fm <= 0
                 b = np.where(below, m, b)
                 fb = np.where(below, fm, fb)
                 a = np.where(below, a, m)
                 fa = np.where(below, fa, fm)
-            hit[ii] = b - fb * (b - a) / np.minimum(fb - fa, -1e-9)
+            hit[ii] = b - fb * (b - a) / np.minimum(fb - fa, np.float32(-1e-9))
         return hit
 
     def depth(self, world_T_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -208,18 +225,19 @@ class Renderer:
         c = sp.coarse
         dc = d[c // 2 :: c, c // 2 :: c]
         ch, cw = dc.shape[:2]
-        coarse = self._march(o, dc.reshape(-1, 3), np.full(ch * cw, sp.near, np.float32),
-                             1.06, 120).reshape(ch, cw)
+        oc, dcc = self._to_cells(o, dc.reshape(-1, 3))
+        coarse = self._march(oc, dcc, np.full(ch * cw, sp.near, np.float32),
+                             sp.coarse_ratio, 160).reshape(ch, cw)
         coarse_min = cv2.erode(coarse, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
         ci = np.minimum(np.arange(h) // c, ch - 1)
         cj = np.minimum(np.arange(w) // c, cw - 1)
-        start = coarse_min[ci[:, None], cj[None, :]] * 0.85
-        start = np.maximum(start, sp.near)
-        flat = d.reshape(-1, 3)
+        start = coarse_min[ci[:, None], cj[None, :]] * np.float32(sp.fine_start)
+        start = np.maximum(start, np.float32(sp.near))
         s0 = start.reshape(-1)
         out = np.full(h * w, np.inf, np.float32)
-        live = np.isfinite(s0)
-        out[live] = self._march(o, flat[live], s0[live], 1.03, 60)
+        live = np.nonzero(np.isfinite(s0))[0]
+        _, dfc = self._to_cells(o, d.reshape(-1, 3)[live])
+        out[live] = self._march(oc, dfc, s0[live], sp.fine_ratio, 80)
         return out.reshape(h, w), d
 
     # -- colour ---------------------------------------------------------------------------------

@@ -1,46 +1,81 @@
 """Render camera frames in worker processes.
 
-Workers are started with ``spawn`` (a forked child of a process whose OpenCV thread pool is
-running can deadlock) and get the world and trajectory once, in their initializer. Each frame's
-noise comes from its own seeded generator, so the output does not depend on the number of
-workers; results come back in frame order.
+Workers are fresh interpreters (``python -m ctl_data.sim.parallel``) talking pickles over their
+stdin/stdout: no ``fork`` (a forked child of a process whose OpenCV thread pool has run can
+deadlock) and no ``multiprocessing`` spawn (which re-imports the caller's main script). Each worker
+gets the world, the trajectory and its share of frame indices (round robin) once, then streams
+back encoded frames; the parent reads them in frame order, so the output does not depend on the
+number of workers (each frame's noise has its own seeded generator).
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
+import os
+import pickle
+import subprocess
+import sys
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 if TYPE_CHECKING:
-    from ctl_data.sim.camera import Frame
-    from ctl_data.sim.recording import SimOptions
+    from ctl_data.sim.recording import EncodedFrame, SimOptions
     from ctl_data.sim.robot import Trajectory
     from ctl_data.sim.world import World
 
-_STATE: dict[str, Any] = {}
+
+def render_frames(world: World, traj: Trajectory, opts: SimOptions, seed: int, env_id: int,
+                  idx: list[int], workers: int) -> Iterator[EncodedFrame]:
+    """Encoded frames for ``idx`` in order, rendered by ``workers`` processes."""
+    env = {**os.environ, "OPENCV_FOR_THREADS_NUM": "1", "OMP_NUM_THREADS": "1"}
+    procs = [
+        subprocess.Popen([sys.executable, "-m", "ctl_data.sim.parallel"], stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, env=env)
+        for _ in range(workers)
+    ]
+    try:
+        for w, p in enumerate(procs):
+            assert p.stdin is not None
+            pickle.dump((world, traj, opts, seed, env_id, idx[w::workers]), p.stdin,
+                        protocol=pickle.HIGHEST_PROTOCOL)
+            p.stdin.close()
+        for j in range(len(idx)):
+            out = procs[j % workers].stdout
+            assert out is not None
+            try:
+                yield pickle.load(out)
+            except EOFError:
+                raise RuntimeError(f"render worker {j % workers} exited early "
+                                   f"(frame {idx[j]})") from None
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+            if p.stdout is not None:
+                p.stdout.close()
 
 
-def _init(world: World, traj: Trajectory, opts: SimOptions, seed: int, env_id: int) -> None:
+def _serve(inp: BinaryIO, out: BinaryIO) -> None:
     import cv2
 
     from ctl_data.sim.camera import Renderer
+    from ctl_data.sim.recording import render_encoded
 
     cv2.setNumThreads(1)
-    _STATE.update(renderer=Renderer(world, opts.camera), traj=traj, opts=opts, seed=seed,
-                  env_id=env_id)
+    world, traj, opts, seed, env_id, ks = pickle.load(inp)
+    renderer = Renderer(world, opts.camera)
+    for k in ks:
+        pickle.dump(render_encoded(renderer, traj, opts, seed, env_id, k), out,
+                    protocol=pickle.HIGHEST_PROTOCOL)
+        out.flush()
 
 
-def _work(k: int) -> Frame:
-    from ctl_data.sim.recording import _render_one
+def main(argv: Any = None) -> None:
+    try:
+        _serve(sys.stdin.buffer, sys.stdout.buffer)
+    except BrokenPipeError:  # parent stopped reading (error or Ctrl-C there)
+        pass
 
-    s = _STATE
-    return _render_one(s["renderer"], s["traj"], s["opts"], s["seed"], s["env_id"], k)
 
-
-def render_frames(world: World, traj: Trajectory, opts: SimOptions, seed: int, env_id: int,
-                  idx: list[int], workers: int) -> Iterator[Frame]:
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(workers, initializer=_init,
-                  initargs=(world, traj, opts, seed, env_id)) as pool:
-        yield from pool.imap(_work, idx, chunksize=2)
+if __name__ == "__main__":
+    main()

@@ -113,26 +113,42 @@ def truth_path(bag: Path) -> Path:
     return bag.with_name(bag.name + ".truth.npz")
 
 
+@dataclass(frozen=True)
+class EncodedFrame:
+    """A rendered frame ready for its messages."""
+
+    jpeg: bytes
+    points: np.ndarray  # (N, 3) float32, optical frame
+    colors: np.ndarray  # (N, 3) uint8
+
+
 def _frames(world: World, traj: Trajectory, opts: SimOptions, seed: int,
-            env_id: int) -> Iterator[Frame]:
-    """Rendered frames in time order (parallel over processes when workers > 1)."""
+            env_id: int) -> Iterator[EncodedFrame]:
+    """Rendered frames in time order (in worker processes when workers > 1)."""
     idx = list(range(0, len(traj.t), opts.camera_every))
     workers = opts.workers or min(2, os.cpu_count() or 1)
     if workers <= 1 or len(idx) < 40:
         renderer = Renderer(world, opts.camera)
         for k in idx:
-            yield _render_one(renderer, traj, opts, seed, env_id, k)
+            yield render_encoded(renderer, traj, opts, seed, env_id, k)
         return
     from ctl_data.sim import parallel
 
     yield from parallel.render_frames(world, traj, opts, seed, env_id, idx, workers)
 
 
-def _render_one(renderer: Renderer, traj: Trajectory, opts: SimOptions, seed: int, env_id: int,
-                k: int) -> Frame:
+def render_frame(renderer: Renderer, traj: Trajectory, opts: SimOptions, seed: int,
+                 env_id: int, k: int) -> Frame:
+    """Frame of physics step ``k`` (the true pose then; its own seeded depth noise)."""
     m = pose_matrix(traj.x[k], traj.y[k], traj.z[k], traj.roll[k], traj.pitch[k], traj.yaw[k])
     rng = np.random.default_rng([int(seed), env_id, 4, int(k)])
     return renderer.render(m @ opts.camera.base_T_camera, rng)
+
+
+def render_encoded(renderer: Renderer, traj: Trajectory, opts: SimOptions, seed: int,
+                   env_id: int, k: int) -> EncodedFrame:
+    fr = render_frame(renderer, traj, opts, seed, env_id, k)
+    return EncodedFrame(encode_jpeg(fr.rgb, opts.camera.jpeg_quality), fr.points, fr.colors)
 
 
 def record(
@@ -215,8 +231,7 @@ def _write_messages(bag: McapBagWriter, world: World, traj: Trajectory, opts: Si
         if k % opts.camera_every == 0:
             fr = next(frames)
             bag.write(tp.camera_info, ns, mf.camera_info(ns, CAMERA_FRAME, spec))
-            bag.write(tp.image, ns, mf.compressed_image(ns, CAMERA_FRAME,
-                                                        encode_jpeg(fr.rgb, spec.jpeg_quality)))
+            bag.write(tp.image, ns, mf.compressed_image(ns, CAMERA_FRAME, fr.jpeg))
             bag.write(tp.cloud, ns, mf.pointcloud2(ns, CAMERA_FRAME, fr.points, fr.colors))
             bag.write(tp.terrain, ns, mf.string(CLASS_NAMES[int(traj.terrain[k])]))
         bag.write(tp.traction, ns, mf.vector3_stamped(ns, tp.base_frame, traj.xi_x[k],

@@ -105,3 +105,15 @@ def traction_law(
     xi_x = kx[..., 0] - kx[..., 1] * v - kx[..., 2] * aw - kx[..., 3] * slope
     xi_z = kz[..., 0] - kz[..., 1] * v - kz[..., 2] * aw - kz[..., 3] * abs(slope)
     return xi_x, xi_z
+
+
+def law_table_markdown() -> str:
+    """The table of traction laws, as written in docs/simulator.md (a test keeps them equal)."""
+    rows = [
+        "| class | kx0 | kxv | kxw | kxs | kz0 | kzv | kzw | kzs | sx | sz | driven |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for t in TERRAINS:
+        vals = " | ".join(f"{v:.2f}" for v in (*t.kx, *t.kz)) + f" | {t.sx:.3f} | {t.sz:.3f}"
+        rows.append(f"| {t.name} | {vals} | {'yes' if t.drivable else 'no'} |")
+    return "\n".join(rows)

@@ -122,10 +122,14 @@ def sample_cells(grid: np.ndarray, c: np.ndarray, r: np.ndarray) -> np.ndarray:
     shape = c.shape
     n = c.size
     rows = max(1, -(-n // _REMAP_COLS))
-    pad = rows * _REMAP_COLS - n
-    cm = np.pad(c.reshape(-1), (0, pad)).reshape(rows, _REMAP_COLS)
-    rm = np.pad(r.reshape(-1), (0, pad)).reshape(rows, _REMAP_COLS)
-    out = cv2.remap(grid, cm, rm, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    cm = np.empty(rows * _REMAP_COLS, np.float32)
+    rm = np.empty(rows * _REMAP_COLS, np.float32)
+    cm[:n] = c.reshape(-1)
+    rm[:n] = r.reshape(-1)
+    cm[n:] = 0.0
+    rm[n:] = 0.0
+    out = cv2.remap(grid, cm.reshape(rows, _REMAP_COLS), rm.reshape(rows, _REMAP_COLS),
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     tail = grid.shape[2:]
     return out.reshape((-1, *tail))[:n].reshape(shape + tail)
 
