@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ctl_data.sim.world import World, sample_cells
+from ctl_data.sim.world import DETAIL_RES, World, grain_texture, sample_cells
 
 # base_link axes -> optical axes (z forward, x right, y down)
 _OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -141,6 +141,7 @@ class Renderer:
         self.shape = uu.shape
         self.surface = world.surface
         self.lit = world.lit
+        self.grain = grain_texture()
         lt = world.lighting
         self.sky_zenith = np.asarray(lt.sky_zenith, np.float32) / 255.0
         self.sky_horizon = np.asarray(lt.sky_horizon, np.float32) / 255.0
@@ -255,8 +256,13 @@ class Renderer:
         r = ((y - self.world.origin[1]) * self._inv_res).astype(np.float32)
         tex = sample_cells(self.lit, c, r)
         dist = t * np.linalg.norm(flat_d[hit], axis=1)
+        n = self.grain.shape[0]
+        gu = np.mod(x / DETAIL_RES, n).astype(np.float32)
+        gv = np.mod(y / DETAIL_RES, n).astype(np.float32)
+        grain = sample_cells(self.grain, gu, gv, cv2.BORDER_WRAP)
+        amp = tex[:, 3] * np.clip(1.5 - dist / 8.0, 0.0, 1.0)
         fog = (1.0 - np.exp(-dist / self.haze))[:, None]
-        col[hit] = tex * (1 - fog) + self.sky_horizon * fog
+        col[hit] = tex[:, :3] * (1.0 + amp * grain)[:, None] * (1 - fog) + self.sky_horizon * fog
         dn = flat_d[~hit]
         elev = np.clip(dn[:, 2] / np.linalg.norm(dn, axis=1), 0.0, 1.0)[:, None] ** 0.6
         col[~hit] = self.sky_horizon * (1 - elev) + self.sky_zenith * elev

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from ctl_data.errors import ConfigError
-from ctl_data.sim.terrain import TERRAINS, cls
+from ctl_data.sim.terrain import DETAIL_AMPLITUDE, TERRAINS, cls
 from ctl_data.sim.world import Lighting, World, blur, distance_to_polyline, fractal
 
 ENVIRONMENTS: tuple[str, ...] = ("park", "gravel", "sand", "bikepath", "forest", "mixed")
@@ -51,14 +51,39 @@ def _loop(rng: np.random.Generator, radius: float, harmonics: list[tuple[int, fl
     return np.stack([r * c, r * s * aspect], axis=1)
 
 
+def _stones(g: _Grid, rng: np.random.Generator, mask: np.ndarray, spacing: float,
+            height: float) -> tuple[np.ndarray, np.ndarray]:
+    """Round stones on ``mask``: (height to add, per-stone albedo factor), Voronoi from random
+    seeds ``spacing`` apart on average; each stone a dome up to ``height`` m."""
+    n = int(mask.sum() * g.res**2 / spacing**2)
+    seeds = np.full(g.shape, 255, np.uint8)
+    if n == 0:
+        return np.zeros(g.shape, np.float32), np.ones(g.shape, np.float32)
+    rr, cc = np.nonzero(mask)
+    pick = rng.choice(len(rr), size=n, replace=len(rr) < n)
+    seeds[rr[pick], cc[pick]] = 0
+    dist, labels = cv2.distanceTransformWithLabels(seeds, cv2.DIST_L2, 3,
+                                                   labelType=cv2.DIST_LABEL_PIXEL)
+    d = dist * g.res
+    radius = 0.6 * spacing
+    dome = height * np.sqrt(np.clip(1.0 - (d / radius) ** 2, 0.0, 1.0))
+    tone = (0.75 + 0.5 * rng.random(int(labels.max()) + 1)).astype(np.float32)[labels]
+    return (dome * mask).astype(np.float32), np.where(mask, tone, 1.0).astype(np.float32)
+
+
 def _finish(g: _Grid, rng: np.random.Generator, env: str, base: np.ndarray, classes: np.ndarray,
             allowed: np.ndarray, lighting: Lighting, start: tuple[float, float, float],
             route: np.ndarray | None = None, route_offsets: tuple[float, ...] = (0.0,),
             water_level: float | None = None, extra_ground: np.ndarray | None = None) -> World:
     ground = base.astype(np.float32).copy()
+    cob = classes == cls("cobbles")
+    stone_h, stone_tone = _stones(g, rng, cob, 0.16, 0.06)
+    ground += stone_h
     veg = np.zeros(g.shape, np.float32)
     albedo = np.zeros((*g.shape, 3), np.float32)
     tone = g.noise(rng, 3.0, 3)  # shared large-scale tone variation
+    tufts = g.noise(rng, 0.12, 2)  # small-scale vegetation height variation
+    detail = np.zeros(g.shape, np.float32)
     for ci in np.unique(classes):
         t = TERRAINS[int(ci)]
         m = classes == ci
@@ -68,12 +93,15 @@ def _finish(g: _Grid, rng: np.random.Generator, env: str, base: np.ndarray, clas
             ground += (t.rough * rough) * mf
         if t.veg > 0:
             vm = blur(m.astype(np.float32), min(0.1, t.veg / 4), g.res)
-            veg += t.veg * vm * (0.75 + 0.25 * np.clip(rough, -1.5, 1.5) / 1.5)
+            veg += t.veg * vm * (0.8 + 0.2 * np.clip(tufts, -2.0, 2.0) / 2.0)
         grain = rng.standard_normal(int(m.sum())).astype(np.float32)
-        shade = 1.0 + t.color_var * (0.6 * tone[m] + 0.4 * rough[m]) + t.speckle * 0.5 * grain
+        shade = 1.0 + t.color_var * np.clip(0.6 * tone[m] + 0.4 * rough[m], -2.5, 2.5)
+        shade += t.speckle * 0.5 * np.clip(grain, -2.5, 2.5)
         col = np.asarray(t.color, np.float32) / 255.0
-        tint = 1.0 + 0.06 * np.stack([tone[m], -tone[m], 0.5 * rough[m]], axis=1)
-        albedo[m] = col * shade[:, None] * tint
+        tint = 1.0 + 0.025 * np.clip(np.stack([tone[m], -tone[m], 0.5 * rough[m]], axis=1), -2, 2)
+        albedo[m] = col * np.clip(shade, 0.3, 2.0)[:, None] * tint
+        detail[m] = DETAIL_AMPLITUDE[t.name]
+    albedo *= stone_tone[..., None]
     if extra_ground is not None:
         ground += extra_ground
     surface = ground + veg
@@ -92,7 +120,7 @@ def _finish(g: _Grid, rng: np.random.Generator, env: str, base: np.ndarray, clas
         env=env, resolution=g.res, origin=g.origin, ground=ground.astype(np.float32),
         surface=surface.astype(np.float32), classes=classes.astype(np.uint8),
         albedo=np.clip(albedo, 0, 1).astype(np.float32), allowed=allowed, lighting=lighting,
-        start=start, route=route, route_offsets=route_offsets,
+        start=start, route=route, route_offsets=route_offsets, detail=detail,
     )
 
 
@@ -125,7 +153,7 @@ def build_gravel(g: _Grid, rng: np.random.Generator) -> World:
     base = blur(base, 0.5, g.res) - 0.05
     classes = np.full(g.shape, cls("gravel"), np.uint8)
     classes[g.noise(rng, 7.0, 3) > 0.55] = cls("cobbles")
-    classes[(d > -3.0) & (d < 3.0)] = cls("wet_gravel")
+    classes[(d > -3.0) & (d < 5.0)] = cls("wet_gravel")
     lighting = Lighting(200.0, 35.0, (0.92, 0.94, 0.98), (0.42, 0.44, 0.50),
                         (120, 150, 185), (200, 208, 218), 50.0)
     allowed = d > 2.0

@@ -59,7 +59,7 @@ class SimOptions:
     odom_rate_std: float = 0.005  # rad/s
     world_size_m: float = 64.0
     workers: int = 0  # render processes; 0: min(2, cores)
-    compression: str = "zstd"
+    compression: str = "lz4"  # clouds barely compress; lz4 costs ~nothing to write or read
 
 
 @dataclass(frozen=True)
@@ -178,7 +178,7 @@ def record(
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
         with open(tmp_truth, "wb") as fh:
-            np.savez_compressed(fh, **world.truth_arrays(), **_truth_trajectory(traj),
+            np.savez(fh, **world.truth_arrays(), **_truth_trajectory(traj),
                                 k=spec.k, base_T_camera=spec.base_T_camera,
                                 epoch_ns=np.array(EPOCH_NS, np.int64))
         with McapBagWriter(out, overwrite=overwrite, compression=opts.compression) as bag:

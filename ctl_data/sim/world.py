@@ -20,6 +20,7 @@ import numpy as np
 from ctl_data.sim.terrain import CLASS_NAMES, TERRAINS
 
 _REMAP_COLS = 1024  # cv2.remap needs dst dims < 32767: sample in rows of this many points
+DETAIL_RES = 0.01  # m per texel of the tiling grain texture
 
 
 @dataclass(frozen=True)
@@ -59,10 +60,12 @@ class World:
     route: np.ndarray | None = None  # (K, 2) closed polyline the driver follows, or None: roam
     route_offsets: tuple[float, ...] = (0.0,)  # lateral offsets (m) the driver picks from
     margin: float = 6.0  # keep the robot this far from the world edge, m
-    lit: np.ndarray = field(init=False, repr=False)  # (H, W, 3) float32 colour with lighting
+    detail: np.ndarray | None = None  # (H, W) float32 amplitude of the fine grain texture
+    lit: np.ndarray = field(init=False, repr=False)  # (H, W, 4): lit colour + detail amplitude
 
     def __post_init__(self) -> None:
-        self.lit = bake_lighting(self)
+        amp = self.detail if self.detail is not None else np.zeros(self.shape, np.float32)
+        self.lit = np.concatenate([bake_lighting(self), amp[..., None]], axis=2)
 
     # -- geometry ------------------------------------------------------------------------------
     @property
@@ -117,7 +120,8 @@ class World:
         }
 
 
-def sample_cells(grid: np.ndarray, c: np.ndarray, r: np.ndarray) -> np.ndarray:
+def sample_cells(grid: np.ndarray, c: np.ndarray, r: np.ndarray,
+                 border: int = cv2.BORDER_REPLICATE) -> np.ndarray:
     """Bilinear lookup at fractional cells (float32 arrays of one shape) with cv2.remap."""
     shape = c.shape
     n = c.size
@@ -129,7 +133,7 @@ def sample_cells(grid: np.ndarray, c: np.ndarray, r: np.ndarray) -> np.ndarray:
     cm[n:] = 0.0
     rm[n:] = 0.0
     out = cv2.remap(grid, cm.reshape(rows, _REMAP_COLS), rm.reshape(rows, _REMAP_COLS),
-                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                    cv2.INTER_LINEAR, borderMode=border)
     tail = grid.shape[2:]
     return out.reshape((-1, *tail))[:n].reshape(shape + tail)
 
@@ -155,6 +159,19 @@ def bake_lighting(world: World) -> np.ndarray:
         sky = np.asarray(lt.sky_horizon, np.float32) / 255.0
         lit[water] = 0.45 * world.albedo[water] + 0.55 * sky * lt.exposure
     return np.clip(lit, 0.0, 1.0).astype(np.float32)
+
+
+def grain_texture(size: int = 256) -> np.ndarray:
+    """A seamless (tiling) grain texture in [-1, 1], 1 cm texels: pebbles, blades, specks."""
+    rng = np.random.default_rng(7)
+    out = np.zeros((size, size), np.float32)
+    for cells, amp in ((size // 8, 0.5), (size // 4, 0.35), (size, 0.25)):
+        g = rng.standard_normal((cells, cells)).astype(np.float32)
+        tiled = np.tile(g, (3, 3))
+        up = cv2.resize(tiled, (3 * size, 3 * size), interpolation=cv2.INTER_CUBIC)
+        out += amp * up[size : 2 * size, size : 2 * size]
+    out /= float(np.abs(out).max())
+    return out
 
 
 # -- procedural fields ---------------------------------------------------------------------------
