@@ -7,8 +7,8 @@
 Speed: ``Backbone.patch_tokens`` (resize + ImageNet normalisation + ViT) of random-vit (ViT-S/14
 with 4 registers, the FLOPs of dinov2_vits14_reg) at 224x308 on 640x360 RGB frames, with
 ``torch.set_num_threads(2)``, for batch sizes 1, 4 (the default visual.batch_size) and 8; best
-of 3 passes. The machine's load average is recorded beside it: other jobs on the same cores
-slow it down.
+of 3 passes, wall time and process CPU time (both threads). The machine's load average is
+recorded beside it: other jobs on the same cores slow the wall time down.
 
 Encoder: ``ctl-train encoder`` (library call) on the ``mixed`` simulated bag, random-vit
 backbone; held-out normalised MSE and fraction of variance explained.
@@ -70,13 +70,16 @@ def bench_speed(frames: int, threads: int) -> dict[str, Any]:
         bb = Backbone.from_config(VisualConfig(backbone="random-vit", num_threads=threads,
                                                batch_size=bs))
         bb.patch_tokens(imgs[:bs])  # warm-up
-        best = float("inf")
+        best, cpu = float("inf"), float("inf")
         for _ in range(3):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             bb.patch_tokens(imgs)
             best = min(best, time.perf_counter() - t0)
+            cpu = min(cpu, time.process_time() - c0)
         res[f"frames_per_s_batch{bs}"] = round(frames / best, 3)
-        print(f"speed: batch {bs}: {frames / best:.2f} frames/s", flush=True)
+        res[f"cpu_s_per_frame_batch{bs}"] = round(cpu / frames, 4)
+        print(f"speed: batch {bs}: {frames / best:.2f} frames/s (wall), {cpu / frames:.3f} CPU "
+              f"s/frame", flush=True)
     res["load_avg_after"] = list(os.getloadavg())
     return res
 
