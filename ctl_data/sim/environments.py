@@ -74,7 +74,8 @@ def _stones(g: _Grid, rng: np.random.Generator, mask: np.ndarray, spacing: float
 def _finish(g: _Grid, rng: np.random.Generator, env: str, base: np.ndarray, classes: np.ndarray,
             allowed: np.ndarray, lighting: Lighting, start: tuple[float, float, float],
             route: np.ndarray | None = None, route_offsets: tuple[float, ...] = (0.0,),
-            water_level: float | None = None, extra_ground: np.ndarray | None = None) -> World:
+            water_level: float | None = None, extra_ground: np.ndarray | None = None,
+            focus: tuple[str, ...] = ()) -> World:
     ground = base.astype(np.float32).copy()
     cob = classes == cls("cobbles")
     stone_h, stone_tone = _stones(g, rng, cob, 0.16, 0.06)
@@ -116,12 +117,29 @@ def _finish(g: _Grid, rng: np.random.Generator, env: str, base: np.ndarray, clas
     non_drive = np.isin(classes, [i for i, t in enumerate(TERRAINS) if not t.drivable])
     keep_off = cv2.dilate(non_drive.astype(np.uint8), np.ones((13, 13), np.uint8)).astype(bool)
     allowed = allowed & ~keep_off
+    start = _allowed_start(g, allowed, start)
     return World(
         env=env, resolution=g.res, origin=g.origin, ground=ground.astype(np.float32),
         surface=surface.astype(np.float32), classes=classes.astype(np.uint8),
         albedo=np.clip(albedo, 0, 1).astype(np.float32), allowed=allowed, lighting=lighting,
-        start=start, route=route, route_offsets=route_offsets, detail=detail,
+        start=start, route=route, route_offsets=route_offsets, detail=detail, focus=focus,
     )
+
+
+def _allowed_start(g: _Grid, allowed: np.ndarray,
+                   start: tuple[float, float, float]) -> tuple[float, float, float]:
+    """``start``, moved to the nearest allowed cell at least 8 m inside the edge if needed."""
+    inner = allowed.copy()
+    m = int(round(8.0 / g.res))
+    inner[:m] = inner[-m:] = False
+    inner[:, :m] = inner[:, -m:] = False
+    c = int(round((start[0] - g.origin[0]) / g.res))
+    r = int(round((start[1] - g.origin[1]) / g.res))
+    if inner[r, c] or not inner.any():
+        return start
+    rr, cc = np.nonzero(inner)
+    i = int(np.argmin((rr - r) ** 2 + (cc - c) ** 2))
+    return float(g.x[rr[i], cc[i]]), float(g.y[rr[i], cc[i]]), start[2]
 
 
 def _route_start(route: np.ndarray) -> tuple[float, float, float]:
@@ -157,8 +175,11 @@ def build_gravel(g: _Grid, rng: np.random.Generator) -> World:
     lighting = Lighting(200.0, 35.0, (0.92, 0.94, 0.98), (0.42, 0.44, 0.50),
                         (120, 150, 185), (200, 208, 218), 50.0)
     allowed = d > 2.0
-    start = (0.0, 4.0, float(rng.uniform(-np.pi, np.pi)))
-    return _finish(g, rng, "gravel", base, classes, allowed, lighting, start, water_level=0.0)
+    col = g.n // 2  # start 5 m up the bank from the water line, heading along the river
+    y0 = float(g.y[np.argmin(np.abs(d[:, col] - 5.0)), col])
+    start = (0.0, y0, float(rng.choice([0.0, np.pi])))
+    return _finish(g, rng, "gravel", base, classes, allowed, lighting, start, water_level=0.0,
+                   focus=("wet_gravel", "cobbles"))
 
 
 def build_sand(g: _Grid, rng: np.random.Generator) -> World:
@@ -180,7 +201,7 @@ def build_sand(g: _Grid, rng: np.random.Generator) -> World:
     start = (0.0, 0.0, float(rng.uniform(-np.pi, np.pi)))
     allowed = np.ones(g.shape, bool)
     return _finish(g, rng, "sand", base, classes, allowed, lighting, start,
-                   extra_ground=(ripple * soft).astype(np.float32))
+                   extra_ground=(ripple * soft).astype(np.float32), focus=("firm_sand",))
 
 
 def build_bikepath(g: _Grid, rng: np.random.Generator) -> World:
@@ -242,7 +263,8 @@ def build_forest(g: _Grid, rng: np.random.Generator) -> World:
                         (150, 175, 160), (120, 140, 120), 35.0, canopy=0.75, exposure=1.05)
     start = _route_start(route)
     return _finish(g, rng, "forest", base, classes, np.ones(g.shape, bool), lighting, start,
-                   extra_ground=np.clip(root_h, 0, 0.08).astype(np.float32))
+                   extra_ground=np.clip(root_h, 0, 0.08).astype(np.float32),
+                   focus=("roots", "dirt"))
 
 
 def build_mixed(g: _Grid, rng: np.random.Generator) -> World:

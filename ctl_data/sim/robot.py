@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ctl_data.sim.terrain import NOISE_STD, NOISE_TAU, XI_CLIP, traction_law
+from ctl_data.sim.terrain import CLASS_NAMES, NOISE_STD, NOISE_TAU, XI_CLIP, traction_law
 from ctl_data.sim.world import World
 
 WHEELS_DEFAULT = ((0.15, 0.20), (0.15, -0.20), (-0.15, 0.20), (-0.15, -0.20))
@@ -84,6 +84,13 @@ class Driver:
         self.goal_deadline = 0.0
         self.spin = 0.0  # turn-in-place rate while stopped (roam mode)
         self.route_i = 0
+        self._focus: list[tuple[np.ndarray, np.ndarray]] = []  # per focus class: cell x, y
+        for name in world.focus if world.route is None else ():
+            sub = (world.classes[::4, ::4] == CLASS_NAMES.index(name)) & world.allowed[::4, ::4]
+            rr, cc = np.nonzero(sub)
+            if len(rr):
+                self._focus.append((world.origin[0] + 4 * cc * world.resolution,
+                                    world.origin[1] + 4 * rr * world.resolution))
         if world.route is not None:
             d = np.hypot(world.route[:, 0] - world.start[0], world.route[:, 1] - world.start[1])
             self.route_i = int(np.argmin(d))
@@ -93,9 +100,16 @@ class Driver:
         x_lo, x_hi, y_lo, y_hi = self.world.extent
         m = self.world.margin + 2.0
         fallback = (0.0, 0.0)
+        focus = None
+        if self._focus and self.rng.uniform() < 0.4:
+            focus = self._focus[int(self.rng.integers(len(self._focus)))]
         for i in range(200):
-            gx = float(self.rng.uniform(x_lo + m, x_hi - m))
-            gy = float(self.rng.uniform(y_lo + m, y_hi - m))
+            if focus is not None:
+                j = int(self.rng.integers(len(focus[0])))
+                gx, gy = float(focus[0][j]), float(focus[1][j])
+            else:
+                gx = float(self.rng.uniform(x_lo + m, x_hi - m))
+                gy = float(self.rng.uniform(y_lo + m, y_hi - m))
             if self.world.allowed_at(gx, gy) and np.hypot(gx - x, gy - y) > 6.0:
                 ahead = abs(_wrap(float(np.arctan2(gy - y, gx - x)) - yaw)) < 1.75
                 if ahead or i > 100:
@@ -147,7 +161,8 @@ class Driver:
             w_des = 1.0 * err + self.wander
             if self.v_target == 0.0:
                 w_des = self.spin
-            if not self._free(x, y, yaw, 1.2) or not self._free(x, y, yaw, 2.5):
+            inside = self.world.allowed_at(x, y)  # outside (e.g. pushed off): just go to goal
+            if inside and (not self._free(x, y, yaw, 1.2) or not self._free(x, y, yaw, 2.5)):
                 left = self._free(x, y, yaw + 0.7, 2.0)
                 right = self._free(x, y, yaw - 0.7, 2.0)
                 w_des = 0.5 if (left and not right) or (left == right and err >= 0) else -0.5

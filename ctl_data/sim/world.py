@@ -61,6 +61,7 @@ class World:
     route_offsets: tuple[float, ...] = (0.0,)  # lateral offsets (m) the driver picks from
     margin: float = 6.0  # keep the robot this far from the world edge, m
     detail: np.ndarray | None = None  # (H, W) float32 amplitude of the fine grain texture
+    focus: tuple[str, ...] = ()  # classes the roaming driver picks a third of its goals on
     lit: np.ndarray = field(init=False, repr=False)  # (H, W, 4): lit colour + detail amplitude
 
     def __post_init__(self) -> None:
