@@ -15,6 +15,7 @@ import argparse
 import json
 import os
 import platform
+import statistics
 import sys
 import tempfile
 import time
@@ -56,8 +57,8 @@ def _epoch_loop(nets: LoopEnsemble, opts: list[torch.optim.Optimizer], x: torch.
             opt.step()
 
 
-def bench_ensemble(n: int = 3600, epochs: int = 10, members: int = 5, bs: int = 128
-                   ) -> dict[str, float]:
+def bench_ensemble(n: int = 3600, epochs: int = 5, members: int = 5, bs: int = 128,
+                   rounds: int = 5) -> dict[str, float]:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     x, y = torch.randn(n, 20), torch.randn(n, 2)
@@ -67,17 +68,24 @@ def bench_ensemble(n: int = 3600, epochs: int = 10, members: int = 5, bs: int = 
     opts = [torch.optim.Adam(net.parameters(), lr=1e-3, foreach=True) for net in loop.nets]
     _epoch_vectorised(vec, opt, x, y, bs)  # warm-up
     _epoch_loop(loop, opts, x, y, bs)
-    t0 = time.perf_counter()
-    for _ in range(epochs):
-        _epoch_vectorised(vec, opt, x, y, bs)
-    t_vec = (time.perf_counter() - t0) / epochs
-    t0 = time.perf_counter()
-    for _ in range(epochs):
-        _epoch_loop(loop, opts, x, y, bs)
-    t_loop = (time.perf_counter() - t0) / epochs
-    return {"samples": n, "members": members, "batch_size": bs, "epochs": epochs,
-            "threads": 1, "vectorised_s_per_epoch": round(t_vec, 5),
-            "loop_s_per_epoch": round(t_loop, 5), "ratio": round(t_loop / t_vec, 2)}
+    # interleaved rounds, so that load from other processes hits both sides alike
+    t_vec, t_loop = [], []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(epochs):
+            _epoch_vectorised(vec, opt, x, y, bs)
+        t_vec.append((time.perf_counter() - t0) / epochs)
+        t0 = time.perf_counter()
+        for _ in range(epochs):
+            _epoch_loop(loop, opts, x, y, bs)
+        t_loop.append((time.perf_counter() - t0) / epochs)
+    ratios = sorted(a / b for a, b in zip(t_loop, t_vec, strict=True))
+    return {"samples": n, "members": members, "batch_size": bs, "epochs_per_round": epochs,
+            "rounds": rounds, "threads": 1,
+            "vectorised_s_per_epoch": round(statistics.median(t_vec), 5),
+            "loop_s_per_epoch": round(statistics.median(t_loop), 5),
+            "ratio_median": round(statistics.median(ratios), 2),
+            "ratio_min": round(ratios[0], 2), "ratio_max": round(ratios[-1], 2)}
 
 
 def bench_quick_run(n: int, workers: int, seeds: int = 3) -> dict[str, float]:

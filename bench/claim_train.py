@@ -50,13 +50,17 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path("runs"))
     ap.add_argument("--n", type=int, default=4500, help="Samples per synthetic environment.")
+    ap.add_argument("--set", dest="overrides", action="append", default=[],
+                    help="train.key=value override (repeatable), e.g. a longer R budget.")
+    ap.add_argument("--tag", default="", help="Suffix of the results file (train_claim<TAG>.json).")
     args = ap.parse_args()
     data = args.data or make_synthetic_dataset(args.out / "synthetic-data", envs=5, n=args.n,
                                                seed=0)
     run_id = f"claim-{args.budget}-{time.strftime('%Y%m%d-%H%M%S')}"
     t0 = time.perf_counter()
     run_dir = run_continual(RunRequest(data, [f"d{i}" for i in range(1, 6)], list(METHODS),
-                                       list(range(args.seeds)), build_train_config(args.budget),
+                                       list(range(args.seeds)),
+                                       build_train_config(args.budget, args.overrides),
                                        out=args.out, run_id=run_id, workers=args.workers),
                             log=lambda _m: None)
     metrics = json.loads((run_dir / "metrics.json").read_text())
@@ -71,8 +75,10 @@ def main() -> None:
         "proposed_lowest_fm_d1_among_memory_free": min(free, key=lambda m: free[m]) == "proposed",
         "order_fm_d1": sorted(d1, key=lambda m: d1[m]),
     }
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+    result["overrides"] = args.overrides
+    dest = RESULTS.with_name(f"train_claim{args.tag}.json")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    dest.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
 
 
