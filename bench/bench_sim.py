@@ -3,8 +3,10 @@
     .venv/bin/python bench/bench_sim.py [--env park] [--duration 120] [--workers 0]
 
 Writes bench/results/sim.json: per environment the wall time, the real-time factor
-(simulated seconds / wall seconds; the target is >= 2 on the 2-core dev machine), the bag size and
-the mean cloud size. Also times the renderer alone (ms per frame, one process).
+(simulated seconds / wall seconds; the target is >= 2 on the 2-core dev machine), the CPU seconds
+of the main process and of the render workers (the dev machine is shared: the load average is
+recorded, and the CPU-bound factor on 2 free cores is derived from the CPU times), the bag size,
+and the renderer alone (ms per frame, one process).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import sys
 import tempfile
 import time
@@ -49,6 +52,12 @@ def render_ms(env: str, frames: int = 30) -> float:
     return (time.perf_counter() - t0) / frames * 1000
 
 
+def _cpu() -> tuple[float, float]:
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime, ch.ru_utime + ch.ru_stime
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--env", action="append", help="environment(s); default: park")
@@ -64,14 +73,24 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for env in envs:
             out = Path(tmp) / f"{env}.mcap"
+            load0 = os.getloadavg()[0]
+            c0 = _cpu()
             t0 = time.perf_counter()
             record(env, out, args.duration, seed=0, options=SimOptions(workers=args.workers))
             wall = time.perf_counter() - t0
+            c1 = _cpu()
+            main_cpu, worker_cpu = c1[0] - c0[0], c1[1] - c0[1]
             row = {
                 "env": env,
                 "sim_seconds": args.duration,
                 "wall_seconds": round(wall, 2),
                 "real_time_factor": round(args.duration / wall, 2),
+                "main_process_cpu_s": round(main_cpu, 2),
+                "render_workers_cpu_s": round(worker_cpu, 2),
+                # what 2 free cores would give: the busier of main process / half the total
+                "real_time_factor_2_free_cores": round(
+                    args.duration / max(main_cpu, (main_cpu + worker_cpu) / 2), 2),
+                "load_average_at_start": round(load0, 2),
                 "bag_mb": round(out.stat().st_size / 1e6, 1),
                 "render_ms_per_frame_1proc": round(render_ms(env), 1),
             }
