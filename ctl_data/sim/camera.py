@@ -89,7 +89,8 @@ class CameraSpec:
     fine_ratio: float = 1.03  # of the fine pass
     fine_start: float = 0.85  # fine rays start at this fraction of the nearest coarse depth
     cloud_max_range: float = 10.0  # m, optical z
-    cloud_stride: int = 2  # cloud from every ray with (i + j) % stride == 0
+    cloud_stride: int = 2  # cloud from every ray with (i + j) % stride == 0 ...
+    cloud_max_points: int = 20000  # ... thinned evenly (in image order) to at most this many
     depth_noise_c: float = 0.003  # sigma_z = sigma0 + c * z^2
     depth_noise_0: float = 0.002
     jpeg_quality: int = 88
@@ -281,6 +282,13 @@ class Renderer:
             rgb = small
         ii, jj = np.indices(depth.shape)
         sel = ((ii + jj) % sp.cloud_stride == 0) & (depth <= sp.cloud_max_range)
+        n_sel = int(sel.sum())
+        if n_sel > sp.cloud_max_points:
+            flat = np.flatnonzero(sel)
+            keep = flat[np.linspace(0, n_sel - 1, sp.cloud_max_points).astype(np.int64)]
+            sel = np.zeros(sel.size, bool)
+            sel[keep] = True
+            sel = sel.reshape(depth.shape)
         z = depth[sel]
         if noise:
             rng = rng if rng is not None else np.random.default_rng(0)

@@ -26,6 +26,7 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -178,9 +179,10 @@ def record(
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
         with open(tmp_truth, "wb") as fh:
-            np.savez(fh, **world.truth_arrays(), **_truth_trajectory(traj),
-                                k=spec.k, base_T_camera=spec.base_T_camera,
-                                epoch_ns=np.array(EPOCH_NS, np.int64))
+            arrays: dict[str, Any] = {
+                **world.truth_arrays(), **_truth_trajectory(traj), "k": spec.k,
+                "base_T_camera": spec.base_T_camera, "epoch_ns": np.array(EPOCH_NS, np.int64)}
+            np.savez(fh, **arrays)
         with McapBagWriter(out, overwrite=overwrite, compression=opts.compression) as bag:
             _write_messages(bag, world, traj, opts, tp, seed, env_id)
             os.replace(tmp_truth, sidecar)

@@ -71,7 +71,8 @@ class World:
     # -- geometry ------------------------------------------------------------------------------
     @property
     def shape(self) -> tuple[int, int]:
-        return self.ground.shape  # type: ignore[return-value]
+        h, w = self.ground.shape
+        return int(h), int(w)
 
     @property
     def extent(self) -> tuple[float, float, float, float]:
