@@ -333,12 +333,12 @@ def _simulate(tmp: Path, name: str, env: str, seed: int, seconds: int = 6) -> Pa
 def test_end_to_end_simulate_extract_build_read(tmp_path):
     """simulate -> build-dataset (extracts the bags) -> read; geometry only (no encoder)."""
     _simulate(tmp_path, "park_01", "park", 0)
-    gravel = _simulate(tmp_path, "gravel_01", "gravel", 2)
+    bike = _simulate(tmp_path, "bikepath_01", "bikepath", 1, seconds=8)
     out = tmp_path / "datasets" / "sim"
     geometry_only = ["--set", "topics.image=null", "--set", "contacts.layers=[geo_trav]",
                      "--set", "dataset.block_seconds=1", "--set", "dataset.guard_seconds=0.2"]
     args = ["build-dataset", "--out", str(out), "-q", *geometry_only,
-            f"d1={tmp_path}/bags/park_*.mcap", f"d2={gravel}"]
+            f"d1={tmp_path}/bags/park_*.mcap", f"d2={bike}"]
     r = CliRunner().invoke(data_app, args)
     assert r.exit_code == 0, r.output
     card = open_dataset(out).card
@@ -348,7 +348,7 @@ def test_end_to_end_simulate_extract_build_read(tmp_path):
     assert card["backbone"] is None and "features_absent" in card
     assert [b["bag_id"] for b in card["envs"]["d1"]["bags"]] == ["park_01"]
     work = tmp_path / "datasets" / "_extracted" / "sim"
-    assert sorted(p.name for p in work.iterdir()) == ["gravel_01", "park_01"]
+    assert sorted(p.name for p in work.iterdir()) == ["bikepath_01", "park_01"]
     import duckdb
 
     n = duckdb.sql(f"SELECT count(*) FROM read_parquet('{out}/**/*.parquet', "
@@ -368,5 +368,5 @@ def test_end_to_end_simulate_extract_build_read(tmp_path):
     # a bag already extracted with another pipeline, mixed in as a folder: refused
     r = CliRunner().invoke(data_app, ["build-dataset", "--out", str(tmp_path / "x"), "-q",
                                       *geometry_only, "--set", "contacts.window=3",
-                                      f"d1={work / 'park_01'}", f"d2={work / 'gravel_01'}"])
+                                      f"d1={work / 'park_01'}", f"d2={work / 'bikepath_01'}"])
     assert r.exit_code == 1 and "but --pipeline gives" in r.output

@@ -45,14 +45,14 @@ VARIANCE_COLUMNS = ["xi_x_var", "xi_z_var"]
 
 
 def extraction_hash(pipeline: dict[str, Any]) -> str:
-    """Hash of a pipeline without its ``dataset`` section: what the samples depend on."""
+    """Hash of a pipeline without ``dataset`` and ``name``: what the samples depend on."""
     import hashlib
 
     try:  # fill defaults of keys added since the folder was written
         pipeline = pipeline_from_dict(pipeline).to_dict()
     except ConfigError:
         pass
-    d = {k: v for k, v in pipeline.items() if k != "dataset"}
+    d = {k: v for k, v in pipeline.items() if k not in ("dataset", "name")}
     text = json.dumps(d, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -86,7 +86,8 @@ class _Folder:
 
 
 def _differing(a: dict[str, Any], b: dict[str, Any]) -> str:
-    keys = sorted(k for k in set(a) | set(b) if k != "dataset" and a.get(k) != b.get(k))
+    keys = sorted(k for k in set(a) | set(b) if k not in ("dataset", "name")
+                  and a.get(k) != b.get(k))
     return f" (differing sections: {', '.join(keys)})" if keys else ""
 
 
