@@ -75,8 +75,10 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "dataset.json"))
     args = ap.parse_args()
     t0 = time.perf_counter()
+    fresh_bags = not all((DATA / "bags" / f"{e}_{args.duration:g}s_seed0.mcap").exists()
+                         for e in ENVS)
     bags = simulate(args.duration)
-    sim_s = time.perf_counter() - t0
+    sim_s = time.perf_counter() - t0 if fresh_bags else None
     sets = (["--set", f"visual.encoder={args.visual}"] if args.visual else
             ["--set", "topics.image=null", "--set", "contacts.layers=[geo_trav]"])
     env_args = [f"d{i + 1}={b}" for i, b in enumerate(bags)]
@@ -108,7 +110,7 @@ def main() -> None:
                 f"({'with' if args.visual else 'without'} the visual stage)",
         "bags": [str(b.relative_to(ROOT)) for b in bags],
         "bag_mb": [round(b.stat().st_size / 1e6, 1) for b in bags],
-        "simulate_s": round(sim_s, 1),
+        "simulate_s": round(sim_s, 1) if sim_s is not None else "bags cached",
         "runs": runs,
         "speedup_workers_2": round(w1 / w2, 2),
         "note": "wall times depend on what else runs on the machine: compare cores_used and "

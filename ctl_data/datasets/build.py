@@ -196,6 +196,9 @@ def build_dataset(
     say = log or (lambda _m: None)
     _prepare_target(out, overwrite)  # before any work: fail fast
     sources = resolve_sources(envs)
+    given = [_Folder(s.path) for ss in sources.values() for s in ss if s.kind == "extracted"]
+    if given:  # refuse mixed pipelines before extracting anything
+        _check_pipelines(given, cfg)
     work_dir = Path(work) if work is not None else out.parent / "_extracted" / out.name
     paths = extracted_folders(sources, cfg, work_dir, workers=workers, progress=progress, log=log)
     folders = {env: [_Folder(p) for p in ps] for env, ps in paths.items()}
