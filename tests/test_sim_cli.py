@@ -78,3 +78,12 @@ def test_unknown_set_key(tmp_path):
     r = _run("--out", str(tmp_path / "a.mcap"), "--duration", "1", "--set", "robot.wheels=1")
     assert r.exit_code == 1
     assert re.search(r"unknown key 'robot\.wheels'", _error_line(r))
+
+
+def test_existing_truth_sidecar_needs_overwrite(tmp_path):
+    out = tmp_path / "gravel.mcap"
+    (tmp_path / "gravel.mcap.truth.npz").write_bytes(b"old truth")
+    r = _run("--env", "gravel", "--duration", "1", "--out", str(out))
+    assert r.exit_code == 1
+    assert re.search(r"gravel\.mcap\.truth\.npz: already exists \(use --overwrite", _error_line(r))
+    assert not out.exists()

@@ -73,7 +73,7 @@ def _serve(inp: BinaryIO, out: BinaryIO) -> None:
 def main(argv: Any = None) -> None:
     try:
         _serve(sys.stdin.buffer, sys.stdout.buffer)
-    except BrokenPipeError:  # parent stopped reading (error or Ctrl-C there)
+    except (BrokenPipeError, KeyboardInterrupt):  # parent stopped reading (error or Ctrl-C)
         pass
 
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from ctl_data.bags.writer import McapBagWriter, check_output
 from ctl_data.config import PipelineConfig
-from ctl_data.errors import ConfigError
+from ctl_data.errors import BagError, ConfigError
 from ctl_data.sim.camera import CameraSpec, Frame, Renderer, encode_jpeg, pose_matrix
 from ctl_data.sim.environments import ENVIRONMENTS, build_world, check_env
 from ctl_data.sim.messages import MessageFactory
@@ -169,7 +169,7 @@ def record(
     out = check_output(out, overwrite)
     sidecar = truth_path(out)
     if sidecar.exists() and not overwrite:
-        raise ConfigError(f"{sidecar}: already exists (use --overwrite to replace it)")
+        raise BagError(f"{sidecar}: already exists (use --overwrite to replace it)")
     env_id = ENVIRONMENTS.index(env)
     world = build_world(env, seed, size_m=opts.world_size_m)
     traj = simulate_motion(world, opts.robot, duration, seed * 1000 + env_id,
@@ -249,5 +249,7 @@ def record_all(out_dir: str | Path, duration: float, seed: int = 0, overwrite: b
     outs = [d / f"{e}.mcap" for e in ENVIRONMENTS]
     for p in outs:
         check_output(p, overwrite)
+        if truth_path(p).exists() and not overwrite:
+            raise BagError(f"{truth_path(p)}: already exists (use --overwrite to replace it)")
     return [record(e, p, duration, seed, overwrite, options, topics)
             for e, p in zip(ENVIRONMENTS, outs, strict=True)]
