@@ -217,7 +217,7 @@ def build_dataset_cmd(
                          log=None if quiet else typer.echo)
     total = sum(e["samples_total"] for e in card["envs"].values())
     typer.echo(f"{out}: {len(card['envs'])} environment(s), {total} samples "
-               f"(split {card['split']['split']}); card: {out / 'card.json'}")
+               f"(split {card['split']['split']}); card: {out / '_card.json'}")
 
 
 @data_app.command("show-map")
@@ -288,7 +288,7 @@ TrainSetOpt = Annotated[
 @train_app.command()
 @domain_errors
 def continual(
-    data: Annotated[Path, typer.Option("--data", help="Dataset folder (card.json, env=*/split=*).")],
+    data: Annotated[Path, typer.Option("--data", help="Dataset folder (_card.json, env=*/split=*).")],
     seq: Annotated[str, typer.Option("--seq", help="Environments in order: d1..d5 or d1,d3,d5.")],
     method: Annotated[
         str | None,

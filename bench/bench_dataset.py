@@ -93,7 +93,7 @@ def main() -> None:
         wall, cpu = _ctl(["build-dataset", "--pipeline", "sim", *sets, "--out", str(out),
                      "--work", str(work), "--workers", str(workers), "--overwrite", "-q",
                      *env_args])
-        card = json.loads((out / "card.json").read_text())
+        card = json.loads((out / "_card.json").read_text())
         runs[name] = {
             "wall_s": round(wall, 2),
             "cpu_s": round(cpu, 2),

@@ -74,8 +74,7 @@ def folders(tmp_path):
 def read_all(out: Path) -> pa.Table:
     import pyarrow.dataset as pads
 
-    return pads.dataset(str(out), format="parquet", partitioning="hive",
-                        ignore_prefixes=[".", "_", "card.json", "pipeline.yaml"]).to_table()
+    return pads.dataset(str(out), format="parquet", partitioning="hive").to_table()
 
 
 def test_build_layout_card_and_readers(tmp_path, folders):
@@ -85,7 +84,7 @@ def test_build_layout_card_and_readers(tmp_path, folders):
     for env in ("d1", "d2"):
         for split in ("train", "val", "test"):
             assert (out / f"env={env}" / f"split={split}" / "part-0.parquet").exists()
-    on_disk = json.loads((out / "card.json").read_text())
+    on_disk = json.loads((out / "_card.json").read_text())
     assert on_disk == json.loads(json.dumps(card))
     assert list(on_disk["envs"]) == ["d1", "d2"]
     assert on_disk["phi_columns"][0] == "phi_fl_geo_trav" and len(on_disk["phi_columns"]) == 16
@@ -102,7 +101,7 @@ def test_build_layout_card_and_readers(tmp_path, folders):
     f = d1["features"]["phi_fl_geo_trav"]
     assert set(f) == {"mean", "std", "min", "max"} and f["min"] <= f["mean"] <= f["max"]
     # the trainer's pipeline.yaml
-    assert load_pipeline(out / "pipeline.yaml").robot.v_limits == cfg.robot.v_limits
+    assert load_pipeline(out / "_pipeline.yaml").robot.v_limits == cfg.robot.v_limits
     # pyarrow.dataset, pandas and DuckDB read it unchanged
     table = read_all(out)
     total = sum(e["samples_total"] for e in on_disk["envs"].values())
@@ -110,7 +109,7 @@ def test_build_layout_card_and_readers(tmp_path, folders):
         table.column_names)
     import pandas as pd
 
-    df = pd.read_parquet(out, ignore_prefixes=[".", "_", "card.json", "pipeline.yaml"])
+    df = pd.read_parquet(out)
     assert len(df) == total and set(df["env"].astype(str)) == {"d1", "d2"}
     df1 = pd.read_parquet(out / "env=d1")
     assert len(df1) == d1["samples_total"] and set(df1["split"].astype(str)) <= {
@@ -196,7 +195,7 @@ def test_existing_dataset_refused_then_overwritten(tmp_path, folders):
     assert list(card["envs"]) == ["d9"] and not (out / "env=d1").exists()
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "x.txt").write_text("x")
-    with pytest.raises(DatasetError, match=r"junk: exists and is not a dataset \(no card.json\)"):
+    with pytest.raises(DatasetError, match=r"junk: exists and is not a dataset \(no _card.json\)"):
         build_dataset(tmp_path / "junk", folders, cfg)
 
 
@@ -275,17 +274,17 @@ def test_envs_yaml(tmp_path, folders):
 def test_readers_refuse_unknown_major_version(tmp_path, folders):
     out = tmp_path / "ds"
     build_dataset(out, folders, PipelineConfig())
-    card = json.loads((out / "card.json").read_text())
-    (out / "card.json").write_text(json.dumps({**card, "format_version": "2.0"}))
+    card = json.loads((out / "_card.json").read_text())
+    (out / "_card.json").write_text(json.dumps({**card, "format_version": "2.0"}))
     with pytest.raises(DatasetError, match=r"dataset format v2.0, this ctl reads v1.0; rebuild"):
         open_dataset(out)
-    (out / "card.json").write_text(json.dumps({**card, "format_version": "1.7"}))
+    (out / "_card.json").write_text(json.dumps({**card, "format_version": "1.7"}))
     with pytest.warns(UserWarning, match=r"dataset format v1.7 differs from v1.0 \(minor\)"):
         open_dataset(out)
-    (out / "card.json").write_text(json.dumps({**card, "schema_version": "3.1"}))
+    (out / "_card.json").write_text(json.dumps({**card, "schema_version": "3.1"}))
     with pytest.raises(DatasetError, match=r"samples schema v3.1, this ctl reads v1.0.*rebuild"):
         open_dataset(out)
-    (out / "card.json").write_text(json.dumps(card))
+    (out / "_card.json").write_text(json.dumps(card))
     part = out / "env=d1" / "split=val" / "part-0.parquet"
     t = pq.read_table(part)
     pq.write_table(t.replace_schema_metadata({**t.schema.metadata,
@@ -308,7 +307,7 @@ def test_cli_build_dataset_from_folders(tmp_path, folders):
             "d1=" + ",".join(str(f) for f in folders["d1"]), f"d2={folders['d2'][0]}"]
     r = CliRunner().invoke(data_app, args)
     assert r.exit_code == 0, r.output
-    assert "2 environment(s)" in r.output and (out / "card.json").exists()
+    assert "2 environment(s)" in r.output and (out / "_card.json").exists()
     r = CliRunner().invoke(data_app, args)
     assert r.exit_code == 1 and "error: " in r.output and "pass --overwrite" in r.output
     r = CliRunner().invoke(data_app, ["build-dataset", "--out", str(out), "d1"])
@@ -319,7 +318,7 @@ def test_cli_build_dataset_from_folders(tmp_path, folders):
                                       "--pipeline", str(pipe), "--envs", str(envs),
                                       "--set", "dataset.split=random"])
     assert r.exit_code == 0, r.output
-    assert list(json.loads((tmp_path / "y" / "card.json").read_text())["envs"]) == ["d3"]
+    assert list(json.loads((tmp_path / "y" / "_card.json").read_text())["envs"]) == ["d3"]
 
 
 def _simulate(tmp: Path, name: str, env: str, seed: int, seconds: int = 6) -> Path:

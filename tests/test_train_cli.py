@@ -115,9 +115,9 @@ def test_from_checkpoint_and_its_refusals(run: Path, data: Path, tmp_path: Path)
     assert res.exit_code == 1 and "method: checkpoint is 'proposed'" in res.output
     other = tmp_path / "other"
     shutil.copytree(data, other)
-    card = json.loads((other / "card.json").read_text())
+    card = json.loads((other / "_card.json").read_text())
     card["phi_columns"] = card["phi_columns"][:-1]
-    (other / "card.json").write_text(json.dumps(card))
+    (other / "_card.json").write_text(json.dumps(card))
     res = invoke("continual", "--data", other, "--seq", "d3", "--from", ck, "--out", tmp_path,
                  *TINY)
     assert res.exit_code == 1 and "phi_columns: checkpoint has 16" in res.output
@@ -177,7 +177,7 @@ def test_bad_input(run: Path, data: Path, tmp_path: Path) -> None:
 def test_workers_and_limits_fallback(data: Path, tmp_path: Path) -> None:
     nopipe = tmp_path / "nopipe"
     shutil.copytree(data, nopipe)
-    (nopipe / "pipeline.yaml").unlink()
+    (nopipe / "_pipeline.yaml").unlink()
     res = invoke("continual", "--data", nopipe, "--seq", "d1..d2", "--method", "proposed,wvn",
                  "--seeds", "1", "--workers", "2", "--out", tmp_path, "--run-id", "w", *TINY)
     assert res.exit_code == 0, res.output

@@ -3,8 +3,10 @@
 Layout of ``datasets/NAME/``::
 
     env=<name>/split=<train|val|test>/part-0.parquet   rows of schema ``samples``
-    pipeline.yaml                                     the resolved pipeline (robot limits, ...)
-    card.json                                         written last: the dataset is complete
+    _pipeline.yaml                                    the resolved pipeline (robot limits, ...)
+    _card.json                                        written last: the dataset is complete
+
+(The side files start with ``_`` so that Hive-aware readers skip them: the root reads unchanged.)
 
 The dataset is built in a temporary folder beside the target and renamed into place, so a
 reader never sees half a dataset; an existing dataset (a folder with a card) is refused unless
@@ -35,7 +37,7 @@ from ctl_data.datasets.inputs import (
     extracted_folders,
     resolve_sources,
 )
-from ctl_data.datasets.read import CARD_FORMAT, CARD_VERSION
+from ctl_data.datasets.read import CARD_FILE, CARD_FORMAT, CARD_VERSION, PIPELINE_FILE
 from ctl_data.datasets.splits import SPLITS, assign_splits
 from ctl_data.errors import ConfigError, DatasetError
 from ctl_data.tables import atomic_write_json, read_table, schema_version, write_table
@@ -164,8 +166,8 @@ def _prepare_target(out: Path, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise DatasetError(f"{out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()):
-        if not (out / "card.json").exists():
-            raise DatasetError(f"{out}: exists and is not a dataset (no card.json); choose "
+        if not (out / CARD_FILE).exists():
+            raise DatasetError(f"{out}: exists and is not a dataset (no {CARD_FILE}); choose "
                                "another --out or remove it")
         if not overwrite:
             raise DatasetError(f"{out}: dataset exists; pass --overwrite to replace it")
@@ -271,7 +273,7 @@ def build_dataset(
         "schema_version": schema_version("samples"),
         "ctl_version": __version__,
         "name": out.name,
-        "pipeline": "pipeline.yaml",
+        "pipeline": PIPELINE_FILE,
         "pipeline_name": resolved.name,
         "pipeline_hash": resolved.hash(),
         "extraction_hash": ext_hash,
@@ -311,10 +313,10 @@ def _write(out: Path, tables: dict[str, pa.Table], card: dict[str, Any],
                                         "pipeline_hash": card["pipeline_hash"],
                                         "phi_columns": phi_cols, "v_columns": v_cols},
                             extra_fields=extra)
-        (tmp / "pipeline.yaml").write_text(
+        (tmp / PIPELINE_FILE).write_text(
             f"# Resolved pipeline of dataset {out.name} (hash {card['pipeline_hash']}).\n"
             + yaml.safe_dump(resolved.to_dict(), sort_keys=False))
-        atomic_write_json(tmp / "card.json", card)  # last: marks the dataset complete
+        atomic_write_json(tmp / CARD_FILE, card)  # last: marks the dataset complete
         _swap_into_place(tmp, out)
     except BaseException:  # Ctrl-C included: leave no temporary folder behind
         shutil.rmtree(tmp, ignore_errors=True)

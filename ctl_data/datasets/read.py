@@ -3,14 +3,12 @@
 The files are plain Hive-partitioned Parquet, readable without ctl::
 
     duckdb: SELECT * FROM read_parquet('datasets/NAME/**/*.parquet', hive_partitioning=true)
-    pandas.read_parquet("datasets/NAME/env=d1")              # one environment, column split
-    pyarrow.dataset.dataset("datasets/NAME", format="parquet", partitioning="hive",
-                            ignore_prefixes=[".", "_", "card.json", "pipeline.yaml"])
-    pandas.read_parquet("datasets/NAME", ignore_prefixes=[...the same...])
+    pandas.read_parquet("datasets/NAME")                     # columns env and split added
+    pyarrow.dataset.dataset("datasets/NAME", format="parquet", partitioning="hive")
 
-(pyarrow and pandas, given the dataset root, try every file in it as Parquet; the side files
-``card.json`` and ``pipeline.yaml`` sit at the root because the trainer reads them there, so
-those readers are told to skip them: ``ignore_prefixes`` above, or ``exclude_invalid_files``.)
+The side files at the root, ``_card.json`` and ``_pipeline.yaml``, start with an underscore
+(the Hadoop ``_SUCCESS`` / ``_metadata`` convention), so every Hive-aware reader skips them and
+the root reads unchanged.
 
 These readers add the checks: the card's format version and the samples schema version (an
 unknown major version is refused with what to do; a minor difference warns), known environments
@@ -37,8 +35,10 @@ from ctl_data.tables import check_version
 CARD_FORMAT = "ctl-dataset"
 CARD_VERSION = "1.0"
 SPLITS = ("train", "val", "test")
-SIDE_FILES = ["card.json", "pipeline.yaml"]
-IGNORE_PREFIXES = [".", "_", *SIDE_FILES]
+CARD_FILE = "_card.json"
+PIPELINE_FILE = "_pipeline.yaml"
+SIDE_FILES = [CARD_FILE, PIPELINE_FILE]
+IGNORE_PREFIXES = [".", "_"]
 
 
 @dataclass
@@ -85,9 +85,9 @@ def _check_card_version(found: str, where: str) -> None:
 
 
 def open_dataset(path: str | Path) -> Dataset:
-    """Read and check ``card.json``; refuse an unknown major version."""
+    """Read and check ``_card.json``; refuse an unknown major version."""
     root = Path(path)
-    card_path = root / "card.json"
+    card_path = root / CARD_FILE
     try:
         card = json.loads(card_path.read_text())
     except FileNotFoundError as err:

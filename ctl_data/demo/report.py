@@ -116,7 +116,7 @@ def write_report(out: Path, envs: list[str], bags: Path, work: Path, data: Path,
 
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
-    card = json.loads((data / "card.json").read_text())
+    card = json.loads((data / "_card.json").read_text())
     trainer, summary = _trainer_section(run_dir, figures)
     md = ["# ctl demo: continual traversability learning on five simulated environments", ""]
     md += ["<!-- summary -->", *(summary or ["(the trainer wrote no summary)"]), "", ""]

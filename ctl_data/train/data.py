@@ -1,8 +1,9 @@
 """Reading datasets for training, and a seeded generator of small synthetic ones for tests.
 
 A dataset folder holds Hive-partitioned Parquet ``env=<name>/split=<train|val|test>/*.parquet``,
-a ``card.json`` (keys ``phi_columns``, ``v_columns``, ``label_columns`` and ``envs``: a dict keyed
-by environment name) and usually the ``pipeline.yaml`` it was built with (robot velocity limits).
+a ``_card.json`` (keys ``phi_columns``, ``v_columns``, ``label_columns`` and ``envs``: a dict
+keyed by environment name) and usually the ``_pipeline.yaml`` it was built with (robot velocity
+limits). The names come from :mod:`ctl_data.datasets.read` (``CARD_FILE``, ``PIPELINE_FILE``).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
 from ctl_data.config import REPO_ROOT, PipelineConfig, load_pipeline
+from ctl_data.datasets.read import CARD_FILE, PIPELINE_FILE
 from ctl_data.errors import ConfigError, DatasetError
 
 SPLITS = ("train", "val", "test")
@@ -48,7 +50,7 @@ class Card:
 
 
 def load_card(data_dir: str | Path) -> Card:
-    path = Path(data_dir) / "card.json"
+    path = Path(data_dir) / CARD_FILE
     try:
         raw = json.loads(path.read_text())
     except FileNotFoundError as err:
@@ -156,12 +158,12 @@ def velocity_limits(data_dir: str | Path, card: Card, v_train: np.ndarray
     """Per v column (low, high) in raw units, and where they came from.
 
     Forward-speed columns (vx, v_cmd) take robot.v_limits, yaw-rate columns (wz, w_cmd)
-    robot.w_limits, from the dataset's pipeline.yaml; without one, or for a column of neither
+    robot.w_limits, from the dataset's _pipeline.yaml; without one, or for a column of neither
     kind, the training data's min/max is used and the source says so."""
     low, high = v_train.min(0).astype(np.float32), v_train.max(0).astype(np.float32)
-    pipe_path = Path(data_dir) / "pipeline.yaml"
+    pipe_path = Path(data_dir) / PIPELINE_FILE
     if not pipe_path.exists():
-        return low, high, "data min/max of d1 (no pipeline.yaml in the dataset)"
+        return low, high, f"data min/max of d1 (no {PIPELINE_FILE} in the dataset)"
     try:
         robot = load_pipeline(pipe_path).robot
     except ConfigError as err:
@@ -221,8 +223,8 @@ def _env_samples(rng: np.random.Generator, law: dict[str, Any], n: int,
 def make_synthetic_dataset(out_dir: str | Path, envs: int = 5, n: int = 1000, seed: int = 0,
                            pipeline: bool = True) -> Path:
     """Write a dataset with the trainer's layout: ``envs`` environments of ``n`` samples each
-    (80/10/10 split), distinct feature distributions and traction laws, card.json and (unless
-    ``pipeline=False``) pipeline.yaml copied from pipelines/sim.yaml or the defaults."""
+    (80/10/10 split), distinct feature distributions and traction laws, _card.json and (unless
+    ``pipeline=False``) _pipeline.yaml copied from pipelines/sim.yaml or the defaults."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
@@ -254,10 +256,10 @@ def make_synthetic_dataset(out_dir: str | Path, envs: int = 5, n: int = 1000, se
         card_envs[name] = {"samples": counts, "synthetic": True}
     card = {"name": "synthetic", "seed": seed, "phi_columns": phi_cols, "v_columns": V_COLUMNS,
             "label_columns": LABEL_COLUMNS, "envs": card_envs}
-    tmp = out / "card.json.tmp"
+    tmp = out / f"{CARD_FILE}.tmp"
     tmp.write_text(json.dumps(card, indent=2))
-    os.replace(tmp, out / "card.json")
+    os.replace(tmp, out / CARD_FILE)
     if pipeline:
-        (out / "pipeline.yaml").write_text(sim.read_text() if sim.exists()
+        (out / PIPELINE_FILE).write_text(sim.read_text() if sim.exists()
                                            else json.dumps(cfg.to_dict(), indent=2))
     return out
