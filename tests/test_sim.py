@@ -206,3 +206,20 @@ def test_same_arguments_same_bytes(tmp_path):
     c = record("sand", tmp_path / "c.mcap", 4.0, seed=6, options=opts)
     h = [hashlib.sha256(p.read_bytes()).hexdigest() for p in (a, b, c)]
     assert h[0] == h[1] != h[2]
+
+
+def test_cloud_is_registered_to_the_image(bag):
+    """Cloud points project (CameraInfo) onto pixels of the same-stamp image with their colour."""
+    from ctl_data.bags.decode import image_rgb
+
+    _, _, msgs, _ = bag
+    cam = camera_info(msgs["/camera/color/camera_info"][0][1])
+    images = dict(msgs["/camera/color/image_raw/compressed"])
+    for ns, msg in msgs["/camera/depth/color/points"][::20]:
+        cloud = pointcloud2(msg)
+        img = image_rgb(images[ns], "sensor_msgs/msg/CompressedImage")
+        u, v, ok = cam.project(cloud.xyz.astype(np.float64))
+        assert ok.mean() > 0.99
+        px = img[np.rint(v[ok]).astype(int), np.rint(u[ok]).astype(int)].astype(int)
+        diff = np.abs(px - cloud.rgb[ok].astype(int)).mean(axis=1)
+        assert np.median(diff) < 12, np.median(diff)
