@@ -229,6 +229,9 @@ class _Pass:
         self.pending: list[tuple[int, int, dec.Cloud]] = []  # heap by stamp
         self.images: deque[tuple[int, str, Any]] = deque(maxlen=IMAGE_BUFFER)
         self.period_ns = int(1e9 / cfg.snapshots.rate_hz)
+        # images through the backbone at visual.rate_hz (small slack for stamp jitter)
+        self.image_period_ns = int(0.9e9 / cfg.visual.rate_hz)
+        self.last_image_ns = -(2**62)
         self.next_snap: int | None = None
         self.counts = {"clouds": 0, "clouds_before_odom": 0, "clouds_after_odom": 0,
                        "images": 0, "images_failed": 0, "clouds_with_image": 0, "snapshots": 0}
@@ -319,13 +322,15 @@ class _Pass:
         odom_T_base = self.track.at(cloud.stamp_ns)
         base_T_sensor = self.tf.lookup(self.cfg.frames.base, cloud.frame_id)
         image = None
-        if self.plan.visual and self.images:
+        due = cloud.stamp_ns - self.last_image_ns >= self.image_period_ns
+        if self.plan.visual and self.images and due:
             stamp, msgtype, msg = min(self.images, key=lambda im: abs(im[0] - cloud.stamp_ns))
             if abs(stamp - cloud.stamp_ns) <= IMAGE_PAIRING_NS:
                 self.counts["images"] += 1
                 try:
                     image = dec.image_rgb(msg, msgtype)
                     self.counts["clouds_with_image"] += 1
+                    self.last_image_ns = cloud.stamp_ns
                 except MessageError:
                     self.counts["images_failed"] += 1
         self.mapper.add_cloud(
