@@ -226,6 +226,10 @@ class VisualConfig(_Section):
     fusion: Literal["exponential", "mean"] = Field("exponential", description="Cell fusion.")
     alpha: float = Field(0.3, gt=0, le=1, description="Weight of a new latent (exponential).")
     seed: int = Field(0, description="Seed of the random-vit backbone.")
+    rate_hz: float = Field(
+        2.0, gt=0, description="Images per second through the backbone (the clouds in between "
+        "update the elevation only); at 1 m/s, 2 Hz still sees every cell several times."
+    )
     encoder_training: EncoderTrainingConfig = Field(default_factory=EncoderTrainingConfig)
 
     @field_validator("image_size")
