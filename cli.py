@@ -81,7 +81,9 @@ def _fmt_stamp(ns: int) -> str:
 
 @data_app.command()
 @domain_errors
-def info(bag: Annotated[Path, typer.Argument(help="Bag: .mcap file, rosbag2 folder, ROS 1 .bag")]) -> None:
+def info(
+    bag: Annotated[Path, typer.Argument(help="Bag: .mcap file, rosbag2 folder, ROS 1 .bag")],
+) -> None:
     """Print storage, duration, start/end and per topic its type, count and rate."""
     from ctl_data.bags import bag_info
 
@@ -134,12 +136,18 @@ def simulate(
         raise ConfigError("simulate: give --out FILE.mcap (or --all DIR for every environment)")
     opts, topics = options_from_pipeline(load_pipeline(pipeline, set_ or []),
                                          SimOptions(workers=workers))
+    import time
+
+    t0 = time.perf_counter()
+
+    def done(p: Path) -> None:
+        typer.echo(f"{p}: {secs:g} s simulated in {time.perf_counter() - t0:.0f} s "
+                   f"(truth: {p.name}.truth.npz)")
+
     if out is not None and all_dir is None:
-        paths = [record(env, out, secs, seed, overwrite, opts, topics)]
+        done(record(env, out, secs, seed, overwrite, opts, topics))
     else:
-        paths = record_all(all_dir or Path("bags"), secs, seed, overwrite, opts, topics)
-    for p in paths:
-        typer.echo(f"{p}: {secs:g} s simulated (truth: {p.name}.truth.npz)")
+        record_all(all_dir or Path("bags"), secs, seed, overwrite, opts, topics, done=done)
 
 
 @data_app.command()
@@ -149,7 +157,8 @@ def extract(
     pipeline: PipelineOpt = "sim",
     out: Annotated[
         Path | None,
-        typer.Option("--out", "-o", help="Output folder (one bag), or parent of one folder per bag."),
+        typer.Option("--out", "-o",
+                     help="Output folder (one bag), or parent of one folder per bag."),
     ] = None,
     stages: Annotated[
         str | None,
@@ -288,7 +297,9 @@ TrainSetOpt = Annotated[
 @train_app.command()
 @domain_errors
 def continual(
-    data: Annotated[Path, typer.Option("--data", help="Dataset folder (_card.json, env=*/split=*).")],
+    data: Annotated[
+        Path, typer.Option("--data", help="Dataset folder (_card.json, env=*/split=*).")
+    ],
     seq: Annotated[str, typer.Option("--seq", help="Environments in order: d1..d5 or d1,d3,d5.")],
     method: Annotated[
         str | None,

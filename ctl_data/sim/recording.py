@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -242,8 +242,11 @@ def _write_messages(bag: McapBagWriter, world: World, traj: Trajectory, opts: Si
 
 
 def record_all(out_dir: str | Path, duration: float, seed: int = 0, overwrite: bool = False,
-               options: SimOptions | None = None, topics: Topics | None = None) -> list[Path]:
-    """Write every environment to ``out_dir/<env>.mcap``; checks all outputs before writing."""
+               options: SimOptions | None = None, topics: Topics | None = None,
+               done: Callable[[Path], None] | None = None) -> list[Path]:
+    """Write every environment to ``out_dir/<env>.mcap``; checks all outputs before writing.
+
+    ``done(path)`` is called as each bag is finished (the CLI prints progress with it)."""
     duration = parse_duration(duration)
     d = Path(out_dir)
     outs = [d / f"{e}.mcap" for e in ENVIRONMENTS]
@@ -251,5 +254,9 @@ def record_all(out_dir: str | Path, duration: float, seed: int = 0, overwrite: b
         check_output(p, overwrite)
         if truth_path(p).exists() and not overwrite:
             raise BagError(f"{truth_path(p)}: already exists (use --overwrite to replace it)")
-    return [record(e, p, duration, seed, overwrite, options, topics)
-            for e, p in zip(ENVIRONMENTS, outs, strict=True)]
+    paths = []
+    for e, p in zip(ENVIRONMENTS, outs, strict=True):
+        paths.append(record(e, p, duration, seed, overwrite, options, topics))
+        if done is not None:
+            done(paths[-1])
+    return paths
