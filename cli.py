@@ -168,6 +168,10 @@ def extract(
     workers: Annotated[int, typer.Option(min=1, help="Bags processed in parallel.")] = 1,
     set_: SetOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
+    debug_mcap: Annotated[
+        bool, typer.Option("--debug-mcap", help="Also write DIR/maps.mcap (map layers as "
+                           "nav_msgs/OccupancyGrid, labels) to open in Foxglove with the bag.")
+    ] = False,
 ) -> None:
     """Extract traction labels, terrain maps and wheel-contact samples from bags."""
     from ctl_data.config import load_pipeline
@@ -177,7 +181,7 @@ def extract(
     chosen = parse_stages(stages)
     dest = out or (Path("extracted") / bag_id(bags[0]) if len(bags) == 1 else Path("extracted"))
     results = extract_many(bags, cfg, dest, chosen, workers=workers, progress=not quiet,
-                           log=None if quiet else typer.echo)
+                           log=None if quiet else typer.echo, debug_mcap=debug_mcap)
     for r in results:
         what = ", ".join(r.ran) or "nothing"
         line = f"{r.out_dir}: ran {what}"

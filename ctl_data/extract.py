@@ -19,36 +19,26 @@ whole files behind (every write is temp-file + rename), so a rerun finishes the 
 from __future__ import annotations
 
 import hashlib
-import heapq
 import json
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pyarrow as pa
 
 from ctl_data import __version__
+from ctl_data.bag_pass import BagPass, BagProgress, odom_arrays
 from ctl_data.bags import Bag, open_bag
 from ctl_data.bags import decode as dec
 from ctl_data.config import PipelineConfig, section_hash
-from ctl_data.errors import ConfigError, MessageError, StageError
-from ctl_data.frames import PoseTrack, StaticTransforms
+from ctl_data.errors import ConfigError
 from ctl_data.tables import atomic_write_json, read_table, write_table
 
 STAGES = ("traction", "elevation", "visual", "snapshots", "contacts")
 MANIFEST = "manifest.json"
 FILES = {"traction": "states.parquet", "maps": "gridmaps.parquet", "contacts": "samples.parquet"}
-
-# A snapshot at time s is taken once odometry has passed s + SNAPSHOT_LATENCY, so that clouds
-# stamped up to s (which may be logged a little after s) are fused into it.
-SNAPSHOT_LATENCY_NS = 200_000_000
-# An image is paired with a cloud when their stamps differ by at most this much.
-IMAGE_PAIRING_NS = 50_000_000
-IMAGE_BUFFER = 8
 
 
 @dataclass
@@ -186,174 +176,6 @@ def _cached(manifest: dict[str, Any], product: str, key: str, out_dir: Path) -> 
     return bool(entry and entry.get("key") == key and (out_dir / FILES[product]).exists())
 
 
-class _Progress:
-    """Bag-seconds progress (tqdm), or nothing."""
-
-    def __init__(self, enabled: bool, total_s: float, desc: str, position: int = 0) -> None:
-        self.bar = None
-        if enabled:
-            from tqdm import tqdm
-
-            self.bar = tqdm(total=round(total_s, 1), unit="bag-s", desc=desc, position=position,
-                            dynamic_ncols=True, leave=True,
-                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} "
-                            "bag-s [{elapsed}<{remaining}, {rate_fmt}]")
-        self.t0 = 0
-        self.done = 0.0
-
-    def update(self, log_ns: int) -> None:
-        if self.bar is None:
-            return
-        if not self.t0:
-            self.t0 = log_ns
-        now = round((log_ns - self.t0) / 1e9, 1)
-        if now > self.done:
-            self.bar.update(now - self.done)
-            self.done = now
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-
-
-class _Pass:
-    """State of the single time-ordered pass over one bag."""
-
-    def __init__(self, bag: Bag, cfg: PipelineConfig, plan: Plan, mapper: Any) -> None:
-        self.bag, self.cfg, self.plan, self.mapper = bag, cfg, plan, mapper
-        self.odom_ns: list[int] = []
-        self.odom: list[tuple[float, ...]] = []
-        self.cmd_ns: list[int] = []
-        self.cmd: list[tuple[float, float]] = []
-        self.track = PoseTrack()
-        self.pending: list[tuple[int, int, dec.Cloud]] = []  # heap by stamp
-        self.images: deque[tuple[int, str, Any]] = deque(maxlen=IMAGE_BUFFER)
-        self.period_ns = int(1e9 / cfg.snapshots.rate_hz)
-        # images through the backbone at visual.rate_hz (small slack for stamp jitter)
-        self.image_period_ns = int(0.9e9 / cfg.visual.rate_hz)
-        self.last_image_ns = -(2**62)
-        self.next_snap: int | None = None
-        self.counts = {"clouds": 0, "clouds_before_odom": 0, "clouds_after_odom": 0,
-                       "images": 0, "images_failed": 0, "clouds_with_image": 0, "snapshots": 0}
-        self.tf = StaticTransforms(str(bag.path))
-        self.camera: dec.CameraModel | None = None
-        self._seq = 0
-
-    # -- static inputs read before the main pass --------------------------------------------
-    def read_static(self) -> None:
-        cfg = self.cfg
-        if cfg.topics.tf_static and cfg.topics.tf_static in self.bag.topics:
-            for _, _, _, msg in self.bag.messages([cfg.topics.tf_static]):
-                for parent, child, m in dec.tf_transforms(msg):
-                    self.tf.add(parent, child, m)
-        self.tf.add_extrinsics(cfg.frames.base, cfg.extrinsics)
-        if self.plan.visual:
-            assert cfg.topics.camera_info is not None
-            for _, _, _, msg in self.bag.messages([cfg.topics.camera_info]):
-                try:
-                    self.camera = dec.camera_info(msg)
-                except MessageError as err:
-                    raise MessageError(f"{self.bag.path}: topic {cfg.topics.camera_info}: "
-                                       f"{err}") from err
-                break
-            if self.camera is None:
-                raise StageError(f"{self.bag.path}: no message on {cfg.topics.camera_info}")
-            self.base_T_camera = self.tf.lookup(cfg.frames.base, self.camera.frame_id)
-
-    # -- the main pass ----------------------------------------------------------------------
-    def run(self, progress: _Progress) -> None:
-        cfg, plan = self.cfg, self.plan
-        topics = [cfg.topics.odom]
-        if plan.traction:
-            topics.append(cfg.topics.cmd)
-        if plan.maps:
-            topics.append(cfg.topics.cloud)  # type: ignore[arg-type]
-        if plan.visual:
-            topics.append(cfg.topics.image)  # type: ignore[arg-type]
-        for topic, msgtype, log_ns, msg in self.bag.messages(topics):
-            progress.update(log_ns)
-            if topic == cfg.topics.odom:
-                ns = dec.header_or_log_ns(msg, log_ns)
-                self.odom_ns.append(ns)
-                self.odom.append(dec.odometry_row(msg))
-                if plan.maps:
-                    pose = dec.odometry_pose(msg)
-                    if np.all(np.isfinite(pose)):
-                        self.track.append(ns, pose)
-                        if self.next_snap is None:
-                            self.next_snap = ns + self.period_ns
-                        self._drain(self.track.last_ns)
-            elif topic == cfg.topics.cmd:
-                self.cmd_ns.append(dec.header_or_log_ns(msg, log_ns))
-                self.cmd.append(dec.twist_row(msg, msgtype))
-            elif topic == cfg.topics.cloud:
-                try:
-                    cloud = dec.pointcloud2(msg, log_ns)
-                except MessageError as err:
-                    raise MessageError(f"{self.bag.path}: topic {topic}: {err}") from err
-                self.counts["clouds"] += 1
-                heapq.heappush(self.pending, (cloud.stamp_ns, self._seq, cloud))
-                self._seq += 1
-            elif topic == cfg.topics.image:
-                self.images.append((dec.header_or_log_ns(msg, log_ns), msgtype, msg))
-        if plan.maps and len(self.track):
-            self._drain(self.track.last_ns + SNAPSHOT_LATENCY_NS, final=True)
-            self.counts["clouds_after_odom"] += len(self.pending)
-            self.pending.clear()
-
-    def _drain(self, now: int, final: bool = False) -> None:
-        while True:
-            c = self.pending[0][0] if self.pending else None
-            s = self.next_snap
-            assert s is not None
-            if c is not None and c <= min(now, s):
-                self._integrate(heapq.heappop(self.pending)[2])
-            elif s + SNAPSHOT_LATENCY_NS <= now and (not final or s <= self.track.last_ns):
-                self.mapper.snapshot(s, self.track.at(s))
-                self.counts["snapshots"] += 1
-                self.next_snap = s + self.period_ns
-            else:
-                return
-
-    def _integrate(self, cloud: dec.Cloud) -> None:
-        if cloud.stamp_ns < self.track.first_ns:
-            self.counts["clouds_before_odom"] += 1
-            return
-        odom_T_base = self.track.at(cloud.stamp_ns)
-        base_T_sensor = self.tf.lookup(self.cfg.frames.base, cloud.frame_id)
-        image = None
-        due = cloud.stamp_ns - self.last_image_ns >= self.image_period_ns
-        if self.plan.visual and self.images and due:
-            stamp, msgtype, msg = min(self.images, key=lambda im: abs(im[0] - cloud.stamp_ns))
-            if abs(stamp - cloud.stamp_ns) <= IMAGE_PAIRING_NS:
-                self.counts["images"] += 1
-                try:
-                    image = dec.image_rgb(msg, msgtype)
-                    self.counts["clouds_with_image"] += 1
-                    self.last_image_ns = cloud.stamp_ns
-                except MessageError:
-                    self.counts["images_failed"] += 1
-        self.mapper.add_cloud(
-            cloud, odom_T_base, base_T_sensor,
-            image=image, camera=self.camera if image is not None else None,
-            base_T_camera=self.base_T_camera if image is not None else None,
-        )
-
-    def check(self) -> None:
-        if self.plan.visual and self.counts["images"] and self.counts["images_failed"] == \
-                self.counts["images"]:
-            raise MessageError(f"{self.bag.path}: topic {self.cfg.topics.image}: none of the "
-                               f"{self.counts['images']} images decodes")
-
-
-def _odom_arrays(p: _Pass) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    odom_ns = np.asarray(p.odom_ns, dtype=np.int64)
-    odom = np.asarray(p.odom, dtype=np.float64).reshape(-1, 6)
-    cmd_ns = np.asarray(p.cmd_ns, dtype=np.int64)
-    cmd = np.asarray(p.cmd, dtype=np.float64).reshape(-1, 2)
-    return odom_ns, odom, cmd_ns, cmd
-
-
 def extract_bag(
     bag_path: str | Path,
     cfg: PipelineConfig,
@@ -362,8 +184,11 @@ def extract_bag(
     progress: bool = False,
     position: int = 0,
     log: Callable[[str], None] | None = None,
+    debug_mcap: bool = False,
 ) -> ExtractResult:
-    """Run the planned stages over one bag into ``out_dir`` (cached, atomic, manifest last)."""
+    """Run the planned stages over one bag into ``out_dir`` (cached, atomic, manifest last).
+
+    ``debug_mcap`` also writes ``out_dir/maps.mcap`` (:mod:`ctl_data.debug_mcap`)."""
     out = Path(out_dir)
     say = log or (lambda _m: None)
     with open_bag(bag_path) as bag:
@@ -396,6 +221,8 @@ def extract_bag(
             base["complete"] = True
             atomic_write_json(out / MANIFEST, {**manifest, **base,
                                                "timing_s": manifest.get("timing_s", {})})
+            if debug_mcap and plan.maps:
+                _debug(out, cfg, say)
             return ExtractResult(out, [], cached, plan.skipped, base)
         out.mkdir(parents=True, exist_ok=True)
         timing: dict[str, float] = {}
@@ -410,12 +237,12 @@ def extract_bag(
                 features = FeatureExtractor.from_config(cfg.visual)
             mapper = TerrainMapper(cfg, features)
         need_pass = todo["traction"] or todo["maps"]
-        p = _Pass(bag, cfg, Plan(traction=todo["traction"], maps=todo["maps"],
+        p = BagPass(bag, cfg, Plan(traction=todo["traction"], maps=todo["maps"],
                                  visual=plan.visual and todo["maps"]), mapper)
         if need_pass:
             t0 = time.perf_counter()
             p.read_static()
-            bar = _Progress(progress, (bag.end_ns - bag.start_ns) / 1e9, bag_id(bag_path),
+            bar = BagProgress(progress, (bag.end_ns - bag.start_ns) / 1e9, bag_id(bag_path),
                             position)
             try:
                 p.run(bar)
@@ -428,7 +255,7 @@ def extract_bag(
         from ctl_data.traction import estimate_traction
 
         t0 = time.perf_counter()
-        odom_ns, odom, cmd_ns, cmd = _odom_arrays(p)
+        odom_ns, odom, cmd_ns, cmd = odom_arrays(p)
         res = estimate_traction(odom_ns, odom, cmd_ns, cmd, cfg, source=str(bag_path))
         write_table(res.table, out / FILES["traction"], "states",
                     {"pipeline_hash": cfg.hash(), "stage_key": keys["traction"],
@@ -470,8 +297,17 @@ def extract_bag(
         say(f"{bag_id(bag_path)}: contacts: {cres.table.num_rows} samples")
     base["complete"] = True
     _write_manifest(out, base, timing)
+    if debug_mcap and plan.maps:
+        _debug(out, cfg, say)
     ran = [k for k, v in todo.items() if v]
     return ExtractResult(out, ran, cached, plan.skipped, base)
+
+
+def _debug(out: Path, cfg: PipelineConfig, say: Callable[[str], None]) -> None:
+    from ctl_data.debug_mcap import write_debug_mcap
+
+    path = write_debug_mcap(out, cfg.frames.odom)
+    say(f"{out.name}: maps for Foxglove: {path} (open it together with the bag)")
 
 
 def _read_gridmaps(path: Path) -> pa.Table:
@@ -490,16 +326,17 @@ def bag_id(path: str | Path) -> str:
 
 
 def _extract_worker(
-    args: tuple[str, dict[str, Any], str, list[str] | None, bool, int],
+    args: tuple[str, dict[str, Any], str, list[str] | None, bool, int, bool],
 ) -> ExtractResult:
     import torch
 
     from ctl_data.config import pipeline_from_dict
 
     torch.set_num_threads(1)  # one bag per process: processes, not threads, share the cores
-    bag, cfg_dict, out, stages, progress, position = args
+    bag, cfg_dict, out, stages, progress, position, debug = args
     cfg = pipeline_from_dict(cfg_dict)
-    return extract_bag(bag, cfg, out, stages, progress=progress, position=position)
+    return extract_bag(bag, cfg, out, stages, progress=progress, position=position,
+                       debug_mcap=debug)
 
 
 def extract_many(
@@ -510,6 +347,7 @@ def extract_many(
     workers: int = 1,
     progress: bool = False,
     log: Callable[[str], None] | None = None,
+    debug_mcap: bool = False,
 ) -> list[ExtractResult]:
     """Extract several bags: into ``out_dir`` for one bag, ``out_dir/<bag id>/`` for several."""
     out = Path(out_dir)
@@ -522,12 +360,12 @@ def extract_many(
                           "would collide (rename one)")
     dests = [out] if len(bags) == 1 else [out / i for i in ids]
     if workers <= 1 or len(bags) == 1:
-        return [extract_bag(b, cfg, d, stages, progress=progress, log=log)
-                for b, d in zip(bags, dests, strict=False)]
+        return [extract_bag(b, cfg, d, stages, progress=progress, log=log, debug_mcap=debug_mcap)
+                for b, d in zip(bags, dests, strict=True)]
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    jobs = [(str(b), cfg.to_dict(), str(d), stages, progress, i)
-            for i, (b, d) in enumerate(zip(bags, dests, strict=False))]
+    jobs = [(str(b), cfg.to_dict(), str(d), stages, progress, i, debug_mcap)
+            for i, (b, d) in enumerate(zip(bags, dests, strict=True))]
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
         return list(ex.map(_extract_worker, jobs))
