@@ -33,7 +33,7 @@ from ctl_data.bag_pass import BagPass, BagProgress, odom_arrays
 from ctl_data.bags import Bag, open_bag
 from ctl_data.bags import decode as dec
 from ctl_data.config import PipelineConfig, section_hash
-from ctl_data.errors import ConfigError
+from ctl_data.errors import ConfigError, StageError
 from ctl_data.tables import atomic_write_json, read_table, write_table
 
 STAGES = ("traction", "elevation", "visual", "snapshots", "contacts")
@@ -115,6 +115,13 @@ def plan_stages(cfg: PipelineConfig, bag: Bag, requested: list[str] | None) -> P
                 f"{key} is not set" if missing is None else f"no topic {missing} in the bag"
             ) + ": feature layers are absent"
     plan.contacts = "contacts" in want and plan.traction and plan.maps
+    feats = [layer for layer in cfg.contacts.layers if layer.startswith("feat_")]
+    if plan.contacts and feats and not plan.visual:
+        why = plan.skipped.get("visual", "the visual stage is not selected")
+        raise StageError(
+            f"{bag.path}: contacts.layers has {', '.join(feats)} but {why}; add the visual "
+            "stage, or read geometry only: --set 'contacts.layers=[geo_trav]'"
+        )
     return plan
 
 

@@ -1,0 +1,141 @@
+"""The extraction orchestrator end to end through the CLI, on a tiny simulated bag."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import data_app
+from ctl_data.bags import open_bag
+from ctl_data.config import load_pipeline
+from ctl_data.errors import ConfigError, StageError
+from ctl_data.extract import extract_bag, parse_stages
+
+runner = CliRunner()
+GEOMETRY = "traction,elevation,snapshots,contacts"
+GEO_ONLY = ["contacts.layers=[geo_trav]"]  # no encoder in these tests: geometry layers only
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("bags") / "park.mcap"
+    r = runner.invoke(data_app, ["simulate", "--env", "park", "--duration", "8", "--seed", "1",
+                                 "--out", str(out), "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def _digests(folder: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.glob("*.parquet"))}
+
+
+def test_extract_writes_every_product_then_caches(bag: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ex"
+    r = runner.invoke(data_app, ["extract", str(bag), "--out", str(out), "--stages", GEOMETRY,
+                                 "-q", "--debug-mcap", "--set", GEO_ONLY[0]])
+    assert r.exit_code == 0, r.output
+    assert "ran traction, maps, contacts" in r.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["complete"] and set(manifest["products"]) == {"traction", "maps", "contacts"}
+    assert manifest["pipeline_hash"] == load_pipeline("sim", GEO_ONLY).hash()
+    for name in ("states.parquet", "gridmaps.parquet", "samples.parquet", "maps.mcap"):
+        assert (out / name).exists(), name
+    with open_bag(out / "maps.mcap") as dbg:
+        assert "/ctl/map/geo_trav" in dbg.topics and "/ctl/traction" in dbg.topics
+
+    first = _digests(out)
+    r = runner.invoke(data_app, ["extract", str(bag), "--out", str(out), "--stages", GEOMETRY,
+                                 "-q", "--set", GEO_ONLY[0]])
+    assert r.exit_code == 0, r.output
+    assert "ran nothing" in r.output and "nothing to do" in r.output
+    assert _digests(out) == first
+
+    # a traction-only change redoes traction and what depends on it, not the maps
+    r = runner.invoke(data_app, ["extract", str(bag), "--out", str(out), "--stages", GEOMETRY,
+                                 "-q", "--set", "traction.r_xi=5", "--set", GEO_ONLY[0]])
+    assert r.exit_code == 0, r.output
+    assert "ran traction, contacts" in r.output and "up to date: maps" in r.output
+
+
+def test_same_inputs_same_files(bag: Path, tmp_path: Path) -> None:
+    cfg = load_pipeline("sim", GEO_ONLY)
+    stages = parse_stages(GEOMETRY)
+    extract_bag(bag, cfg, tmp_path / "a", stages)
+    extract_bag(bag, cfg, tmp_path / "b", stages)
+    assert _digests(tmp_path / "a") == _digests(tmp_path / "b")
+
+
+def test_interrupted_run_is_finished_by_a_rerun(bag: Path, tmp_path: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = load_pipeline("sim", GEO_ONLY)
+    stages = parse_stages(GEOMETRY)
+    clean = tmp_path / "clean"
+    extract_bag(bag, cfg, clean, stages)
+
+    import ctl_data.contact as contact
+
+    def killed(*_a: object, **_k: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(contact, "wheel_samples", killed)
+    out = tmp_path / "interrupted"
+    with pytest.raises(KeyboardInterrupt):
+        extract_bag(bag, cfg, out, stages)
+    # whole files only: traction and maps are there, no samples, no temporary files
+    assert (out / "states.parquet").exists() and not (out / "samples.parquet").exists()
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+    assert not json.loads((out / "manifest.json").read_text())["complete"]
+    monkeypatch.undo()
+    res = extract_bag(bag, cfg, out, stages)
+    assert res.ran == ["contacts"] and set(res.cached) == {"traction", "maps"}
+    assert _digests(out) == _digests(clean)
+
+
+def test_stage_selection_and_skips(bag: Path, tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"--stages: unknown stage\(s\) maps"):
+        parse_stages("traction,maps")
+    # a bag whose camera topic is not configured: visual skipped with the reason
+    cfg = load_pipeline("sim", ["topics.image=null", *GEO_ONLY])
+    res = extract_bag(bag, cfg, tmp_path / "nocam", parse_stages("traction,elevation"))
+    assert "visual" not in res.skipped  # not asked for
+    res = extract_bag(bag, cfg, tmp_path / "nocam2", None)
+    assert res.skipped["visual"].startswith("topics.image is not set")
+    manifest = json.loads((tmp_path / "nocam2" / "manifest.json").read_text())
+    assert "feature layers are absent" in manifest["skipped"]["visual"]
+    # contacts on feature layers without the visual stage: refused before any work
+    with pytest.raises(StageError, match=r"contacts\.layers has feat_0, feat_1, feat_2 but "
+                       r"topics\.image is not set"):
+        extract_bag(bag, load_pipeline("sim", ["topics.image=null"]), tmp_path / "n3", None)
+    assert not (tmp_path / "n3").exists()
+    # asking for visual explicitly without a camera topic is refused, naming the key
+    r = runner.invoke(data_app, ["extract", str(bag), "--out", str(tmp_path / "x"), "-q",
+                                 "--stages", "visual", "--set", "topics.image=/nope"])
+    assert r.exit_code == 1
+    assert "topics.image '/nope' is not in the bag" in r.output
+
+
+def test_missing_tf_names_the_frame(bag: Path, tmp_path: Path) -> None:
+    cfg = load_pipeline("sim", ["topics.tf_static=null"])
+    with pytest.raises(StageError, match=r"no transform from frame 'base_link' to .*"
+                       r"extrinsics\."):
+        extract_bag(bag, cfg, tmp_path / "notf", parse_stages("elevation"))
+    assert not (tmp_path / "notf" / "gridmaps.parquet").exists()
+
+
+def test_several_bags_go_to_one_folder_each(bag: Path, tmp_path: Path) -> None:
+    other = tmp_path / "copy.mcap"
+    shutil.copy(bag, other)
+    out = tmp_path / "many"
+    r = runner.invoke(data_app, ["extract", str(bag), str(other), "--out", str(out), "-q",
+                                 "--stages", "traction"])
+    assert r.exit_code == 0, r.output
+    assert (out / "park" / "states.parquet").exists()
+    assert (out / "copy" / "states.parquet").exists()
+    r = runner.invoke(data_app, ["extract", str(bag), str(bag), "--out", str(out), "-q"])
+    assert r.exit_code == 1 and "share the id 'park'" in r.output
