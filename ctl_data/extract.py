@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -155,10 +156,14 @@ def stage_keys(cfg: PipelineConfig, plan: Plan, fingerprint: str) -> dict[str, s
         fingerprint, section_hash(cfg, ["topics", "odometry", "traction"]), __version__
     )
     map_sections = ["topics", "frames", "extrinsics", "elevation", "snapshots", "robot"]
+    visual = None
     if plan.visual:
-        map_sections.append("visual")
+        # what the features depend on: not the thread count (a resource knob) nor the encoder's
+        # training settings (the encoder's own file hash stands for those)
+        visual = {k: v for k, v in cfg.visual.model_dump(mode="json").items()
+                  if k not in ("num_threads", "encoder_training")}
     keys["maps"] = _digest(
-        fingerprint, section_hash(cfg, map_sections), plan.visual,
+        fingerprint, section_hash(cfg, map_sections), visual,
         _encoder_hash(cfg) if plan.visual else None, __version__,
     )
     keys["contacts"] = _digest(
@@ -335,11 +340,8 @@ def bag_id(path: str | Path) -> str:
 def _extract_worker(
     args: tuple[str, dict[str, Any], str, list[str] | None, bool, int, bool],
 ) -> ExtractResult:
-    import torch
-
     from ctl_data.config import pipeline_from_dict
 
-    torch.set_num_threads(1)  # one bag per process: processes, not threads, share the cores
     bag, cfg_dict, out, stages, progress, position, debug = args
     cfg = pipeline_from_dict(cfg_dict)
     return extract_bag(bag, cfg, out, stages, progress=progress, position=position,
@@ -372,7 +374,12 @@ def extract_many(
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    jobs = [(str(b), cfg.to_dict(), str(d), stages, progress, i, debug_mcap)
+    # Processes, not threads, share the cores: more torch threads than cores per process make
+    # every worker spin (several times slower than one thread each).
+    per_worker = max(1, (os.cpu_count() or 1) // workers)
+    threads = min(cfg.visual.num_threads, per_worker)
+    wcfg = cfg.model_copy(update={"visual": cfg.visual.model_copy(update={"num_threads": threads})})
+    jobs = [(str(b), wcfg.to_dict(), str(d), stages, progress, i, debug_mcap)
             for i, (b, d) in enumerate(zip(bags, dests, strict=True))]
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
         return list(ex.map(_extract_worker, jobs))
