@@ -197,6 +197,7 @@ def extract_bag(
     position: int = 0,
     log: Callable[[str], None] | None = None,
     debug_mcap: bool = False,
+    torch_threads: int | None = None,
 ) -> ExtractResult:
     """Run the planned stages over one bag into ``out_dir`` (cached, atomic, manifest last).
 
@@ -246,7 +247,10 @@ def extract_bag(
             if plan.visual:
                 from ctl_data.visual import FeatureExtractor
 
-                features = FeatureExtractor.from_config(cfg.visual)
+                vis = cfg.visual
+                if torch_threads is not None:  # a resource setting: not part of the config
+                    vis = vis.model_copy(update={"num_threads": torch_threads})
+                features = FeatureExtractor.from_config(vis)
             mapper = TerrainMapper(cfg, features)
         need_pass = todo["traction"] or todo["maps"]
         p = BagPass(bag, cfg, Plan(traction=todo["traction"], maps=todo["maps"],
@@ -338,14 +342,14 @@ def bag_id(path: str | Path) -> str:
 
 
 def _extract_worker(
-    args: tuple[str, dict[str, Any], str, list[str] | None, bool, int, bool],
+    args: tuple[str, dict[str, Any], str, list[str] | None, bool, int, bool, int],
 ) -> ExtractResult:
     from ctl_data.config import pipeline_from_dict
 
-    bag, cfg_dict, out, stages, progress, position, debug = args
+    bag, cfg_dict, out, stages, progress, position, debug, threads = args
     cfg = pipeline_from_dict(cfg_dict)
     return extract_bag(bag, cfg, out, stages, progress=progress, position=position,
-                       debug_mcap=debug)
+                       debug_mcap=debug, torch_threads=threads)
 
 
 def extract_many(
@@ -378,8 +382,7 @@ def extract_many(
     # every worker spin (several times slower than one thread each).
     per_worker = max(1, (os.cpu_count() or 1) // workers)
     threads = min(cfg.visual.num_threads, per_worker)
-    wcfg = cfg.model_copy(update={"visual": cfg.visual.model_copy(update={"num_threads": threads})})
-    jobs = [(str(b), wcfg.to_dict(), str(d), stages, progress, i, debug_mcap)
+    jobs = [(str(b), cfg.to_dict(), str(d), stages, progress, i, debug_mcap, threads)
             for i, (b, d) in enumerate(zip(bags, dests, strict=True))]
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
         return list(ex.map(_extract_worker, jobs))
