@@ -91,8 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     steps.run("Continual training: every method, stage by stage over d1..d5",
               [ctl_train, "continual", "--data", str(data), "--seq", f"d1..d{len(ENVS)}",
                "--method", args.methods, "--seeds", str(args.seeds), "--budget", args.budget,
-               "--out", str(runs), "--run-id", "demo", "--resume", "--workers",
-               str(args.workers)])
+               "--out", str(runs), "--run-id", "demo", "--workers", str(args.workers),
+               *(["--resume"] if (runs / "demo" / "config.json").exists() else [])])
 
     from ctl_data.demo.report import write_report
 

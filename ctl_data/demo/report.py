@@ -14,9 +14,12 @@ import numpy as np
 
 from ctl_data.bags import open_bag
 from ctl_data.bags.decode import stamp_ns
+from ctl_data.contact import DROP_REASONS as CONTACT_DROPS
 from ctl_data.tables import read_table
 
 TRUTH_TOPIC = "/sim/traction"
+# the card's "drops" also carries totals (pairs, samples, states, ...): show only the reasons
+DROP_REASONS = (*CONTACT_DROPS, "no_snapshot", "split_guard", "split_snapshot")
 
 
 def _truth(bag: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -81,7 +84,8 @@ def _card_section(card: dict[str, Any]) -> list[str]:
     md += ["| env | bags | train | val | test | dropped (reason: count) |",
            "|---|---|---|---|---|---|"]
     for env, e in card["envs"].items():
-        drops = ", ".join(f"{k}: {v}" for k, v in e["drops"].items() if v) or "–"
+        drops = ", ".join(f"{k}: {v}" for k, v in e["drops"].items()
+                          if v and k in DROP_REASONS) or "–"
         md.append(f"| {env} | {', '.join(b['bag_id'] for b in e['bags'])} | "
                   f"{e['samples']['train']} | {e['samples']['val']} | {e['samples']['test']} | "
                   f"{drops} |")
