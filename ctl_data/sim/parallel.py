@@ -6,6 +6,9 @@ deadlock) and no ``multiprocessing`` spawn (which re-imports the caller's main s
 gets the world, the trajectory and its share of frame indices (round robin) once, then streams
 back encoded frames; the parent reads them in frame order, so the output does not depend on the
 number of workers (each frame's noise has its own seeded generator).
+
+The pickles travel only over the pipes between this process and the children it started (as
+multiprocessing itself does); nothing is ever unpickled from a file.
 """
 
 from __future__ import annotations
