@@ -9,9 +9,9 @@ is the same. Any field can be overridden with ``--set train.dotted.key=value``.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
 
 from ctl_data.config import parse_overrides
 from ctl_data.errors import ConfigError
@@ -24,26 +24,30 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
+def _positive_widths(v: list[int]) -> list[int]:
+    if not v or min(v) <= 0:
+        raise ValueError(f"hidden widths must be a non-empty list of positive ints, got {v}")
+    return v
+
+
+#: Hidden layer widths of an MLP: a non-empty list of positive ints.
+HiddenWidths = Annotated[list[int], AfterValidator(_positive_widths)]
+
+
 class EnsembleConfig(_Section):
     """Probabilistic ensemble T (SPEC 4)."""
 
     members: int = Field(5, ge=1, description="Ensemble size M.")
-    hidden: list[int] = Field([16, 32, 32, 16], description="Hidden layer widths.")
+    hidden: HiddenWidths = Field([16, 32, 32, 16], description="Hidden layer widths.")
     negative_slope: float = Field(0.01, ge=0, description="LeakyReLU slope.")
     min_variance: float = Field(1e-5, gt=0, description="Added to softplus of the variance head.")
-
-    @field_validator("hidden")
-    @classmethod
-    def _positive(cls, v: list[int]) -> list[int]:
-        if not v or min(v) <= 0:
-            raise ValueError(f"hidden widths must be a non-empty list of positive ints, got {v}")
-        return v
 
 
 class RecallConfig(_Section):
     """Conditional VAE recall model R (SPEC 5)."""
 
-    hidden: list[int] = Field([24, 48, 48, 24], description="Hidden widths of encoder and decoder.")
+    hidden: HiddenWidths = Field([24, 48, 48, 24],
+                                 description="Hidden widths of encoder and decoder.")
     latent: int = Field(6, ge=1, description="Latent dimension of z.")
     negative_slope: float = Field(0.01, ge=0, description="LeakyReLU slope.")
     loss: Literal["infovae", "elbo"] = Field(
@@ -59,13 +63,6 @@ class RecallConfig(_Section):
     )
     num_recall: int = Field(3, ge=1, description="Recalled samples per real sample in a batch.")
     samples_saved: int = Field(256, ge=0, description="Recalled phi kept per stage for the PCA.")
-
-    @field_validator("hidden")
-    @classmethod
-    def _positive(cls, v: list[int]) -> list[int]:
-        if not v or min(v) <= 0:
-            raise ValueError(f"hidden widths must be a non-empty list of positive ints, got {v}")
-        return v
 
 
 class BudgetConfig(_Section):
