@@ -45,6 +45,10 @@ def _flatten(prefix: str, obj: Any, rows: list[tuple[str, Any]]) -> None:
     if isinstance(obj, dict):
         for k, v in obj.items():
             _flatten(f"{prefix}.{k}" if prefix else str(k), v, rows)
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            name = v.get("env", v.get("name", i)) if isinstance(v, dict) else i
+            _flatten(f"{prefix}[{name}]", v, rows)
     elif isinstance(obj, (int, float)) and not isinstance(obj, bool):
         rows.append((prefix, obj))
 
