@@ -8,7 +8,6 @@ Tests drive ``data_app`` and ``train_app`` in-process with ``typer.testing.CliRu
 from __future__ import annotations
 
 import functools
-import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
@@ -383,4 +382,4 @@ def main() -> None:  # pragma: no cover - convenience for `python cli.py`
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    main()

@@ -79,7 +79,7 @@ def parse_stages(text: str | Sequence[str] | None) -> list[str] | None:
 def plan_stages(cfg: PipelineConfig, bag: Bag, requested: list[str] | None) -> Plan:
     """Decide the stages, checking every input topic before any work starts."""
     explicit = requested is not None
-    want = set(requested if explicit else STAGES)
+    want = set(requested) if requested is not None else set(STAGES)
     if "contacts" in want:
         want |= {"traction", "elevation", "snapshots"}
     if "visual" in want:
@@ -219,7 +219,7 @@ def extract_bag(
         wanted = [p for p, on in (("traction", plan.traction), ("maps", plan.maps),
                                   ("contacts", plan.contacts)) if on]
         cached = [p for p in wanted if not todo[p]]
-        base = {
+        base: dict[str, Any] = {
             "bag": str(Path(bag_path).resolve()),
             "bag_id": bag_id(bag_path),
             "fingerprint": fingerprint,
@@ -266,7 +266,7 @@ def extract_bag(
                 bar.close()
             p.check()
             timing["read_and_map"] = time.perf_counter() - t0
-    products = base["products"]
+    products: dict[str, Any] = base["products"]
     if todo["traction"]:
         from ctl_data.traction import estimate_traction
 

@@ -20,7 +20,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -185,7 +185,7 @@ def _swap_into_place(tmp: Path, out: Path) -> None:
 
 def build_dataset(
     out: str | Path,
-    envs: dict[str, Sequence[str | Path]],
+    envs: Mapping[str, Sequence[str | Path]],
     cfg: PipelineConfig,
     work: str | Path | None = None,
     workers: int = 1,

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import glob
 import re
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -112,7 +112,7 @@ def _classify(p: Path, env: str) -> Source:
                       "an extracted folder (with manifest.json)")
 
 
-def resolve_sources(envs: dict[str, Sequence[str | Path]]) -> dict[str, list[Source]]:
+def resolve_sources(envs: Mapping[str, Sequence[str | Path]]) -> dict[str, list[Source]]:
     """Expand globs; every pattern must match; a bag may belong to one environment only."""
     if not envs:
         raise ConfigError("no environment given: pass NAME=PATHS (e.g. d1=bags/park_*.mcap) or "

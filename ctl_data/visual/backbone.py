@@ -64,7 +64,7 @@ ARCHITECTURES: dict[str, VitArch] = {
 
 
 def _hf_config(arch: VitArch) -> Any:
-    common = dict(
+    common: dict[str, Any] = dict(
         hidden_size=arch.hidden,
         num_hidden_layers=arch.layers,
         num_attention_heads=arch.heads,
@@ -89,6 +89,7 @@ def build_model(arch: VitArch, seed: int | None = None) -> torch.nn.Module:
     cfg = _hf_config(arch)
     with torch.random.fork_rng(devices=[]):  # keep the caller's global RNG untouched
         torch.manual_seed(0 if seed is None else seed)
+        model: torch.nn.Module
         if arch.registers:
             from transformers import Dinov2WithRegistersModel
 
