@@ -6,67 +6,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from traction_runs import NS, segment_errors, unicycle_run
 
 from ctl_data.config import PipelineConfig, load_pipeline
 from ctl_data.errors import MessageError, StageError
 from ctl_data.tables import read_table, write_table
 from ctl_data.traction import estimate_traction
 from ctl_data.traction.filter import jacobian, motion, rts_smooth, run_ekf
-
-NS = 1_000_000_000
-
-
-def unicycle_run(
-    seed: int = 0,
-    duration: float = 120.0,
-    seg_s: float = 20.0,
-    odom_hz: float = 50.0,
-    cmd_hz: float = 10.0,
-    noise: tuple[float, float, float, float] = (0.01, 0.005, 0.02, 0.02),
-    lag: tuple[float, float] = (0.0, 0.0),
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-    """Paper Eq. 1 with piecewise-constant true traction (no actuator lag unless ``lag``).
-
-    Commands change every second (v in [0.3, 1] m/s, w in [-0.5, 0.5] rad/s), published at
-    ``cmd_hz``; the robot moves at ``xi * command`` (through first-order lags of ``lag`` s, if
-    given) integrated at 1 kHz; odometry (pose and body twist with Gaussian noise: position,
-    yaw, vx, wz std) at ``odom_hz``.
-    """
-    rng = np.random.default_rng(seed)
-    fine = 1000.0
-    t = np.arange(0, round(duration * fine)) / fine
-    nseg = int(np.ceil(duration / seg_s))
-    seg_x, seg_z = rng.uniform(0.5, 1.1, nseg), rng.uniform(0.4, 1.0, nseg)
-    seg = (t // seg_s).astype(int)
-    cmd_t = np.arange(0, round(duration * cmd_hz)) / cmd_hz
-    nh = int(np.ceil(duration))
-    hold = (cmd_t // 1.0).astype(int)
-    cmd = np.stack([rng.uniform(0.3, 1.0, nh)[hold], rng.uniform(-0.5, 0.5, nh)[hold]], axis=1)
-    k = np.searchsorted(cmd_t, t, side="right") - 1
-    held = cmd[k]
-    if any(lag):
-        from scipy.signal import lfilter
-
-        for i, tau in enumerate(lag):
-            a = np.exp(-1 / (fine * tau))
-            held[:, i] = lfilter([1 - a], [1, -a], held[:, i])
-    v, w = seg_x[seg] * held[:, 0], seg_z[seg] * held[:, 1]
-    psi = np.concatenate([[0.0], np.cumsum(w[:-1]) / fine])
-    x = np.concatenate([[0.0], np.cumsum(v[:-1] * np.cos(psi[:-1])) / fine])
-    y = np.concatenate([[0.0], np.cumsum(v[:-1] * np.sin(psi[:-1])) / fine])
-    o = np.arange(0, len(t), int(fine / odom_hz))
-    n = len(o)
-    sp, sy, sv, sw = noise
-    odom = np.stack([
-        x[o] + rng.normal(0, sp, n), y[o] + rng.normal(0, sp, n),
-        np.angle(np.exp(1j * (psi[o] + rng.normal(0, sy, n)))),
-        v[o] + rng.normal(0, sv, n), np.zeros(n), w[o] + rng.normal(0, sw, n),
-    ], axis=1)
-    truth = {"seg_x": seg_x, "seg_z": seg_z, "seg_s": np.array(seg_s), "t": t[o],
-             "xi_x": seg_x[seg[o]], "xi_z": seg_z[seg[o]]}
-    return (np.round(t[o] * NS).astype(np.int64), odom,
-            np.round(cmd_t * NS).astype(np.int64), cmd, truth)
 
 
 @pytest.fixture(scope="module")
@@ -160,26 +106,11 @@ def test_smoother_equals_textbook_rts(cfg: PipelineConfig, n: int) -> None:
 
 
 # -- accuracy ----------------------------------------------------------------------------------
-def _segment_errors(table_df: object, truth: dict[str, np.ndarray]) -> tuple[list, list]:
-    d = table_df
-    seg_s = float(truth["seg_s"])
-    t = d.stamp.to_numpy() / NS  # type: ignore[attr-defined]
-    seg = (t // seg_s).astype(int)
-    inner = (t % seg_s > 0.5) & (t % seg_s < seg_s - 0.5)  # the smoother smears each step
-    ex, ez = [], []
-    for s in range(len(truth["seg_x"])):
-        m = (seg == s) & inner
-        turning = m & (np.abs(d.w_cmd.to_numpy()) >= 0.1)  # type: ignore[attr-defined]
-        ex.append(d.xi_x.to_numpy()[m].mean() - truth["seg_x"][s])  # type: ignore[attr-defined]
-        ez.append(d.xi_z.to_numpy()[turning].mean() - truth["seg_z"][s])  # type: ignore
-    return ex, ez
-
-
 @pytest.mark.parametrize("seed", [0, 1])
 def test_piecewise_constant_traction_per_segment_mean(cfg: PipelineConfig, seed: int) -> None:
     on, o, cn, c, truth = unicycle_run(seed=seed)
     res = estimate_traction(on, o, cn, c, cfg, "generated")
-    ex, ez = _segment_errors(res.table.to_pandas(), truth)
+    ex, ez = segment_errors(res.table.to_pandas(), truth)
     assert np.max(np.abs(ex)) < 0.02, ex
     assert np.max(np.abs(ez)) < 0.04, ez
 
@@ -201,7 +132,7 @@ def test_actuator_lag_model_recovers_traction_of_a_lagging_robot() -> None:
     for col in ("xi_x", "xi_z"):
         assert _rmse(d, truth, col) < 0.6 * _rmse(plain, truth, col)
         assert _rmse(d, truth, col) < 0.8 * _rmse(d, truth, f"{col}_filt")  # smoother helps
-    ex, ez = _segment_errors(d, truth)
+    ex, ez = segment_errors(d, truth)
     assert np.max(np.abs(ex)) < 0.03 and np.max(np.abs(ez)) < 0.05
 
 
@@ -450,75 +381,3 @@ def test_no_odometry_and_bad_shapes_are_refused() -> None:
         estimate_traction(np.zeros(0, np.int64), np.zeros((0, 6)), cn, c, _cfg(), "b")
     with pytest.raises(StageError, match=r"odometry \(/odom\): expected stamps \(N,\) and rows"):
         estimate_traction(cn, c, cn, c, _cfg(), "b")
-
-
-# -- through a bag -----------------------------------------------------------------------------
-def _write_bag(path: Path, on: np.ndarray, o: np.ndarray, cn: np.ndarray, c: np.ndarray,
-               truth: dict[str, np.ndarray]) -> None:
-    from ctl_data.bags.writer import McapBagWriter
-    from ctl_data.sim.messages import MessageFactory
-
-    epoch = 1_700_000_000 * NS
-    var6 = (1e-4,) * 6
-    with McapBagWriter(path) as bag:
-        mf = MessageFactory(bag.types)
-        bag.add_topic("/odom", "nav_msgs/msg/Odometry")
-        bag.add_topic("/cmd_vel", "geometry_msgs/msg/Twist")
-        bag.add_topic("/sim/traction", "geometry_msgs/msg/Vector3Stamped")
-        events = [(int(t), 0, i) for i, t in enumerate(on)] + [(int(t), 1, i)
-                                                              for i, t in enumerate(cn)]
-        for t, kind, i in sorted(events):
-            ns = epoch + t
-            if kind == 1:
-                bag.write("/cmd_vel", ns, mf.twist(*c[i]))
-                continue
-            x, y, yaw, vx, vy, wz = o[i]
-            m = np.eye(4)
-            m[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
-            m[:2, 3] = x, y
-            bag.write("/odom", ns, mf.odometry(ns, "odom", "base_link", m,
-                                                (vx, vy, 0, 0, 0, wz), var6, var6))
-            bag.write("/sim/traction", ns, mf.vector3_stamped(ns, "base_link", truth["xi_x"][i],
-                                                             truth["xi_z"][i], 0.0))
-
-
-def test_piecewise_constant_traction_bag_through_extract(tmp_path: Path) -> None:
-    """The issue's test bag: piecewise-constant true traction, no lag, written as a real MCAP
-    and run through `ctl-data extract`; per-segment means of the smoothed label vs truth."""
-    from cli import data_app
-
-    on, o, cn, c, truth = unicycle_run(seed=5)
-    bag = tmp_path / "piecewise.mcap"
-    _write_bag(bag, on, o, cn, c, truth)
-    out = tmp_path / "out"
-    res = CliRunner().invoke(data_app, [
-        "extract", str(bag), "--pipeline", "sim", "--out", str(out), "--stages", "traction",
-        "--quiet", "--set", "traction.actuator_tau_v=0", "--set", "traction.actuator_tau_w=0",
-    ])
-    assert res.exit_code == 0, res.output
-    d = read_table(out / "states.parquet", "states").to_pandas()
-    d["stamp"] -= 1_700_000_000 * NS
-    ex, ez = _segment_errors(d, truth)
-    assert np.max(np.abs(ex)) < 0.02, ex
-    assert np.max(np.abs(ez)) < 0.04, ez
-    assert (out / "manifest.json").exists()
-
-
-# -- real files --------------------------------------------------------------------------------
-def test_real_husky_bag_info_and_missing_command_topic(husky_bag: Path, tmp_path: Path) -> None:
-    from cli import data_app
-
-    runner = CliRunner()
-    info = runner.invoke(data_app, ["info", str(husky_bag)])
-    assert info.exit_code == 0, info.output
-    assert "/husky_velocity_controller/odom" in info.output
-    out = tmp_path / "out"
-    res = runner.invoke(data_app, [
-        "extract", str(husky_bag), "--pipeline", "sim", "--out", str(out),
-        "--stages", "traction", "--set", "topics.odom=/husky_velocity_controller/odom",
-    ])
-    assert res.exit_code == 1
-    text = res.output + (res.stderr if res.stderr_bytes is not None else "")
-    assert "error:" in text and "topics.cmd" in text and "'/cmd_vel' is not in the bag" in text
-    assert "--set topics.cmd=" in text and "/husky_velocity_controller/odom" in text
-    assert not (out / "states.parquet").exists() and not (out / "manifest.json").exists()
