@@ -68,7 +68,12 @@ def main(names: list[str]) -> int:
         report["benchmarks"][name] = res
         if res["exit_code"] != 0:
             failed.append(name)
-    (ROOT / "bench" / "results.json").write_text(json.dumps(report, indent=2) + "\n")
+    out_path = ROOT / "bench" / "results.json"
+    if len(names) < len(ORDER) and out_path.exists():  # a partial rerun: keep the others
+        old = json.loads(out_path.read_text()).get("benchmarks", {})
+        report["benchmarks"] = {**{k: v for k, v in old.items() if k not in names},
+                                **report["benchmarks"]}
+    out_path.write_text(json.dumps(report, indent=2) + "\n")
     print()
     print(f"{'benchmark / figure':<58} {'value':>14}")
     print("-" * 73)
@@ -79,7 +84,7 @@ def main(names: list[str]) -> int:
         for key, val in rows:
             shown = f"{val:.4g}" if isinstance(val, float) else str(val)
             print(f"  {key[:56]:<56} {shown:>14}")
-    print(f"\nwritten: {ROOT / 'bench' / 'results.json'}")
+    print(f"\nwritten: {out_path}")
     if failed:
         print(f"failed: {', '.join(failed)}")
         return 1
