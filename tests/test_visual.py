@@ -57,6 +57,28 @@ def test_random_vit_is_deterministic_and_shaped(tiny: None) -> None:
     assert meta["backbone"] == "random-vit" and meta["random_init"] is True
 
 
+@pytest.mark.parametrize(("layerscale", "local"), [(bb.RANDOM_LAYERSCALE, True), (1.0, False)])
+def test_random_vit_tokens_describe_their_own_patch(monkeypatch: pytest.MonkeyPatch,
+                                                    layerscale: float, local: bool) -> None:
+    """random-vit's init keeps a token a function of its own patch (module doc of backbone).
+
+    Repainting one 14 x 14 patch moves that patch's token; with LayerScale 1e-5 every other token
+    moves less than 0.01 % as much. transformers' default LayerScale 1.0 (the counter-case) lets the
+    attention carry the change across the image.
+    """
+    arch = bb.VitArch(hidden=48, layers=6, heads=4, registers=4, pos_grid=6)
+    monkeypatch.setitem(bb.ARCHITECTURES, "random-vit", arch)
+    monkeypatch.setattr(bb, "RANDOM_LAYERSCALE", layerscale)
+    backbone = bb.Backbone.from_config(VisualConfig(backbone="random-vit", image_size=SIZE))
+    img = _images(1, SIZE)[0]
+    painted = img.copy()
+    painted[:14, :14] = (250, 20, 20)
+    a, b = backbone.patch_tokens([img, painted])
+    delta = np.linalg.norm(a - b, axis=-1)  # (Hp, Wp)
+    others = np.delete(delta.reshape(-1), 0)
+    assert bool(others.max() / delta[0, 0] < 1e-4) is local
+
+
 def test_full_vits14_reg_shape() -> None:
     """The real architecture: 384-d tokens, 4 registers and CLS dropped."""
     b = bb.Backbone.from_config(VisualConfig(backbone="random-vit", image_size=(28, 42)))

@@ -6,6 +6,14 @@ official ``.pth`` (``dinov2_vits14_reg4_pretrain.pth``), whose keys are mapped h
 ``transformers`` names. ``visual.backbone: random-vit`` builds the same architecture with a
 seeded random init instead; every output of it is marked ``random_init: true``.
 
+The random init is the one DINOv2 training starts from: truncated-normal weights (std 0.02,
+``transformers``' default) and LayerScale at 1e-5 (``RANDOM_LAYERSCALE``, the default
+``init_values`` of DINOv2's LayerScale). With ``transformers``' own default, LayerScale 1.0,
+twelve blocks of near-uniform random attention add the whole image's mean to every token, so a
+patch's token describes the image more than the patch; at 1e-5 each token stays a (random,
+fixed) function of its own patch, which is what a map of local features needs from a stand-in
+backbone. The FLOPs are the same either way. Loaded weights bring their own LayerScale values.
+
 The model config is built in code (never fetched from the hub), and the ``.pth`` is read with
 ``torch.load(weights_only=True)`` only, so a weight file can never run code.
 """
@@ -63,8 +71,12 @@ ARCHITECTURES: dict[str, VitArch] = {
 }
 
 
-def _hf_config(arch: VitArch) -> Any:
+RANDOM_LAYERSCALE = 1e-5  # LayerScale init of random-vit (DINOv2's training start; module doc)
+
+
+def _hf_config(arch: VitArch, layerscale: float = 1.0) -> Any:
     common: dict[str, Any] = dict(
+        layerscale_value=layerscale,
         hidden_size=arch.hidden,
         num_hidden_layers=arch.layers,
         num_attention_heads=arch.heads,
@@ -84,9 +96,11 @@ def _hf_config(arch: VitArch) -> Any:
     return Dinov2Config(**common)
 
 
-def build_model(arch: VitArch, seed: int | None = None) -> torch.nn.Module:
-    """A transformers Dinov2(WithRegisters)Model of ``arch``; random init seeded by ``seed``."""
-    cfg = _hf_config(arch)
+def build_model(arch: VitArch, seed: int | None = None, layerscale: float = 1.0
+                ) -> torch.nn.Module:
+    """A transformers Dinov2(WithRegisters)Model of ``arch``; random init seeded by ``seed``,
+    LayerScale parameters initialised to ``layerscale``."""
+    cfg = _hf_config(arch, layerscale)
     with torch.random.fork_rng(devices=[]):  # keep the caller's global RNG untouched
         torch.manual_seed(0 if seed is None else seed)
         model: torch.nn.Module
@@ -349,8 +363,9 @@ class Backbone:
         """Build the backbone of ``cfg``; :class:`ConfigError` if its weights are not there."""
         arch = ARCHITECTURES[cfg.backbone]
         if cfg.backbone == "random-vit":
-            model = build_model(arch, seed=cfg.seed)
+            model = build_model(arch, seed=cfg.seed, layerscale=RANDOM_LAYERSCALE)
             meta = {"backbone": "random-vit", "random_init": True, "seed": cfg.seed,
+                    "init": f"trunc-normal std 0.02, LayerScale {RANDOM_LAYERSCALE:g}",
                     "weights": None, "weights_sha256": None}
         else:
             if cfg.weights is None:
