@@ -3,6 +3,7 @@
     python bench/bench_visual.py                      # everything, 120 s bags
     python bench/bench_visual.py --only speed         # just frames/s
     python bench/bench_visual.py --seconds 60 --method pca
+    python bench/bench_visual.py --only probe --method ae --method pca
 
 Speed: ``Backbone.patch_tokens`` (resize + ImageNet normalisation + ViT) of random-vit (ViT-S/14
 with 4 registers, the FLOPs of dinov2_vits14_reg) at 224x308 on 640x360 RGB frames, with
@@ -17,8 +18,10 @@ Probe (cell level): each of the five environments' bags goes through ``ctl-data 
 (stages elevation, visual, snapshots; visual.encoder = the mixed encoder) ->
 ``gridmaps.parquet``; cells with a latent, deduplicated over snapshots, get the simulator's true
 class at the cell centre (``<bag>.truth.npz``); a logistic regression on (feat_0..2) is trained
-on 70 % of 2 m x 2 m spatial blocks and scored on the rest. Reported per environment and pooled
-over the five (one probe over every class of every environment).
+on 70 % of 2 m x 2 m spatial blocks and scored on the rest; each number is the mean over
+``--splits`` random block splits (seeds 0, 1, ...: a split holds out few blocks, so one split
+alone moves by up to 0.2 in an environment). Reported per environment and pooled over the five
+(one probe over every class of every environment), for each ``--method`` (ae, pca).
 
 Writes ``bench/results/visual.json``.
 """
@@ -143,8 +146,16 @@ def extract_cells(bag: Path, encoder: Path, overrides: list[str]
     return xy, lat, cls
 
 
+def _probe_entry(r: Any, names: list[str]) -> dict[str, Any]:
+    return {"accuracy": round(r.accuracy, 4), "train_accuracy": round(r.train_accuracy, 4),
+            "majority_baseline": round(r.majority_baseline, 4), "n_train": r.n_train,
+            "n_test": r.n_test,
+            "recall": {names[c]: round(v, 3) for c, v in r.per_class_recall.items()}}
+
+
 def bench_probe(bags: dict[str, Path], encoder: Path, overrides: list[str], block: float,
-                seed: int) -> dict[str, Any]:
+                seeds: list[int]) -> dict[str, Any]:
+    """Per environment and pooled; every number is the mean over the split ``seeds``."""
     from ctl_data.visual.probe import run_probe, spatial_split
 
     names = [str(n) for n in truth_of(next(iter(bags.values())))["class_names"]]
@@ -152,30 +163,31 @@ def bench_probe(bags: dict[str, Path], encoder: Path, overrides: list[str], bloc
     pooled: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     for env, bag in bags.items():
         xy, lat, cls = extract_cells(bag, encoder, overrides)
-        test = spatial_split(xy, block, 0.3, seed)
-        r = run_probe(lat, cls, test, seed)
-        per_env[env] = {"accuracy": round(r.accuracy, 4), "train_accuracy":
-                        round(r.train_accuracy, 4), "majority_baseline":
-                        round(r.majority_baseline, 4), "n_train": r.n_train, "n_test": r.n_test,
-                        "recall": {names[c]: round(v, 3) for c, v in r.per_class_recall.items()}}
-        print(f"probe: {env}: {r.accuracy:.3f} held-out ({r.n_test} cells; majority "
-              f"{r.majority_baseline:.3f})", flush=True)
+        runs = [run_probe(lat, cls, spatial_split(xy, block, 0.3, s), s) for s in seeds]
+        accs = [r.accuracy for r in runs]
+        per_env[env] = {"accuracy": round(float(np.mean(accs)), 4),
+                        "accuracy_per_split": [round(a, 4) for a in accs],
+                        "n_cells": int(len(cls)), "split_0": _probe_entry(runs[0], names)}
+        print(f"probe: {env}: {np.mean(accs):.3f} held-out (splits {np.round(accs, 3)}; "
+              f"{len(cls)} cells; majority {runs[0].majority_baseline:.3f})", flush=True)
         # pooled probe: blocks are per environment (the worlds are separate)
         pooled.append((xy + 1e5 * len(pooled), lat, cls))
     xy = np.concatenate([p[0] for p in pooled])
     lat = np.concatenate([p[1] for p in pooled])
     cls = np.concatenate([p[2] for p in pooled])
-    test = spatial_split(xy, block, 0.3, seed)
-    r = run_probe(lat, cls, test, seed)
-    print(f"probe: pooled over the five: {r.accuracy:.3f} ({len(r.classes)} classes)", flush=True)
-    accs = [v["accuracy"] for v in per_env.values()]
+    runs = [run_probe(lat, cls, spatial_split(xy, block, 0.3, s), s) for s in seeds]
+    accs = [r.accuracy for r in runs]
+    print(f"probe: pooled over the five: {np.mean(accs):.3f} (splits {np.round(accs, 3)}; "
+          f"{len(runs[0].classes)} classes)", flush=True)
+    env_accs = [v["accuracy"] for v in per_env.values()]
     return {"level": "cell (gridmaps.parquet via ctl-data extract)", "block_m": block,
-            "test_fraction": 0.3, "per_env": per_env, "mean_per_env_accuracy":
-            round(float(np.mean(accs)), 4), "min_per_env_accuracy": round(float(min(accs)), 4),
-            "pooled": {"accuracy": round(r.accuracy, 4), "majority_baseline":
-                       round(r.majority_baseline, 4), "n_classes": len(r.classes),
-                       "n_train": r.n_train, "n_test": r.n_test,
-                       "recall": {names[c]: round(v, 3) for c, v in r.per_class_recall.items()}}}
+            "test_fraction": 0.3, "split_seeds": seeds, "per_env": per_env,
+            "mean_per_env_accuracy": round(float(np.mean(env_accs)), 4),
+            "min_per_env_accuracy": round(float(min(env_accs)), 4),
+            "pooled": {"accuracy": round(float(np.mean(accs)), 4),
+                       "accuracy_per_split": [round(a, 4) for a in accs],
+                       "n_classes": len(runs[0].classes), "split_0": _probe_entry(runs[0], names)},
+            "target": ">= 0.85 held-out accuracy"}
 
 
 def main() -> int:
@@ -186,7 +198,9 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--method", choices=["ae", "pca"], default="ae")
+    ap.add_argument("--method", choices=["ae", "pca"], action="append",
+                    help="Encoder method(s) to train and probe (repeatable; default both).")
+    ap.add_argument("--splits", type=int, default=3, help="Probe split seeds to average.")
     ap.add_argument("--block", type=float, default=2.0, help="Probe split block side, m.")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args()
@@ -196,15 +210,19 @@ def main() -> int:
     results: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
     if "speed" in todo:
         results["speed"] = bench_speed(args.frames, args.threads)
-    encoder = None
+    methods = args.method or ["ae", "pca"]
+    for key in ("encoder", "probe"):  # results of the one-method layout before per-method keys
+        if key in results and not set(results[key]) <= {"ae", "pca"}:
+            del results[key]
     if "encoder" in todo or "probe" in todo:
         mixed = sim_bag("mixed", args.seconds, args.seed)
-        encoder, results["encoder"] = bench_encoder(mixed, args.method, args.overrides)
-    if "probe" in todo:
-        assert encoder is not None
         bags = {env: sim_bag(env, args.seconds, args.seed) for env in ENVS}
-        results["probe"] = bench_probe(bags, encoder, args.overrides, args.block, args.seed)
-        results["probe"]["target"] = ">= 0.85 held-out accuracy"
+        for method in methods:
+            encoder, results.setdefault("encoder", {})[method] = bench_encoder(
+                mixed, method, args.overrides)
+            if "probe" in todo:
+                results.setdefault("probe", {})[method] = bench_probe(
+                    bags, encoder, args.overrides, args.block, list(range(args.splits)))
     results["command"] = "python bench/bench_visual.py " + " ".join(sys.argv[1:])
     path.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {path}")
