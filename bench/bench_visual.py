@@ -20,7 +20,7 @@ Probe (cell level): each of the five environments' bags goes through ``ctl-data 
 class at the cell centre (``<bag>.truth.npz``); a logistic regression on (feat_0..2) is trained
 on 70 % of 2 m x 2 m spatial blocks and scored on the rest; each number is the mean over
 ``--splits`` random block splits (seeds 0, 1, ...: a split holds out few blocks, so one split
-alone moves by up to 0.2 in an environment). Reported per environment and pooled over the five
+alone moves by up to 0.3 in an environment). Reported per environment and pooled over the five
 (one probe over every class of every environment), for each ``--method`` (ae, pca).
 
 Writes ``bench/results/visual.json``.
