@@ -6,13 +6,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from traction_runs import NS, segment_errors, unicycle_run
 
 from ctl_data.config import PipelineConfig, load_pipeline
 from ctl_data.errors import MessageError, StageError
 from ctl_data.tables import read_table, write_table
 from ctl_data.traction import estimate_traction
 from ctl_data.traction.filter import jacobian, motion, rts_smooth, run_ekf
+from tests.traction.runs import NS, segment_errors, unicycle_run
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_elevation import BoxScene, camera_mount, pose
 
 from ctl_data.bags.decode import CameraModel, Cloud, pointcloud2
 from ctl_data.config import PipelineConfig
@@ -16,6 +15,7 @@ from ctl_data.errors import MessageError, StageError
 from ctl_data.mapping import TerrainMapper
 from ctl_data.snapshots import Snapshot, lookup
 from ctl_data.tables import read_table, write_table
+from tests.maps.test_elevation import BoxScene, camera_mount, pose
 
 W, H = 64, 48
 CAMERA = CameraModel("camera_optical", W, H, np.array([[40.0, 0, 31.5], [0, 40.0, 23.5],

@@ -3,6 +3,8 @@ drawn at the pixel the published camera model projects it to; depth matches the 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -13,6 +15,8 @@ from ctl_data.sim.camera import pose_matrix
 from ctl_data.sim.messages import MessageFactory
 from ctl_data.sim.terrain import cls
 from ctl_data.sim.world import Lighting
+
+REPO = Path(__file__).resolve().parents[2]
 
 RES = 0.05
 
@@ -106,9 +110,8 @@ def test_depth_noise_follows_the_stereo_model():
 
 
 def test_docs_carry_the_traction_law_table():
-    from pathlib import Path
 
     from ctl_data.sim.terrain import law_table_markdown
 
-    doc = (Path(__file__).resolve().parent.parent / "docs" / "simulator.md").read_text()
+    doc = (REPO / "docs" / "simulator.md").read_text()
     assert law_table_markdown() in doc

@@ -15,6 +15,7 @@ from ctl_data.bags import open_bag
 from ctl_data.config import load_pipeline
 from ctl_data.errors import ConfigError, StageError
 from ctl_data.extract import extract_bag, parse_stages
+from tests.conftest import SimBags
 
 runner = CliRunner()
 GEOMETRY = "traction,elevation,snapshots,contacts"
@@ -22,12 +23,8 @@ GEO_ONLY = ["contacts.layers=[geo_trav]"]  # no encoder in these tests: geometry
 
 
 @pytest.fixture(scope="module")
-def bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("bags") / "park.mcap"
-    r = runner.invoke(data_app, ["simulate", "--env", "park", "--duration", "8", "--seed", "1",
-                                 "--out", str(out), "--workers", "1"])
-    assert r.exit_code == 0, r.output
-    return out
+def bag(sim_bags: SimBags) -> Path:
+    return sim_bags.get("park", 8, seed=1)
 
 
 def _digests(folder: Path) -> dict[str, str]:

@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from traction_runs import NS, segment_errors, unicycle_run
 from typer.testing import CliRunner
 
 from ctl_data.tables import read_table
+from tests.traction.runs import NS, segment_errors, unicycle_run
 
 
 # -- through a bag -----------------------------------------------------------------------------

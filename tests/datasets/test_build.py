@@ -10,7 +10,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import yaml
-from test_contact import make_grids, make_states
 from typer.testing import CliRunner
 
 from cli import data_app
@@ -27,6 +26,7 @@ from ctl_data.datasets import (
 from ctl_data.datasets.splits import block_split, random_split
 from ctl_data.errors import ConfigError, DatasetError
 from ctl_data.tables import atomic_write_json, write_table
+from tests.test_contact import make_grids, make_states
 
 NS = 1_000_000_000
 FEATURES = {"backbone": "random-vit", "random_init": True, "seed": 0, "weights": None,
@@ -321,23 +321,15 @@ def test_cli_build_dataset_from_folders(tmp_path, folders):
     assert list(json.loads((tmp_path / "y" / "_card.json").read_text())["envs"]) == ["d3"]
 
 
-def _simulate(tmp: Path, name: str, env: str, seed: int, seconds: int = 6) -> Path:
-    out = tmp / "bags" / f"{name}.mcap"
-    r = CliRunner().invoke(data_app, ["simulate", "--env", env, "--duration", str(seconds),
-                                      "--seed", str(seed), "--out", str(out), "--workers", "1"])
-    assert r.exit_code == 0, r.output
-    return out
-
-
-def test_end_to_end_simulate_extract_build_read(tmp_path):
+def test_end_to_end_simulate_extract_build_read(tmp_path, sim_bags):
     """simulate -> build-dataset (extracts the bags) -> read; geometry only (no encoder)."""
-    _simulate(tmp_path, "park_01", "park", 0)
-    bike = _simulate(tmp_path, "bikepath_01", "bikepath", 1, seconds=8)
+    park = sim_bags.get("park", 6, seed=0, name="park_01")
+    bike = sim_bags.get("bikepath", 8, seed=1, name="bikepath_01")
     out = tmp_path / "datasets" / "sim"
     geometry_only = ["--set", "topics.image=null", "--set", "contacts.layers=[geo_trav]",
                      "--set", "dataset.block_seconds=1", "--set", "dataset.guard_seconds=0.2"]
     args = ["build-dataset", "--out", str(out), "-q", *geometry_only,
-            f"d1={tmp_path}/bags/park_*.mcap", f"d2={bike}"]
+            f"d1={park.parent}/park_*.mcap", f"d2={bike}"]
     r = CliRunner().invoke(data_app, args)
     assert r.exit_code == 0, r.output
     card = open_dataset(out).card
