@@ -1,4 +1,4 @@
-"""Versioned Arrow schemas (``schemas/*.json``) and atomic Parquet / JSON writes.
+"""Versioned Arrow schemas (``schemas/*.json``) and atomic Parquet writes.
 
 A schema file looks like::
 
@@ -8,15 +8,13 @@ A schema file looks like::
 Types: ``int64 int32 float64 float32 bool string`` and ``list<float32>`` style lists.
 Writers stamp ``ctl.schema``, ``ctl.schema_version``, ``ctl.version`` and any extra metadata
 (pipeline hash, backbone id, ...) into the Parquet key-value metadata. Readers refuse an unknown
-major version with a message and warn on a newer minor one.
+major version with a message and warn on another minor one (:func:`ctl_data.versions.check_format`).
+The atomic text / JSON writers live in :mod:`ctl_data.atomic` and are re-exported here.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
-import warnings
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -25,8 +23,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ctl_data import __version__
+from ctl_data.atomic import atomic_path, atomic_write_json, atomic_write_text
 from ctl_data.config import REPO_ROOT
 from ctl_data.errors import SchemaError
+from ctl_data.versions import check_format
+
+__all__ = ["arrow_schema", "atomic_write_json", "atomic_write_text", "conform",
+           "read_table", "schema_spec", "schema_version", "table_metadata", "write_table"]
 
 SCHEMAS_DIR = REPO_ROOT / "schemas"
 
@@ -92,12 +95,6 @@ def conform(table: pa.Table, name: str, extra_fields: list[tuple[str, str]] | No
         raise SchemaError(f"{where}: does not fit schema {name}: {err}") from err
 
 
-def _tmp_path(path: Path) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    return Path(tmp)
-
-
 def write_table(
     table: pa.Table,
     path: str | Path,
@@ -117,28 +114,9 @@ def write_table(
     for k, v in (metadata or {}).items():
         meta[k if k.startswith("ctl.") else f"ctl.{k}"] = v if isinstance(v, str) else json.dumps(v)
     table = table.replace_schema_metadata({**(table.schema.metadata or {}), **meta})
-    tmp = _tmp_path(path)
-    try:
+    with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return path
-
-
-def check_version(found: str, name: str, where: str) -> None:
-    """Refuse another major version of schema ``name``; warn on a newer minor one."""
-    want = schema_version(name)
-    fmaj, _, fmin = found.partition(".")
-    wmaj, _, wmin = want.partition(".")
-    if fmaj != wmaj:
-        raise SchemaError(
-            f"{where}: written with {name} schema v{found}, this ctl reads v{want}; "
-            f"re-run the command that wrote it with this version of ctl"
-        )
-    if fmin != wmin:
-        warnings.warn(f"{where}: {name} schema v{found} differs from v{want} (minor)",
-                      stacklevel=3)
 
 
 def table_metadata(path: str | Path) -> dict[str, str]:
@@ -157,22 +135,5 @@ def read_table(path: str | Path, name: str) -> pa.Table:
     if md.get("ctl.schema") != name:
         raise SchemaError(f"{path}: is a {md.get('ctl.schema', 'foreign')!r} table, "
                           f"expected {name!r}")
-    check_version(md.get("ctl.schema_version", "0.0"), name, str(path))
+    check_format(name, md.get("ctl.schema_version", "0.0"), str(path))
     return pq.read_table(path)
-
-
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write text to ``path`` atomically (temporary file in the same folder, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_path(path)
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
-
-
-def atomic_write_json(path: str | Path, obj: Any) -> Path:
-    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")

@@ -13,7 +13,6 @@ Layout ``runs/ID/METHOD/seed-S/stage-I-NAME/``:
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,12 +21,14 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from ctl_data import atomic
 from ctl_data.errors import CheckpointError
 from ctl_data.train.config import TrainConfig, train_config_from_dict
 from ctl_data.train.ensemble import Normaliser, VectorEnsemble
 from ctl_data.train.recall import RecallCVAE
+from ctl_data.versions import FORMATS, check_format
 
-META_VERSION = 1
+META_VERSION = FORMATS["checkpoint"].current
 T_FILE, R_FILE, MEM_FILE = "traversability.safetensors", "recall.safetensors", "memory.safetensors"
 SAMPLES_FILE = "recall_samples.safetensors"
 
@@ -37,15 +38,14 @@ def stage_dir(run_dir: Path, method: str, seed: int, index: int, env: str) -> Pa
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False))
-    os.replace(tmp, path)
+    """A run or checkpoint JSON (meta.json, config.json, metrics.json): keys in insertion order,
+    no final newline, as these files have always been written."""
+    atomic.atomic_write_json(path, obj, sort_keys=False, final_newline=False)
 
 
 def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    save_file({k: v.detach().contiguous().clone() for k, v in tensors.items()}, str(tmp))
-    os.replace(tmp, path)
+    with atomic.atomic_path(path) as tmp:
+        save_file({k: v.detach().contiguous().clone() for k, v in tensors.items()}, str(tmp))
 
 
 def load_tensors(path: Path) -> dict[str, torch.Tensor]:
@@ -66,9 +66,9 @@ def read_meta(folder: Path) -> dict[str, Any]:
         meta = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise CheckpointError(f"{path}: cannot read: {err}") from err
-    if meta.get("meta_version", 0) > META_VERSION:
-        raise CheckpointError(f"{path}: meta_version {meta.get('meta_version')} is newer than "
-                              f"this software reads ({META_VERSION}); upgrade ctl")
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{path}: not a stage checkpoint's meta.json")
+    check_format("checkpoint", meta.get("meta_version", 0), str(path))
     return meta
 
 

@@ -15,8 +15,6 @@ folder without it is an unfinished encoder.
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -25,11 +23,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from ctl_data.atomic import atomic_folder, atomic_write_json
 from ctl_data.errors import CheckpointError, ConfigError
-from ctl_data.tables import atomic_write_json
+from ctl_data.versions import FORMATS, check_format
 from ctl_data.visual.backbone import file_sha256
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = FORMATS["encoder"].current
 WEIGHTS_FILE = "encoder.safetensors"
 META_FILE = "encoder.json"
 HIDDEN = (60, 40)
@@ -120,26 +119,19 @@ class LatentEncoder:
         folder = Path(folder)
         if folder.exists() and not overwrite:
             raise ConfigError(f"encoder {folder} exists; pass --overwrite to replace it")
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = folder.parent / f".{folder.name}.tmp-{os.getpid()}"
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir()
-        save_file(self.tensors(), str(tmp / WEIGHTS_FILE))
-        meta = {
-            "format_version": FORMAT_VERSION,
-            "method": self.method,
-            "token_dim": self.token_dim,
-            "latent_dim": self.latent_dim,
-            "hidden": list(HIDDEN) if self.method == "ae" else None,
-            "normalisation": {"mean": self.mean.tolist(), "std": self.std.tolist()},
-            **extra,
-            "weights_sha256": file_sha256(tmp / WEIGHTS_FILE),
-        }
-        atomic_write_json(tmp / META_FILE, meta)
-        if folder.exists():
-            shutil.rmtree(folder)
-        os.replace(tmp, folder)
+        with atomic_folder(folder) as tmp:
+            save_file(self.tensors(), str(tmp / WEIGHTS_FILE))
+            meta = {
+                "format_version": FORMAT_VERSION,
+                "method": self.method,
+                "token_dim": self.token_dim,
+                "latent_dim": self.latent_dim,
+                "hidden": list(HIDDEN) if self.method == "ae" else None,
+                "normalisation": {"mean": self.mean.tolist(), "std": self.std.tolist()},
+                **extra,
+                "weights_sha256": file_sha256(tmp / WEIGHTS_FILE),
+            }
+            atomic_write_json(tmp / META_FILE, meta)
         self.metadata = meta
         return folder
 
@@ -162,10 +154,7 @@ class LatentEncoder:
             meta = json.loads(meta_path.read_text())
         except (OSError, json.JSONDecodeError) as err:
             raise CheckpointError(f"visual.encoder {meta_path}: cannot read: {err}") from err
-        if int(meta.get("format_version", 0)) != FORMAT_VERSION:
-            raise CheckpointError(f"visual.encoder {meta_path}: format_version "
-                                  f"{meta.get('format_version')!r}, this ctl reads "
-                                  f"{FORMAT_VERSION}; retrain the encoder")
+        check_format("encoder", meta.get("format_version", 0), f"visual.encoder {meta_path}")
         digest = file_sha256(w_path)
         if digest != meta.get("weights_sha256"):
             raise CheckpointError(f"visual.encoder {w_path}: sha256 {digest[:12]}... does not "

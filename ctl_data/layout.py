@@ -1,0 +1,36 @@
+"""Names shared by the samples schema, the dataset layout and the trainer, in one place.
+
+- Columns of a samples row (``schemas/samples.json``): ``phi_<wheel>_<layer>`` for the layers read
+  under each wheel (wheel-major), the state inputs ``v`` by their ``contacts.state_inputs`` names
+  (``vx``, ``wz``, ``v_cmd``, ``w_cmd``), the labels ``xi_x``, ``xi_z`` and their variances.
+- A dataset folder: ``env=<name>/split=<train|val|test>/part-0.parquet`` (Hive partitions) and
+  the side files ``_card.json`` (written last: the dataset is complete) and ``_pipeline.yaml``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+#: Wheel order of every per-wheel column: front-left, front-right, rear-left, rear-right.
+WHEELS = ("fl", "fr", "rl", "rr")
+LABEL_COLUMNS = ["xi_x", "xi_z"]
+VARIANCE_COLUMNS = ["xi_x_var", "xi_z_var"]
+SPLITS = ("train", "val", "test")
+
+CARD_FILE = "_card.json"
+CARD_FORMAT = "ctl-dataset"
+PIPELINE_FILE = "_pipeline.yaml"
+#: The side files start with ``_``, so Hive-aware readers skip them (Hadoop's ``_SUCCESS``).
+SIDE_FILES = [CARD_FILE, PIPELINE_FILE]
+IGNORE_PREFIXES = [".", "_"]
+PART_FILE = "part-0.parquet"
+
+
+def phi_columns(layers: list[str]) -> list[str]:
+    """``phi_<wheel>_<layer>``, wheel-major (all layers of FL, then FR, RL, RR)."""
+    return [f"phi_{w}_{layer}" for w in WHEELS for layer in layers]
+
+
+def partition_dir(root: str | Path, env: str, split: str) -> Path:
+    """The folder of one environment's split in a dataset."""
+    return Path(root) / f"env={env}" / f"split={split}"

@@ -1,0 +1,81 @@
+"""One version check for every file ``ctl`` reads back: schemas, dataset cards, encoders,
+checkpoints.
+
+A version is ``MAJOR.MINOR``. Another major version is refused with a message that names the file
+and what to do; another minor version is read with a warning (minor changes only add). The
+current versions are in :data:`FORMATS`, except a Parquet schema's, which is the ``version`` of
+its ``schemas/<name>.json``.
+
+On disk the versions keep the form they were first written in: schemas and cards write strings
+(``"1.0"``), encoders and checkpoints an integer major (``1``, read as ``1.0``).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+from ctl_data.errors import CheckpointError, CtlError, DatasetError, SchemaError
+
+
+@dataclass(frozen=True)
+class Format:
+    """A versioned file kind: its name in messages, current version, error and fix."""
+
+    label: str
+    current: str | int  # as written on disk
+    error: type[CtlError]
+    fix: str
+
+
+FORMATS: dict[str, Format] = {
+    # _card.json "format_version"; 1.0: first version
+    "dataset": Format("dataset format", "1.0", DatasetError,
+                      "rebuild it with this version (ctl-data build-dataset ... --overwrite)"),
+    # encoder.json "format_version"; 1: first version
+    "encoder": Format("encoder format", 1, CheckpointError,
+                      "retrain the encoder with this version (ctl-train encoder ...)"),
+    # stage meta.json "meta_version"; 1: first version
+    "checkpoint": Format("checkpoint format", 1, CheckpointError,
+                         "retrain with this version of ctl (ctl-train continual ...)"),
+}
+
+#: Fix for a Parquet file of an unknown schema version.
+SCHEMA_FIX = "re-run the command that wrote it with this version of ctl"
+
+
+def _parse(version: object) -> tuple[int, int] | None:
+    major, _, minor = str(version).partition(".")
+    try:
+        return int(major), int(minor or 0)
+    except ValueError:
+        return None
+
+
+def current_version(kind: str) -> str:
+    """The version this ``ctl`` writes of ``kind`` (a key of :data:`FORMATS` or a schema)."""
+    if kind in FORMATS:
+        return str(FORMATS[kind].current)
+    # a schema's version lives in schemas/<name>.json, which tables reads (and tests patch)
+    from ctl_data.tables import schema_version
+
+    return schema_version(kind)
+
+
+def check_format(kind: str, found: object, where: str, fix: str | None = None,
+                 error: type[CtlError] | None = None) -> None:
+    """Refuse another major version of ``kind`` than this ctl's, warn on another minor one.
+
+    ``kind`` is a key of :data:`FORMATS` or a schema name (``samples``, ...); ``found`` the
+    version read from ``where`` (a str or an int); ``fix`` and ``error`` replace the kind's
+    default advice and error class (e.g. a dataset's samples schema: rebuild the dataset)."""
+    fmt = FORMATS.get(kind)
+    label = fmt.label if fmt else f"{kind} schema"
+    want = current_version(kind)
+    err = error or (fmt.error if fmt else SchemaError)
+    advice = fix or (fmt.fix if fmt else SCHEMA_FIX)
+    have, need = _parse(found), _parse(want)
+    if have is None or need is None or have[0] != need[0]:
+        raise err(f"{where}: written with {label} v{found}, this ctl reads v{want}; {advice}")
+    if have[1] != need[1]:
+        warnings.warn(f"{where}: {label} v{found} differs from v{want} (minor)", stacklevel=3)
