@@ -25,9 +25,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from ctl_data.datasets.synthetic import make_synthetic_dataset  # noqa: E402
 from ctl_data.train.config import build_train_config  # noqa: E402
 from ctl_data.train.continual import RunRequest, run_continual  # noqa: E402
-from ctl_data.train.data import make_synthetic_dataset  # noqa: E402
 from ctl_data.train.ensemble import (  # noqa: E402
     LoopEnsemble,
     VectorEnsemble,

@@ -4,7 +4,8 @@ Runs ``--method all`` over d1..d5 with ``--seeds`` seeds (quick budget unless to
 forgetting on d1 after d5 (mean +- std over seeds) per method, the mean forgetting over d1..d4
 after d5, mean adaptation, and the memory kept; then states whether (a) cm forgets least on d1
 and (b) proposed forgets least on d1 among the memory-free methods (wvn, lwf, ngr, proposed).
-Without ``--data`` a synthetic dataset (ctl_data.train.data.make_synthetic_dataset) is used.
+Without ``--data`` a synthetic dataset (ctl_data.datasets.synthetic.make_synthetic_dataset) is
+used.
 
     .venv/bin/python bench/claim_train.py --seeds 5 --workers 2 [--data datasets/NAME]
 """
@@ -19,9 +20,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from ctl_data.datasets.synthetic import make_synthetic_dataset  # noqa: E402
 from ctl_data.train.config import METHODS, build_train_config  # noqa: E402
 from ctl_data.train.continual import RunRequest, run_continual  # noqa: E402
-from ctl_data.train.data import make_synthetic_dataset  # noqa: E402
 from ctl_data.train.metrics import mean_std  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "train_claim.json"

@@ -13,9 +13,10 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import train_app
+from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.errors import CheckpointError, DatasetError
 from ctl_data.train.checkpoints import load_stage
-from ctl_data.train.data import load_split, make_synthetic_dataset
+from ctl_data.train.data import load_split
 
 TINY = ["--budget", "quick", "--set", "train.t_budget.max_epochs=2", "--set",
         "train.t_budget.check_every=1", "--set", "train.r_budget.max_epochs=2", "--set",

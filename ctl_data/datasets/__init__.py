@@ -2,13 +2,20 @@
 
 - :mod:`~ctl_data.datasets.inputs`: ``NAME=PATHS`` arguments / YAML, globs, extraction of bags.
 - :mod:`~ctl_data.datasets.splits`: train/val/test, ``block`` (default) or ``random``.
-- :mod:`~ctl_data.datasets.build`: :func:`build_dataset` (atomic, card last).
-- :mod:`~ctl_data.datasets.read`: :func:`open_dataset`, :func:`load_split` (version checks).
+- :mod:`~ctl_data.datasets.build`: :func:`build_dataset` (refuses to overwrite unless asked).
+- :mod:`~ctl_data.datasets.write`: :func:`write_dataset`, the one writer (atomic, card last).
+- :mod:`~ctl_data.datasets.read`: :func:`open_dataset`, :func:`load_split` (version checks), the
+  one reader (the trainer's is built on it).
+- :mod:`~ctl_data.datasets.synthetic`: :func:`make_synthetic_dataset` for tests and benchmarks.
+
+The names of the layout (splits, side files, columns) are in :mod:`ctl_data.layout`.
 """
 
 from ctl_data.datasets.build import build_dataset
 from ctl_data.datasets.inputs import load_envs_yaml, merge_envs, parse_env_args
 from ctl_data.datasets.read import Dataset, load_split, open_dataset
+from ctl_data.datasets.synthetic import make_synthetic_dataset
+from ctl_data.datasets.write import write_dataset
 
-__all__ = ["Dataset", "build_dataset", "load_envs_yaml", "load_split", "merge_envs",
-           "open_dataset", "parse_env_args"]
+__all__ = ["Dataset", "build_dataset", "load_envs_yaml", "load_split", "make_synthetic_dataset",
+           "merge_envs", "open_dataset", "parse_env_args", "write_dataset"]

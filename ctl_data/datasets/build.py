@@ -1,12 +1,7 @@
 """``build_dataset``: environments of bags / extracted folders -> a Hive-partitioned dataset.
 
-Layout of ``datasets/NAME/``::
-
-    env=<name>/split=<train|val|test>/part-0.parquet   rows of schema ``samples``
-    _pipeline.yaml                                    the resolved pipeline (robot limits, ...)
-    _card.json                                        written last: the dataset is complete
-
-(The side files start with ``_`` so that Hive-aware readers skip them: the root reads unchanged.)
+The layout is :mod:`ctl_data.datasets.write`'s (``env=<name>/split=<split>/part-0.parquet``,
+``_pipeline.yaml``, ``_card.json`` last).
 
 The dataset is built in a temporary folder beside the target and renamed into place, so a
 reader never sees half a dataset; an existing dataset (a folder with a card) is refused unless
@@ -17,9 +12,6 @@ outside the dataset so that ``NAME/**/*.parquet`` globs see the dataset files on
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -27,9 +19,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import yaml
 
-from ctl_data import __version__
 from ctl_data.config import PipelineConfig, pipeline_from_dict
 from ctl_data.contact import DROP_REASONS
 from ctl_data.datasets.inputs import (
@@ -37,13 +27,11 @@ from ctl_data.datasets.inputs import (
     extracted_folders,
     resolve_sources,
 )
-from ctl_data.datasets.read import CARD_FILE, CARD_FORMAT, CARD_VERSION, PIPELINE_FILE
-from ctl_data.datasets.splits import SPLITS, assign_splits
+from ctl_data.datasets.splits import assign_splits
+from ctl_data.datasets.write import card_header, write_dataset
 from ctl_data.errors import ConfigError, DatasetError
-from ctl_data.tables import atomic_write_json, read_table, schema_version, write_table
-
-LABEL_COLUMNS = ["xi_x", "xi_z"]
-VARIANCE_COLUMNS = ["xi_x_var", "xi_z_var"]
+from ctl_data.layout import CARD_FILE, LABEL_COLUMNS, SPLITS, VARIANCE_COLUMNS
+from ctl_data.tables import read_table
 
 
 def extraction_hash(pipeline: dict[str, Any]) -> str:
@@ -173,16 +161,6 @@ def _prepare_target(out: Path, overwrite: bool) -> None:
             raise DatasetError(f"{out}: dataset exists; pass --overwrite to replace it")
 
 
-def _swap_into_place(tmp: Path, out: Path) -> None:
-    old = None
-    if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-        os.replace(out, old / out.name)
-    os.replace(tmp, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
 def build_dataset(
     out: str | Path,
     envs: Mapping[str, Sequence[str | Path]],
@@ -209,7 +187,7 @@ def build_dataset(
                       {f.path: f.bag_id for f in every})
     ext_hash = _check_pipelines(every, cfg)
     resolved = cfg  # same extraction sections as every folder (checked), and its dataset split
-    tables: dict[str, pa.Table] = {}
+    rows: dict[str, dict[str, pa.Table]] = {}  # environment -> split -> samples
     phi_cols: list[str] | None = None
     v_cols: list[str] | None = None
     env_cards: dict[str, Any] = {}
@@ -239,7 +217,7 @@ def build_dataset(
             zero_copy_only=False))
         res = assign_splits(bag_index, table.column("stamp").to_numpy(),
                             table.column("snapshot_stamp").to_numpy(), cfg.dataset, env)
-        tables[env] = table.append_column("_split", pa.array(res.split))
+        rows[env] = {s: table.filter(pa.array(res.split == i)) for i, s in enumerate(SPLITS)}
         counts = {s: int((res.split == i).sum()) for i, s in enumerate(SPLITS)}
         kept = table.filter(pa.array(res.split >= 0))
         assert phi_cols is not None and v_cols is not None
@@ -267,15 +245,7 @@ def build_dataset(
     contact_md = {k.decode(): v.decode() for k, v in
                   (read_table(every[0].samples_file, "samples").schema.metadata or {}).items()}
     card: dict[str, Any] = {
-        "format": CARD_FORMAT,
-        "format_version": CARD_VERSION,
-        "schema": "samples",
-        "schema_version": schema_version("samples"),
-        "ctl_version": __version__,
-        "name": out.name,
-        "pipeline": PIPELINE_FILE,
-        "pipeline_name": resolved.name,
-        "pipeline_hash": resolved.hash(),
+        **card_header(out.name, resolved),
         "extraction_hash": ext_hash,
         "extracted_by_ctl": first_md.get("ctl_version"),
         "phi_columns": phi_cols,
@@ -289,35 +259,8 @@ def build_dataset(
         "association": json.loads(contact_md.get("ctl.association", "{}")),
         "split": cfg.dataset.model_dump(mode="json"),
         **_visual(every),
-        "partitioning": "hive: env=<name>/split=<train|val|test>/part-0.parquet",
         "envs": env_cards,
         "warnings": warnings,
     }
-    _write(out, tables, card, resolved, phi_cols, v_cols)
+    write_dataset(out, rows, card, resolved, phi_cols, v_cols)
     return card
-
-
-def _write(out: Path, tables: dict[str, pa.Table], card: dict[str, Any],
-           resolved: PipelineConfig, phi_cols: list[str], v_cols: list[str]) -> None:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        extra = [(c, "float32") for c in phi_cols] + [(c, "float64") for c in v_cols]
-        for env, table in tables.items():
-            split = table.column("_split").to_numpy()
-            body = table.drop_columns(["_split"])
-            for i, s in enumerate(SPLITS):
-                part = body.filter(pa.array(split == i))
-                write_table(part, tmp / f"env={env}" / f"split={s}" / "part-0.parquet",
-                            "samples", {"env": env, "split": s, "dataset": out.name,
-                                        "pipeline_hash": card["pipeline_hash"],
-                                        "phi_columns": phi_cols, "v_columns": v_cols},
-                            extra_fields=extra)
-        (tmp / PIPELINE_FILE).write_text(
-            f"# Resolved pipeline of dataset {out.name} (hash {card['pipeline_hash']}).\n"
-            + yaml.safe_dump(resolved.to_dict(), sort_keys=False))
-        atomic_write_json(tmp / CARD_FILE, card)  # last: marks the dataset complete
-        _swap_into_place(tmp, out)
-    except BaseException:  # Ctrl-C included: leave no temporary folder behind
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise

@@ -14,13 +14,16 @@ These readers add the checks: the card's format version and the samples schema v
 unknown major version is refused with what to do; a minor difference warns), known environments
 and splits.
 
-Card format versions: 1.0 - first version (keys phi_columns, v_columns, label_columns, envs, ...).
+Card format versions (current one in :data:`ctl_data.versions.FORMATS`): 1.0 - first version
+(keys phi_columns, v_columns, label_columns, envs, ...).
+
+This is the only reader of cards and splits: the trainer's (:mod:`ctl_data.train.data`) is built
+on it.
 """
 
 from __future__ import annotations
 
 import json
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,16 +32,18 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
-from ctl_data.errors import DatasetError, SchemaError
-from ctl_data.tables import check_version
+from ctl_data.errors import DatasetError
+from ctl_data.layout import (
+    CARD_FILE,
+    CARD_FORMAT,
+    IGNORE_PREFIXES,
+    PIPELINE_FILE,
+    SPLITS,
+    partition_dir,
+)
+from ctl_data.versions import check_format
 
-CARD_FORMAT = "ctl-dataset"
-CARD_VERSION = "1.0"
-SPLITS = ("train", "val", "test")
-CARD_FILE = "_card.json"
-PIPELINE_FILE = "_pipeline.yaml"
-SIDE_FILES = [CARD_FILE, PIPELINE_FILE]
-IGNORE_PREFIXES = [".", "_"]
+REBUILD = "rebuild the dataset: ctl-data build-dataset ... --overwrite"
 
 
 @dataclass
@@ -47,6 +52,15 @@ class Dataset:
 
     path: Path
     card: dict[str, Any]
+
+    @property
+    def card_path(self) -> Path:
+        return self.path / CARD_FILE
+
+    @property
+    def pipeline_path(self) -> Path:
+        """Where the dataset's resolved pipeline is (the file may be absent)."""
+        return self.path / PIPELINE_FILE
 
     @property
     def envs(self) -> list[str]:
@@ -64,6 +78,19 @@ class Dataset:
     def label_columns(self) -> list[str]:
         return list(self.card["label_columns"])
 
+    @property
+    def columns(self) -> dict[str, list[str]]:
+        """The card's column lists by key (what a checkpoint records it was trained on)."""
+        return {"phi_columns": self.phi_columns, "v_columns": self.v_columns,
+                "label_columns": self.label_columns}
+
+    def check_envs(self, names: list[str]) -> None:
+        """Refuse environments the card does not have, all of them named at once."""
+        missing = [n for n in names if n not in self.card["envs"]]
+        if missing:
+            raise DatasetError(f"{self.card_path}: environment(s) {', '.join(missing)} not in "
+                               f"the card (it has: {', '.join(self.envs) or 'none'})")
+
     def arrow(self) -> pads.Dataset:
         """All partitions as one pyarrow dataset (columns env and split from the folders)."""
         return pads.dataset(str(self.path), format="parquet", partitioning="hive",
@@ -71,17 +98,6 @@ class Dataset:
 
     def split(self, env: str, split: str, columns: list[str] | None = None) -> pa.Table:
         return load_split(self, env, split, columns)
-
-
-def _check_card_version(found: str, where: str) -> None:
-    fmaj, _, fmin = str(found).partition(".")
-    wmaj, _, wmin = CARD_VERSION.partition(".")
-    if fmaj != wmaj:
-        raise DatasetError(f"{where}: dataset format v{found}, this ctl reads v{CARD_VERSION}; "
-                           "rebuild it with this version (ctl-data build-dataset ... --overwrite)")
-    if fmin != wmin:
-        warnings.warn(f"{where}: dataset format v{found} differs from v{CARD_VERSION} (minor)",
-                      stacklevel=3)
 
 
 def open_dataset(path: str | Path) -> Dataset:
@@ -98,15 +114,15 @@ def open_dataset(path: str | Path) -> Dataset:
     if not isinstance(card, dict) or card.get("format") != CARD_FORMAT:
         raise DatasetError(f"{card_path}: not a ctl dataset card (format "
                            f"{card.get('format') if isinstance(card, dict) else None!r})")
-    _check_card_version(card.get("format_version", "0.0"), str(card_path))
-    try:
-        check_version(str(card.get("schema_version", "0.0")), "samples", str(card_path))
-    except SchemaError as err:
-        raise DatasetError(f"{err} (rebuild the dataset: ctl-data build-dataset ... "
-                           "--overwrite)") from err
+    check_format("dataset", card.get("format_version", "0.0"), str(card_path))
+    check_format("samples", card.get("schema_version", "0.0"), str(card_path), fix=REBUILD,
+                 error=DatasetError)
     for key in ("phi_columns", "v_columns", "label_columns", "envs"):
         if key not in card:
             raise DatasetError(f"{card_path}: card has no key {key!r}")
+    if not isinstance(card["envs"], dict):
+        raise DatasetError(f"{card_path}: card key 'envs' must be a dict keyed by environment "
+                           "name")
     return Dataset(root, card)
 
 
@@ -119,16 +135,20 @@ def load_split(dataset: str | Path | Dataset, env: str, split: str,
                            f"{', '.join(ds.card['envs'])})")
     if split not in SPLITS:
         raise DatasetError(f"split {split!r}: expected one of {', '.join(SPLITS)}")
-    folder = ds.path / f"env={env}" / f"split={split}"
+    folder = partition_dir(ds.path, env, split)
     files = sorted(folder.glob("*.parquet"))
     if not files:
-        raise DatasetError(f"{folder}: no Parquet files (incomplete dataset?)")
-    for f in files:
-        md = pq.read_schema(f).metadata or {}
-        found = md.get(b"ctl.schema_version", b"0.0").decode()
-        try:
-            check_version(found, "samples", str(f))
-        except SchemaError as err:
-            raise DatasetError(f"{err} (rebuild the dataset: ctl-data build-dataset ... "
-                               "--overwrite)") from err
-    return pads.dataset([str(f) for f in files], format="parquet").to_table(columns=columns)
+        raise DatasetError(f"{folder}: empty split (no Parquet files) of environment {env}; "
+                           "incomplete dataset?")
+    try:
+        for f in files:
+            md = pq.read_schema(f).metadata or {}
+            check_format("samples", md.get(b"ctl.schema_version", b"0.0").decode(), str(f),
+                         fix=REBUILD, error=DatasetError)
+        table = pads.dataset([str(f) for f in files], format="parquet")
+        missing = [c for c in columns or [] if c not in table.schema.names]
+        if missing:
+            raise DatasetError(f"{folder}: missing column(s) {', '.join(missing)}")
+        return table.to_table(columns=columns)
+    except (pa.ArrowException, OSError) as err:
+        raise DatasetError(f"{folder}: cannot read Parquet: {err}") from err

@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ctl_data.config import DatasetConfig
+from ctl_data.layout import SPLITS
 
-SPLITS = ("train", "val", "test")
 NS = 1_000_000_000
 
 

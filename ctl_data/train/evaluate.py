@@ -4,16 +4,17 @@ comparing two runs side by side."""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ctl_data.atomic import atomic_path
+from ctl_data.datasets import open_dataset
 from ctl_data.errors import CheckpointError, DatasetError
 from ctl_data.train.checkpoints import load_stage
-from ctl_data.train.data import load_card, load_samples, load_split
+from ctl_data.train.data import load_samples, load_split
 from ctl_data.train.ensemble import predict
 from ctl_data.train.metrics import mean_std, test_nll
 
@@ -22,11 +23,11 @@ def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path, envs: list
                         split: str = "test") -> dict[str, float]:
     """Ensemble NLL (stage-1 z-scored targets) of a checkpoint on each environment's split."""
     ck = load_stage(checkpoint)
-    card = load_card(data_dir)
+    card = open_dataset(data_dir)
     card.check_envs(envs)
     diffs = [k for k, v in card.columns.items() if ck.columns.get(k) != v]
     if diffs:
-        raise CheckpointError(f"{checkpoint}: trained on other columns than {card.path} "
+        raise CheckpointError(f"{checkpoint}: trained on other columns than {card.card_path} "
                               f"({', '.join(diffs)} differ)")
     out = {}
     for env in envs:
@@ -55,10 +56,8 @@ def predict_file(checkpoint: str | Path, samples: str | Path, out: str | Path) -
                 table = table.drop_columns([name])
             table = table.append_column(name, pa.array(arr.astype(np.float32)))
     dest = Path(out)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(dest.name + ".tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, dest)
+    with atomic_path(dest) as tmp:
+        pq.write_table(table, tmp)
     return dest
 
 

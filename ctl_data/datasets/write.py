@@ -1,0 +1,71 @@
+"""Writing a dataset folder: the one writer of ``build-dataset`` and the synthetic datasets.
+
+Layout (names in :mod:`ctl_data.layout`)::
+
+    env=<name>/split=<train|val|test>/part-0.parquet   rows of schema ``samples``
+    _pipeline.yaml                                    the resolved pipeline (robot limits, ...)
+    _card.json                                        written last: the dataset is complete
+
+The folder is written in a temporary sibling and renamed into place
+(:func:`ctl_data.atomic.atomic_folder`), so a reader never sees half a dataset.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import yaml
+
+from ctl_data import __version__
+from ctl_data.atomic import atomic_folder, atomic_write_json, atomic_write_text
+from ctl_data.config import PipelineConfig
+from ctl_data.layout import CARD_FILE, CARD_FORMAT, PART_FILE, PIPELINE_FILE, SPLITS, partition_dir
+from ctl_data.tables import schema_version, write_table
+from ctl_data.versions import FORMATS
+
+PARTITIONING = "hive: env=<name>/split=<train|val|test>/part-0.parquet"
+
+
+def card_header(name: str, pipeline: PipelineConfig, pipeline_file: bool = True
+                ) -> dict[str, Any]:
+    """The card keys every dataset has: format and schema versions, name, pipeline, layout."""
+    return {
+        "format": CARD_FORMAT,
+        "format_version": FORMATS["dataset"].current,
+        "schema": "samples",
+        "schema_version": schema_version("samples"),
+        "ctl_version": __version__,
+        "name": name,
+        "pipeline": PIPELINE_FILE if pipeline_file else None,
+        "pipeline_name": pipeline.name,
+        "pipeline_hash": pipeline.hash(),
+        "partitioning": PARTITIONING,
+    }
+
+
+def write_dataset(out: str | Path, parts: Mapping[str, Mapping[str, pa.Table]],
+                  card: dict[str, Any], pipeline: PipelineConfig, phi_columns: list[str],
+                  v_columns: list[str], pipeline_file: bool = True) -> Path:
+    """Write ``parts`` (environment -> split -> samples rows), the pipeline (unless
+    ``pipeline_file`` is false) and the card to ``out`` at once, replacing what is there (the
+    caller decides whether it may)."""
+    out = Path(out)
+    extra = [(c, "float32") for c in phi_columns] + [(c, "float64") for c in v_columns]
+    with atomic_folder(out) as tmp:
+        for env, splits in parts.items():
+            for s in SPLITS:
+                write_table(splits[s], partition_dir(tmp, env, s) / PART_FILE, "samples",
+                            {"env": env, "split": s, "dataset": out.name,
+                             "pipeline_hash": card["pipeline_hash"],
+                             "phi_columns": phi_columns, "v_columns": v_columns},
+                            extra_fields=extra)
+        if pipeline_file:
+            atomic_write_text(tmp / PIPELINE_FILE,
+                              f"# Resolved pipeline of dataset {out.name} (hash "
+                              f"{card['pipeline_hash']}).\n"
+                              + yaml.safe_dump(pipeline.to_dict(), sort_keys=False))
+        atomic_write_json(tmp / CARD_FILE, card)  # last: marks the dataset complete
+    return out
