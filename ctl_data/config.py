@@ -2,7 +2,8 @@
 
 A pipeline is a YAML file (see ``pipelines/``). It is validated when loaded: an unknown key or a
 bad value is a :class:`~ctl_data.errors.ConfigError` naming the dotted key. Any key can be
-overridden from the command line with ``--set dotted.key=value`` (the value is parsed as YAML).
+overridden from the command line with ``--set dotted.key=value`` (the value is parsed as YAML;
+the engine is :mod:`ctl_data.overrides`, shared with the train config).
 
 Each stage reads only its own section; :func:`section_hash` gives the hash a stage's cache is
 keyed on, so changing the elevation parameters does not redo the traction stage.
@@ -17,9 +18,13 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ctl_data.errors import ConfigError
+from ctl_data.overrides import apply_overrides, parse_overrides, validate
+
+__all__ = ["PIPELINES_DIR", "REPO_ROOT", "PipelineConfig", "load_pipeline", "parse_overrides",
+           "pipeline_from_dict", "resolve_pipeline_path", "section_hash"]
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PIPELINES_DIR = REPO_ROOT / "pipelines"
@@ -343,56 +348,6 @@ def section_hash(cfg: PipelineConfig, sections: Iterable[str]) -> str:
     return _digest({s: d[s] for s in sorted(sections)})
 
 
-def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
-    """Parse ``dotted.key=value`` strings (values as YAML) into a flat dict."""
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ConfigError(f"--set {item!r}: expected dotted.key=value")
-        try:
-            out[key] = yaml.safe_load(raw) if raw.strip() else None
-        except yaml.YAMLError as err:
-            raise ConfigError(f"--set {key}: value {raw!r} is not valid YAML: {err}") from err
-    return out
-
-
-def _apply_override(data: dict[str, Any], key: str, value: Any, model: type[BaseModel]) -> None:
-    parts = key.split(".")
-    node: dict[str, Any] = data
-    cls: type[BaseModel] | None = model
-    for i, part in enumerate(parts):
-        last = i == len(parts) - 1
-        if cls is not None:
-            fields = cls.model_fields
-            if part not in fields:
-                known = ", ".join(sorted(fields))
-                raise ConfigError(f"--set {key}: unknown key {'.'.join(parts[: i + 1])!r} "
-                                  f"(known here: {known})")
-            ann = fields[part].annotation
-            cls = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
-        if last:
-            node[part] = value
-            return
-        child = node.get(part)
-        if child is None:
-            child = {}
-            node[part] = child
-        if not isinstance(child, dict):
-            raise ConfigError(f"--set {key}: {'.'.join(parts[: i + 1])!r} is not a section")
-        node = child
-
-
-def _format_validation(err: ValidationError, source: str) -> str:
-    first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
-    if first["type"] == "extra_forbidden":
-        return f"{source}: unknown key {loc!r}"
-    more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
-    return f"{source}: key {loc!r}: {first['msg']} (got {first.get('input')!r}){more}"
-
-
 def resolve_pipeline_path(path: str | Path | None) -> Path:
     """A pipeline path as given, or a name in ``pipelines/`` (``sim`` -> pipelines/sim.yaml)."""
     if path is None:
@@ -428,10 +383,5 @@ def pipeline_from_dict(
 ) -> PipelineConfig:
     """Validate a pipeline given as a dict (e.g. the copy stored beside a dataset)."""
     data = json.loads(json.dumps(data))  # deep copy, plain types
-    flat = parse_overrides(overrides) if not isinstance(overrides, dict) else overrides
-    for key, value in flat.items():
-        _apply_override(data, key, value, PipelineConfig)
-    try:
-        return PipelineConfig.model_validate(data)
-    except ValidationError as err:
-        raise ConfigError(_format_validation(err, source)) from err
+    apply_overrides(data, overrides, PipelineConfig)
+    return validate(PipelineConfig, data, source)

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from ctl_data.atomic import atomic_write_text
 from ctl_data.bags import open_bag
 from ctl_data.bags.decode import stamp_ns
 from ctl_data.contact import DROP_REASONS as CONTACT_DROPS
@@ -164,8 +165,4 @@ def write_report(out: Path, envs: list[str], bags: Path, work: Path, data: Path,
     md.append("")
     for env, _ in rmse_rows:
         md += [f"![traction {env}](figures/traction_{env}.png)", ""]
-    report = out / "report.md"
-    tmp = report.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(md) + "\n")
-    tmp.replace(report)
-    return report
+    return atomic_write_text(out / "report.md", "\n".join(md) + "\n")

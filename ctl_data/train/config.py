@@ -11,10 +11,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-from ctl_data.config import parse_overrides
 from ctl_data.errors import ConfigError
+from ctl_data.overrides import apply_overrides, validate
 
 METHODS = ("proposed", "ngr", "lwf", "wvn", "imost", "cm")
 RECALL_METHODS = ("proposed", "ngr")
@@ -120,19 +120,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 
+#: What ``--set`` keys of the train config start with.
+TRAIN_PREFIX = "train."
+
 #: Fields whose change makes an old checkpoint unusable (architecture, not schedule).
 ARCHITECTURE_KEYS = ("ensemble", "recall.hidden", "recall.latent", "recall.negative_slope")
-
-
-def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
-    node = data
-    parts = key.split(".")
-    for part in parts[:-1]:
-        child = node.get(part)
-        if not isinstance(child, dict):
-            raise ConfigError(f"--set train.{key}: {part!r} is not a section of the train config")
-        node = child
-    node[parts[-1]] = value
 
 
 def build_train_config(
@@ -146,25 +138,13 @@ def build_train_config(
     for k, v in PRESETS[budget].items():
         if k != "description":
             data[k] = dict(v)
-    flat = overrides if isinstance(overrides, dict) else parse_overrides(overrides)
-    for key, value in flat.items():
-        if not key.startswith("train."):
-            raise ConfigError(f"--set {key}: the trainer only takes train.* keys")
-        _set_dotted(data, key[len("train."):], value)
+    apply_overrides(data, overrides, TrainConfig, prefix=TRAIN_PREFIX)
     return train_config_from_dict(data, source="--set")
 
 
 def train_config_from_dict(data: dict[str, Any], source: str = "train config") -> TrainConfig:
     """Validate a stored or assembled train config; errors name the dotted key."""
-    try:
-        return TrainConfig.model_validate(data)
-    except ValidationError as err:
-        first = err.errors()[0]
-        loc = "train." + ".".join(str(p) for p in first["loc"])
-        if first["type"] == "extra_forbidden":
-            raise ConfigError(f"{source}: unknown key {loc!r}") from err
-        raise ConfigError(f"{source}: key {loc!r}: {first['msg']} "
-                          f"(got {first.get('input')!r})") from err
+    return validate(TrainConfig, data, source, prefix=TRAIN_PREFIX)
 
 
 def architecture_of(cfg: TrainConfig) -> dict[str, Any]:
