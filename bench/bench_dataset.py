@@ -26,6 +26,10 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from ctl_data.datasets import open_dataset  # noqa: E402
+
 BIN = Path(sys.executable).parent
 DATA = ROOT / "bench" / "_data" / "dataset"
 ENVS = ["park", "gravel", "sand", "bikepath", "forest"]
@@ -93,7 +97,7 @@ def main() -> None:
         wall, cpu = _ctl(["build-dataset", "--pipeline", "sim", *sets, "--out", str(out),
                      "--work", str(work), "--workers", str(workers), "--overwrite", "-q",
                      *env_args])
-        card = json.loads((out / "_card.json").read_text())
+        card = open_dataset(out).card
         runs[name] = {
             "wall_s": round(wall, 2),
             "cpu_s": round(cpu, 2),

@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+from ctl_data.atomic import atomic_write_text
+
 ENVS = ["park", "gravel", "sand", "bikepath", "forest"]
 
 
@@ -46,8 +48,7 @@ class Steps:
             print(f"\ndemo: step [{n}] failed (exit {rc}): {shown}", file=sys.stderr)
             raise SystemExit(rc)
         if stamp is not None:
-            marker.parent.mkdir(parents=True, exist_ok=True)
-            marker.write_text(json.dumps(stamp))
+            atomic_write_text(marker, json.dumps(stamp))
         self.log.append({"step": title, "command": shown, "seconds": round(dt, 1),
                          "skipped": False})
 

@@ -16,6 +16,7 @@ from ctl_data.atomic import atomic_write_text
 from ctl_data.bags import open_bag
 from ctl_data.bags.decode import stamp_ns
 from ctl_data.contact import DROP_REASONS as CONTACT_DROPS
+from ctl_data.datasets import open_dataset
 from ctl_data.tables import read_table
 
 TRUTH_TOPIC = "/sim/traction"
@@ -121,7 +122,7 @@ def write_report(out: Path, envs: list[str], bags: Path, work: Path, data: Path,
 
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
-    card = json.loads((data / "_card.json").read_text())
+    card = open_dataset(data).card
     trainer, summary = _trainer_section(run_dir, figures)
     md = ["# ctl demo: continual traversability learning on five simulated environments", ""]
     md += ["<!-- summary -->", *(summary or ["(the trainer wrote no summary)"]), "", ""]
