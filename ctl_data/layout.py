@@ -16,6 +16,9 @@ WHEELS = ("fl", "fr", "rl", "rr")
 LABEL_COLUMNS = ["xi_x", "xi_z"]
 VARIANCE_COLUMNS = ["xi_x_var", "xi_z_var"]
 SPLITS = ("train", "val", "test")
+#: Which robot limits (``robot.v_limits`` / ``robot.w_limits``) bound each state input column.
+STATE_INPUT_LIMITS = {"vx": "v_limits", "v_cmd": "v_limits", "wz": "w_limits",
+                      "w_cmd": "w_limits"}
 
 CARD_FILE = "_card.json"
 CARD_FORMAT = "ctl-dataset"

@@ -20,7 +20,7 @@ from ctl_data.config import load_pipeline
 from ctl_data.datasets.read import Dataset, open_dataset
 from ctl_data.datasets.read import load_split as load_split_table
 from ctl_data.errors import ConfigError, DatasetError
-from ctl_data.layout import PIPELINE_FILE, partition_dir
+from ctl_data.layout import PIPELINE_FILE, STATE_INPUT_LIMITS, partition_dir
 
 #: The trainer's names for an opened dataset (continual.py, report.py use them).
 Card = Dataset
@@ -103,8 +103,9 @@ def velocity_limits(data_dir: str | Path, card: Dataset, v_train: np.ndarray
     """Per v column (low, high) in raw units, and where they came from.
 
     Forward-speed columns (vx, v_cmd) take robot.v_limits, yaw-rate columns (wz, w_cmd)
-    robot.w_limits, from the dataset's _pipeline.yaml; without one, or for a column of neither
-    kind, the training data's min/max is used and the source says so."""
+    robot.w_limits (:data:`ctl_data.layout.STATE_INPUT_LIMITS`), from the dataset's
+    _pipeline.yaml; without one, or for a column of neither kind, the training data's min/max is
+    used and the source says so."""
     low, high = v_train.min(0).astype(np.float32), v_train.max(0).astype(np.float32)
     pipe_path = Path(data_dir) / PIPELINE_FILE
     if not pipe_path.exists():
@@ -115,13 +116,8 @@ def velocity_limits(data_dir: str | Path, card: Dataset, v_train: np.ndarray
         raise DatasetError(f"{pipe_path}: {err}") from err
     used = []
     for i, name in enumerate(card.v_columns):
-        key = name.lower().removeprefix("v_")
-        if key in ("vx", "cmd", "v_cmd", "vcmd"):
-            low[i], high[i] = robot.v_limits
-            used.append(f"{name}=v_limits")
-        elif key in ("wz", "w_cmd", "wcmd"):
-            low[i], high[i] = robot.w_limits
-            used.append(f"{name}=w_limits")
-        else:
-            used.append(f"{name}=data min/max")
+        which = STATE_INPUT_LIMITS.get(name)
+        if which is not None:
+            low[i], high[i] = getattr(robot, which)
+        used.append(f"{name}={which or 'data min/max'}")
     return low, high, f"{pipe_path} robot limits ({', '.join(used)})"
