@@ -21,10 +21,8 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ctl_data.errors import ConfigError
-from ctl_data.overrides import apply_overrides, parse_overrides, validate
-
-__all__ = ["PIPELINES_DIR", "REPO_ROOT", "PipelineConfig", "load_pipeline", "parse_overrides",
-           "pipeline_from_dict", "resolve_pipeline_path", "section_hash"]
+from ctl_data.overrides import apply_overrides, validate
+from ctl_data.overrides import parse_overrides as parse_overrides  # re-exported: its old home
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PIPELINES_DIR = REPO_ROOT / "pipelines"

@@ -23,13 +23,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ctl_data import __version__
-from ctl_data.atomic import atomic_path, atomic_write_json, atomic_write_text
+from ctl_data.atomic import atomic_path
+from ctl_data.atomic import atomic_write_json as atomic_write_json  # re-exported: its old home
+from ctl_data.atomic import atomic_write_text as atomic_write_text
 from ctl_data.config import REPO_ROOT
 from ctl_data.errors import SchemaError
 from ctl_data.versions import check_format
-
-__all__ = ["arrow_schema", "atomic_write_json", "atomic_write_text", "conform",
-           "read_table", "schema_spec", "schema_version", "table_metadata", "write_table"]
 
 SCHEMAS_DIR = REPO_ROOT / "schemas"
 
