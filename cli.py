@@ -180,7 +180,7 @@ def extract(
     chosen = parse_stages(stages)
     dest = out or (Path("extracted") / bag_id(bags[0]) if len(bags) == 1 else Path("extracted"))
     results = extract_many(bags, cfg, dest, chosen, workers=workers, progress=not quiet,
-                           log=None if quiet else typer.echo, debug_mcap=debug_mcap)
+                           debug_mcap=debug_mcap)
     for r in results:
         what = ", ".join(r.ran) or "nothing"
         line = f"{r.out_dir}: ran {what}"
@@ -247,7 +247,7 @@ def show_map(
     set_: SetOpt = None,
 ) -> None:
     """Render every layer of the snapshot nearest a stamp, with the robot and its wheels."""
-    from ctl_data.snapshots import show_map as render_map
+    from ctl_data.maps import show_map as render_map
 
     snap, wheels = render_map(out_dir, stamp, out, pipeline, set_ or [])
     what = "robot and wheels" if wheels else "centre only (no states.parquet pose near it)"

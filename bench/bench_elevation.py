@@ -52,11 +52,12 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from ctl_data import elevation, mapping  # noqa: E402
 from ctl_data.bags import decode as dec  # noqa: E402
 from ctl_data.bags import open_bag  # noqa: E402
 from ctl_data.config import PipelineConfig, load_pipeline  # noqa: E402
-from ctl_data.snapshots import Snapshot  # noqa: E402
+from ctl_data.maps import elevation  # noqa: E402
+from ctl_data.maps import mapper as mapping  # noqa: E402
+from ctl_data.maps.snapshots import Snapshot  # noqa: E402
 from ctl_data.tables import read_table  # noqa: E402
 
 DATA = ROOT / "bench" / "_data"

@@ -37,16 +37,17 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import pyarrow as pa
 
-from ctl_data.config import PipelineConfig
+from ctl_data.config import ContactConfig, FramesConfig, RobotConfig
 from ctl_data.errors import StageError
 from ctl_data.tables import arrow_schema
 
-__all__ = ["WHEELS", "ContactResult", "phi_columns", "wheel_positions", "wheel_samples"]
+__all__ = ["WHEELS", "ContactResult", "ContactSections", "phi_columns", "wheel_positions",
+           "wheel_samples"]
 
 WHEELS = ("fl", "fr", "rl", "rr")
 LABELS = {
@@ -58,6 +59,18 @@ DROP_REASONS = ("nan_label", "wheel_outside", "invalid_cell", "no_next_state",
                 "next_state_invalid")
 GRID_COLUMNS = ("stamp", "center_x", "center_y", "resolution", "rows", "cols", "is_valid")
 NS = 1_000_000_000
+
+
+class ContactSections(Protocol):
+    """The config sections the contacts stage reads: a whole PipelineConfig has them, and
+    extraction hands it a view of only these (so its cache key covers all it reads)."""
+
+    @property
+    def robot(self) -> RobotConfig: ...
+    @property
+    def frames(self) -> FramesConfig: ...
+    @property
+    def contacts(self) -> ContactConfig: ...
 
 
 @dataclass(frozen=True)
@@ -171,9 +184,12 @@ def _valid(grids: _Grids, layers: list[str], j: np.ndarray, wx: np.ndarray, wy: 
     return all_inside, all_inside & np.asarray((ok | ~inside).all(axis=1)), flat, vals
 
 
-def wheel_samples(states: pa.Table, gridmaps: pa.Table, cfg: PipelineConfig,
-                  bag_id: str) -> ContactResult:
-    """Pair states with the snapshots of their window and read the layers under each wheel."""
+def wheel_samples(states: pa.Table, gridmaps: pa.Table, cfg: ContactSections,
+                  bag_id: str, pipeline_hash: str) -> ContactResult:
+    """Pair states with the snapshots of their window and read the layers under each wheel.
+
+    ``pipeline_hash`` goes into every row as given: the provenance of the samples (extraction
+    passes the hash it records for the product, see :mod:`ctl_data.extract.products`)."""
     cc = cfg.contacts
     layers, inputs = list(cc.layers), list(cc.state_inputs)
     label_src = LABELS[cc.label]
@@ -243,7 +259,7 @@ def wheel_samples(states: pa.Table, gridmaps: pa.Table, cfg: PipelineConfig,
         cols[out] = st[src][i].astype(np.float64)
     cols["observable_x"] = st["observable_x"][i].astype(bool)
     cols["observable_z"] = st["observable_z"][i].astype(bool)
-    cols["pipeline_hash"] = pa.array([cfg.hash()] * k.size, pa.string())
+    cols["pipeline_hash"] = pa.array([pipeline_hash] * k.size, pa.string())
 
     extra = [(c, "float32") for c in phi_cols] + [(c, "float64") for c in inputs]
     schema = arrow_schema("samples", extra)

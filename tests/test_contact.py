@@ -9,7 +9,7 @@ import pyarrow as pa
 import pytest
 
 from ctl_data.config import PipelineConfig
-from ctl_data.contact import phi_columns, wheel_positions, wheel_samples
+from ctl_data.contacts import phi_columns, wheel_positions, wheel_samples
 from ctl_data.errors import StageError
 from ctl_data.tables import arrow_schema, read_table, write_table
 
@@ -88,7 +88,7 @@ def test_wheel_positions_order_and_rotation():
 def test_wheels_read_the_right_cells(yaw, cells):
     states = make_states([0.0, 0.1], 0.0, 0.0, yaw)
     grids = make_grids([0.5], [(0.0, 0.0)])
-    res = wheel_samples(states, grids, cfg_with(), "bag0")
+    res = wheel_samples(states, grids, cfg_with(), "bag0", "h")
     assert res.table.num_rows == 1  # the last state has no next state
     row = res.table.to_pylist()[0]
     for w, (r, c) in zip(["fl", "fr", "rl", "rr"], cells, strict=True):
@@ -96,7 +96,7 @@ def test_wheels_read_the_right_cells(yaw, cells):
         assert row[f"phi_{w}_feat_1"] == -(100 * r + c)
         assert row[f"phi_{w}_feat_0"] == 10000 + 100 * r + c
     assert row["stamp"] == 0 and row["snapshot_stamp"] == NS // 2
-    assert row["bag_id"] == "bag0" and row["pipeline_hash"] == PipelineConfig().hash()
+    assert row["bag_id"] == "bag0" and row["pipeline_hash"] == "h"  # stamped as given
     assert (row["vx"], row["wz"], row["v_cmd"], row["w_cmd"]) == (0.5, 0.1, 0.6, 0.2)
     assert (row["xi_x"], row["xi_z"], row["xi_x_var"], row["xi_z_var"]) == (0.9, 0.8, 0.01, 0.02)
 
@@ -105,7 +105,7 @@ def test_offset_snapshot_centre_and_columns_in_order():
     # robot at (1, -0.5), snapshot centred at (1.5, 0): FL at (1.15, -0.3) -> col 4, row 4
     states = make_states([0.0, 0.1], 1.0, -0.5, 0.0)
     grids = make_grids([0.0], [(1.5, 0.0)])
-    res = wheel_samples(states, grids, cfg_with(), "b")
+    res = wheel_samples(states, grids, cfg_with(), "b", "h")
     assert res.table.column("phi_fl_geo_trav")[0].as_py() == 100 * 4 + 4
     names = res.table.column_names
     phi = phi_columns(["geo_trav", "feat_0", "feat_1", "feat_2"])
@@ -128,7 +128,7 @@ def test_drops_counted_per_reason():
         layers["is_valid"][12 * 6 + 6] = 0.0  # FL cell of a robot at the origin
 
     grids = make_grids([0.5], [(0.0, 0.0)])
-    res = wheel_samples(states, grids, cfg_with(), "b")
+    res = wheel_samples(states, grids, cfg_with(), "b", "h")
     s = res.stats
     assert s["pairs"] == 6 and s["nan_label"] == 1 and s["wheel_outside"] == 1
     assert s["next_state_invalid"] == 1  # state 1: its next (2) is outside
@@ -137,7 +137,7 @@ def test_drops_counted_per_reason():
     assert sorted(res.table.column("stamp").to_pylist()) == [0, int(0.4 * NS)]
 
     grids = make_grids([0.5], [(0.0, 0.0)], layer_fn=bad_cell)
-    res = wheel_samples(states, grids, cfg_with(require_next_valid=False), "b")
+    res = wheel_samples(states, grids, cfg_with(require_next_valid=False), "b", "h")
     assert res.stats["invalid_cell"] == 4 and res.stats["samples"] == 0
     assert res.stats["no_next_state"] == res.stats["next_state_invalid"] == 0
 
@@ -145,15 +145,15 @@ def test_drops_counted_per_reason():
         layers["feat_2"][:] = np.nan
 
     grids = make_grids([0.5], [(0.0, 0.0)], layer_fn=nan_feat)
-    res = wheel_samples(states, grids, cfg_with(layers=["geo_trav"]), "b")
+    res = wheel_samples(states, grids, cfg_with(layers=["geo_trav"]), "b", "h")
     assert res.stats["invalid_cell"] == 0  # feat_2 is not read
-    res = wheel_samples(states, grids, cfg_with(layers=["feat_2"]), "b")
+    res = wheel_samples(states, grids, cfg_with(layers=["feat_2"]), "b", "h")
     assert res.stats["invalid_cell"] == 4
 
 
 def test_next_state_must_be_in_the_same_segment():
     states = make_states([0.0, 0.1, 0.2, 0.3], 0.0, 0.0, 0.0, segment=[0, 0, 1, 1])
-    res = wheel_samples(states, make_grids([0.3], [(0.0, 0.0)]), cfg_with(), "b")
+    res = wheel_samples(states, make_grids([0.3], [(0.0, 0.0)]), cfg_with(), "b", "h")
     assert res.stats["no_next_state"] == 2 and res.stats["samples"] == 2
 
 
@@ -166,7 +166,7 @@ def test_next_state_must_be_in_the_same_segment():
 def test_association_window(mode, expected):
     states = make_states([0.0, 1.0, 2.0, 3.0, 4.0, 4.1], 0.0, 0.0, 0.0)
     grids = make_grids([1.0, 3.0], [(0.0, 0.0), (0.0, 0.0)])
-    res = wheel_samples(states, grids, cfg_with(association=mode, window=1.5), "b")
+    res = wheel_samples(states, grids, cfg_with(association=mode, window=1.5), "b", "h")
     stamps = res.table.column("stamp").to_pylist()
     snaps = res.table.column("snapshot_stamp").to_pylist()
     got = {(a / NS, b / NS) for a, b in zip(stamps, snaps, strict=True)}
@@ -180,7 +180,7 @@ def test_association_window(mode, expected):
 def test_paper_inputs_filtered_label_and_write(tmp_path):
     states = make_states([0.0, 0.1], 0.0, 0.0, 0.0)
     cfg = cfg_with(state_inputs=["vx", "wz"], label="filtered", layers=["geo_trav"])
-    res = wheel_samples(states, make_grids([0.1], [(0.0, 0.0)]), cfg, "b")
+    res = wheel_samples(states, make_grids([0.1], [(0.0, 0.0)]), cfg, "b", "h")
     row = res.table.to_pylist()[0]
     assert "v_cmd" not in row and (row["vx"], row["wz"]) == (0.5, 0.1)
     assert (row["xi_x"], row["xi_z"], row["xi_x_var"], row["xi_z_var"]) == (0.7, 0.6, 0.03, 0.04)
@@ -195,13 +195,14 @@ def test_paper_inputs_filtered_label_and_write(tmp_path):
 def test_empty_inputs_and_missing_layers():
     states = make_states([0.0, 0.1], 0.0, 0.0, 0.0)
     empty = make_grids([], [])
-    res = wheel_samples(states, empty, cfg_with(), "b")
+    res = wheel_samples(states, empty, cfg_with(), "b", "h")
     assert res.table.num_rows == 0 and res.stats["no_snapshot"] == 2
     grids = make_grids([0.1], [(0.0, 0.0)]).drop_columns(["feat_0", "feat_1", "feat_2"])
     with pytest.raises(StageError, match=r"no layer\(s\) feat_0, feat_1, feat_2.*contacts.layers"):
-        wheel_samples(states, grids, cfg_with(), "b")
+        wheel_samples(states, grids, cfg_with(), "b", "h")
     with pytest.raises(StageError, match=r"b: states: missing column\(s\) xi_x"):
-        wheel_samples(states.drop_columns(["xi_x"]), grids, cfg_with(layers=["geo_trav"]), "b")
+        wheel_samples(states.drop_columns(["xi_x"]), grids, cfg_with(layers=["geo_trav"]), "b",
+                      "h")
 
 
 def test_bad_snapshot_length():
@@ -209,7 +210,7 @@ def test_bad_snapshot_length():
     grids = grids.set_column(grids.column_names.index("cols"), "cols",
                              pa.array([11], pa.int32()))
     with pytest.raises(StageError, match="layer is_valid: 144 values for 12x11 cells"):
-        wheel_samples(make_states([0.0], 0.0, 0.0, 0.0), grids, cfg_with(), "b")
+        wheel_samples(make_states([0.0], 0.0, 0.0, 0.0), grids, cfg_with(), "b", "h")
 
 
 def test_many_pairs_vectorised():
@@ -218,7 +219,7 @@ def test_many_pairs_vectorised():
     states = make_states(t, 0.5 * t, 0.0, 0.0)
     st = np.arange(0, 200, 0.5)
     grids = make_grids(st, [(0.5 * s, 0.0) for s in st])
-    res = wheel_samples(states, grids, cfg_with(), "b")
+    res = wheel_samples(states, grids, cfg_with(), "b", "h")
     # each snapshot pairs with 101 states (10 s at 10 Hz, both ends); at 0.5 m/s only those of
     # the last ~3.3 s have all wheels inside the 3 m snapshot
     assert res.stats["pairs"] == sum(min(int(s * 10), n - 1) - max(0, int(s * 10) - 100) + 1
@@ -229,8 +230,8 @@ def test_many_pairs_vectorised():
 
 
 def test_agrees_with_snapshots_lookup():
-    """The vectorised lookup reads the same cells as ctl_data.snapshots.lookup (the maps one)."""
-    from ctl_data.snapshots import lookup
+    """The vectorised lookup reads the same cells as ctl_data.maps.lookup (the maps one)."""
+    from ctl_data.maps import lookup
 
     rng = np.random.default_rng(0)
     n = 200
@@ -238,7 +239,8 @@ def test_agrees_with_snapshots_lookup():
     x, y, yaw = rng.uniform(-0.6, 0.6, n), rng.uniform(-0.6, 0.6, n), rng.uniform(-3, 3, n)
     states = make_states(t, x, y, yaw)
     grids = make_grids([t[-1]], [(0.125, -0.125)], rows=13, cols=11)
-    res = wheel_samples(states, grids, cfg_with(require_next_valid=False, window=100.0), "b")
+    res = wheel_samples(states, grids, cfg_with(require_next_valid=False, window=100.0), "b",
+                        "h")
     assert res.table.num_rows > 100
     row = grids.to_pylist()[0]
     for w in ("fl", "fr", "rl", "rr"):

@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from cli import data_app
 from ctl_data.config import PipelineConfig, load_pipeline
-from ctl_data.contact import wheel_samples
+from ctl_data.contacts import wheel_samples
 from ctl_data.datasets import (
     build_dataset,
     load_envs_yaml,
@@ -49,7 +49,7 @@ def make_folder(root: Path, bag_id: str, seconds: float = 30.0, cfg: PipelineCon
             layers["is_valid"][:] = 0.0
 
     grids = make_grids(snaps, [(speed * (s - t0), 0.0) for s in snaps], layer_fn=invalid)
-    res = wheel_samples(states, grids, cfg, bag_id)
+    res = wheel_samples(states, grids, cfg, bag_id, cfg.hash())
     folder = root / bag_id
     write_table(res.table, folder / "samples.parquet", "samples",
                 {"pipeline_hash": cfg.hash(), **res.metadata}, extra_fields=res.extra_fields)

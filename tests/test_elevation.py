@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from ctl_data.config import ElevationConfig, GeoTravConfig, PipelineConfig, pipeline_from_dict
-from ctl_data.elevation import (
+from ctl_data.errors import ConfigError
+from ctl_data.maps.elevation import (
     ElevationMap,
     geo_traversability,
     point_variance,
@@ -14,7 +15,6 @@ from ctl_data.elevation import (
     terrain_terms,
     voxel_downsample,
 )
-from ctl_data.errors import ConfigError
 
 # Optical frame (z forward, x right, y down) -> base (x forward, y left, z up).
 OPTICAL_IN_BASE = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])

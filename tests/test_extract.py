@@ -40,9 +40,9 @@ def test_extract_writes_every_product_then_caches(bag: Path, tmp_path: Path) -> 
     r = runner.invoke(data_app, ["extract", str(bag), "--out", str(out), "--stages", GEOMETRY,
                                  "-q", "--debug-mcap", "--set", GEO_ONLY[0]])
     assert r.exit_code == 0, r.output
-    assert "ran traction, maps, contacts" in r.output
+    assert "ran traction, gridmaps, contacts" in r.output
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["complete"] and set(manifest["products"]) == {"traction", "maps", "contacts"}
+    assert manifest["complete"] and set(manifest["products"]) == {"traction", "gridmaps", "contacts"}
     assert manifest["pipeline_hash"] == load_pipeline("sim", GEO_ONLY).hash()
     for name in ("states.parquet", "gridmaps.parquet", "samples.parquet", "maps.mcap"):
         assert (out / name).exists(), name
@@ -60,7 +60,7 @@ def test_extract_writes_every_product_then_caches(bag: Path, tmp_path: Path) -> 
     r = runner.invoke(data_app, ["extract", str(bag), "--out", str(out), "--stages", GEOMETRY,
                                  "-q", "--set", "traction.r_xi=5", "--set", GEO_ONLY[0]])
     assert r.exit_code == 0, r.output
-    assert "ran traction, contacts" in r.output and "up to date: maps" in r.output
+    assert "ran traction, contacts" in r.output and "up to date: gridmaps" in r.output
 
 
 def test_same_inputs_same_files(bag: Path, tmp_path: Path) -> None:
@@ -78,7 +78,7 @@ def test_interrupted_run_is_finished_by_a_rerun(bag: Path, tmp_path: Path,
     clean = tmp_path / "clean"
     extract_bag(bag, cfg, clean, stages)
 
-    import ctl_data.contact as contact
+    import ctl_data.contacts as contact
 
     def killed(*_a: object, **_k: object) -> None:
         raise KeyboardInterrupt
@@ -87,13 +87,13 @@ def test_interrupted_run_is_finished_by_a_rerun(bag: Path, tmp_path: Path,
     out = tmp_path / "interrupted"
     with pytest.raises(KeyboardInterrupt):
         extract_bag(bag, cfg, out, stages)
-    # whole files only: traction and maps are there, no samples, no temporary files
+    # whole files only: traction and gridmaps are there, no samples, no temporary files
     assert (out / "states.parquet").exists() and not (out / "samples.parquet").exists()
     assert not [p for p in out.iterdir() if p.name.startswith(".")]
     assert not json.loads((out / "manifest.json").read_text())["complete"]
     monkeypatch.undo()
     res = extract_bag(bag, cfg, out, stages)
-    assert res.ran == ["contacts"] and set(res.cached) == {"traction", "maps"}
+    assert res.ran == ["contacts"] and set(res.cached) == {"traction", "gridmaps"}
     assert _digests(out) == _digests(clean)
 
 

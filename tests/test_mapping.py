@@ -13,8 +13,7 @@ from test_elevation import BoxScene, camera_mount, pose
 from ctl_data.bags.decode import CameraModel, Cloud, pointcloud2
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import MessageError, StageError
-from ctl_data.mapping import TerrainMapper
-from ctl_data.snapshots import Snapshot, lookup
+from ctl_data.maps import Snapshot, TerrainMapper, lookup
 from ctl_data.tables import read_table, write_table
 
 W, H = 64, 48

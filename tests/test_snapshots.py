@@ -9,16 +9,15 @@ import pyarrow as pa
 import pytest
 
 from ctl_data.errors import SchemaError
-from ctl_data.snapshots import (
+from ctl_data.maps.render import render, wheel_points
+from ctl_data.maps.snapshots import (
     BASE_LAYERS,
     Snapshot,
     SnapshotStore,
     feature_layers,
     lookup,
     nearest_row,
-    render,
     submap_cells,
-    wheel_points,
 )
 from ctl_data.tables import read_table, write_table
 

@@ -31,7 +31,7 @@ import yaml
 
 from ctl_data import __version__
 from ctl_data.config import PipelineConfig, pipeline_from_dict
-from ctl_data.contact import DROP_REASONS
+from ctl_data.contacts import DROP_REASONS
 from ctl_data.datasets.inputs import (
     check_unique_bags,
     extracted_folders,
@@ -81,7 +81,7 @@ class _Folder:
         self.stats: dict[str, Any] = dict(contacts.get("stats") or {})
         self.pipeline: dict[str, Any] = m.get("pipeline") or {}
         self.hash = extraction_hash(self.pipeline)
-        self.maps: dict[str, Any] = m.get("products", {}).get("maps") or {}
+        self.maps: dict[str, Any] = m.get("products", {}).get("gridmaps") or {}
 
     def table(self) -> pa.Table:
         return read_table(self.samples_file, "samples")

@@ -169,7 +169,7 @@ def extracted_folders(
         # extract_many writes into out for one bag, out/<id>/ for several: keep <id>/ always
         target = work / ids[0] if len(bags) == 1 else work
         results = extract_many(bags, cfg, target, stages=None, workers=workers,
-                               progress=progress, log=log)
+                               progress=progress)
         for b, r in zip(bags, results, strict=True):
             dest[b] = Path(r.out_dir)
     out: dict[str, list[Path]] = {}

@@ -14,7 +14,7 @@ import numpy as np
 
 from ctl_data.bags import open_bag
 from ctl_data.bags.decode import stamp_ns
-from ctl_data.contact import DROP_REASONS as CONTACT_DROPS
+from ctl_data.contacts import DROP_REASONS as CONTACT_DROPS
 from ctl_data.tables import read_table
 
 TRUTH_TOPIC = "/sim/traction"
@@ -116,7 +116,7 @@ def _trainer_section(run_dir: Path, figures: Path) -> tuple[list[str], list[str]
 
 def write_report(out: Path, envs: list[str], bags: Path, work: Path, data: Path, run_dir: Path,
                  steps: list[dict[str, Any]]) -> Path:
-    from ctl_data.snapshots import show_map
+    from ctl_data.maps import show_map
 
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,4 @@
-"""The single time-ordered pass over one bag (used by :mod:`ctl_data.extract`).
+"""The single time-ordered pass over one bag (used by :mod:`ctl_data.extract.run`).
 
 Odometry and commands are collected into arrays (the traction stage needs the whole series);
 point clouds wait in a small heap until odometry has passed their stamp, so their pose can be
@@ -11,15 +11,21 @@ from __future__ import annotations
 
 import heapq
 from collections import deque
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ctl_data.bags import Bag
 from ctl_data.bags import decode as dec
-from ctl_data.config import PipelineConfig
+from ctl_data.config import TopicsConfig
 from ctl_data.errors import MessageError, StageError
+from ctl_data.extract.products import GridmapsView
 from ctl_data.frames import PoseTrack, StaticTransforms
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
+
+    from ctl_data.maps.mapper import TerrainMapper
 
 # A snapshot at time s is taken once odometry has passed s + SNAPSHOT_LATENCY, so that clouds
 # stamped up to s (which may be logged a little after s) are fused into it.
@@ -33,7 +39,7 @@ class BagProgress:
     """Bag-seconds progress (tqdm), or nothing."""
 
     def __init__(self, enabled: bool, total_s: float, desc: str, position: int = 0) -> None:
-        self.bar = None
+        self.bar: tqdm[Any] | None = None
         if enabled:
             from tqdm import tqdm
 
@@ -60,10 +66,19 @@ class BagProgress:
 
 
 class BagPass:
-    """State of the single time-ordered pass over one bag."""
+    """State of the single time-ordered pass over one bag.
 
-    def __init__(self, bag: Bag, cfg: PipelineConfig, plan: Any, mapper: Any) -> None:
-        self.bag, self.cfg, self.plan, self.mapper = bag, cfg, plan, mapper
+    Odometry is always read; commands when ``commands`` (the traction stage); clouds, and
+    images when ``maps.visual`` is set, when ``maps`` is given (the gridmaps product: its view
+    of the config, and the mapper they are fed to)."""
+
+    def __init__(self, bag: Bag, topics: TopicsConfig, commands: bool,
+                 maps: GridmapsView | None = None, mapper: TerrainMapper | None = None) -> None:
+        if (maps is None) != (mapper is None):
+            raise StageError("the bag pass feeds a mapper with the gridmaps sections: give both")
+        self.bag, self.topics, self.commands = bag, topics, commands
+        self.maps, self.mapper = maps, mapper
+        self.visual = maps is not None and maps.visual is not None
         self.odom_ns: list[int] = []
         self.odom: list[tuple[float, ...]] = []
         self.cmd_ns: list[int] = []
@@ -71,65 +86,73 @@ class BagPass:
         self.track = PoseTrack()
         self.pending: list[tuple[int, int, dec.Cloud]] = []  # heap by stamp
         self.images: deque[tuple[int, str, Any]] = deque(maxlen=IMAGE_BUFFER)
-        self.period_ns = int(1e9 / cfg.snapshots.rate_hz)
+        self.period_ns = int(1e9 / maps.snapshots.rate_hz) if maps is not None else 0
         # images through the backbone at visual.rate_hz (small slack for stamp jitter)
-        self.image_period_ns = int(0.9e9 / cfg.visual.rate_hz)
+        self.image_period_ns = (int(0.9e9 / maps.visual.rate_hz)
+                                if maps is not None and maps.visual is not None else 0)
         self.last_image_ns = -(2**62)
         self.next_snap: int | None = None
         self.counts = {"clouds": 0, "clouds_before_odom": 0, "clouds_after_odom": 0,
                        "images": 0, "images_failed": 0, "clouds_with_image": 0, "snapshots": 0}
         self.tf = StaticTransforms(str(bag.path))
         self.camera: dec.CameraModel | None = None
+        self.base_T_camera: np.ndarray | None = None
         self._seq = 0
 
     # -- static inputs read before the main pass --------------------------------------------
     def read_static(self) -> None:
-        cfg = self.cfg
-        if cfg.topics.tf_static and cfg.topics.tf_static in self.bag.topics:
-            for _, _, _, msg in self.bag.messages([cfg.topics.tf_static]):
+        """Transforms (tf_static, then the configured extrinsics) and the camera model."""
+        maps, topics = self.maps, self.topics
+        if maps is None:  # odometry and commands need no frames
+            return
+        if topics.tf_static and topics.tf_static in self.bag.topics:
+            for _, _, _, msg in self.bag.messages([topics.tf_static]):
                 for parent, child, m in dec.tf_transforms(msg):
                     self.tf.add(parent, child, m)
-        self.tf.add_extrinsics(cfg.frames.base, cfg.extrinsics)
-        if self.plan.visual:
-            assert cfg.topics.camera_info is not None
-            for _, _, _, msg in self.bag.messages([cfg.topics.camera_info]):
+        self.tf.add_extrinsics(maps.frames.base, maps.extrinsics)
+        if self.visual:
+            assert topics.camera_info is not None
+            for _, _, _, msg in self.bag.messages([topics.camera_info]):
                 try:
                     self.camera = dec.camera_info(msg)
                 except MessageError as err:
-                    raise MessageError(f"{self.bag.path}: topic {cfg.topics.camera_info}: "
+                    raise MessageError(f"{self.bag.path}: topic {topics.camera_info}: "
                                        f"{err}") from err
                 break
             if self.camera is None:
-                raise StageError(f"{self.bag.path}: no message on {cfg.topics.camera_info}")
-            self.base_T_camera = self.tf.lookup(cfg.frames.base, self.camera.frame_id)
+                raise StageError(f"{self.bag.path}: no message on {topics.camera_info}")
+            self.base_T_camera = self.tf.lookup(maps.frames.base, self.camera.frame_id)
 
     # -- the main pass ----------------------------------------------------------------------
     def run(self, progress: BagProgress) -> None:
-        cfg, plan = self.cfg, self.plan
-        topics = [cfg.topics.odom]
-        if plan.traction:
-            topics.append(cfg.topics.cmd)
-        if plan.maps:
-            topics.append(cfg.topics.cloud)  # type: ignore[arg-type]
-        if plan.visual:
-            topics.append(cfg.topics.image)  # type: ignore[arg-type]
+        t = self.topics
+        maps = self.maps is not None
+        topics = [t.odom]
+        if self.commands:
+            topics.append(t.cmd)
+        if maps:
+            assert t.cloud is not None  # planning required it
+            topics.append(t.cloud)
+        if self.visual:
+            assert t.image is not None
+            topics.append(t.image)
         for topic, msgtype, log_ns, msg in self.bag.messages(topics):
             progress.update(log_ns)
-            if topic == cfg.topics.odom:
+            if topic == t.odom:
                 ns = dec.header_or_log_ns(msg, log_ns)
                 self.odom_ns.append(ns)
                 self.odom.append(dec.odometry_row(msg))
-                if plan.maps:
+                if maps:
                     pose = dec.odometry_pose(msg)
                     if np.all(np.isfinite(pose)):
                         self.track.append(ns, pose)
                         if self.next_snap is None:
                             self.next_snap = ns + self.period_ns
                         self._drain(self.track.last_ns)
-            elif topic == cfg.topics.cmd:
+            elif topic == t.cmd:
                 self.cmd_ns.append(dec.header_or_log_ns(msg, log_ns))
                 self.cmd.append(dec.twist_row(msg, msgtype))
-            elif topic == cfg.topics.cloud:
+            elif topic == t.cloud:
                 try:
                     cloud = dec.pointcloud2(msg, log_ns)
                 except MessageError as err:
@@ -137,9 +160,9 @@ class BagPass:
                 self.counts["clouds"] += 1
                 heapq.heappush(self.pending, (cloud.stamp_ns, self._seq, cloud))
                 self._seq += 1
-            elif topic == cfg.topics.image:
+            elif topic == t.image:
                 self.images.append((dec.header_or_log_ns(msg, log_ns), msgtype, msg))
-        if plan.maps and len(self.track):
+        if maps and len(self.track):
             self._drain(self.track.last_ns + SNAPSHOT_LATENCY_NS, final=True)
             self.counts["clouds_after_odom"] += len(self.pending)
             self.pending.clear()
@@ -152,6 +175,7 @@ class BagPass:
             if c is not None and c <= min(now, s):
                 self._integrate(heapq.heappop(self.pending)[2])
             elif s + SNAPSHOT_LATENCY_NS <= now and (not final or s <= self.track.last_ns):
+                assert self.mapper is not None
                 self.mapper.snapshot(s, self.track.at(s))
                 self.counts["snapshots"] += 1
                 self.next_snap = s + self.period_ns
@@ -162,11 +186,12 @@ class BagPass:
         if cloud.stamp_ns < self.track.first_ns:
             self.counts["clouds_before_odom"] += 1
             return
+        assert self.maps is not None and self.mapper is not None
         odom_T_base = self.track.at(cloud.stamp_ns)
-        base_T_sensor = self.tf.lookup(self.cfg.frames.base, cloud.frame_id)
+        base_T_sensor = self.tf.lookup(self.maps.frames.base, cloud.frame_id)
         image = None
         due = cloud.stamp_ns - self.last_image_ns >= self.image_period_ns
-        if self.plan.visual and self.images and due:
+        if self.visual and self.images and due:
             stamp, msgtype, msg = min(self.images, key=lambda im: abs(im[0] - cloud.stamp_ns))
             if abs(stamp - cloud.stamp_ns) <= IMAGE_PAIRING_NS:
                 self.counts["images"] += 1
@@ -183,9 +208,9 @@ class BagPass:
         )
 
     def check(self) -> None:
-        if self.plan.visual and self.counts["images"] and self.counts["images_failed"] == \
+        if self.visual and self.counts["images"] and self.counts["images_failed"] == \
                 self.counts["images"]:
-            raise MessageError(f"{self.bag.path}: topic {self.cfg.topics.image}: none of the "
+            raise MessageError(f"{self.bag.path}: topic {self.topics.image}: none of the "
                                f"{self.counts['images']} images decodes")
 
 

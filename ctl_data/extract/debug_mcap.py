@@ -1,4 +1,4 @@
-"""``extract --debug-mcap``: the extracted maps and labels as an MCAP a person opens in Foxglove.
+"""``extract --debug-mcap``: the gridmaps and labels as an MCAP a person opens in Foxglove.
 
 Written next to the other outputs as ``DIR/maps.mcap``; open it together with the bag itself
 (Foxglove merges files by time) and display in frame ``frames.odom``:
@@ -21,6 +21,7 @@ import numpy as np
 import pyarrow as pa
 
 from ctl_data.bags.writer import McapBagWriter
+from ctl_data.extract.products import FILES
 from ctl_data.tables import read_table
 
 DEBUG_FILE = "maps.mcap"
@@ -34,7 +35,7 @@ def _scaled(values: np.ndarray, valid: np.ndarray, lo: float, hi: float) -> np.n
 
 def write_debug_mcap(out_dir: Path, odom_frame: str, overwrite: bool = True) -> Path:
     """Write ``out_dir/maps.mcap`` from ``gridmaps.parquet`` (and ``states.parquet`` if any)."""
-    grids = read_table(out_dir / "gridmaps.parquet", "gridmaps")
+    grids = read_table(out_dir / FILES["gridmaps"], "gridmaps")
     layers = [n for n in grids.column_names
               if n not in {"stamp", "center_x", "center_y", "resolution", "rows", "cols"}]
     cols = grids.to_pydict()
@@ -74,7 +75,7 @@ def write_debug_mcap(out_dir: Path, odom_frame: str, overwrite: bool = True) -> 
                     data = _scaled(v, valid, *ranges[layer])
                 bag.write(f"/ctl/map/{layer}", int(stamp),
                           T["nav_msgs/msg/OccupancyGrid"](header=header, info=info, data=data))
-        states_path = out_dir / "states.parquet"
+        states_path = out_dir / FILES["traction"]
         if states_path.exists():
             st = read_table(states_path, "states").to_pydict()
             for topic, sx, sz in (("/ctl/traction", "xi_x", "xi_z"),

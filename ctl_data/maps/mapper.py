@@ -1,9 +1,10 @@
 """The terrain mapper: elevation map + visual latents per cell -> 2 Hz snapshots (SPEC section 2).
 
-The orchestrator (:mod:`ctl_data.extract`) feeds clouds in time order with their poses, calls
-:meth:`TerrainMapper.snapshot` at the snapshot times and :meth:`TerrainMapper.finish` at the end.
+It makes the gridmaps product. The orchestrator (:mod:`ctl_data.extract`) feeds clouds in time
+order with their poses, calls :meth:`TerrainMapper.snapshot` at the snapshot times and
+:meth:`TerrainMapper.finish` at the end. It reads only the sections of :class:`MapperSections`.
 
-Elevation is fused as soon as a cloud arrives (:class:`ctl_data.elevation.ElevationMap`).
+Elevation is fused as soon as a cloud arrives (:class:`ctl_data.maps.elevation.ElevationMap`).
 
 Visual latents (only with a :class:`~ctl_data.visual.FeatureExtractor`)
     Each cloud that comes with an image has its kept points (after the elevation filters and
@@ -32,22 +33,42 @@ Occlusion
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import pyarrow as pa
 
 from ctl_data.bags.decode import CameraModel, Cloud
-from ctl_data.config import PipelineConfig
-from ctl_data.elevation import STAT_KEYS, ElevationMap, snap_center
+from ctl_data.config import ElevationConfig, SnapshotConfig, TopicsConfig, VisualConfig
 from ctl_data.errors import MessageError, StageError
-from ctl_data.snapshots import BASE_LAYERS, Snapshot, SnapshotStore, feature_layers, submap_cells
+from ctl_data.maps.elevation import STAT_KEYS, ElevationMap, snap_center
+from ctl_data.maps.snapshots import (
+    BASE_LAYERS,
+    Snapshot,
+    SnapshotStore,
+    feature_layers,
+    submap_cells,
+)
 
 if TYPE_CHECKING:
     from ctl_data.visual import FeatureExtractor
 
 NO_FEATURES = ("no FeatureExtractor given: the visual stage did not run (topics.image unset, "
                "or the stage not selected), so feat_* layers are absent")
+
+
+class MapperSections(Protocol):
+    """The config sections the mapper reads: a whole PipelineConfig has them, and extraction
+    hands it a view of only these (``visual`` is None there when the visual stage is off)."""
+
+    @property
+    def topics(self) -> TopicsConfig: ...
+    @property
+    def elevation(self) -> ElevationConfig: ...
+    @property
+    def snapshots(self) -> SnapshotConfig: ...
+    @property
+    def visual(self) -> VisualConfig | None: ...
 
 
 @dataclass
@@ -78,9 +99,12 @@ class _View:
 class TerrainMapper:
     """Elevation + visual-latent map of one bag, and its snapshots."""
 
-    def __init__(self, cfg: PipelineConfig, features: FeatureExtractor | None = None) -> None:
+    def __init__(self, cfg: MapperSections, features: FeatureExtractor | None = None) -> None:
         self.cfg = cfg
         self.features = features
+        if features is not None and cfg.visual is None:
+            raise StageError("a FeatureExtractor was given without the visual section")
+        self.visual = cfg.visual
         self.emap = ElevationMap(cfg.elevation)
         self.p = int(features.latent_dim) if features is not None else 0
         if features is not None:
@@ -129,7 +153,8 @@ class TerrainMapper:
                                    integ.ix[ok], integ.iy[ok]))
         c["images_used"] += 1
         c["points_projected"] += int(np.count_nonzero(ok))
-        if len(self._pending) >= self.cfg.visual.batch_size:
+        assert self.visual is not None  # checked in __init__: features come with their section
+        if len(self._pending) >= self.visual.batch_size:
             self._flush()
 
     def _flush(self) -> None:
@@ -156,8 +181,9 @@ class TerrainMapper:
         wsum = self.emap.layers["feat_w"].reshape(n2)
         f_old, w_old = feat[cells].astype(np.float64), wsum[cells]
         seen = (w_old > 0)[:, None]
-        if self.cfg.visual.fusion == "exponential":
-            a = self.cfg.visual.alpha
+        assert self.visual is not None
+        if self.visual.fusion == "exponential":
+            a = self.visual.alpha
             new = np.where(seen, (1.0 - a) * np.nan_to_num(f_old) + a * m, m)
         else:
             new = np.where(seen, (w_old[:, None] * np.nan_to_num(f_old) + k[:, None] * m)

@@ -11,12 +11,12 @@ smoothed columns repeat the filtered ones and the stats say so). How bad input i
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import pyarrow as pa
 
-from ctl_data.config import PipelineConfig
+from ctl_data.config import OdometryConfig, TopicsConfig, TractionConfig
 from ctl_data.errors import StageError
 from ctl_data.tables import arrow_schema
 from ctl_data.traction.filter import XI_X, XI_Z, FilterPass, rts_smooth, run_ekf
@@ -31,7 +31,7 @@ from ctl_data.traction.inputs import (
     split_at_gaps,
 )
 
-__all__ = ["TractionResult", "estimate_traction"]
+__all__ = ["TractionResult", "TractionSections", "estimate_traction"]
 
 
 @dataclass(frozen=True)
@@ -42,12 +42,24 @@ class TractionResult:
     stats: dict[str, Any] = field(default_factory=dict)
 
 
+class TractionSections(Protocol):
+    """The config sections the traction stage reads: a whole PipelineConfig has them, and
+    extraction hands it a view of only these (so its cache key covers all it reads)."""
+
+    @property
+    def topics(self) -> TopicsConfig: ...
+    @property
+    def odometry(self) -> OdometryConfig: ...
+    @property
+    def traction(self) -> TractionConfig: ...
+
+
 def _prepare(
     odom_ns: np.ndarray,
     odom: np.ndarray,
     cmd_ns: np.ndarray,
     cmd: np.ndarray,
-    cfg: PipelineConfig,
+    cfg: TractionSections,
     source: str,
 ) -> tuple[list[Segment], dict[str, Any]]:
     t = cfg.traction
@@ -126,7 +138,7 @@ def _prepare(
     return segments, stats
 
 
-def _filter_segment(seg: Segment, cfg: PipelineConfig) -> dict[str, np.ndarray]:
+def _filter_segment(seg: Segment, cfg: TractionSections) -> dict[str, np.ndarray]:
     t = cfg.traction
     meas = np.concatenate([seg.pose, seg.body_vel], axis=1)
     if t.clip_reverse:
@@ -167,7 +179,7 @@ def estimate_traction(
     odom: np.ndarray,
     cmd_ns: np.ndarray,
     cmd: np.ndarray,
-    cfg: PipelineConfig,
+    cfg: TractionSections,
     source: str,
 ) -> TractionResult:
     """Traction labels of one recording.

@@ -1,0 +1,114 @@
+"""Cache keys, provenance hashes and the manifest of an extraction folder.
+
+A product's ``pipeline_hash`` is the hash of exactly the view of config sections its stage was
+handed (:meth:`ctl_data.extract.products.Product.view`), with the files it reads besides the
+config (the encoder), chained through the ``pipeline_hash`` of what it depends on. It is
+stamped into the product's table (metadata, and per row for contacts) and recorded for the
+product in the manifest. The cache key adds the bag fingerprint and the software version, so
+the key and the provenance cannot disagree with what the stage read.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel
+
+from ctl_data import __version__
+from ctl_data.bags import Bag
+from ctl_data.config import VisualConfig
+from ctl_data.extract.products import BY_NAME, HASH_EXCLUDE
+from ctl_data.tables import atomic_write_json
+
+MANIFEST = "manifest.json"
+
+
+def _digest(*parts: Any) -> str:
+    text = json.dumps(parts, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _hash_obj(obj: Any) -> str:
+    # the same text as config.section_hash: a view of plain sections hashes as they did
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def bag_fingerprint(bag: Bag) -> str:
+    """Cheap content fingerprint: time span, and per-topic type and count."""
+    topics = {t: (i.msgtype, i.count) for t, i in bag.topics.items()}
+    return _digest(bag.start_ns, bag.end_ns, topics)
+
+
+def encoder_hash(visual: VisualConfig) -> str | None:
+    """Content hash of the encoder file(s) ``visual.encoder`` names (None if none)."""
+    if visual.encoder is None:
+        return None
+    root = Path(visual.encoder)
+    files = sorted(p for p in root.glob("*") if p.is_file()) if root.is_dir() else [root]
+    h = hashlib.sha256()
+    for p in files:
+        if p.exists():
+            h.update(p.name.encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _dump(value: Any, exclude: tuple[str, ...]) -> Any:
+    if isinstance(value, BaseModel):
+        return value.model_dump(mode="json", exclude=set(exclude) or None)
+    if isinstance(value, dict):
+        return {k: _dump(v, ()) for k, v in value.items()}
+    return value
+
+
+def sections_hash(view: Any) -> str:
+    """Hash of a product's view: every section it was handed, less the hash-excluded knobs,
+    and the content of the files it reads besides the config (the encoder)."""
+    d = {f.name: _dump(getattr(view, f.name), tuple(f.metadata.get(HASH_EXCLUDE, ())))
+         for f in dataclasses.fields(view)}
+    files = view.input_files() if hasattr(view, "input_files") else {}
+    return _hash_obj({"sections": d, **files} if files else d)
+
+
+def product_hashes(views: dict[str, Any]) -> dict[str, str]:
+    """``pipeline_hash`` per planned product (dependencies first: the table is in that order)."""
+    out: dict[str, str] = {}
+    for name, view in views.items():
+        own = sections_hash(view)
+        deps = BY_NAME[name].depends_on
+        out[name] = _digest(own, {d: out[d] for d in deps}) if deps else own
+    return out
+
+
+def product_keys(hashes: dict[str, str], fingerprint: str) -> dict[str, str]:
+    """Cache key per product: its provenance hash on this bag with this software."""
+    return {name: _digest(fingerprint, h, __version__) for name, h in hashes.items()}
+
+
+def load_manifest(out_dir: Path) -> dict[str, Any]:
+    path = out_dir / MANIFEST
+    if not path.exists():
+        return {}
+    try:
+        data: dict[str, Any] = json.loads(path.read_text())
+        return data
+    except (OSError, json.JSONDecodeError):
+        return {}  # a damaged manifest only costs a recomputation
+
+
+def is_cached(manifest: dict[str, Any], name: str, key: str, pipeline_hash: str,
+              out_dir: Path) -> bool:
+    """The manifest has ``name`` with this key and provenance hash, and its file is there."""
+    entry = manifest.get("products", {}).get(name)
+    return bool(entry and entry.get("key") == key and entry.get("pipeline_hash") == pipeline_hash
+                and (out_dir / BY_NAME[name].file).exists())
+
+
+def write_manifest(out: Path, base: dict[str, Any], timing: dict[str, float]) -> None:
+    atomic_write_json(out / MANIFEST, {**base, "timing_s": {k: round(v, 4)
+                                                            for k, v in timing.items()}})

@@ -1,0 +1,180 @@
+"""The products of extraction as one table: what each writes, reads and depends on, and how to run.
+
+Each :class:`Product` names its file and schema, the ``--stages`` values that make it, the
+frozen dataclass of config sections it is handed (:attr:`Product.sections`: its fields *are*
+the sections, so a stage cannot read any other one), the products it depends on, and the
+function that runs it. Everything else derives from :data:`PRODUCTS`: ``STAGES``, ``FILES``,
+the plan, the cache keys and the ``pipeline_hash`` stamped into each table
+(:mod:`ctl_data.extract.cache` hashes exactly the view the stage was handed). A product made
+from other products' files is one more entry here; one that reads the bag also needs the bag
+pass (:mod:`ctl_data.extract.bag_pass`) to feed it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import pyarrow as pa
+
+from ctl_data.config import (
+    ContactConfig,
+    ElevationConfig,
+    FramesConfig,
+    OdometryConfig,
+    PipelineConfig,
+    RobotConfig,
+    SnapshotConfig,
+    TopicsConfig,
+    TractionConfig,
+    Transform,
+    VisualConfig,
+)
+from ctl_data.tables import read_table
+
+if TYPE_CHECKING:
+    from ctl_data.extract.bag_pass import BagPass
+    from ctl_data.maps.mapper import TerrainMapper
+
+# Field metadata of a section view: settings left out of the hash (resource knobs that do not
+# change the output), and the stage without which the section is not handed at all (None).
+HASH_EXCLUDE = "hash_exclude"
+ONLY_WITH = "only_with"
+
+
+@dataclass(frozen=True)
+class TractionView:
+    """What the traction stage reads (a :class:`ctl_data.traction.TractionSections`)."""
+
+    topics: TopicsConfig
+    odometry: OdometryConfig
+    traction: TractionConfig
+
+
+@dataclass(frozen=True)
+class GridmapsView:
+    """What the terrain mapper and the bag pass feeding it read (a
+    :class:`ctl_data.maps.MapperSections`). ``visual`` is None unless the visual stage runs;
+    its thread count is a resource knob and its encoder-training settings are stood for by the
+    encoder file's own hash, so neither is hashed."""
+
+    topics: TopicsConfig
+    frames: FramesConfig
+    extrinsics: dict[str, Transform]
+    elevation: ElevationConfig
+    snapshots: SnapshotConfig
+    visual: VisualConfig | None = field(default=None, metadata={
+        ONLY_WITH: "visual", HASH_EXCLUDE: ("num_threads", "encoder_training")})
+
+    def input_files(self) -> dict[str, str | None]:
+        """What the stage reads besides the config, by content hash (for the cache)."""
+        from ctl_data.extract.cache import encoder_hash
+
+        return {} if self.visual is None else {"encoder": encoder_hash(self.visual)}
+
+
+@dataclass(frozen=True)
+class ContactsView:
+    """What the contacts stage reads (a :class:`ctl_data.contacts.ContactSections`)."""
+
+    robot: RobotConfig
+    frames: FramesConfig
+    contacts: ContactConfig
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """What a product's run is given besides its sections."""
+
+    out_dir: Path
+    bag_id: str
+    source: str  # the bag path: error messages name it
+    pipeline_hash: str  # this product's provenance hash (also what the manifest records)
+    bag_pass: BagPass | None = None  # the finished pass over the bag, for products reading it
+    mapper: TerrainMapper | None = None
+
+
+@dataclass(frozen=True)
+class StageOutput:
+    """A product's table and what goes beside it: Parquet metadata and the manifest entry."""
+
+    table: pa.Table
+    stats: dict[str, Any]
+    summary: str  # for the log line, e.g. "120 states"
+    metadata: dict[str, Any] = field(default_factory=dict)
+    extra_fields: list[tuple[str, str]] = field(default_factory=list)
+    manifest: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Product:
+    """One entry of the table (see the module doc)."""
+
+    name: str  # the manifest's products key
+    file: str
+    schema: str
+    stages: tuple[str, ...]  # the --stages values that make it together
+    sections: type[Any]  # a frozen dataclass whose fields are the config sections handed
+    depends_on: tuple[str, ...]
+    run: Callable[[Any, StageContext], StageOutput]
+    reads_bag: bool = False  # fed by the single pass over the bag
+    optional_stages: tuple[str, ...] = ()  # of ``stages``: made without them when unavailable
+
+    def section_names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(self.sections))
+
+    def view(self, cfg: PipelineConfig, stages: set[str]) -> Any:
+        """The sections of ``cfg`` this product reads, as its view (None where not handed)."""
+        values = {f.name: (getattr(cfg, f.name)
+                           if f.metadata.get(ONLY_WITH) in (None, *stages) else None)
+                  for f in dataclasses.fields(self.sections)}
+        return self.sections(**values)
+
+
+def _run_traction(view: TractionView, ctx: StageContext) -> StageOutput:
+    from ctl_data.extract.bag_pass import odom_arrays
+    from ctl_data.traction import estimate_traction
+
+    assert ctx.bag_pass is not None
+    odom_ns, odom, cmd_ns, cmd = odom_arrays(ctx.bag_pass)
+    res = estimate_traction(odom_ns, odom, cmd_ns, cmd, view, source=ctx.source)
+    return StageOutput(res.table, res.stats, f"{res.table.num_rows} states")
+
+
+def _run_gridmaps(view: GridmapsView, ctx: StageContext) -> StageOutput:
+    assert ctx.mapper is not None and ctx.bag_pass is not None
+    mres = ctx.mapper.finish()
+    feats = [n for n in mres.table.column_names if n.startswith("feat_")]
+    return StageOutput(
+        mres.table, {**mres.stats, **ctx.bag_pass.counts}, f"{mres.table.num_rows} snapshots",
+        metadata={f"map.{k}": v for k, v in (mres.metadata or {}).items()},
+        extra_fields=[(n, "list<float32>") for n in feats],
+        manifest={"metadata": mres.metadata, "visual": view.visual is not None},
+    )
+
+
+def _run_contacts(view: ContactsView, ctx: StageContext) -> StageOutput:
+    from ctl_data import contacts
+
+    states = read_table(ctx.out_dir / FILES["traction"], "states")
+    grids = read_table(ctx.out_dir / FILES["gridmaps"], "gridmaps")
+    res = contacts.wheel_samples(states, grids, view, bag_id=ctx.bag_id,
+                                 pipeline_hash=ctx.pipeline_hash)
+    return StageOutput(res.table, res.stats, f"{res.table.num_rows} samples",
+                       metadata=res.metadata, extra_fields=res.extra_fields)
+
+
+PRODUCTS: tuple[Product, ...] = (
+    Product("traction", "states.parquet", "states", ("traction",), TractionView, (),
+            _run_traction, reads_bag=True),
+    Product("gridmaps", "gridmaps.parquet", "gridmaps", ("elevation", "visual", "snapshots"),
+            GridmapsView, (), _run_gridmaps, reads_bag=True, optional_stages=("visual",)),
+    Product("contacts", "samples.parquet", "samples", ("contacts",), ContactsView,
+            ("traction", "gridmaps"), _run_contacts),
+)
+BY_NAME = {p.name: p for p in PRODUCTS}
+FILES = {p.name: p.file for p in PRODUCTS}
+STAGES = tuple(s for p in PRODUCTS for s in p.stages)  # the --stages values, in pipeline order
