@@ -235,7 +235,7 @@ def accuracy(env: str, seconds: float, cfg: PipelineConfig) -> dict[str, Any]:
             res = extract_bag(bag, cfg, tmp, stages=["elevation", "snapshots"])
             wall = time.perf_counter() - t0
             table = read_table(Path(tmp) / "gridmaps.parquet", "gridmaps")
-            stats = res.manifest["products"]["maps"]["stats"]
+            stats = res.manifest["products"]["gridmaps"]["stats"]
     finally:
         mapping.TerrainMapper = real  # type: ignore[misc]
     errs, errs_mean, n_cells, frac_valid = [], [], 0, []

@@ -115,7 +115,8 @@ class _Grids:
             )
 
         def col(name: str, dtype: Any) -> np.ndarray:
-            return grids.column(name).to_numpy().astype(dtype)
+            a: np.ndarray = grids.column(name).to_numpy().astype(dtype)
+            return a
 
         order = np.argsort(col("stamp", np.int64), kind="stable")
         self.stamp = col("stamp", np.int64)[order]
@@ -151,7 +152,8 @@ class _Grids:
         return flat, inside
 
     def read(self, name: str, flat: np.ndarray) -> np.ndarray:
-        return self.values[name][flat]
+        out: np.ndarray = self.values[name][flat]
+        return out
 
 
 def _pairs(t: np.ndarray, s: np.ndarray, window_ns: int, mode: str

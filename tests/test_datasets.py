@@ -58,7 +58,7 @@ def make_folder(root: Path, bag_id: str, seconds: float = 30.0, cfg: PipelineCon
         "pipeline": cfg.to_dict(), "pipeline_hash": cfg.hash(), "complete": True,
         "products": {"contacts": {"key": "k", "file": "samples.parquet",
                                   "rows": res.table.num_rows, "stats": res.stats},
-                     "maps": {"metadata": {"features": FEATURES}}},
+                     "gridmaps": {"metadata": {"features": FEATURES}}},
         "timing_s": {"contacts": 0.1},
     })
     return folder

@@ -42,7 +42,8 @@ def test_extract_writes_every_product_then_caches(bag: Path, tmp_path: Path) -> 
     assert r.exit_code == 0, r.output
     assert "ran traction, gridmaps, contacts" in r.output
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["complete"] and set(manifest["products"]) == {"traction", "gridmaps", "contacts"}
+    assert manifest["complete"]
+    assert set(manifest["products"]) == {"traction", "gridmaps", "contacts"}
     assert manifest["pipeline_hash"] == load_pipeline("sim", GEO_ONLY).hash()
     for name in ("states.parquet", "gridmaps.parquet", "samples.parquet", "maps.mcap"):
         assert (out / name).exists(), name

@@ -115,7 +115,8 @@ class Snapshot:
         r, c, inside = self.cell_index(x, y)
         vals = self.layers[layer][r, c]
         outside = 0.0 if layer == "is_valid" else np.nan
-        return np.where(inside, vals, np.float32(outside)).astype(np.float32)
+        out: np.ndarray = np.where(inside, vals, np.float32(outside)).astype(np.float32)
+        return out
 
 
 def lookup(row: Any, layer: str, x: Any, y: Any) -> np.ndarray:

@@ -1,0 +1,152 @@
+"""The products table: each config section recomputes exactly the products that read it, and
+every table's pipeline_hash is the one the manifest records for its product."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from ctl_data.config import PipelineConfig, load_pipeline, section_hash
+from ctl_data.contacts import ContactSections
+from ctl_data.extract import FILES, PRODUCTS, STAGES, extract_bag, parse_stages
+from ctl_data.extract.cache import product_hashes
+from ctl_data.extract.products import BY_NAME
+from ctl_data.maps import MapperSections
+from ctl_data.sim import record
+from ctl_data.traction import TractionSections
+
+GEOMETRY = parse_stages("traction,elevation,snapshots,contacts")
+GEO_ONLY = ["contacts.layers=[geo_trav]"]  # no encoder here: geometry layers only
+
+# one harmless change per section of the pipeline, and the products that read that section
+CHANGES: dict[str, tuple[str, set[str]]] = {
+    "name": ("name=renamed", set()),
+    "robot": ("robot.wheel_offsets=[[0.2,0.2],[0.2,-0.2],[-0.2,0.2],[-0.2,-0.2]]", {"contacts"}),
+    "frames": ("frames.odom=world", {"gridmaps", "contacts"}),
+    "topics": ("topics.camera_info=/elsewhere", {"traction", "gridmaps"}),
+    "extrinsics": ("extrinsics.unused_frame={translation: [1.0, 0.0, 0.0]}", {"gridmaps"}),
+    "odometry": ("odometry.twist_frame=parent", {"traction"}),
+    "traction": ("traction.r_xi=5", {"traction"}),
+    "elevation": ("elevation.outlier_sigma=3.0", {"gridmaps"}),
+    "visual": ("visual.alpha=0.5", set()),  # the visual stage does not run here
+    "snapshots": ("snapshots.size=2.5", {"gridmaps"}),
+    "contacts": ("contacts.window=5.0", {"contacts"}),
+    "dataset": ("dataset.seed=7", set()),
+}
+
+
+def _with_dependents(names: set[str]) -> set[str]:
+    out = set(names)
+    for p in PRODUCTS:  # dependencies come first in the table
+        if out & set(p.depends_on):
+            out.add(p.name)
+    return out
+
+
+@pytest.fixture(scope="module")
+def small_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("bags") / "park.mcap"
+    record("park", out, duration=4.0, seed=3)
+    return out
+
+
+def _check_provenance(out: Path) -> dict[str, str]:
+    manifest = json.loads((out / "manifest.json").read_text())
+    hashes = {}
+    for name, entry in manifest["products"].items():
+        table = pq.read_table(out / FILES[name])
+        md = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
+        assert md["ctl.pipeline_hash"] == entry["pipeline_hash"], name
+        assert md["ctl.stage_key"] == entry["key"], name
+        if "pipeline_hash" in table.column_names:
+            assert set(table.column("pipeline_hash").to_pylist()) <= {entry["pipeline_hash"]}
+        hashes[name] = entry["pipeline_hash"]
+    assert table.num_rows > 0  # contacts has rows: the per-row check above was not vacuous
+    return hashes
+
+
+def test_every_section_recomputes_exactly_its_readers(small_bag: Path, tmp_path: Path) -> None:
+    assert set(CHANGES) == set(PipelineConfig.model_fields)  # a new section needs a line here
+    out = tmp_path / "ex"
+    first = extract_bag(small_bag, load_pipeline("sim", GEO_ONLY), out, GEOMETRY)
+    assert first.ran == ["traction", "gridmaps", "contacts"]
+    before = _check_provenance(out)
+    for section, (override, readers) in CHANGES.items():
+        res = extract_bag(small_bag, load_pipeline("sim", [*GEO_ONLY, override]), out, GEOMETRY)
+        want = _with_dependents(readers)
+        assert set(res.ran) == want, section
+        assert set(res.cached) == {"traction", "gridmaps", "contacts"} - want, section
+        after = _check_provenance(out)
+        assert {n for n in after if after[n] != before[n]} == want, section
+        # back to the base config: everything it made is recomputed the same way
+        extract_bag(small_bag, load_pipeline("sim", GEO_ONLY), out, GEOMETRY)
+        assert _check_provenance(out) == before
+
+
+def test_rename_keeps_rows_and_manifest_in_agreement(small_bag: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ex"
+    extract_bag(small_bag, load_pipeline("sim", GEO_ONLY), out, GEOMETRY)
+    res = extract_bag(small_bag, load_pipeline("sim", [*GEO_ONLY, "name=x"]), out, GEOMETRY)
+    assert res.ran == []
+    manifest = json.loads((out / "manifest.json").read_text())
+    # the run's whole config is recorded at the top, each product's own provenance beside it
+    assert manifest["pipeline_hash"] == load_pipeline("sim", [*GEO_ONLY, "name=x"]).hash()
+    _check_provenance(out)
+
+
+def _protocol_fields(proto: type) -> set[str]:
+    return {n for n, v in vars(proto).items() if isinstance(v, property)}
+
+
+def test_views_are_what_the_stages_declare() -> None:
+    assert STAGES == ("traction", "elevation", "visual", "snapshots", "contacts")
+    declared = {"traction": TractionSections, "gridmaps": MapperSections,
+                "contacts": ContactSections}
+    for p in PRODUCTS:
+        names = set(p.section_names())
+        assert names <= set(PipelineConfig.model_fields), p.name
+        # the stage's own protocol names no section it is not handed
+        assert _protocol_fields(declared[p.name]) <= names, p.name
+        view = p.view(PipelineConfig(), set(STAGES))
+        with pytest.raises(AttributeError):
+            view.dataset  # noqa: B018  (no stage is handed the dataset section)
+        assert typing.get_type_hints(p.sections)  # a typed dataclass
+        assert dataclasses.is_dataclass(p.sections)
+
+
+def test_a_plain_view_hashes_as_its_sections() -> None:
+    cfg = PipelineConfig()
+    p = BY_NAME["traction"]
+    hashes = product_hashes({"traction": p.view(cfg, {"traction"})})
+    assert hashes["traction"] == section_hash(cfg, p.section_names())
+
+
+def test_visual_hash_skips_resource_knobs_and_follows_the_encoder(tmp_path: Path) -> None:
+    enc = tmp_path / "enc.bin"
+    enc.write_bytes(b"one")
+    stages = {"elevation", "snapshots", "visual"}
+    p = BY_NAME["gridmaps"]
+
+    def h(cfg: PipelineConfig, with_visual: bool = True) -> str:
+        return product_hashes({"gridmaps": p.view(cfg, stages if with_visual else
+                                                  {"elevation", "snapshots"})})["gridmaps"]
+
+    base = PipelineConfig().model_copy(update={"visual": PipelineConfig().visual.model_copy(
+        update={"encoder": str(enc)})})
+
+    def vis(**kw: object) -> PipelineConfig:
+        return base.model_copy(update={"visual": base.visual.model_copy(update=kw)})
+
+    ref = h(base)
+    assert h(vis(num_threads=7)) == ref
+    assert h(vis(encoder_training=base.visual.encoder_training.model_copy(
+        update={"epochs": 3}))) == ref
+    assert h(vis(alpha=0.9)) != ref
+    assert h(vis(alpha=0.9), with_visual=False) == h(base, with_visual=False)
+    enc.write_bytes(b"two")
+    assert h(base) != ref
