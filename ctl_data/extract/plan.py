@@ -76,7 +76,7 @@ def plan_stages(cfg: PipelineConfig, bag: Bag, requested: list[str] | None) -> P
         else:
             why = "topics.cloud is not set" if cloud is None else f"no topic {cloud} in the bag"
             for s in ("elevation", "visual", "snapshots", "contacts"):
-                plan.skipped[s] = f"{why} (point clouds are needed for the terrain maps)"
+                plan.skipped[s] = f"{why} (point clouds are needed for the gridmaps)"
     if "gridmaps" in plan and "visual" in want:
         image, info = cfg.topics.image, cfg.topics.camera_info
         have = image is not None and image in topics and info is not None and info in topics

@@ -28,7 +28,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ctl_data import __version__
 from ctl_data.bags import open_bag
@@ -46,8 +46,11 @@ from ctl_data.extract.cache import (
 )
 from ctl_data.extract.plan import plan_stages
 from ctl_data.extract.products import BY_NAME, GridmapsView, StageContext
-from ctl_data.maps.mapper import TerrainMapper
 from ctl_data.tables import atomic_write_json, write_table
+
+if TYPE_CHECKING:
+    from ctl_data.bags import Bag
+    from ctl_data.maps.mapper import TerrainMapper
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +143,7 @@ def extract_bag(
     return ExtractResult(out, todo, cached, plan.skipped, base)
 
 
-def _bag_pass(bag: Any, views: dict[str, Any], todo: list[str], ctx: StageContext,
+def _bag_pass(bag: Bag, views: dict[str, Any], todo: list[str], ctx: StageContext,
               progress: bool, position: int, torch_threads: int | None,
               timing: dict[str, float]) -> StageContext:
     """The single pass feeding every product that reads the bag; returns the context with it."""
