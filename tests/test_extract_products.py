@@ -66,7 +66,8 @@ def _check_provenance(out: Path) -> dict[str, str]:
         if "pipeline_hash" in table.column_names:
             assert set(table.column("pipeline_hash").to_pylist()) <= {entry["pipeline_hash"]}
         hashes[name] = entry["pipeline_hash"]
-    assert table.num_rows > 0  # contacts has rows: the per-row check above was not vacuous
+    # samples have rows: the per-row check above was not vacuous
+    assert pq.read_table(out / FILES["contacts"]).num_rows > 0
     return hashes
 
 
