@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from cli import data_app
 from ctl_data.config import PipelineConfig, load_pipeline
-from ctl_data.contact import wheel_samples
+from ctl_data.contacts import wheel_samples
 from ctl_data.datasets import (
     build_dataset,
     load_envs_yaml,
@@ -26,7 +26,7 @@ from ctl_data.datasets import (
 from ctl_data.datasets.splits import block_split, random_split
 from ctl_data.errors import ConfigError, DatasetError
 from ctl_data.tables import atomic_write_json, write_table
-from tests.test_contact import make_grids, make_states
+from tests.test_contacts import make_grids, make_states
 
 NS = 1_000_000_000
 FEATURES = {"backbone": "random-vit", "random_init": True, "seed": 0, "weights": None,
@@ -49,7 +49,7 @@ def make_folder(root: Path, bag_id: str, seconds: float = 30.0, cfg: PipelineCon
             layers["is_valid"][:] = 0.0
 
     grids = make_grids(snaps, [(speed * (s - t0), 0.0) for s in snaps], layer_fn=invalid)
-    res = wheel_samples(states, grids, cfg, bag_id)
+    res = wheel_samples(states, grids, cfg, bag_id, cfg.hash())
     folder = root / bag_id
     write_table(res.table, folder / "samples.parquet", "samples",
                 {"pipeline_hash": cfg.hash(), **res.metadata}, extra_fields=res.extra_fields)
@@ -58,7 +58,7 @@ def make_folder(root: Path, bag_id: str, seconds: float = 30.0, cfg: PipelineCon
         "pipeline": cfg.to_dict(), "pipeline_hash": cfg.hash(), "complete": True,
         "products": {"contacts": {"key": "k", "file": "samples.parquet",
                                   "rows": res.table.num_rows, "stats": res.stats},
-                     "maps": {"metadata": {"features": FEATURES}}},
+                     "gridmaps": {"metadata": {"features": FEATURES}}},
         "timing_s": {"contacts": 0.1},
     })
     return folder

@@ -37,27 +37,39 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import pyarrow as pa
 
-from ctl_data.config import PipelineConfig
+from ctl_data.config import ContactConfig, FramesConfig, RobotConfig
 from ctl_data.errors import StageError
+from ctl_data.layout import LABEL_COLUMNS, WHEELS, phi_columns
 from ctl_data.tables import arrow_schema
 
-__all__ = ["WHEELS", "ContactResult", "phi_columns", "wheel_positions", "wheel_samples"]
+__all__ = ["WHEELS", "ContactResult", "ContactSections", "phi_columns", "wheel_positions",
+           "wheel_samples"]
 
-WHEELS = ("fl", "fr", "rl", "rr")
 LABELS = {
     "smoothed": ("xi_x", "xi_z", "xi_x_var", "xi_z_var"),
     "filtered": ("xi_x_filt", "xi_z_filt", "xi_x_filt_var", "xi_z_filt_var"),
 }
-LABEL_COLUMNS = ["xi_x", "xi_z"]
 DROP_REASONS = ("nan_label", "wheel_outside", "invalid_cell", "no_next_state",
                 "next_state_invalid")
 GRID_COLUMNS = ("stamp", "center_x", "center_y", "resolution", "rows", "cols", "is_valid")
 NS = 1_000_000_000
+
+
+class ContactSections(Protocol):
+    """The config sections the contacts stage reads: a whole PipelineConfig has them, and
+    extraction hands it a view of only these (so its cache key covers all it reads)."""
+
+    @property
+    def robot(self) -> RobotConfig: ...
+    @property
+    def frames(self) -> FramesConfig: ...
+    @property
+    def contacts(self) -> ContactConfig: ...
 
 
 @dataclass(frozen=True)
@@ -68,11 +80,6 @@ class ContactResult:
     stats: dict[str, Any] = field(default_factory=dict)
     metadata: dict[str, str] = field(default_factory=dict)
     extra_fields: list[tuple[str, str]] = field(default_factory=list)
-
-
-def phi_columns(layers: list[str]) -> list[str]:
-    """``phi_<wheel>_<layer>``, wheel-major (all layers of FL, then FR, RL, RR)."""
-    return [f"phi_{w}_{layer}" for w in WHEELS for layer in layers]
 
 
 def wheel_positions(x: np.ndarray, y: np.ndarray, yaw: np.ndarray,
@@ -102,7 +109,8 @@ class _Grids:
             )
 
         def col(name: str, dtype: Any) -> np.ndarray:
-            return grids.column(name).to_numpy().astype(dtype)
+            a: np.ndarray = grids.column(name).to_numpy().astype(dtype)
+            return a
 
         order = np.argsort(col("stamp", np.int64), kind="stable")
         self.stamp = col("stamp", np.int64)[order]
@@ -138,7 +146,8 @@ class _Grids:
         return flat, inside
 
     def read(self, name: str, flat: np.ndarray) -> np.ndarray:
-        return self.values[name][flat]
+        out: np.ndarray = self.values[name][flat]
+        return out
 
 
 def _pairs(t: np.ndarray, s: np.ndarray, window_ns: int, mode: str
@@ -171,9 +180,12 @@ def _valid(grids: _Grids, layers: list[str], j: np.ndarray, wx: np.ndarray, wy: 
     return all_inside, all_inside & np.asarray((ok | ~inside).all(axis=1)), flat, vals
 
 
-def wheel_samples(states: pa.Table, gridmaps: pa.Table, cfg: PipelineConfig,
-                  bag_id: str) -> ContactResult:
-    """Pair states with the snapshots of their window and read the layers under each wheel."""
+def wheel_samples(states: pa.Table, gridmaps: pa.Table, cfg: ContactSections,
+                  bag_id: str, pipeline_hash: str) -> ContactResult:
+    """Pair states with the snapshots of their window and read the layers under each wheel.
+
+    ``pipeline_hash`` goes into every row as given: the provenance of the samples (extraction
+    passes the hash it records for the product, see :mod:`ctl_data.extract.products`)."""
     cc = cfg.contacts
     layers, inputs = list(cc.layers), list(cc.state_inputs)
     label_src = LABELS[cc.label]
@@ -243,7 +255,7 @@ def wheel_samples(states: pa.Table, gridmaps: pa.Table, cfg: PipelineConfig,
         cols[out] = st[src][i].astype(np.float64)
     cols["observable_x"] = st["observable_x"][i].astype(bool)
     cols["observable_z"] = st["observable_z"][i].astype(bool)
-    cols["pipeline_hash"] = pa.array([cfg.hash()] * k.size, pa.string())
+    cols["pipeline_hash"] = pa.array([pipeline_hash] * k.size, pa.string())
 
     extra = [(c, "float32") for c in phi_cols] + [(c, "float64") for c in inputs]
     schema = arrow_schema("samples", extra)

@@ -1,0 +1,249 @@
+"""The extraction orchestrator: one bag -> ``states.parquet``, ``gridmaps.parquet``,
+``samples.parquet`` and ``manifest.json``.
+
+It owns everything the stages do not: checking the bag has what the chosen stages need (before
+any work, :mod:`~ctl_data.extract.plan`), one time-ordered pass over the bag with bounded memory
+(:mod:`~ctl_data.extract.bag_pass`), caching (:mod:`~ctl_data.extract.cache`), atomic writes and
+the manifest. What each product is, reads and depends on is the table in
+:mod:`~ctl_data.extract.products`; this module only walks it.
+
+Stages (``--stages``): ``traction`` (EKF + smoother -> states), ``elevation``, ``visual`` and
+``snapshots`` (together -> gridmaps: the terrain mapper), ``contacts`` (wheel-contact samples
+from states x gridmaps). A stage's dependencies are added to the plan; those already done with
+the same inputs and config are reused from the cache, not rerun.
+
+Caching: each product has a key = hash(bag fingerprint, its ``pipeline_hash``, software
+version); see :mod:`ctl_data.extract.cache`. The manifest, rewritten atomically after each
+product, records both per product; a rerun skips products whose key and file are unchanged.
+Interrupted runs leave only whole files behind (every write is temp-file + rename), so a rerun
+finishes the job.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from ctl_data import __version__
+from ctl_data.bags import open_bag
+from ctl_data.config import PipelineConfig
+from ctl_data.errors import ConfigError
+from ctl_data.extract.bag_pass import BagPass, BagProgress
+from ctl_data.extract.cache import (
+    MANIFEST,
+    bag_fingerprint,
+    is_cached,
+    load_manifest,
+    product_hashes,
+    product_keys,
+    write_manifest,
+)
+from ctl_data.extract.plan import plan_stages
+from ctl_data.extract.products import BY_NAME, GridmapsView, StageContext
+from ctl_data.tables import atomic_write_json, write_table
+
+if TYPE_CHECKING:
+    from ctl_data.bags import Bag
+    from ctl_data.maps.mapper import TerrainMapper
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ExtractResult:
+    out_dir: Path
+    ran: list[str]
+    cached: list[str]
+    skipped: dict[str, str]
+    manifest: dict[str, Any]
+
+
+def extract_bag(
+    bag_path: str | Path,
+    cfg: PipelineConfig,
+    out_dir: str | Path,
+    stages: list[str] | None = None,
+    progress: bool = False,
+    position: int = 0,
+    debug_mcap: bool = False,
+    torch_threads: int | None = None,
+) -> ExtractResult:
+    """Run the planned stages over one bag into ``out_dir`` (cached, atomic, manifest last).
+
+    ``debug_mcap`` also writes ``out_dir/maps.mcap`` (:mod:`ctl_data.extract.debug_mcap`)."""
+    out = Path(out_dir)
+    bid = bag_id(bag_path)
+    with open_bag(bag_path) as bag:
+        plan = plan_stages(cfg, bag, stages)
+        fingerprint = bag_fingerprint(bag)
+        views = {name: BY_NAME[name].view(cfg, plan.stages) for name in plan.products}
+        hashes = product_hashes(views)
+        keys = product_keys(hashes, fingerprint)
+        manifest = load_manifest(out)
+        if manifest.get("fingerprint") not in (None, fingerprint):
+            manifest = {}  # another bag was extracted here before: start over
+        todo = [n for n in plan.products
+                if not is_cached(manifest, n, keys[n], hashes[n], out)]
+        cached = [n for n in plan.products if n not in todo]
+        for name in cached:
+            log.info("%s: %s: up to date", bid, name)
+        for stage, why in plan.skipped.items():
+            log.info("%s: skipped %s: %s", bid, stage, why)
+        base: dict[str, Any] = {
+            "bag": str(Path(bag_path).resolve()),
+            "bag_id": bid,
+            "fingerprint": fingerprint,
+            "pipeline": cfg.to_dict(),
+            "pipeline_hash": cfg.hash(),  # the whole config of this run; products have theirs
+            "ctl_version": __version__,
+            "products": {n: manifest["products"][n] for n in cached},
+            "skipped": plan.skipped,
+            "complete": False,
+        }
+        if not todo:
+            base["complete"] = True
+            atomic_write_json(out / MANIFEST, {**manifest, **base,
+                                               "timing_s": manifest.get("timing_s", {})})
+            if debug_mcap and "gridmaps" in plan:
+                _debug(out, cfg)
+            log.info("%s: nothing to do (same inputs and config)", bid)
+            return ExtractResult(out, [], cached, plan.skipped, base)
+        out.mkdir(parents=True, exist_ok=True)
+        timing: dict[str, float] = {}
+        ctx = StageContext(out, bid, str(bag_path), "")
+        if any(BY_NAME[n].reads_bag for n in todo):
+            ctx = _bag_pass(bag, views, todo, ctx, progress, position, torch_threads, timing)
+    products: dict[str, Any] = base["products"]
+    for name in todo:
+        product = BY_NAME[name]
+        t0 = time.perf_counter()
+        res = product.run(views[name], dataclasses.replace(ctx, pipeline_hash=hashes[name]))
+        write_table(res.table, out / product.file, product.schema,
+                    {"pipeline_hash": hashes[name], "stage_key": keys[name], "bag_id": bid,
+                     **res.metadata}, extra_fields=res.extra_fields)
+        products[name] = {"key": keys[name], "pipeline_hash": hashes[name], "file": product.file,
+                          "rows": res.table.num_rows, "stats": res.stats, **res.manifest}
+        timing[name] = time.perf_counter() - t0
+        if name != todo[-1]:
+            write_manifest(out, base, timing)
+        log.info("%s: %s: %s -> %s", bid, name, res.summary, out / product.file)
+        log.debug("%s: %s took %.2f s", bid, name, timing[name])
+    base["complete"] = True
+    write_manifest(out, base, timing)
+    if debug_mcap and "gridmaps" in plan:
+        _debug(out, cfg)
+    log.info("%s: done: ran %s%s", bid, ", ".join(todo),
+             f"; up to date: {', '.join(cached)}" if cached else "")
+    return ExtractResult(out, todo, cached, plan.skipped, base)
+
+
+def _bag_pass(bag: Bag, views: dict[str, Any], todo: list[str], ctx: StageContext,
+              progress: bool, position: int, torch_threads: int | None,
+              timing: dict[str, float]) -> StageContext:
+    """The single pass feeding every product that reads the bag; returns the context with it."""
+    maps: GridmapsView | None = views["gridmaps"] if "gridmaps" in todo else None
+    mapper = _mapper(maps, torch_threads) if maps is not None else None
+    topics = (maps or views["traction"]).topics
+    p = BagPass(bag, topics, commands="traction" in todo, maps=maps, mapper=mapper)
+    t0 = time.perf_counter()
+    p.read_static()
+    bar = BagProgress(progress, (bag.end_ns - bag.start_ns) / 1e9, ctx.bag_id, position)
+    try:
+        p.run(bar)
+    finally:
+        bar.close()
+    p.check()
+    timing["bag_pass"] = time.perf_counter() - t0
+    log.debug("%s: the pass over the bag took %.2f s", ctx.bag_id, timing["bag_pass"])
+    return dataclasses.replace(ctx, bag_pass=p, mapper=mapper)
+
+
+def _mapper(view: GridmapsView, torch_threads: int | None) -> TerrainMapper:
+    features = None
+    if view.visual is not None:
+        from ctl_data.visual import FeatureExtractor
+
+        vis = view.visual
+        if torch_threads is not None:  # a resource setting: not part of the config
+            vis = vis.model_copy(update={"num_threads": torch_threads})
+        features = FeatureExtractor.from_config(vis)
+    from ctl_data.maps import mapper  # looked up at run time: benchmarks put a probe there
+
+    return mapper.TerrainMapper(view, features)
+
+
+def _debug(out: Path, cfg: PipelineConfig) -> None:
+    from ctl_data.extract.debug_mcap import write_debug_mcap
+
+    path = write_debug_mcap(out, cfg.frames.odom)
+    log.info("%s: maps for Foxglove: %s (open it together with the bag)", out.name, path)
+
+
+def bag_id(path: str | Path) -> str:
+    """A bag's id: its file (or folder) name without the extension."""
+    p = Path(path)
+    return p.stem if p.is_file() or p.suffix in {".mcap", ".bag", ".db3"} else p.name
+
+
+@dataclass(frozen=True)
+class ExtractJob:
+    """One bag for a worker process (picklable: the config travels as its dict)."""
+
+    bag: str
+    pipeline: dict[str, Any]
+    out_dir: str
+    stages: list[str] | None
+    progress: bool
+    position: int
+    debug_mcap: bool
+    torch_threads: int
+
+
+def _extract_worker(job: ExtractJob) -> ExtractResult:
+    from ctl_data.config import pipeline_from_dict
+
+    cfg = pipeline_from_dict(job.pipeline)
+    return extract_bag(job.bag, cfg, job.out_dir, job.stages, progress=job.progress,
+                       position=job.position, debug_mcap=job.debug_mcap,
+                       torch_threads=job.torch_threads)
+
+
+def extract_many(
+    bags: Sequence[str | Path],
+    cfg: PipelineConfig,
+    out_dir: str | Path,
+    stages: list[str] | None = None,
+    workers: int = 1,
+    progress: bool = False,
+    debug_mcap: bool = False,
+) -> list[ExtractResult]:
+    """Extract several bags: into ``out_dir`` for one bag, ``out_dir/<bag id>/`` for several."""
+    out = Path(out_dir)
+    if not bags:
+        raise ConfigError("extract: no bag given")
+    ids = [bag_id(b) for b in bags]
+    dupes = sorted({i for i in ids if ids.count(i) > 1})
+    if dupes:
+        raise ConfigError(f"extract: several bags share the id {dupes[0]!r}; their outputs "
+                          "would collide (rename one)")
+    dests = [out] if len(bags) == 1 else [out / i for i in ids]
+    if workers <= 1 or len(bags) == 1:
+        return [extract_bag(b, cfg, d, stages, progress=progress, debug_mcap=debug_mcap)
+                for b, d in zip(bags, dests, strict=True)]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    # Processes, not threads, share the cores: more torch threads than cores per process make
+    # every worker spin (several times slower than one thread each).
+    per_worker = max(1, (os.cpu_count() or 1) // workers)
+    threads = min(cfg.visual.num_threads, per_worker)
+    jobs = [ExtractJob(str(b), cfg.to_dict(), str(d), stages, progress, i, debug_mcap, threads)
+            for i, (b, d) in enumerate(zip(bags, dests, strict=True))]
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+        return list(ex.map(_extract_worker, jobs))
