@@ -8,22 +8,78 @@ Tests drive ``data_app`` and ``train_app`` in-process with ``typer.testing.CliRu
 from __future__ import annotations
 
 import functools
+import inspect
+import logging
+import platform
+import typing
 from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 import typer
 
+from ctl_data import __version__, logs
 from ctl_data.errors import CtlError
 
-data_app = typer.Typer(
+log = logging.getLogger(__name__)
+
+VERBOSE_HELP = "More log detail: -v the DEBUG records, -vv other libraries' too."
+QUIET_HELP = "Warnings and errors only, no progress bars."
+VerboseOpt = Annotated[int, typer.Option("--verbose", "-v", count=True, help=VERBOSE_HELP)]
+QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)]
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _with_log_options(fn: F, path: str) -> Callable[..., Any]:
+    """``fn`` taking -v/-q as well (added to the signature typer reads); a command's own
+    ``quiet`` (extract, build-dataset: older than the flag) counts as -q. They add to the app's
+    flags, so ``ctl-data -v extract`` and ``ctl-data extract -v`` are the same."""
+    sig = inspect.signature(fn, eval_str=True)
+    own_quiet = "quiet" in sig.parameters
+    extra = {"verbose_": (VerboseOpt, 0)} | ({} if own_quiet else {"quiet_": (QuietOpt, False)})
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        verbose = int(kwargs.pop("verbose_", 0))
+        quiet = bool(kwargs.pop("quiet_", False) or (own_quiet and kwargs.get("quiet")))
+        now = logs.current()
+        logs.configure(logs.Verbosity(now.verbose + verbose, now.quiet or quiet))
+        log.debug("%s: ctl %s, python %s", path, __version__, platform.python_version())
+        return fn(*args, **kwargs)
+
+    params = [*sig.parameters.values(),
+              *(inspect.Parameter(k, inspect.Parameter.KEYWORD_ONLY, default=d, annotation=t)
+                for k, (t, d) in extra.items())]
+    wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
+    wrapper.__annotations__ = {**typing.get_type_hints(fn, include_extras=True),
+                               **{k: t for k, (t, _) in extra.items()}}
+    return wrapper
+
+
+class _App(typer.Typer):
+    """A Typer app whose every command takes -v/-q, without declaring them."""
+
+    def command(self, *args: Any, **kwargs: Any) -> Callable[[F], F]:
+        register = super().command(*args, **kwargs)
+
+        def decorator(fn: F) -> F:
+            name = kwargs.get("name") or (args[0] if args else None) or \
+                fn.__name__.replace("_", "-")
+            register(_with_log_options(fn, f"{self.info.name} {name}"))
+            return fn
+
+        return decorator
+
+
+data_app = _App(
     name="ctl-data",
     help="Robot bags -> traction labels, terrain maps, wheel-contact samples, datasets.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-train_app = typer.Typer(
+train_app = _App(
     name="ctl-train",
     help="Feature encoder and continual traversability training, evaluation, reports.",
     no_args_is_help=True,
@@ -31,17 +87,17 @@ train_app = typer.Typer(
     add_completion=False,
 )
 
-F = TypeVar("F", bound=Callable[..., Any])
-
 
 @data_app.callback()
-def _data_main() -> None:
+def _data_main(verbose: VerboseOpt = 0, quiet: QuietOpt = False) -> None:
     """Robot bags -> traction labels, terrain maps, wheel-contact samples, datasets."""
+    logs.configure(logs.Verbosity(verbose, quiet))
 
 
 @train_app.callback()
-def _train_main() -> None:
+def _train_main(verbose: VerboseOpt = 0, quiet: QuietOpt = False) -> None:
     """Feature encoder and continual traversability training, evaluation, reports."""
+    logs.configure(logs.Verbosity(verbose, quiet))
 
 # Shared option types.
 SetOpt = Annotated[
@@ -166,7 +222,7 @@ def extract(
     ] = None,
     workers: Annotated[int, typer.Option(min=1, help="Bags processed in parallel.")] = 1,
     set_: SetOpt = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
     debug_mcap: Annotated[
         bool, typer.Option("--debug-mcap", help="Also write DIR/maps.mcap (map layers as "
                            "nav_msgs/OccupancyGrid, labels) to open in Foxglove with the bag.")
@@ -176,11 +232,12 @@ def extract(
     from ctl_data.config import load_pipeline
     from ctl_data.extract import bag_id, extract_many, parse_stages
 
+    quiet = quiet or logs.current().quiet
     cfg = load_pipeline(pipeline, set_ or [])
     chosen = parse_stages(stages)
     dest = out or (Path("extracted") / bag_id(bags[0]) if len(bags) == 1 else Path("extracted"))
     results = extract_many(bags, cfg, dest, chosen, workers=workers, progress=not quiet,
-                           log=None if quiet else typer.echo, debug_mcap=debug_mcap)
+                           log=None if quiet else log.info, debug_mcap=debug_mcap)
     for r in results:
         what = ", ".join(r.ran) or "nothing"
         line = f"{r.out_dir}: ran {what}"
@@ -214,19 +271,20 @@ def build_dataset_cmd(
     workers: Annotated[int, typer.Option(min=1, help="Bags extracted in parallel.")] = 1,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing dataset.")] = False,
     set_: SetOpt = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
 ) -> None:
     """Extract (cached) and split wheel-contact samples into a Hive-partitioned dataset."""
     from ctl_data.config import load_pipeline
     from ctl_data.datasets import build_dataset, load_envs_yaml, merge_envs, parse_env_args
 
+    quiet = quiet or logs.current().quiet
     cfg = load_pipeline(pipeline, set_ or [])
     groups = [parse_env_args(envs or [])]
     if envs_file is not None:
         groups.append(load_envs_yaml(envs_file))
     card = build_dataset(out, merge_envs(*groups), cfg, work=work, workers=workers,
                          overwrite=overwrite, progress=not quiet,
-                         log=None if quiet else typer.echo)
+                         log=None if quiet else log.info)
     total = sum(e["samples_total"] for e in card["envs"].values())
     typer.echo(f"{out}: {len(card['envs'])} environment(s), {total} samples "
                f"(split {card['split']['split']}); card: {out / '_card.json'}")
@@ -272,7 +330,7 @@ def train_encoder_cmd(
 
     cfg = load_pipeline(pipeline, set_ or [])
     rep = train_encoder(cfg, bags, out, method, overwrite=overwrite,  # type: ignore[arg-type]
-                        progress=lambda line: typer.echo(line, err=True))
+                        progress=log.info)
     r, bb = rep.result, rep.metadata["backbone"]
     random = " (random init)" if bb["random_init"] else ""
     typer.echo(f"Encoder:      {rep.out} ({rep.method}, {bb['token_dim']} -> "
@@ -306,8 +364,8 @@ def continual(
     seq: Annotated[str, typer.Option("--seq", help="Environments in order: d1..d5 or d1,d3,d5.")],
     method: Annotated[
         str | None,
-        typer.Option("--method", help="proposed, ngr, lwf, wvn, imost, cm, a comma list, or all "
-                     "(default with --from: the checkpoint's)."),
+        typer.Option("--method", help="A method (`ctl-train methods` lists them), a comma list, "
+                     "or all (default with --from: the checkpoint's)."),
     ] = None,
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="Seeds 0..N-1.")] = 10,
     budget: Annotated[str, typer.Option("--budget", help="paper or quick.")] = "paper",
@@ -325,14 +383,29 @@ def continual(
     """Train T (and R) stage by stage over --seq for each method and seed; write checkpoints,
     metrics.json and report.md."""
     from ctl_data.train.config import build_train_config
-    from ctl_data.train.continual import RunRequest, parse_methods, parse_seq, run_continual
+    from ctl_data.train.continual import RunRequest, parse_seq, run_continual
+    from ctl_data.train.registry import parse_methods
 
     cfg = build_train_config(budget, set_ or [])
     req = RunRequest(data_dir=data, seq=parse_seq(seq),
                      methods=parse_methods(method) if method else None,
                      seeds=list(range(seeds)), cfg=cfg, out=out, run_id=run_id, resume=resume,
                      from_ckpt=from_, workers=workers)
-    run_continual(req, log=typer.echo)
+    run_continual(req)
+
+
+@train_app.command("methods")
+@domain_errors
+def methods_cmd() -> None:
+    """List the continual methods: extra loss term, memory kept, recall model, reference."""
+    from ctl_data.train.registry import registered
+
+    rows = [(m.name, m.label, m.term_kind, "none" if m.memory_free else "data",
+             "yes" if m.uses_recall else "no", m.reference) for m in registered()]
+    head = ("method", "label", "extra term", "memory", "recall", "reference")
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+    for r in [head, *rows]:
+        typer.echo("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
 
 
 @train_app.command()

@@ -34,6 +34,7 @@ from ctl_data.train.ensemble import (  # noqa: E402
     gaussian_nll,
     member_batches,
 )
+from ctl_data.train.registry import method_names  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "train.json"
 
@@ -93,10 +94,9 @@ def bench_quick_run(n: int, workers: int, seeds: int = 3) -> dict[str, float]:
         data = make_synthetic_dataset(Path(tmp) / "data", envs=5, n=n, seed=0)
         cfg = build_train_config("quick")
         t0 = time.perf_counter()
-        run_continual(RunRequest(data, [f"d{i}" for i in range(1, 6)],
-                                 ["proposed", "ngr", "lwf", "wvn", "imost", "cm"],
+        run_continual(RunRequest(data, [f"d{i}" for i in range(1, 6)], list(method_names()),
                                  list(range(seeds)), cfg, out=Path(tmp) / "runs",
-                                 run_id="bench", workers=workers), log=lambda _m: None)
+                                 run_id="bench", workers=workers))
         wall = time.perf_counter() - t0
     return {"envs": 5, "samples_per_env": n, "methods": 6, "seeds": seeds, "workers": workers,
             "budget": "quick", "wall_s": round(wall, 1), "target_s": 900}

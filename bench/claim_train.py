@@ -21,12 +21,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from ctl_data.datasets.synthetic import make_synthetic_dataset  # noqa: E402
-from ctl_data.train.config import METHODS, build_train_config  # noqa: E402
+from ctl_data.train.config import build_train_config  # noqa: E402
 from ctl_data.train.continual import RunRequest, run_continual  # noqa: E402
 from ctl_data.train.metrics import mean_std  # noqa: E402
+from ctl_data.train.registry import method_names, registered  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "train_claim.json"
-FREE = ("wvn", "lwf", "ngr", "proposed")
+FREE = tuple(m.name for m in registered() if m.memory_free)
 
 
 def summarise(metrics: dict) -> dict:
@@ -59,11 +60,10 @@ def main() -> None:
                                                seed=0)
     run_id = f"claim-{args.budget}-{time.strftime('%Y%m%d-%H%M%S')}"
     t0 = time.perf_counter()
-    run_dir = run_continual(RunRequest(data, [f"d{i}" for i in range(1, 6)], list(METHODS),
-                                       list(range(args.seeds)),
+    run_dir = run_continual(RunRequest(data, [f"d{i}" for i in range(1, 6)],
+                                       list(method_names()), list(range(args.seeds)),
                                        build_train_config(args.budget, args.overrides),
-                                       out=args.out, run_id=run_id, workers=args.workers),
-                            log=lambda _m: None)
+                                       out=args.out, run_id=run_id, workers=args.workers))
     metrics = json.loads((run_dir / "metrics.json").read_text())
     table = summarise(metrics)
     d1 = {m: v["fm_d1_after_last"]["mean"] for m, v in table.items()}

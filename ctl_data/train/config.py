@@ -16,9 +16,6 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 from ctl_data.errors import ConfigError
 from ctl_data.overrides import apply_overrides, validate
 
-METHODS = ("proposed", "ngr", "lwf", "wvn", "imost", "cm")
-RECALL_METHODS = ("proposed", "ngr")
-
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)

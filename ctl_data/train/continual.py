@@ -10,18 +10,18 @@ finished stages and redoes only the interrupted one.
 from __future__ import annotations
 
 import json
+import logging
 import re
 import time
-from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import torch
 
-from ctl_data import __version__
+from ctl_data import __version__, logs
 from ctl_data.errors import CheckpointError, ConfigError
 from ctl_data.train.checkpoints import (
     StageCheckpoint,
@@ -33,13 +33,7 @@ from ctl_data.train.checkpoints import (
     save_stage,
     stage_dir,
 )
-from ctl_data.train.config import (
-    METHODS,
-    RECALL_METHODS,
-    TrainConfig,
-    architecture_of,
-    train_config_from_dict,
-)
+from ctl_data.train.config import TrainConfig, architecture_of, train_config_from_dict
 from ctl_data.train.data import Card, Split, env_fingerprint, load_card, load_split, velocity_limits
 from ctl_data.train.ensemble import Normaliser
 from ctl_data.train.methods import (
@@ -52,12 +46,10 @@ from ctl_data.train.methods import (
     update_memory,
 )
 from ctl_data.train.metrics import forgetting, nll_matrix, test_nll
+from ctl_data.train.registry import Method, method_named
+from ctl_data.train.registry import parse_methods as parse_methods  # where callers look for it
 
-Log = Callable[[str], None]
-
-
-def _print(msg: str) -> None:
-    print(msg, flush=True)
+log = logging.getLogger(__name__)
 
 
 def parse_seq(text: str) -> list[str]:
@@ -81,17 +73,6 @@ def parse_seq(text: str) -> list[str]:
     if not out:
         raise ConfigError("--seq: no environments given")
     return out
-
-
-def parse_methods(text: str) -> list[str]:
-    names = [m.strip() for m in text.split(",") if m.strip()]
-    if names == ["all"]:
-        return list(METHODS)
-    bad = [m for m in names if m not in METHODS]
-    if bad or not names:
-        raise ConfigError(f"--method {text!r}: unknown {', '.join(bad) or 'empty'} "
-                          f"(known: {', '.join(METHODS)}, all)")
-    return names
 
 
 @dataclass
@@ -134,11 +115,30 @@ def _check_from(parent: StageCheckpoint, card: Card, methods: list[str] | None,
     return problems
 
 
-def _run_plan(req: RunRequest, card: Card) -> dict[str, Any]:
+# the key order is config.json's; "from" is a keyword, hence the functional form
+RunPlan = TypedDict("RunPlan", {
+    "software_version": str, "data": str, "seq": list[str], "methods": list[str],
+    "seeds": list[int], "train": dict[str, Any], "columns": dict[str, list[str]],
+    "from": str | None, "start_index": int, "prior_envs": list[str],
+})
+
+
+@dataclass(frozen=True)
+class Job:
+    """One (method, seed) lineage of a run: what a worker process is sent."""
+
+    run_dir: Path
+    method: Method
+    seed: int
+    plan: RunPlan
+
+
+def _run_plan(req: RunRequest, card: Card) -> RunPlan:
     """The run's full config (config.json)."""
-    plan: dict[str, Any] = {
+    assert req.methods is not None or req.from_ckpt is not None
+    plan: RunPlan = {
         "software_version": __version__, "data": str(req.data_dir.resolve()), "seq": req.seq,
-        "methods": req.methods, "seeds": req.seeds, "train": req.cfg.to_dict(),
+        "methods": req.methods or [], "seeds": req.seeds, "train": req.cfg.to_dict(),
         "columns": card.columns, "from": None, "start_index": 1, "prior_envs": [],
     }
     if req.from_ckpt is not None:
@@ -155,7 +155,7 @@ def _run_plan(req: RunRequest, card: Card) -> dict[str, Any]:
     return plan
 
 
-def run_continual(req: RunRequest, log: Log = _print) -> Path:
+def run_continual(req: RunRequest) -> Path:
     """Run (or resume) the continual sequence for every method and seed; return the run dir."""
     card = load_card(req.data_dir)
     card.check_envs(req.seq)
@@ -172,7 +172,8 @@ def run_continual(req: RunRequest, log: Log = _print) -> Path:
             raise ConfigError(f"{run_dir}: run exists; pass --resume to continue it or choose "
                               "another --run-id")
         old = json.loads(cfg_path.read_text())
-        diffs = [d for d in _differences({k: v for k, v in old.items() if k != "run_id"}, plan)
+        diffs = [d for d in _differences({k: v for k, v in old.items() if k != "run_id"},
+                                         dict(plan))
                  if not d.startswith("software_version")]
         if diffs:
             raise ConfigError(f"{cfg_path}: cannot resume, incompatible changes: "
@@ -181,23 +182,26 @@ def run_continual(req: RunRequest, log: Log = _print) -> Path:
         raise ConfigError(f"{run_dir}: nothing to resume (no config.json)")
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(cfg_path, {"run_id": run_id, **plan})
-    jobs = [{"run_dir": str(run_dir), "method": m, "seed": s, **plan}
+    jobs = [Job(run_dir, method_named(m), s, plan)
             for m in plan["methods"] for s in plan["seeds"]]
-    log(f"run {run_dir}: {len(jobs)} job(s) ({', '.join(plan['methods'])} x seeds "
-        f"{plan['seeds']}) over {', '.join(req.seq)}, budget {req.cfg.budget}")
+    log.info(f"run {run_dir}: {len(jobs)} job(s) ({', '.join(plan['methods'])} x seeds "
+             f"{plan['seeds']}) over {', '.join(req.seq)}, budget {req.cfg.budget}")
+    log.debug("config: %s", cfg_path)
     t0 = time.perf_counter()
     if req.workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=req.workers, mp_context=get_context("spawn")) as ex:
+        # spawned workers start with logging unconfigured: hand them this process's levels
+        with ProcessPoolExecutor(max_workers=req.workers, mp_context=get_context("spawn"),
+                                 initializer=logs.configure, initargs=(logs.current(),)) as ex:
             for fut in [ex.submit(run_job, j) for j in jobs]:
                 fut.result()
     else:
         for j in jobs:
-            run_job(j, log)
+            run_job(j)
     write_metrics(run_dir)
     from ctl_data.train.report import write_report
     write_report(run_dir)
-    log(f"done in {time.perf_counter() - t0:.1f} s: {run_dir / 'metrics.json'}, "
-        f"{run_dir / 'report.md'}")
+    log.info(f"done in {time.perf_counter() - t0:.1f} s: {run_dir / 'metrics.json'}, "
+             f"{run_dir / 'report.md'}")
     return run_dir
 
 
@@ -212,27 +216,26 @@ def _latest_or_new(out: Path, resume: bool) -> str:
 
 # ---------------------------------------------------------------- one (method, seed) lineage
 
-def run_job(job: dict[str, Any], log: Log = _print) -> None:
-    cfg = train_config_from_dict(job["train"])
+def run_job(job: Job) -> None:
+    plan = job.plan
+    cfg = train_config_from_dict(plan["train"])
     torch.set_num_threads(cfg.threads)
-    data_dir, run_dir = Path(job["data"]), Path(job["run_dir"])
+    data_dir, run_dir = Path(plan["data"]), job.run_dir
     card = load_card(data_dir)
-    method, seed = job["method"], int(job["seed"])
-    prev = load_stage(job["from"]) if job["from"] else None
-    envs = list(job["prior_envs"])
+    method, seed = job.method, job.seed
+    prev = load_stage(plan["from"]) if plan["from"] else None
+    envs = list(plan["prior_envs"])
     cache: dict[str, Split] = {}
-    for offset, env in enumerate(job["seq"]):
-        index = job["start_index"] + offset
+    for offset, env in enumerate(plan["seq"]):
+        index = plan["start_index"] + offset
         envs.append(env)
-        folder = stage_dir(run_dir, method, seed, index, env)
-        tag = f"[{method} seed {seed}] stage {index} {env}"
+        folder = stage_dir(run_dir, method.name, seed, index, env)
+        tag = f"[{method.name} seed {seed}] stage {index} {env}"
         if (folder / "meta.json").exists():
-            log(f"{tag}: finished earlier, kept")
+            log.info(f"{tag}: finished earlier, kept")
         else:
-            def stage_log(msg: str, t: str = tag) -> None:
-                log(f"{t}: {msg}")
             train_stage(folder, index, env, envs, data_dir, card, cfg, method, seed, prev,
-                        cache, stage_log)
+                        cache, tag)
         prev = load_stage(folder)
 
 
@@ -241,9 +244,12 @@ def _seed(seed: int, index: int) -> None:
 
 
 def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: Path, card: Card,
-                cfg: TrainConfig, method: str, seed: int, prev: StageCheckpoint | None,
-                cache: dict[str, Split], log: Log) -> dict[str, Any]:
-    """Train T^i (and R^i) of one stage, evaluate on every test split seen, write the checkpoint."""
+                cfg: TrainConfig, method: str | Method, seed: int, prev: StageCheckpoint | None,
+                cache: dict[str, Split], tag: str = "") -> dict[str, Any]:
+    """Train T^i (and R^i) of one stage, evaluate on every test split seen, write the checkpoint.
+
+    ``tag`` starts the stage's log line."""
+    spec = method_named(method)
     t0 = time.perf_counter()
     _seed(seed, index)
     train, val = load_split(data_dir, env, "train", card), load_split(data_dir, env, "val", card)
@@ -264,15 +270,15 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
         previous = Previous(teacher, rec_prev, prev.memory)
     sampler = sampler_for(cfg, torch.tensor(limits["low"]), torch.tensor(limits["high"]),
                           torch.from_numpy(norm.x_mean[p:]), torch.from_numpy(norm.x_std[p:]))
-    t_res = train_traversability(ens, data, cfg, method, previous, sampler)
+    t_res = train_traversability(ens, data, cfg, spec, previous, sampler)
     rec, r_res, samples = None, None, None
-    if method in RECALL_METHODS:
+    if spec.uses_recall:
         rec = build_recall(cfg, p, train.v.shape[1])
         if previous.recall is not None:
             rec.load_state_dict(previous.recall.state_dict())
-        r_res = train_recall(rec, data, cfg, method, previous, sampler)
+        r_res = train_recall(rec, data, cfg, spec, previous, sampler)
         samples = _recall_samples(rec, sampler, data, norm, cfg)
-    memory = update_memory(method, previous.memory, data, cfg)
+    memory = update_memory(spec, previous.memory, data, cfg)
     nll: dict[str, float | None] = {}
     for k_env in dict.fromkeys(envs):
         if k_env not in card.envs:
@@ -283,7 +289,7 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
         s = cache[k_env]
         nll[k_env] = test_nll(ens, norm, s.x, s.y)
     meta = {
-        "method": method, "seed": seed, "stage": index, "env": env,
+        "method": spec.name, "seed": seed, "stage": index, "env": env,
         "parent": str(prev.folder.resolve()) if prev is not None else None,
         "config": cfg.to_dict(), "columns": card.columns, "normalisation": norm.to_dict(),
         "normalised_at": prev.meta["normalised_at"] if prev is not None else env,
@@ -296,7 +302,7 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
         "recall": None if r_res is None else {
             "train_losses": r_res.train_losses, "val_losses": r_res.val_losses,
             "epochs": r_res.epochs, "best_val_reconstruction": r_res.best_val, **r_res.extra},
-        "memory_bytes": memory_bytes(method, ens, rec, memory),
+        "memory_bytes": memory_bytes(spec, ens, rec, memory),
         "test_nll": nll, "seconds": round(time.perf_counter() - t0, 3),
     }
     save_stage(folder, meta, ens, rec, memory, samples)
@@ -304,9 +310,16 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
                                       + (f" kept {r_res.extra['recall_kept_fraction']:.2f}"
                                          if "recall_kept_fraction" in r_res.extra else ""))
     nll_txt = " ".join(f"{k}={v:.3f}" for k, v in nll.items() if v is not None)
-    log(f"T {t_res.epochs} ep train {t_res.train_losses[-1]:.3f} val {t_res.best_val:.3f}"
-        f"{r_txt} | test nll {nll_txt} ({meta['seconds']:.1f} s)")
+    log.info(f"{tag}: T {t_res.epochs} ep train {t_res.train_losses[-1]:.3f} val "
+             f"{t_res.best_val:.3f}{r_txt} | test nll {nll_txt} ({meta['seconds']:.1f} s)")
+    log.debug(f"{tag}: T validation NLL per check {_curve(t_res.val_losses)}"
+              + ("" if r_res is None else
+                 f"; R validation reconstruction per check {_curve(r_res.val_losses)}"))
     return meta
+
+
+def _curve(values: list[float]) -> str:
+    return " ".join(f"{v:.3f}" for v in values)
 
 
 @torch.no_grad()

@@ -1,19 +1,23 @@
-"""The continual update of one stage for the proposed method and the five baselines (SPEC 6).
+"""How one stage of the continual update trains, shared by every method (SPEC 6).
 
-Every method trains T^i from T^{i-1} on d^i with the member NLL; they differ in the extra term
-(weight lambda) added per step:
+Every method trains T^i from T^{i-1} on d^i with the member NLL plus lambda times the method's
+extra term, and carries its memory into the next stage; the methods themselves (which term,
+which memory, whether a recall model R is trained) are the entries of
+:mod:`ctl_data.train.registry`. The terms and memory updates the six entries use live here:
 
-- ``wvn``: none (fast adaptation).
-- ``lwf``: KL(T^i || T^{i-1}) per member on d^i's own inputs (the paper's definition; the
-  released code's lwf branch never computes it and degenerates to wvn).
-- ``cm``: member NLL on a replay batch drawn from every past training set (kept in memory).
-- ``imost``: member NLL on one random cluster of an incremental buffer per step; after the stage
-  a batch of d^i becomes a new cluster only if its input Gaussian is farther than
-  ``imost_threshold`` (symmetrised KL, 0.5 KL(a||b) + 0.5 KL(b||a), summed over input dims) from
-  every stored cluster.
-- ``proposed`` / ``ngr``: symmetrised KL per member between T^i and T^{i-1} on a fresh recall
-  batch from R^{i-1}. R^i is trained on d^i plus recalls of R^{i-1}; ``proposed`` keeps only
-  recalls with max over outputs of (s2_ale + s2_epi) under T^{i-1} below tau, ``ngr`` keeps all.
+- ``distillation_kl`` (lwf): KL(T^i || T^{i-1}) per member on d^i's own inputs (the paper's
+  definition; the released code's lwf branch never computes it and degenerates to wvn).
+- ``recall_consistency`` (proposed, ngr): symmetrised KL per member between T^i and T^{i-1} on
+  a fresh recall batch from R^{i-1}. R^i is trained on d^i plus recalls of R^{i-1}; a method's
+  recall filter (proposed: ``below_tau``, max over outputs of (s2_ale + s2_epi) under T^{i-1}
+  below tau) decides which recalls are kept; without one (ngr) all are.
+- ``replay_all`` with memory ``keep_all`` (cm): member NLL on a replay batch drawn from every
+  past training set (kept in memory).
+- ``replay_cluster`` with memory ``keep_novel_clusters`` (imost): member NLL on one random
+  cluster of an incremental buffer per step; after the stage a batch of d^i becomes a new
+  cluster only if its input Gaussian is farther than ``imost_threshold`` (symmetrised KL,
+  0.5 KL(a||b) + 0.5 KL(b||a), summed over input dims) from every stored cluster.
+- no term and no memory (wvn): fast adaptation.
 """
 
 from __future__ import annotations
@@ -22,11 +26,12 @@ import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
-from ctl_data.train.config import RECALL_METHODS, BudgetConfig, TrainConfig
+from ctl_data.train.config import BudgetConfig, TrainConfig
 from ctl_data.train.ensemble import (
     VectorEnsemble,
     ensemble_nll,
@@ -38,6 +43,7 @@ from ctl_data.train.ensemble import (
     symmetrised_kl,
 )
 from ctl_data.train.recall import (
+    RecallBatch,
     RecallCVAE,
     VelocitySampler,
     recall,
@@ -45,6 +51,9 @@ from ctl_data.train.recall import (
     recall_reconstruction,
     tau_filter,
 )
+
+if TYPE_CHECKING:
+    from ctl_data.train.registry import Method
 
 
 @dataclass
@@ -104,40 +113,34 @@ def sampler_for(cfg: TrainConfig, low: Tensor, high: Tensor, v_mean: Tensor,
                            cfg.recall.num_recall)
 
 
+@dataclass
+class StageContext:
+    """What a method's extra loss term may read in a continual stage (i > 1)."""
+
+    model: VectorEnsemble
+    teacher: VectorEnsemble
+    prev: Previous
+    data: StageTensors
+    cfg: TrainConfig
+    sampler: VelocitySampler | None
+
+
 def train_traversability(model: VectorEnsemble, data: StageTensors, cfg: TrainConfig,
-                         method: str, prev: Previous, sampler: VelocitySampler | None
+                         method: str | Method, prev: Previous, sampler: VelocitySampler | None
                          ) -> FitResult:
     """Train T^i (already initialised from T^{i-1}) with the method's loss."""
+    spec = method_named(method)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, foreach=True)
     lam, m, bs = cfg.method.lam, model.members, cfg.batch_size
-    teacher = prev.ensemble
-    n_recall = cfg.recall.num_recall * bs
     x, y = data.train_x, data.train_y
-    mem_x, mem_y = prev.memory.get("x"), prev.memory.get("y")
-    continual = teacher is not None
+    # stage 1 has no T^{i-1}: every method is plain NLL there, so stage 1 is method-independent
+    ctx = None if prev.ensemble is None else StageContext(model, prev.ensemble, prev, data, cfg,
+                                                          sampler)
 
     def extra_term(xb: Tensor, mu: Tensor, s2: Tensor) -> Tensor | float:
-        if not continual or method == "wvn":
+        if ctx is None or spec.extra_loss is None:
             return 0.0
-        assert teacher is not None
-        if method == "lwf":
-            with torch.no_grad():
-                mu_t, s2_t = teacher(xb)
-            return kl_per_member(mu, s2, mu_t, s2_t)
-        if method in RECALL_METHODS:
-            assert prev.recall is not None and sampler is not None
-            rb = recall(prev.recall, teacher, sampler, n_recall, xb[0, :, data.phi_dim:])
-            mu_r, s2_r = model(rb.x)
-            return symmetrised_kl(mu_r, s2_r, rb.mu_m, rb.s2_m)
-        if method == "cm" and mem_x is not None and mem_y is not None:
-            idx = torch.randint(len(mem_x), (m, bs))
-            mu_c, s2_c = model(mem_x[idx])
-            return gaussian_nll(mu_c, s2_c, mem_y[idx])
-        if method == "imost" and mem_x is not None and mem_y is not None:
-            c = int(torch.randint(len(mem_x), ()))
-            mu_c, s2_c = model(mem_x[c])
-            return gaussian_nll(mu_c, s2_c, mem_y[c])
-        return 0.0
+        return spec.extra_loss(ctx, xb, mu, s2)
 
     def epoch() -> float:
         model.train()
@@ -158,9 +161,10 @@ def train_traversability(model: VectorEnsemble, data: StageTensors, cfg: TrainCo
     return _early_stopping_fit(model, cfg.t_budget, epoch, val)
 
 
-def train_recall(model: RecallCVAE, data: StageTensors, cfg: TrainConfig, method: str,
+def train_recall(model: RecallCVAE, data: StageTensors, cfg: TrainConfig, method: str | Method,
                  prev: Previous, sampler: VelocitySampler) -> FitResult:
     """Train R^i (initialised from R^{i-1}) on d^i plus (for i > 1) recalls of R^{i-1}."""
+    keep = method_named(method).recall_filter
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, foreach=True)
     p, bs = data.phi_dim, cfg.batch_size
     x = data.train_x
@@ -178,8 +182,8 @@ def train_recall(model: RecallCVAE, data: StageTensors, cfg: TrainConfig, method
                 rb = recall(prev.recall, prev.ensemble, sampler,
                             cfg.recall.num_recall * len(xb), xb[:, p:])
                 xr = rb.x
-                if method == "proposed":
-                    xr = xr[tau_filter(rb, cfg.method.tau)]
+                if keep is not None:
+                    xr = xr[keep(rb, cfg)]
                 kept[0] += len(xr)
                 offered[0] += len(rb.x)
                 xb = torch.cat([xb, xr])
@@ -212,16 +216,25 @@ def cluster_distance(mean_a: Tensor, var_a: Tensor, mean_b: Tensor, var_b: Tenso
                   + gaussian_kl(mean_b, var_b, mean_a, var_a)).sum(-1)
 
 
-def update_memory(method: str, memory: dict[str, Tensor], data: StageTensors,
+def update_memory(method: str | Method, memory: dict[str, Tensor], data: StageTensors,
                   cfg: TrainConfig) -> dict[str, Tensor]:
     """Memory the method carries into the next stage (after training on d^i)."""
-    if method == "cm":
-        if not memory:
-            return {"x": data.train_x.clone(), "y": data.train_y.clone()}
-        return {"x": torch.cat([memory["x"], data.train_x]),
-                "y": torch.cat([memory["y"], data.train_y])}
-    if method != "imost":
-        return {}
+    update = method_named(method).memory_update
+    return {} if update is None else update(memory, data, cfg)
+
+
+def keep_all(memory: dict[str, Tensor], data: StageTensors, cfg: TrainConfig
+             ) -> dict[str, Tensor]:
+    """Complete memory: every past training set."""
+    if not memory:
+        return {"x": data.train_x.clone(), "y": data.train_y.clone()}
+    return {"x": torch.cat([memory["x"], data.train_x]),
+            "y": torch.cat([memory["y"], data.train_y])}
+
+
+def keep_novel_clusters(memory: dict[str, Tensor], data: StageTensors, cfg: TrainConfig
+                        ) -> dict[str, Tensor]:
+    """IMOST's buffer: batches of d^i whose input Gaussian is far from every stored cluster."""
     bs = cfg.batch_size
     xs = list(memory["x"]) if memory else []
     ys = list(memory["y"]) if memory else []
@@ -243,9 +256,61 @@ def update_memory(method: str, memory: dict[str, Tensor], data: StageTensors,
             "var": torch.stack(vars_)}
 
 
-def memory_bytes(method: str, ensemble: VectorEnsemble, recall_model: RecallCVAE | None,
+def memory_bytes(method: str | Method, ensemble: VectorEnsemble, recall_model: RecallCVAE | None,
                  memory: dict[str, Tensor]) -> dict[str, int]:
     """Bytes kept between stages: model parameters and data/buffers."""
     models = ensemble.n_bytes() + (recall_model.n_bytes() if recall_model is not None else 0)
     data = sum(t.numel() * t.element_size() for t in memory.values())
     return {"models": models, "data": data, "total": models + data}
+
+
+# ---------------------------------------------------------------- the methods' extra terms
+
+def distillation_kl(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor) -> Tensor | float:
+    """KL(T^i || T^{i-1}) per member on the batch's own inputs."""
+    with torch.no_grad():
+        mu_t, s2_t = ctx.teacher(xb)
+    return kl_per_member(mu, s2, mu_t, s2_t)
+
+
+def recall_consistency(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor
+                       ) -> Tensor | float:
+    """Symmetrised KL between T^i and T^{i-1} on a fresh recall batch of R^{i-1}."""
+    assert ctx.prev.recall is not None and ctx.sampler is not None
+    n_recall = ctx.cfg.recall.num_recall * ctx.cfg.batch_size
+    rb = recall(ctx.prev.recall, ctx.teacher, ctx.sampler, n_recall,
+                xb[0, :, ctx.data.phi_dim:])
+    mu_r, s2_r = ctx.model(rb.x)
+    return symmetrised_kl(mu_r, s2_r, rb.mu_m, rb.s2_m)
+
+
+def replay_all(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor) -> Tensor | float:
+    """Member NLL on one batch per member drawn from every kept sample."""
+    mem_x, mem_y = ctx.prev.memory.get("x"), ctx.prev.memory.get("y")
+    if mem_x is None or mem_y is None:
+        return 0.0
+    idx = torch.randint(len(mem_x), (ctx.model.members, ctx.cfg.batch_size))
+    mu_c, s2_c = ctx.model(mem_x[idx])
+    return gaussian_nll(mu_c, s2_c, mem_y[idx])
+
+
+def replay_cluster(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor) -> Tensor | float:
+    """Member NLL on one random kept cluster (the same for every member)."""
+    mem_x, mem_y = ctx.prev.memory.get("x"), ctx.prev.memory.get("y")
+    if mem_x is None or mem_y is None:
+        return 0.0
+    c = int(torch.randint(len(mem_x), ()))
+    mu_c, s2_c = ctx.model(mem_x[c])
+    return gaussian_nll(mu_c, s2_c, mem_y[c])
+
+
+def below_tau(batch: RecallBatch, cfg: TrainConfig) -> Tensor:
+    """Keep recalls whose predictive variance under T^{i-1} is below tau (proposed)."""
+    return tau_filter(batch, cfg.method.tau)
+
+
+def method_named(method: str | Method) -> Method:
+    # the registry imports this module for the terms above, so it is looked up at call time
+    from ctl_data.train.registry import method_named as lookup
+
+    return lookup(method)

@@ -3,12 +3,14 @@
 Tables in the layout of the paper: Table II (adaptation n_{j,j}) and Table III (forgetting
 f_{k,j} per test environment k and stage j), mean +- std over seeds; memory kept per method;
 a heat map of n_{k,j} per method; the PCA of real vs recalled phi per stage (paper Fig. 5) for
-proposed vs ngr. The summary paragraph is computed from the numbers.
+the methods that train a recall model (proposed vs ngr). The summary paragraph is computed from
+the numbers; what it says of a method (keeps no data, upper bound) comes from the registry.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -22,8 +24,23 @@ from ctl_data.errors import CtlError  # noqa: E402
 from ctl_data.train.checkpoints import SAMPLES_FILE, load_tensors, read_meta, stage_dir  # noqa: E402
 from ctl_data.train.data import load_card, load_split  # noqa: E402
 from ctl_data.train.metrics import mean_std  # noqa: E402
+from ctl_data.train.registry import Method, lookup, registered  # noqa: E402
 
-MEMORY_FREE = ("wvn", "lwf", "ngr", "proposed")
+
+def _is(name: str, test: Callable[[Method], bool]) -> bool:
+    """Whether the registered method ``name`` passes ``test`` (False for unregistered ones)."""
+    found = lookup(name)
+    return found is not None and test(found)
+
+
+def _recall_methods() -> list[Method]:
+    return [x for x in registered() if x.uses_recall]
+
+
+def _neither(names: list[str]) -> str:
+    if len(names) == 2:
+        return f"neither {names[0]} nor {names[1]} was run"
+    return f"none of {', '.join(names)} was run" if len(names) > 1 else f"{names[0]} was not run"
 
 
 def _fmt(values: list[float | None], digits: int = 2) -> str:
@@ -60,14 +77,15 @@ def summary(metrics: dict[str, Any]) -> list[str]:
         order = sorted(known, key=lambda m: known[m])
         lines.append(f"Forgetting on {envs[0]} after the last stage ({envs[last]}), lowest first: "
                      + ", ".join(f"{m} {known[m]:.2f}" for m in order) + ".")
-        free = [m for m in order if m in MEMORY_FREE]
+        free = [m for m in order if _is(m, lambda x: x.memory_free)]
         if free:
             lines.append(f"Among the methods that keep no data ({', '.join(free)}), {free[0]} "
                          f"forgets least on {envs[0]} and {free[-1]} most.")
-        if "cm" in known:
-            lines.append("Complete memory (cm) " + ("has" if order[0] == "cm" else "does not have")
+        for ub in (x for x in registered() if x.upper_bound and x.name in known):
+            best = order[0] == ub.name
+            lines.append(f"{ub.label} ({ub.name}) " + ("has" if best else "does not have")
                          + " the lowest forgetting, as expected of the upper bound"
-                         + ("." if order[0] == "cm" else f" (lowest: {order[0]})."))
+                         + ("." if best else f" (lowest: {order[0]})."))
     mean_fm = {}
     for m in methods:
         vals = [v for v in (_mean(metrics, m, "fm", k, last) for k in range(last))
@@ -121,14 +139,14 @@ def write_report(run_dir: str | Path) -> Path:
         metas = _metas(run_dir, cfg, m, int(seeds[0])) if seeds else []
         mem_rows.append([m, *(f"{x['memory_bytes']['total'] / 1024:.1f}"
                               f" (data {x['memory_bytes']['data'] / 1024:.1f})" for x in metas)])
-        if m in ("proposed", "ngr"):
+        if _is(m, lambda x: x.uses_recall):
             kept_rows.append([m, *(f"{x['recall']['recall_kept_fraction']:.2f}"
                                    if (x.get("recall") or {}).get("recall_kept_fraction")
                                    is not None else "–" for x in metas)])
     md += _table(["method", *cfg["seq"]], mem_rows)
     if kept_rows:
-        md += ["", "Fraction of recalled samples used to train R^i (proposed: below tau under "
-               "T^{i-1}; ngr: all):", ""]
+        notes = "; ".join(f"{x.name}: {x.recall_kept}" for x in _recall_methods())
+        md += ["", f"Fraction of recalled samples used to train R^i ({notes}):", ""]
         md += _table(["method", *cfg["seq"]], kept_rows)
     md += ["", "## Figures", "", "![NLL heat maps](nll_heatmap.png)", ""]
     _heatmaps(run_dir / "nll_heatmap.png", metrics)
@@ -180,9 +198,9 @@ def _heatmaps(path: Path, metrics: dict[str, Any]) -> None:
 
 
 def _pca_figure(path: Path, run_dir: Path, cfg: dict[str, Any], seeds: list[str]) -> str:
-    which = [m for m in ("proposed", "ngr") if m in cfg["methods"]]
+    which = [x.name for x in _recall_methods() if x.name in cfg["methods"]]
     if not which or not seeds:
-        return "(No recall PCA: neither proposed nor ngr was run.)"
+        return f"(No recall PCA: {_neither([x.name for x in _recall_methods()])}.)"
     try:
         card = load_card(cfg["data"])
         real = {e: load_split(cfg["data"], e, "test", card).phi for e in cfg["seq"]

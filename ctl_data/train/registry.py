@@ -1,0 +1,135 @@
+"""The continual methods, one entry each: the proposed update and the five baselines (SPEC 6).
+
+Everything that differs between methods is a field of :class:`Method`: the extra loss term of
+T^i's update, the memory carried between stages, whether a recall model R is trained and which
+recalls it keeps, and what the report says about the method. The trainer, the config, the
+``--method`` parsing and the report read this table, so adding a method is adding one entry
+(:func:`register`), with its term in :mod:`ctl_data.train.methods` if it needs a new one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+from torch import Tensor
+
+from ctl_data.errors import ConfigError
+from ctl_data.train import methods as m
+from ctl_data.train.config import TrainConfig
+from ctl_data.train.recall import RecallBatch
+
+#: ``term(ctx, xb, mu, s2)``: the extra loss per member (weight lambda) of one step of T^i in a
+#: stage i > 1, with ``xb`` the members' input batches and ``mu, s2`` T^i's outputs on them.
+ExtraLoss = Callable[[m.StageContext, Tensor, Tensor, Tensor], Tensor | float]
+#: ``update(memory, d^i, cfg)``: the memory to carry into stage i + 1.
+MemoryUpdate = Callable[[dict[str, Tensor], m.StageTensors, TrainConfig], dict[str, Tensor]]
+#: ``keep(recall_batch, cfg)``: mask of the recalls of R^{i-1} that train R^i.
+RecallFilter = Callable[[RecallBatch, TrainConfig], Tensor]
+#: What the extra term does, for listings: none, distillation (T^{i-1} on d^i's inputs),
+#: adaptation (T^{i-1} on recalls of R^{i-1}) or replay (kept data).
+TermKind = Literal["none", "distillation", "adaptation", "replay"]
+
+
+@dataclass(frozen=True)
+class Method:
+    """One continual method."""
+
+    name: str
+    label: str
+    reference: str
+    term_kind: TermKind
+    extra_loss: ExtraLoss | None = None
+    memory_update: MemoryUpdate | None = None
+    uses_recall: bool = False
+    recall_filter: RecallFilter | None = None
+    #: Report note on which recalls train R^i (methods that use recall).
+    recall_kept: str = ""
+    #: Keeps every past sample: the report checks it has the lowest forgetting.
+    upper_bound: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.name or "," in self.name or self.name == "all" or self.name != \
+                self.name.strip():
+            raise ConfigError(f"method name {self.name!r}: must be non-empty, without commas "
+                              "or surrounding spaces, and not 'all'")
+        if (self.extra_loss is None) != (self.term_kind == "none"):
+            raise ConfigError(f"method {self.name!r}: term_kind {self.term_kind!r} does not "
+                              "match its extra_loss")
+        if not self.uses_recall and (self.recall_filter is not None or self.recall_kept):
+            raise ConfigError(f"method {self.name!r}: a recall filter needs uses_recall")
+
+    @property
+    def memory_free(self) -> bool:
+        """Keeps no data between stages (only models)."""
+        return self.memory_update is None
+
+
+_REGISTRY: dict[str, Method] = {}
+
+
+def register(method: Method) -> Method:
+    """Add a method; its name must be new."""
+    if method.name in _REGISTRY:
+        raise ConfigError(f"method {method.name!r} is already registered")
+    _REGISTRY[method.name] = method
+    return method
+
+
+def unregister(name: str) -> None:
+    """Remove a method (tests that register a temporary one)."""
+    _REGISTRY.pop(name, None)
+
+
+def registered() -> tuple[Method, ...]:
+    """Every method, in registration order (the order of ``--method all`` and the report)."""
+    return tuple(_REGISTRY.values())
+
+
+def method_names() -> tuple[str, ...]:
+    return tuple(_REGISTRY)
+
+
+def lookup(name: str) -> Method | None:
+    """The method named so, or None (a stored run may name one no longer registered)."""
+    return _REGISTRY.get(name)
+
+
+def method_named(method: str | Method) -> Method:
+    """Resolve a name (or pass a method through); an unknown name is a ConfigError."""
+    if isinstance(method, Method):
+        return method
+    found = _REGISTRY.get(method)
+    if found is None:
+        raise ConfigError(f"unknown method {method!r} (known: {', '.join(_REGISTRY)})")
+    return found
+
+
+def parse_methods(text: str) -> list[str]:
+    """``--method``: ``all``, or a comma list of registered names."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if names == ["all"]:
+        return list(_REGISTRY)
+    bad = [n for n in names if n not in _REGISTRY]
+    if bad or not names:
+        raise ConfigError(f"--method {text!r}: unknown {', '.join(bad) or 'empty'} "
+                          f"(known: {', '.join(_REGISTRY)}, all)")
+    return names
+
+
+for _method in (
+    Method("proposed", "Uncertainty-aware generative replay", "paper IV.E-F, Algorithm 1",
+           "adaptation", m.recall_consistency, uses_recall=True, recall_filter=m.below_tau,
+           recall_kept="below tau under T^{i-1}"),
+    Method("ngr", "Naive generative rehearsal", "paper V.C", "adaptation",
+           m.recall_consistency, uses_recall=True, recall_kept="all"),
+    Method("lwf", "Learning without forgetting", "paper V.C", "distillation",
+           m.distillation_kl),
+    Method("wvn", "Fast adaptation", "paper V.C", "none"),
+    Method("imost", "Incremental buffer replay", "paper V.C", "replay", m.replay_cluster,
+           m.keep_novel_clusters),
+    Method("cm", "Complete memory", "paper V.C", "replay", m.replay_all, m.keep_all,
+           upper_bound=True),
+):
+    register(_method)
