@@ -46,7 +46,10 @@ def _with_log_options(fn: F, path: str) -> Callable[..., Any]:
         now = logs.current()
         logs.configure(logs.Verbosity(now.verbose + verbose, now.quiet or quiet))
         log.debug("%s: ctl %s, python %s", path, __version__, platform.python_version())
-        return fn(*args, **kwargs)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            logs.reset()
 
     params = [*sig.parameters.values(),
               *(inspect.Parameter(k, inspect.Parameter.KEYWORD_ONLY, default=d, annotation=t)

@@ -12,7 +12,12 @@ from __future__ import annotations
 import logging
 import sys
 from dataclasses import dataclass
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
+
+if TYPE_CHECKING:
+    _StreamHandler = logging.StreamHandler[TextIO]
+else:  # not subscriptable at run time before Python 3.11
+    _StreamHandler = logging.StreamHandler
 
 #: Loggers of this project (``cli`` is the command-line module at the repository root).
 PROJECT_LOGGERS = ("ctl_data", "cli", "bench")
@@ -37,7 +42,7 @@ class Verbosity:
         return not self.quiet
 
 
-class _Stderr(logging.StreamHandler):
+class _Stderr(_StreamHandler):
     """Writes to whatever ``sys.stderr`` is at the time of the record (a test runner swaps it)."""
 
     def __init__(self) -> None:
@@ -53,12 +58,20 @@ class _Stderr(logging.StreamHandler):
 
 
 _current = Verbosity()
+#: Levels of the root and project loggers before the first :func:`configure`.
+_saved: dict[str, int] | None = None
+
+
+def _loggers() -> list[logging.Logger]:
+    return [logging.getLogger(), *(logging.getLogger(n) for n in PROJECT_LOGGERS)]
 
 
 def configure(verbosity: Verbosity) -> None:
     """Install the one stderr handler (idempotent) and set the levels; also the initializer
     of spawned worker processes, which start with logging unconfigured."""
-    global _current
+    global _current, _saved
+    if _saved is None:
+        _saved = {lg.name: lg.level for lg in _loggers()}
     _current = verbosity
     root = logging.getLogger()
     if not any(isinstance(h, _Stderr) for h in root.handlers):
@@ -69,6 +82,18 @@ def configure(verbosity: Verbosity) -> None:
                   else logging.WARNING)
     for name in PROJECT_LOGGERS:
         logging.getLogger(name).setLevel(verbosity.level)
+
+
+def reset() -> None:
+    """Undo :func:`configure` (a command run in-process, as the tests do, leaves no trace)."""
+    global _current, _saved
+    root = logging.getLogger()
+    for h in [h for h in root.handlers if isinstance(h, _Stderr)]:
+        root.removeHandler(h)
+    for lg in _loggers():
+        if _saved is not None and lg.name in _saved:
+            lg.setLevel(_saved[lg.name])
+    _current, _saved = Verbosity(), None
 
 
 def current() -> Verbosity:

@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import shlex
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from ctl_data import logs
 from ctl_data.atomic import atomic_write_text
+
+log = logging.getLogger(__name__)
 
 ENVS = ["park", "gravel", "sand", "bikepath", "forest"]
 
@@ -34,18 +38,18 @@ class Steps:
         shown = " ".join(shlex.quote(a) for a in [Path(argv[0]).name, *argv[1:]])
         n = len(self.log) + 1
         elapsed = time.perf_counter() - self.t_start
-        print(f"\n[{n}] {title}  (demo time {elapsed / 60:.1f} min)\n$ {shown}", flush=True)
+        log.info(f"\n[{n}] {title}  (demo time {elapsed / 60:.1f} min)\n$ {shown}")
         marker = self.out / ".demo-state" / f"step-{n}.json"
         if done is not None and stamp is not None and done.exists() and marker.exists() \
                 and json.loads(marker.read_text()) == stamp:
-            print("    (already done with the same settings: skipped)", flush=True)
+            log.info("    (already done with the same settings: skipped)")
             self.log.append({"step": title, "command": shown, "seconds": 0.0, "skipped": True})
             return
         t0 = time.perf_counter()
         rc = subprocess.call(argv)
         dt = time.perf_counter() - t0
         if rc != 0:
-            print(f"\ndemo: step [{n}] failed (exit {rc}): {shown}", file=sys.stderr)
+            log.error(f"\ndemo: step [{n}] failed (exit {rc}): {shown}")
             raise SystemExit(rc)
         if stamp is not None:
             atomic_write_text(marker, json.dumps(stamp))
@@ -63,7 +67,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", default="quick", help="training budget: quick or paper")
     ap.add_argument("--methods", default="all")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("-v", "--verbose", action="count", default=0, help="DEBUG records too")
+    ap.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     args = ap.parse_args(argv)
+    logs.configure(logs.Verbosity(args.verbose, args.quiet))
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -72,7 +79,10 @@ def main(argv: list[str] | None = None) -> int:
     work = out / "extracted"
     steps = Steps(out)
     ctl_data, ctl_train = _bin("ctl-data"), _bin("ctl-train")
-    pipe = ["--pipeline", args.pipeline]
+    # the steps take the demo's -v/-q too (nothing added without them: the report's commands
+    # stay as they were)
+    loud = ["-q"] if args.quiet else ["-v"] * args.verbose
+    pipe = ["--pipeline", args.pipeline, *loud]
     sim_stamp = {"duration": args.duration, "seed": args.seed, "pipeline": args.pipeline}
 
     bags.mkdir(parents=True, exist_ok=True)
@@ -92,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     steps.run("Continual training: every method, stage by stage over d1..d5",
               [ctl_train, "continual", "--data", str(data), "--seq", f"d1..d{len(ENVS)}",
                "--method", args.methods, "--seeds", str(args.seeds), "--budget", args.budget,
-               "--out", str(runs), "--run-id", "demo", "--workers", str(args.workers),
+               "--out", str(runs), "--run-id", "demo", "--workers", str(args.workers), *loud,
                *(["--resume"] if (runs / "demo" / "config.json").exists() else [])])
 
     from ctl_data.demo.report import write_report
@@ -100,10 +110,11 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     report = write_report(out, ENVS, bags, work, data, runs / "demo", steps.log)
     total = time.perf_counter() - steps.t_start
-    print(f"\n[{len(steps.log) + 1}] Report written in {time.perf_counter() - t0:.0f} s")
-    print(f"\nDemo finished in {total / 60:.1f} min.")
-    print(f"Report: {report}")
-    print(f"It shows: {report.read_text().split('<!-- summary -->')[1].strip().splitlines()[0]}")
+    log.info(f"\n[{len(steps.log) + 1}] Report written in {time.perf_counter() - t0:.0f} s")
+    log.info(f"\nDemo finished in {total / 60:.1f} min.")
+    log.info(f"Report: {report}")
+    log.info("It shows: "
+             + report.read_text().split("<!-- summary -->")[1].strip().splitlines()[0])
     return 0
 
 

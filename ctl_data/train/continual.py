@@ -46,6 +46,7 @@ from ctl_data.train.methods import (
     update_memory,
 )
 from ctl_data.train.metrics import forgetting, nll_matrix, test_nll
+from ctl_data.train.recall import RecallCVAE, VelocitySampler
 from ctl_data.train.registry import Method, method_named
 from ctl_data.train.registry import parse_methods as parse_methods  # where callers look for it
 
@@ -323,8 +324,8 @@ def _curve(values: list[float]) -> str:
 
 
 @torch.no_grad()
-def _recall_samples(rec: Any, sampler: Any, data: StageTensors, norm: Normaliser,
-                    cfg: TrainConfig) -> torch.Tensor:
+def _recall_samples(rec: RecallCVAE, sampler: VelocitySampler, data: StageTensors,
+                    norm: Normaliser, cfg: TrainConfig) -> torch.Tensor:
     n = cfg.recall.samples_saved
     if n == 0:
         return torch.empty(0)

@@ -1,0 +1,93 @@
+"""-v/-q on the commands of both apps: -v shows DEBUG records, -q hides INFO; errors: one line."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import data_app, train_app
+from ctl_data import logs
+from ctl_data.train.data import make_synthetic_dataset
+
+TINY = ["--budget", "quick", "--set", "train.t_budget.max_epochs=2", "--set",
+        "train.t_budget.check_every=1", "--set", "train.r_budget.max_epochs=2", "--set",
+        "train.r_budget.check_every=1", "--set", "train.batch_size=64"]
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_synthetic_dataset(tmp_path_factory.mktemp("ds") / "data", envs=2, n=200, seed=1)
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("bags") / "park.mcap"
+    r = runner.invoke(data_app, ["simulate", "--env", "park", "--duration", "4", "--seed", "2",
+                                 "--out", str(out), "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def _continual(data: Path, out: Path, *flags: str, before: tuple[str, ...] = ()) -> str:
+    res = runner.invoke(train_app, [*before, "continual", "--data", str(data), "--seq", "d1..d2",
+                                    "--method", "wvn", "--seeds", "1", "--out", str(out), *TINY,
+                                    *flags])
+    assert res.exit_code == 0, res.output
+    return res.output
+
+
+def test_train_default_verbose_quiet(data: Path, tmp_path: Path) -> None:
+    default = _continual(data, tmp_path / "a")
+    assert "[wvn seed 0] stage 2 d2: T 2 ep" in default  # INFO
+    assert "T validation NLL per check" not in default  # DEBUG
+    verbose = _continual(data, tmp_path / "b", "-v")
+    assert "[wvn seed 0] stage 2 d2: T validation NLL per check" in verbose
+    assert "ctl-train continual: ctl " in verbose
+    for quiet in (_continual(data, tmp_path / "c", "-q"),
+                  _continual(data, tmp_path / "d", before=("--quiet",))):
+        assert "stage 1 d1" not in quiet and "done in" not in quiet
+    assert _continual(data, tmp_path / "e", before=("-v",)).count("T validation NLL") == 2
+
+
+def test_data_verbose_and_quiet(bag: Path, tmp_path: Path) -> None:
+    r = runner.invoke(data_app, ["info", str(bag), "-v"])
+    assert r.exit_code == 0 and "ctl-data info: ctl " in r.output
+    assert "ctl-data info:" not in runner.invoke(data_app, ["info", str(bag)]).output
+
+    shown = runner.invoke(data_app, ["extract", str(bag), "--stages", "traction", "--out",
+                                     str(tmp_path / "a")])
+    assert shown.exit_code == 0 and "park: traction:" in shown.output
+    for args in (["extract", str(bag), "--stages", "traction", "--out", str(tmp_path / "b"),
+                  "-q"],
+                 ["-q", "extract", str(bag), "--stages", "traction", "--out",
+                  str(tmp_path / "c")]):
+        hidden = runner.invoke(data_app, args)
+        assert hidden.exit_code == 0, hidden.output
+        assert "park: traction:" not in hidden.output and "ran traction" in hidden.output
+
+
+def test_error_is_still_one_line(tmp_path: Path) -> None:
+    for flags in ([], ["-q"]):
+        r = runner.invoke(data_app, ["info", str(tmp_path / "nope.mcap"), *flags])
+        assert r.exit_code == 1
+        assert r.output.startswith("error: ") and len(r.output.strip().splitlines()) == 1
+
+
+def test_in_process_run_leaves_logging_as_it_was(data: Path, tmp_path: Path) -> None:
+    before = logging.getLogger("ctl_data").level, len(logging.getLogger().handlers)
+    _continual(data, tmp_path / "a", "-q")
+    assert (logging.getLogger("ctl_data").level, len(logging.getLogger().handlers)) == before
+    assert logs.current() == logs.Verbosity()
+
+
+def test_demo_steps_are_log_records(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    from ctl_data.demo.__main__ import Steps
+
+    with caplog.at_level(logging.INFO, logger="ctl_data.demo"):
+        Steps(tmp_path).run("say nothing", [sys.executable, "-c", "pass"])
+    assert "[1] say nothing" in caplog.text and "$ python" in caplog.text
