@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 from cli import data_app, train_app
 from ctl_data import logs
 from ctl_data.train.data import make_synthetic_dataset
+from tests.conftest import SimBags
 
 TINY = ["--budget", "quick", "--set", "train.t_budget.max_epochs=2", "--set",
         "train.t_budget.check_every=1", "--set", "train.r_budget.max_epochs=2", "--set",
@@ -24,13 +25,9 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return make_synthetic_dataset(tmp_path_factory.mktemp("ds") / "data", envs=2, n=200, seed=1)
 
 
-@pytest.fixture(scope="module")
-def bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("bags") / "park.mcap"
-    r = runner.invoke(data_app, ["simulate", "--env", "park", "--duration", "4", "--seed", "2",
-                                 "--out", str(out), "--workers", "1"])
-    assert r.exit_code == 0, r.output
-    return out
+@pytest.fixture()
+def bag(sim_bags: SimBags) -> Path:
+    return sim_bags.get("park", 8, seed=1)  # the one tests/extract uses
 
 
 def _continual(data: Path, out: Path, *flags: str, before: tuple[str, ...] = ()) -> str:
