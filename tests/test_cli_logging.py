@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from cli import data_app, train_app
 from ctl_data import logs
-from ctl_data.train.data import make_synthetic_dataset
+from ctl_data.datasets.synthetic import make_synthetic_dataset
 from tests.conftest import SimBags
 
 TINY = ["--budget", "quick", "--set", "train.t_budget.max_epochs=2", "--set",

@@ -11,10 +11,10 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import train_app
+from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.errors import ConfigError
 from ctl_data.train import registry
 from ctl_data.train.continual import parse_methods
-from ctl_data.train.data import make_synthetic_dataset
 from ctl_data.train.registry import Method, method_named, register, unregister
 
 TINY = ["--budget", "quick", "--set", "train.t_budget.max_epochs=2", "--set",
