@@ -3,7 +3,8 @@
 Thin by design: each command parses its options, calls one library function, and maps domain
 errors (:class:`ctl_data.errors.CtlError`) to a single ``error: ...`` line and exit code 1.
 Every command takes ``-v``/``-q`` (before or after its name) setting the one stderr log handler
-of :mod:`ctl_data.logs`; results go to stdout, progress records to stderr. Tests drive ``data_app`` and ``train_app`` in-process with ``typer.testing.CliRunner``.
+of :mod:`ctl_data.logs`; results go to stdout, progress records to stderr. Tests drive
+``data_app`` and ``train_app`` in-process with ``typer.testing.CliRunner``.
 """
 
 from __future__ import annotations
