@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ctl_data import __version__
+from ctl_data import __version__, logs
 from ctl_data.bags import open_bag
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError
@@ -245,5 +245,7 @@ def extract_many(
     threads = min(cfg.visual.num_threads, per_worker)
     jobs = [ExtractJob(str(b), cfg.to_dict(), str(d), stages, progress, i, debug_mcap, threads)
             for i, (b, d) in enumerate(zip(bags, dests, strict=True))]
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+    # spawned workers start with logging unconfigured: hand them the parent's levels
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                             initializer=logs.configure, initargs=(logs.current(),)) as ex:
         return list(ex.map(_extract_worker, jobs))
