@@ -37,16 +37,16 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, ClassVar
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -194,10 +194,11 @@ class _WindowProbe(mapping.TerrainMapper):
     """The terrain mapper, also scoring its whole window against truth at snapshot times."""
 
     truth: _Truth | None = None
-    errors: list[np.ndarray] = []
-    errors_mean: list[np.ndarray] = []
-    walls: list[np.ndarray] = []
-    geo: list[np.ndarray] = []
+    # class-level on purpose: the probe instances the extractor builds all add to one record
+    errors: ClassVar[list[np.ndarray]] = []
+    errors_mean: ClassVar[list[np.ndarray]] = []
+    walls: ClassVar[list[np.ndarray]] = []
+    geo: ClassVar[list[np.ndarray]] = []
 
     def snapshot(self, stamp_ns: int, odom_T_base: np.ndarray) -> None:
         super().snapshot(stamp_ns, odom_T_base)

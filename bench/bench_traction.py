@@ -32,7 +32,7 @@ from typing import Any
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core: before numpy loads its BLAS
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -126,7 +126,7 @@ def score(arrays: dict[str, np.ndarray], cfg: PipelineConfig, source: str) -> di
     t_ns, truth = arrays["truth_ns"], arrays["truth"]
     true_x = np.interp(stamp, t_ns, truth[:, 0])
     true_z = np.interp(stamp, t_ns, truth[:, 1])
-    out: dict[str, Any] = {"states": int(len(stamp))}
+    out: dict[str, Any] = {"states": len(stamp)}
     for axis, true, cmd_col, bound in (("xi_x", true_x, "v_cmd", 0.2),
                                        ("xi_z", true_z, "w_cmd", 0.1)):
         m = np.abs(d.column(cmd_col).to_numpy()) >= bound

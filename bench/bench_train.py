@@ -25,16 +25,16 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from ctl_data.datasets.synthetic import make_synthetic_dataset  # noqa: E402
-from ctl_data.train.config import build_train_config  # noqa: E402
-from ctl_data.train.continual import RunRequest, run_continual  # noqa: E402
-from ctl_data.train.ensemble import (  # noqa: E402
+from ctl_data.datasets.synthetic import make_synthetic_dataset
+from ctl_data.train.config import build_train_config
+from ctl_data.train.continual import RunRequest, run_continual
+from ctl_data.train.ensemble import (
     LoopEnsemble,
     VectorEnsemble,
     gaussian_nll,
     member_batches,
 )
-from ctl_data.train.registry import method_names  # noqa: E402
+from ctl_data.train.registry import method_names
 
 RESULTS = Path(__file__).resolve().parent / "results" / "train.json"
 

@@ -167,7 +167,7 @@ def bench_probe(bags: dict[str, Path], encoder: Path, overrides: list[str], bloc
         accs = [r.accuracy for r in runs]
         per_env[env] = {"accuracy": round(float(np.mean(accs)), 4),
                         "accuracy_per_split": [round(a, 4) for a in accs],
-                        "n_cells": int(len(cls)), "split_0": _probe_entry(runs[0], names)}
+                        "n_cells": len(cls), "split_0": _probe_entry(runs[0], names)}
         print(f"probe: {env}: {np.mean(accs):.3f} held-out (splits {np.round(accs, 3)}; "
               f"{len(cls)} cells; majority {runs[0].majority_baseline:.3f})", flush=True)
         # pooled probe: blocks are per environment (the worlds are separate)

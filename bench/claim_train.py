@@ -20,11 +20,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from ctl_data.datasets.synthetic import make_synthetic_dataset  # noqa: E402
-from ctl_data.train.config import build_train_config  # noqa: E402
-from ctl_data.train.continual import RunRequest, run_continual  # noqa: E402
-from ctl_data.train.metrics import mean_std  # noqa: E402
-from ctl_data.train.registry import method_names, registered  # noqa: E402
+from ctl_data.datasets.synthetic import make_synthetic_dataset
+from ctl_data.train.config import build_train_config
+from ctl_data.train.continual import RunRequest, run_continual
+from ctl_data.train.metrics import mean_std
+from ctl_data.train.registry import method_names, registered
 
 RESULTS = Path(__file__).resolve().parent / "results" / "train_claim.json"
 FREE = tuple(m.name for m in registered() if m.memory_free)

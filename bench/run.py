@@ -32,7 +32,7 @@ def _run(name: str) -> dict[str, Any]:
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t0
     rc = os.waitstatus_to_exitcode(status)
-    out: dict[str, Any] = {"command": " ".join(["python"] + cmd[1:]), "exit_code": rc,
+    out: dict[str, Any] = {"command": " ".join(["python", *cmd[1:]]), "exit_code": rc,
                            "wall_s": round(wall, 2),
                            "peak_rss_mb": round(usage.ru_maxrss / 1024, 1)}
     path = RESULTS / f"{name}.json"

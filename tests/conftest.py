@@ -15,7 +15,7 @@ SHARED = Path(__file__).resolve().parents[2] / "shared"
 HUSKY_BAG = SHARED / "realdata" / "husky_outdoor_2015.bag"
 
 
-@pytest.fixture()
+@pytest.fixture
 def husky_bag() -> Path:
     """The real ROS 1 (bz2) Husky recording shipped beside the checkout."""
     if not HUSKY_BAG.exists():

@@ -33,7 +33,7 @@ def test_failure_leaves_old_file_and_no_temporary(tmp_path: Path) -> None:
     p = atomic_write_text(tmp_path / "m.json", "old")
     with pytest.raises(TypeError, match="not JSON serializable"):
         atomic_write_json(p, {"x": object()})
-    with pytest.raises(RuntimeError, match="boom"), atomic_path(p) as tmp:
+    with pytest.raises(RuntimeError, match="boom"), atomic_path(p) as tmp:  # noqa: PT012 (fails inside)
         tmp.write_text("half")
         raise RuntimeError("boom")
     assert p.read_text() == "old"
@@ -49,7 +49,7 @@ def test_folder_publish_replaces_whole_or_not_at_all(tmp_path: Path) -> None:
     with atomic_folder(out) as tmp:
         (tmp / "b.txt").write_text("2")
     assert [p.name for p in out.iterdir()] == ["b.txt"]  # replaced as a whole
-    with pytest.raises(KeyboardInterrupt), atomic_folder(out) as tmp:
+    with pytest.raises(KeyboardInterrupt), atomic_folder(out) as tmp:  # noqa: PT012 (fails inside)
         (tmp / "c.txt").write_text("3")
         raise KeyboardInterrupt
     assert [p.name for p in out.iterdir()] == ["b.txt"]

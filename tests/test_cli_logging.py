@@ -25,7 +25,7 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return make_synthetic_dataset(tmp_path_factory.mktemp("ds") / "data", envs=2, n=200, seed=1)
 
 
-@pytest.fixture()
+@pytest.fixture
 def bag(sim_bags: SimBags) -> Path:
     return sim_bags.get("park", 8, seed=1)  # the one tests/extract uses
 
@@ -47,32 +47,37 @@ def test_train_default_verbose_quiet(data: Path, tmp_path: Path) -> None:
     assert "ctl-train continual: ctl " in verbose
     for quiet in (_continual(data, tmp_path / "c", "-q"),
                   _continual(data, tmp_path / "d", before=("--quiet",))):
-        assert "stage 1 d1" not in quiet and "done in" not in quiet
+        assert "stage 1 d1" not in quiet
+        assert "done in" not in quiet
     assert _continual(data, tmp_path / "e", before=("-v",)).count("T validation NLL") == 2
 
 
 def test_data_verbose_and_quiet(bag: Path, tmp_path: Path) -> None:
     r = runner.invoke(data_app, ["info", str(bag), "-v"])
-    assert r.exit_code == 0 and "ctl-data info: ctl " in r.output
+    assert r.exit_code == 0
+    assert "ctl-data info: ctl " in r.output
     assert "ctl-data info:" not in runner.invoke(data_app, ["info", str(bag)]).output
 
     shown = runner.invoke(data_app, ["extract", str(bag), "--stages", "traction", "--out",
                                      str(tmp_path / "a")])
-    assert shown.exit_code == 0 and "park: traction:" in shown.output
+    assert shown.exit_code == 0
+    assert "park: traction:" in shown.output
     for args in (["extract", str(bag), "--stages", "traction", "--out", str(tmp_path / "b"),
                   "-q"],
                  ["-q", "extract", str(bag), "--stages", "traction", "--out",
                   str(tmp_path / "c")]):
         hidden = runner.invoke(data_app, args)
         assert hidden.exit_code == 0, hidden.output
-        assert "park: traction:" not in hidden.output and "ran traction" in hidden.output
+        assert "park: traction:" not in hidden.output
+        assert "ran traction" in hidden.output
 
 
 def test_error_is_still_one_line(tmp_path: Path) -> None:
     for flags in ([], ["-q"]):
         r = runner.invoke(data_app, ["info", str(tmp_path / "nope.mcap"), *flags])
         assert r.exit_code == 1
-        assert r.output.startswith("error: ") and len(r.output.strip().splitlines()) == 1
+        assert r.output.startswith("error: ")
+        assert len(r.output.strip().splitlines()) == 1
 
 
 def test_in_process_run_leaves_logging_as_it_was(data: Path, tmp_path: Path) -> None:
@@ -87,4 +92,5 @@ def test_demo_steps_are_log_records(tmp_path: Path, caplog: pytest.LogCaptureFix
 
     with caplog.at_level(logging.INFO, logger="ctl_data.demo"):
         Steps(tmp_path).run("say nothing", [sys.executable, "-c", "pass"])
-    assert "[1] say nothing" in caplog.text and "$ python" in caplog.text
+    assert "[1] say nothing" in caplog.text
+    assert "$ python" in caplog.text

@@ -25,7 +25,8 @@ def test_shipped_pipelines_load() -> None:
 def test_override_sets_value_and_changes_hash() -> None:
     a = load_pipeline("sim")
     b = load_pipeline("sim", ["topics.odom=/x", "traction.r_xi=5"])
-    assert b.topics.odom == "/x" and b.traction.r_xi == 5.0
+    assert b.topics.odom == "/x"
+    assert b.traction.r_xi == 5.0
     assert a.hash() != b.hash()
     # a stage keyed on other sections does not see the change
     assert section_hash(a, ["elevation"]) == section_hash(b, ["elevation"])
@@ -44,7 +45,7 @@ def test_bad_value_is_named() -> None:
         load_pipeline("sim", ["traction.q=[1, 2]"])
     with pytest.raises(ConfigError, match=r"visual\.image_size"):
         load_pipeline("sim", ["visual.image_size=[100, 100]"])
-    with pytest.raises(ConfigError, match="expected dotted.key=value"):
+    with pytest.raises(ConfigError, match=r"expected dotted\.key=value"):
         parse_overrides(["no-equals-sign"])
 
 

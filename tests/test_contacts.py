@@ -79,7 +79,7 @@ def test_wheel_positions_order_and_rotation():
     np.testing.assert_allclose(wy[0], [2.15, 2.15, 1.85, 1.85], atol=1e-12)
 
 
-@pytest.mark.parametrize("yaw, cells", [
+@pytest.mark.parametrize(("yaw", "cells"), [
     # (row, col) of FL, FR, RL, RR: x grows with column, y with row, 12x12 at 0.25 m
     (0.0, [(6, 6), (5, 6), (6, 5), (5, 5)]),
     (np.pi / 2, [(6, 5), (6, 6), (5, 5), (5, 6)]),
@@ -95,8 +95,10 @@ def test_wheels_read_the_right_cells(yaw, cells):
         assert row[f"phi_{w}_geo_trav"] == 100 * r + c
         assert row[f"phi_{w}_feat_1"] == -(100 * r + c)
         assert row[f"phi_{w}_feat_0"] == 10000 + 100 * r + c
-    assert row["stamp"] == 0 and row["snapshot_stamp"] == NS // 2
-    assert row["bag_id"] == "bag0" and row["pipeline_hash"] == "h"  # stamped as given
+    assert row["stamp"] == 0
+    assert row["snapshot_stamp"] == NS // 2
+    assert row["bag_id"] == "bag0"
+    assert row["pipeline_hash"] == "h"
     assert (row["vx"], row["wz"], row["v_cmd"], row["w_cmd"]) == (0.5, 0.1, 0.6, 0.2)
     assert (row["xi_x"], row["xi_z"], row["xi_x_var"], row["xi_z_var"]) == (0.9, 0.8, 0.01, 0.02)
 
@@ -109,8 +111,10 @@ def test_offset_snapshot_centre_and_columns_in_order():
     assert res.table.column("phi_fl_geo_trav")[0].as_py() == 100 * 4 + 4
     names = res.table.column_names
     phi = phi_columns(["geo_trav", "feat_0", "feat_1", "feat_2"])
-    assert len(phi) == 16 and phi[:4] == ["phi_fl_geo_trav", "phi_fl_feat_0", "phi_fl_feat_1",
-                                          "phi_fl_feat_2"] and phi[-1] == "phi_rr_feat_2"
+    assert len(phi) == 16
+    assert phi[:4] == ["phi_fl_geo_trav", "phi_fl_feat_0", "phi_fl_feat_1",
+                                          "phi_fl_feat_2"]
+    assert phi[-1] == "phi_rr_feat_2"
     assert [n for n in names if n.startswith("phi_")] == phi
     assert json.loads(res.metadata["phi_columns"]) == phi
     assert json.loads(res.metadata["v_columns"]) == ["vx", "wz", "v_cmd", "w_cmd"]
@@ -130,7 +134,9 @@ def test_drops_counted_per_reason():
     grids = make_grids([0.5], [(0.0, 0.0)])
     res = wheel_samples(states, grids, cfg_with(), "b", "h")
     s = res.stats
-    assert s["pairs"] == 6 and s["nan_label"] == 1 and s["wheel_outside"] == 1
+    assert s["pairs"] == 6
+    assert s["nan_label"] == 1
+    assert s["wheel_outside"] == 1
     assert s["next_state_invalid"] == 1  # state 1: its next (2) is outside
     assert s["no_next_state"] == 1  # state 5 is last
     assert s["samples"] == 6 - 1 - 1 - 1 - 1 == res.table.num_rows
@@ -138,7 +144,8 @@ def test_drops_counted_per_reason():
 
     grids = make_grids([0.5], [(0.0, 0.0)], layer_fn=bad_cell)
     res = wheel_samples(states, grids, cfg_with(require_next_valid=False), "b", "h")
-    assert res.stats["invalid_cell"] == 4 and res.stats["samples"] == 0
+    assert res.stats["invalid_cell"] == 4
+    assert res.stats["samples"] == 0
     assert res.stats["no_next_state"] == res.stats["next_state_invalid"] == 0
 
     def nan_feat(k, layers):
@@ -154,10 +161,11 @@ def test_drops_counted_per_reason():
 def test_next_state_must_be_in_the_same_segment():
     states = make_states([0.0, 0.1, 0.2, 0.3], 0.0, 0.0, 0.0, segment=[0, 0, 1, 1])
     res = wheel_samples(states, make_grids([0.3], [(0.0, 0.0)]), cfg_with(), "b", "h")
-    assert res.stats["no_next_state"] == 2 and res.stats["samples"] == 2
+    assert res.stats["no_next_state"] == 2
+    assert res.stats["samples"] == 2
 
 
-@pytest.mark.parametrize("mode, expected", [
+@pytest.mark.parametrize(("mode", "expected"), [
     # snapshots at 1.0 and 3.0 s; states at 0..4 s; window 1.5 s
     ("history", {(0.0, 1.0), (1.0, 1.0), (2.0, 3.0), (3.0, 3.0)}),
     ("lookahead", {(1.0, 1.0), (2.0, 1.0), (3.0, 3.0), (4.0, 3.0)}),
@@ -182,21 +190,24 @@ def test_paper_inputs_filtered_label_and_write(tmp_path):
     cfg = cfg_with(state_inputs=["vx", "wz"], label="filtered", layers=["geo_trav"])
     res = wheel_samples(states, make_grids([0.1], [(0.0, 0.0)]), cfg, "b", "h")
     row = res.table.to_pylist()[0]
-    assert "v_cmd" not in row and (row["vx"], row["wz"]) == (0.5, 0.1)
+    assert "v_cmd" not in row
+    assert (row["vx"], row["wz"]) == (0.5, 0.1)
     assert (row["xi_x"], row["xi_z"], row["xi_x_var"], row["xi_z_var"]) == (0.7, 0.6, 0.03, 0.04)
     assert [c for c in row if c.startswith("phi_")] == ["phi_fl_geo_trav", "phi_fr_geo_trav",
                                                         "phi_rl_geo_trav", "phi_rr_geo_trav"]
     path = write_table(res.table, tmp_path / "samples.parquet", "samples", res.metadata,
                        extra_fields=res.extra_fields)
     back = read_table(path, "samples")
-    assert back.num_rows == 1 and back.schema.field("phi_fl_geo_trav").type == pa.float32()
+    assert back.num_rows == 1
+    assert back.schema.field("phi_fl_geo_trav").type == pa.float32()
 
 
 def test_empty_inputs_and_missing_layers():
     states = make_states([0.0, 0.1], 0.0, 0.0, 0.0)
     empty = make_grids([], [])
     res = wheel_samples(states, empty, cfg_with(), "b", "h")
-    assert res.table.num_rows == 0 and res.stats["no_snapshot"] == 2
+    assert res.table.num_rows == 0
+    assert res.stats["no_snapshot"] == 2
     grids = make_grids([0.1], [(0.0, 0.0)]).drop_columns(["feat_0", "feat_1", "feat_2"])
     with pytest.raises(StageError, match=r"no layer\(s\) feat_0, feat_1, feat_2.*contacts.layers"):
         wheel_samples(states, grids, cfg_with(), "b", "h")
@@ -226,7 +237,8 @@ def test_many_pairs_vectorised():
                                      for s in st)
     assert 0 < res.stats["samples"] < res.stats["pairs"]
     age = (res.table.column("snapshot_stamp").to_numpy() - res.table.column("stamp").to_numpy())
-    assert age.min() >= 0 and age.max() <= 3.5 * NS
+    assert age.min() >= 0
+    assert age.max() <= 3.5 * NS
 
 
 def test_agrees_with_snapshots_lookup():

@@ -39,7 +39,8 @@ def test_pipeline_nested_unknown_and_bad() -> None:
 
 def test_train_nested_unknown_and_bad() -> None:
     cfg = build_train_config("quick", ["train.recall.hidden=[8, 8]", "train.r_budget.patience=3"])
-    assert cfg.recall.hidden == [8, 8] and cfg.r_budget.patience == 3
+    assert cfg.recall.hidden == [8, 8]
+    assert cfg.r_budget.patience == 3
     with pytest.raises(ConfigError, match=r"--set train\.recall\.latnt: unknown key "
                                           r"'train\.recall\.latnt' \(known here: .*latent"):
         build_train_config("quick", ["train.recall.latnt=2"])

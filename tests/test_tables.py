@@ -10,7 +10,7 @@ from ctl_data import tables
 from ctl_data.errors import SchemaError
 
 
-@pytest.fixture()
+@pytest.fixture
 def schema_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     spec = {"name": "demo", "version": "1.2", "doc": "test",
             "fields": [{"name": "stamp", "type": "int64"},
@@ -30,8 +30,10 @@ def test_write_read_round_trip_with_metadata(schema_dir: Path, tmp_path: Path) -
     out = tables.write_table(_table(), tmp_path / "o" / "demo.parquet", "demo",
                              {"pipeline_hash": "abc", "extra": {"a": 1}})
     md = tables.table_metadata(out)
-    assert md["ctl.schema"] == "demo" and md["ctl.schema_version"] == "1.2"
-    assert md["ctl.pipeline_hash"] == "abc" and json.loads(md["ctl.extra"]) == {"a": 1}
+    assert md["ctl.schema"] == "demo"
+    assert md["ctl.schema_version"] == "1.2"
+    assert md["ctl.pipeline_hash"] == "abc"
+    assert json.loads(md["ctl.extra"]) == {"a": 1}
     t = tables.read_table(out, "demo")
     assert t.column_names == ["stamp", "h"]
     assert t.schema.field("h").type == pa.list_(pa.float32())

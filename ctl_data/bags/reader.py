@@ -6,6 +6,7 @@ names the file, and where it applies the topic and stamp, so the CLI can print o
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -90,10 +91,9 @@ class Bag:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        try:
+        # closing a broken reader must not mask the original error
+        with contextlib.suppress(Exception):
             self._reader.close()
-        except Exception:  # closing a broken reader must not mask the original error
-            pass
 
     # -- topics ------------------------------------------------------------------------------
     @property

@@ -92,7 +92,7 @@ class McapBagWriter:
         if not parent.exists():
             parent.mkdir(parents=True, exist_ok=True)
         try:
-            self._fh = open(self.tmp, "wb")  # noqa: SIM115 - closed in __exit__
+            self._fh = open(self.tmp, "wb")
         except OSError as err:
             raise BagError(f"{self.path}: cannot write: {err.strerror or err}") from err
         self._writer = Writer(self._fh, chunk_size=self._chunk_size,

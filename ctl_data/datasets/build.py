@@ -11,6 +11,7 @@ outside the dataset so that ``NAME/**/*.parquet`` globs see the dataset files on
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -38,10 +39,8 @@ def extraction_hash(pipeline: dict[str, Any]) -> str:
     """Hash of a pipeline without ``dataset`` and ``name``: what the samples depend on."""
     import hashlib
 
-    try:  # fill defaults of keys added since the folder was written
+    with contextlib.suppress(ConfigError):  # fill defaults of keys added since it was written
         pipeline = pipeline_from_dict(pipeline).to_dict()
-    except ConfigError:
-        pass
     d = {k: v for k, v in pipeline.items() if k not in ("dataset", "name")}
     text = json.dumps(d, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -220,7 +219,8 @@ def build_dataset(
         rows[env] = {s: table.filter(pa.array(res.split == i)) for i, s in enumerate(SPLITS)}
         counts = {s: int((res.split == i).sum()) for i, s in enumerate(SPLITS)}
         kept = table.filter(pa.array(res.split >= 0))
-        assert phi_cols is not None and v_cols is not None
+        assert phi_cols is not None
+        assert v_cols is not None
         env_cards[env] = {
             "bags": [{"bag_id": f.bag_id, "bag": f.manifest.get("bag"), "extracted": str(f.path),
                       "fingerprint": f.manifest.get("fingerprint"),
@@ -235,7 +235,8 @@ def build_dataset(
         }
         say(f"{env}: {kept.num_rows} samples (" + ", ".join(f"{s} {n}" for s, n in
                                                           counts.items()) + ")")
-    assert phi_cols is not None and v_cols is not None
+    assert phi_cols is not None
+    assert v_cols is not None
     warnings = [f"environment {e}: split {s} is empty" for e, c in env_cards.items()
                 for i, s in enumerate(SPLITS) if c["samples"][s] == 0
                 and cfg.dataset.fractions[i] > 0]

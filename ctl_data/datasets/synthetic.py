@@ -108,7 +108,7 @@ def make_synthetic_dataset(out_dir: str | Path, envs: int = 5, n: int = 1000, se
                                  order[int(0.9 * n):]), strict=True))
         parts[name] = {s: _rows(cols, idx, f"synthetic-{name}", float(law["noise"]), cfg,
                                 phi_cols) for s, idx in cuts.items()}
-        counts = {s: int(len(idx)) for s, idx in cuts.items()}
+        counts = {s: len(idx) for s, idx in cuts.items()}
         card_envs[name] = {"samples": counts, "samples_total": n, "synthetic": True}
     card = {**card_header(out.name, cfg, pipeline_file=pipeline), "synthetic": True, "seed": seed,
             "phi_columns": phi_cols, "v_columns": V_COLUMNS, "label_columns": LABEL_COLUMNS,

@@ -186,7 +186,8 @@ class BagPass:
         if cloud.stamp_ns < self.track.first_ns:
             self.counts["clouds_before_odom"] += 1
             return
-        assert self.maps is not None and self.mapper is not None
+        assert self.maps is not None
+        assert self.mapper is not None
         odom_T_base = self.track.at(cloud.stamp_ns)
         base_T_sensor = self.tf.lookup(self.maps.frames.base, cloud.frame_id)
         image = None

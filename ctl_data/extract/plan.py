@@ -80,7 +80,7 @@ def plan_stages(cfg: PipelineConfig, bag: Bag, requested: list[str] | None) -> P
     if "gridmaps" in plan and "visual" in want:
         image, info = cfg.topics.image, cfg.topics.camera_info
         have = image is not None and image in topics and info is not None and info in topics
-        if explicit and "visual" in (requested or []) or have:
+        if (explicit and "visual" in (requested or [])) or have:
             bag.require(image, "topics.image", dec.IMAGE_TYPES)
             bag.require(info, "topics.camera_info", dec.CAMERA_INFO_TYPES)
             plan.stages.add("visual")

@@ -145,7 +145,8 @@ def _run_traction(view: TractionView, ctx: StageContext) -> StageOutput:
 
 
 def _run_gridmaps(view: GridmapsView, ctx: StageContext) -> StageOutput:
-    assert ctx.mapper is not None and ctx.bag_pass is not None
+    assert ctx.mapper is not None
+    assert ctx.bag_pass is not None
     mres = ctx.mapper.finish()
     feats = [n for n in mres.table.column_names if n.startswith("feat_")]
     return StageOutput(

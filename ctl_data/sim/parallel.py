@@ -13,6 +13,7 @@ multiprocessing itself does); nothing is ever unpickled from a file.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import subprocess
@@ -74,10 +75,9 @@ def _serve(inp: BinaryIO, out: BinaryIO) -> None:
 
 
 def main(argv: Any = None) -> None:
-    try:
+    # the parent stopped reading (an error or Ctrl-C): end quietly
+    with contextlib.suppress(BrokenPipeError, KeyboardInterrupt):
         _serve(sys.stdin.buffer, sys.stdout.buffer)
-    except (BrokenPipeError, KeyboardInterrupt):  # parent stopped reading (error or Ctrl-C)
-        pass
 
 
 if __name__ == "__main__":

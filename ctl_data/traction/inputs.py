@@ -22,6 +22,7 @@ Pure numpy over the rows the orchestrator decoded; no bag access. What happens t
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Any
 
@@ -117,7 +118,7 @@ def split_at_gaps(ns: np.ndarray, max_gap_ns: int) -> tuple[list[slice], list[di
         {"stamp": int(ns[j]), "after_stamp": int(ns[j - 1]), "gap_s": (ns[j] - ns[j - 1]) / NS}
         for j in jumps
     ]
-    return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)], splits
+    return [slice(a, b) for a, b in itertools.pairwise(bounds)], splits
 
 
 def resample_segment(

@@ -12,6 +12,7 @@ All tensors are in z-scored units (constants fixed at stage 1, :class:`Normalise
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -36,7 +37,7 @@ class VectorEnsemble(nn.Module):
         dims = [in_dim, *hidden]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
-        for a, b in zip(dims[:-1], dims[1:], strict=False):
+        for a, b in itertools.pairwise(dims):
             w, bias = _member_init(members, a, b)
             self.weights.append(w)
             self.biases.append(bias)
@@ -88,7 +89,7 @@ class GaussianMLP(nn.Module):
                  negative_slope: float = 0.01, min_variance: float = 1e-5) -> None:
         super().__init__()
         dims = [in_dim, *hidden]
-        pairs = zip(dims[:-1], dims[1:], strict=False)
+        pairs = itertools.pairwise(dims)
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in pairs)
         self.mu = nn.Linear(dims[-1], out_dim)
         self.var = nn.Linear(dims[-1], out_dim)

@@ -178,7 +178,8 @@ def train_recall(model: RecallCVAE, data: StageTensors, cfg: TrainConfig, method
         for s in range(0, len(x), bs):
             xb = x[perm[s:s + bs]]
             if use_recall:
-                assert prev.recall is not None and prev.ensemble is not None
+                assert prev.recall is not None
+                assert prev.ensemble is not None
                 rb = recall(prev.recall, prev.ensemble, sampler,
                             cfg.recall.num_recall * len(xb), xb[:, p:])
                 xr = rb.x
@@ -276,7 +277,8 @@ def distillation_kl(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor) -> Te
 def recall_consistency(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor
                        ) -> Tensor | float:
     """Symmetrised KL between T^i and T^{i-1} on a fresh recall batch of R^{i-1}."""
-    assert ctx.prev.recall is not None and ctx.sampler is not None
+    assert ctx.prev.recall is not None
+    assert ctx.sampler is not None
     n_recall = ctx.cfg.recall.num_recall * ctx.cfg.batch_size
     rb = recall(ctx.prev.recall, ctx.teacher, ctx.sampler, n_recall,
                 xb[0, :, ctx.data.phi_dim:])

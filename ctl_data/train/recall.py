@@ -13,6 +13,7 @@ samples z and prior samples, the kernel sums weighted mmd_weight / (B (B-1)) as 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import torch
@@ -24,7 +25,7 @@ from ctl_data.train.ensemble import Moments, VectorEnsemble, ensemble_moments
 
 def _mlp(dims: list[int], slope: float) -> nn.Sequential:
     layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(dims[:-1], dims[1:], strict=False)):
+    for i, (a, b) in enumerate(itertools.pairwise(dims)):
         layers.append(nn.Linear(a, b))
         if i < len(dims) - 2:
             layers.append(nn.LeakyReLU(slope))

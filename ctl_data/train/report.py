@@ -17,14 +17,14 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from ctl_data.errors import CtlError  # noqa: E402
-from ctl_data.train.checkpoints import SAMPLES_FILE, load_tensors, read_meta, stage_dir  # noqa: E402
-from ctl_data.train.data import load_card, load_split  # noqa: E402
-from ctl_data.train.metrics import mean_std  # noqa: E402
-from ctl_data.train.registry import Method, lookup, registered  # noqa: E402
+from ctl_data.errors import CtlError
+from ctl_data.train.checkpoints import SAMPLES_FILE, load_tensors, read_meta, stage_dir
+from ctl_data.train.data import load_card, load_split
+from ctl_data.train.metrics import mean_std
+from ctl_data.train.registry import Method, lookup, registered
 
 
 def _is(name: str, test: Callable[[Method], bool]) -> bool:

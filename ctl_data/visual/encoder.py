@@ -96,7 +96,8 @@ class LatentEncoder:
         if self.method == "pca":
             assert self.components is not None
             return (z @ self.components.T) @ self.components
-        assert self.enc is not None and self.dec is not None
+        assert self.enc is not None
+        assert self.dec is not None
         with torch.inference_mode():
             return self.dec(self.enc(torch.from_numpy(z))).numpy()
 
@@ -107,7 +108,8 @@ class LatentEncoder:
             assert self.components is not None
             out["components"] = torch.from_numpy(self.components)
         else:
-            assert self.enc is not None and self.dec is not None
+            assert self.enc is not None
+            assert self.dec is not None
             out.update({f"encoder.{k}": v for k, v in self.enc.state_dict().items()})
             out.update({f"decoder.{k}": v for k, v in self.dec.state_dict().items()})
         return {k: v.detach().contiguous() for k, v in out.items()}

@@ -148,7 +148,7 @@ def train_encoder(cfg: PipelineConfig, bags: Sequence[Path], out: Path, method: 
         "bags": [vars(s) for s in stats],
         "pipeline": cfg.name,
         "training": tc.model_dump(mode="json"),
-        "n_tokens": int(len(tokens)),
+        "n_tokens": len(tokens),
         "n_train": result.n_train,
         "n_val": result.n_val,
         "loss_curve": result.loss_curve,

@@ -18,7 +18,8 @@ def test_info_on_real_ros1_bz2_bag(husky_bag: Path) -> None:
     assert info.storage == "rosbag1"
     topics = {t.name: t for t in info.topics}
     odom = topics["/husky_velocity_controller/odom"]
-    assert odom.msgtype == "nav_msgs/msg/Odometry" and odom.count == 3952
+    assert odom.msgtype == "nav_msgs/msg/Odometry"
+    assert odom.count == 3952
     assert topics["/imu/data"].count == 11865
     assert 394 < info.duration_s < 396
     assert 9.5 < odom.rate_hz < 10.5
@@ -50,7 +51,8 @@ def test_require_names_missing_topic_and_set_key(husky_bag: Path) -> None:
 def test_cli_info_real_bag(husky_bag: Path) -> None:
     r = runner.invoke(data_app, ["info", str(husky_bag)])
     assert r.exit_code == 0, r.output
-    assert "rosbag1" in r.output and "/husky_velocity_controller/odom" in r.output
+    assert "rosbag1" in r.output
+    assert "/husky_velocity_controller/odom" in r.output
 
 
 @pytest.mark.parametrize(
@@ -68,7 +70,8 @@ def test_info_bad_files_one_line(tmp_path: Path, name: str, content: bytes, patt
         bag_info(p)
     r = runner.invoke(data_app, ["info", str(p)])
     assert r.exit_code == 1
-    assert r.output.strip().startswith("error: ") and len(r.output.strip().splitlines()) == 1
+    assert r.output.strip().startswith("error: ")
+    assert len(r.output.strip().splitlines()) == 1
 
 
 def test_info_truncated_real_bag(tmp_path: Path, husky_bag: Path) -> None:
@@ -76,7 +79,8 @@ def test_info_truncated_real_bag(tmp_path: Path, husky_bag: Path) -> None:
     p.write_bytes(husky_bag.read_bytes()[:200_000])
     r = runner.invoke(data_app, ["info", str(p)])
     assert r.exit_code == 1
-    assert "trunc.bag" in r.output and "cannot read bag" in r.output
+    assert "trunc.bag" in r.output
+    assert "cannot read bag" in r.output
 
 
 def test_info_missing_path(tmp_path: Path) -> None:

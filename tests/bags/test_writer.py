@@ -40,7 +40,8 @@ def test_reads_back_with_rosbags_and_mcap(tmp_path):
         assert schemas["geometry_msgs/msg/Twist"].encoding == "ros2msg"
         assert b"Vector3 linear" in schemas["geometry_msgs/msg/Twist"].data
         stamps = [m.log_time for _, c, m in reader.iter_messages(topics=["/cmd_vel"])]
-    assert stamps == sorted(stamps) and len(stamps) == 5
+    assert stamps == sorted(stamps)
+    assert len(stamps) == 5
 
 
 def test_refuses_overwrite_and_replaces_when_asked(tmp_path):
@@ -56,10 +57,11 @@ def test_refuses_overwrite_and_replaces_when_asked(tmp_path):
 
 def test_failure_leaves_no_bag(tmp_path):
     p = tmp_path / "b.mcap"
-    with pytest.raises(RuntimeError, match="boom"), McapBagWriter(p) as bag:
+    with pytest.raises(RuntimeError, match="boom"), McapBagWriter(p) as bag:  # noqa: PT012 (fails inside)
         bag.add_topic("/cmd_vel", "geometry_msgs/msg/Twist")
         raise RuntimeError("boom")
-    assert not p.exists() and not partial_path(p).exists()
+    assert not p.exists()
+    assert not partial_path(p).exists()
 
 
 def test_errors_name_the_problem(tmp_path):

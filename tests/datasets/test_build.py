@@ -64,7 +64,7 @@ def make_folder(root: Path, bag_id: str, seconds: float = 30.0, cfg: PipelineCon
     return folder
 
 
-@pytest.fixture()
+@pytest.fixture
 def folders(tmp_path):
     ex = tmp_path / "extracted"
     return {"d1": [make_folder(ex, "park_01"), make_folder(ex, "park_02", t0=500.0)],
@@ -87,32 +87,40 @@ def test_build_layout_card_and_readers(tmp_path, folders):
     on_disk = json.loads((out / "_card.json").read_text())
     assert on_disk == json.loads(json.dumps(card))
     assert list(on_disk["envs"]) == ["d1", "d2"]
-    assert on_disk["phi_columns"][0] == "phi_fl_geo_trav" and len(on_disk["phi_columns"]) == 16
+    assert on_disk["phi_columns"][0] == "phi_fl_geo_trav"
+    assert len(on_disk["phi_columns"]) == 16
     assert on_disk["v_columns"] == ["vx", "wz", "v_cmd", "w_cmd"]
     assert on_disk["label_columns"] == ["xi_x", "xi_z"]
-    assert on_disk["schema_version"] == "1.0" and on_disk["format_version"] == "1.0"
-    assert on_disk["random_vit"] is True and on_disk["backbone"]["id"] == "random-vit"
+    assert on_disk["schema_version"] == "1.0"
+    assert on_disk["format_version"] == "1.0"
+    assert on_disk["random_vit"] is True
+    assert on_disk["backbone"]["id"] == "random-vit"
     assert on_disk["encoder"]["sha256"] == "abc"
     assert on_disk["pipeline_hash"] == cfg.hash()
     d1 = on_disk["envs"]["d1"]
     assert [b["bag_id"] for b in d1["bags"]] == ["park_01", "park_02"]
     assert sum(d1["samples"].values()) == d1["samples_total"] > 0
-    assert d1["drops"]["wheel_outside"] > 0 and "split_guard" in d1["drops"]
+    assert d1["drops"]["wheel_outside"] > 0
+    assert "split_guard" in d1["drops"]
     f = d1["features"]["phi_fl_geo_trav"]
-    assert set(f) == {"mean", "std", "min", "max"} and f["min"] <= f["mean"] <= f["max"]
+    assert set(f) == {"mean", "std", "min", "max"}
+    assert f["min"] <= f["mean"] <= f["max"]
     # the trainer's pipeline.yaml
     assert load_pipeline(out / "_pipeline.yaml").robot.v_limits == cfg.robot.v_limits
     # pyarrow.dataset, pandas and DuckDB read it unchanged
     table = read_all(out)
     total = sum(e["samples_total"] for e in on_disk["envs"].values())
-    assert table.num_rows == total and {"env", "split", "bag_id", "stamp"} <= set(
+    assert table.num_rows == total
+    assert {"env", "split", "bag_id", "stamp"} <= set(
         table.column_names)
     import pandas as pd
 
     df = pd.read_parquet(out)
-    assert len(df) == total and set(df["env"].astype(str)) == {"d1", "d2"}
+    assert len(df) == total
+    assert set(df["env"].astype(str)) == {"d1", "d2"}
     df1 = pd.read_parquet(out / "env=d1")
-    assert len(df1) == d1["samples_total"] and set(df1["split"].astype(str)) <= {
+    assert len(df1) == d1["samples_total"]
+    assert set(df1["split"].astype(str)) <= {
         "train", "val", "test"}
     assert open_dataset(out).arrow().count_rows() == total
     import duckdb
@@ -123,14 +131,16 @@ def test_build_layout_card_and_readers(tmp_path, folders):
         (e, s): n for e, c in on_disk["envs"].items() for s, n in c["samples"].items() if n}
     # our readers
     ds = open_dataset(out)
-    assert ds.envs == ["d1", "d2"] and ds.phi_columns == on_disk["phi_columns"]
+    assert ds.envs == ["d1", "d2"]
+    assert ds.phi_columns == on_disk["phi_columns"]
     train = load_split(out, "d1", "train")
     assert train.num_rows == d1["samples"]["train"]
     # the trainer's reader takes it as it is
     from ctl_data.train.data import load_split as train_load_split
 
     sp = train_load_split(out, "d1", "train")
-    assert sp.phi.shape == (d1["samples"]["train"], 16) and sp.v.shape[1] == 4
+    assert sp.phi.shape == (d1["samples"]["train"], 16)
+    assert sp.v.shape[1] == 4
     # no temporary folder left behind
     assert sorted(p.name for p in out.parent.iterdir()) == ["ds"]
 
@@ -159,7 +169,9 @@ def test_same_inputs_same_splits_and_block_no_leak(tmp_path, folders):
         assert (gaps >= 2 * NS).all()
     counts = a["envs"]["d1"]["samples"]
     total = sum(counts.values())
-    assert counts["val"] > 0 and counts["test"] > 0 and 0.6 < counts["train"] / total < 0.95
+    assert counts["val"] > 0
+    assert counts["test"] > 0
+    assert 0.6 < counts["train"] / total < 0.95
 
 
 def test_random_mode_and_seed(tmp_path, folders):
@@ -168,7 +180,8 @@ def test_random_mode_and_seed(tmp_path, folders):
     card = build_dataset(tmp_path / "r", folders, cfg)
     c = card["envs"]["d2"]["samples"]
     n = sum(c.values())
-    assert abs(c["train"] - 0.8 * n) <= 1 and abs(c["val"] - 0.1 * n) <= 1
+    assert abs(c["train"] - 0.8 * n) <= 1
+    assert abs(c["val"] - 0.1 * n) <= 1
     s0 = random_split(1000, cfg.dataset, "d1").split
     np.testing.assert_array_equal(s0, random_split(1000, cfg.dataset, "d1").split)
     cfg.dataset.seed = 1
@@ -192,7 +205,8 @@ def test_existing_dataset_refused_then_overwritten(tmp_path, folders):
     with pytest.raises(DatasetError, match=r"ds: dataset exists; pass --overwrite"):
         build_dataset(out, folders, cfg)
     card = build_dataset(out, {"d9": folders["d2"]}, cfg, overwrite=True)
-    assert list(card["envs"]) == ["d9"] and not (out / "env=d1").exists()
+    assert list(card["envs"]) == ["d9"]
+    assert not (out / "env=d1").exists()
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "x.txt").write_text("x")
     with pytest.raises(DatasetError, match=r"junk: exists and is not a dataset \(no _card.json\)"):
@@ -302,16 +316,21 @@ def test_cli_build_dataset_from_folders(tmp_path, folders):
     pipe = tmp_path / "p.yaml"
     pipe.write_text(yaml.safe_dump(PipelineConfig().to_dict()))
     r = CliRunner().invoke(data_app, ["build-dataset", "--out", str(out), f"d1={folders['d2'][0]}"])
-    assert r.exit_code == 1 and "but --pipeline gives" in r.output  # default pipeline: sim
+    assert r.exit_code == 1
+    assert "but --pipeline gives" in r.output
     args = ["build-dataset", "--out", str(out), "-q", "--pipeline", str(pipe),
             "d1=" + ",".join(str(f) for f in folders["d1"]), f"d2={folders['d2'][0]}"]
     r = CliRunner().invoke(data_app, args)
     assert r.exit_code == 0, r.output
-    assert "2 environment(s)" in r.output and (out / "_card.json").exists()
+    assert "2 environment(s)" in r.output
+    assert (out / "_card.json").exists()
     r = CliRunner().invoke(data_app, args)
-    assert r.exit_code == 1 and "error: " in r.output and "pass --overwrite" in r.output
+    assert r.exit_code == 1
+    assert "error: " in r.output
+    assert "pass --overwrite" in r.output
     r = CliRunner().invoke(data_app, ["build-dataset", "--out", str(out), "d1"])
-    assert r.exit_code == 1 and "expected NAME=PATHS" in r.output
+    assert r.exit_code == 1
+    assert "expected NAME=PATHS" in r.output
     envs = tmp_path / "envs.yaml"
     envs.write_text(f"d3: {folders['d2'][0]}\n")
     r = CliRunner().invoke(data_app, ["build-dataset", "--out", str(tmp_path / "y"), "-q",
@@ -336,7 +355,8 @@ def test_end_to_end_simulate_extract_build_read(tmp_path, sim_bags):
     assert list(card["envs"]) == ["d1", "d2"]
     assert card["phi_columns"] == ["phi_fl_geo_trav", "phi_fr_geo_trav", "phi_rl_geo_trav",
                                    "phi_rr_geo_trav"]
-    assert card["backbone"] is None and "features_absent" in card
+    assert card["backbone"] is None
+    assert "features_absent" in card
     assert [b["bag_id"] for b in card["envs"]["d1"]["bags"]] == ["park_01"]
     work = tmp_path / "datasets" / "_extracted" / "sim"
     assert sorted(p.name for p in work.iterdir()) == ["bikepath_01", "park_01"]
@@ -360,4 +380,5 @@ def test_end_to_end_simulate_extract_build_read(tmp_path, sim_bags):
     r = CliRunner().invoke(data_app, ["build-dataset", "--out", str(tmp_path / "x"), "-q",
                                       *geometry_only, "--set", "contacts.window=3",
                                       f"d1={work / 'park_01'}", f"d2={work / 'bikepath_01'}"])
-    assert r.exit_code == 1 and "but --pipeline gives" in r.output
+    assert r.exit_code == 1
+    assert "but --pipeline gives" in r.output

@@ -24,14 +24,18 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_opens_with_the_real_reader(data: Path) -> None:
     ds = open_dataset(data)
-    assert isinstance(ds, Dataset) and ds.envs == ["d1", "d2"]
+    assert isinstance(ds, Dataset)
+    assert ds.envs == ["d1", "d2"]
     card = ds.card
     assert card["format"] == "ctl-dataset"
     assert card["format_version"] == FORMATS["dataset"].current
-    assert card["schema"] == "samples" and card["schema_version"] == schema_version("samples")
-    assert card["pipeline"] == PIPELINE_FILE and (data / PIPELINE_FILE).exists()
+    assert card["schema"] == "samples"
+    assert card["schema_version"] == schema_version("samples")
+    assert card["pipeline"] == PIPELINE_FILE
+    assert (data / PIPELINE_FILE).exists()
     assert ds.v_columns == ["vx", "wz", "v_cmd", "w_cmd"]  # contacts.state_inputs' names
-    assert ds.label_columns == ["xi_x", "xi_z"] and len(ds.phi_columns) == 16
+    assert ds.label_columns == ["xi_x", "xi_z"]
+    assert len(ds.phi_columns) == 16
     assert sorted(p.name for p in data.iterdir()) == [CARD_FILE, PIPELINE_FILE, "env=d1",
                                                       "env=d2"]
     extra = [(c, "float32") for c in ds.phi_columns] + [(c, "float64") for c in ds.v_columns]
@@ -41,7 +45,8 @@ def test_opens_with_the_real_reader(data: Path) -> None:
             t = read_table(part, "samples")  # schema kind and version checked
             conform(t.replace_schema_metadata(None), "samples", extra, where=str(part))
             md = table_metadata(part)
-            assert md["ctl.env"] == env and md["ctl.split"] == split
+            assert md["ctl.env"] == env
+            assert md["ctl.split"] == split
             assert t.num_rows == card["envs"][env]["samples"][split]
             assert load_split(ds, env, split).num_rows == t.num_rows
     assert card["envs"]["d1"]["samples"] == {"train": 240, "val": 30, "test": 30}

@@ -45,20 +45,23 @@ def test_extract_writes_every_product_then_caches(bag: Path, tmp_path: Path) -> 
     for name in ("states.parquet", "gridmaps.parquet", "samples.parquet", "maps.mcap"):
         assert (out / name).exists(), name
     with open_bag(out / "maps.mcap") as dbg:
-        assert "/ctl/map/geo_trav" in dbg.topics and "/ctl/traction" in dbg.topics
+        assert "/ctl/map/geo_trav" in dbg.topics
+        assert "/ctl/traction" in dbg.topics
 
     first = _digests(out)
     r = runner.invoke(data_app, ["extract", str(bag), "--out", str(out), "--stages", GEOMETRY,
                                  "-q", "--set", GEO_ONLY[0]])
     assert r.exit_code == 0, r.output
-    assert "ran nothing" in r.output and "nothing to do" in r.output
+    assert "ran nothing" in r.output
+    assert "nothing to do" in r.output
     assert _digests(out) == first
 
     # a traction-only change redoes traction and what depends on it, not the maps
     r = runner.invoke(data_app, ["extract", str(bag), "--out", str(out), "--stages", GEOMETRY,
                                  "-q", "--set", "traction.r_xi=5", "--set", GEO_ONLY[0]])
     assert r.exit_code == 0, r.output
-    assert "ran traction, contacts" in r.output and "up to date: gridmaps" in r.output
+    assert "ran traction, contacts" in r.output
+    assert "up to date: gridmaps" in r.output
 
 
 def test_same_inputs_same_files(bag: Path, tmp_path: Path) -> None:
@@ -86,12 +89,14 @@ def test_interrupted_run_is_finished_by_a_rerun(bag: Path, tmp_path: Path,
     with pytest.raises(KeyboardInterrupt):
         extract_bag(bag, cfg, out, stages)
     # whole files only: traction and gridmaps are there, no samples, no temporary files
-    assert (out / "states.parquet").exists() and not (out / "samples.parquet").exists()
+    assert (out / "states.parquet").exists()
+    assert not (out / "samples.parquet").exists()
     assert not [p for p in out.iterdir() if p.name.startswith(".")]
     assert not json.loads((out / "manifest.json").read_text())["complete"]
     monkeypatch.undo()
     res = extract_bag(bag, cfg, out, stages)
-    assert res.ran == ["contacts"] and set(res.cached) == {"traction", "gridmaps"}
+    assert res.ran == ["contacts"]
+    assert set(res.cached) == {"traction", "gridmaps"}
     assert _digests(out) == _digests(clean)
 
 
@@ -136,4 +141,5 @@ def test_several_bags_go_to_one_folder_each(bag: Path, tmp_path: Path) -> None:
     assert (out / "park" / "states.parquet").exists()
     assert (out / "copy" / "states.parquet").exists()
     r = runner.invoke(data_app, ["extract", str(bag), str(bag), "--out", str(out), "-q"])
-    assert r.exit_code == 1 and "share the id 'park'" in r.output
+    assert r.exit_code == 1
+    assert "share the id 'park'" in r.output

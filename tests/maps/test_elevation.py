@@ -98,16 +98,17 @@ def test_box_scene_flat_and_box_cells_within_3cm() -> None:
     truth = scene.height(X, Y)
     valid = m.valid()
     margin = 0.3  # keep away from the box edges (cells straddling the wall)
-    box = ((X > scene.x0 + margin) & (X < scene.x1 - margin)
-           & (Y > scene.y0 + margin) & (Y < scene.y1 - margin))
-    near_box = ((X > scene.x0 - margin) & (X < scene.x1 + margin)
-                & (Y > scene.y0 - margin) & (Y < scene.y1 + margin))
+    box = ((scene.x0 + margin < X) & (scene.x1 - margin > X)
+           & (scene.y0 + margin < Y) & (scene.y1 - margin > Y))
+    near_box = ((scene.x0 - margin < X) & (scene.x1 + margin > X)
+                & (scene.y0 - margin < Y) & (scene.y1 + margin > Y))
     base_xy = np.linalg.inv(robot) @ np.stack([X.ravel(), Y.ravel(), 0 * X.ravel(),
                                                1 + 0 * X.ravel()])
     bx, by = base_xy[0].reshape(X.shape), base_xy[1].reshape(X.shape)
     fov = (bx > 1.2) & (bx < 5.0) & (np.abs(by) < 0.5 * bx)
     flat = fov & ~near_box
-    assert valid[box].sum() >= 4 and valid[flat].sum() >= 100
+    assert valid[box].sum() >= 4
+    assert valid[flat].sum() >= 100
     err = np.abs(m.h - truth)
     assert err[box & valid].max() < 0.03
     assert err[flat & valid].max() < 0.03
@@ -228,18 +229,21 @@ def test_rolling_window_keeps_global_cells_and_clears_those_leaving() -> None:
 def test_geo_trav_flat_slope_step() -> None:
     cfg = GeoTravConfig()
     res = 0.25
-    yy, xx = np.mgrid[0:7, 0:7] * res
+    _yy, xx = np.mgrid[0:7, 0:7] * res
     valid = np.ones((7, 7), bool)
     flat = geo_traversability(np.zeros((7, 7)), valid, res, cfg)
     assert np.allclose(flat, 1.0)
-    slope, step, rough = terrain_terms(np.tan(0.3) * xx, valid, res, 3)
-    assert np.allclose(slope[1:-1, 1:-1], 0.3) and np.allclose(rough, 0, atol=1e-12)
+    slope, _step, rough = terrain_terms(np.tan(0.3) * xx, valid, res, 3)
+    assert np.allclose(slope[1:-1, 1:-1], 0.3)
+    assert np.allclose(rough, 0, atol=1e-12)
     gt = geo_traversability(np.tan(0.3) * xx, valid, res, cfg)
     expected = 1 - (0.4 * 0.3 / 0.6 + 0.3 * (2 * res * np.tan(0.3)) / 0.25)
     assert gt[3, 3] == pytest.approx(expected, rel=1e-6)
     steps = np.where(xx >= 3 * res, 0.3, 0.0)
     gs = geo_traversability(steps, valid, res, cfg)
-    assert gs[3, 3] == 0.0 and gs[3, 2] == 0.0 and gs[3, 0] == pytest.approx(1.0)
+    assert gs[3, 3] == 0.0
+    assert gs[3, 2] == 0.0
+    assert gs[3, 0] == pytest.approx(1.0)
     holes = valid.copy()
     holes[3, 3] = False
     assert np.isnan(geo_traversability(np.zeros((7, 7)), holes, res, cfg)[3, 3])
@@ -257,14 +261,17 @@ def test_submap_layers_and_outside_window() -> None:
     m.integrate(np.array([[0.25, 0.25, 0.1]], np.float32), np.eye(4), np.eye(4), 0)
     sub = m.submap(0.0, 0.0, 4, 4)
     assert sub["elevation"][2, 2] == pytest.approx(0.1)
-    assert sub["is_valid"][2, 2] == 1.0 and sub["is_valid"].sum() == 1
-    assert np.isnan(sub["elevation"][0, 0]) and np.isnan(sub["variance"][0, 0])
+    assert sub["is_valid"][2, 2] == 1.0
+    assert sub["is_valid"].sum() == 1
+    assert np.isnan(sub["elevation"][0, 0])
+    assert np.isnan(sub["variance"][0, 0])
     far = m.submap(100.0, 100.0, 4, 4)
-    assert np.isnan(far["elevation"]).all() and (far["is_valid"] == 0).all()
+    assert np.isnan(far["elevation"]).all()
+    assert (far["is_valid"] == 0).all()
 
 
 def test_geo_trav_window_must_be_odd() -> None:
-    with pytest.raises(ConfigError, match="elevation.geo_trav.window"):
+    with pytest.raises(ConfigError, match=r"elevation\.geo_trav\.window"):
         pipeline_from_dict({"elevation": {"geo_trav": {"window": 4}}})
     with pytest.raises(ConfigError, match="weights"):
         pipeline_from_dict({"elevation": {"geo_trav": {"weights": [0, 0, 0]}}})

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pytest
@@ -25,7 +25,8 @@ class FakeExtractor:
     """Latent = the RGB colour / 255 at the pixel (p = 3); counts backbone batches."""
 
     latent_dim = 3
-    metadata = {"backbone": "fake", "random_vit": False, "encoder_hash": "none"}
+    metadata: ClassVar[dict[str, object]] = {"backbone": "fake", "random_vit": False,
+                                             "encoder_hash": "none"}
 
     def __init__(self) -> None:
         self.batches: list[int] = []
@@ -70,9 +71,11 @@ def test_elevation_only_snapshots_have_no_feature_layers(tmp_path: Path) -> None
     res = m.finish()
     assert res.table.num_rows == 3
     assert not [c for c in res.table.column_names if c.startswith("feat_")]
-    assert res.metadata["features"] is None and "visual stage" in res.metadata["features_absent"]
+    assert res.metadata["features"] is None
+    assert "visual stage" in res.metadata["features_absent"]
     assert res.metadata["layers"] == ["elevation", "variance", "is_valid", "geo_trav"]
-    assert res.stats["clouds"] == 3 and res.stats["points_kept"] > 0
+    assert res.stats["clouds"] == 3
+    assert res.stats["points_kept"] > 0
     assert res.table.column("rows")[0].as_py() == 12
     assert res.table.column("center_x").to_pylist() == pytest.approx([0.0, 0.25, 0.5])
     path = write_table(res.table, tmp_path / "gridmaps.parquet", "gridmaps",
@@ -106,7 +109,8 @@ def test_latents_project_into_cells_and_batch() -> None:
     assert s.lookup("feat_0", 1.2, 0.6) == pytest.approx(1.0)  # left of the optical axis
     assert s.lookup("feat_0", 1.2, -0.6) == pytest.approx(0.0)  # right
     assert np.isnan(s.lookup("feat_0", -1.2, 0.0))  # behind the camera: never seen
-    assert res.stats["images_used"] == 3 and res.stats["points_projected"] > 0
+    assert res.stats["images_used"] == 3
+    assert res.stats["points_projected"] > 0
 
 
 @pytest.mark.parametrize("fusion", ["exponential", "mean"])
@@ -162,7 +166,7 @@ def test_image_without_camera_is_an_error() -> None:
 def test_bad_transform_is_an_error() -> None:
     m = TerrainMapper(cfg_with())
     cloud = scene_cloud(np.random.default_rng(6), np.eye(4), stamp=77)
-    with pytest.raises(MessageError, match="stamp 77 ns.*odom_T_base must be a finite 4x4"):
+    with pytest.raises(MessageError, match=r"stamp 77 ns.*odom_T_base must be a finite 4x4"):
         m.add_cloud(cloud, np.eye(3), camera_mount())
 
 
@@ -172,7 +176,8 @@ def test_empty_clouds_are_counted_and_all_empty_is_an_error() -> None:
     m.add_cloud(empty, np.eye(4), np.eye(4))
     m.add_cloud(scene_cloud(np.random.default_rng(7), np.eye(4)), np.eye(4), camera_mount())
     st = m.finish().stats
-    assert st["clouds_empty"] == 1 and st["points_nan"] == 5
+    assert st["clouds_empty"] == 1
+    assert st["points_nan"] == 5
     m2 = TerrainMapper(cfg_with())
     m2.add_cloud(empty, np.eye(4), np.eye(4))
     with pytest.raises(MessageError, match="all 1 point clouds on topic "
@@ -208,8 +213,11 @@ def test_cloud_without_xyz_fields_is_refused() -> None:
 def test_nan_points_dropped_in_decode_and_counted() -> None:
     pts = np.array([[1.0, 0.0, -0.5], [np.nan, 0.0, 0.0], [2.0, np.inf, 0.0], [2.0, 0.1, -0.5]])
     cloud = pointcloud2(_pc2(["x", "y", "z"], pts))
-    assert cloud.n_nonfinite == 2 and len(cloud.xyz) == 2
+    assert cloud.n_nonfinite == 2
+    assert len(cloud.xyz) == 2
     m = TerrainMapper(cfg_with())
     m.add_cloud(cloud, np.eye(4), np.eye(4))
     st = m.finish().stats
-    assert st["points_nan"] == 2 and st["points_in"] == 2 and st["points_kept"] == 2
+    assert st["points_nan"] == 2
+    assert st["points_in"] == 2
+    assert st["points_kept"] == 2

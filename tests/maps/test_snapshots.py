@@ -52,7 +52,9 @@ def test_lookup_outside_is_nan_and_invalid() -> None:
     x = np.array([s.center_x + 0.49, s.center_x + 0.51, s.center_x - 0.5])
     y = np.full(3, s.center_y)
     e = lookup(s, "elevation", x, y)
-    assert np.isfinite(e[0]) and np.isnan(e[1]) and np.isfinite(e[2])
+    assert np.isfinite(e[0])
+    assert np.isnan(e[1])
+    assert np.isfinite(e[2])
     v = lookup(s, "is_valid", x, y)
     np.testing.assert_array_equal(v, [1.0, 0.0, 1.0])
     assert lookup(s, "geo_trav", s.center_x, s.center_y).shape == ()
@@ -74,7 +76,8 @@ def test_table_round_trip_with_feature_columns(tmp_path: Path) -> None:
     assert back.num_rows == 3
     row = back.slice(1, 1)
     s = Snapshot.from_row(row)
-    assert s.center_x == pytest.approx(0.25) and s.rows == 4
+    assert s.center_x == pytest.approx(0.25)
+    assert s.rows == 4
     np.testing.assert_array_equal(s.layers["feat_2"], store.items[1].layers["feat_2"])
     # the same value through every accepted row form
     x, y = s.center_x + 0.1, s.center_y - 0.1
@@ -146,16 +149,19 @@ def test_show_map_cli(tmp_path: Path) -> None:
     png = tmp_path / "m.png"
     res = runner.invoke(data_app, ["show-map", str(d), "--stamp", "102.2", "--out", str(png)])
     assert res.exit_code == 0, res.output
-    assert "snapshot at 102.000 s" in res.output and "robot and wheels" in res.output
+    assert "snapshot at 102.000 s" in res.output
+    assert "robot and wheels" in res.output
     assert png.read_bytes()[:4] == b"\x89PNG"
     res = runner.invoke(data_app, ["show-map", str(d), "--stamp", "+3", "--out", str(png)])
     assert "snapshot at 103.000 s" in res.output
     res = runner.invoke(data_app, ["show-map", str(d), "--stamp", "101000000000", "--out",
                                    str(png), "--pipeline", "sim"])
-    assert res.exit_code == 0 and "snapshot at 101.000 s" in res.output
+    assert res.exit_code == 0
+    assert "snapshot at 101.000 s" in res.output
     d2 = _extraction_dir(tmp_path / "b", with_states=False)
     res = runner.invoke(data_app, ["show-map", str(d2), "--stamp", "100", "--out", str(png)])
-    assert res.exit_code == 0 and "centre only" in res.output
+    assert res.exit_code == 0
+    assert "centre only" in res.output
 
 
 def test_show_map_errors(tmp_path: Path) -> None:
@@ -165,7 +171,9 @@ def test_show_map_errors(tmp_path: Path) -> None:
 
     runner = CliRunner()
     res = runner.invoke(data_app, ["show-map", str(tmp_path), "--stamp", "1"])
-    assert res.exit_code == 1 and "no gridmaps.parquet" in res.output
+    assert res.exit_code == 1
+    assert "no gridmaps.parquet" in res.output
     d = _extraction_dir(tmp_path, with_states=False)
     res = runner.invoke(data_app, ["show-map", str(d), "--stamp", "soon"])
-    assert res.exit_code == 1 and "--stamp 'soon'" in res.output
+    assert res.exit_code == 1
+    assert "--stamp 'soon'" in res.output

@@ -83,7 +83,8 @@ def test_marker_projects_to_where_it_is_drawn(tmp_path, marker, pose, slope, rad
     vv, uu = np.nonzero(red)
     wgt = img[vv, uu, 0] - img[vv, uu, 1]
     cu, cv = np.average(uu, weights=wgt), np.average(vv, weights=wgt)
-    assert abs(cu - u[0]) < 1.0 and abs(cv - v[0]) < 1.0, (cu, cv, u[0], v[0])
+    assert abs(cu - u[0]) < 1.0, (cu, u[0])
+    assert abs(cv - v[0]) < 1.0, (cv, v[0])
 
 
 def test_depth_is_the_optical_z_of_the_surface():
@@ -106,7 +107,8 @@ def test_depth_noise_follows_the_stereo_model():
     noisy = r.render(w_T_cam, np.random.default_rng(1)).points[:, 2]
     sigma = spec.depth_noise_0 + spec.depth_noise_c * clean**2
     zs = (noisy - clean) / sigma
-    assert abs(zs.mean()) < 0.05 and 0.9 < zs.std() < 1.1
+    assert abs(zs.mean()) < 0.05
+    assert 0.9 < zs.std() < 1.1
 
 
 def test_docs_carry_the_traction_law_table():

@@ -26,7 +26,8 @@ def test_writes_a_bag_and_its_truth(tmp_path):
     out = tmp_path / "park.mcap"
     r = _run("--env", "park", "--duration", "1", "--seed", "0", "--out", str(out))
     assert r.exit_code == 0, r.output
-    assert out.exists() and (tmp_path / "park.mcap.truth.npz").exists()
+    assert out.exists()
+    assert (tmp_path / "park.mcap.truth.npz").exists()
     assert "park.mcap" in r.output
     assert not list(tmp_path.glob(".*partial"))
 

@@ -52,7 +52,8 @@ def test_types_rates_and_stamps(bag):
         assert topics[topic].msgtype == msgtype
         stamps = np.array([ns for ns, _ in msgs[topic]])
         if rate is None:
-            assert len(stamps) == 1 and stamps[0] == EPOCH_NS
+            assert len(stamps) == 1
+            assert stamps[0] == EPOCH_NS
             continue
         assert len(stamps) == int(DURATION * rate) + 1
         assert np.all(np.diff(stamps) > 0), topic
@@ -77,7 +78,8 @@ def test_mcap_reader_reads_every_topic(bag):
         assert reader.get_header().profile == "ros2"
         last = 0
         for schema, channel, message in reader.iter_messages(log_time_order=True):
-            assert schema.encoding == "ros2msg" and len(schema.data) > 0
+            assert schema.encoding == "ros2msg"
+            assert len(schema.data) > 0
             assert channel.message_encoding == "cdr"
             assert message.log_time >= last
             last = message.log_time
@@ -123,10 +125,13 @@ def test_cloud_lies_on_the_true_surface_within_the_noise_model(bag):
     frac = []
     for ns, msg in msgs["/camera/depth/color/points"][::10]:
         cloud = pointcloud2(msg)
-        assert cloud.frame_id == CAMERA_FRAME and len(cloud.xyz) > 2000
-        assert cloud.rgb is not None and cloud.rgb.max() > 0
+        assert cloud.frame_id == CAMERA_FRAME
+        assert len(cloud.xyz) > 2000
+        assert cloud.rgb is not None
+        assert cloud.rgb.max() > 0
         z = cloud.xyz[:, 2].astype(np.float64)
-        assert z.min() > 0 and z.max() <= spec.cloud_max_range * 1.5
+        assert z.min() > 0
+        assert z.max() <= spec.cloud_max_range * 1.5
         w_T_c = _pose(poses[ns]) @ base_T_cam
         d = (w_T_c[:3, :3] @ (cloud.xyz / cloud.xyz[:, 2:3]).T).T  # ray per unit optical z
         pw = (w_T_c[:3, :3] @ cloud.xyz.T).T + w_T_c[:3, 3]
@@ -165,7 +170,8 @@ def test_physics_reproduces_the_true_pose(bag):
         th += dt * xi[k, 1] * aw
         err.append((np.hypot(x - xyz[k + 1, 0], y - xyz[k + 1, 1]), abs(th - yaw[k + 1])))
     err = np.array(err)
-    assert err[:, 0].max() < 1e-4 and err[:, 1].max() < 1e-4
+    assert err[:, 0].max() < 1e-4
+    assert err[:, 1].max() < 1e-4
     assert np.hypot(*(xyz[-1, :2] - xyz[0, :2])) > 0.3  # it did move
     # The paper's Eq. 1 at 10 Hz (no lag model) stays within the lag's effect over 1 s windows.
     for s in range(0, len(xi) - 50, 50):

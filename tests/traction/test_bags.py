@@ -78,7 +78,11 @@ def test_real_husky_bag_info_and_missing_command_topic(husky_bag: Path, tmp_path
     ])
     assert res.exit_code == 1
     text = res.output + (res.stderr if res.stderr_bytes is not None else "")
-    assert "error:" in text and "topics.cmd" in text and "'/cmd_vel' is not in the bag" in text
-    assert "--set topics.cmd=" in text and "/husky_velocity_controller/odom" in text
-    assert not (out / "states.parquet").exists() and not (out / "manifest.json").exists()
+    assert "error:" in text
+    assert "topics.cmd" in text
+    assert "'/cmd_vel' is not in the bag" in text
+    assert "--set topics.cmd=" in text
+    assert "/husky_velocity_controller/odom" in text
+    assert not (out / "states.parquet").exists()
+    assert not (out / "manifest.json").exists()
 

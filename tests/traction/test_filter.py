@@ -133,7 +133,8 @@ def test_actuator_lag_model_recovers_traction_of_a_lagging_robot() -> None:
         assert _rmse(d, truth, col) < 0.6 * _rmse(plain, truth, col)
         assert _rmse(d, truth, col) < 0.8 * _rmse(d, truth, f"{col}_filt")  # smoother helps
     ex, ez = segment_errors(d, truth)
-    assert np.max(np.abs(ex)) < 0.03 and np.max(np.abs(ez)) < 0.05
+    assert np.max(np.abs(ex)) < 0.03
+    assert np.max(np.abs(ez)) < 0.05
 
 
 def test_walk_before_motion_keeps_the_smoothed_label_in_step() -> None:
@@ -181,7 +182,8 @@ def test_table_conforms_to_schema_and_round_trips(cfg: PipelineConfig, tmp_path:
     assert res.table.num_rows == res.stats["n_states"] == 100
     write_table(res.table, tmp_path / "states.parquet", "states")
     back = read_table(tmp_path / "states.parquet", "states")
-    assert back.column("stamp").type == "int64" and back.column("segment").type == "int32"
+    assert back.column("stamp").type == "int64"
+    assert back.column("segment").type == "int32"
     assert np.all(np.diff(back.column("stamp").to_numpy()) == NS // 10)
     d = back.to_pandas()
     assert (d.xi_x_var <= d.xi_x_filt_var + 1e-12).all()  # smoothing never adds uncertainty
@@ -198,7 +200,8 @@ def test_deadband_marks_unobservable_and_pulls_towards_one() -> None:
     o[1000:, 0] = o[999, 0]
     res = estimate_traction(on, o, cn, c, _cfg(), "generated").table.to_pandas()
     moving, stopped = res.stamp < 19.9 * NS, res.stamp > 35 * NS
-    assert res.observable_x[moving].all() and not res.observable_x[stopped].any()
+    assert res.observable_x[moving].all()
+    assert not res.observable_x[stopped].any()
     assert not res.observable_z.any()  # w_cmd = 0 throughout
     assert abs(res.xi_x_filt[res.stamp.between(15 * NS, 19.9 * NS)].mean() - 0.6) < 0.02
     assert (res.xi_x_filt[stopped] > 0.97).all()  # pulled home by the pseudo-measurement
@@ -214,8 +217,10 @@ def test_stale_commands_count_as_zero() -> None:
     d = res.table.to_pandas()
     last_cmd = cn[keep][-1]
     fresh = d.stamp <= last_cmd + 0.5 * NS
-    assert not d.cmd_stale[fresh].any() and d.cmd_stale[~fresh].all()
-    assert (d.v_cmd[~fresh] == 0).all() and (d.v_cmd[fresh] == 0.5).all()
+    assert not d.cmd_stale[fresh].any()
+    assert d.cmd_stale[~fresh].all()
+    assert (d.v_cmd[~fresh] == 0).all()
+    assert (d.v_cmd[fresh] == 0.5).all()
     assert not d.observable_x[~fresh].any()
     assert res.stats["cmd_stale"] == int((~fresh).sum())
 
@@ -232,7 +237,8 @@ def test_smoother_off_repeats_the_filter() -> None:
     res = estimate_traction(on, o, cn, c, _cfg(smoother=False), "generated")
     d = res.table.to_pandas()
     assert res.stats["smoothed"] is False
-    assert (d.xi_x == d.xi_x_filt).all() and (d.xi_z_var == d.xi_z_filt_var).all()
+    assert (d.xi_x == d.xi_x_filt).all()
+    assert (d.xi_z_var == d.xi_z_filt_var).all()
 
 
 def test_zero_innovation_rows_only_shrink_the_variance() -> None:
@@ -267,11 +273,13 @@ def test_resampling_interpolates_pose_and_unwraps_yaw() -> None:
     c = np.tile([0.5, 0.2], (len(cn), 1))
     d = estimate_traction(on, odom, cn, c, _cfg(), "generated").table.to_pandas()
     ts = d.stamp.to_numpy() / NS
-    assert ts[0] == pytest.approx(0.013) and np.allclose(np.diff(ts), 0.1)
+    assert ts[0] == pytest.approx(0.013)
+    assert np.allclose(np.diff(ts), 0.1)
     np.testing.assert_allclose(d.x, 0.5 * ts, atol=1e-9)
     np.testing.assert_allclose(d.y, 0.1 * ts ** 2, atol=2e-4)  # linear interp of a parabola
     np.testing.assert_allclose(np.angle(np.exp(1j * (d.yaw - (2.9 + 0.2 * ts)))), 0, atol=1e-9)
-    assert (d.yaw >= -np.pi).all() and (d.yaw < np.pi).all()
+    assert (d.yaw >= -np.pi).all()
+    assert (d.yaw < np.pi).all()
 
 
 def test_parent_frame_twist_is_rotated_into_the_body() -> None:
@@ -319,9 +327,11 @@ def test_gap_splits_into_segments() -> None:
     cut = (on > 8 * NS) & (on < 11 * NS)  # 3 s without odometry
     res = estimate_traction(on[~cut], o[~cut], cn, c, _cfg(), "generated")
     d = res.table.to_pandas()
-    assert res.stats["segments"] == 2 and sorted(d.segment.unique()) == [0, 1]
+    assert res.stats["segments"] == 2
+    assert sorted(d.segment.unique()) == [0, 1]
     (split,) = res.stats["splits"]
-    assert split["stamp"] == on[~cut][on[~cut] >= 11 * NS][0] and split["gap_s"] >= 3.0
+    assert split["stamp"] == on[~cut][on[~cut] >= 11 * NS][0]
+    assert split["gap_s"] >= 3.0
     assert np.all(np.diff(d.stamp) > 0)
     assert d.stamp[d.segment == 1].iloc[0] == split["stamp"]  # the clock restarts there
 
@@ -331,7 +341,8 @@ def test_short_stretches_between_gaps_are_dropped() -> None:
     keep = (on < 5 * NS) | (on > 7 * NS)
     keep[np.flatnonzero(on > 7 * NS)[0] + 3: np.flatnonzero(on > 9 * NS)[0]] = False
     res = estimate_traction(on[keep], o[keep], cn, c, _cfg(), "generated")
-    assert res.stats["segments"] == 2 and res.stats["segments_dropped_short"] == 1
+    assert res.stats["segments"] == 2
+    assert res.stats["segments_dropped_short"] == 1
 
 
 def test_time_going_backwards_is_refused_with_the_stamp() -> None:

@@ -46,29 +46,40 @@ def run(data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_run_layout_and_metrics(run: Path) -> None:
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["seq"] == ["d1", "d2", "d3"] and cfg["train"]["budget"] == "quick"
+    assert cfg["seq"] == ["d1", "d2", "d3"]
+    assert cfg["train"]["budget"] == "quick"
     m = json.loads((run / "metrics.json").read_text())
-    assert set(m) == {"envs", "methods"} and m["envs"] == ["d1", "d2", "d3"]
+    assert set(m) == {"envs", "methods"}
+    assert m["envs"] == ["d1", "d2", "d3"]
     assert set(m["methods"]) == {"proposed", "ngr", "lwf", "wvn", "imost", "cm"}
     s = m["methods"]["proposed"]["seeds"]["0"]
     assert set(s) == {"nll", "fm"}
-    assert s["nll"][1][0] is None and s["nll"][0][2] is not None
-    assert s["fm"][0][0] is None and s["fm"][0][1] is not None and s["fm"][2][2] is None
+    assert s["nll"][1][0] is None
+    assert s["nll"][0][2] is not None
+    assert s["fm"][0][0] is None
+    assert s["fm"][0][1] is not None
+    assert s["fm"][2][2] is None
     stage = run / "proposed" / "seed-0" / "stage-2-d2"
     for f in ("traversability.safetensors", "recall.safetensors", "meta.json",
               "recall_samples.safetensors"):
         assert (stage / f).exists(), f
     meta = json.loads((stage / "meta.json").read_text())
     assert meta["parent"].endswith("stage-1-d1")
-    assert meta["normalised_at"] == "d1" and "fingerprint" in meta["dataset"]
-    assert meta["memory_bytes"]["data"] == 0 and meta["memory_bytes"]["models"] > 0
+    assert meta["normalised_at"] == "d1"
+    assert "fingerprint" in meta["dataset"]
+    assert meta["memory_bytes"]["data"] == 0
+    assert meta["memory_bytes"]["models"] > 0
     assert "pipeline.yaml" in meta["velocity_limits"]["source"]
     cm = json.loads((run / "cm" / "seed-0" / "stage-2-d2" / "meta.json").read_text())
-    assert cm["memory_bytes"]["data"] > 0 and cm["has_memory"]
+    assert cm["memory_bytes"]["data"] > 0
+    assert cm["has_memory"]
     assert not (run / "wvn" / "seed-0" / "stage-2-d2" / "recall.safetensors").exists()
     report = (run / "report.md").read_text()
-    assert "Table II" in report and "Table III" in report and "What this shows" in report
-    assert (run / "nll_heatmap.png").exists() and (run / "recall_pca.png").exists()
+    assert "Table II" in report
+    assert "Table III" in report
+    assert "What this shows" in report
+    assert (run / "nll_heatmap.png").exists()
+    assert (run / "recall_pca.png").exists()
 
 
 def test_resume_is_noop_then_redoes_unfinished_stage(run: Path, data: Path) -> None:
@@ -85,9 +96,11 @@ def test_resume_is_noop_then_redoes_unfinished_stage(run: Path, data: Path) -> N
     assert res.output.count("finished earlier") == 17
     assert json.loads(last.read_text())["test_nll"] == before  # deterministic redo
     res = invoke(*args)
-    assert res.exit_code == 1 and "run exists" in res.output
+    assert res.exit_code == 1
+    assert "run exists" in res.output
     res = invoke(*args[:-2], "--set", "train.method.tau=9", "--resume")
-    assert res.exit_code == 1 and "train.method.tau: 1.5 -> 9" in res.output
+    assert res.exit_code == 1
+    assert "train.method.tau: 1.5 -> 9" in res.output
 
 
 def test_same_seed_same_metrics(run: Path, data: Path) -> None:
@@ -96,7 +109,8 @@ def test_same_seed_same_metrics(run: Path, data: Path) -> None:
     assert res.exit_code == 0, res.output
     a = json.loads((run / "metrics.json").read_text())["methods"]
     b = json.loads((run.parent / "r2" / "metrics.json").read_text())["methods"]
-    assert a["proposed"] == b["proposed"] and a["imost"] == b["imost"]
+    assert a["proposed"] == b["proposed"]
+    assert a["imost"] == b["imost"]
 
 
 def test_from_checkpoint_and_its_refusals(run: Path, data: Path, tmp_path: Path) -> None:
@@ -110,10 +124,12 @@ def test_from_checkpoint_and_its_refusals(run: Path, data: Path, tmp_path: Path)
     m = json.loads((tmp_path / "f" / "metrics.json").read_text())
     assert m["envs"] == ["d1", "d2", "d3"]
     nll = m["methods"]["proposed"]["seeds"]["0"]["nll"]
-    assert nll[0][0] is not None and nll[0][2] is not None  # history from the parent run
+    assert nll[0][0] is not None
+    assert nll[0][2] is not None
     res = invoke("continual", "--data", data, "--seq", "d3", "--from", ck, "--method", "cm",
                  "--out", tmp_path, *TINY)
-    assert res.exit_code == 1 and "method: checkpoint is 'proposed'" in res.output
+    assert res.exit_code == 1
+    assert "method: checkpoint is 'proposed'" in res.output
     other = tmp_path / "other"
     shutil.copytree(data, other)
     card = json.loads((other / "_card.json").read_text())
@@ -121,7 +137,8 @@ def test_from_checkpoint_and_its_refusals(run: Path, data: Path, tmp_path: Path)
     (other / "_card.json").write_text(json.dumps(card))
     res = invoke("continual", "--data", other, "--seq", "d3", "--from", ck, "--out", tmp_path,
                  *TINY)
-    assert res.exit_code == 1 and "phi_columns: checkpoint has 16" in res.output
+    assert res.exit_code == 1
+    assert "phi_columns: checkpoint has 16" in res.output
     assert "data has 15" in res.output
 
 
@@ -142,13 +159,15 @@ def test_evaluate_predict_compare(run: Path, data: Path, tmp_path: Path) -> None
     assert (np.asarray(t.column("s2_ale_x")) > 0).all()
     res = invoke("compare", run, run.parent / "r2")
     assert res.exit_code == 0, res.output
-    assert "proposed" in res.output and "A adapt" in res.output
+    assert "proposed" in res.output
+    assert "A adapt" in res.output
 
 
 def test_bad_input(run: Path, data: Path, tmp_path: Path) -> None:
     res = invoke("continual", "--data", data, "--seq", "d1,d9", "--method", "wvn", "--out",
                  tmp_path, *TINY)
-    assert res.exit_code == 1 and "d9 not in the card (it has: d1, d2, d3)" in res.output
+    assert res.exit_code == 1
+    assert "d9 not in the card (it has: d1, d2, d3)" in res.output
     bad = tmp_path / "bad"
     shutil.copytree(data, bad)
     for f in (bad / "env=d2" / "split=val").glob("*.parquet"):
@@ -157,7 +176,8 @@ def test_bad_input(run: Path, data: Path, tmp_path: Path) -> None:
         load_split(bad, "d2", "val")
     res = invoke("continual", "--data", bad, "--seq", "d1..d2", "--method", "wvn", "--out",
                  tmp_path, "--run-id", "e", *TINY)
-    assert res.exit_code == 1 and "empty split" in res.output
+    assert res.exit_code == 1
+    assert "empty split" in res.output
     f = next((bad / "env=d1" / "split=train").glob("*.parquet"))
     t = pq.read_table(f)
     col = np.asarray(t.column("phi_fl_feat_0")).copy()
@@ -169,10 +189,11 @@ def test_bad_input(run: Path, data: Path, tmp_path: Path) -> None:
     ck = tmp_path / "ck"
     shutil.copytree(run / "wvn" / "seed-0" / "stage-1-d1", ck)
     (ck / "traversability.safetensors").write_bytes(b"\x10\x00garbage" * 8)
-    with pytest.raises(CheckpointError, match="traversability.safetensors: corrupt"):
+    with pytest.raises(CheckpointError, match=r"traversability\.safetensors: corrupt"):
         load_stage(ck)
     res = invoke("evaluate", ck, "--data", data, "--env", "d1")
-    assert res.exit_code == 1 and "corrupt or unreadable safetensors" in res.output
+    assert res.exit_code == 1
+    assert "corrupt or unreadable safetensors" in res.output
 
 
 def test_workers_and_limits_fallback(data: Path, tmp_path: Path) -> None:

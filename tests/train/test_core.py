@@ -126,11 +126,13 @@ def test_config_presets_and_overrides() -> None:
     cfg = build_train_config("paper")
     assert (cfg.t_budget.max_epochs, cfg.t_budget.check_every, cfg.t_budget.patience) == (
         2000, 20, 300)
-    assert cfg.r_budget.patience == 50 and cfg.lr == 1e-3 and cfg.batch_size == 128
+    assert cfg.r_budget.patience == 50
+    assert cfg.lr == 1e-3
+    assert cfg.batch_size == 128
     assert build_train_config("quick", ["train.method.tau=2.0"]).method.tau == 2.0
-    with pytest.raises(ConfigError, match="unknown key 'train.method.nope'"):
+    with pytest.raises(ConfigError, match=r"unknown key 'train\.method\.nope'"):
         build_train_config("quick", ["train.method.nope=1"])
-    with pytest.raises(ConfigError, match="train.lr"):
+    with pytest.raises(ConfigError, match=r"train\.lr"):
         build_train_config("quick", ["train.lr=-1"])
     with pytest.raises(ConfigError, match="unknown budget"):
         build_train_config("slow")

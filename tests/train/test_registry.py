@@ -24,7 +24,7 @@ TINY = ["--budget", "quick", "--set", "train.t_budget.max_epochs=2", "--set",
 SIX = ["proposed", "ngr", "lwf", "wvn", "imost", "cm"]
 
 
-@pytest.fixture()
+@pytest.fixture
 def toys() -> Iterator[tuple[Method, Method]]:
     """Copies of proposed (recall, filter) and cm (memory, upper bound) under new names."""
     recall_toy = dataclasses.replace(method_named("proposed"), name="toyrecall",
@@ -47,7 +47,8 @@ def test_six_methods_and_their_fields() -> None:
     assert [m.name for m in registry.registered() if m.upper_bound] == ["cm"]
     assert method_named("proposed").recall_filter is not None
     assert method_named("ngr").recall_filter is None
-    assert method_named("wvn").extra_loss is None and method_named("wvn").term_kind == "none"
+    assert method_named("wvn").extra_loss is None
+    assert method_named("wvn").term_kind == "none"
 
 
 def test_bad_entries_are_refused() -> None:
@@ -84,12 +85,15 @@ def test_a_registered_method_is_one_entry(toys: tuple[Method, Method], tmp_path:
     assert json.loads((stage / "meta.json").read_text())["recall"]["recall_kept_fraction"] >= 0
     assert (run / "toymem" / "seed-0" / "stage-2-d2" / "memory.safetensors").exists()
     report = (run / "report.md").read_text()
-    assert "| toyrecall |" in report and "| toymem |" in report
+    assert "| toyrecall |" in report
+    assert "| toymem |" in report
     assert "proposed: below tau under T^{i-1}; ngr: all; toyrecall: toy filter" in report
-    assert "Toy memory (toymem) " in report and "Complete memory (cm) " in report
+    assert "Toy memory (toymem) " in report
+    assert "Complete memory (cm) " in report
     free = report.split("methods that keep no data (", 1)[1].split(")", 1)[0]
     assert set(free.split(", ")) == {"proposed", "toyrecall"}
-    assert "(No recall PCA" not in report and (run / "recall_pca.png").exists()
+    assert "(No recall PCA" not in report
+    assert (run / "recall_pca.png").exists()
 
 
 def test_unregistered_method_is_unknown_again(toys: tuple[Method, Method]) -> None:

@@ -22,7 +22,7 @@ TINY = bb.VitArch(hidden=24, layers=2, heads=2, registers=0, pos_grid=4)
 SIZE = (56, 84)
 
 
-@pytest.fixture()
+@pytest.fixture
 def tiny(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(bb.ARCHITECTURES, "random-vit", TINY_REG)
     monkeypatch.setitem(bb.ARCHITECTURES, "dinov2_vits14_reg", TINY_REG)
@@ -49,12 +49,14 @@ def test_random_vit_is_deterministic_and_shaped(tiny: None) -> None:
     imgs = _images(3)
     a = bb.Backbone.from_config(cfg).patch_tokens(imgs)
     b = bb.Backbone.from_config(cfg).patch_tokens(imgs)
-    assert a.shape == (3, 4, 6, 24) and a.dtype == np.float32
+    assert a.shape == (3, 4, 6, 24)
+    assert a.dtype == np.float32
     np.testing.assert_array_equal(a, b)
     c = bb.Backbone.from_config(cfg.model_copy(update={"seed": 1})).patch_tokens(imgs)
     assert np.abs(a - c).max() > 1e-2
     meta = bb.Backbone.from_config(cfg).metadata
-    assert meta["backbone"] == "random-vit" and meta["random_init"] is True
+    assert meta["backbone"] == "random-vit"
+    assert meta["random_init"] is True
 
 
 @pytest.mark.parametrize(("layerscale", "local"), [(bb.RANDOM_LAYERSCALE, True), (1.0, False)])
@@ -97,13 +99,14 @@ def test_weights_path_that_does_not_exist(tmp_path: Path) -> None:
         bb.Backbone.from_config(VisualConfig(weights=str(tmp_path / "nope.pth")))
 
 
-@pytest.mark.parametrize("arch_name,arch", [("dinov2_vits14_reg", TINY_REG),
+@pytest.mark.parametrize(("arch_name", "arch"), [("dinov2_vits14_reg", TINY_REG),
                                             ("dinov2_vits14", TINY)])
 def test_meta_pth_round_trip(tiny: None, tmp_path: Path, arch_name: str, arch: bb.VitArch
                              ) -> None:
     model = _trained_model(arch)
     meta_sd = bb.hf_to_meta(model.state_dict(), arch.layers)
-    assert "blocks.1.attn.qkv.weight" in meta_sd and "blocks.0.ls1.gamma" in meta_sd
+    assert "blocks.1.attn.qkv.weight" in meta_sd
+    assert "blocks.0.ls1.gamma" in meta_sd
     assert meta_sd["blocks.0.attn.qkv.weight"].shape == (3 * arch.hidden, arch.hidden)
     assert ("register_tokens" in meta_sd) == bool(arch.registers)
     assert not any(k.startswith(("encoder.", "embeddings.")) for k in meta_sd)
@@ -111,7 +114,8 @@ def test_meta_pth_round_trip(tiny: None, tmp_path: Path, arch_name: str, arch: b
     torch.save(meta_sd, pth)
     cfg = VisualConfig(backbone=arch_name, weights=str(pth), image_size=SIZE)
     loaded = bb.Backbone.from_config(cfg)
-    assert loaded.metadata["random_init"] is False and loaded.metadata["weights_sha256"]
+    assert loaded.metadata["random_init"] is False
+    assert loaded.metadata["weights_sha256"]
     ref = bb.Backbone(model, arch, cfg, {})
     imgs = _images(2)
     np.testing.assert_array_equal(loaded.patch_tokens(imgs), ref.patch_tokens(imgs))
@@ -193,11 +197,13 @@ def test_feature_extractor_end_to_end(tiny: None, tmp_path: Path) -> None:
     enc.save(tmp_path / "enc", {"backbone": dict(backbone.metadata)})
     fx = FeatureExtractor.from_config(cfg.model_copy(update={"encoder": str(tmp_path / "enc")}))
     assert fx.latent_dim == 3
-    assert fx.metadata["random_init"] is True and fx.metadata["encoder_sha256"]
+    assert fx.metadata["random_init"] is True
+    assert fx.metadata["encoder_sha256"]
     assert fx.metadata["image_size"] == [56, 84]
     imgs = _images(2, (36, 64))
     grids = fx.latent_grids(imgs)
-    assert grids.shape == (2, 4, 6, 3) and grids.dtype == np.float32
+    assert grids.shape == (2, 4, 6, 3)
+    assert grids.dtype == np.float32
     lat = fx.sample(grids[0], np.array([0.0, 63.0]), np.array([0.0, 35.0]), (36, 64))
     np.testing.assert_allclose(lat, grids[0][[0, -1], [0, -1]], atol=1e-6)
     other = cfg.model_copy(update={"encoder": str(tmp_path / "enc"), "seed": 5})

@@ -34,16 +34,19 @@ def test_autoencoder_reduces_mse_and_round_trips(tmp_path: Path) -> None:
     toks = _tokens()
     enc, res = fit_encoder(toks, 3, "ae", seed=1, epochs=15, batch_size=128, lr=3e-3)
     assert res.loss_curve[-1] < 0.5 * res.loss_curve[0]
-    assert res.variance_explained > 0.8 and res.mse < 0.2
+    assert res.variance_explained > 0.8
+    assert res.mse < 0.2
     assert res.n_train + res.n_val == len(toks)
     lat = enc.encode(toks[:10])
-    assert lat.shape == (10, 3) and lat.dtype == np.float32
+    assert lat.shape == (10, 3)
+    assert lat.dtype == np.float32
     enc.save(tmp_path / "e", {"note": "x"})
     files = sorted(p.name for p in (tmp_path / "e").iterdir())
     assert files == ["encoder.json", "encoder.safetensors"]
     again = LatentEncoder.load(tmp_path / "e")
     np.testing.assert_array_equal(again.encode(toks[:10]), lat)
-    assert again.metadata["method"] == "ae" and again.metadata["hidden"] == [60, 40]
+    assert again.metadata["method"] == "ae"
+    assert again.metadata["hidden"] == [60, 40]
     assert len(again.metadata["normalisation"]["mean"]) == 24
     # deterministic given the seed
     enc2, res2 = fit_encoder(toks, 3, "ae", seed=1, epochs=15, batch_size=128, lr=3e-3)
@@ -60,7 +63,8 @@ def test_grid_shaped_tokens_encode() -> None:
 def test_pca_option(tmp_path: Path) -> None:
     toks = _tokens()
     enc, res = fit_encoder(toks, 3, "pca")
-    assert res.loss_curve == [] and res.variance_explained > 0.8
+    assert res.loss_curve == []
+    assert res.variance_explained > 0.8
     comps = enc.components
     assert comps is not None
     np.testing.assert_allclose(comps @ comps.T, np.eye(3), atol=1e-5)
@@ -90,7 +94,8 @@ def test_reservoir_is_bounded_and_uniform() -> None:
     res = TokenReservoir(100, 1, np.random.default_rng(0))
     for s in range(0, 10_000, 64):
         res.add(np.arange(s, min(s + 64, 10_000), dtype=np.float32)[:, None])
-    assert res.seen == 10_000 and res.tokens.shape == (100, 1)
+    assert res.seen == 10_000
+    assert res.tokens.shape == (100, 1)
     assert 3000 < res.tokens.mean() < 7000  # not just the first tokens
 
 
@@ -106,7 +111,7 @@ def _write_image_bag(path: Path, n: int = 12, corrupt: tuple[int, ...] = ()) -> 
             img = np.zeros((36, 64, 3), np.uint8)
             img[:18] = (40, 120, 40)  # two "terrains": grass-like top, gravel-like bottom
             img[18:] = rng.integers(90, 160, (18, 64, 3), dtype=np.uint8)
-            ok, buf = cv2.imencode(".jpg", img)
+            _ok, buf = cv2.imencode(".jpg", img)
             data = np.frombuffer(buf.tobytes() if i not in corrupt else b"notajpeg", np.uint8)
             ns = 1_000_000_000 + i * 100_000_000
             msg = Img(header=Header(stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9),
@@ -134,13 +139,17 @@ def test_cli_train_encoder_on_tiny_bag(tmp_path: Path, monkeypatch: pytest.Monke
     assert "Reconstruction error (held out): normalised MSE" in r.output
     assert "random-vit (random init)" in r.output
     meta = json.loads((out / "encoder.json").read_text())
-    assert meta["backbone"]["backbone"] == "random-vit" and meta["backbone"]["random_init"]
-    assert meta["bags"][0]["images_used"] == 5 and meta["bags"][0]["images_failed"] == 1
-    assert meta["n_tokens"] == 5 * 24 and len(meta["loss_curve"]) == 3
+    assert meta["backbone"]["backbone"] == "random-vit"
+    assert meta["backbone"]["random_init"]
+    assert meta["bags"][0]["images_used"] == 5
+    assert meta["bags"][0]["images_failed"] == 1
+    assert meta["n_tokens"] == 5 * 24
+    assert len(meta["loss_curve"]) == 3
     assert set(meta["reconstruction"]) >= {"mse", "variance_explained"}
     # refuses to overwrite, then replaces with --overwrite (pca), deterministically
     r = runner.invoke(cli.train_app, ["encoder", "--out", str(out), *_set_args(), str(bag)])
-    assert r.exit_code == 1 and "exists; pass --overwrite" in r.output
+    assert r.exit_code == 1
+    assert "exists; pass --overwrite" in r.output
     args = ["encoder", "--out", str(out), "--method", "pca", "--overwrite", *_set_args(),
             str(bag)]
     assert runner.invoke(cli.train_app, args).exit_code == 0
@@ -153,7 +162,8 @@ def test_cli_train_encoder_on_tiny_bag(tmp_path: Path, monkeypatch: pytest.Monke
 
     cfg = load_pipeline("sim", [*SETS, f"visual.encoder={out}"])
     fx = FeatureExtractor.from_config(cfg.visual)
-    assert fx.metadata["encoder_sha256"] == sha and fx.metadata["encoder_method"] == "pca"
+    assert fx.metadata["encoder_sha256"] == sha
+    assert fx.metadata["encoder_method"] == "pca"
 
 
 def test_cli_train_encoder_errors(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -162,13 +172,17 @@ def test_cli_train_encoder_errors(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     bag = _write_image_bag(tmp_path / "bad", n=3, corrupt=(0, 1, 2))
     r = runner.invoke(cli.train_app, ["encoder", "--out", str(tmp_path / "e"), *_set_args(),
                                       str(bag)])
-    assert r.exit_code == 1 and "none of the 2 sampled images decodes" in r.output
+    assert r.exit_code == 1
+    assert "none of the 2 sampled images decodes" in r.output
     r = runner.invoke(cli.train_app, ["encoder", "--out", str(tmp_path / "e"), "--set",
                                       "topics.image=/nope", str(bag)])
-    assert r.exit_code == 1 and "topics.image '/nope' is not in the bag" in r.output
+    assert r.exit_code == 1
+    assert "topics.image '/nope' is not in the bag" in r.output
     r = runner.invoke(cli.train_app, ["encoder", "--out", str(tmp_path / "e"), "--set",
                                       "visual.backbone=dinov2_vits14_reg", str(bag)])
-    assert r.exit_code == 1 and "visual.weights is not set" in r.output
+    assert r.exit_code == 1
+    assert "visual.weights is not set" in r.output
     r = runner.invoke(cli.train_app, ["encoder", "--out", str(tmp_path / "e"), "--method",
                                       "svd", str(bag)])
-    assert r.exit_code == 1 and "--method 'svd': expected ae or pca" in r.output
+    assert r.exit_code == 1
+    assert "--method 'svd': expected ae or pca" in r.output

@@ -18,7 +18,9 @@ def test_probe_separable_classes_and_spatial_split() -> None:
     for k in np.unique(keys[test], axis=0)[:20]:  # a held-out block is wholly held out
         assert test[(keys == k).all(axis=1)].all()
     r = run_probe(lat, cls, test)
-    assert r.classes == [0, 1, 5, 6] and r.accuracy > 0.95 and r.majority_baseline < 0.5
+    assert r.classes == [0, 1, 5, 6]
+    assert r.accuracy > 0.95
+    assert r.majority_baseline < 0.5
     assert 0.15 < r.n_test / len(cls) < 0.45
 
 
