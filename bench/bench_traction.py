@@ -8,7 +8,7 @@ traction stage on its ``/odom`` and ``/cmd_vel`` with the ``sim`` pipeline, scor
 ``/sim/traction`` (geometry_msgs/Vector3Stamped, x = xi_x, y = xi_z) at each state stamp, over
 states with |v_cmd| >= 0.2 (xi_x) and |w_cmd| >= 0.1 (xi_z). Reported: RMSE of the smoothed
 label and of the filter, and how much the smoother gains; also the released code's defaults
-(SPEC section 1) for comparison.
+(method.md section 1) for comparison.
 
 Speed: ``estimate_traction`` on a 10-minute generated recording (50 Hz odometry, 10 Hz
 commands -> 6000 filter steps), best of 5, one core; split into EKF and smoother; also filterpy's

@@ -95,7 +95,7 @@ class OdometryConfig(_Section):
 
 
 class TractionConfig(_Section):
-    """Traction EKF + RTS smoother (SPEC section 1)."""
+    """Traction EKF + RTS smoother (method.md section 1)."""
 
     rate_hz: float = Field(10.0, gt=0, description="Filter clock, Hz (dt = 1 / rate_hz).")
     p0: list[float] = Field(
@@ -171,7 +171,7 @@ class GeoTravConfig(_Section):
 
 
 class ElevationConfig(_Section):
-    """Elevation grid map (SPEC section 2)."""
+    """Elevation grid map (method.md section 2)."""
 
     resolution: float = Field(0.25, gt=0, description="Cell size, m.")
     size: float = Field(20.0, gt=0, description="Side of the rolling window, m.")
@@ -213,7 +213,7 @@ class EncoderTrainingConfig(_Section):
 
 
 class VisualConfig(_Section):
-    """DINOv2 features compressed to a few latent dimensions (SPEC section 2)."""
+    """DINOv2 features compressed to a few latent dimensions (method.md section 2)."""
 
     backbone: Literal["dinov2_vits14", "dinov2_vits14_reg", "random-vit"] = Field(
         "dinov2_vits14_reg", description="Backbone; random-vit = seeded random init, for tests."
@@ -251,7 +251,7 @@ class SnapshotConfig(_Section):
 
 
 class ContactConfig(_Section):
-    """Wheel-contact samples (SPEC section 3)."""
+    """Wheel-contact samples (method.md section 3)."""
 
     layers: list[str] = Field(
         ["geo_trav", "feat_0", "feat_1", "feat_2"], description="Layers read at each wheel."

@@ -1,4 +1,4 @@
-"""Wheel-contact samples (SPEC section 3): states x grid-map snapshots -> ``samples`` table.
+"""Wheel-contact samples (method.md section 3): states x grid-map snapshots -> ``samples`` table.
 
 Each sample pairs one traction state (time ``t``: pose, velocity, label ``xi``) with one stored
 snapshot (time ``s``) and reads every configured layer (``contacts.layers``) in the snapshot's

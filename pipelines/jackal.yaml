@@ -30,7 +30,7 @@ visual:
   encoder: null        # set to a folder written by `ctl-train encoder`
 
 traction:
-  # The released code's values (SPEC section 1), tuned by its authors on this robot. Set the
+  # The released code's values (method.md section 1), tuned by its authors on this robot. Set the
   # actuator lag of your robot if you know it (time constant of the speed / yaw-rate response to
   # a step command, s): without it, acceleration phases are labelled as slip.
   rate_hz: 10.0

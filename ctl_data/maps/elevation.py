@@ -1,4 +1,5 @@
-"""Rolling elevation map from point clouds (SPEC section 2, after MEM / elevation_mapping_cupy).
+"""Rolling elevation map from point clouds (method.md section 2; after MEM,
+elevation_mapping_cupy).
 
 Frames and filters
     A cloud arrives in its sensor frame. Points closer than ``min_range`` or farther than

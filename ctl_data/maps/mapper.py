@@ -1,4 +1,5 @@
-"""The terrain mapper: elevation map + visual latents per cell -> 2 Hz snapshots (SPEC section 2).
+"""The terrain mapper: elevation map + visual latents per cell -> 2 Hz snapshots
+(method.md section 2).
 
 It makes the gridmaps product. The orchestrator (:mod:`ctl_data.extract`) feeds clouds in time
 order with their poses, calls :meth:`TerrainMapper.snapshot` at the snapshot times and

@@ -1,4 +1,4 @@
-"""Local terrain snapshots (SPEC section 2): square submaps of every map layer, stored at 2 Hz.
+"""Local terrain snapshots (method.md section 2): square submaps of every map layer, stored at 2 Hz.
 
 Layout of one snapshot (one row of ``gridmaps.parquet``, schema ``schemas/gridmaps.json``)
     ``rows = cols = round(snapshots.size / elevation.resolution)`` (3.0 m / 0.25 m = 12). Each

@@ -1,4 +1,4 @@
-"""Traction labels (SPEC section 1): odometry + commands -> EKF + RTS smoother -> states table.
+"""Traction labels (method.md section 1): odometry + commands -> EKF + RTS smoother -> states table.
 
 :func:`estimate_traction` is a pure function over the arrays the orchestrator decoded from a bag
 (``ctl_data.extract``); it never opens a bag. Its table conforms to ``schemas/states.json``.

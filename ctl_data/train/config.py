@@ -1,6 +1,6 @@
 """Typed training config of the continual trainer, with named budget presets.
 
-``TrainConfig`` holds every number of SPEC sections 4-7 (architecture, loss weights, optimiser,
+``TrainConfig`` holds every number of method.md sections 4-7 (architecture, loss weights, optimiser,
 early stopping). A budget is a preset of the epoch/early-stopping fields: ``paper`` is the released
 code's schedule, ``quick`` is a small one for CI and the demo. Both are plain config: the code path
 is the same. Any field can be overridden with ``--set train.dotted.key=value``.
@@ -32,7 +32,7 @@ HiddenWidths = Annotated[list[int], AfterValidator(_positive_widths)]
 
 
 class EnsembleConfig(_Section):
-    """Probabilistic ensemble T (SPEC 4)."""
+    """Probabilistic ensemble T (method.md section 4)."""
 
     members: int = Field(5, ge=1, description="Ensemble size M.")
     hidden: HiddenWidths = Field([16, 32, 32, 16], description="Hidden layer widths.")
@@ -41,7 +41,7 @@ class EnsembleConfig(_Section):
 
 
 class RecallConfig(_Section):
-    """Conditional VAE recall model R (SPEC 5)."""
+    """Conditional VAE recall model R (method.md section 5)."""
 
     hidden: HiddenWidths = Field([24, 48, 48, 24],
                                  description="Hidden widths of encoder and decoder.")
@@ -72,7 +72,7 @@ class BudgetConfig(_Section):
 
 
 class MethodConfig(_Section):
-    """Weights and thresholds of the continual update (SPEC 6)."""
+    """Weights and thresholds of the continual update (method.md section 6)."""
 
     lam: float = Field(0.3, ge=0, description="lambda: weight of adaptation/replay/distillation.")
     tau: float = Field(1.5, gt=0, description="Recall filter: keep max_out(s2_ale + s2_epi) < tau "

@@ -1,4 +1,4 @@
-"""Probabilistic ensemble T (SPEC 4): M Gaussian MLPs as one vectorised module.
+"""Probabilistic ensemble T (method.md section 4): M Gaussian MLPs as one vectorised module.
 
 Every weight has a leading member axis M and a layer is one ``torch.baddbmm`` over all members, so
 one forward/backward/Adam step trains all M members. Because the loss is the *sum* of the member
@@ -140,7 +140,7 @@ def kl_per_member(mu_p: Tensor, s2_p: Tensor, mu_q: Tensor, s2_q: Tensor) -> Ten
 def symmetrised_kl(mu_p: Tensor, s2_p: Tensor, mu_q: Tensor, s2_q: Tensor) -> Tensor:
     """0.5 KL(p||q) + 0.5 KL(q||p), summed over outputs, mean over samples.
 
-    The paper calls this term Jensen-Shannon; it is the symmetrised KL (SPEC 6)."""
+    The paper calls this term Jensen-Shannon; it is the symmetrised KL (method.md section 6)."""
     return 0.5 * (kl_per_member(mu_p, s2_p, mu_q, s2_q) + kl_per_member(mu_q, s2_q, mu_p, s2_p))
 
 
@@ -165,7 +165,7 @@ def ensemble_moments(mu_m: Tensor, s2_m: Tensor) -> Moments:
 
 
 def ensemble_nll(mom: Moments, y: Tensor) -> Tensor:
-    """Ensemble NLL with s2 = s2_ale + s2_epi, mean over samples and outputs (SPEC 7)."""
+    """Ensemble NLL, s2 = s2_ale + s2_epi, mean over samples and outputs (method.md section 7)."""
     return gaussian_nll(mom.mu, mom.s2, y)
 
 

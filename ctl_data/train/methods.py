@@ -1,4 +1,4 @@
-"""How one stage of the continual update trains, shared by every method (SPEC 6).
+"""How one stage of the continual update trains, shared by every method (method.md section 6).
 
 Every method trains T^i from T^{i-1} on d^i with the member NLL plus lambda times the method's
 extra term, and carries its memory into the next stage; the methods themselves (which term,

@@ -1,4 +1,4 @@
-"""Continual-learning metrics (SPEC 7): the NLL matrix n_{k,j} and forgetting f_{k,j}.
+"""Continual-learning metrics (method.md section 7): the NLL matrix n_{k,j} and forgetting f_{k,j}.
 
 ``nll[k][j]`` = n_{k,j}: ensemble NLL (s2 = s2_ale + s2_epi, mean over samples and both outputs)
 on the test split of d^k after stage j, in the z-scored target space fixed at stage 1; null for

@@ -1,4 +1,5 @@
-"""Generative recall model R (SPEC 5): a conditional VAE over terrain features given velocity.
+"""Generative recall model R (method.md section 5): a conditional VAE over terrain features
+given velocity.
 
 Encoder q(z | phi, v), decoder p(phi | v, z). Recall: sample v^r (uniform in the robot's velocity
 limits, the paper; or the current batch's v repeated ``num_recall`` times, the released code),

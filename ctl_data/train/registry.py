@@ -1,4 +1,5 @@
-"""The continual methods, one entry each: the proposed update and the five baselines (SPEC 6).
+"""The continual methods, one entry each: the proposed update and the five baselines
+(method.md section 6).
 
 Everything that differs between methods is a field of :class:`Method`: the extra loss term of
 T^i's update, the memory carried between stages, whether a recall model R is trained and which

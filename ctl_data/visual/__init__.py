@@ -1,4 +1,4 @@
-"""Visual latent features (SPEC section 2): DINOv2 patch tokens compressed to p latents.
+"""Visual latent features (method.md section 2): DINOv2 patch tokens compressed to p latents.
 
 - :mod:`~ctl_data.visual.backbone`: the ViT-S/14 backbone from local weights (or random-vit).
 - :mod:`~ctl_data.visual.encoder`: the 384 -> p autoencoder / PCA, safetensors + JSON on disk.

@@ -1,4 +1,4 @@
-"""Latent encoder: dense patch tokens (D = 384) -> p latent dimensions (SPEC section 2).
+"""Latent encoder: dense patch tokens (D = 384) -> p latent dimensions (method.md section 2).
 
 Two methods, as in the released code:
 

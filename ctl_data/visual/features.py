@@ -1,4 +1,4 @@
-"""Per-image latent grids and per-pixel latents: backbone + frozen encoder (SPEC section 2).
+"""Per-image latent grids and per-pixel latents: backbone + frozen encoder (method.md section 2).
 
 The mapping stage codes against :class:`FeatureExtractor`: ``latent_grids`` turns RGB images
 into patch-grid latents ``(B, Hp, Wp, p)`` and ``sample`` reads them bilinearly at pixels of

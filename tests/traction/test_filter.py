@@ -1,4 +1,4 @@
-"""Traction stage: EKF + RTS smoother on generated odometry and commands (SPEC section 1)."""
+"""Traction stage: EKF + RTS smoother on generated odometry and commands (method.md section 1)."""
 
 from __future__ import annotations
 

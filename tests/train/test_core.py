@@ -1,4 +1,4 @@
-"""Closed-form and reference checks of the trainer's maths (SPEC 4-7)."""
+"""Closed-form and reference checks of the trainer's maths (method.md sections 4-7)."""
 
 from __future__ import annotations
 
