@@ -22,6 +22,7 @@ from typing import Any, TypedDict
 import torch
 
 from ctl_data import __version__, logs
+from ctl_data.datasets import Dataset, open_dataset
 from ctl_data.errors import CheckpointError, ConfigError
 from ctl_data.train.checkpoints import (
     StageCheckpoint,
@@ -34,7 +35,7 @@ from ctl_data.train.checkpoints import (
     stage_dir,
 )
 from ctl_data.train.config import TrainConfig, architecture_of, train_config_from_dict
-from ctl_data.train.data import Card, Split, env_fingerprint, load_card, load_split, velocity_limits
+from ctl_data.train.data import Split, env_fingerprint, load_split, velocity_limits
 from ctl_data.train.ensemble import Normaliser
 from ctl_data.train.methods import (
     Previous,
@@ -100,7 +101,7 @@ def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
     return [] if old == new else [f"{prefix.rstrip('.')}: {old!r} -> {new!r}"]
 
 
-def _check_from(parent: StageCheckpoint, card: Card, methods: list[str] | None,
+def _check_from(parent: StageCheckpoint, card: Dataset, methods: list[str] | None,
                 cfg: TrainConfig) -> list[str]:
     problems = []
     pm = parent.meta["method"]
@@ -134,7 +135,7 @@ class Job:
     plan: RunPlan
 
 
-def _run_plan(req: RunRequest, card: Card) -> RunPlan:
+def _run_plan(req: RunRequest, card: Dataset) -> RunPlan:
     """The run's full config (config.json)."""
     assert req.methods is not None or req.from_ckpt is not None
     plan: RunPlan = {
@@ -158,7 +159,7 @@ def _run_plan(req: RunRequest, card: Card) -> RunPlan:
 
 def run_continual(req: RunRequest) -> Path:
     """Run (or resume) the continual sequence for every method and seed; return the run dir."""
-    card = load_card(req.data_dir)
+    card = open_dataset(req.data_dir)
     card.check_envs(req.seq)
     if req.methods is None and req.from_ckpt is None:
         raise ConfigError("--method is required (unless continuing with --from)")
@@ -222,7 +223,7 @@ def run_job(job: Job) -> None:
     cfg = train_config_from_dict(plan["train"])
     torch.set_num_threads(cfg.threads)
     data_dir, run_dir = Path(plan["data"]), job.run_dir
-    card = load_card(data_dir)
+    card = open_dataset(data_dir)
     method, seed = job.method, job.seed
     prev = load_stage(plan["from"]) if plan["from"] else None
     envs = list(plan["prior_envs"])
@@ -244,7 +245,7 @@ def _seed(seed: int, index: int) -> None:
     torch.manual_seed(seed * 100_003 + index)
 
 
-def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: Path, card: Card,
+def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: Path, card: Dataset,
                 cfg: TrainConfig, method: str | Method, seed: int, prev: StageCheckpoint | None,
                 cache: dict[str, Split], tag: str = "") -> dict[str, Any]:
     """Train T^i (and R^i) of one stage, evaluate on every test split seen, write the checkpoint.

@@ -22,10 +22,6 @@ from ctl_data.datasets.read import load_split as load_split_table
 from ctl_data.errors import ConfigError, DatasetError
 from ctl_data.layout import PIPELINE_FILE, STATE_INPUT_LIMITS, partition_dir
 
-#: The trainer's names for an opened dataset (continual.py, report.py use them).
-Card = Dataset
-load_card = open_dataset
-
 
 @dataclass
 class Split:

@@ -20,9 +20,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from ctl_data.atomic import atomic_write_text
+from ctl_data.datasets import open_dataset
 from ctl_data.errors import CtlError
 from ctl_data.train.checkpoints import SAMPLES_FILE, load_tensors, read_meta, stage_dir
-from ctl_data.train.data import load_card, load_split
+from ctl_data.train.data import load_split
 from ctl_data.train.metrics import mean_std
 from ctl_data.train.registry import Method, lookup, registered
 
@@ -153,9 +155,7 @@ def write_report(run_dir: str | Path) -> Path:
     pca_note = _pca_figure(run_dir / "recall_pca.png", run_dir, cfg, seeds)
     md += [pca_note, ""]
     out = run_dir / "report.md"
-    tmp = out.with_name("report.md.tmp")
-    tmp.write_text("\n".join(md) + "\n")
-    tmp.replace(out)
+    atomic_write_text(out, "\n".join(md) + "\n")
     return out
 
 
@@ -202,7 +202,7 @@ def _pca_figure(path: Path, run_dir: Path, cfg: dict[str, Any], seeds: list[str]
     if not which or not seeds:
         return f"(No recall PCA: {_neither([x.name for x in _recall_methods()])}.)"
     try:
-        card = load_card(cfg["data"])
+        card = open_dataset(cfg["data"])
         real = {e: load_split(cfg["data"], e, "test", card).phi for e in cfg["seq"]
                 if e in card.envs}
     except CtlError as err:
