@@ -50,6 +50,26 @@ class SimBags:
                                      topics)
         return self._made[key]
 
+    def without(self, bag: Path, *topics: str) -> Path:
+        """``bag`` less ``topics`` (a robot without that sensor), written once per session
+        beside the others, message bytes copied as they are."""
+        from mcap.reader import make_reader
+
+        from ctl_data.bags.writer import McapBagWriter
+
+        name = "-".join(t.strip("/").replace("/", "_") for t in sorted(topics))
+        out = self.root / f"{bag.parent.name}-without-{name}" / bag.name
+        if not out.exists():
+            dropped = set(topics)
+            with open(bag, "rb") as fh, McapBagWriter(out, compression="lz4") as w:
+                for schema, channel, msg in make_reader(fh).iter_messages(log_time_order=True):
+                    if channel.topic in dropped or schema is None:
+                        continue
+                    w.add_topic(channel.topic, schema.name,
+                                latched="offered_qos_profiles" in channel.metadata)
+                    w.write_raw(channel.topic, msg.log_time, msg.data)
+        return out
+
 
 @pytest.fixture(scope="session")
 def sim_bags(tmp_path_factory: pytest.TempPathFactory) -> SimBags:

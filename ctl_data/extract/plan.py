@@ -1,5 +1,11 @@
 """Which products to make for one bag: the ``--stages`` selection, closed over dependencies,
-checked against the bag's topics before any work starts."""
+checked against the bag's topics before any work starts.
+
+Nothing here names a product or a topic: what each product reads and when a missing topic
+skips it are declared in :data:`~ctl_data.extract.products.PRODUCTS`. Odometry and commands
+are always required; point clouds and the camera are optional (a missing one skips what needs
+it, with the reason in the manifest) unless ``--stages`` was given: then what it selects must
+have its topics."""
 
 from __future__ import annotations
 
@@ -7,10 +13,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from ctl_data.bags import Bag
-from ctl_data.bags import decode as dec
 from ctl_data.config import PipelineConfig
-from ctl_data.errors import ConfigError, StageError
-from ctl_data.extract.products import BY_NAME, PRODUCTS, STAGES
+from ctl_data.errors import ConfigError
+from ctl_data.extract.products import BY_NAME, PRODUCTS, STAGES, TopicNeed
 
 
 @dataclass
@@ -55,50 +60,48 @@ def _wanted(requested: list[str] | None) -> tuple[list[str], set[str]]:
     return [p.name for p in PRODUCTS if p.name in names], stages
 
 
+def _unmet(cfg: PipelineConfig, bag: Bag, needs: tuple[TopicNeed, ...],
+           explicit: bool) -> str | None:
+    """The skip reason when a skippable topic of ``needs`` is missing (never with ``explicit``:
+    --stages asked for it); otherwise every topic is required, in order, and None returned."""
+    if not explicit:
+        for need in needs:
+            if need.skip is not None and (why := need.absent(cfg, bag)) is not None:
+                return need.skip.format(why=why)
+    for need in needs:
+        bag.require(need.topic(cfg), need.key, need.types)
+    return None
+
+
 def plan_stages(cfg: PipelineConfig, bag: Bag, requested: list[str] | None) -> Plan:
-    """Decide the products, checking every input topic before any work starts."""
+    """Decide the products, checking every input topic before any work starts.
+
+    Walks :data:`~ctl_data.extract.products.PRODUCTS` in order: a product whose dependency is
+    skipped is skipped for the same reason; else its topics are checked (:func:`_unmet`), then
+    those of each optional stage that was asked for. The products' checks run on the result."""
     explicit = requested is not None
     names, want = _wanted(requested)
     plan = Plan()
-    # odometry is needed by every stage (traction labels; poses for the maps)
-    bag.require(cfg.topics.odom, "topics.odom", dec.ODOM_TYPES)
-    topics = bag.topics
-    if "traction" in names:
-        bag.require(cfg.topics.cmd, "topics.cmd", dec.TWIST_TYPES)
-        plan.products.append("traction")
-        plan.stages.add("traction")
-    if "gridmaps" in names:
-        cloud = cfg.topics.cloud
-        if explicit or (cloud is not None and cloud in topics):
-            bag.require(cloud, "topics.cloud", dec.CLOUD_TYPES)
-            plan.products.append("gridmaps")
-            plan.stages |= {"elevation", "snapshots"}
-        else:
-            why = "topics.cloud is not set" if cloud is None else f"no topic {cloud} in the bag"
-            for s in ("elevation", "visual", "snapshots", "contacts"):
-                plan.skipped[s] = f"{why} (point clouds are needed for the gridmaps)"
-    if "gridmaps" in plan and "visual" in want:
-        image, info = cfg.topics.image, cfg.topics.camera_info
-        have = image is not None and image in topics and info is not None and info in topics
-        if (explicit and "visual" in (requested or [])) or have:
-            bag.require(image, "topics.image", dec.IMAGE_TYPES)
-            bag.require(info, "topics.camera_info", dec.CAMERA_INFO_TYPES)
-            plan.stages.add("visual")
-        else:
-            missing = image if image is None or image not in topics else info
-            key = "topics.image" if missing == image else "topics.camera_info"
-            plan.skipped["visual"] = (
-                f"{key} is not set" if missing is None else f"no topic {missing} in the bag"
-            ) + ": feature layers are absent"
-    contacts = BY_NAME["contacts"]
-    if "contacts" in names and all(d in plan for d in contacts.depends_on):
-        plan.products.append("contacts")
-        plan.stages.add("contacts")
-    feats = [layer for layer in cfg.contacts.layers if layer.startswith("feat_")]
-    if "contacts" in plan and feats and "visual" not in plan.stages:
-        why = plan.skipped.get("visual", "the visual stage is not selected")
-        raise StageError(
-            f"{bag.path}: contacts.layers has {', '.join(feats)} but {why}; add the visual "
-            "stage, or read geometry only: --set 'contacts.layers=[geo_trav]'"
-        )
+    why_not: dict[str, str] = {}  # skipped product -> why
+    for p in PRODUCTS:
+        if p.name not in names:
+            continue
+        lost = [d for d in p.depends_on if d not in plan]
+        why = why_not[lost[0]] if lost else _unmet(cfg, bag, p.needs, explicit)
+        if why is not None:
+            why_not[p.name] = why
+            plan.skipped.update(dict.fromkeys(p.stages, why))
+            continue
+        plan.products.append(p.name)
+        plan.stages |= set(p.stages) - set(p.optional_stages)
+        for opt in p.optional:
+            if opt.name in want:
+                why = _unmet(cfg, bag, opt.needs, explicit)
+                if why is None:
+                    plan.stages.add(opt.name)
+                else:
+                    plan.skipped[opt.name] = why
+    for p in PRODUCTS:
+        if p.check is not None and p.name in plan:
+            p.check(p.view(cfg, plan.stages), plan, bag)
     return plan

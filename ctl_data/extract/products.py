@@ -5,9 +5,19 @@ frozen dataclass of config sections it is handed (:attr:`Product.sections`: its 
 the sections, so a stage cannot read any other one), the products it depends on, and the
 function that runs it. Everything else derives from :data:`PRODUCTS`: ``STAGES``, ``FILES``,
 the plan, the cache keys and the ``pipeline_hash`` stamped into each table
-(:mod:`ctl_data.extract.cache` hashes exactly the view the stage was handed). A product made
-from other products' files is one more entry here; one that reads the bag also needs the bag
-pass (:mod:`ctl_data.extract.bag_pass`) to feed it.
+(:mod:`ctl_data.extract.cache` hashes exactly the view the stage was handed).
+
+Inputs are declared too, and planning (:mod:`ctl_data.extract.plan`) only walks them:
+:attr:`Product.needs` are the bag topics a product reads (:class:`TopicNeed`: the config key,
+the accepted message types, and whether a missing topic skips the product, with the reason the
+manifest records, or is always an error); :attr:`Product.optional` the stages made only where
+their own topics are there (``visual``); :attr:`Product.check` a rule on the finished plan
+(contacts on feature layers need the visual stage).
+
+A product made from other products' files is one more entry here. One that reads the bag also
+declares its topics in ``needs``, and the bag pass must feed it: :class:`~ctl_data.extract.
+bag_pass.BagPass` reads its topics and collects or forwards their messages, and ``_bag_pass``
+in :mod:`ctl_data.extract.run` builds that pass from the planned products' views.
 """
 
 from __future__ import annotations
@@ -20,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
 
+from ctl_data.bags import decode as dec
 from ctl_data.config import (
     ContactConfig,
     ElevationConfig,
@@ -33,10 +44,13 @@ from ctl_data.config import (
     Transform,
     VisualConfig,
 )
+from ctl_data.errors import StageError
 from ctl_data.tables import read_table
 
 if TYPE_CHECKING:
+    from ctl_data.bags import Bag
     from ctl_data.extract.bag_pass import BagPass
+    from ctl_data.extract.plan import Plan
     from ctl_data.maps.mapper import TerrainMapper
 
 # Field metadata of a section view: settings left out of the hash (resource knobs that do not
@@ -110,6 +124,39 @@ class StageOutput:
 
 
 @dataclass(frozen=True)
+class TopicNeed:
+    """A bag topic a product (or an optional stage) reads."""
+
+    key: str  # the config key naming the topic, e.g. "topics.cloud": errors name it for --set
+    types: tuple[str, ...]  # the message types accepted (ctl_data.bags.decode)
+    # None: a missing topic is an error. Otherwise the manifest's reason when a missing topic
+    # skips the product (or stage), "{why}" standing for "topics.x is not set" / "no topic ...";
+    # with --stages given the topic is required all the same (what was selected was asked for).
+    skip: str | None = None
+
+    def topic(self, cfg: PipelineConfig) -> str | None:
+        value: object = cfg
+        for part in self.key.split("."):
+            value = getattr(value, part)
+        return value if isinstance(value, str) else None
+
+    def absent(self, cfg: PipelineConfig, bag: Bag) -> str | None:
+        """Why the topic cannot be read from ``bag`` (None if it is there, of whatever type)."""
+        topic = self.topic(cfg)
+        if topic is None:
+            return f"{self.key} is not set"
+        return None if topic in bag.topics else f"no topic {topic} in the bag"
+
+
+@dataclass(frozen=True)
+class OptionalStage:
+    """A stage of a product made only where its own topics are there (else skipped)."""
+
+    name: str
+    needs: tuple[TopicNeed, ...]
+
+
+@dataclass(frozen=True)
 class Product:
     """One entry of the table (see the module doc)."""
 
@@ -121,7 +168,18 @@ class Product:
     depends_on: tuple[str, ...]
     run: Callable[[Any, StageContext], StageOutput]
     reads_bag: bool = False  # fed by the single pass over the bag
-    optional_stages: tuple[str, ...] = ()  # of ``stages``: made without them when unavailable
+    needs: tuple[TopicNeed, ...] = ()  # bag topics, checked in this order
+    optional: tuple[OptionalStage, ...] = ()  # of ``stages``: made without them when unavailable
+    # a rule on the finished plan, given this product's view; raises to refuse the plan
+    check: Callable[[Any, Plan, Bag], None] | None = None
+
+    def __post_init__(self) -> None:
+        if not set(self.optional_stages) <= set(self.stages):
+            raise ValueError(f"product {self.name}: optional stages must be among its stages")
+
+    @property
+    def optional_stages(self) -> tuple[str, ...]:
+        return tuple(o.name for o in self.optional)
 
     def section_names(self) -> tuple[str, ...]:
         return tuple(f.name for f in dataclasses.fields(self.sections))
@@ -168,13 +226,34 @@ def _run_contacts(view: ContactsView, ctx: StageContext) -> StageOutput:
                        metadata=res.metadata, extra_fields=res.extra_fields)
 
 
+def _check_contacts(view: ContactsView, plan: Plan, bag: Bag) -> None:
+    """Feature layers are read from the maps' visual stage: refuse a plan without it."""
+    feats = [layer for layer in view.contacts.layers if layer.startswith("feat_")]
+    if feats and "visual" not in plan.stages:
+        why = plan.skipped.get("visual", "the visual stage is not selected")
+        raise StageError(
+            f"{bag.path}: contacts.layers has {', '.join(feats)} but {why}; add the visual "
+            "stage, or read geometry only: --set 'contacts.layers=[geo_trav]'"
+        )
+
+
+# odometry is read by every product fed by the bag (traction labels; poses for the maps)
+ODOM = TopicNeed("topics.odom", dec.ODOM_TYPES)
+NO_FEATURES = "{why}: feature layers are absent"
+
 PRODUCTS: tuple[Product, ...] = (
     Product("traction", "states.parquet", "states", ("traction",), TractionView, (),
-            _run_traction, reads_bag=True),
+            _run_traction, reads_bag=True,
+            needs=(ODOM, TopicNeed("topics.cmd", dec.TWIST_TYPES))),
     Product("gridmaps", "gridmaps.parquet", "gridmaps", ("elevation", "visual", "snapshots"),
-            GridmapsView, (), _run_gridmaps, reads_bag=True, optional_stages=("visual",)),
+            GridmapsView, (), _run_gridmaps, reads_bag=True,
+            needs=(ODOM, TopicNeed("topics.cloud", dec.CLOUD_TYPES,
+                                   skip="{why} (point clouds are needed for the gridmaps)")),
+            optional=(OptionalStage("visual", (
+                TopicNeed("topics.image", dec.IMAGE_TYPES, skip=NO_FEATURES),
+                TopicNeed("topics.camera_info", dec.CAMERA_INFO_TYPES, skip=NO_FEATURES))),)),
     Product("contacts", "samples.parquet", "samples", ("contacts",), ContactsView,
-            ("traction", "gridmaps"), _run_contacts),
+            ("traction", "gridmaps"), _run_contacts, check=_check_contacts),
 )
 BY_NAME = {p.name: p for p in PRODUCTS}
 FILES = {p.name: p.file for p in PRODUCTS}
