@@ -1,13 +1,13 @@
-"""One version check for every file ``ctl`` reads back: schemas, dataset cards, encoders,
-checkpoints.
+"""One version check for every file ``ctl`` reads back: schemas, extraction manifests, dataset
+cards, encoders, checkpoints.
 
 A version is ``MAJOR.MINOR``. Another major version is refused with a message that names the file
 and what to do; another minor version is read with a warning (minor changes only add). The
 current versions are in :data:`FORMATS`, except a Parquet schema's, which is the ``version`` of
 its ``schemas/<name>.json``.
 
-On disk the versions keep the form they were first written in: schemas and cards write strings
-(``"1.0"``), encoders and checkpoints an integer major (``1``, read as ``1.0``).
+On disk the versions keep the form they were first written in: schemas, manifests and cards write
+strings (``"1.0"``), encoders and checkpoints an integer major (``1``, read as ``1.0``).
 """
 
 from __future__ import annotations
@@ -29,6 +29,10 @@ class Format:
 
 
 FORMATS: dict[str, Format] = {
+    # an extracted folder's manifest.json "format_version"; 1.0: first version (none before)
+    "manifest": Format("extraction manifest format", "1.0", DatasetError,
+                       "re-extract its bag with this version (give build-dataset the bag, or "
+                       "ctl-data extract BAG --out DIR)"),
     # _card.json "format_version"; 1.0: first version
     "dataset": Format("dataset format", "1.0", DatasetError,
                       "rebuild it with this version (ctl-data build-dataset ... --overwrite)"),

@@ -33,6 +33,7 @@ from ctl_data.datasets.write import card_header, write_dataset
 from ctl_data.errors import ConfigError, DatasetError
 from ctl_data.layout import CARD_FILE, LABEL_COLUMNS, SPLITS, VARIANCE_COLUMNS
 from ctl_data.tables import read_table
+from ctl_data.versions import check_format
 
 
 def extraction_hash(pipeline: dict[str, Any]) -> str:
@@ -57,6 +58,7 @@ class _Folder:
         except (OSError, json.JSONDecodeError) as err:
             raise DatasetError(f"{mpath}: cannot read the extraction manifest: {err}") from err
         m = self.manifest
+        check_format("manifest", m.get("format_version", "0.0"), str(mpath))
         self.bag_id = str(m.get("bag_id") or path.name)
         contacts = m.get("products", {}).get("contacts")
         if not m.get("complete") or not contacts or not (path / contacts["file"]).exists():

@@ -6,6 +6,11 @@ config (the encoder), chained through the ``pipeline_hash`` of what it depends o
 stamped into the product's table (metadata, and per row for contacts) and recorded for the
 product in the manifest. The cache key adds the bag fingerprint and the software version, so
 the key and the provenance cannot disagree with what the stage read.
+
+The manifest carries a ``format_version`` (:data:`ctl_data.versions.FORMATS`, ``"manifest"``).
+One without it, or of another major version, is read as no manifest: its products are
+recomputed and it is overwritten, as a damaged one is; a newer minor version is read, with a
+warning.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -21,10 +27,15 @@ from pydantic import BaseModel
 from ctl_data import __version__
 from ctl_data.bags import Bag
 from ctl_data.config import VisualConfig
+from ctl_data.errors import DatasetError
 from ctl_data.extract.products import BY_NAME, HASH_EXCLUDE
 from ctl_data.tables import atomic_write_json
+from ctl_data.versions import FORMATS, check_format
+
+log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
+MANIFEST_VERSION = FORMATS["manifest"].current  # written as the manifest's "format_version"
 
 
 def _digest(*parts: Any) -> str:
@@ -91,14 +102,25 @@ def product_keys(hashes: dict[str, str], fingerprint: str) -> dict[str, str]:
 
 
 def load_manifest(out_dir: Path) -> dict[str, Any]:
+    """The folder's manifest, or ``{}`` (nothing cached) where there is none, it is damaged or
+    of another major format version."""
     path = out_dir / MANIFEST
     if not path.exists():
         return {}
     try:
-        data: dict[str, Any] = json.loads(path.read_text())
-        return data
+        data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return {}  # a damaged manifest only costs a recomputation
+    if not isinstance(data, dict):
+        return {}
+    found = data.get("format_version", "0.0")  # written without one before version 1.0
+    try:
+        check_format("manifest", found, str(path))
+    except DatasetError:
+        log.info("%s: extraction manifest format v%s, this ctl writes v%s: recomputing its "
+                 "products", path, found, MANIFEST_VERSION)
+        return {}
+    return data
 
 
 def is_cached(manifest: dict[str, Any], name: str, key: str, pipeline_hash: str,

@@ -37,6 +37,7 @@ from ctl_data.errors import ConfigError
 from ctl_data.extract.bag_pass import BagPass, BagProgress
 from ctl_data.extract.cache import (
     MANIFEST,
+    MANIFEST_VERSION,
     bag_fingerprint,
     is_cached,
     load_manifest,
@@ -96,6 +97,7 @@ def extract_bag(
         for stage, why in plan.skipped.items():
             log.info("%s: skipped %s: %s", bid, stage, why)
         base: dict[str, Any] = {
+            "format_version": MANIFEST_VERSION,
             "bag": str(Path(bag_path).resolve()),
             "bag_id": bid,
             "fingerprint": fingerprint,

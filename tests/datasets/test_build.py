@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,7 @@ from ctl_data.datasets import (
 from ctl_data.datasets.splits import block_split, random_split
 from ctl_data.errors import ConfigError, DatasetError
 from ctl_data.tables import atomic_write_json, write_table
+from ctl_data.versions import FORMATS
 from tests.test_contacts import make_grids, make_states
 
 NS = 1_000_000_000
@@ -54,6 +56,7 @@ def make_folder(root: Path, bag_id: str, seconds: float = 30.0, cfg: PipelineCon
     write_table(res.table, folder / "samples.parquet", "samples",
                 {"pipeline_hash": cfg.hash(), **res.metadata}, extra_fields=res.extra_fields)
     atomic_write_json(folder / "manifest.json", {
+        "format_version": FORMATS["manifest"].current,
         "bag": f"/bags/{bag_id}.mcap", "bag_id": bag_id, "fingerprint": "f" + bag_id,
         "pipeline": cfg.to_dict(), "pipeline_hash": cfg.hash(), "complete": True,
         "products": {"contacts": {"key": "k", "file": "samples.parquet",
@@ -309,6 +312,32 @@ def test_readers_refuse_unknown_major_version(tmp_path, folders):
         load_split(out, "d7", "val")
     with pytest.raises(DatasetError, match=r"no dataset card"):
         open_dataset(tmp_path)
+
+
+def test_extraction_manifest_of_another_major_version_refused(tmp_path, folders):
+    mpath = folders["d2"][0] / "manifest.json"
+    manifest = json.loads(mpath.read_text())
+    fix = (r"; re-extract its bag with this version \(give build-dataset the bag, or ctl-data "
+           r"extract BAG --out DIR\)$")
+    for found, shown in (("2.0", "2.0"), (None, "0.0")):
+        m = {k: v for k, v in manifest.items() if k != "format_version"}
+        if found is not None:
+            m["format_version"] = found
+        mpath.write_text(json.dumps(m))
+        with pytest.raises(DatasetError, match=rf"^{re.escape(str(mpath))}: written with "
+                           rf"extraction manifest format v{re.escape(shown)}, this ctl reads "
+                           rf"v1\.0{fix}"):
+            build_dataset(tmp_path / "ds", folders, PipelineConfig())
+        assert not (tmp_path / "ds").exists()  # refused before anything is written
+    r = CliRunner().invoke(data_app, ["build-dataset", "--out", str(tmp_path / "ds"), "-q",
+                                      f"d1={folders['d2'][0]}"])
+    assert r.exit_code == 1
+    assert r.output.startswith(f"error: {mpath}: written with extraction manifest format v0.0")
+    mpath.write_text(json.dumps({**manifest, "format_version": "1.2"}))
+    with pytest.warns(UserWarning, match=r"manifest\.json: extraction manifest format v1\.2 "
+                      r"differs from v1\.0 \(minor\)"):
+        card = build_dataset(tmp_path / "ds", folders, PipelineConfig())
+    assert card["envs"]["d2"]["samples_total"] > 0
 
 
 def test_cli_build_dataset_from_folders(tmp_path, folders):
