@@ -92,10 +92,11 @@ def extract_bag(
         todo = [n for n in plan.products
                 if not is_cached(manifest, n, keys[n], hashes[n], out)]
         cached = [n for n in plan.products if n not in todo]
+        # DEBUG, as the other lines the extract command prints itself from the ExtractResult
         for name in cached:
-            log.info("%s: %s: up to date", bid, name)
+            log.debug("%s: %s: up to date", bid, name)
         for stage, why in plan.skipped.items():
-            log.info("%s: skipped %s: %s", bid, stage, why)
+            log.debug("%s: skipped %s: %s", bid, stage, why)
         base: dict[str, Any] = {
             "format_version": MANIFEST_VERSION,
             "bag": str(Path(bag_path).resolve()),
@@ -114,7 +115,7 @@ def extract_bag(
                                                "timing_s": manifest.get("timing_s", {})})
             if debug_mcap and "gridmaps" in plan:
                 _debug(out, cfg)
-            log.info("%s: nothing to do (same inputs and config)", bid)
+            log.debug("%s: nothing to do (same inputs and config)", bid)
             return ExtractResult(out, [], cached, plan.skipped, base)
         out.mkdir(parents=True, exist_ok=True)
         timing: dict[str, float] = {}
@@ -140,7 +141,7 @@ def extract_bag(
     write_manifest(out, base, timing)
     if debug_mcap and "gridmaps" in plan:
         _debug(out, cfg)
-    log.info("%s: done: ran %s%s", bid, ", ".join(todo),
+    log.debug("%s: done: ran %s%s", bid, ", ".join(todo),
              f"; up to date: {', '.join(cached)}" if cached else "")
     return ExtractResult(out, todo, cached, plan.skipped, base)
 

@@ -143,3 +143,29 @@ def test_several_bags_go_to_one_folder_each(bag: Path, tmp_path: Path) -> None:
     r = runner.invoke(data_app, ["extract", str(bag), str(bag), "--out", str(out), "-q"])
     assert r.exit_code == 1
     assert "share the id 'park'" in r.output
+
+
+def test_extract_prints_each_line_once(sim_bags: SimBags, bag: Path, tmp_path: Path) -> None:
+    # without a cloud: traction runs, the rest is skipped (cheap, and every kind of line)
+    no_cloud = sim_bags.without(bag, "/camera/depth/color/points")
+    args = ["extract", str(no_cloud), "--out", str(tmp_path / "ex")]
+    first = runner.invoke(data_app, args)
+    assert first.exit_code == 0, first.output
+    assert first.output.count("ran traction") == 1
+    assert "done: ran" not in first.output
+    again = runner.invoke(data_app, args)
+    assert again.exit_code == 0, again.output
+    out = again.output
+    assert out.count(f"{tmp_path / 'ex'}: ran nothing; up to date: traction (same inputs and "
+                     "config: nothing to do)\n") == 1
+    assert out.count("up to date") == 1
+    assert out.count("nothing to do") == 1
+    for stage in ("elevation", "visual", "snapshots", "contacts"):
+        assert out.count(f"skipped {stage}: ") == 1, stage
+        assert f"  skipped {stage}: no topic /camera/depth/color/points in the bag" in out
+    # -v still shows the orchestrator's own lines
+    verbose = runner.invoke(data_app, [*args, "-v"]).output
+    assert "park: traction: up to date" in verbose
+    assert "park: skipped elevation: " in verbose
+    assert "park: done: ran" not in verbose  # nothing ran: the early return
+    assert "park: nothing to do (same inputs and config)" in verbose
