@@ -5,18 +5,29 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import typing
 from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
 
-from ctl_data.config import PipelineConfig, load_pipeline, section_hash
+from ctl_data.bags import open_bag
+from ctl_data.config import PipelineConfig, TractionConfig, load_pipeline, section_hash
 from ctl_data.contacts import ContactSections
-from ctl_data.extract import FILES, PRODUCTS, STAGES, extract_bag, parse_stages
+from ctl_data.extract import (
+    FILES,
+    PRODUCTS,
+    STAGES,
+    Product,
+    extract_bag,
+    parse_stages,
+    plan_stages,
+)
 from ctl_data.extract.cache import product_hashes
-from ctl_data.extract.products import BY_NAME
+from ctl_data.extract.products import BY_NAME, StageContext, StageOutput
 from ctl_data.maps import MapperSections
+from ctl_data.tables import read_table
 from ctl_data.traction import TractionSections
 from tests.conftest import SimBags
 
@@ -149,3 +160,52 @@ def test_visual_hash_skips_resource_knobs_and_follows_the_encoder(tmp_path: Path
     assert h(vis(alpha=0.9), with_visual=False) == h(base, with_visual=False)
     enc.write_bytes(b"two")
     assert h(base) != ref
+
+
+@dataclasses.dataclass(frozen=True)
+class _FirstHalfView:
+    traction: TractionConfig
+
+
+def _first_half(view: _FirstHalfView, ctx: StageContext) -> StageOutput:
+    states = read_table(ctx.out_dir / FILES["traction"], "states")
+    half = states.slice(0, states.num_rows // 2)
+    return StageOutput(half, {"of": states.num_rows}, f"{half.num_rows} states")
+
+
+def test_a_product_from_other_products_files_is_one_entry(
+        small_bag: Path, sim_bags: SimBags, tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    extra = Product("first_half", "first_half.parquet", "states", ("first_half",),
+                    _FirstHalfView, ("traction",), _first_half)
+    table = (*PRODUCTS, extra)
+    derived = {"PRODUCTS": table, "BY_NAME": {p.name: p for p in table},
+               "FILES": {p.name: p.file for p in table},
+               "STAGES": tuple(s for p in table for s in p.stages)}
+    # the one entry, seen by every module that took the table's names
+    for name, module in list(sys.modules.items()):
+        if name.startswith("ctl_data.extract"):
+            for attr, value in derived.items():
+                if hasattr(module, attr):
+                    monkeypatch.setattr(module, attr, value)
+    out = tmp_path / "ex"
+    res = extract_bag(small_bag, load_pipeline("sim"), out, parse_stages("first_half"))
+    assert res.ran == ["traction", "first_half"]
+    manifest = json.loads((out / "manifest.json").read_text())
+    entry = manifest["products"]["first_half"]
+    assert entry["rows"] == entry["stats"]["of"] // 2 > 0
+    meta = pq.read_table(out / "first_half.parquet").schema.metadata
+    assert meta[b"ctl.pipeline_hash"].decode() == entry["pipeline_hash"]
+    # cached like any product; a change to the section it reads recomputes it
+    again = extract_bag(small_bag, load_pipeline("sim"), out, parse_stages("first_half"))
+    assert again.ran == []
+    assert again.cached == ["traction", "first_half"]
+    changed = extract_bag(small_bag, load_pipeline("sim", ["traction.r_xi=5"]), out,
+                          parse_stages("first_half"))
+    assert changed.ran == ["traction", "first_half"]
+    # planned by default with what it depends on, and skipped with it
+    no_cloud = sim_bags.without(small_bag, "/camera/depth/color/points")
+    with open_bag(no_cloud) as bag:
+        plan = plan_stages(load_pipeline("sim"), bag, None)
+    assert plan.products == ["traction", "first_half"]
+    assert "first_half" not in plan.skipped
