@@ -2,10 +2,10 @@
 checked against the bag's topics before any work starts.
 
 Nothing here names a product or a topic: what each product reads and when a missing topic
-skips it are declared in :data:`~ctl_data.extract.products.PRODUCTS`. Odometry and commands
-are always required; point clouds and the camera are optional (a missing one skips what needs
-it, with the reason in the manifest) unless ``--stages`` was given: then what it selects must
-have its topics."""
+skips it are declared in :data:`~ctl_data.extract.products.PRODUCTS`. As the table stands,
+odometry and commands are always required; point clouds and the camera are optional (a missing
+one skips what needs it, with the reason in the manifest) unless ``--stages`` was given: then
+what it selects must have its topics."""
 
 from __future__ import annotations
 

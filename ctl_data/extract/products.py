@@ -167,7 +167,6 @@ class Product:
     sections: type[Any]  # a frozen dataclass whose fields are the config sections handed
     depends_on: tuple[str, ...]
     run: Callable[[Any, StageContext], StageOutput]
-    reads_bag: bool = False  # fed by the single pass over the bag
     needs: tuple[TopicNeed, ...] = ()  # bag topics, checked in this order
     optional: tuple[OptionalStage, ...] = ()  # of ``stages``: made without them when unavailable
     # a rule on the finished plan, given this product's view; raises to refuse the plan
@@ -176,6 +175,11 @@ class Product:
     def __post_init__(self) -> None:
         if not set(self.optional_stages) <= set(self.stages):
             raise ValueError(f"product {self.name}: optional stages must be among its stages")
+
+    @property
+    def reads_bag(self) -> bool:
+        """Fed by the single pass over the bag (it reads topics)."""
+        return bool(self.needs)
 
     @property
     def optional_stages(self) -> tuple[str, ...]:
@@ -243,10 +247,9 @@ NO_FEATURES = "{why}: feature layers are absent"
 
 PRODUCTS: tuple[Product, ...] = (
     Product("traction", "states.parquet", "states", ("traction",), TractionView, (),
-            _run_traction, reads_bag=True,
-            needs=(ODOM, TopicNeed("topics.cmd", dec.TWIST_TYPES))),
+            _run_traction, needs=(ODOM, TopicNeed("topics.cmd", dec.TWIST_TYPES))),
     Product("gridmaps", "gridmaps.parquet", "gridmaps", ("elevation", "visual", "snapshots"),
-            GridmapsView, (), _run_gridmaps, reads_bag=True,
+            GridmapsView, (), _run_gridmaps,
             needs=(ODOM, TopicNeed("topics.cloud", dec.CLOUD_TYPES,
                                    skip="{why} (point clouds are needed for the gridmaps)")),
             optional=(OptionalStage("visual", (

@@ -144,5 +144,4 @@ def test_the_table_declares_every_input() -> None:
     assert [n.key for n in visual.needs] == ["topics.image", "topics.camera_info"]
     assert by_name["contacts"].needs == ()  # it reads the other products' files
     assert by_name["contacts"].check is not None
-    for p in PRODUCTS:
-        assert bool(p.needs) == p.reads_bag, p.name
+    assert [p.name for p in PRODUCTS if p.reads_bag] == ["traction", "gridmaps"]
