@@ -79,7 +79,7 @@ class _App(typer.Typer):
 
 data_app = _App(
     name="ctl-data",
-    help="Robot bags -> traction labels, terrain maps, wheel-contact samples, datasets.",
+    help="Robot bags -> traction labels, gridmaps, wheel-contact samples, datasets.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
@@ -95,7 +95,7 @@ train_app = _App(
 
 @data_app.callback()
 def _data_main(verbose: VerboseOpt = 0, quiet: QuietOpt = False) -> None:
-    """Robot bags -> traction labels, terrain maps, wheel-contact samples, datasets."""
+    """Robot bags -> traction labels, gridmaps, wheel-contact samples, datasets."""
     logs.configure(logs.Verbosity(verbose, quiet))
 
 
@@ -233,7 +233,7 @@ def extract(
                            "nav_msgs/OccupancyGrid, labels) to open in Foxglove with the bag.")
     ] = False,
 ) -> None:
-    """Extract traction labels, terrain maps and wheel-contact samples from bags."""
+    """Extract traction labels (states), gridmaps and wheel-contact samples from bags."""
     from ctl_data.config import load_pipeline
     from ctl_data.extract import bag_id, extract_many, parse_stages
 

@@ -5,7 +5,7 @@
     python bench/bench_elevation.py --seconds 60 --envs park sand
     python bench/bench_elevation.py --envs park --bag park=/tmp/park.mcap
 
-Speed: ``TerrainMapper.add_cloud`` without features, pinned to one CPU core with one BLAS/OpenMP
+Speed: ``GridMapper.add_cloud`` without features, pinned to one CPU core with one BLAS/OpenMP
 thread, on clouds decoded beforehand (decoding is the orchestrator's, not timed). Two sets:
 (a) synthetic box-scene clouds of 200 000 points from a forward depth camera with the range noise
 model, with the default config (voxel grid on for clouds above 30 000 points) and with the
@@ -79,7 +79,7 @@ def _time_clouds(cfg: PipelineConfig, clouds: list[tuple[dec.Cloud, np.ndarray, 
     best, best_cpu = np.inf, np.inf
     stats: dict[str, int] = {}
     for _ in range(passes):
-        m = mapping.TerrainMapper(cfg)
+        m = mapping.GridMapper(cfg)
         t0, c0 = time.perf_counter(), time.process_time()
         for cloud, odom_T_base, base_T_sensor in clouds:
             m.add_cloud(cloud, odom_T_base, base_T_sensor)
@@ -190,8 +190,8 @@ class _Truth:
 WALL_SPAN = 2.0
 
 
-class _WindowProbe(mapping.TerrainMapper):
-    """The terrain mapper, also scoring its whole window against truth at snapshot times."""
+class _WindowProbe(mapping.GridMapper):
+    """The gridmap mapper, also scoring its whole window against truth at snapshot times."""
 
     truth: _Truth | None = None
     # class-level on purpose: the probe instances the extractor builds all add to one record
@@ -228,8 +228,8 @@ def accuracy(env: str, seconds: float, cfg: PipelineConfig) -> dict[str, Any]:
     truth = _Truth(Path(str(bag) + ".truth.npz"))
     _WindowProbe.truth, _WindowProbe.errors, _WindowProbe.errors_mean = truth, [], []
     _WindowProbe.walls, _WindowProbe.geo = [], []
-    real = mapping.TerrainMapper
-    mapping.TerrainMapper = _WindowProbe  # type: ignore[misc]
+    real = mapping.GridMapper
+    mapping.GridMapper = _WindowProbe  # type: ignore[misc]
     try:
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
@@ -238,7 +238,7 @@ def accuracy(env: str, seconds: float, cfg: PipelineConfig) -> dict[str, Any]:
             table = read_table(Path(tmp) / "gridmaps.parquet", "gridmaps")
             stats = res.manifest["products"]["gridmaps"]["stats"]
     finally:
-        mapping.TerrainMapper = real  # type: ignore[misc]
+        mapping.GridMapper = real  # type: ignore[misc]
     errs, errs_mean, n_cells, frac_valid = [], [], 0, []
     for row in table.to_pylist():
         s = Snapshot.from_row(row)

@@ -1,4 +1,4 @@
-"""``demo/report.md``: the trainer's report, the dataset card, one terrain-map snapshot per
+"""``demo/report.md``: the trainer's report, the dataset card, one gridmap snapshot per
 environment, and the traction labels against the simulator's ground truth.
 """
 
@@ -137,7 +137,7 @@ def write_report(out: Path, envs: list[str], bags: Path, work: Path, data: Path,
         secs = "skipped (up to date)" if s.get("skipped") else f"{s['seconds']}"
         md.append(f"| {s['step']} | `{s['command']}` | {secs} |")
     md += ["", "## Continual learning", "", *trainer, "", "## Dataset", "", *_card_section(card)]
-    md += ["", "## Terrain maps", "",
+    md += ["", "## Gridmaps", "",
            "One 2 Hz local snapshot per environment, halfway through the drive: elevation, "
            "variance, validity, geometric traversability and the three visual latents, with the "
            "robot and its four wheel contact points.", ""]

@@ -2,7 +2,7 @@
 
 Odometry and commands are collected into arrays (the traction stage needs the whole series);
 point clouds wait in a small heap until odometry has passed their stamp, so their pose can be
-interpolated, then go to the terrain mapper with the nearest image; snapshots are taken every
+interpolated, then go to the gridmap mapper with the nearest image; snapshots are taken every
 ``1 / snapshots.rate_hz`` once odometry is ``SNAPSHOT_LATENCY_NS`` past them. Memory stays
 bounded: only the last few images (still compressed) and the pending clouds are held.
 """
@@ -25,7 +25,7 @@ from ctl_data.frames import PoseTrack, StaticTransforms
 if TYPE_CHECKING:
     from tqdm import tqdm
 
-    from ctl_data.maps.mapper import TerrainMapper
+    from ctl_data.maps.mapper import GridMapper
 
 # A snapshot at time s is taken once odometry has passed s + SNAPSHOT_LATENCY, so that clouds
 # stamped up to s (which may be logged a little after s) are fused into it.
@@ -73,7 +73,7 @@ class BagPass:
     of the config, and the mapper they are fed to)."""
 
     def __init__(self, bag: Bag, topics: TopicsConfig, commands: bool,
-                 maps: GridmapsView | None = None, mapper: TerrainMapper | None = None) -> None:
+                 maps: GridmapsView | None = None, mapper: GridMapper | None = None) -> None:
         if (maps is None) != (mapper is None):
             raise StageError("the bag pass feeds a mapper with the gridmaps sections: give both")
         self.bag, self.topics, self.commands = bag, topics, commands

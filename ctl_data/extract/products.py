@@ -51,7 +51,7 @@ if TYPE_CHECKING:
     from ctl_data.bags import Bag
     from ctl_data.extract.bag_pass import BagPass
     from ctl_data.extract.plan import Plan
-    from ctl_data.maps.mapper import TerrainMapper
+    from ctl_data.maps.mapper import GridMapper
 
 # Field metadata of a section view: settings left out of the hash (resource knobs that do not
 # change the output), and the stage without which the section is not handed at all (None).
@@ -70,7 +70,7 @@ class TractionView:
 
 @dataclass(frozen=True)
 class GridmapsView:
-    """What the terrain mapper and the bag pass feeding it read (a
+    """What the gridmap mapper and the bag pass feeding it read (a
     :class:`ctl_data.maps.MapperSections`). ``visual`` is None unless the visual stage runs;
     its thread count is a resource knob and its encoder-training settings are stood for by the
     encoder file's own hash, so neither is hashed."""
@@ -108,7 +108,7 @@ class StageContext:
     source: str  # the bag path: error messages name it
     pipeline_hash: str  # this product's provenance hash (also what the manifest records)
     bag_pass: BagPass | None = None  # the finished pass over the bag, for products reading it
-    mapper: TerrainMapper | None = None
+    mapper: GridMapper | None = None
 
 
 @dataclass(frozen=True)

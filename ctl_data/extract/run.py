@@ -8,7 +8,7 @@ the manifest. What each product is, reads and depends on is the table in
 :mod:`~ctl_data.extract.products`; this module only walks it.
 
 Stages (``--stages``): ``traction`` (EKF + smoother -> states), ``elevation``, ``visual`` and
-``snapshots`` (together -> gridmaps: the terrain mapper), ``contacts`` (wheel-contact samples
+``snapshots`` (together -> gridmaps: the GridMapper), ``contacts`` (wheel-contact samples
 from states x gridmaps). A stage's dependencies are added to the plan; those already done with
 the same inputs and config are reused from the cache, not rerun.
 
@@ -51,7 +51,7 @@ from ctl_data.tables import atomic_write_json, write_table
 
 if TYPE_CHECKING:
     from ctl_data.bags import Bag
-    from ctl_data.maps.mapper import TerrainMapper
+    from ctl_data.maps.mapper import GridMapper
 
 log = logging.getLogger(__name__)
 
@@ -167,7 +167,7 @@ def _bag_pass(bag: Bag, views: dict[str, Any], todo: list[str], ctx: StageContex
     return dataclasses.replace(ctx, bag_pass=p, mapper=mapper)
 
 
-def _mapper(view: GridmapsView, torch_threads: int | None) -> TerrainMapper:
+def _mapper(view: GridmapsView, torch_threads: int | None) -> GridMapper:
     features = None
     if view.visual is not None:
         from ctl_data.visual import FeatureExtractor
@@ -178,7 +178,7 @@ def _mapper(view: GridmapsView, torch_threads: int | None) -> TerrainMapper:
         features = FeatureExtractor.from_config(vis)
     from ctl_data.maps import mapper  # looked up at run time: benchmarks put a probe there
 
-    return mapper.TerrainMapper(view, features)
+    return mapper.GridMapper(view, features)
 
 
 def _debug(out: Path, cfg: PipelineConfig) -> None:

@@ -2,14 +2,14 @@
 
 - :mod:`~ctl_data.maps.elevation`: the rolling elevation map and geometric traversability
   (stage ``elevation``);
-- :mod:`~ctl_data.maps.mapper`: :class:`TerrainMapper`, elevation + visual latents -> snapshots
+- :mod:`~ctl_data.maps.mapper`: :class:`GridMapper`, elevation + visual latents -> snapshots
   (stages ``elevation``, ``visual``, ``snapshots`` together make ``gridmaps.parquet``);
 - :mod:`~ctl_data.maps.snapshots`: the gridmaps data model (one snapshot, lookups);
 - :mod:`~ctl_data.maps.render`: drawing one snapshot (``ctl-data show-map``).
 """
 
 from ctl_data.maps.elevation import ElevationMap, geo_traversability
-from ctl_data.maps.mapper import MapperSections, MapResult, TerrainMapper
+from ctl_data.maps.mapper import GridMapper, MapperSections, MapResult
 from ctl_data.maps.render import render, show_map
 from ctl_data.maps.snapshots import (
     BASE_LAYERS,
@@ -23,11 +23,11 @@ from ctl_data.maps.snapshots import (
 __all__ = [
     "BASE_LAYERS",
     "ElevationMap",
+    "GridMapper",
     "MapResult",
     "MapperSections",
     "Snapshot",
     "SnapshotStore",
-    "TerrainMapper",
     "feature_layers",
     "geo_traversability",
     "lookup",

@@ -1,9 +1,9 @@
-"""The terrain mapper: elevation map + visual latents per cell -> 2 Hz snapshots
+"""The gridmap mapper (GridMapper): elevation map + visual latents per cell -> 2 Hz snapshots
 (method.md section 2).
 
 It makes the gridmaps product. The orchestrator (:mod:`ctl_data.extract`) feeds clouds in time
-order with their poses, calls :meth:`TerrainMapper.snapshot` at the snapshot times and
-:meth:`TerrainMapper.finish` at the end. It reads only the sections of :class:`MapperSections`.
+order with their poses, calls :meth:`GridMapper.snapshot` at the snapshot times and
+:meth:`GridMapper.finish` at the end. It reads only the sections of :class:`MapperSections`.
 
 Elevation is fused as soon as a cloud arrives (:class:`ctl_data.maps.elevation.ElevationMap`).
 
@@ -74,7 +74,7 @@ class MapperSections(Protocol):
 
 @dataclass
 class MapResult:
-    """What :meth:`TerrainMapper.finish` returns."""
+    """What :meth:`GridMapper.finish` returns."""
 
     table: pa.Table  # gridmaps rows (schemas/gridmaps.json + feat_* list<float32> columns)
     stats: dict[str, int]
@@ -97,7 +97,7 @@ class _View:
     iy: np.ndarray
 
 
-class TerrainMapper:
+class GridMapper:
     """Elevation + visual-latent map of one bag, and its snapshots."""
 
     def __init__(self, cfg: MapperSections, features: FeatureExtractor | None = None) -> None:

@@ -1,4 +1,4 @@
-"""Terrain mapper: elevation + visual latents, batching, snapshots, bad input."""
+"""GridMapper: elevation + visual latents, batching, snapshots, bad input."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 from ctl_data.bags.decode import CameraModel, Cloud, pointcloud2
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import MessageError, StageError
-from ctl_data.maps import Snapshot, TerrainMapper, lookup
+from ctl_data.maps import GridMapper, Snapshot, lookup
 from ctl_data.tables import read_table, write_table
 from tests.maps.test_elevation import BoxScene, camera_mount, pose
 
@@ -63,7 +63,7 @@ def uniform_image(rgb: tuple[int, int, int]) -> np.ndarray:
 
 def test_elevation_only_snapshots_have_no_feature_layers(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
-    m = TerrainMapper(cfg_with())
+    m = GridMapper(cfg_with())
     robot = pose(0.0, 0.0, 0.0)
     for i in range(3):
         m.add_cloud(scene_cloud(rng, robot, i), robot, camera_mount())
@@ -91,7 +91,7 @@ def test_elevation_only_snapshots_have_no_feature_layers(tmp_path: Path) -> None
 def test_latents_project_into_cells_and_batch() -> None:
     rng = np.random.default_rng(1)
     fx = FakeExtractor()
-    m = TerrainMapper(cfg_with(visual__batch_size=2, visual__fusion="mean"), fx)
+    m = GridMapper(cfg_with(visual__batch_size=2, visual__fusion="mean"), fx)
     robot = pose(0.0, 0.0, 0.0)
     left_red = uniform_image((0, 0, 0))
     left_red[:, : W // 2] = (255, 0, 0)  # image left = robot's left (+y)
@@ -117,7 +117,7 @@ def test_latents_project_into_cells_and_batch() -> None:
 def test_latent_fusion_rules(fusion: str) -> None:
     rng = np.random.default_rng(2)
     fx = FakeExtractor()
-    m = TerrainMapper(cfg_with(visual__batch_size=1, visual__fusion=fusion,
+    m = GridMapper(cfg_with(visual__batch_size=1, visual__fusion=fusion,
                                visual__alpha=0.25), fx)
     robot = pose(0.0, 0.0, 0.0)
     colours = [(255, 0, 0), (0, 0, 0), (0, 0, 0)]
@@ -135,7 +135,7 @@ def test_latent_fusion_rules(fusion: str) -> None:
 
 def test_image_size_differs_from_camera_info() -> None:
     fx = FakeExtractor()
-    m = TerrainMapper(cfg_with(visual__batch_size=1), fx)
+    m = GridMapper(cfg_with(visual__batch_size=1), fx)
     robot = pose(0.0, 0.0, 0.0)
     big = np.zeros((2 * H, 2 * W, 3), np.uint8)
     big[:, :W] = (255, 0, 0)
@@ -148,7 +148,7 @@ def test_image_size_differs_from_camera_info() -> None:
 
 
 def test_image_without_extractor_is_ignored_and_counted() -> None:
-    m = TerrainMapper(cfg_with())
+    m = GridMapper(cfg_with())
     robot = pose(0.0, 0.0, 0.0)
     m.add_cloud(scene_cloud(np.random.default_rng(4), robot), robot, camera_mount(),
                 uniform_image((1, 2, 3)), CAMERA, camera_mount())
@@ -156,7 +156,7 @@ def test_image_without_extractor_is_ignored_and_counted() -> None:
 
 
 def test_image_without_camera_is_an_error() -> None:
-    m = TerrainMapper(cfg_with(), FakeExtractor())
+    m = GridMapper(cfg_with(), FakeExtractor())
     robot = pose(0.0, 0.0, 0.0)
     with pytest.raises(StageError, match="without its camera model"):
         m.add_cloud(scene_cloud(np.random.default_rng(5), robot), robot, camera_mount(),
@@ -164,21 +164,21 @@ def test_image_without_camera_is_an_error() -> None:
 
 
 def test_bad_transform_is_an_error() -> None:
-    m = TerrainMapper(cfg_with())
+    m = GridMapper(cfg_with())
     cloud = scene_cloud(np.random.default_rng(6), np.eye(4), stamp=77)
     with pytest.raises(MessageError, match=r"stamp 77 ns.*odom_T_base must be a finite 4x4"):
         m.add_cloud(cloud, np.eye(3), camera_mount())
 
 
 def test_empty_clouds_are_counted_and_all_empty_is_an_error() -> None:
-    m = TerrainMapper(cfg_with())
+    m = GridMapper(cfg_with())
     empty = Cloud("cam", 1, np.zeros((0, 3), np.float32), None, 5)
     m.add_cloud(empty, np.eye(4), np.eye(4))
     m.add_cloud(scene_cloud(np.random.default_rng(7), np.eye(4)), np.eye(4), camera_mount())
     st = m.finish().stats
     assert st["clouds_empty"] == 1
     assert st["points_nan"] == 5
-    m2 = TerrainMapper(cfg_with())
+    m2 = GridMapper(cfg_with())
     m2.add_cloud(empty, np.eye(4), np.eye(4))
     with pytest.raises(MessageError, match="all 1 point clouds on topic "
                                            "/camera/depth/color/points are empty"):
@@ -187,8 +187,8 @@ def test_empty_clouds_are_counted_and_all_empty_is_an_error() -> None:
 
 def test_no_clouds_and_all_filtered_are_errors() -> None:
     with pytest.raises(StageError, match="no point cloud was received on topic"):
-        TerrainMapper(cfg_with()).finish()
-    m = TerrainMapper(cfg_with())
+        GridMapper(cfg_with()).finish()
+    m = GridMapper(cfg_with())
     far = Cloud("cam", 1, np.full((10, 3), 50.0, np.float32), None, 0)
     m.add_cloud(far, np.eye(4), np.eye(4))
     with pytest.raises(MessageError, match="10 outside range"):
@@ -215,7 +215,7 @@ def test_nan_points_dropped_in_decode_and_counted() -> None:
     cloud = pointcloud2(_pc2(["x", "y", "z"], pts))
     assert cloud.n_nonfinite == 2
     assert len(cloud.xyz) == 2
-    m = TerrainMapper(cfg_with())
+    m = GridMapper(cfg_with())
     m.add_cloud(cloud, np.eye(4), np.eye(4))
     st = m.finish().stats
     assert st["points_nan"] == 2
