@@ -94,3 +94,15 @@ def test_demo_steps_are_log_records(tmp_path: Path, caplog: pytest.LogCaptureFix
         Steps(tmp_path).run("say nothing", [sys.executable, "-c", "pass"])
     assert "[1] say nothing" in caplog.text
     assert "$ python" in caplog.text
+
+
+def test_demo_logs_under_the_project_logger_when_run_as_main() -> None:
+    """`python -m ctl_data.demo` runs the module as ``__main__``: a logger named after
+    ``__name__`` would sit outside the loggers -v/-q configure, and its INFO lines (the steps,
+    where the report is) would vanish from `make demo`."""
+    from ctl_data import logs
+    from ctl_data.demo import __main__ as demo_main
+
+    assert any(demo_main.log.name == n or demo_main.log.name.startswith(n + ".")
+               for n in logs.PROJECT_LOGGERS)
+    assert demo_main.log.name != "ctl_data.demo.__main__"

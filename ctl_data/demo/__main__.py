@@ -14,7 +14,9 @@ from pathlib import Path
 from ctl_data import logs
 from ctl_data.atomic import atomic_write_text
 
-log = logging.getLogger(__name__)
+# a fixed name, not __name__: run with -m, __name__ is "__main__", outside the project loggers
+# that -v/-q configure, and the steps' lines would be dropped
+log = logging.getLogger("ctl_data.demo")
 
 ENVS = ["park", "gravel", "sand", "bikepath", "forest"]
 
