@@ -288,8 +288,7 @@ def build_dataset_cmd(
     if envs_file is not None:
         groups.append(load_envs_yaml(envs_file))
     card = build_dataset(out, merge_envs(*groups), cfg, work=work, workers=workers,
-                         overwrite=overwrite, progress=not quiet,
-                         log=None if quiet else log.info)
+                         overwrite=overwrite, progress=not quiet)
     total = sum(e["samples_total"] for e in card["envs"].values())
     typer.echo(f"{out}: {len(card['envs'])} environment(s), {total} samples "
                f"(split {card['split']['split']}); card: {out / '_card.json'}")

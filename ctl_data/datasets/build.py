@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import contextlib
 import json
-from collections.abc import Callable, Mapping, Sequence
+import logging
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,8 @@ from ctl_data.errors import ConfigError, DatasetError
 from ctl_data.layout import CARD_FILE, LABEL_COLUMNS, SPLITS, VARIANCE_COLUMNS
 from ctl_data.tables import read_table
 from ctl_data.versions import check_format
+
+log = logging.getLogger(__name__)
 
 
 def extraction_hash(pipeline: dict[str, Any]) -> str:
@@ -170,18 +173,16 @@ def build_dataset(
     workers: int = 1,
     overwrite: bool = False,
     progress: bool = False,
-    log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Build ``out`` from ``envs`` (name -> bags / extracted folders / globs); return the card."""
     out = Path(out)
-    say = log or (lambda _m: None)
     _prepare_target(out, overwrite)  # before any work: fail fast
     sources = resolve_sources(envs)
     given = [_Folder(s.path) for ss in sources.values() for s in ss if s.kind == "extracted"]
     if given:  # refuse mixed pipelines before extracting anything
         _check_pipelines(given, cfg)
     work_dir = Path(work) if work is not None else out.parent / "_extracted" / out.name
-    paths = extracted_folders(sources, cfg, work_dir, workers=workers, progress=progress, log=log)
+    paths = extracted_folders(sources, cfg, work_dir, workers=workers, progress=progress)
     folders = {env: [_Folder(p) for p in ps] for env, ps in paths.items()}
     every = [f for fs in folders.values() for f in fs]
     check_unique_bags({e: [f.path for f in fs] for e, fs in folders.items()},
@@ -235,7 +236,7 @@ def build_dataset(
             "features": _feature_stats(kept, phi_cols + v_cols + LABEL_COLUMNS
                                        + VARIANCE_COLUMNS),
         }
-        say(f"{env}: {kept.num_rows} samples (" + ", ".join(f"{s} {n}" for s, n in
+        log.info(f"{env}: {kept.num_rows} samples (" + ", ".join(f"{s} {n}" for s, n in
                                                           counts.items()) + ")")
     assert phi_cols is not None
     assert v_cols is not None
@@ -243,7 +244,7 @@ def build_dataset(
                 for i, s in enumerate(SPLITS) if c["samples"][s] == 0
                 and cfg.dataset.fractions[i] > 0]
     for w in warnings:
-        say(f"warning: {w}")
+        log.warning(f"warning: {w}")
     first_md = every[0].manifest
     contact_md = {k.decode(): v.decode() for k, v in
                   (read_table(every[0].samples_file, "samples").schema.metadata or {}).items()}

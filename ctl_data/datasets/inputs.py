@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import glob
 import re
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -152,7 +152,6 @@ def extracted_folders(
     work: Path,
     workers: int = 1,
     progress: bool = False,
-    log: Callable[[str], None] | None = None,
 ) -> dict[str, list[Path]]:
     """One extracted folder per input; bags are extracted (cached) into ``work/<bag id>/``."""
     from ctl_data.extract import bag_id, extract_many

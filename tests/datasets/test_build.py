@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import re
 from pathlib import Path
 
@@ -80,10 +81,13 @@ def read_all(out: Path) -> pa.Table:
     return pads.dataset(str(out), format="parquet", partitioning="hive").to_table()
 
 
-def test_build_layout_card_and_readers(tmp_path, folders):
+def test_build_layout_card_and_readers(tmp_path, folders, caplog):
     cfg = PipelineConfig()
     out = tmp_path / "datasets" / "ds"
-    card = build_dataset(out, folders, cfg)
+    with caplog.at_level(logging.INFO, logger="ctl_data"):
+        card = build_dataset(out, folders, cfg)
+    lines = [r.getMessage() for r in caplog.records if r.name == "ctl_data.datasets.build"]
+    assert [ln.split(":")[0] for ln in lines if "samples (train" in ln] == ["d1", "d2"]
     for env in ("d1", "d2"):
         for split in ("train", "val", "test"):
             assert (out / f"env={env}" / f"split={split}" / "part-0.parquet").exists()
