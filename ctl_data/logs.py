@@ -20,7 +20,7 @@ else:  # not subscriptable at run time before Python 3.11
     _StreamHandler = logging.StreamHandler
 
 #: Loggers of this project (``cli`` is the command-line module at the repository root).
-PROJECT_LOGGERS = ("ctl_data", "cli", "bench")
+PROJECT_LOGGERS = ("ctl_data", "cli")
 
 
 @dataclass(frozen=True)
@@ -36,11 +36,6 @@ class Verbosity:
             return logging.WARNING
         return logging.DEBUG if self.verbose > 0 else logging.INFO
 
-    @property
-    def progress(self) -> bool:
-        """Whether progress bars are shown."""
-        return not self.quiet
-
 
 class _Stderr(_StreamHandler):
     """Writes to whatever ``sys.stderr`` is at the time of the record (a test runner swaps it)."""
@@ -55,6 +50,19 @@ class _Stderr(_StreamHandler):
     @stream.setter
     def stream(self, _value: TextIO) -> None:
         pass
+
+    def emit(self, record: logging.LogRecord) -> None:
+        # a line printed under live progress bars goes through tqdm, which redraws them below
+        # it instead of cutting one in half
+        if "tqdm" not in sys.modules:
+            super().emit(record)
+            return
+        from tqdm import tqdm
+
+        try:
+            tqdm.write(self.format(record), file=sys.stderr)
+        except Exception:
+            self.handleError(record)
 
 
 _current = Verbosity()
@@ -100,3 +108,15 @@ def current() -> Verbosity:
     """The verbosity last configured in this process."""
     return _current
 
+
+def worker_verbosity() -> Verbosity | None:
+    """What a spawned worker process should configure (:func:`init_worker`): this process's
+    levels where a command line configured logging, None where a library caller did not (its
+    workers then stay as quiet as it is)."""
+    return None if _saved is None else _current
+
+
+def init_worker(verbosity: Verbosity | None) -> None:
+    """Initializer of spawned process pools: ``initargs=(worker_verbosity(),)``."""
+    if verbosity is not None:
+        configure(verbosity)

@@ -106,3 +106,36 @@ def test_demo_logs_under_the_project_logger_when_run_as_main() -> None:
     assert any(demo_main.log.name == n or demo_main.log.name.startswith(n + ".")
                for n in logs.PROJECT_LOGGERS)
     assert demo_main.log.name != "ctl_data.demo.__main__"
+
+
+def test_workers_inherit_levels_only_from_a_configured_process() -> None:
+    """A library caller that never configured logging gets quiet workers; a command line's
+    workers log at its levels."""
+    from ctl_data import logs
+
+    logs.reset()
+    assert logs.worker_verbosity() is None
+    logs.init_worker(None)  # what such a worker runs: installs nothing
+    assert not any(isinstance(h, logs._Stderr) for h in logging.getLogger().handlers)
+    try:
+        logs.configure(logs.Verbosity(verbose=1))
+        assert logs.worker_verbosity() == logs.Verbosity(verbose=1)
+    finally:
+        logs.reset()
+
+
+def test_log_lines_under_progress_bars_go_through_tqdm(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With tqdm loaded, a record is written with tqdm.write (which redraws live bars below it)
+    rather than straight onto the stream, where it would cut a bar in half."""
+    from tqdm import tqdm
+
+    from ctl_data import logs
+
+    written: list[str] = []
+    monkeypatch.setattr(tqdm, "write", lambda s, file=None, **_: written.append(s))
+    try:
+        logs.configure(logs.Verbosity())
+        logging.getLogger("ctl_data.test").info("a line between bar updates")
+    finally:
+        logs.reset()
+    assert written == ["a line between bar updates"]

@@ -250,5 +250,6 @@ def extract_many(
             for i, (b, d) in enumerate(zip(bags, dests, strict=True))]
     # spawned workers start with logging unconfigured: hand them the parent's levels
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                             initializer=logs.configure, initargs=(logs.current(),)) as ex:
+                             initializer=logs.init_worker,
+                             initargs=(logs.worker_verbosity(),)) as ex:
         return list(ex.map(_extract_worker, jobs))

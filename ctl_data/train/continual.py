@@ -193,7 +193,8 @@ def run_continual(req: RunRequest) -> Path:
     if req.workers > 1 and len(jobs) > 1:
         # spawned workers start with logging unconfigured: hand them this process's levels
         with ProcessPoolExecutor(max_workers=req.workers, mp_context=get_context("spawn"),
-                                 initializer=logs.configure, initargs=(logs.current(),)) as ex:
+                                 initializer=logs.init_worker,
+                                 initargs=(logs.worker_verbosity(),)) as ex:
             for fut in [ex.submit(run_job, j) for j in jobs]:
                 fut.result()
     else:
