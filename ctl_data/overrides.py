@@ -72,7 +72,7 @@ def apply_overrides(data: dict[str, Any], overrides: Overrides, model: type[Base
             if child is None:
                 child = node[part] = {}
             if not isinstance(child, dict):
-                raise ConfigError(f"--set {key}: {shown!r} is a value, not a section")
+                raise ConfigError(f"--set {key}: {shown!r} is not a section")
             node = child
     return data
 
@@ -82,9 +82,9 @@ def format_validation(err: ValidationError, source: str, prefix: str = "") -> st
     first = err.errors()[0]
     dotted = ".".join(str(p) for p in first["loc"])
     loc = prefix + dotted if dotted else "(top level)"
-    more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
     if first["type"] == "extra_forbidden":
-        return f"{source}: unknown key {loc!r}{more}"
+        return f"{source}: unknown key {loc!r}"
+    more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
     return f"{source}: key {loc!r}: {first['msg']} (got {first.get('input')!r}){more}"
 
 

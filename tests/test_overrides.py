@@ -29,8 +29,8 @@ def test_pipeline_nested_unknown_and_bad() -> None:
     with pytest.raises(ConfigError, match=r"key 'elevation\.geo_trav\.window': Value error, "
                                           r"window must be an odd number"):
         load_pipeline("sim", ["elevation.geo_trav.window=4"])
-    with pytest.raises(ConfigError, match=r"--set robot\.height\.x: 'robot\.height' is a value, "
-                                          "not a section"):
+    with pytest.raises(ConfigError, match=r"--set robot\.height\.x: 'robot\.height' is not a "
+                                          "section"):
         load_pipeline("sim", ["robot.height.x=1"])
     with pytest.raises(ConfigError, match=r"^pipeline: key 'robot\.height': Input should be a "
                                           r"valid number"):  # absent: the validation names it

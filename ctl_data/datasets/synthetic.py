@@ -59,6 +59,15 @@ def _env_samples(rng: np.random.Generator, law: dict[str, Any], n: int,
     return {k: v.astype(np.float32) for k, v in cols.items()}
 
 
+def _samples_hash(cfg: PipelineConfig) -> str:
+    """The provenance hash extraction stamps into samples rows made with ``cfg`` and every
+    stage (the contacts product's, see :mod:`ctl_data.extract.cache`)."""
+    from ctl_data.extract.cache import product_hashes
+    from ctl_data.extract.products import PRODUCTS, STAGES
+
+    return product_hashes({p.name: p.view(cfg, set(STAGES)) for p in PRODUCTS})["contacts"]
+
+
 def _rows(cols: dict[str, np.ndarray], idx: np.ndarray, bag_id: str, noise: float,
           cfg: PipelineConfig, phi_cols: list[str]) -> pa.Table:
     """Samples rows ``idx`` with the schema's fixed columns filled (robot at rest at the origin:
@@ -75,7 +84,7 @@ def _rows(cols: dict[str, np.ndarray], idx: np.ndarray, bag_id: str, noise: floa
     drawn = {c: cols[c][idx] for c in phi_cols + V_COLUMNS + LABEL_COLUMNS}
     variances = {c: np.full(k, noise ** 2) for c in VARIANCE_COLUMNS}
     flags = {"observable_x": np.ones(k, bool), "observable_z": np.ones(k, bool),
-             "pipeline_hash": pa.array([cfg.hash()] * k, pa.string())}
+             "pipeline_hash": pa.array([_samples_hash(cfg)] * k, pa.string())}
     return pa.table({**fixed, **drawn, **variances, **flags})
 
 

@@ -93,3 +93,17 @@ def test_trainer_reads_only_through_the_checked_reader(data: Path, tmp_path: Pat
     with pytest.raises(DatasetError, match=r"samples schema v2\.0, this ctl reads v1\.0; "
                                            "rebuild the dataset"):
         train_split(old, "d1", "train")
+
+
+def test_rows_carry_the_provenance_hash_extraction_would_stamp(data: Path) -> None:
+    """Like extracted samples, synthetic rows carry the contacts product's hash of the dataset's
+    own pipeline, not the whole-config hash."""
+    from ctl_data.config import load_pipeline
+    from ctl_data.extract.cache import product_hashes
+    from ctl_data.extract.products import PRODUCTS, STAGES
+
+    cfg = load_pipeline(data / PIPELINE_FILE)
+    want = product_hashes({p.name: p.view(cfg, set(STAGES)) for p in PRODUCTS})["contacts"]
+    rows = load_split(data, "d1", "train").column("pipeline_hash").to_pylist()
+    assert set(rows) == {want}
+    assert want != cfg.hash()
