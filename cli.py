@@ -229,7 +229,7 @@ def extract(
     set_: SetOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
     debug_mcap: Annotated[
-        bool, typer.Option("--debug-mcap", help="Also write DIR/maps.mcap (map layers as "
+        bool, typer.Option("--debug-mcap", help="Also write DIR/gridmaps.mcap (map layers as "
                            "nav_msgs/OccupancyGrid, labels) to open in Foxglove with the bag.")
     ] = False,
 ) -> None:

@@ -1,6 +1,6 @@
 """``extract --debug-mcap``: the gridmaps and labels as an MCAP a person opens in Foxglove.
 
-Written next to the other outputs as ``DIR/maps.mcap``; open it together with the bag itself
+Written next to the other outputs as ``DIR/gridmaps.mcap``; open it together with the bag itself
 (Foxglove merges files by time) and display in frame ``frames.odom``:
 
 - ``/ctl/map/<layer>`` nav_msgs/OccupancyGrid, one per 2 Hz snapshot and layer. Values are
@@ -24,7 +24,7 @@ from ctl_data.bags.writer import McapBagWriter
 from ctl_data.extract.products import FILES
 from ctl_data.tables import read_table
 
-DEBUG_FILE = "maps.mcap"
+DEBUG_FILE = "gridmaps.mcap"
 
 
 def _scaled(values: np.ndarray, valid: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -34,7 +34,7 @@ def _scaled(values: np.ndarray, valid: np.ndarray, lo: float, hi: float) -> np.n
 
 
 def write_debug_mcap(out_dir: Path, odom_frame: str, overwrite: bool = True) -> Path:
-    """Write ``out_dir/maps.mcap`` from ``gridmaps.parquet`` (and ``states.parquet`` if any)."""
+    """Write ``out_dir/gridmaps.mcap`` from ``gridmaps.parquet`` (and ``states.parquet`` if any)."""
     grids = read_table(out_dir / FILES["gridmaps"], "gridmaps")
     layers = [n for n in grids.column_names
               if n not in {"stamp", "center_x", "center_y", "resolution", "rows", "cols"}]

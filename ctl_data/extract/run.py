@@ -77,7 +77,7 @@ def extract_bag(
 ) -> ExtractResult:
     """Run the planned stages over one bag into ``out_dir`` (cached, atomic, manifest last).
 
-    ``debug_mcap`` also writes ``out_dir/maps.mcap`` (:mod:`ctl_data.extract.debug_mcap`)."""
+    ``debug_mcap`` also writes ``out_dir/gridmaps.mcap`` (:mod:`ctl_data.extract.debug_mcap`)."""
     out = Path(out_dir)
     bid = bag_id(bag_path)
     with open_bag(bag_path) as bag:

@@ -42,9 +42,9 @@ def test_extract_writes_every_product_then_caches(bag: Path, tmp_path: Path) -> 
     assert manifest["complete"]
     assert set(manifest["products"]) == {"traction", "gridmaps", "contacts"}
     assert manifest["pipeline_hash"] == load_pipeline("sim", GEO_ONLY).hash()
-    for name in ("states.parquet", "gridmaps.parquet", "samples.parquet", "maps.mcap"):
+    for name in ("states.parquet", "gridmaps.parquet", "samples.parquet", "gridmaps.mcap"):
         assert (out / name).exists(), name
-    with open_bag(out / "maps.mcap") as dbg:
+    with open_bag(out / "gridmaps.mcap") as dbg:
         assert "/ctl/map/geo_trav" in dbg.topics
         assert "/ctl/traction" in dbg.topics
 
