@@ -333,8 +333,7 @@ def train_encoder_cmd(
     from ctl_data.visual.training import train_encoder
 
     cfg = load_pipeline(pipeline, set_ or [])
-    rep = train_encoder(cfg, bags, out, method, overwrite=overwrite,  # type: ignore[arg-type]
-                        progress=log.info)
+    rep = train_encoder(cfg, bags, out, method, overwrite=overwrite)  # type: ignore[arg-type]
     r, bb = rep.result, rep.metadata["backbone"]
     random = " (random init)" if bb["random_init"] else ""
     typer.echo(f"Encoder:      {rep.out} ({rep.method}, {bb['token_dim']} -> "

@@ -42,6 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from ctl_data import logs  # noqa: E402
 from ctl_data.config import VisualConfig, load_pipeline  # noqa: E402
 from ctl_data.tables import read_table  # noqa: E402
 from ctl_data.visual.backbone import Backbone  # noqa: E402
@@ -112,8 +113,7 @@ def bench_encoder(bag: Path, method: str, overrides: list[str]) -> tuple[Path, d
     cfg = load_pipeline("sim", overrides)
     out = DATA / "encoders" / f"mixed_{method}_{bag.stem}"
     t0 = time.perf_counter()
-    rep = train_encoder(cfg, [bag], out, method, overwrite=True,  # type: ignore[arg-type]
-                        progress=lambda line: print(line, flush=True))
+    rep = train_encoder(cfg, [bag], out, method, overwrite=True)  # type: ignore[arg-type]
     r = rep.result
     print(f"encoder: {method}: normalised MSE {r.mse:.4f}, variance explained "
           f"{r.variance_explained:.3f} ({rep.n_tokens} tokens)", flush=True)
@@ -204,6 +204,7 @@ def main() -> int:
     ap.add_argument("--block", type=float, default=2.0, help="Probe split block side, m.")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args()
+    logs.configure(logs.Verbosity())  # the library's progress lines (tokens sampled, ...)
     todo = set(args.only or ["speed", "encoder", "probe"])
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / "visual.json"

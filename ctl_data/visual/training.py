@@ -8,8 +8,9 @@ memory. Every ``every_k``-th image of each bag is used.
 
 from __future__ import annotations
 
+import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,8 @@ from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError, MessageError, StageError
 from ctl_data.visual.backbone import Backbone
 from ctl_data.visual.encoder import Method, TrainResult, fit_encoder
+
+log = logging.getLogger(__name__)
 
 
 class TokenReservoir:
@@ -71,8 +74,7 @@ class EncoderReport:
     metadata: dict[str, Any] = field(default_factory=dict)
 
 
-def sample_tokens(cfg: PipelineConfig, bags: Sequence[Path], backbone: Backbone,
-                  progress: Callable[[str], None] | None = None
+def sample_tokens(cfg: PipelineConfig, bags: Sequence[Path], backbone: Backbone
                   ) -> tuple[np.ndarray, list[BagTokens]]:
     """Reservoir sample of dense patch tokens from ``topics.image`` of each bag."""
     tc = cfg.visual.encoder_training
@@ -114,16 +116,14 @@ def sample_tokens(cfg: PipelineConfig, bags: Sequence[Path], backbone: Backbone,
         if st.images_used == 0:
             raise MessageError(f"{path}: topic {topic}: none of the "
                                f"{st.images_failed} sampled images decodes")
-        if progress:
-            progress(f"{path}: {st.images_used} images used of {st.images_seen} "
-                     f"({st.images_failed} failed to decode)")
+        log.info(f"{path}: {st.images_used} images used of {st.images_seen} "
+                 f"({st.images_failed} failed to decode)")
         stats.append(st)
     return res.tokens.copy(), stats
 
 
 def train_encoder(cfg: PipelineConfig, bags: Sequence[Path], out: Path, method: Method = "ae",
-                  overwrite: bool = False, progress: Callable[[str], None] | None = None
-                  ) -> EncoderReport:
+                  overwrite: bool = False) -> EncoderReport:
     """Sample tokens from ``bags``, fit the encoder, write ``out`` (safetensors + JSON)."""
     out = Path(out)
     if not bags:
@@ -135,7 +135,7 @@ def train_encoder(cfg: PipelineConfig, bags: Sequence[Path], out: Path, method: 
     tc = cfg.visual.encoder_training
     t0 = time.perf_counter()
     backbone = Backbone.from_config(cfg.visual)
-    tokens, stats = sample_tokens(cfg, bags, backbone, progress)
+    tokens, stats = sample_tokens(cfg, bags, backbone)
     t1 = time.perf_counter()
     enc, result = fit_encoder(tokens, cfg.visual.latent_dim, method, seed=tc.seed,
                               epochs=tc.epochs, batch_size=tc.batch_size, lr=tc.lr,
