@@ -75,7 +75,9 @@ class BagPass:
     def __init__(self, bag: Bag, topics: TopicsConfig, commands: bool,
                  maps: GridmapsView | None = None, mapper: GridMapper | None = None) -> None:
         if (maps is None) != (mapper is None):
-            raise StageError("the bag pass feeds a mapper with the gridmaps sections: give both")
+            # a caller's mistake, not bad input: no one-line `error:` for it
+            raise ValueError("BagPass: the pass feeds a mapper with the gridmaps sections: give "
+                             "both maps and mapper, or neither")
         self.bag, self.topics, self.commands = bag, topics, commands
         self.maps, self.mapper = maps, mapper
         self.visual = maps is not None and maps.visual is not None

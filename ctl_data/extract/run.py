@@ -5,7 +5,9 @@ It owns everything the stages do not: checking the bag has what the chosen stage
 any work, :mod:`~ctl_data.extract.plan`), one time-ordered pass over the bag with bounded memory
 (:mod:`~ctl_data.extract.bag_pass`), caching (:mod:`~ctl_data.extract.cache`), atomic writes and
 the manifest. What each product is, reads and depends on is the table in
-:mod:`~ctl_data.extract.products`; this module only walks it.
+:mod:`~ctl_data.extract.products`, and this module walks it; the one exception is the pass over
+the bag (:func:`_bag_pass`), wired by hand to the products that read the bag (traction's
+odometry and commands, gridmaps' clouds and images).
 
 Stages (``--stages``): ``traction`` (EKF + smoother -> states), ``elevation``, ``visual`` and
 ``snapshots`` (together -> gridmaps: the GridMapper), ``contacts`` (wheel-contact samples
