@@ -102,6 +102,6 @@ def plan_stages(cfg: PipelineConfig, bag: Bag, requested: list[str] | None) -> P
                 else:
                     plan.skipped[opt.name] = why
     for p in PRODUCTS:
-        if p.check is not None and p.name in plan:
-            p.check(p.view(cfg, plan.stages), plan, bag)
+        if p.name in plan:
+            p.check_plan(cfg, plan, bag)
     return plan

@@ -26,7 +26,7 @@ import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import pyarrow as pa
 
@@ -48,6 +48,8 @@ from ctl_data.errors import StageError
 from ctl_data.tables import read_table
 
 if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
     from ctl_data.bags import Bag
     from ctl_data.extract.bag_pass import BagPass
     from ctl_data.extract.plan import Plan
@@ -156,21 +158,26 @@ class OptionalStage:
     needs: tuple[TopicNeed, ...]
 
 
+#: A product's view type (TractionView, ...): its entry's run and check take that view.
+V = TypeVar("V", bound="DataclassInstance")
+
+
 @dataclass(frozen=True)
-class Product:
-    """One entry of the table (see the module doc)."""
+class Product(Generic[V]):
+    """One entry of the table (see the module doc), generic over its view type, so mypy checks
+    that the entry's run and check take the view its sections build."""
 
     name: str  # the manifest's products key
     file: str
     schema: str
     stages: tuple[str, ...]  # the --stages values that make it together
-    sections: type[Any]  # a frozen dataclass whose fields are the config sections handed
+    sections: type[V]  # a frozen dataclass whose fields are the config sections handed
     depends_on: tuple[str, ...]
-    run: Callable[[Any, StageContext], StageOutput]
+    run: Callable[[V, StageContext], StageOutput]
     needs: tuple[TopicNeed, ...] = ()  # bag topics, checked in this order
     optional: tuple[OptionalStage, ...] = ()  # of ``stages``: made without them when unavailable
     # a rule on the finished plan, given this product's view; raises to refuse the plan
-    check: Callable[[Any, Plan, Bag], None] | None = None
+    check: Callable[[V, Plan, Bag], None] | None = None
 
     def __post_init__(self) -> None:
         if not set(self.optional_stages) <= set(self.stages):
@@ -188,7 +195,12 @@ class Product:
     def section_names(self) -> tuple[str, ...]:
         return tuple(f.name for f in dataclasses.fields(self.sections))
 
-    def view(self, cfg: PipelineConfig, stages: set[str]) -> Any:
+    def check_plan(self, cfg: PipelineConfig, plan: Plan, bag: Bag) -> None:
+        """Run this product's :attr:`check` (if any) on the finished plan."""
+        if self.check is not None:
+            self.check(self.view(cfg, plan.stages), plan, bag)
+
+    def view(self, cfg: PipelineConfig, stages: set[str]) -> V:
         """The sections of ``cfg`` this product reads, as its view (None where not handed)."""
         values = {f.name: (getattr(cfg, f.name)
                            if f.metadata.get(ONLY_WITH) in (None, *stages) else None)
@@ -245,7 +257,7 @@ def _check_contacts(view: ContactsView, plan: Plan, bag: Bag) -> None:
 ODOM = TopicNeed("topics.odom", dec.ODOM_TYPES)
 NO_FEATURES = "{why}: feature layers are absent"
 
-PRODUCTS: tuple[Product, ...] = (
+PRODUCTS = (  # no annotation: mypy infers each entry's view type and checks its run and check
     Product("traction", "states.parquet", "states", ("traction",), TractionView, (),
             _run_traction, needs=(ODOM, TopicNeed("topics.cmd", dec.TWIST_TYPES))),
     Product("gridmaps", "gridmaps.parquet", "gridmaps", ("elevation", "visual", "snapshots"),
@@ -258,6 +270,6 @@ PRODUCTS: tuple[Product, ...] = (
     Product("contacts", "samples.parquet", "samples", ("contacts",), ContactsView,
             ("traction", "gridmaps"), _run_contacts, check=_check_contacts),
 )
-BY_NAME = {p.name: p for p in PRODUCTS}
+BY_NAME: dict[str, Product[Any]] = {p.name: p for p in PRODUCTS}
 FILES = {p.name: p.file for p in PRODUCTS}
 STAGES = tuple(s for p in PRODUCTS for s in p.stages)  # the --stages values, in pipeline order
