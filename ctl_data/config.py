@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -332,18 +332,22 @@ class PipelineConfig(_Section):
 
     def hash(self) -> str:
         """Hash of the whole resolved config (short hex)."""
-        return _digest(self.to_dict())
+        return digest(self.to_dict())
 
 
-def _digest(obj: Any) -> str:
-    text = json.dumps(obj, sort_keys=True, separators=(",", ":"))
+def digest(obj: Any, default: Callable[[Any], Any] | None = None) -> str:
+    """The project's short hash of a JSON-able value: the first 16 hex digits of the sha256 of
+    its compact JSON with sorted keys. ``default`` is handed to :func:`json.dumps` for values
+    JSON cannot write (e.g. ``str``). Config, provenance and cache hashes all use it, so the
+    same content hashes the same wherever it is hashed."""
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=default)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def section_hash(cfg: PipelineConfig, sections: Iterable[str]) -> str:
     """Hash of the named top-level sections only: the cache key of a stage that reads them."""
     d = cfg.to_dict()
-    return _digest({s: d[s] for s in sorted(sections)})
+    return digest({s: d[s] for s in sorted(sections)})
 
 
 def resolve_pipeline_path(path: str | Path | None) -> Path:

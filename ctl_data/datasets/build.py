@@ -22,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from ctl_data.config import PipelineConfig, pipeline_from_dict
+from ctl_data.config import PipelineConfig, digest, pipeline_from_dict
 from ctl_data.contacts import DROP_REASONS
 from ctl_data.datasets.inputs import (
     check_unique_bags,
@@ -41,13 +41,10 @@ log = logging.getLogger(__name__)
 
 def extraction_hash(pipeline: dict[str, Any]) -> str:
     """Hash of a pipeline without ``dataset`` and ``name``: what the samples depend on."""
-    import hashlib
-
     with contextlib.suppress(ConfigError):  # fill defaults of keys added since it was written
         pipeline = pipeline_from_dict(pipeline).to_dict()
     d = {k: v for k, v in pipeline.items() if k not in ("dataset", "name")}
-    text = json.dumps(d, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return digest(d)
 
 
 class _Folder:

@@ -26,7 +26,7 @@ from pydantic import BaseModel
 
 from ctl_data import __version__
 from ctl_data.bags import Bag
-from ctl_data.config import VisualConfig
+from ctl_data.config import VisualConfig, digest
 from ctl_data.errors import DatasetError
 from ctl_data.extract.products import BY_NAME, HASH_EXCLUDE
 from ctl_data.tables import atomic_write_json
@@ -38,21 +38,10 @@ MANIFEST = "manifest.json"
 MANIFEST_VERSION = FORMATS["manifest"].current  # written as the manifest's "format_version"
 
 
-def _digest(*parts: Any) -> str:
-    text = json.dumps(parts, sort_keys=True, separators=(",", ":"), default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def _hash_obj(obj: Any) -> str:
-    # the same text as config.section_hash: a view of plain sections hashes as they did
-    text = json.dumps(obj, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
 def bag_fingerprint(bag: Bag) -> str:
     """Cheap content fingerprint: time span, and per-topic type and count."""
     topics = {t: (i.msgtype, i.count) for t, i in bag.topics.items()}
-    return _digest(bag.start_ns, bag.end_ns, topics)
+    return digest([bag.start_ns, bag.end_ns, topics], default=str)
 
 
 def encoder_hash(visual: VisualConfig) -> str | None:
@@ -83,7 +72,7 @@ def sections_hash(view: Any) -> str:
     d = {f.name: _dump(getattr(view, f.name), tuple(f.metadata.get(HASH_EXCLUDE, ())))
          for f in dataclasses.fields(view)}
     files = view.input_files() if hasattr(view, "input_files") else {}
-    return _hash_obj({"sections": d, **files} if files else d)
+    return digest({"sections": d, **files} if files else d)
 
 
 def product_hashes(views: dict[str, Any]) -> dict[str, str]:
@@ -92,13 +81,14 @@ def product_hashes(views: dict[str, Any]) -> dict[str, str]:
     for name, view in views.items():
         own = sections_hash(view)
         deps = BY_NAME[name].depends_on
-        out[name] = _digest(own, {d: out[d] for d in deps}) if deps else own
+        out[name] = digest([own, {d: out[d] for d in deps}], default=str) if deps else own
     return out
 
 
 def product_keys(hashes: dict[str, str], fingerprint: str) -> dict[str, str]:
     """Cache key per product: its provenance hash on this bag with this software."""
-    return {name: _digest(fingerprint, h, __version__) for name, h in hashes.items()}
+    return {name: digest([fingerprint, h, __version__], default=str)
+            for name, h in hashes.items()}
 
 
 def load_manifest(out_dir: Path) -> dict[str, Any]:
