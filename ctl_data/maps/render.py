@@ -14,16 +14,17 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from ctl_data.contacts import wheel_positions
 from ctl_data.errors import ConfigError, SchemaError, StageError
 from ctl_data.maps.snapshots import Snapshot, nearest_row
 
 
 def wheel_points(x: float, y: float, yaw: float,
                  offsets: Sequence[tuple[float, float]]) -> np.ndarray:
-    """(4, 2) odometry-frame wheel contact points of a base pose (x, y, yaw)."""
-    off = np.asarray(offsets, dtype=np.float64)
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([x + c * off[:, 0] - s * off[:, 1], y + s * off[:, 0] + c * off[:, 1]], 1)
+    """(4, 2) odometry-frame wheel contact points of a base pose (x, y, yaw): the contacts
+    stage's :func:`~ctl_data.contacts.wheel_positions` of the one pose."""
+    wx, wy = wheel_positions(np.array([x]), np.array([y]), np.array([yaw]), list(offsets))
+    return np.stack([wx[0], wy[0]], 1)
 
 
 def render(snap: Snapshot, out: Any, pose: tuple[float, float, float] | None,
