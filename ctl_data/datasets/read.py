@@ -130,9 +130,7 @@ def load_split(dataset: str | Path | Dataset, env: str, split: str,
                columns: list[str] | None = None) -> pa.Table:
     """The rows of one environment's split (all columns, or ``columns``)."""
     ds = dataset if isinstance(dataset, Dataset) else open_dataset(dataset)
-    if env not in ds.card["envs"]:
-        raise DatasetError(f"{ds.path}: no environment {env!r} (it has: "
-                           f"{', '.join(ds.card['envs'])})")
+    ds.check_envs([env])
     if split not in SPLITS:
         raise DatasetError(f"split {split!r}: expected one of {', '.join(SPLITS)}")
     folder = partition_dir(ds.path, env, split)

@@ -258,7 +258,7 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
     p = train.phi.shape[1]
     if prev is None:
         norm = Normaliser.fit(train.x, train.y)
-        low, high, source = velocity_limits(data_dir, card, train.v)
+        low, high, source = velocity_limits(card, train.v)
         limits = {"low": low.tolist(), "high": high.tolist(), "source": source}
     else:
         norm, limits = prev.norm, prev.meta["velocity_limits"]

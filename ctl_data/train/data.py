@@ -44,7 +44,6 @@ class Split:
 def load_split(data_dir: str | Path, env: str, split: str, card: Dataset | None = None) -> Split:
     """Load ``env``/``split`` as float32 (phi, v, y); refuse unknown envs, empty splits, NaN."""
     ds = card or open_dataset(data_dir)
-    ds.check_envs([env])
     cols = ds.phi_columns + ds.v_columns + ds.label_columns
     table = load_split_table(ds, env, split, cols)
     where = str(partition_dir(data_dir, env, split))
@@ -94,8 +93,7 @@ def env_fingerprint(data_dir: str | Path, env: str) -> str:
     return h.hexdigest()[:16]
 
 
-def velocity_limits(data_dir: str | Path, card: Dataset, v_train: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, str]:
+def velocity_limits(card: Dataset, v_train: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
     """Per v column (low, high) in raw units, and where they came from.
 
     Forward-speed columns (vx, v_cmd) take robot.v_limits, yaw-rate columns (wz, w_cmd)
@@ -103,7 +101,7 @@ def velocity_limits(data_dir: str | Path, card: Dataset, v_train: np.ndarray
     _pipeline.yaml; without one, or for a column of neither kind, the training data's min/max is
     used and the source says so."""
     low, high = v_train.min(0).astype(np.float32), v_train.max(0).astype(np.float32)
-    pipe_path = Path(data_dir) / PIPELINE_FILE
+    pipe_path = card.pipeline_path
     if not pipe_path.exists():
         return low, high, f"data min/max of d1 (no {PIPELINE_FILE} in the dataset)"
     try:

@@ -312,7 +312,7 @@ def test_readers_refuse_unknown_major_version(tmp_path, folders):
                                               b"ctl.schema_version": b"2.0"}), part)
     with pytest.raises(DatasetError, match=r"part-0.parquet: written with samples schema v2.0"):
         load_split(out, "d1", "val")
-    with pytest.raises(DatasetError, match=r"no environment 'd7' \(it has: d1, d2\)"):
+    with pytest.raises(DatasetError, match=r"d7 not in the card \(it has: d1, d2\)"):
         load_split(out, "d7", "val")
     with pytest.raises(DatasetError, match=r"no dataset card"):
         open_dataset(tmp_path)
