@@ -247,10 +247,10 @@ def _seed(seed: int, index: int) -> None:
 
 def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: Path, card: Dataset,
                 cfg: TrainConfig, method: str | Method, seed: int, prev: StageCheckpoint | None,
-                cache: dict[str, Split], tag: str = "") -> dict[str, Any]:
+                cache: dict[str, Split], tag: str) -> dict[str, Any]:
     """Train T^i (and R^i) of one stage, evaluate on every test split seen, write the checkpoint.
 
-    ``tag`` starts the stage's log line."""
+    ``tag`` starts the stage's log lines, e.g. ``[ewc seed 0] stage 1 d2``."""
     spec = method_named(method)
     t0 = time.perf_counter()
     _seed(seed, index)
@@ -304,7 +304,7 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
         "recall": None if r_res is None else {
             "train_losses": r_res.train_losses, "val_losses": r_res.val_losses,
             "epochs": r_res.epochs, "best_val_reconstruction": r_res.best_val, **r_res.extra},
-        "memory_bytes": memory_bytes(spec, ens, rec, memory),
+        "memory_bytes": memory_bytes(ens, rec, memory),
         "test_nll": nll, "seconds": round(time.perf_counter() - t0, 3),
     }
     save_stage(folder, meta, ens, rec, memory, samples)

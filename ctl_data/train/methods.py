@@ -257,7 +257,7 @@ def keep_novel_clusters(memory: dict[str, Tensor], data: StageTensors, cfg: Trai
             "var": torch.stack(vars_)}
 
 
-def memory_bytes(method: str | Method, ensemble: VectorEnsemble, recall_model: RecallCVAE | None,
+def memory_bytes(ensemble: VectorEnsemble, recall_model: RecallCVAE | None,
                  memory: dict[str, Tensor]) -> dict[str, int]:
     """Bytes kept between stages: model parameters and data/buffers."""
     models = ensemble.n_bytes() + (recall_model.n_bytes() if recall_model is not None else 0)
