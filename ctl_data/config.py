@@ -22,7 +22,6 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from ctl_data.errors import ConfigError
 from ctl_data.overrides import apply_overrides, validate
-from ctl_data.overrides import parse_overrides as parse_overrides  # re-exported: its old home
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PIPELINES_DIR = REPO_ROOT / "pipelines"

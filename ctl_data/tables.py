@@ -24,8 +24,6 @@ import pyarrow.parquet as pq
 
 from ctl_data import __version__
 from ctl_data.atomic import atomic_path
-from ctl_data.atomic import atomic_write_json as atomic_write_json  # re-exported: its old home
-from ctl_data.atomic import atomic_write_text as atomic_write_text
 from ctl_data.config import REPO_ROOT
 from ctl_data.errors import SchemaError
 from ctl_data.versions import check_format

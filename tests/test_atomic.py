@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -27,6 +28,11 @@ def test_writes_and_json_conventions(tmp_path: Path) -> None:
                              final_newline=False).read_text() == (
         '{\n  "b": 1,\n  "a": [\n    1,\n    2\n  ]\n}')
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "r.json", "s.json", "t.txt"]
+
+
+def test_json_creates_missing_folders(tmp_path: Path) -> None:
+    p = atomic_write_json(tmp_path / "a" / "m.json", {"b": 1, "a": 2})
+    assert json.loads(p.read_text()) == {"a": 2, "b": 1}
 
 
 def test_failure_leaves_old_file_and_no_temporary(tmp_path: Path) -> None:

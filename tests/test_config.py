@@ -7,11 +7,11 @@ import pytest
 from ctl_data.config import (
     PipelineConfig,
     load_pipeline,
-    parse_overrides,
     pipeline_from_dict,
     section_hash,
 )
 from ctl_data.errors import ConfigError
+from ctl_data.overrides import parse_overrides
 
 
 def test_shipped_pipelines_load() -> None:

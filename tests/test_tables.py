@@ -72,7 +72,3 @@ def test_wrong_table_kind_refused(schema_dir: Path, tmp_path: Path) -> None:
     with pytest.raises(SchemaError, match="is a 'foreign' table"):
         tables.read_table(p, "demo")
 
-
-def test_atomic_json(tmp_path: Path) -> None:
-    p = tables.atomic_write_json(tmp_path / "a" / "m.json", {"b": 1, "a": 2})
-    assert json.loads(p.read_text()) == {"a": 2, "b": 1}

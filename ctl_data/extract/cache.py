@@ -25,11 +25,11 @@ from typing import Any
 from pydantic import BaseModel
 
 from ctl_data import __version__
+from ctl_data.atomic import atomic_write_json
 from ctl_data.bags import Bag
 from ctl_data.config import VisualConfig, digest
 from ctl_data.errors import DatasetError
 from ctl_data.extract.products import BY_NAME, HASH_EXCLUDE
-from ctl_data.tables import atomic_write_json
 from ctl_data.versions import FORMATS, check_format
 
 log = logging.getLogger(__name__)

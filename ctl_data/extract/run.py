@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ctl_data import __version__, logs
+from ctl_data.atomic import atomic_write_json
 from ctl_data.bags import open_bag
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError
@@ -47,7 +48,7 @@ from ctl_data.extract.cache import (
 )
 from ctl_data.extract.plan import plan_stages
 from ctl_data.extract.products import BY_NAME, GridmapsView, StageContext
-from ctl_data.tables import atomic_write_json, write_table
+from ctl_data.tables import write_table
 
 if TYPE_CHECKING:
     from ctl_data.bags import Bag

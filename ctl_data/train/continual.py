@@ -49,7 +49,6 @@ from ctl_data.train.methods import (
 from ctl_data.train.metrics import forgetting, nll_matrix, test_nll
 from ctl_data.train.recall import RecallCVAE, VelocitySampler
 from ctl_data.train.registry import Method, method_named
-from ctl_data.train.registry import parse_methods as parse_methods  # where callers look for it
 
 log = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ import torch
 
 from ctl_data.errors import ConfigError
 from ctl_data.train.config import build_train_config
-from ctl_data.train.continual import parse_methods, parse_seq
+from ctl_data.train.continual import parse_seq
 from ctl_data.train.ensemble import (
     LoopEnsemble,
     VectorEnsemble,
@@ -23,6 +23,7 @@ from ctl_data.train.ensemble import (
 from ctl_data.train.methods import StageTensors, cluster_distance, update_memory
 from ctl_data.train.metrics import forgetting
 from ctl_data.train.recall import RecallBatch, tau_filter
+from ctl_data.train.registry import parse_methods
 
 
 def test_gaussian_nll_closed_form() -> None:

@@ -14,8 +14,7 @@ from cli import train_app
 from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.errors import ConfigError
 from ctl_data.train import registry
-from ctl_data.train.continual import parse_methods
-from ctl_data.train.registry import Method, method_named, register, unregister
+from ctl_data.train.registry import Method, method_named, parse_methods, register, unregister
 
 TINY = ["--budget", "quick", "--set", "train.t_budget.max_epochs=2", "--set",
         "train.t_budget.check_every=1", "--set", "train.r_budget.max_epochs=2", "--set",
