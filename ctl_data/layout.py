@@ -23,8 +23,8 @@ STATE_INPUT_LIMITS = {"vx": "v_limits", "v_cmd": "v_limits", "wz": "w_limits",
 CARD_FILE = "_card.json"
 CARD_FORMAT = "ctl-dataset"
 PIPELINE_FILE = "_pipeline.yaml"
-#: The side files start with ``_``, so Hive-aware readers skip them (Hadoop's ``_SUCCESS``).
-SIDE_FILES = [CARD_FILE, PIPELINE_FILE]
+#: The side files (card, pipeline) start with ``_``, so Hive-aware readers skip them (Hadoop's
+#: ``_SUCCESS``).
 IGNORE_PREFIXES = [".", "_"]
 PART_FILE = "part-0.parquet"
 
