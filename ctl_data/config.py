@@ -5,8 +5,10 @@ bad value is a :class:`~ctl_data.errors.ConfigError` naming the dotted key. Any 
 overridden from the command line with ``--set dotted.key=value`` (the value is parsed as YAML;
 the engine is :mod:`ctl_data.overrides`, shared with the train config).
 
-Each stage reads only its own section; :func:`section_hash` gives the hash a stage's cache is
-keyed on, so changing the elevation parameters does not redo the traction stage.
+Each product is handed only the sections it reads, and its cache key and provenance hash are
+derived from exactly those (:mod:`ctl_data.extract.products`, :mod:`ctl_data.extract.cache`), so
+changing the elevation parameters does not redo the traction stage. :func:`digest` is the one
+short hash they, and :meth:`PipelineConfig.hash`, are computed with.
 """
 
 from __future__ import annotations
@@ -344,7 +346,10 @@ def digest(obj: Any, default: Callable[[Any], Any] | None = None) -> str:
 
 
 def section_hash(cfg: PipelineConfig, sections: Iterable[str]) -> str:
-    """Hash of the named top-level sections only: the cache key of a stage that reads them."""
+    """Hash of the named top-level sections only, as a product handed exactly those (plain)
+    sections hashes them; not itself a cache key (those come from :mod:`ctl_data.extract.cache`).
+    Kept as the reference the tests hold the products' provenance hashes to, and to compare two
+    configs section by section."""
     d = cfg.to_dict()
     return digest({s: d[s] for s in sorted(sections)})
 
