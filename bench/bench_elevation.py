@@ -55,8 +55,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from ctl_data.bags import decode as dec  # noqa: E402
 from ctl_data.bags import open_bag  # noqa: E402
 from ctl_data.config import PipelineConfig, load_pipeline  # noqa: E402
-from ctl_data.maps import elevation  # noqa: E402
-from ctl_data.maps import mapper as mapping  # noqa: E402
+from ctl_data.maps import elevation, mapper  # noqa: E402
 from ctl_data.maps.snapshots import Snapshot  # noqa: E402
 from ctl_data.tables import read_table  # noqa: E402
 
@@ -79,7 +78,7 @@ def _time_clouds(cfg: PipelineConfig, clouds: list[tuple[dec.Cloud, np.ndarray, 
     best, best_cpu = np.inf, np.inf
     stats: dict[str, int] = {}
     for _ in range(passes):
-        m = mapping.GridMapper(cfg)
+        m = mapper.GridMapper(cfg)
         t0, c0 = time.perf_counter(), time.process_time()
         for cloud, odom_T_base, base_T_sensor in clouds:
             m.add_cloud(cloud, odom_T_base, base_T_sensor)
@@ -190,7 +189,7 @@ class _Truth:
 WALL_SPAN = 2.0
 
 
-class _WindowProbe(mapping.GridMapper):
+class _WindowProbe(mapper.GridMapper):
     """The gridmap mapper, also scoring its whole window against truth at snapshot times."""
 
     truth: _Truth | None = None
@@ -228,8 +227,8 @@ def accuracy(env: str, seconds: float, cfg: PipelineConfig) -> dict[str, Any]:
     truth = _Truth(Path(str(bag) + ".truth.npz"))
     _WindowProbe.truth, _WindowProbe.errors, _WindowProbe.errors_mean = truth, [], []
     _WindowProbe.walls, _WindowProbe.geo = [], []
-    real = mapping.GridMapper
-    mapping.GridMapper = _WindowProbe  # type: ignore[misc]
+    real = mapper.GridMapper
+    mapper.GridMapper = _WindowProbe  # type: ignore[misc]
     try:
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
@@ -238,7 +237,7 @@ def accuracy(env: str, seconds: float, cfg: PipelineConfig) -> dict[str, Any]:
             table = read_table(Path(tmp) / "gridmaps.parquet", "gridmaps")
             stats = res.manifest["products"]["gridmaps"]["stats"]
     finally:
-        mapping.GridMapper = real  # type: ignore[misc]
+        mapper.GridMapper = real  # type: ignore[misc]
     errs, errs_mean, n_cells, frac_valid = [], [], 0, []
     for row in table.to_pylist():
         s = Snapshot.from_row(row)

@@ -1,8 +1,8 @@
 """Per-image latent grids and per-pixel latents: backbone + frozen encoder (method.md section 2).
 
-The mapping stage codes against :class:`FeatureExtractor`: ``latent_grids`` turns RGB images
-into patch-grid latents ``(B, Hp, Wp, p)`` and ``sample`` reads them bilinearly at pixels of
-the original image.
+The gridmaps product (GridMapper, ctl_data/maps/mapper.py) codes against
+:class:`FeatureExtractor`: ``latent_grids`` turns RGB images into patch-grid latents
+``(B, Hp, Wp, p)`` and ``sample`` reads them bilinearly at pixels of the original image.
 
 Pixel <-> patch geometry: the image (H, W) is resized to ``image_size`` (h, w), split into
 14 px patches, so the grid is (Hp, Wp) = (h/14, w/14) and patch (i, j) is centred at resized
