@@ -5,15 +5,17 @@ bad value is a :class:`~ctl_data.errors.ConfigError` naming the dotted key. Any 
 overridden from the command line with ``--set dotted.key=value`` (the value is parsed as YAML;
 the engine is :mod:`ctl_data.overrides`, shared with the train config).
 
-Each stage reads only its own section; :func:`section_hash` gives the hash a stage's cache is
-keyed on, so changing the elevation parameters does not redo the traction stage.
+Each product is handed only the sections it reads, and its cache key and provenance hash are
+derived from exactly those (:mod:`ctl_data.extract.products`, :mod:`ctl_data.extract.cache`), so
+changing the elevation parameters does not redo the traction stage. :func:`digest` is the one
+short hash they, and :meth:`PipelineConfig.hash`, are computed with.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -22,7 +24,6 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from ctl_data.errors import ConfigError
 from ctl_data.overrides import apply_overrides, validate
-from ctl_data.overrides import parse_overrides as parse_overrides  # re-exported: its old home
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PIPELINES_DIR = REPO_ROOT / "pipelines"
@@ -332,18 +333,25 @@ class PipelineConfig(_Section):
 
     def hash(self) -> str:
         """Hash of the whole resolved config (short hex)."""
-        return _digest(self.to_dict())
+        return digest(self.to_dict())
 
 
-def _digest(obj: Any) -> str:
-    text = json.dumps(obj, sort_keys=True, separators=(",", ":"))
+def digest(obj: Any, default: Callable[[Any], Any] | None = None) -> str:
+    """The project's short hash of a JSON-able value: the first 16 hex digits of the sha256 of
+    its compact JSON with sorted keys. ``default`` is handed to :func:`json.dumps` for values
+    JSON cannot write (e.g. ``str``). Config, provenance and cache hashes all use it, so the
+    same content hashes the same wherever it is hashed."""
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=default)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def section_hash(cfg: PipelineConfig, sections: Iterable[str]) -> str:
-    """Hash of the named top-level sections only: the cache key of a stage that reads them."""
+    """Hash of the named top-level sections only, as a product handed exactly those (plain)
+    sections hashes them; not itself a cache key (those come from :mod:`ctl_data.extract.cache`).
+    Kept as the reference the tests hold the products' provenance hashes to, and to compare two
+    configs section by section."""
     d = cfg.to_dict()
-    return _digest({s: d[s] for s in sorted(sections)})
+    return digest({s: d[s] for s in sorted(sections)})
 
 
 def resolve_pipeline_path(path: str | Path | None) -> Path:
