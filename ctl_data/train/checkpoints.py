@@ -37,7 +37,7 @@ def stage_dir(run_dir: Path, method: str, seed: int, index: int, env: str) -> Pa
     return run_dir / method / f"seed-{seed}" / f"stage-{index}-{env}"
 
 
-def atomic_write_json(path: Path, obj: Any) -> None:
+def write_run_json(path: Path, obj: Any) -> None:
     """A run or checkpoint JSON (meta.json, config.json, metrics.json): keys in insertion order,
     no final newline, as these files have always been written."""
     atomic.atomic_write_json(path, obj, sort_keys=False, final_newline=False)
@@ -143,7 +143,7 @@ def save_stage(folder: Path, meta: dict[str, Any], ensemble: VectorEnsemble,
         save_tensors(folder / SAMPLES_FILE, {"phi": recall_samples})
     meta = {"meta_version": META_VERSION, **meta, "has_recall": recall is not None,
             "has_memory": bool(memory)}
-    atomic_write_json(folder / "meta.json", meta)
+    write_run_json(folder / "meta.json", meta)
 
 
 def lineage(folder: Path) -> list[dict[str, Any]]:

@@ -26,13 +26,13 @@ from ctl_data.datasets import Dataset, open_dataset
 from ctl_data.errors import CheckpointError, ConfigError
 from ctl_data.train.checkpoints import (
     StageCheckpoint,
-    atomic_write_json,
     build_ensemble,
     build_recall,
     lineage,
     load_stage,
     save_stage,
     stage_dir,
+    write_run_json,
 )
 from ctl_data.train.config import TrainConfig, architecture_of, train_config_from_dict
 from ctl_data.train.data import Split, env_fingerprint, load_split, velocity_limits
@@ -182,7 +182,7 @@ def run_continual(req: RunRequest) -> Path:
     elif req.resume:
         raise ConfigError(f"{run_dir}: nothing to resume (no config.json)")
     run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(cfg_path, {"run_id": run_id, **plan})
+    write_run_json(cfg_path, {"run_id": run_id, **plan})
     jobs = [Job(run_dir, method_named(m), s, plan)
             for m in plan["methods"] for s in plan["seeds"]]
     log.info(f"run {run_dir}: {len(jobs)} job(s) ({', '.join(plan['methods'])} x seeds "
@@ -362,6 +362,6 @@ def write_metrics(run_dir: Path) -> dict[str, Any]:
             nll = nll_matrix(envs, chain)
             entry["seeds"][s] = {"nll": nll, "fm": forgetting(nll)}
         out["methods"][m] = entry
-    atomic_write_json(run_dir / "metrics.json", out)
+    write_run_json(run_dir / "metrics.json", out)
     return out
 
