@@ -18,6 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
+import click
 import typer
 
 from ctl_data import __version__, logs
@@ -116,20 +117,42 @@ PipelineOpt = Annotated[
 
 
 def domain_errors(fn: F) -> F:
-    """Turn a CtlError (and Ctrl-C) into one line on stderr and a non-zero exit."""
+    """Turn a CtlError (and Ctrl-C) into one line on stderr and a non-zero exit.
+
+    The last guard: any other exception (a bug, or an input no check foresaw) is one line too,
+    naming its type, with a hint to rerun with -v, which prints the traceback after it."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
         except CtlError as err:
-            typer.echo(f"error: {err}", err=True)
+            typer.echo(f"error: {_one_line(err)}", err=True)
             raise typer.Exit(1) from None
         except KeyboardInterrupt:
             typer.echo("interrupted: finished outputs are kept; rerun to complete", err=True)
             raise typer.Exit(130) from None
+        except (typer.Exit, typer.Abort, click.exceptions.Exit, click.exceptions.Abort,
+                click.ClickException):
+            raise  # typer's and click's own exits and usage errors
+        except Exception as err:
+            import traceback
+
+            verbose = logs.current().verbose > 0
+            hint = "traceback below" if verbose else "rerun with -v for the traceback"
+            typer.echo(f"error: unexpected {type(err).__name__}: {_one_line(err)} (a bug in "
+                       f"ctl, please report it; {hint})", err=True)
+            if verbose:
+                typer.echo("".join(traceback.format_exception(err)).rstrip(), err=True)
+            raise typer.Exit(1) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def _one_line(err: BaseException) -> str:
+    """An exception's message on one line (an error line never spans several)."""
+    text = " ".join(line.strip() for line in str(err).splitlines() if line.strip())
+    return text or type(err).__name__
 
 
 def _fmt_stamp(ns: int) -> str:

@@ -19,20 +19,35 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ctl_data.errors import ConfigError
 from ctl_data.overrides import apply_overrides, validate
+from ctl_data.yamlio import read_yaml
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PIPELINES_DIR = REPO_ROOT / "pipelines"
 
 
-class _Section(BaseModel):
-    """Base of every config section: unknown keys are errors, values are validated on assignment."""
+#: Most cells a side of the elevation map: its layers take about 200 bytes a cell (height,
+#: variance, counts, stamps, latents, and the geometric-traversability window sums), so 1024 a
+#: side is about 200 MB.
+MAX_MAP_CELLS = 1024
+#: Most cells a side of a snapshot: every snapshot keeps rows x cols x layers float32 values
+#: (128 x 128 x 7 layers: 0.46 MB, 3.3 GB per hour at 2 Hz).
+MAX_SNAPSHOT_CELLS = 128
+#: Seeds are handed to numpy and torch, which take 0 .. 2^32 - 1.
+MAX_SEED = 2**32 - 1
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+class _Section(BaseModel):
+    """Base of every config section: unknown keys are errors, values are validated on assignment.
+
+    Every number is finite (NaN and infinity are refused, inside lists too) and every numeric
+    setting has a range; its description says why where the bound is not obvious."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False,
+                              allow_inf_nan=False)
 
 
 class RobotConfig(_Section):
@@ -40,18 +55,24 @@ class RobotConfig(_Section):
 
     wheel_offsets: list[tuple[float, float]] = Field(
         default=[(0.15, 0.20), (0.15, -0.20), (-0.15, 0.20), (-0.15, -0.20)],
-        description="Wheel contact points (x forward, y left) in the base frame, metres; "
-        "order front-left, front-right, rear-left, rear-right.",
+        description="Wheel contact points (x forward, y left) in the base frame, metres, each "
+        "within 10 m of the base (farther is a unit mistake); order front-left, front-right, "
+        "rear-left, rear-right.",
     )
-    v_limits: tuple[float, float] = Field((0.0, 1.0), description="Forward speed limits, m/s.")
-    w_limits: tuple[float, float] = Field((-0.5, 0.5), description="Yaw-rate limits, rad/s.")
-    height: float = Field(0.5, gt=0, description="Robot height above ground, m (height band).")
+    v_limits: tuple[float, float] = Field(
+        (0.0, 1.0), description="Forward speed limits, m/s, within +-50 (a ground robot).")
+    w_limits: tuple[float, float] = Field(
+        (-0.5, 0.5), description="Yaw-rate limits, rad/s, within +-50.")
+    height: float = Field(0.5, gt=0, le=20, description="Robot height above ground, m "
+                          "(height band), at most 20.")
 
     @field_validator("wheel_offsets")
     @classmethod
     def _four_wheels(cls, v: list[tuple[float, float]]) -> list[tuple[float, float]]:
         if len(v) != 4:
             raise ValueError(f"expected 4 wheel offsets (FL, FR, RL, RR), got {len(v)}")
+        if any(abs(c) > 10 for w in v for c in w):
+            raise ValueError(f"wheel offsets must be within 10 m of the base, got {v}")
         return v
 
     @field_validator("v_limits", "w_limits")
@@ -59,6 +80,8 @@ class RobotConfig(_Section):
     def _ordered(cls, v: tuple[float, float]) -> tuple[float, float]:
         if v[0] >= v[1]:
             raise ValueError(f"limits must be (low, high) with low < high, got {v}")
+        if max(abs(v[0]), abs(v[1])) > 50:
+            raise ValueError(f"limits must be within +-50, got {v}")
         return v
 
 
@@ -83,8 +106,27 @@ class TopicsConfig(_Section):
 class Transform(_Section):
     """A rigid transform parent -> child: translation (m) and quaternion (x, y, z, w)."""
 
-    translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rotation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+    translation: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="m, each within +-10000.")
+    rotation: tuple[float, float, float, float] = Field(
+        (0.0, 0.0, 0.0, 1.0), description="Quaternion (x, y, z, w), any non-zero norm (it is "
+        "normalised).")
+
+    @field_validator("translation")
+    @classmethod
+    def _near(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if max(abs(c) for c in v) > 10_000:
+            raise ValueError(f"translation must be within +-10000 m, got {v}")
+        return v
+
+    @field_validator("rotation")
+    @classmethod
+    def _rotation(cls, v: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+        norm = sum(c * c for c in v) ** 0.5
+        if not 1e-6 < norm < 1e6:
+            raise ValueError(f"rotation must be a quaternion (x, y, z, w) of non-zero norm, "
+                             f"got {v}")
+        return v
 
 
 class OdometryConfig(_Section):
@@ -98,34 +140,44 @@ class OdometryConfig(_Section):
 class TractionConfig(_Section):
     """Traction EKF + RTS smoother (method.md section 1)."""
 
-    rate_hz: float = Field(10.0, gt=0, description="Filter clock, Hz (dt = 1 / rate_hz).")
+    rate_hz: float = Field(
+        10.0, ge=0.1, le=1000, description="Filter clock, Hz (dt = 1 / rate_hz), 0.1 to 1000: "
+        "the states table has rate_hz rows per second of odometry.")
     p0: list[float] = Field(
-        [0.01] * 5 + [1.0, 1.0], description="Initial covariance diagonal, 7 states."
+        [0.01] * 5 + [1.0, 1.0], description="Initial covariance diagonal, 7 states, each in "
+        "(0, 1e6]."
     )
     q: list[float] = Field(
-        [0.05] * 5 + [0.3, 0.3], description="Process noise diagonal, 7 states."
+        [0.05] * 5 + [0.3, 0.3], description="Process noise diagonal, 7 states, each in (0, 1e6]."
     )
-    r: list[float] = Field([0.05] * 5, description="Odometry noise diagonal: x, y, psi, vx, wz.")
-    r_xi: float = Field(10.0, gt=0, description="Noise of the dead-band pseudo-measurement.")
-    deadband: float = Field(0.05, ge=0, description="|cmd| below this: traction unobservable.")
+    r: list[float] = Field([0.05] * 5, description="Odometry noise diagonal: x, y, psi, vx, wz, "
+                           "each in (0, 1e6].")
+    r_xi: float = Field(10.0, gt=0, le=1e6,
+                        description="Noise of the dead-band pseudo-measurement (at most 1e6).")
+    deadband: float = Field(0.05, ge=0, le=10, description="|cmd| below this: traction "
+                            "unobservable (m/s, rad/s; at most 10).")
     deadband_pull: bool = Field(True, description="Inside the dead-band, pull xi towards 1.")
     zero_innovation_rows: bool = Field(
         False, description="Outside the dead-band, also apply the released code's zero-innovation "
         "traction rows (they only shrink P).",
     )
-    stale_cmd_timeout: float = Field(0.5, gt=0, description="Older commands count as zero, s.")
+    stale_cmd_timeout: float = Field(0.5, gt=0, le=60, description="Older commands count as "
+                                     "zero, s (at most 60).")
     actuator_tau_v: float = Field(
-        0.0, ge=0, description="First-order lag of the forward speed behind the command, s "
-        "(0: none, as in the paper). The filter is driven by the lagged command."
+        0.0, ge=0, le=10, description="First-order lag of the forward speed behind the command, "
+        "s (0: none, as in the paper; at most 10). The filter is driven by the lagged command."
     )
-    actuator_tau_w: float = Field(0.0, ge=0, description="Same for the yaw rate, s.")
+    actuator_tau_w: float = Field(0.0, ge=0, le=10, description="Same for the yaw rate, s.")
     walk_before_motion: bool = Field(
         True, description="Traction random-walk step before the motion step (vx_k = xi_k v_k, as "
         "the label means); false: after it, as filterpy's plain Q (vx_k = xi_(k-1) v_k)."
     )
     clip_reverse: bool = Field(True, description="Clip measured vx >= 0 (released code).")
     smoother: bool = Field(True, description="Run the RTS smoother over the EKF pass.")
-    max_gap: float = Field(1.0, gt=0, description="Odometry gap (s) that splits the recording.")
+    max_gap: float = Field(
+        1.0, gt=0, le=60, description="Odometry gap (s) that splits the recording, and the "
+        "backward step beyond which time is a clock reset (refused); at most 60 s: across a "
+        "gap the filter would run on interpolated odometry.")
     max_bad_fraction: float = Field(
         0.05, ge=0, le=1, description="Fraction of NaN/inf messages tolerated (skipped) per topic."
     )
@@ -133,27 +185,32 @@ class TractionConfig(_Section):
     @field_validator("p0", "q")
     @classmethod
     def _seven(cls, v: list[float]) -> list[float]:
-        if len(v) != 7 or any(x <= 0 for x in v):
-            raise ValueError(f"expected 7 positive values, got {v}")
+        if len(v) != 7 or any(not 0 < x <= 1e6 for x in v):
+            raise ValueError(f"expected 7 values in (0, 1e6], got {v}")
         return v
 
     @field_validator("r")
     @classmethod
     def _five(cls, v: list[float]) -> list[float]:
-        if len(v) != 5 or any(x <= 0 for x in v):
-            raise ValueError(f"expected 5 positive values, got {v}")
+        if len(v) != 5 or any(not 0 < x <= 1e6 for x in v):
+            raise ValueError(f"expected 5 values in (0, 1e6], got {v}")
         return v
 
 
 class GeoTravConfig(_Section):
     """Analytic geometric traversability (slope, step, roughness)."""
 
-    window: int = Field(3, description="Side of the square window (cells), odd.")
-    slope_crit: float = Field(0.6, gt=0, description="Slope (rad) at which geo_trav reaches 0.")
-    step_crit: float = Field(0.25, gt=0, description="Step height (m) at which geo_trav is 0.")
-    rough_crit: float = Field(0.08, gt=0, description="Roughness (m) at which geo_trav is 0.")
+    window: int = Field(3, le=51, description="Side of the square window (cells), odd, 3 to 51 "
+                        "(the window sums are computed per cell).")
+    slope_crit: float = Field(0.6, gt=0, le=1.5708,
+                              description="Slope (rad) at which geo_trav reaches 0, up to pi/2.")
+    step_crit: float = Field(0.25, gt=0, le=10,
+                             description="Step height (m) at which geo_trav is 0, at most 10.")
+    rough_crit: float = Field(0.08, gt=0, le=10,
+                              description="Roughness (m) at which geo_trav is 0, at most 10.")
     weights: tuple[float, float, float] = Field(
-        (0.4, 0.3, 0.3), description="Weights of slope, step, roughness penalties."
+        (0.4, 0.3, 0.3), description="Weights of slope, step, roughness penalties, each 0 to "
+        "1000 with a positive sum (only their ratios matter)."
     )
 
     @field_validator("window")
@@ -166,51 +223,85 @@ class GeoTravConfig(_Section):
     @field_validator("weights")
     @classmethod
     def _weights(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
-        if min(v) < 0 or sum(v) <= 0:
-            raise ValueError(f"weights must be >= 0 with a positive sum, got {v}")
+        if min(v) < 0 or max(v) > 1000 or sum(v) <= 0:
+            raise ValueError(f"weights must be in [0, 1000] with a positive sum, got {v}")
         return v
 
 
 class ElevationConfig(_Section):
     """Elevation grid map (method.md section 2)."""
 
-    resolution: float = Field(0.25, gt=0, description="Cell size, m.")
-    size: float = Field(20.0, gt=0, description="Side of the rolling window, m.")
-    min_range: float = Field(0.3, ge=0, description="Drop points closer than this to the sensor.")
-    max_range: float = Field(8.0, gt=0, description="Drop points farther than this.")
+    resolution: float = Field(
+        0.25, ge=0.001, le=100, description="Cell size, m (1 mm to 100 m); size / resolution "
+        f"is at most {MAX_MAP_CELLS} cells (memory: about 200 bytes a cell).")
+    size: float = Field(20.0, gt=0, le=10_000,
+                        description="Side of the rolling window, m (at most 10 km).")
+    min_range: float = Field(0.3, ge=0, le=10_000,
+                             description="Drop points closer than this to the sensor, m.")
+    max_range: float = Field(8.0, gt=0, le=10_000, description="Drop points farther than this, m.")
     height_band: tuple[float, float] = Field(
-        (-2.0, 1.0), description="Keep points with base-frame z in this band, m."
+        (-2.0, 1.0), description="Keep points with base-frame z in this band, m (low < high, "
+        "within +-1000)."
     )
-    voxel_size: float = Field(0.05, ge=0, description="Voxel down-sampling size, m (0: off).")
-    voxel_min_points: int = Field(30000, ge=0, description="Down-sample clouds larger than this.")
+    voxel_size: float = Field(0.05, ge=0, le=100,
+                              description="Voxel down-sampling size, m (0: off; at most 100).")
+    voxel_min_points: int = Field(30000, ge=0, le=10**9,
+                                  description="Down-sample clouds larger than this.")
     noise_model: Literal["stereo", "lidar"] = Field(
         "stereo", description="Point noise: stereo s2 = a + b r^2, lidar s2 = a + b r."
     )
-    noise_a: float = Field(1e-4, ge=0, description="Variance constant term, m^2.")
-    noise_b: float = Field(4e-4, ge=0, description="Variance range term: s2 = a + b r^2.")
-    outlier_sigma: float = Field(2.5, gt=0, description="Mahalanobis gate on cell height.")
-    max_variance: float = Field(0.01, gt=0, description="is_valid needs variance below this.")
+    noise_a: float = Field(1e-4, ge=0, le=1e3, description="Variance constant term, m^2.")
+    noise_b: float = Field(4e-4, ge=0, le=1e3,
+                           description="Variance range term: s2 = a + b r^2.")
+    outlier_sigma: float = Field(2.5, gt=0, le=1e3,
+                                 description="Mahalanobis gate on cell height.")
+    max_variance: float = Field(0.01, gt=0, le=1e6,
+                                description="is_valid needs variance below this, m^2.")
     outlier_variance: float = Field(
-        0.01, ge=0, description="Added to a cell's variance when most of one cloud's points in it "
-        "are outliers, so the map can follow a real height change, m^2.",
+        0.01, ge=0, le=1e6, description="Added to a cell's variance when most of one cloud's "
+        "points in it are outliers, so the map can follow a real height change, m^2.",
     )
     drift_variance: float = Field(
-        0.0, ge=0, description="Added per second to every observed cell's variance (0: off), m^2/s."
+        0.0, ge=0, le=1e6,
+        description="Added per second to every observed cell's variance (0: off), m^2/s."
     )
     geo_trav: GeoTravConfig = Field(default_factory=GeoTravConfig)
+
+    @field_validator("height_band")
+    @classmethod
+    def _band(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not -1000 <= v[0] < v[1] <= 1000:
+            raise ValueError(f"height_band must be (low, high) with -1000 <= low < high <= "
+                             f"1000, got {v}")
+        return v
+
+    @model_validator(mode="after")
+    def _cells(self) -> ElevationConfig:
+        n = round(self.size / self.resolution)
+        if n > MAX_MAP_CELLS:
+            raise ValueError(
+                f"size / resolution = {self.size:g} / {self.resolution:g} = {n} cells a side, "
+                f"more than {MAX_MAP_CELLS} (the map would take about {n * n * 200 / 1e9:.1f} "
+                "GB); raise elevation.resolution or lower elevation.size")
+        return self
 
 
 class EncoderTrainingConfig(_Section):
     """How `ctl-train encoder` samples patch tokens from bags and fits the latent encoder."""
 
-    every_k: int = Field(5, ge=1, description="Use every k-th image of each bag.")
-    tokens_per_image: int = Field(64, ge=1, description="Patch tokens drawn from each image.")
-    max_tokens: int = Field(100_000, ge=16, description="Token reservoir size (bounds memory).")
-    epochs: int = Field(30, ge=1, description="Autoencoder epochs over the token sample.")
-    batch_size: int = Field(512, ge=1, description="Autoencoder mini-batch, tokens.")
-    lr: float = Field(1e-3, gt=0, description="Adam learning rate (cosine-annealed).")
+    every_k: int = Field(5, ge=1, le=10**6, description="Use every k-th image of each bag.")
+    tokens_per_image: int = Field(64, ge=1, le=10_000,
+                                  description="Patch tokens drawn from each image.")
+    max_tokens: int = Field(
+        100_000, ge=16, le=1_000_000, description="Token reservoir size (bounds memory: at most "
+        "1e6 tokens, 1.5 GB of 384-dim float32).")
+    epochs: int = Field(30, ge=1, le=10_000,
+                        description="Autoencoder epochs over the token sample.")
+    batch_size: int = Field(512, ge=1, le=1_000_000, description="Autoencoder mini-batch, tokens.")
+    lr: float = Field(1e-3, gt=0, le=10, description="Adam learning rate (cosine-annealed).")
     val_fraction: float = Field(0.1, gt=0, lt=1, description="Held-out tokens for the error.")
-    seed: int = Field(0, description="Seed of token sampling, split and training.")
+    seed: int = Field(0, ge=0, le=MAX_SEED, description="Seed of token sampling, split and "
+                      "training (0 .. 2^32 - 1, as numpy and torch take).")
 
 
 class VisualConfig(_Section):
@@ -223,32 +314,48 @@ class VisualConfig(_Section):
         None, description="Local Hugging Face snapshot folder or Meta .pth of the backbone."
     )
     encoder: str | None = Field(None, description="Folder of a trained latent encoder.")
-    latent_dim: int = Field(3, ge=1, description="Latent dimensions p.")
-    image_size: tuple[int, int] = Field((224, 308), description="Backbone input (H, W), /14.")
-    batch_size: int = Field(4, ge=1, description="Images per backbone batch.")
-    num_threads: int = Field(2, ge=1, description="torch.set_num_threads for the backbone.")
+    latent_dim: int = Field(3, ge=1, le=384, description="Latent dimensions p (at most the "
+                            "backbone's 384 token dimensions).")
+    image_size: tuple[int, int] = Field(
+        (224, 308), description="Backbone input (H, W), multiples of 14 up to 1120 (80 patches a "
+        "side: attention memory grows with the square of the patch count).")
+    batch_size: int = Field(4, ge=1, le=256, description="Images per backbone batch.")
+    num_threads: int = Field(2, ge=1, le=1024,
+                             description="torch.set_num_threads for the backbone.")
     fusion: Literal["exponential", "mean"] = Field("exponential", description="Cell fusion.")
     alpha: float = Field(0.3, gt=0, le=1, description="Weight of a new latent (exponential).")
-    seed: int = Field(0, description="Seed of the random-vit backbone.")
+    seed: int = Field(0, ge=0, le=MAX_SEED,
+                      description="Seed of the random-vit backbone (0 .. 2^32 - 1).")
     rate_hz: float = Field(
-        2.0, gt=0, description="Images per second through the backbone (the clouds in between "
-        "update the elevation only); at 1 m/s, 2 Hz still sees every cell several times."
+        2.0, gt=0, le=1000, description="Images per second through the backbone (the clouds in "
+        "between update the elevation only); at 1 m/s, 2 Hz still sees every cell several times."
     )
     encoder_training: EncoderTrainingConfig = Field(default_factory=EncoderTrainingConfig)
 
     @field_validator("image_size")
     @classmethod
     def _multiple_of_14(cls, v: tuple[int, int]) -> tuple[int, int]:
-        if v[0] % 14 or v[1] % 14 or min(v) <= 0:
-            raise ValueError(f"image_size must be positive multiples of 14, got {v}")
+        if v[0] % 14 or v[1] % 14 or min(v) <= 0 or max(v) > 1120:
+            raise ValueError(f"image_size must be positive multiples of 14 up to 1120, got {v}")
         return v
 
 
 class SnapshotConfig(_Section):
     """Local submaps stored for wheel-contact lookup."""
 
-    rate_hz: float = Field(2.0, gt=0, description="Snapshot rate, Hz.")
-    size: float = Field(3.0, gt=0, description="Side of the square submap, m.")
+    rate_hz: float = Field(
+        2.0, gt=0, le=100, description="Snapshot rate, Hz, at most 100 (faster than the clouds "
+        "that change the map, later snapshots would repeat it).")
+    size: float = Field(
+        3.0, gt=0, le=1000, description="Side of the square submap, m; size / "
+        f"elevation.resolution is at most {MAX_SNAPSHOT_CELLS} cells (every snapshot is kept "
+        "until the table is written).")
+    max_gap: float = Field(
+        1.0, gt=0, le=60, description="Odometry gap, s (at most 60), that stops the snapshot "
+        "clock: no snapshot is taken inside a longer gap (clouds stamped inside it are dropped "
+        "and counted) and it restarts with the odometry after it; odometry going back by more "
+        "than this is a clock reset and refused. So snapshots follow the data, not the span "
+        "of its stamps.")
 
 
 class ContactConfig(_Section):
@@ -261,8 +368,9 @@ class ContactConfig(_Section):
         ["vx", "wz", "v_cmd", "w_cmd"], description="State input v (paper: [vx, wz])."
     )
     window: float = Field(
-        10.0, gt=0, description="Association window, s: a state at t pairs with a snapshot at s "
-        "when t is within this long of s, on the side given by `association`.",
+        10.0, gt=0, le=600, description="Association window, s (at most 600: the pairs grow "
+        "with it): a state at t pairs with a snapshot at s when t is within this long of s, on "
+        "the side given by `association`.",
     )
     association: Literal["history", "lookahead", "both"] = Field(
         "history", description="history: each snapshot with the states of the window before it "
@@ -286,12 +394,13 @@ class DatasetConfig(_Section):
 
     split: Literal["block", "random"] = Field("block", description="block = time blocks per bag.")
     fractions: tuple[float, float, float] = Field((0.8, 0.1, 0.1), description="train/val/test.")
-    block_seconds: float = Field(10.0, gt=0, description="Length of a time block, s.")
+    block_seconds: float = Field(
+        10.0, ge=0.1, le=86_400, description="Length of a time block, s (0.1 s to a day).")
     guard_seconds: float = Field(
-        1.0, ge=0, description="block mode: drop samples whose state is this close to a boundary "
-        "with a block of another split, s (near-identical neighbours must not leak).",
+        1.0, ge=0, le=3600, description="block mode: drop samples whose state is this close to a "
+        "boundary with a block of another split, s (near-identical neighbours must not leak).",
     )
-    seed: int = Field(0, description="Seed of the split.")
+    seed: int = Field(0, ge=0, le=MAX_SEED, description="Seed of the split (0 .. 2^32 - 1).")
 
     @field_validator("fractions")
     @classmethod
@@ -325,6 +434,14 @@ class PipelineConfig(_Section):
     def _consistent(self) -> PipelineConfig:
         if self.elevation.max_range <= self.elevation.min_range:
             raise ValueError("elevation.max_range must exceed elevation.min_range")
+        cells = round(self.snapshots.size / self.elevation.resolution)
+        if cells > MAX_SNAPSHOT_CELLS:
+            layers = 4 + self.visual.latent_dim
+            raise ValueError(
+                f"snapshots.size / elevation.resolution = {self.snapshots.size:g} / "
+                f"{self.elevation.resolution:g} = {cells} cells a side, more than "
+                f"{MAX_SNAPSHOT_CELLS} (each snapshot would take "
+                f"{cells * cells * layers * 4 / 1e6:.1f} MB); lower snapshots.size")
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -373,10 +490,7 @@ def load_pipeline(
 ) -> PipelineConfig:
     """Load and validate a pipeline YAML, applying ``--set`` overrides first."""
     p = resolve_pipeline_path(path)
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except (OSError, yaml.YAMLError) as err:
-        raise ConfigError(f"pipeline {p}: cannot read: {err}") from err
+    data = read_yaml(p, f"pipeline {p}") or {}
     if not isinstance(data, dict):
         raise ConfigError(f"pipeline {p}: top level must be a mapping")
     return pipeline_from_dict(data, overrides, source=str(p))
@@ -388,6 +502,9 @@ def pipeline_from_dict(
     source: str = "pipeline",
 ) -> PipelineConfig:
     """Validate a pipeline given as a dict (e.g. the copy stored beside a dataset)."""
-    data = json.loads(json.dumps(data))  # deep copy, plain types
+    try:  # deep copy, plain types (a loaded YAML is bounded: ctl_data.yamlio)
+        data = json.loads(json.dumps(data, allow_nan=True))
+    except (TypeError, ValueError, RecursionError) as err:
+        raise ConfigError(f"{source}: not plain JSON data: {err}") from err
     apply_overrides(data, overrides, PipelineConfig)
     return validate(PipelineConfig, data, source)

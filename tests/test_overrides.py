@@ -13,7 +13,7 @@ from ctl_data.train.config import TrainConfig, build_train_config, train_config_
 def test_values_are_yaml_typed() -> None:
     assert parse_overrides(["a.b=5", "c=[1, 2]", "d=null", "e=", "f=x=y", "g=true"]) == {
         "a.b": 5, "c": [1, 2], "d": None, "e": None, "f": "x=y", "g": True}
-    with pytest.raises(ConfigError, match=r"--set a: value '\[1' is not valid YAML"):
+    with pytest.raises(ConfigError, match=r"--set a: value '\[1': not valid YAML"):
         parse_overrides(["a=[1"])
 
 

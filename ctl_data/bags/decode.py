@@ -78,6 +78,11 @@ def twist_row(msg: Any, msgtype: str) -> tuple[float, float]:
 
 
 _PF_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+_PF_NAMES = {1: "INT8", 2: "UINT8", 3: "INT16", 4: "UINT16", 5: "INT32", 6: "UINT32",
+             7: "FLOAT32", 8: "FLOAT64"}
+# A float coordinate this small (but not zero) or this large is not a measurement: when most
+# points have one, the bytes are read in the wrong order (is_bigendian does not match the data).
+_SWAPPED_TINY, _SWAPPED_HUGE = 1e-30, 1e30
 
 
 @dataclass(frozen=True)
@@ -91,16 +96,17 @@ class Cloud:
     n_nonfinite: int  # points dropped for NaN / inf
 
 
-def pointcloud2(msg: Any, log_ns: int = 0) -> Cloud:
-    """sensor_msgs/PointCloud2 (organised or not) -> finite xyz (+ rgb if present)."""
-    stamp = header_or_log_ns(msg, log_ns)
+def _cloud_layout(msg: Any, stamp: int) -> tuple[np.dtype, int, int, int]:
+    """The numpy dtype of one point (x, y, z[, rgb|rgba]) and width, height, row_step, every
+    layout field checked against the others and the data length (MessageError naming it)."""
+    where = f"point cloud at stamp {stamp} ns (frame {msg.header.frame_id!r})"
     fields = {f.name: f for f in msg.fields}
     missing = [n for n in ("x", "y", "z") if n not in fields]
     if missing:
-        raise MessageError(
-            f"point cloud at stamp {stamp} ns has no {'/'.join(missing)} field "
-            f"(fields: {', '.join(fields) or 'none'})"
-        )
+        raise MessageError(f"{where} has no {'/'.join(missing)} field "
+                           f"(fields: {', '.join(fields) or 'none'})")
+    width, height = int(msg.width), int(msg.height)
+    step, row_step = int(msg.point_step), int(msg.row_step)
     endian = ">" if msg.is_bigendian else "<"
     names, formats, offsets = [], [], []
     for name in ("x", "y", "z", "rgb", "rgba"):
@@ -108,45 +114,120 @@ def pointcloud2(msg: Any, log_ns: int = 0) -> Cloud:
         if f is None:
             continue
         if f.datatype not in _PF_DTYPES:
-            raise MessageError(f"point cloud at stamp {stamp} ns: field {name} has unknown "
-                               f"datatype {f.datatype}")
+            raise MessageError(f"{where}: field {name} has unknown datatype {f.datatype}")
+        dt = np.dtype(endian + _PF_DTYPES[f.datatype])
+        if int(f.offset) + dt.itemsize > step:
+            raise MessageError(
+                f"{where}: field {name} ({_PF_NAMES[f.datatype]} at offset {f.offset}) ends at "
+                f"byte {int(f.offset) + dt.itemsize}, beyond point_step={step}")
+        if name in ("rgb", "rgba") and dt.itemsize != 4:
+            raise MessageError(f"{where}: field {name} is {_PF_NAMES[f.datatype]}, expected a "
+                               "packed 4-byte colour (FLOAT32 or UINT32)")
         names.append(name)
-        formats.append(endian + _PF_DTYPES[f.datatype])
-        offsets.append(f.offset)
-    n = int(msg.width) * int(msg.height)
-    step = int(msg.point_step)
-    data = np.asarray(msg.data, dtype=np.uint8)
-    if n == 0 or step == 0:
+        formats.append(dt)
+        offsets.append(int(f.offset))
+    if width * height and row_step < width * step:
+        raise MessageError(f"{where}: row_step={row_step} is less than width x point_step = "
+                           f"{width} x {step} = {width * step}")
+    size = len(msg.data)
+    if size != row_step * height:
+        raise MessageError(f"{where}: data has {size} bytes, but row_step x height = "
+                           f"{row_step} x {height} = {row_step * height}")
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets,
+                      "itemsize": step})
+    return dtype, width, height, row_step
+
+
+def _check_byte_order(xyz: np.ndarray, pts: np.ndarray, msg: Any, stamp: int) -> None:
+    """Refuse a float cloud whose values say its bytes are in the other order."""
+    if pts.dtype["x"].kind != "f" or not len(xyz):
+        return
+    a = np.abs(xyz[np.isfinite(xyz).all(axis=1)])
+    odd = ((a > 0) & (a < _SWAPPED_TINY)) | (a > _SWAPPED_HUGE)
+    if len(a) == 0 or odd.any(axis=1).mean() > 0.5:
+        order = "big" if msg.is_bigendian else "little"
+        raise MessageError(
+            f"point cloud at stamp {stamp} ns (frame {msg.header.frame_id!r}): most points are "
+            f"non-finite, below {_SWAPPED_TINY:g} or above {_SWAPPED_HUGE:g}: the data is not "
+            f"{order}-endian as is_bigendian={bool(msg.is_bigendian)} says")
+
+
+def pointcloud2(msg: Any, log_ns: int = 0) -> Cloud:
+    """sensor_msgs/PointCloud2 (organised or not) -> finite xyz (+ rgb if present).
+
+    Every layout field is checked first (:func:`_cloud_layout`): fields within ``point_step``,
+    ``row_step >= width x point_step``, ``len(data) == row_step x height``; big-endian data is
+    decoded as such, and a float cloud whose values show the flag is wrong is refused."""
+    stamp = header_or_log_ns(msg, log_ns)
+    dt, width, height, row_step = _cloud_layout(msg, stamp)
+    n = width * height
+    if n == 0:
         return Cloud(msg.header.frame_id, stamp, np.zeros((0, 3), np.float32), None, 0)
-    row_step = int(msg.row_step) or step * int(msg.width)
-    if data.size < row_step * (int(msg.height) - 1) + step * int(msg.width):
-        raise MessageError(f"point cloud at stamp {stamp} ns: data is shorter than "
-                           f"width*height*point_step")
-    dt = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
-    if row_step == step * int(msg.width):
+    data = np.asarray(msg.data, dtype=np.uint8)
+    step = dt.itemsize
+    if row_step == step * width:
         pts = np.frombuffer(data[: n * step].tobytes(), dtype=dt)
     else:  # padded rows: take each row separately
-        rows = [
-            np.frombuffer(data[r * row_step : r * row_step + step * int(msg.width)].tobytes(), dt)
-            for r in range(int(msg.height))
-        ]
+        rows = [np.frombuffer(data[r * row_step : r * row_step + step * width].tobytes(), dt)
+                for r in range(height)]
         pts = np.concatenate(rows)
     xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1).astype(np.float32, copy=False)
     finite = np.isfinite(xyz).all(axis=1)
+    if finite.any():
+        _check_byte_order(xyz, pts, msg, stamp)
     rgb = None
+    names = dt.names or ()
     color_name = "rgb" if "rgb" in names else ("rgba" if "rgba" in names else None)
     if color_name is not None:
-        packed = np.ascontiguousarray(pts[color_name]).view(np.uint32)
+        col = pts[color_name]  # to native byte order, then its 4 bytes as one packed word
+        packed = np.ascontiguousarray(col.astype(col.dtype.newbyteorder("="))).view(np.uint32)
         rgb = np.stack([(packed >> 16) & 255, (packed >> 8) & 255, packed & 255], axis=1)
         rgb = rgb.astype(np.uint8)[finite]
     return Cloud(msg.header.frame_id, stamp, xyz[finite], rgb, int((~finite).sum()))
 
 
+#: Most pixels an image may have (a 50 MP RGB image is 150 MB decoded); checked on the header
+#: of a compressed image before it is decoded, so a small file cannot claim gigabytes.
+MAX_IMAGE_PIXELS = 50_000_000
+
+
+def encoded_size(buf: bytes | np.ndarray) -> tuple[int, int] | None:
+    """(width, height) from a PNG or JPEG header; None for another format or no header found."""
+    b = bytes(buf[:65536])
+    if b[:8] == b"\x89PNG\r\n\x1a\n" and len(b) >= 24 and b[12:16] == b"IHDR":
+        return int.from_bytes(b[16:20], "big"), int.from_bytes(b[20:24], "big")
+    if b[:2] == b"\xff\xd8":  # JPEG: walk the markers to the first start-of-frame
+        i = 2
+        while i + 4 <= len(b):
+            if b[i] != 0xFF:
+                return None
+            marker = b[i + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # no length
+                i += 2
+                continue
+            length = int.from_bytes(b[i + 2 : i + 4], "big")
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                if i + 9 > len(b):
+                    return None
+                return int.from_bytes(b[i + 7 : i + 9], "big"), int.from_bytes(b[i + 5 : i + 7],
+                                                                                "big")
+            i += 2 + length
+    return None
+
+
 def image_rgb(msg: Any, msgtype: str, log_ns: int = 0) -> np.ndarray:
-    """sensor_msgs/CompressedImage or Image -> (H, W, 3) uint8 RGB."""
+    """sensor_msgs/CompressedImage or Image -> (H, W, 3) uint8 RGB.
+
+    The size is checked before any pixel buffer is allocated: at most :data:`MAX_IMAGE_PIXELS`,
+    from the PNG/JPEG header of a compressed image, from width, height and step (against the
+    data length) of a raw one."""
     stamp = header_or_log_ns(msg, log_ns)
     if msgtype.endswith("CompressedImage"):
         buf = np.asarray(msg.data, dtype=np.uint8)
+        size = encoded_size(buf) if buf.size else None
+        if size is not None and (size[0] * size[1] > MAX_IMAGE_PIXELS or 0 in size):
+            raise MessageError(f"image at stamp {stamp} ns: its header says {size[0]} x "
+                               f"{size[1]} pixels (at most {MAX_IMAGE_PIXELS} and not empty)")
         img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
         if img is None:
             raise MessageError(f"image at stamp {stamp} ns does not decode "
@@ -157,7 +238,13 @@ def image_rgb(msg: Any, msgtype: str, log_ns: int = 0) -> np.ndarray:
     chans = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}.get(enc)
     if chans is None:
         raise MessageError(f"image at stamp {stamp} ns has unsupported encoding {enc!r}")
+    if h <= 0 or w <= 0 or h * w > MAX_IMAGE_PIXELS:
+        raise MessageError(f"image at stamp {stamp} ns is {w} x {h} pixels (at least 1 x 1, at "
+                           f"most {MAX_IMAGE_PIXELS} pixels)")
     step = int(msg.step) or w * chans
+    if step < w * chans:
+        raise MessageError(f"image at stamp {stamp} ns: step={step} is less than width x "
+                           f"channels = {w} x {chans} ({enc})")
     if data.size < step * h:
         raise MessageError(f"image at stamp {stamp} ns: data shorter than step*height")
     arr = data[: step * h].reshape(h, step)[:, : w * chans].reshape(h, w, chans)
@@ -189,10 +276,20 @@ class CameraModel:
 
 
 def camera_info(msg: Any) -> CameraModel:
-    k = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
+    """sensor_msgs/CameraInfo -> pinhole model; refuses an image size of 0, a non-finite
+    intrinsic matrix and a focal length or principal point that is not a positive number."""
+    where = f"camera_info of frame {msg.header.frame_id!r}"
+    width, height = int(msg.width), int(msg.height)
+    if width <= 0 or height <= 0:
+        raise MessageError(f"{where}: image size {width} x {height} (width and height must be "
+                           "positive)")
+    k = np.asarray(msg.k, dtype=np.float64)
+    if k.size != 9 or not np.isfinite(k).all():
+        raise MessageError(f"{where}: k must be 9 finite numbers, got {k.tolist()}")
+    k = k.reshape(3, 3)
     if k[0, 0] <= 0 or k[1, 1] <= 0:
-        raise MessageError(f"camera_info of frame {msg.header.frame_id!r} has no focal length")
-    return CameraModel(msg.header.frame_id, int(msg.width), int(msg.height), k)
+        raise MessageError(f"{where} has no focal length (k fx={k[0, 0]:g}, fy={k[1, 1]:g})")
+    return CameraModel(msg.header.frame_id, width, height, k)
 
 
 def tf_transforms(msg: Any) -> list[tuple[str, str, np.ndarray]]:

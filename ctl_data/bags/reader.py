@@ -71,10 +71,22 @@ class Bag:
                 f"{self.path}: unknown bag format {self.path.suffix!r} "
                 "(expected .mcap, .bag, .db3 or a rosbag2 folder)"
             )
+        if self.path.is_dir() and not (self.path / "metadata.yaml").is_file():
+            inside = sorted(p.name for p in self.path.iterdir() if p.suffix in _BAG_SUFFIXES)
+            hint = (f"; it holds {', '.join(inside[:3])}{' ...' if len(inside) > 3 else ''}: "
+                    f"give {'that file' if len(inside) == 1 else 'one of those files'}"
+                    if inside else " (the folder holds no bag file)")
+            raise BagError(f"{self.path}: folder without metadata.yaml is not a rosbag2 bag"
+                           f"{hint}")
         self.storage = _storage_of(self.path)
-        self._reader = AnyReader(
-            [self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)
-        )
+        try:  # rosbags raises many types for unreadable paths, some already here
+            self._reader = AnyReader(
+                [self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)
+            )
+        except Exception as err:
+            raise BagError(
+                f"{self.path}: cannot read bag ({self.storage}): {_reason(err)}"
+            ) from err
 
     def __enter__(self) -> Bag:
         try:

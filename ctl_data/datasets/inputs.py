@@ -23,8 +23,9 @@ import yaml
 
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError, DatasetError
+from ctl_data.yamlio import JsonLoader, load_yaml, read_text
 
-ENV_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
+ENV_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]*")
 BAG_SUFFIXES = {".mcap", ".bag", ".db3"}
 GLOB_CHARS = set("*?[")
 
@@ -38,7 +39,7 @@ class Source:
 
 
 def _check_name(name: str, where: str) -> str:
-    if not ENV_NAME.match(name):
+    if not ENV_NAME.fullmatch(name):  # fullmatch: `$` would let a trailing newline in
         raise ConfigError(f"{where}: environment name {name!r} must be letters, digits, '_', '-' "
                           "or '.' (it becomes the folder env=NAME), e.g. d1=bags/park_*.mcap")
     return name
@@ -64,16 +65,11 @@ def parse_env_args(args: Sequence[str]) -> dict[str, list[str]]:
 def load_envs_yaml(path: str | Path) -> dict[str, list[str]]:
     """Environments from a YAML mapping ``name: path | [paths]``; relative to the file."""
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as err:
-        raise ConfigError(f"--envs {p}: cannot read: {err}") from err
-    try:
-        # duplicate keys: PyYAML keeps the last; detect them to refuse like the CLI does
-        node = yaml.compose(text)
-        data: Any = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise ConfigError(f"--envs {p}: not valid YAML: {err}") from err
+    where = f"--envs {p}"
+    text = read_text(p, where)
+    data: Any = load_yaml(text, where)  # bounded and JSON-only (ctl_data.yamlio)
+    # duplicate keys: PyYAML keeps the last; detect them to refuse like the CLI does
+    node = yaml.compose(text, Loader=JsonLoader)
     if not isinstance(data, dict) or not data:
         raise ConfigError(f"--envs {p}: expected a mapping of environment name -> paths")
     keys = [str(k.value) for k, _ in node.value] if node is not None else []

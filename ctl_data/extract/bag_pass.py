@@ -5,10 +5,17 @@ point clouds wait in a small heap until odometry has passed their stamp, so thei
 interpolated, then go to the gridmap mapper with the nearest image; snapshots are taken every
 ``1 / snapshots.rate_hz`` once odometry is ``SNAPSHOT_LATENCY_NS`` past them. Memory stays
 bounded: only the last few images (still compressed) and the pending clouds are held.
+
+Time is bounded by the data, not by the span of its stamps: an odometry gap longer than
+``snapshots.max_gap`` stops the snapshot clock (the stretch before it is finished, clouds
+stamped inside the gap are dropped and counted, the clock restarts with the odometry after it),
+and odometry going back by more than that is refused at once (a clock reset, or one wrong
+stamp: a stamp years ahead followed by the real ones).
 """
 
 from __future__ import annotations
 
+import bisect
 import heapq
 from collections import deque
 from typing import TYPE_CHECKING, Any
@@ -89,13 +96,16 @@ class BagPass:
         self.pending: list[tuple[int, int, dec.Cloud]] = []  # heap by stamp
         self.images: deque[tuple[int, str, Any]] = deque(maxlen=IMAGE_BUFFER)
         self.period_ns = int(1e9 / maps.snapshots.rate_hz) if maps is not None else 0
+        self.gap_ns = int(round(maps.snapshots.max_gap * 1e9)) if maps is not None else 0
+        self.gaps: list[tuple[int, int]] = []  # (last stamp before, first after) of each gap
         # images through the backbone at visual.rate_hz (small slack for stamp jitter)
         self.image_period_ns = (int(0.9e9 / maps.visual.rate_hz)
                                 if maps is not None and maps.visual is not None else 0)
         self.last_image_ns = -(2**62)
         self.next_snap: int | None = None
         self.counts = {"clouds": 0, "clouds_before_odom": 0, "clouds_after_odom": 0,
-                       "images": 0, "images_failed": 0, "clouds_with_image": 0, "snapshots": 0}
+                       "images": 0, "images_failed": 0, "clouds_with_image": 0, "snapshots": 0,
+                       "odom_gaps": 0, "clouds_in_odom_gap": 0}
         self.tf = StaticTransforms(str(bag.path))
         self.camera: dec.CameraModel | None = None
         self.base_T_camera: np.ndarray | None = None
@@ -147,10 +157,7 @@ class BagPass:
                 if maps:
                     pose = dec.odometry_pose(msg)
                     if np.all(np.isfinite(pose)):
-                        self.track.append(ns, pose)
-                        if self.next_snap is None:
-                            self.next_snap = ns + self.period_ns
-                        self._drain(self.track.last_ns)
+                        self._pose(ns, pose)
             elif topic == t.cmd:
                 self.cmd_ns.append(dec.header_or_log_ns(msg, log_ns))
                 self.cmd.append(dec.twist_row(msg, msgtype))
@@ -168,6 +175,40 @@ class BagPass:
             self._drain(self.track.last_ns + SNAPSHOT_LATENCY_NS, final=True)
             self.counts["clouds_after_odom"] += len(self.pending)
             self.pending.clear()
+
+    def _pose(self, ns: int, pose: tuple[float, ...]) -> None:
+        """One finite odometry pose: into the track, across a gap by restarting the clock."""
+        if len(self.track):
+            last = self.track.last_ns
+            if last - ns > self.gap_ns:
+                raise MessageError(
+                    f"{self.bag.path}: topic {self.topics.odom} (topics.odom): time goes "
+                    f"backwards by {(last - ns) / 1e9:.3f} s at stamp {ns} ns (after {last} ns; "
+                    f"more than snapshots.max_gap={self.gap_ns / 1e9:g} s): a clock reset or a "
+                    "wrong stamp; split the bag there or fix the stamp")
+            if ns - last > self.gap_ns:
+                self._end_stretch(ns)
+        self.track.append(ns, pose)
+        if self.next_snap is None:
+            self.next_snap = ns + self.period_ns
+        self._drain(self.track.last_ns)
+
+    def _end_stretch(self, resume_ns: int) -> None:
+        """An odometry gap up to ``resume_ns``: finish the snapshots of the stretch before it,
+        drop the clouds stamped inside it, restart the snapshot clock after it."""
+        last = self.track.last_ns
+        self._drain(last + SNAPSHOT_LATENCY_NS, final=True)
+        kept = [c for c in self.pending if c[0] >= resume_ns]
+        self.counts["clouds_in_odom_gap"] += len(self.pending) - len(kept)
+        heapq.heapify(kept)
+        self.pending = kept
+        self.gaps.append((last, resume_ns))
+        self.counts["odom_gaps"] += 1
+        self.next_snap = None
+
+    def _in_gap(self, ns: int) -> bool:
+        i = bisect.bisect_right(self.gaps, (ns, 2**63)) - 1
+        return i >= 0 and self.gaps[i][0] < ns < self.gaps[i][1]
 
     def _drain(self, now: int, final: bool = False) -> None:
         while True:
@@ -187,6 +228,9 @@ class BagPass:
     def _integrate(self, cloud: dec.Cloud) -> None:
         if cloud.stamp_ns < self.track.first_ns:
             self.counts["clouds_before_odom"] += 1
+            return
+        if self.gaps and self._in_gap(cloud.stamp_ns):  # no pose there to put it at
+            self.counts["clouds_in_odom_gap"] += 1
             return
         assert self.maps is not None
         assert self.mapper is not None

@@ -197,6 +197,24 @@ def bag_id(path: str | Path) -> str:
     return p.stem if p.is_file() or p.suffix in {".mcap", ".bag", ".db3"} else p.name
 
 
+def check_bag_id(path: str | Path) -> str:
+    """The bag's id when it can name a folder of its own (not empty, ``.`` or ``..``, no path
+    separator or control character: ``...mcap`` would write into the parent of --out)."""
+    bid = bag_id(path)
+    bad = (bid.strip(".") == "" or "/" in bid or "\\" in bid
+           or any(ord(ch) < 32 or ord(ch) == 127 for ch in bid))
+    if bad:
+        raise ConfigError(f"{path}: the bag's name gives the id {bid!r}, which cannot name its "
+                          "output folder (empty, dots only, a path separator or a control "
+                          "character); rename the bag")
+    return bid
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder; choose a folder")
+
+
 @dataclass(frozen=True)
 class ExtractJob:
     """One bag for a worker process (picklable: the config travels as its dict)."""
@@ -233,12 +251,14 @@ def extract_many(
     out = Path(out_dir)
     if not bags:
         raise ConfigError("extract: no bag given")
-    ids = [bag_id(b) for b in bags]
+    ids = [check_bag_id(b) for b in bags]
     dupes = sorted({i for i in ids if ids.count(i) > 1})
     if dupes:
         raise ConfigError(f"extract: several bags share the id {dupes[0]!r}; their outputs "
                           "would collide (rename one)")
     dests = [out] if len(bags) == 1 else [out / i for i in ids]
+    for d in {out, *dests}:  # before any work: a file in the way fails at the end otherwise
+        _check_out(d)
     if workers <= 1 or len(bags) == 1:
         return [extract_bag(b, cfg, d, stages, progress=progress, debug_mcap=debug_mcap)
                 for b, d in zip(bags, dests, strict=True)]
