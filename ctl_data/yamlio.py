@@ -103,6 +103,8 @@ def check_structure(text: str, source: str) -> None:
             if len(stack) >= MAX_DEPTH:
                 raise ConfigError(f"{source}: {_line(ev)}nested deeper than {MAX_DEPTH} levels")
             stack.append((ev.anchor, total))
+            if ev.anchor:  # redefined: aliases inside now refer to this open collection
+                sizes.pop(ev.anchor, None)
             total += 1
         elif isinstance(ev, yaml.CollectionEndEvent):
             anchor, start = stack.pop()

@@ -151,6 +151,35 @@ def _sum_stats(stats: list[dict[str, Any]]) -> dict[str, int]:
     return {k: out[k] for k in [*first, *sorted(out)] if k in out}
 
 
+def _check_splits(env_cards: dict[str, Any], cfg: PipelineConfig) -> None:
+    """Every split with a positive fraction must get samples in every environment: the trainer
+    reads each (train, val for early stopping, test for the metrics). Refused at build time,
+    saying which and why, rather than by the trainer later."""
+    d = cfg.dataset
+    for env, c in env_cards.items():
+        empty = [s for i, s in enumerate(SPLITS) if c["samples"][s] == 0 and d.fractions[i] > 0]
+        if not empty:
+            continue
+        total = sum(c["samples"].values())
+        drops = c["drops"]
+        if d.split == "block":
+            blocks = ", ".join(f"{s} {c['blocks'].get(s, 0)}" for s in SPLITS)
+            why = (f"the {total} samples kept fall in {sum(c['blocks'].values())} time blocks "
+                   f"of dataset.block_seconds={d.block_seconds:g} s ({blocks}); "
+                   f"{drops.get('split_guard', 0)} were dropped near block boundaries "
+                   f"(dataset.guard_seconds={d.guard_seconds:g}) and "
+                   f"{drops.get('split_snapshot', 0)} for a snapshot in another split's block")
+            fix = ("give longer or more bags, lower dataset.block_seconds, or use "
+                   "dataset.split=random")
+        else:
+            why = f"{total} samples are too few for dataset.fractions={list(d.fractions)}"
+            fix = "give longer or more bags"
+        raise DatasetError(
+            f"environment {env}: split {', '.join(empty)} gets no samples (bags: "
+            f"{', '.join(b['bag_id'] for b in c['bags'])}): {why}; {fix}, or set its fraction "
+            "to 0 in dataset.fractions")
+
+
 def _prepare_target(out: Path, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise DatasetError(f"{out}: exists and is not a folder")
@@ -237,11 +266,8 @@ def build_dataset(
                                                           counts.items()) + ")")
     assert phi_cols is not None
     assert v_cols is not None
-    warnings = [f"environment {e}: split {s} is empty" for e, c in env_cards.items()
-                for i, s in enumerate(SPLITS) if c["samples"][s] == 0
-                and cfg.dataset.fractions[i] > 0]
-    for w in warnings:
-        log.warning(f"warning: {w}")
+    _check_splits(env_cards, cfg)
+    warnings: list[str] = []  # kept in the card's format; an empty split is now refused
     first_md = every[0].manifest
     contact_md = {k.decode(): v.decode() for k, v in
                   (read_table(every[0].samples_file, "samples").schema.metadata or {}).items()}

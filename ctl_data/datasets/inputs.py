@@ -150,10 +150,11 @@ def extracted_folders(
     progress: bool = False,
 ) -> dict[str, list[Path]]:
     """One extracted folder per input; bags are extracted (cached) into ``work/<bag id>/``."""
-    from ctl_data.extract import bag_id, extract_many
+    from ctl_data.extract import extract_many
+    from ctl_data.extract.run import check_bag_id
 
     bags = [s.path for srcs in sources.values() for s in srcs if s.kind == "bag"]
-    ids = [bag_id(b) for b in bags]
+    ids = [check_bag_id(b) for b in bags]
     dupes = sorted({i for i in ids if ids.count(i) > 1})
     if dupes:
         same = [str(b) for b, i in zip(bags, ids, strict=True) if i == dupes[0]]

@@ -379,8 +379,9 @@ def test_end_to_end_simulate_extract_build_read(tmp_path, sim_bags):
     park = sim_bags.get("park", 6, seed=0, name="park_01")
     bike = sim_bags.get("bikepath", 8, seed=1, name="bikepath_01")
     out = tmp_path / "datasets" / "sim"
+    # 8 s bags: time blocks would leave a split empty (refused), a random split fills all three
     geometry_only = ["--set", "topics.image=null", "--set", "contacts.layers=[geo_trav]",
-                     "--set", "dataset.block_seconds=1", "--set", "dataset.guard_seconds=0.2"]
+                     "--set", "dataset.split=random"]
     args = ["build-dataset", "--out", str(out), "-q", *geometry_only,
             f"d1={park.parent}/park_*.mcap", f"d2={bike}"]
     r = CliRunner().invoke(data_app, args)
