@@ -86,7 +86,8 @@ def test_cli_answers_with_one_line() -> None:
                      "snapshots.rate_hz=1e7", "traction.q=[1,1,1,1,1,.nan,1]"):
         r = CliRunner().invoke(data_app, ["extract", "no-such.mcap", "--set", override])
         assert r.exit_code == 1, r.output
-        assert r.output.startswith("error: ") and r.output.count("\n") == 1, r.output
+        assert r.output.startswith("error: "), r.output
+        assert r.output.count("\n") == 1, r.output
         assert override.split("=")[0] in r.output
 
 

@@ -51,8 +51,10 @@ def test_refused_by_name(text: str, match: str) -> None:
 def test_json_data_and_small_aliases_load() -> None:
     text = "base: &b {x: 1, y: [1.5, .nan]}\nc: *b\nd: {<<: *b, x: 2}\ne: '2024-01-01'\nf: null\n"
     data = load_yaml(text, "src")
-    assert data["c"]["x"] == 1 and data["d"] == {"x": 2, "y": data["base"]["y"]}
-    assert data["e"] == "2024-01-01" and data["f"] is None
+    assert data["c"]["x"] == 1
+    assert data["d"] == {"x": 2, "y": data["base"]["y"]}
+    assert data["e"] == "2024-01-01"
+    assert data["f"] is None
     # exactly at the depth bound is fine (the top-level mapping is one level)
     deep = "x: " + "[" * (MAX_DEPTH - 1) + "]" * (MAX_DEPTH - 1)
     assert load_yaml(deep, "src") is not None
@@ -111,4 +113,5 @@ def test_envs_file_refusals(tmp_path: Path) -> None:
     r = CliRunner().invoke(data_app, ["build-dataset", "--envs", str(p), "--out",
                                       str(tmp_path / "ds")])
     assert r.exit_code == 1
-    assert r.output.startswith("error: --envs ") and r.output.count("\n") == 1, r.output
+    assert r.output.startswith("error: --envs "), r.output
+    assert r.output.count("\n") == 1, r.output

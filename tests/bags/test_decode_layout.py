@@ -43,7 +43,8 @@ def test_little_and_big_endian_decode_the_same() -> None:
     big = dec.pointcloud2(cloud_msg(big=True))
     np.testing.assert_array_equal(little.xyz, XYZ)
     np.testing.assert_array_equal(big.xyz, XYZ)
-    assert little.rgb is not None and big.rgb is not None
+    assert little.rgb is not None
+    assert big.rgb is not None
     np.testing.assert_array_equal(little.rgb, big.rgb)
     np.testing.assert_array_equal(little.rgb[:, 0], [0x10, 0x10, 0x10])
     np.testing.assert_array_equal(little.rgb[:, 2], [0x30, 0x31, 0x32])
@@ -145,7 +146,7 @@ def test_compressed_image_size_checked_before_decoding() -> None:
         with pytest.raises(MessageError, match=r"image at stamp 3000000000 ns: its header says "
                            r"60000 x 60000 pixels"):
             dec.image_rgb(msg, "sensor_msgs/msg/CompressedImage")
-    ok, buf = cv2.imencode(".jpg", np.full((6, 10, 3), 128, np.uint8))
+    _ok, buf = cv2.imencode(".jpg", np.full((6, 10, 3), 128, np.uint8))
     assert dec.encoded_size(buf.tobytes()) == (10, 6)
     msg = NS(header=NS(stamp=NS(sec=3, nanosec=0), frame_id="c"), format="jpeg",
              data=buf.reshape(-1))

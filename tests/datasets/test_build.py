@@ -206,6 +206,30 @@ def test_block_split_small_inputs_get_every_split():
     assert res.blocks == {"train": 1, "val": 1, "test": 1}
 
 
+def test_empty_split_refused_at_build_time_saying_which_and_why(tmp_path, folders):
+    """A 12 s bag cut into 10 s blocks has 2 blocks for 3 splits: build-dataset names the
+    environment, the split and the blocks, and writes nothing (the trainer would refuse it)."""
+    short = make_folder(tmp_path / "ex", "short_01", seconds=12.0)
+    with pytest.raises(DatasetError, match=r"environment d3: split \w+ gets no samples \(bags: "
+                       r"short_01\): the \d+ samples kept fall in 2 time blocks of "
+                       r"dataset.block_seconds=10 s \(train \d, val \d, test \d\); .*lower "
+                       r"dataset.block_seconds, or use dataset.split=random"):
+        build_dataset(tmp_path / "ds", {**folders, "d3": [short]}, PipelineConfig())
+    assert not (tmp_path / "ds").exists()
+    # a split given no fraction may be empty; a random split names the count
+    cfg = PipelineConfig()
+    cfg.dataset.fractions = (0.9, 0.1, 0.0)
+    card = build_dataset(tmp_path / "ds", {"d3": [short]}, cfg)
+    assert card["envs"]["d3"]["samples"]["test"] == 0
+    assert card["warnings"] == []
+    tiny = make_folder(tmp_path / "ex", "tiny_01", seconds=0.4)
+    cfg = PipelineConfig()
+    cfg.dataset.split = "random"
+    with pytest.raises(DatasetError, match=r"environment d1: split .* gets no samples .*: \d "
+                       r"samples are too few for dataset.fractions=\[0.8, 0.1, 0.1\]"):
+        build_dataset(tmp_path / "ds2", {"d1": [tiny]}, cfg)
+
+
 def test_existing_dataset_refused_then_overwritten(tmp_path, folders):
     cfg = PipelineConfig()
     out = tmp_path / "ds"
