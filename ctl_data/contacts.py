@@ -58,6 +58,10 @@ DROP_REASONS = ("nan_label", "wheel_outside", "invalid_cell", "no_next_state",
                 "next_state_invalid")
 GRID_COLUMNS = ("stamp", "center_x", "center_y", "resolution", "rows", "cols", "is_valid")
 NS = 1_000_000_000
+#: Most (state, snapshot) pairs one bag may give: every pair takes a few hundred bytes while the
+#: drops are computed (wheel positions, cells, layer values), so 20 million are a few GB. With
+#: the defaults (10 Hz states, 2 Hz snapshots, 10 s window) that is 28 hours of one bag.
+MAX_PAIRS = 20_000_000
 
 
 class ContactSections(Protocol):
@@ -150,14 +154,21 @@ class _Grids:
         return out
 
 
-def _pairs(t: np.ndarray, s: np.ndarray, window_ns: int, mode: str
+def _pairs(t: np.ndarray, s: np.ndarray, window_ns: int, mode: str, where: str = "contacts"
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(state index, snapshot index) of every pair in the window; and per state: any pair."""
+    """(state index, snapshot index) of every pair in the window; and per state: any pair.
+    Counted before anything is allocated: more than MAX_PAIRS is a StageError."""
     lo_off, hi_off = {"history": (-window_ns, 0), "lookahead": (0, window_ns),
                       "both": (-window_ns, window_ns)}[mode]
     lo = np.searchsorted(t, s + lo_off, side="left")
     hi = np.searchsorted(t, s + hi_off, side="right")
     counts = hi - lo
+    total = int(counts.sum())
+    if total > MAX_PAIRS:
+        raise StageError(
+            f"{where}: {len(t)} states x {len(s)} snapshots give {total} pairs within "
+            f"contacts.window={window_ns / NS:g} s, more than {MAX_PAIRS}; lower "
+            "contacts.window, snapshots.rate_hz or traction.rate_hz, or split the bag")
     snap_idx = np.repeat(np.arange(len(s)), counts)
     first = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
     state_idx = first + np.arange(int(counts.sum()))
@@ -205,7 +216,8 @@ def wheel_samples(states: pa.Table, gridmaps: pa.Table, cfg: ContactSections,
     phi_cols = phi_columns(layers)
     wx_all, wy_all = wheel_positions(st["x"].astype(np.float64), st["y"].astype(np.float64),
                                      st["yaw"].astype(np.float64), cfg.robot.wheel_offsets)
-    si, sj, covered = _pairs(t, grids.stamp, int(round(cc.window * NS)), cc.association)
+    si, sj, covered = _pairs(t, grids.stamp, int(round(cc.window * NS)), cc.association,
+                             f"{bag_id}: contacts")
     stats["pairs"] = int(si.size)
     stats["no_snapshot"] = int((~covered).sum())
 

@@ -260,3 +260,18 @@ def test_agrees_with_snapshots_lookup():
         wy = res.table.column(f"wheel_{w}_y").to_numpy()
         np.testing.assert_array_equal(res.table.column(f"phi_{w}_geo_trav").to_numpy(),
                                       lookup(row, "geo_trav", wx, wy))
+
+
+def test_pairs_counted_before_they_are_allocated(monkeypatch: pytest.MonkeyPatch) -> None:
+    """More (state, snapshot) pairs than MAX_PAIRS: a StageError naming the settings."""
+    import ctl_data.contacts as contacts
+
+    monkeypatch.setattr(contacts, "MAX_PAIRS", 100)
+    t = np.arange(0, 20, 0.1)
+    states = make_states(t, 0.5 * t, 0.0, 0.0)
+    snaps = np.arange(0.0, 20.0, 0.5)
+    grids = make_grids(snaps, [(0.5 * s, 0.0) for s in snaps])
+    cfg = PipelineConfig()
+    with pytest.raises(StageError, match=r"bagX: contacts: 200 states x 40 snapshots give \d+ "
+                       r"pairs within contacts.window=10 s, more than 100; lower"):
+        wheel_samples(states, grids, cfg, "bagX", "h")

@@ -219,7 +219,10 @@ class BagPass:
                 self._integrate(heapq.heappop(self.pending)[2])
             elif s + SNAPSHOT_LATENCY_NS <= now and (not final or s <= self.track.last_ns):
                 assert self.mapper is not None
-                self.mapper.snapshot(s, self.track.at(s))
+                try:
+                    self.mapper.snapshot(s, self.track.at(s))
+                except StageError as err:  # the mapper's messages do not know the bag
+                    raise StageError(f"{self.bag.path}: {err}") from err
                 self.counts["snapshots"] += 1
                 self.next_snap = s + self.period_ns
             else:
@@ -248,11 +251,14 @@ class BagPass:
                     self.last_image_ns = cloud.stamp_ns
                 except MessageError:
                     self.counts["images_failed"] += 1
-        self.mapper.add_cloud(
-            cloud, odom_T_base, base_T_sensor,
-            image=image, camera=self.camera if image is not None else None,
-            base_T_camera=self.base_T_camera if image is not None else None,
-        )
+        try:
+            self.mapper.add_cloud(
+                cloud, odom_T_base, base_T_sensor,
+                image=image, camera=self.camera if image is not None else None,
+                base_T_camera=self.base_T_camera if image is not None else None,
+            )
+        except (MessageError, StageError) as err:  # the mapper's messages do not know the bag
+            raise type(err)(f"{self.bag.path}: topic {self.topics.cloud}: {err}") from err
 
     def check(self) -> None:
         if self.visual and self.counts["images"] and self.counts["images_failed"] == \

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from ctl_data.errors import SchemaError
+from ctl_data.errors import SchemaError, StageError
 
 BASE_LAYERS = ("elevation", "variance", "is_valid", "geo_trav")
 META_COLUMNS = ("stamp", "center_x", "center_y", "resolution", "rows", "cols")
@@ -142,12 +142,20 @@ def nearest_row(table: pa.Table, stamp_ns: int) -> int:
     return int(np.argmin(np.abs(stamps.astype(np.int64) - np.int64(stamp_ns))))
 
 
+#: Most bytes of layer values the snapshots of one bag may hold in memory (they are kept until
+#: the table is written, which copies them once more): 4 GB is 19 hours at the defaults
+#: (2 Hz, 12 x 12 cells, 7 layers).
+MAX_SNAPSHOT_BYTES = 4_000_000_000
+
+
 class SnapshotStore:
     """Snapshots kept in memory until the table is built (small: 12 x 12 cells x layers)."""
 
-    def __init__(self, layer_names: Sequence[str]) -> None:
+    def __init__(self, layer_names: Sequence[str], max_bytes: int = MAX_SNAPSHOT_BYTES) -> None:
         self.layer_names = list(layer_names)
         self.items: list[Snapshot] = []
+        self.max_bytes = max_bytes
+        self.nbytes = 0
 
     def __len__(self) -> int:
         return len(self.items)
@@ -156,6 +164,14 @@ class SnapshotStore:
         missing = [n for n in self.layer_names if n not in snap.layers]
         if missing:
             raise SchemaError(f"snapshot at stamp {snap.stamp} lacks layer(s) {missing}")
+        size = snap.rows * snap.cols * len(self.layer_names) * 4
+        if self.nbytes + size > self.max_bytes:
+            raise StageError(
+                f"snapshot at stamp {snap.stamp}: {len(self.items) + 1} snapshots of "
+                f"{snap.rows} x {snap.cols} cells x {len(self.layer_names)} layers would hold "
+                f"more than {self.max_bytes / 1e9:g} GB until the table is written; lower "
+                "snapshots.rate_hz or snapshots.size, or split the bag")
+        self.nbytes += size
         self.items.append(snap)
 
     def table(self) -> pa.Table:

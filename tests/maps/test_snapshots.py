@@ -177,3 +177,17 @@ def test_show_map_errors(tmp_path: Path) -> None:
     res = runner.invoke(data_app, ["show-map", str(d), "--stamp", "soon"])
     assert res.exit_code == 1
     assert "--stamp 'soon'" in res.output
+
+
+def test_store_refuses_more_than_its_memory_bound() -> None:
+    from ctl_data.errors import StageError
+
+    store = SnapshotStore(["elevation"], max_bytes=3 * 12 * 12 * 4)
+    for k in range(3):
+        store.add(Snapshot(k, 0.0, 0.0, 0.25, 12, 12,
+                           {"elevation": np.zeros((12, 12), np.float32)}))
+    with pytest.raises(StageError, match=r"snapshot at stamp 3: 4 snapshots of 12 x 12 cells x 1 "
+                       r"layers would hold more than 1\.728e-06 GB .*lower snapshots\.rate_hz"):
+        store.add(Snapshot(3, 0.0, 0.0, 0.25, 12, 12,
+                           {"elevation": np.zeros((12, 12), np.float32)}))
+    assert len(store) == 3
