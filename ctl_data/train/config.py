@@ -1,9 +1,10 @@
 """Typed training config of the continual trainer, with named budget presets.
 
 ``TrainConfig`` holds every number of method.md sections 4-7 (architecture, loss weights, optimiser,
-early stopping). A budget is a preset of the epoch/early-stopping fields: ``paper`` is the released
-code's schedule, ``quick`` is a small one for CI and the demo. Both are plain config: the code path
-is the same. Any field can be overridden with ``--set train.dotted.key=value``.
+early stopping). A budget is a preset of the epoch/early-stopping fields (and, for
+``benchmark``, the recall loss): ``paper`` is the released code's schedule, ``quick`` a small one
+for CI and the demo, ``benchmark`` the affordable claim-check schedule. All are plain config: the
+code path is the same. Any field can be overridden with ``--set train.dotted.key=value``.
 """
 
 from __future__ import annotations
@@ -31,6 +32,16 @@ def _positive_widths(v: list[int]) -> list[int]:
 HiddenWidths = Annotated[list[int], AfterValidator(_positive_widths)]
 
 
+def _unique(v: list[str]) -> list[str]:
+    if len(set(v)) != len(v):
+        raise ValueError(f"columns must not repeat, got {v}")
+    return v
+
+
+#: Velocity input columns (``contacts.state_inputs`` names), each at most once.
+VColumns = Annotated[list[Literal["vx", "wz", "v_cmd", "w_cmd"]], AfterValidator(_unique)]
+
+
 class EnsembleConfig(_Section):
     """Probabilistic ensemble T (method.md section 4)."""
 
@@ -47,16 +58,22 @@ class RecallConfig(_Section):
                                  description="Hidden widths of encoder and decoder.")
     latent: int = Field(6, ge=1, description="Latent dimension of z.")
     negative_slope: float = Field(0.01, ge=0, description="LeakyReLU slope.")
-    loss: Literal["infovae", "elbo"] = Field(
-        "infovae", description="infovae = MSE + KL + MMD (released code); elbo = MSE + KL."
+    loss: Literal["infovae", "released", "elbo"] = Field(
+        "infovae", description="infovae = squared error summed over phi + KL + MMD of kernel "
+        "sums weighted mmd_weight / (B (B-1)) (this project's variant); released = the released "
+        "code's loss exactly (MSE mean over features and samples + KL + 99 / (B (B-1)) x MMD of "
+        "kernel means, kernel exp(-mean((a-b)^2) / (2 latent))); elbo = squared error summed "
+        "over phi + kl_weight x KL.",
     )
     kl_weight: float = Field(1.0, ge=0, description="Weight of KL(q(z|phi,v) || N(0, I)).")
     mmd_weight: float = Field(
         100.0, ge=0, description="MMD numerator: the MMD sum is weighted mmd_weight / (B (B-1))."
     )
     velocity_sampling: Literal["limits", "batch"] = Field(
-        "limits", description="limits = v^r uniform in the robot limits (paper); batch = the "
-        "current batch's v repeated num_recall times (released code).",
+        "limits", description="limits = v^r uniform in the robot limits (paper), a measured "
+        "column beside its command column (vx with v_cmd, wz with w_cmd) as the command times a "
+        "traction ratio uniform in d1's 1-99% range of measured / command, clipped to the "
+        "limits; batch = the current batch's v repeated num_recall times (released code).",
     )
     num_recall: int = Field(3, ge=1, description="Recalled samples per real sample in a batch.")
     samples_saved: int = Field(256, ge=0, description="Recalled phi kept per stage for the PCA.")
@@ -69,6 +86,9 @@ class BudgetConfig(_Section):
     check_every: int = Field(20, ge=1, description="Validate every this many epochs.")
     patience: int = Field(300, ge=1, description="Stop after this many checks without a better "
                           "validation loss.")
+    restore_best: bool = Field(False, description="After training, restore the weights of the "
+                               "best validation check (false: keep the last weights, as the "
+                               "released code).")
 
 
 class MethodConfig(_Section):
@@ -79,12 +99,25 @@ class MethodConfig(_Section):
                        "(normalised units); proposed only, ngr has no filter.")
     imost_threshold: float = Field(5.0, gt=0, description="IMOST: a batch becomes a new cluster "
                                    "when its symmetrised KL to every stored cluster exceeds this.")
+    cm_update: Literal["union", "per_env_lambda"] = Field(
+        "union", description="cm: union = retrain T^i (from T^{i-1}) on d^1..d^i with plain NLL, "
+        "every sample weight 1 (paper); per_env_lambda = NLL(d^i) + lambda x NLL(one batch of "
+        "each past d^k), summed over k (released code).",
+    )
 
 
 class TrainConfig(_Section):
     """Everything the continual trainer needs besides the data and the method."""
 
     budget: str = Field("paper", description="Name of the preset the budgets came from.")
+    v_columns: VColumns = Field(
+        ["vx", "wz"], min_length=1, description="Velocity inputs v, picked from the dataset's "
+        "columns: the paper's [vx, wz] (default) or the released code's [vx, wz, v_cmd, w_cmd].",
+    )
+    label_timing: Literal["same", "next"] = Field(
+        "same", description="same = v_k paired with xi_k (paper); next = with the next state's "
+        "xi_(k+1) of the same bag and segment (released code).",
+    )
     lr: float = Field(1e-3, gt=0, description="Adam learning rate (T and R).")
     batch_size: int = Field(128, ge=2, description="Real samples per step.")
     threads: int = Field(1, ge=1, description="torch threads per worker process.")
@@ -103,17 +136,31 @@ class TrainConfig(_Section):
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
-        "description": "Released code: up to 2000 epochs, early stopping on validation ensemble "
-        "NLL every 20 epochs with patience 300 checks (T) and 50 epochs (R).",
-        "t_budget": {"max_epochs": 2000, "check_every": 20, "patience": 300},
-        "r_budget": {"max_epochs": 2000, "check_every": 1, "patience": 50},
+        "description": "Released code: up to 2000 epochs, validation ensemble NLL every 20 "
+        "epochs with patience 300 checks (T: never stops early) and every epoch with patience 50 "
+        "(R); the last weights are kept (no restore of the best check).",
+        "t_budget": {"max_epochs": 2000, "check_every": 20, "patience": 300,
+                     "restore_best": False},
+        "r_budget": {"max_epochs": 2000, "check_every": 1, "patience": 50,
+                     "restore_best": False},
     },
     "quick": {
         "description": "CI and demo: up to 30 epochs for T (check every 5, patience 3 checks) "
         "and 60 for R (check every 5, best kept; no early stop, since R's loss sits on a "
-        "plateau for its first 20-30 epochs and a short patience stops it there).",
-        "t_budget": {"max_epochs": 30, "check_every": 5, "patience": 3},
-        "r_budget": {"max_epochs": 60, "check_every": 5, "patience": 12},
+        "plateau for its first 20-30 epochs and a short patience stops it there); both restore "
+        "the best validated weights.",
+        "t_budget": {"max_epochs": 30, "check_every": 5, "patience": 3, "restore_best": True},
+        "r_budget": {"max_epochs": 60, "check_every": 5, "patience": 12, "restore_best": True},
+    },
+    "benchmark": {
+        "description": "Claim check on 2 cores (first values, to be measured): the paper's "
+        "schedule shortened, T 300 epochs and R 200 epochs without early stop, last weights "
+        "kept, R trained with the plain ELBO.",
+        "t_budget": {"max_epochs": 300, "check_every": 20, "patience": 1000,
+                     "restore_best": False},
+        "r_budget": {"max_epochs": 200, "check_every": 10, "patience": 1000,
+                     "restore_best": False},
+        "recall": {"loss": "elbo"},
     },
 }
 
@@ -134,7 +181,7 @@ def build_train_config(
     data["budget"] = budget
     for k, v in PRESETS[budget].items():
         if k != "description":
-            data[k] = dict(v)
+            data[k] = {**data[k], **v} if isinstance(v, dict) else v
     apply_overrides(data, overrides, TrainConfig, prefix=TRAIN_PREFIX)
     return train_config_from_dict(data, source="--set")
 

@@ -35,7 +35,13 @@ from ctl_data.train.checkpoints import (
     write_run_json,
 )
 from ctl_data.train.config import TrainConfig, architecture_of, train_config_from_dict
-from ctl_data.train.data import Split, env_fingerprint, load_split, velocity_limits
+from ctl_data.train.data import (
+    Split,
+    env_fingerprint,
+    load_split,
+    train_columns,
+    velocity_limits,
+)
 from ctl_data.train.ensemble import Normaliser
 from ctl_data.train.methods import (
     Previous,
@@ -47,7 +53,7 @@ from ctl_data.train.methods import (
     update_memory,
 )
 from ctl_data.train.metrics import forgetting, nll_matrix, test_nll
-from ctl_data.train.recall import RecallCVAE, VelocitySampler
+from ctl_data.train.recall import RecallCVAE, VelocitySampler, recall_quality
 from ctl_data.train.registry import Method, method_named
 
 log = logging.getLogger(__name__)
@@ -108,12 +114,27 @@ def _check_from(parent: StageCheckpoint, card: Dataset, methods: list[str] | Non
         problems.append(f"method: checkpoint is {pm!r}, asked for {', '.join(methods)}")
     for key, vals in card.columns.items():
         old = parent.columns.get(key)
-        if old != vals:
+        if key == "v_columns":
+            lacking = [c for c in old or [] if c not in vals]
+            if lacking:
+                problems.append(f"{key}: checkpoint trained on {old}, data lacks "
+                                f"{', '.join(lacking)}")
+        elif old != vals:
             problems.append(f"{key}: checkpoint has {len(old or [])} {old}, data has "
                             f"{len(vals)} {vals}")
     problems += [f"architecture {d}" for d in _differences(architecture_of(parent.config),
                                                            architecture_of(cfg))]
     return problems
+
+
+def _inputs_of(parent: StageCheckpoint, cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` with the velocity inputs and label timing a continued checkpoint trained on."""
+    v = list(parent.columns["v_columns"])
+    timing = parent.config.label_timing
+    if v != cfg.v_columns or timing != cfg.label_timing:
+        log.info(f"--from: the checkpoint's inputs {v} and label timing {timing!r} are used")
+    return train_config_from_dict({**cfg.to_dict(), "v_columns": v, "label_timing": timing},
+                                  source=f"{parent.folder / 'meta.json'}")
 
 
 # the key order is config.json's; "from" is a keyword, hence the functional form
@@ -137,19 +158,23 @@ class Job:
 def _run_plan(req: RunRequest, card: Dataset) -> RunPlan:
     """The run's full config (config.json)."""
     assert req.methods is not None or req.from_ckpt is not None
-    plan: RunPlan = {
-        "software_version": __version__, "data": str(req.data_dir.resolve()), "seq": req.seq,
-        "methods": req.methods or [], "seeds": req.seeds, "train": req.cfg.to_dict(),
-        "columns": card.columns, "from": None, "start_index": 1, "prior_envs": [],
-    }
+    cfg, parent = req.cfg, None
     if req.from_ckpt is not None:
         parent = load_stage(req.from_ckpt)
         problems = _check_from(parent, card, req.methods, req.cfg)
         if problems:
             raise CheckpointError(f"--from {req.from_ckpt}: incompatible with this run: "
                                   + "; ".join(problems))
-        chain = lineage(Path(req.from_ckpt))
-        plan.update({"from": str(Path(req.from_ckpt).resolve()), "methods": [parent.meta["method"]],
+        cfg = _inputs_of(parent, cfg)
+    plan: RunPlan = {
+        "software_version": __version__, "data": str(req.data_dir.resolve()), "seq": req.seq,
+        "methods": req.methods or [], "seeds": req.seeds, "train": cfg.to_dict(),
+        "columns": train_columns(card, cfg.v_columns), "from": None, "start_index": 1,
+        "prior_envs": [],
+    }
+    if parent is not None:
+        chain = lineage(parent.folder)
+        plan.update({"from": str(parent.folder.resolve()), "methods": [parent.meta["method"]],
                      "seeds": [int(parent.meta["seed"])],
                      "start_index": int(parent.meta["stage"]) + 1,
                      "prior_envs": [m["env"] for m in chain]})
@@ -254,12 +279,16 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
     spec = method_named(method)
     t0 = time.perf_counter()
     _seed(seed, index)
-    train, val = load_split(data_dir, env, "train", card), load_split(data_dir, env, "val", card)
+    cols = train_columns(card, cfg.v_columns)
+
+    def split_of(e: str, name: str) -> Split:
+        return load_split(data_dir, e, name, card, cfg.v_columns, cfg.label_timing)
+
+    train, val = split_of(env, "train"), split_of(env, "val")
     p = train.phi.shape[1]
     if prev is None:
         norm = Normaliser.fit(train.x, train.y)
-        low, high, source = velocity_limits(card, train.v)
-        limits = {"low": low.tolist(), "high": high.tolist(), "source": source}
+        limits = velocity_limits(card, train.v, cfg.v_columns)
     else:
         norm, limits = prev.norm, prev.meta["velocity_limits"]
     data = StageTensors(norm.x(train.x), norm.y(train.y), norm.x(val.x), norm.y(val.y), p)
@@ -270,8 +299,8 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
         teacher = prev.ensemble.eval().requires_grad_(False)
         rec_prev = prev.recall.eval().requires_grad_(False) if prev.recall is not None else None
         previous = Previous(teacher, rec_prev, prev.memory)
-    sampler = sampler_for(cfg, torch.tensor(limits["low"]), torch.tensor(limits["high"]),
-                          torch.from_numpy(norm.x_mean[p:]), torch.from_numpy(norm.x_std[p:]))
+    sampler = sampler_for(cfg, limits, cols["v_columns"], torch.from_numpy(norm.x_mean[p:]),
+                          torch.from_numpy(norm.x_std[p:]))
     t_res = train_traversability(ens, data, cfg, spec, previous, sampler)
     rec, r_res, samples = None, None, None
     if spec.uses_recall:
@@ -280,6 +309,10 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
             rec.load_state_dict(previous.recall.state_dict())
         r_res = train_recall(rec, data, cfg, spec, previous, sampler)
         samples = _recall_samples(rec, sampler, data, norm, cfg)
+        quality = _recall_quality(rec, sampler, norm, p, seed, index, env,
+                                  {e: val if e == env else split_of(e, "val")
+                                   for e in dict.fromkeys(envs) if e in card.envs})
+        r_res.extra.update(quality)
     memory = update_memory(spec, previous.memory, data, cfg)
     nll: dict[str, float | None] = {}
     for k_env in dict.fromkeys(envs):
@@ -287,13 +320,13 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
             nll[k_env] = None
             continue
         if k_env not in cache:
-            cache[k_env] = load_split(data_dir, k_env, "test", card)
+            cache[k_env] = split_of(k_env, "test")
         s = cache[k_env]
         nll[k_env] = test_nll(ens, norm, s.x, s.y)
     meta = {
         "method": spec.name, "seed": seed, "stage": index, "env": env,
         "parent": str(prev.folder.resolve()) if prev is not None else None,
-        "config": cfg.to_dict(), "columns": card.columns, "normalisation": norm.to_dict(),
+        "config": cfg.to_dict(), "columns": cols, "normalisation": norm.to_dict(),
         "normalised_at": prev.meta["normalised_at"] if prev is not None else env,
         "velocity_limits": limits,
         "dataset": {"path": str(data_dir.resolve()), "env": env,
@@ -308,7 +341,10 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
         "test_nll": nll, "seconds": round(time.perf_counter() - t0, 3),
     }
     save_stage(folder, meta, ens, rec, memory, samples)
-    r_txt = "" if r_res is None else (f" | R {r_res.epochs} ep val {r_res.best_val:.3f}"
+    r_txt = "" if r_res is None else (f" | R {r_res.epochs} ep val {r_res.best_val:.3f} "
+                                      f"held-out {r_res.extra['heldout']['reconstruction']:.2f}"
+                                      f"/{r_res.extra['heldout']['mean_reference']:.2f} spread "
+                                      f"{r_res.extra['heldout']['spread']:.2f}"
                                       + (f" kept {r_res.extra['recall_kept_fraction']:.2f}"
                                          if "recall_kept_fraction" in r_res.extra else ""))
     nll_txt = " ".join(f"{k}={v:.3f}" for k, v in nll.items() if v is not None)
@@ -318,6 +354,26 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
               + ("" if r_res is None else
                  f"; R validation reconstruction per check {_curve(r_res.val_losses)}"))
     return meta
+
+
+@torch.no_grad()
+def _recall_quality(rec: RecallCVAE, sampler: VelocitySampler, norm: Normaliser, p: int,
+                    seed: int, index: int, env: str, vals: dict[str, Split]) -> dict[str, Any]:
+    """R^i's held-out quality on the val split of every environment seen (z-scored in stage 1's
+    units; :func:`ctl_data.train.recall.recall_quality`), the current one's at the top level,
+    and ``spread_sampler``: recalled phi std with v^r from the recall sampler over the current
+    environment's real phi std. Own generator: the training draws do not depend on it."""
+    gen = torch.Generator().manual_seed(seed * 100_003 + index)
+    per_env = {}
+    for e, s in vals.items():
+        x = norm.x(s.x)
+        per_env[e] = recall_quality(rec, x[:, :p], x[:, p:], gen)
+    current = per_env[env]
+    x = norm.x(vals[env].x)
+    v_r = sampler.sample(len(x), x[:, p:], gen)
+    fake = rec.decode(v_r, torch.randn(len(v_r), rec.latent, generator=gen))
+    spread_sampler = float((fake.std(0) / x[:, :p].std(0).clamp_min(1e-8)).mean())
+    return {"heldout": current, "spread_sampler": spread_sampler, "heldout_per_env": per_env}
 
 
 def _curve(values: list[float]) -> str:

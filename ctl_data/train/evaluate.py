@@ -25,13 +25,16 @@ def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path, envs: list
     ck = load_stage(checkpoint)
     card = open_dataset(data_dir)
     card.check_envs(envs)
-    diffs = [k for k, v in card.columns.items() if ck.columns.get(k) != v]
+    v_cols = list(ck.columns["v_columns"])
+    diffs = [k for k, v in card.columns.items() if k != "v_columns" and ck.columns.get(k) != v]
+    diffs += [f"v_columns ({c} missing)" for c in v_cols if c not in card.v_columns]
     if diffs:
         raise CheckpointError(f"{checkpoint}: trained on other columns than {card.card_path} "
                               f"({', '.join(diffs)} differ)")
     out = {}
     for env in envs:
-        s = load_split(data_dir, env, split, card)
+        # the checkpoint's inputs and label timing, whatever else the dataset holds
+        s = load_split(data_dir, env, split, card, v_cols, ck.config.label_timing)
         out[env] = test_nll(ck.ensemble, ck.norm, s.x, s.y)
     return out
 

@@ -11,8 +11,10 @@ which memory, whether a recall model R is trained) are the entries of
   a fresh recall batch from R^{i-1}. R^i is trained on d^i plus recalls of R^{i-1}; a method's
   recall filter (proposed: ``below_tau``, max over outputs of (s2_ale + s2_epi) under T^{i-1}
   below tau) decides which recalls are kept; without one (ngr) all are.
-- ``replay_all`` with memory ``keep_all`` (cm): member NLL on a replay batch drawn from every
-  past training set (kept in memory).
+- ``union_with_memory`` with memory ``keep_all`` (cm, ``method.cm_update``): ``union`` (paper)
+  trains T^i on d^1..d^i (the kept past training sets plus d^i) with plain NLL;
+  ``per_env_lambda`` (released code) trains on d^i with ``replay_per_env``: lambda x the member
+  NLL on one batch of each past d^k, summed over k.
 - ``replay_cluster`` with memory ``keep_novel_clusters`` (imost): member NLL on one random
   cluster of an incremental buffer per step; after the stage a batch of d^i becomes a new
   cluster only if its input Gaussian is farther than ``imost_threshold`` (symmetrised KL,
@@ -26,7 +28,7 @@ import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
@@ -82,13 +84,14 @@ class FitResult:
     val_losses: list[float]
     epochs: int
     best_val: float
-    extra: dict[str, float] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def _early_stopping_fit(model: torch.nn.Module, budget: BudgetConfig, epoch_fn: Callable[[], float],
                         val_fn: Callable[[], float]) -> FitResult:
     """Run epochs, validate every ``check_every``, stop after ``patience`` checks without
-    improvement, and restore the best validated weights."""
+    improvement; restore the best validated weights if ``budget.restore_best``, else keep the
+    last ones (the released code)."""
     best, best_state, bad = math.inf, copy.deepcopy(model.state_dict()), 0
     train_losses, val_losses = [], []
     epoch = 0
@@ -103,14 +106,20 @@ def _early_stopping_fit(model: torch.nn.Module, budget: BudgetConfig, epoch_fn: 
                 bad += 1
                 if bad >= budget.patience:
                     break
-    model.load_state_dict(best_state)
+    if budget.restore_best:
+        model.load_state_dict(best_state)
     return FitResult(train_losses, val_losses, epoch, best)
 
 
-def sampler_for(cfg: TrainConfig, low: Tensor, high: Tensor, v_mean: Tensor,
+def sampler_for(cfg: TrainConfig, limits: dict[str, Any], v_columns: list[str], v_mean: Tensor,
                 v_std: Tensor) -> VelocitySampler:
-    return VelocitySampler(low, high, v_mean, v_std, cfg.recall.velocity_sampling,
-                           cfg.recall.num_recall)
+    """The recall sampler of a stage: ``limits`` as :func:`ctl_data.train.data.velocity_limits`
+    gives (a checkpoint's meta keeps them; one without ``ratios`` samples every column
+    uniformly)."""
+    pairs = tuple((v_columns.index(name), v_columns.index(cmd), float(lo), float(hi))
+                  for name, (cmd, lo, hi) in limits.get("ratios", {}).items())
+    return VelocitySampler(torch.tensor(limits["low"]), torch.tensor(limits["high"]), v_mean,
+                           v_std, cfg.recall.velocity_sampling, cfg.recall.num_recall, pairs)
 
 
 @dataclass
@@ -132,7 +141,8 @@ def train_traversability(model: VectorEnsemble, data: StageTensors, cfg: TrainCo
     spec = method_named(method)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, foreach=True)
     lam, m, bs = cfg.method.lam, model.members, cfg.batch_size
-    x, y = data.train_x, data.train_y
+    x, y = (data.train_x, data.train_y) if spec.training_set is None else \
+        spec.training_set(prev, data, cfg)
     # stage 1 has no T^{i-1}: every method is plain NLL there, so stage 1 is method-independent
     ctx = None if prev.ensemble is None else StageContext(model, prev.ensemble, prev, data, cfg,
                                                           sampler)
@@ -226,11 +236,21 @@ def update_memory(method: str | Method, memory: dict[str, Tensor], data: StageTe
 
 def keep_all(memory: dict[str, Tensor], data: StageTensors, cfg: TrainConfig
              ) -> dict[str, Tensor]:
-    """Complete memory: every past training set."""
+    """Complete memory: every past training set, with each row's stage number (``stage``,
+    0 for the first kept set) so the released per-environment replay can tell them apart."""
+    here = {"x": data.train_x.clone(), "y": data.train_y.clone()}
     if not memory:
-        return {"x": data.train_x.clone(), "y": data.train_y.clone()}
-    return {"x": torch.cat([memory["x"], data.train_x]),
-            "y": torch.cat([memory["y"], data.train_y])}
+        return {**here, "stage": torch.zeros(len(data.train_x), dtype=torch.int64)}
+    stage = _memory_stages(memory)
+    nxt = int(stage.max()) + 1 if len(stage) else 0
+    return {"x": torch.cat([memory["x"], here["x"]]), "y": torch.cat([memory["y"], here["y"]]),
+            "stage": torch.cat([stage, torch.full((len(here["x"]),), nxt, dtype=torch.int64)])}
+
+
+def _memory_stages(memory: dict[str, Tensor]) -> Tensor:
+    """Each kept row's stage number (a memory written before stages were kept: all one)."""
+    stage = memory.get("stage")
+    return torch.zeros(len(memory["x"]), dtype=torch.int64) if stage is None else stage
 
 
 def keep_novel_clusters(memory: dict[str, Tensor], data: StageTensors, cfg: TrainConfig
@@ -286,14 +306,30 @@ def recall_consistency(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor
     return symmetrised_kl(mu_r, s2_r, rb.mu_m, rb.s2_m)
 
 
-def replay_all(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor) -> Tensor | float:
-    """Member NLL on one batch per member drawn from every kept sample."""
+def union_with_memory(prev: Previous, data: StageTensors, cfg: TrainConfig
+                      ) -> tuple[Tensor, Tensor]:
+    """cm's training set: d^1..d^i (kept memory + d^i) when ``cm_update`` is ``union`` (paper),
+    else d^i alone (the released per-environment replay adds the past as a term)."""
+    mem_x, mem_y = prev.memory.get("x"), prev.memory.get("y")
+    if cfg.method.cm_update != "union" or mem_x is None or mem_y is None:
+        return data.train_x, data.train_y
+    return torch.cat([mem_x, data.train_x]), torch.cat([mem_y, data.train_y])
+
+
+def replay_per_env(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor) -> Tensor | float:
+    """``per_env_lambda`` (released code): per member, the NLL on one random batch of each past
+    d^k, summed over k. Nothing under ``union`` (the past is in the training set)."""
     mem_x, mem_y = ctx.prev.memory.get("x"), ctx.prev.memory.get("y")
-    if mem_x is None or mem_y is None:
+    if ctx.cfg.method.cm_update == "union" or mem_x is None or mem_y is None:
         return 0.0
-    idx = torch.randint(len(mem_x), (ctx.model.members, ctx.cfg.batch_size))
-    mu_c, s2_c = ctx.model(mem_x[idx])
-    return gaussian_nll(mu_c, s2_c, mem_y[idx])
+    stage = _memory_stages(ctx.prev.memory)
+    total: Tensor | float = 0.0
+    for k in torch.unique(stage).tolist():
+        rows = torch.nonzero(stage == k).squeeze(1)
+        idx = rows[torch.randint(len(rows), (ctx.model.members, ctx.cfg.batch_size))]
+        mu_c, s2_c = ctx.model(mem_x[idx])
+        total = total + gaussian_nll(mu_c, s2_c, mem_y[idx])
+    return total
 
 
 def replay_cluster(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor) -> Tensor | float:

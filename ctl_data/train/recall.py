@@ -6,10 +6,17 @@ limits, the paper; or the current batch's v repeated ``num_recall`` times, the r
 z ~ N(0, I), decode phi^r, and label with the previous ensemble T^{i-1}: per member
 xi^r_m ~ N(mu_m, s2_m). Everything is in the z-scored units of stage 1.
 
-Loss (per sample, mean over the batch): reconstruction = squared error summed over phi's
-features; KL(q || N(0, I)) summed over z; InfoVAE adds an RBF-kernel MMD between the posterior
-samples z and prior samples, the kernel sums weighted mmd_weight / (B (B-1)) as the released code
-(bandwidth: 2 * latent, our choice).
+Losses (``recall.loss``), all with KL(q || N(0, I)) summed over z and averaged over the batch:
+
+- ``infovae`` (this project's variant): squared error summed over phi's features, mean over the
+  batch, + kl_weight x KL + an RBF-kernel MMD between the posterior samples z and prior samples,
+  the kernel *sums* weighted mmd_weight / (B (B-1)) (kernel exp(-|a-b|^2 / (2 latent))).
+- ``released`` (the released code exactly): ``F.mse_loss`` (mean over features and samples) + KL
+  + 99 / (B (B-1)) x MMD of the kernel *means*, kernel exp(-mean((a-b)^2) / (2 latent)). The
+  MMD term is negligible and the reconstruction weight is 1/16 of the summed one, so the
+  decoder can collapse to E[phi | v].
+- ``elbo``: squared error summed over phi's features + kl_weight x KL (a plain ELBO with unit
+  Gaussian decoder variance, up to constants).
 """
 
 from __future__ import annotations
@@ -70,14 +77,32 @@ def rbf_mmd_sum(a: Tensor, b: Tensor, bandwidth: float) -> Tensor:
     return off - 2.0 * k(a, b).sum() * (len(a) - 1) / len(a)
 
 
+def rbf_mmd_means(a: Tensor, b: Tensor, bandwidth: float) -> Tensor:
+    """mean k(a,a) + mean k(b,b) - 2 mean k(a,b), k = exp(-mean over dims (x-y)^2 / bandwidth),
+    diagonals included (the released code's ``compute_mmd``)."""
+    def k(x: Tensor, y: Tensor) -> Tensor:
+        return torch.exp(-((x.unsqueeze(-2) - y.unsqueeze(-3)) ** 2).mean(-1) / bandwidth)
+    return k(a, a).mean((-2, -1)) + k(b, b).mean((-2, -1)) - 2.0 * k(a, b).mean((-2, -1))
+
+
+#: The released code's MMD weight numerator: alpha + reg_weight - 1 with alpha 0, reg_weight 100.
+RELEASED_MMD = 99.0
+
+
 def recall_loss(model: RecallCVAE, phi: Tensor, v: Tensor, cfg: RecallConfig) -> Tensor:
-    """CVAE loss: reconstruction + KL (+ MMD for InfoVAE), mean over the batch."""
+    """CVAE loss of ``cfg.loss`` (module docstring), mean over the batch."""
     rec, z, mu, logvar = model(phi, v)
-    mse = ((rec - phi) ** 2).sum(-1).mean()
     kl = (0.5 * (mu**2 + logvar.exp() - 1.0 - logvar)).sum(-1).mean()
-    loss = mse + cfg.kl_weight * kl
-    if cfg.loss == "infovae" and len(z) > 1:
-        b = len(z)
+    b = len(z)
+    if cfg.loss == "released":
+        loss = ((rec - phi) ** 2).mean() + kl
+        if b > 1:
+            prior = torch.randn_like(z)
+            loss = loss + RELEASED_MMD / (b * (b - 1)) * rbf_mmd_means(prior, z,
+                                                                       2.0 * model.latent)
+        return loss
+    loss = ((rec - phi) ** 2).sum(-1).mean() + cfg.kl_weight * kl
+    if cfg.loss == "infovae" and b > 1:
         prior = torch.randn_like(z)
         loss = loss + cfg.mmd_weight / (b * (b - 1)) * rbf_mmd_sum(z, prior, 2.0 * model.latent)
     return loss
@@ -90,9 +115,35 @@ def recall_reconstruction(model: RecallCVAE, phi: Tensor, v: Tensor) -> float:
     return float(((model.decode(v, mu) - phi) ** 2).sum(-1).mean())
 
 
+@torch.no_grad()
+def recall_quality(model: RecallCVAE, phi: Tensor, v: Tensor,
+                   generator: torch.Generator | None = None) -> dict[str, float]:
+    """How well R knows held-out (phi, v), in z-scored units:
+
+    - ``reconstruction``: squared error of the posterior-mean reconstruction, summed over phi's
+      features, mean over rows;
+    - ``mean_reference``: the same error when predicting the rows' mean phi (the sum of the
+      features' variances; 16 for d1's 16 features in d1's units): R knows nothing at this value;
+    - ``spread``: std of recalled phi (decoded from these rows' v and z ~ N(0, I)) over the real
+      phi's std, per feature, mean over features (1 = recalls as varied as the data)."""
+    model.eval()
+    mean_ref = float(((phi - phi.mean(0)) ** 2).sum(-1).mean())
+    z = torch.randn(len(v), model.latent, generator=generator)
+    fake = model.decode(v, z)
+    real_std = phi.std(0).clamp_min(1e-8)
+    return {"reconstruction": recall_reconstruction(model, phi, v), "mean_reference": mean_ref,
+            "spread": float((fake.std(0) / real_std).mean())}
+
+
 @dataclass
 class VelocitySampler:
-    """Draws v^r in z-scored units: uniform in per-column limits (raw units), or batch repeat."""
+    """Draws v^r in z-scored units (``mode``):
+
+    - ``limits``: each column uniform in its limits (raw units), except a measured column beside
+      its command column (``pairs``: measured index, command index, ratio low, ratio high),
+      which is the command times a traction ratio uniform in (low, high), clipped to the
+      measured column's limits: recalled states are always physically possible;
+    - ``batch``: the current batch's v repeated ``num_recall`` times (released code)."""
 
     low: Tensor
     high: Tensor
@@ -100,12 +151,21 @@ class VelocitySampler:
     std: Tensor
     mode: str = "limits"
     num_recall: int = 3
+    pairs: tuple[tuple[int, int, float, float], ...] = ()
 
-    def sample(self, n: int, v_batch: Tensor | None = None) -> Tensor:
+    def sample(self, n: int, v_batch: Tensor | None = None,
+               generator: torch.Generator | None = None) -> Tensor:
         if self.mode == "batch" and v_batch is not None:
             return v_batch.repeat(self.num_recall, 1)
-        raw = self.low + (self.high - self.low) * torch.rand(n, len(self.low))
-        return (raw - self.mean) / self.std
+        return (self.sample_raw(n, generator) - self.mean) / self.std
+
+    def sample_raw(self, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """``n`` draws in raw units (mode ``limits``)."""
+        raw = self.low + (self.high - self.low) * torch.rand(n, len(self.low), generator=generator)
+        for i, j, lo, hi in self.pairs:
+            ratio = lo + (hi - lo) * torch.rand(n, generator=generator)
+            raw[:, i] = (raw[:, j] * ratio).clamp(float(self.low[i]), float(self.high[i]))
+        return raw
 
 
 @dataclass

@@ -26,6 +26,8 @@ from ctl_data.train.recall import RecallBatch
 ExtraLoss = Callable[[m.StageContext, Tensor, Tensor, Tensor], Tensor | float]
 #: ``update(memory, d^i, cfg)``: the memory to carry into stage i + 1.
 MemoryUpdate = Callable[[dict[str, Tensor], m.StageTensors, TrainConfig], dict[str, Tensor]]
+#: ``training_set(prev, d^i, cfg)``: the (x, y) T^i is trained on, when not d^i alone.
+TrainingSet = Callable[[m.Previous, m.StageTensors, TrainConfig], tuple[Tensor, Tensor]]
 #: ``keep(recall_batch, cfg)``: mask of the recalls of R^{i-1} that train R^i.
 RecallFilter = Callable[[RecallBatch, TrainConfig], Tensor]
 #: What the extra term does, for listings: none, distillation (T^{i-1} on d^i's inputs),
@@ -43,6 +45,8 @@ class Method:
     term_kind: TermKind
     extra_loss: ExtraLoss | None = None
     memory_update: MemoryUpdate | None = None
+    #: What T^i trains on instead of d^i alone (cm: the union with its memory).
+    training_set: TrainingSet | None = None
     uses_recall: bool = False
     recall_filter: RecallFilter | None = None
     #: Report note on which recalls train R^i (methods that use recall).
@@ -130,7 +134,7 @@ for _method in (
     Method("wvn", "Fast adaptation", "paper V.C", "none"),
     Method("imost", "Incremental buffer replay", "paper V.C", "replay", m.replay_cluster,
            m.keep_novel_clusters),
-    Method("cm", "Complete memory", "paper V.C", "replay", m.replay_all, m.keep_all,
-           upper_bound=True),
+    Method("cm", "Complete memory", "paper V.C", "replay", m.replay_per_env, m.keep_all,
+           training_set=m.union_with_memory, upper_bound=True),
 ):
     register(_method)
