@@ -371,7 +371,7 @@ def continual(
                      "or all (default with --from: the checkpoint's)."),
     ] = None,
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="Seeds 0..N-1.")] = 10,
-    budget: Annotated[str, typer.Option("--budget", help="paper or quick.")] = "paper",
+    budget: Annotated[str, typer.Option("--budget", help="paper, quick or benchmark.")] = "paper",
     out: Annotated[Path, typer.Option("--out", help="Parent folder of runs.")] = Path("runs"),
     run_id: Annotated[str | None, typer.Option("--run-id", help="Run folder name.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run.")] = False,
