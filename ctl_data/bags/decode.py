@@ -193,7 +193,7 @@ MAX_IMAGE_PIXELS = 50_000_000
 
 def encoded_size(buf: bytes | np.ndarray) -> tuple[int, int] | None:
     """(width, height) from a PNG or JPEG header; None for another format or no header found."""
-    b = bytes(buf[:65536])
+    b = bytes(buf)
     if b[:8] == b"\x89PNG\r\n\x1a\n" and len(b) >= 24 and b[12:16] == b"IHDR":
         return int.from_bytes(b[16:20], "big"), int.from_bytes(b[20:24], "big")
     if b[:2] == b"\xff\xd8":  # JPEG: walk the markers to the first start-of-frame
@@ -202,6 +202,9 @@ def encoded_size(buf: bytes | np.ndarray) -> tuple[int, int] | None:
             if b[i] != 0xFF:
                 return None
             marker = b[i + 1]
+            if marker == 0xFF:  # fill byte before a marker
+                i += 1
+                continue
             if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # no length
                 i += 2
                 continue

@@ -148,6 +148,11 @@ def test_compressed_image_size_checked_before_decoding() -> None:
             dec.image_rgb(msg, "sensor_msgs/msg/CompressedImage")
     _ok, buf = cv2.imencode(".jpg", np.full((6, 10, 3), 128, np.uint8))
     assert dec.encoded_size(buf.tobytes()) == (10, 6)
+    # fill bytes before a marker, and a large segment before the frame header
+    raw = buf.tobytes()
+    app = b"\xff\xe1" + (65000).to_bytes(2, "big") + bytes(64998)
+    assert dec.encoded_size(raw[:2] + b"\xff\xff" + app + raw[2:]) == (10, 6)
+    assert dec.encoded_size(b"GIF89a....") is None
     msg = NS(header=NS(stamp=NS(sec=3, nanosec=0), frame_id="c"), format="jpeg",
              data=buf.reshape(-1))
     assert dec.image_rgb(msg, "sensor_msgs/msg/CompressedImage").shape == (6, 10, 3)
