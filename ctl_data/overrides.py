@@ -82,7 +82,10 @@ def format_validation(err: ValidationError, source: str, prefix: str = "") -> st
     if first["type"] == "extra_forbidden":
         return f"{source}: unknown key {loc!r}"
     more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
-    return f"{source}: key {loc!r}: {first['msg']} (got {first.get('input')!r}){more}"
+    got = repr(first.get("input"))
+    if len(got) > 100:  # a whole section, when a rule across its keys fails
+        got = got[:97] + "..."
+    return f"{source}: key {loc!r}: {first['msg']} (got {got}){more}"
 
 
 def validate(model: type[Model], data: Any, source: str, prefix: str = "") -> Model:
