@@ -232,6 +232,9 @@ def extract(
         bool, typer.Option("--debug-mcap", help="Also write DIR/gridmaps.mcap (map layers as "
                            "nav_msgs/OccupancyGrid, labels) to open in Foxglove with the bag.")
     ] = False,
+    overwrite: Annotated[
+        bool, typer.Option(help="Replace another bag's extraction in the output folder.")
+    ] = False,
 ) -> None:
     """Extract traction labels (states), gridmaps and wheel-contact samples from bags."""
     from ctl_data.config import load_pipeline
@@ -242,7 +245,7 @@ def extract(
     chosen = parse_stages(stages)
     dest = out or (Path("extracted") / bag_id(bags[0]) if len(bags) == 1 else Path("extracted"))
     results = extract_many(bags, cfg, dest, chosen, workers=workers, progress=not quiet,
-                           debug_mcap=debug_mcap)
+                           debug_mcap=debug_mcap, overwrite=overwrite)
     for r in results:
         what = ", ".join(r.ran) or "nothing"
         line = f"{r.out_dir}: ran {what}"

@@ -44,3 +44,8 @@ class DatasetError(CtlError, ValueError):
 
 class CheckpointError(CtlError, ValueError):
     """A checkpoint is missing, corrupt, or incompatible with what is asked of it."""
+
+
+class OutputError(CtlError, OSError):
+    """An output cannot be written: a folder where a file goes, an output folder in use by
+    another run (its lock), another bag's extraction in the way, no permission."""

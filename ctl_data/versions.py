@@ -2,9 +2,10 @@
 cards, encoders, checkpoints.
 
 A version is ``MAJOR.MINOR``. Another major version is refused with a message that names the file
-and what to do; another minor version is read with a warning (minor changes only add). The
-current versions are in :data:`FORMATS`, except a Parquet schema's, which is the ``version`` of
-its ``schemas/<name>.json``.
+and what to do; another minor version is read with a warning (minor changes only add). A kind
+may still read some older major versions (:attr:`Format.reads`). The current versions are in
+:data:`FORMATS`, except a Parquet schema's, which is the ``version`` of its
+``schemas/<name>.json``.
 
 On disk the versions keep the form they were first written in: schemas, manifests and cards write
 strings (``"1.0"``), encoders and checkpoints an integer major (``1``, read as ``1.0``).
@@ -26,6 +27,7 @@ class Format:
     current: str | int  # as written on disk
     error: type[CtlError]
     fix: str
+    reads: tuple[int, ...] = ()  # older major versions still read (each reader says how)
 
 
 FORMATS: dict[str, Format] = {
@@ -39,9 +41,10 @@ FORMATS: dict[str, Format] = {
     # encoder.json "format_version"; 1: first version
     "encoder": Format("encoder format", 1, CheckpointError,
                       "retrain the encoder with this version (ctl-train encoder ...)"),
-    # stage meta.json "meta_version"; 1: first version
-    "checkpoint": Format("checkpoint format", 1, CheckpointError,
-                         "retrain with this version of ctl (ctl-train continual ...)"),
+    # stage meta.json "meta_version"; 1: first version; 2: "files" (sha256 of each tensor
+    # file, checked on load) and a validated schema. Version 1 is still read, unverified.
+    "checkpoint": Format("checkpoint format", 2, CheckpointError,
+                         "retrain with this version of ctl (ctl-train continual ...)", reads=(1,)),
 }
 
 #: Fix for a Parquet file of an unknown schema version.
@@ -79,6 +82,8 @@ def check_format(kind: str, found: object, where: str, fix: str | None = None,
     err = error or (fmt.error if fmt else SchemaError)
     advice = fix or (fmt.fix if fmt else SCHEMA_FIX)
     have, need = _parse(found), _parse(want)
+    if have is not None and fmt is not None and have[0] in fmt.reads:
+        return  # an older major version this ctl still reads
     if have is None or need is None or have[0] != need[0]:
         raise err(f"{where}: written with {label} v{found}, this ctl reads v{want}; {advice}")
     if have[1] != need[1]:

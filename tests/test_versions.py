@@ -41,9 +41,10 @@ def test_check_format_refuses_major_warns_minor(kind: str, error: type, fix: str
 
 
 def test_check_format_integer_versions_and_garbage() -> None:
-    check_format("checkpoint", 1, "meta.json")  # integers on disk read as MAJOR.0
+    check_format("checkpoint", 2, "meta.json")  # integers on disk read as MAJOR.0
+    check_format("checkpoint", 1, "meta.json")  # an older major version still read
     check_format("encoder", "1.0", "encoder.json")
-    with pytest.raises(CheckpointError, match=r"checkpoint format v0, this ctl reads v1"):
+    with pytest.raises(CheckpointError, match=r"checkpoint format v0, this ctl reads v2"):
         check_format("checkpoint", 0, "meta.json")
     with pytest.raises(DatasetError, match=r"dataset format vbanana"):
         check_format("dataset", "banana", "_card.json")
@@ -70,13 +71,15 @@ def test_every_reader_checks(tmp_path: Path) -> None:
     # a checkpoint's meta.json
     stage = tmp_path / "stage"
     stage.mkdir()
-    (stage / "meta.json").write_text(json.dumps({"meta_version": 2}))
-    with pytest.raises(CheckpointError, match=r"meta\.json: written with checkpoint format v2, "
-                                              r"this ctl reads v1; retrain"):
+    (stage / "meta.json").write_text(json.dumps({"meta_version": 3}))
+    with pytest.raises(CheckpointError, match=r"meta\.json: written with checkpoint format v3, "
+                                              r"this ctl reads v2; retrain"):
         read_meta(stage)
-    (stage / "meta.json").write_text(json.dumps({"meta_version": "1.1"}))
-    with pytest.warns(UserWarning, match=r"checkpoint format v1\.1 differs from v1 \(minor\)"):
-        read_meta(stage)
+    (stage / "meta.json").write_text(json.dumps({"meta_version": "2.1"}))
+    with pytest.warns(UserWarning, match=r"checkpoint format v2\.1 differs from v2 \(minor\)"), \
+            pytest.raises(CheckpointError, match=r"invalid stage checkpoint: method: Field "
+                                                 r"required"):
+        read_meta(stage)  # the version passes (with a warning), the schema does not
     # an encoder folder
     toks = np.random.default_rng(0).normal(size=(64, 8)).astype(np.float32)
     enc, _ = fit_encoder(toks, 2, "pca")

@@ -5,8 +5,10 @@ The layout is :mod:`ctl_data.datasets.write`'s (``env=<name>/split=<split>/part-
 
 The dataset is built in a temporary folder beside the target and renamed into place, so a
 reader never sees half a dataset; an existing dataset (a folder with a card) is refused unless
-``overwrite``. Bags are extracted (cached) into ``work`` (default ``<parent>/_extracted/<NAME>/``,
-outside the dataset so that ``NAME/**/*.parquet`` globs see the dataset files only).
+``overwrite``, and replaced only once the new one is complete (exchanged in one step: the path
+holds the old dataset or the new one at every moment). Bags are extracted (cached) into
+``work`` (default ``<parent>/_extracted/<NAME>/``, outside the dataset so that
+``NAME/**/*.parquet`` globs see the dataset files only).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from ctl_data.atomic import file_sha256
 from ctl_data.config import PipelineConfig, digest, pipeline_from_dict
 from ctl_data.contacts import DROP_REASONS
 from ctl_data.datasets.inputs import (
@@ -33,6 +36,7 @@ from ctl_data.datasets.splits import assign_splits
 from ctl_data.datasets.write import card_header, write_dataset
 from ctl_data.errors import ConfigError, DatasetError
 from ctl_data.layout import CARD_FILE, LABEL_COLUMNS, SPLITS, VARIANCE_COLUMNS
+from ctl_data.locks import output_lock
 from ctl_data.tables import read_table
 from ctl_data.versions import check_format
 
@@ -67,6 +71,11 @@ class _Folder:
                                f"{'incomplete' if not m.get('complete') else 'has no contacts'}"
                                f"{': ' + why if why else ''}); run ctl-data extract on its bag")
         self.samples_file = path / contacts["file"]
+        want = contacts.get("sha256")
+        if isinstance(want, str) and file_sha256(self.samples_file) != want:
+            raise DatasetError(f"{self.samples_file}: its content does not match the sha256 in "
+                               f"{mpath} (changed or damaged since it was written); re-extract "
+                               "its bag (ctl-data extract BAG --out DIR)")
         self.stats: dict[str, Any] = dict(contacts.get("stats") or {})
         self.pipeline: dict[str, Any] = m.get("pipeline") or {}
         self.hash = extraction_hash(self.pipeline)
@@ -171,8 +180,18 @@ def build_dataset(
     overwrite: bool = False,
     progress: bool = False,
 ) -> dict[str, Any]:
-    """Build ``out`` from ``envs`` (name -> bags / extracted folders / globs); return the card."""
+    """Build ``out`` from ``envs`` (name -> bags / extracted folders / globs); return the card.
+
+    The dataset's lock (:func:`ctl_data.locks.output_lock`) is held for the build: a second
+    build into the same folder is refused."""
     out = Path(out)
+    with output_lock(out, "build-dataset"):
+        return _build_locked(out, envs, cfg, work, workers, overwrite, progress)
+
+
+def _build_locked(out: Path, envs: Mapping[str, Sequence[str | Path]], cfg: PipelineConfig,
+                  work: str | Path | None, workers: int, overwrite: bool, progress: bool
+                  ) -> dict[str, Any]:
     _prepare_target(out, overwrite)  # before any work: fail fast
     sources = resolve_sources(envs)
     given = [_Folder(s.path) for ss in sources.values() for s in ss if s.kind == "extracted"]

@@ -167,8 +167,9 @@ def extracted_folders(
     if bags:
         # extract_many writes into out for one bag, out/<id>/ for several: keep <id>/ always
         target = work / ids[0] if len(bags) == 1 else work
+        # the work folder is build-dataset's cache: another bag's extraction there is replaced
         results = extract_many(bags, cfg, target, stages=None, workers=workers,
-                               progress=progress)
+                               progress=progress, overwrite=True)
         for b, r in zip(bags, results, strict=True):
             dest[b] = Path(r.out_dir)
     out: dict[str, list[Path]] = {}

@@ -7,6 +7,10 @@ stamped into the product's table (metadata, and per row for contacts) and record
 product in the manifest. The cache key adds the bag fingerprint and the software version, so
 the key and the provenance cannot disagree with what the stage read.
 
+Each product's entry also records the sha256 of its file as written (``sha256``); a rerun
+reuses a product only if its file still has those bytes (:func:`is_cached`), and recomputes it
+(and what depends on it) otherwise.
+
 The manifest carries a ``format_version`` (:data:`ctl_data.versions.FORMATS`, ``"manifest"``).
 One without it, or of another major version, is read as no manifest: its products are
 recomputed and it is overwritten, as a damaged one is; a newer minor version is read, with a
@@ -25,7 +29,7 @@ from typing import Any
 from pydantic import BaseModel
 
 from ctl_data import __version__
-from ctl_data.atomic import atomic_write_json
+from ctl_data.atomic import atomic_write_json, file_sha256
 from ctl_data.bags import Bag
 from ctl_data.config import VisualConfig, digest
 from ctl_data.errors import DatasetError
@@ -115,10 +119,26 @@ def load_manifest(out_dir: Path) -> dict[str, Any]:
 
 def is_cached(manifest: dict[str, Any], name: str, key: str, pipeline_hash: str,
               out_dir: Path) -> bool:
-    """The manifest has ``name`` with this key and provenance hash, and its file is there."""
+    """The manifest has ``name`` with this key and provenance hash, and its file is there with
+    the content hash recorded when it was written. A file whose bytes differ (changed, damaged,
+    written by another run) or an entry without a hash (written before hashes were recorded) is
+    not cached: the product is recomputed, with a warning for a changed file."""
     entry = manifest.get("products", {}).get(name)
-    return bool(entry and entry.get("key") == key and entry.get("pipeline_hash") == pipeline_hash
-                and (out_dir / BY_NAME[name].file).exists())
+    if not (isinstance(entry, dict) and entry.get("key") == key
+            and entry.get("pipeline_hash") == pipeline_hash):
+        return False
+    path = out_dir / BY_NAME[name].file
+    if not path.is_file():
+        return False
+    want = entry.get("sha256")
+    if not isinstance(want, str):
+        log.info("%s: no content hash in the manifest: recomputing it", path)
+        return False
+    if file_sha256(path) != want:
+        log.warning("%s: its content does not match the sha256 recorded in %s (changed or "
+                    "damaged since it was written): recomputing it", path, out_dir / MANIFEST)
+        return False
+    return True
 
 
 def write_manifest(out: Path, base: dict[str, Any], timing: dict[str, float]) -> None:

@@ -33,10 +33,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ctl_data import __version__, logs
-from ctl_data.atomic import atomic_write_json
+from ctl_data.atomic import atomic_write_json, file_sha256
 from ctl_data.bags import open_bag
 from ctl_data.config import PipelineConfig
-from ctl_data.errors import ConfigError
+from ctl_data.errors import ConfigError, OutputError
 from ctl_data.extract.bag_pass import BagPass, BagProgress
 from ctl_data.extract.cache import (
     MANIFEST,
@@ -50,6 +50,7 @@ from ctl_data.extract.cache import (
 )
 from ctl_data.extract.plan import plan_stages
 from ctl_data.extract.products import BY_NAME, GridmapsView, StageContext
+from ctl_data.locks import output_lock
 from ctl_data.tables import write_table
 
 if TYPE_CHECKING:
@@ -77,12 +78,24 @@ def extract_bag(
     position: int = 0,
     debug_mcap: bool = False,
     torch_threads: int | None = None,
+    overwrite: bool = False,
 ) -> ExtractResult:
     """Run the planned stages over one bag into ``out_dir`` (cached, atomic, manifest last).
 
-    ``debug_mcap`` also writes ``out_dir/gridmaps.mcap`` (:mod:`ctl_data.extract.debug_mcap`)."""
+    The folder's lock (:func:`ctl_data.locks.output_lock`) is held for the run: a second run
+    into it is refused. A folder holding another bag's extraction is refused unless
+    ``overwrite`` (then its products are recomputed). ``debug_mcap`` also writes
+    ``out_dir/gridmaps.mcap`` (:mod:`ctl_data.extract.debug_mcap`)."""
     out = Path(out_dir)
     bid = bag_id(bag_path)
+    with output_lock(out, f"extract {bid}"):
+        return _extract_locked(bag_path, cfg, out, bid, stages, progress, position, debug_mcap,
+                               torch_threads, overwrite)
+
+
+def _extract_locked(bag_path: str | Path, cfg: PipelineConfig, out: Path, bid: str,
+                    stages: list[str] | None, progress: bool, position: int, debug_mcap: bool,
+                    torch_threads: int | None, overwrite: bool) -> ExtractResult:
     with open_bag(bag_path) as bag:
         plan = plan_stages(cfg, bag, stages)
         fingerprint = bag_fingerprint(bag)
@@ -91,9 +104,17 @@ def extract_bag(
         keys = product_keys(hashes, fingerprint)
         manifest = load_manifest(out)
         if manifest.get("fingerprint") not in (None, fingerprint):
-            manifest = {}  # another bag was extracted here before: start over
-        todo = [n for n in plan.products
-                if not is_cached(manifest, n, keys[n], hashes[n], out)]
+            if not overwrite:
+                raise OutputError(
+                    f"{out}: holds the extraction of another bag ({manifest.get('bag')}, "
+                    f"fingerprint {manifest.get('fingerprint')}; {bag_path} has {fingerprint}); "
+                    "pass --overwrite to replace it, or choose another --out")
+            manifest = {}  # replace the other bag's extraction: start over
+        todo: list[str] = []
+        for n in plan.products:  # a product recomputed recomputes what depends on it
+            if not is_cached(manifest, n, keys[n], hashes[n], out) or \
+                    any(d in todo for d in BY_NAME[n].depends_on):
+                todo.append(n)
         cached = [n for n in plan.products if n not in todo]
         # DEBUG, as the other lines the extract command prints itself from the ExtractResult
         for name in cached:
@@ -134,6 +155,7 @@ def extract_bag(
                     {"pipeline_hash": hashes[name], "stage_key": keys[name], "bag_id": bid,
                      **res.metadata}, extra_fields=res.extra_fields)
         products[name] = {"key": keys[name], "pipeline_hash": hashes[name], "file": product.file,
+                          "sha256": file_sha256(out / product.file),
                           "rows": res.table.num_rows, "stats": res.stats, **res.manifest}
         timing[name] = time.perf_counter() - t0
         if name != todo[-1]:
@@ -209,6 +231,7 @@ class ExtractJob:
     position: int
     debug_mcap: bool
     torch_threads: int
+    overwrite: bool = False
 
 
 def _extract_worker(job: ExtractJob) -> ExtractResult:
@@ -217,7 +240,7 @@ def _extract_worker(job: ExtractJob) -> ExtractResult:
     cfg = pipeline_from_dict(job.pipeline)
     return extract_bag(job.bag, cfg, job.out_dir, job.stages, progress=job.progress,
                        position=job.position, debug_mcap=job.debug_mcap,
-                       torch_threads=job.torch_threads)
+                       torch_threads=job.torch_threads, overwrite=job.overwrite)
 
 
 def extract_many(
@@ -228,8 +251,10 @@ def extract_many(
     workers: int = 1,
     progress: bool = False,
     debug_mcap: bool = False,
+    overwrite: bool = False,
 ) -> list[ExtractResult]:
-    """Extract several bags: into ``out_dir`` for one bag, ``out_dir/<bag id>/`` for several."""
+    """Extract several bags: into ``out_dir`` for one bag, ``out_dir/<bag id>/`` for several
+    (``overwrite``: replace another bag's extraction there, see :func:`extract_bag`)."""
     out = Path(out_dir)
     if not bags:
         raise ConfigError("extract: no bag given")
@@ -240,7 +265,8 @@ def extract_many(
                           "would collide (rename one)")
     dests = [out] if len(bags) == 1 else [out / i for i in ids]
     if workers <= 1 or len(bags) == 1:
-        return [extract_bag(b, cfg, d, stages, progress=progress, debug_mcap=debug_mcap)
+        return [extract_bag(b, cfg, d, stages, progress=progress, debug_mcap=debug_mcap,
+                            overwrite=overwrite)
                 for b, d in zip(bags, dests, strict=True)]
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -249,8 +275,8 @@ def extract_many(
     # every worker spin (several times slower than one thread each).
     per_worker = max(1, (os.cpu_count() or 1) // workers)
     threads = min(cfg.visual.num_threads, per_worker)
-    jobs = [ExtractJob(str(b), cfg.to_dict(), str(d), stages, progress, i, debug_mcap, threads)
-            for i, (b, d) in enumerate(zip(bags, dests, strict=True))]
+    jobs = [ExtractJob(str(b), cfg.to_dict(), str(d), stages, progress, i, debug_mcap, threads,
+                       overwrite) for i, (b, d) in enumerate(zip(bags, dests, strict=True))]
     # spawned workers start with logging unconfigured: hand them the parent's levels
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                              initializer=logs.init_worker,

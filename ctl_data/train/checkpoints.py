@@ -7,30 +7,172 @@ Layout ``runs/ID/METHOD/seed-S/stage-I-NAME/``:
   its cluster buffer), counted in ``memory_bytes``;
 - ``recall_samples.safetensors``: a few recalled phi for the report's PCA (not memory);
 - ``meta.json``: config, normalisation, columns, dataset fingerprints, parent, losses, epochs,
-  memory bytes, test NLLs. Written last and atomically: a stage is finished iff it exists.
+  memory bytes, test NLLs, and ``files``: the sha256 of each tensor file above. Written last and
+  atomically: a stage is finished iff it exists.
+
+Reading a stage checks it: ``meta.json`` against :class:`StageMeta` (one error naming the field
+and what is wrong: types, a method this ctl does not know, normalisation vectors as long as the
+columns), each tensor file against its sha256 before it is loaded, and a ``parent`` chain for
+loops (:func:`lineage`). Checkpoint format 1 (no ``files``) is still read, without the hashes.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import torch
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from ctl_data import atomic
-from ctl_data.errors import CheckpointError
+from ctl_data.atomic import file_sha256
+from ctl_data.errors import CheckpointError, CtlError
 from ctl_data.train.config import TrainConfig, train_config_from_dict
 from ctl_data.train.ensemble import Normaliser, VectorEnsemble
 from ctl_data.train.recall import RecallCVAE
 from ctl_data.versions import FORMATS, check_format
 
+log = logging.getLogger(__name__)
+
 META_VERSION = FORMATS["checkpoint"].current
 T_FILE, R_FILE, MEM_FILE = "traversability.safetensors", "recall.safetensors", "memory.safetensors"
 SAMPLES_FILE = "recall_samples.safetensors"
+TENSOR_FILES = (T_FILE, R_FILE, MEM_FILE, SAMPLES_FILE)
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Sha256 = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+
+
+class _Part(BaseModel):
+    """A part of meta.json: strict types (no "1.0" for a number), other keys kept."""
+
+    model_config = ConfigDict(strict=True, extra="allow")
+
+
+class MetaColumns(_Part):
+    phi_columns: list[str]
+    v_columns: list[str]
+    label_columns: list[str] = Field(min_length=1)
+
+
+class MetaNormalisation(_Part):
+    x_mean: list[Finite]
+    x_std: list[Annotated[float, Field(gt=0, allow_inf_nan=False)]]
+    y_mean: list[Finite]
+    y_std: list[Annotated[float, Field(gt=0, allow_inf_nan=False)]]
+
+
+class MetaLimits(_Part):
+    low: list[Finite]
+    high: list[Finite]
+
+
+class StageMeta(_Part):
+    """The schema of a stage's ``meta.json`` (format 2; format 1 is the same less ``files``).
+
+    The keys the trainer reads back are checked; the others (losses, timings, ...) are kept as
+    they are."""
+
+    meta_version: int | str  # its value is checked by ctl_data.versions before this
+    method: str
+    seed: int = Field(ge=0)
+    stage: int = Field(ge=1)
+    env: str = Field(min_length=1)
+    parent: str | None
+    config: dict[str, Any]
+    columns: MetaColumns
+    normalisation: MetaNormalisation
+    normalised_at: str
+    velocity_limits: MetaLimits
+    test_nll: dict[str, float | None]
+    has_recall: bool
+    has_memory: bool
+    files: dict[str, Sha256] | None = None
+
+    @field_validator("method")
+    @classmethod
+    def _known_method(cls, name: str) -> str:
+        from ctl_data.train.registry import method_names
+
+        if name not in method_names():
+            raise ValueError(f"unknown method {name!r} (this ctl knows: "
+                             f"{', '.join(method_names())})")
+        return name
+
+    @model_validator(mode="after")
+    def _consistent(self) -> StageMeta:
+        c, n = self.columns, self.normalisation
+        nx, ny = len(c.phi_columns) + len(c.v_columns), len(c.label_columns)
+        for key, want in (("x_mean", nx), ("x_std", nx), ("y_mean", ny), ("y_std", ny)):
+            got = len(getattr(n, key))
+            if got != want:
+                what = "phi + v columns" if key[0] == "x" else "label columns"
+                raise ValueError(f"normalisation.{key} has {got} values, the checkpoint has "
+                                 f"{want} {what}")
+        nv = len(c.v_columns)
+        for key in ("low", "high"):
+            got = len(getattr(self.velocity_limits, key))
+            if got != nv:
+                raise ValueError(f"velocity_limits.{key} has {got} values for {nv} v columns")
+        if self.files is not None:
+            unknown = sorted(set(self.files) - set(TENSOR_FILES))
+            if unknown:
+                raise ValueError(f"files: unknown file {unknown[0]!r}")
+            need = [T_FILE, *([R_FILE] if self.has_recall else []),
+                    *([MEM_FILE] if self.has_memory else [])]
+            missing = [f for f in need if f not in self.files]
+            if missing:
+                raise ValueError(f"files: no sha256 for {missing[0]}")
+        return self
+
+
+def _field_error(err: ValidationError) -> str:
+    """The first problem of a ValidationError as ``key.path: message`` (one line)."""
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"])
+    msg = str(first["msg"]).removeprefix("Value error, ")
+    got = first.get("input")
+    shown = "" if first["type"] in ("missing", "value_error") or isinstance(got, dict | list) \
+        else f" (got {got!r})"
+    more = f" (and {err.error_count() - 1} more problem(s))" if err.error_count() > 1 else ""
+    return f"{loc + ': ' if loc else ''}{msg}{shown}{more}"
+
+
+def read_run_json(path: Path, what: str, error: type[CtlError] = CheckpointError
+                  ) -> dict[str, Any]:
+    """A run's JSON file (config.json, metrics.json, meta.json) as a dict; missing, unreadable,
+    not JSON, not UTF-8 or not an object is ``error`` naming the file and ``what`` it is."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{path}: missing ({what})") from None
+    except UnicodeDecodeError as err:
+        raise error(f"{path}: cannot read {what}: not UTF-8 text (byte {err.start})") from None
+    except OSError as err:
+        raise error(f"{path}: cannot read {what}: {err.strerror or err}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise error(f"{path}: cannot read {what}: not valid JSON ({err.msg}, line "
+                    f"{err.lineno} column {err.colno})") from None
+    except RecursionError:
+        raise error(f"{path}: cannot read {what}: nested too deeply") from None
+    if not isinstance(data, dict):
+        raise error(f"{path}: not {what}: expected a JSON object, found "
+                    f"{type(data).__name__}")
+    return data
 
 
 def stage_dir(run_dir: Path, method: str, seed: int, index: int, env: str) -> Path:
@@ -43,15 +185,28 @@ def write_run_json(path: Path, obj: Any) -> None:
     atomic.atomic_write_json(path, obj, sort_keys=False, final_newline=False)
 
 
-def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
+def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> str:
+    """Write a safetensors file atomically; returns its sha256."""
     with atomic.atomic_path(path) as tmp:
         save_file({k: v.detach().contiguous().clone() for k, v in tensors.items()}, str(tmp))
+        digest = file_sha256(tmp)
+    return digest
 
 
-def load_tensors(path: Path) -> dict[str, torch.Tensor]:
-    """Load a safetensors file; any failure is a CheckpointError naming the file."""
+def load_tensors(path: Path, sha256: str | None = None) -> dict[str, torch.Tensor]:
+    """Load a safetensors file, first checking its bytes against ``sha256`` (where given);
+    any failure is a CheckpointError naming the file."""
     if not path.exists():
         raise CheckpointError(f"{path}: missing checkpoint file")
+    if sha256 is not None:
+        try:
+            found = file_sha256(path)
+        except OSError as err:
+            raise CheckpointError(f"{path}: cannot read: {err.strerror or err}") from err
+        if found != sha256:
+            raise CheckpointError(f"{path}: corrupt: its sha256 is {found[:16]}..., meta.json "
+                                  f"records {sha256[:16]}... (changed or damaged since it was "
+                                  "written); retrain the stage or restore the file")
     try:
         return load_file(str(path))
     except (SafetensorError, OSError, ValueError, RuntimeError) as err:
@@ -59,17 +214,28 @@ def load_tensors(path: Path) -> dict[str, torch.Tensor]:
 
 
 def read_meta(folder: Path) -> dict[str, Any]:
+    """A stage's ``meta.json``, its format version and schema (:class:`StageMeta`) checked."""
     path = folder / "meta.json"
     if not path.exists():
         raise CheckpointError(f"{folder}: not a finished stage checkpoint (no meta.json)")
+    meta = read_run_json(path, "a stage checkpoint's meta.json")
+    version = meta.get("meta_version", 0)
+    if isinstance(version, bool) or not isinstance(version, int | str):
+        raise CheckpointError(f"{path}: meta_version: expected an integer, got {version!r}")
+    check_format("checkpoint", version, str(path))
     try:
-        meta = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise CheckpointError(f"{path}: cannot read: {err}") from err
-    if not isinstance(meta, dict):
-        raise CheckpointError(f"{path}: not a stage checkpoint's meta.json")
-    check_format("checkpoint", meta.get("meta_version", 0), str(path))
+        StageMeta.model_validate(meta)
+    except ValidationError as err:
+        raise CheckpointError(f"{path}: invalid stage checkpoint: {_field_error(err)}"
+                              ) from None
+    if meta.get("files") is None and str(version).partition(".")[0] != "1":
+        raise CheckpointError(f"{path}: files: missing (the sha256 of each tensor file)")
     return meta
+
+
+def _sha(meta: dict[str, Any], name: str) -> str | None:
+    files = meta.get("files")
+    return files.get(name) if isinstance(files, dict) else None
 
 
 def build_ensemble(cfg: TrainConfig, in_dim: int, out_dim: int) -> VectorEnsemble:
@@ -82,8 +248,8 @@ def build_recall(cfg: TrainConfig, phi_dim: int, v_dim: int) -> RecallCVAE:
     return RecallCVAE(phi_dim, v_dim, r.hidden, r.latent, r.negative_slope)
 
 
-def _load_state(module: torch.nn.Module, path: Path) -> None:
-    state = load_tensors(path)
+def _load_state(module: torch.nn.Module, path: Path, sha256: str | None) -> None:
+    state = load_tensors(path, sha256)
     try:
         module.load_state_dict(state)
     except RuntimeError as err:
@@ -119,13 +285,16 @@ def load_stage(folder: str | Path) -> StageCheckpoint:
         out_dim = len(cols["label_columns"])
     except KeyError as err:
         raise CheckpointError(f"{folder / 'meta.json'}: missing key {err}") from err
+    if meta.get("files") is None:
+        log.info("%s: checkpoint format v1: its tensor files have no hashes to check", folder)
     ens = build_ensemble(cfg, phi_dim + v_dim, out_dim)
-    _load_state(ens, folder / T_FILE)
+    _load_state(ens, folder / T_FILE, _sha(meta, T_FILE))
     rec = None
     if meta.get("has_recall"):
         rec = build_recall(cfg, phi_dim, v_dim)
-        _load_state(rec, folder / R_FILE)
-    memory = load_tensors(folder / MEM_FILE) if meta.get("has_memory") else {}
+        _load_state(rec, folder / R_FILE, _sha(meta, R_FILE))
+    memory = (load_tensors(folder / MEM_FILE, _sha(meta, MEM_FILE)) if meta.get("has_memory")
+              else {})
     return StageCheckpoint(folder, meta, cfg, norm, ens, rec, memory)
 
 
@@ -134,25 +303,31 @@ def save_stage(folder: Path, meta: dict[str, Any], ensemble: VectorEnsemble,
                recall_samples: torch.Tensor | None) -> None:
     """Write all tensors first, meta.json last (atomic): the stage then counts as finished."""
     folder.mkdir(parents=True, exist_ok=True)
-    save_tensors(folder / T_FILE, ensemble.state_dict())
+    files = {T_FILE: save_tensors(folder / T_FILE, ensemble.state_dict())}
     if recall is not None:
-        save_tensors(folder / R_FILE, recall.state_dict())
+        files[R_FILE] = save_tensors(folder / R_FILE, recall.state_dict())
     if memory:
-        save_tensors(folder / MEM_FILE, memory)
+        files[MEM_FILE] = save_tensors(folder / MEM_FILE, memory)
     if recall_samples is not None and len(recall_samples):
-        save_tensors(folder / SAMPLES_FILE, {"phi": recall_samples})
+        files[SAMPLES_FILE] = save_tensors(folder / SAMPLES_FILE, {"phi": recall_samples})
     meta = {"meta_version": META_VERSION, **meta, "has_recall": recall is not None,
-            "has_memory": bool(memory)}
+            "has_memory": bool(memory), "files": files}
     write_run_json(folder / "meta.json", meta)
 
 
 def lineage(folder: Path) -> list[dict[str, Any]]:
     """Metas of this stage and its ancestors (oldest first), following ``parent`` while the
-    parent folders still exist."""
-    chain = []
+    parent folders still exist; a chain that comes back to a stage it passed is refused."""
+    chain: list[dict[str, Any]] = []
+    seen: dict[Path, Path] = {}
     cur: Path | None = folder
     while cur is not None and (cur / "meta.json").exists():
+        key = cur.resolve()
+        if key in seen:
+            raise CheckpointError(f"{seen[key] / 'meta.json'}: parent chain loops back to "
+                                  f"{cur} (after {len(chain)} stage(s))")
         meta = read_meta(cur)
+        seen[key] = cur
         chain.append(meta)
         cur = Path(meta["parent"]) if meta.get("parent") else None
     return chain[::-1]

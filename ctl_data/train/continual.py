@@ -24,12 +24,14 @@ import torch
 from ctl_data import __version__, logs
 from ctl_data.datasets import Dataset, open_dataset
 from ctl_data.errors import CheckpointError, ConfigError
+from ctl_data.locks import output_lock
 from ctl_data.train.checkpoints import (
     StageCheckpoint,
     build_ensemble,
     build_recall,
     lineage,
     load_stage,
+    read_run_json,
     save_stage,
     stage_dir,
     write_run_json,
@@ -167,12 +169,17 @@ def run_continual(req: RunRequest) -> Path:
     plan = _run_plan(req, card)
     run_id = req.run_id or _latest_or_new(req.out, req.resume)
     run_dir = req.out / run_id
+    with output_lock(run_dir, "continual"):  # one run at a time in a run folder
+        return _run_locked(req, plan, run_id, run_dir)
+
+
+def _run_locked(req: RunRequest, plan: RunPlan, run_id: str, run_dir: Path) -> Path:
     cfg_path = run_dir / "config.json"
     if cfg_path.exists():
         if not req.resume:
             raise ConfigError(f"{run_dir}: run exists; pass --resume to continue it or choose "
                               "another --run-id")
-        old = json.loads(cfg_path.read_text())
+        old = read_run_json(cfg_path, "the run's config")
         diffs = [d for d in _differences({k: v for k, v in old.items() if k != "run_id"},
                                          dict(plan))
                  if not d.startswith("software_version")]

@@ -3,7 +3,6 @@ comparing two runs side by side."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -12,8 +11,8 @@ import pyarrow.parquet as pq
 
 from ctl_data.atomic import atomic_path
 from ctl_data.datasets import open_dataset
-from ctl_data.errors import CheckpointError, DatasetError
-from ctl_data.train.checkpoints import load_stage
+from ctl_data.errors import CheckpointError, DatasetError, OutputError
+from ctl_data.train.checkpoints import load_stage, read_run_json
 from ctl_data.train.data import load_samples, load_split
 from ctl_data.train.ensemble import predict
 from ctl_data.train.metrics import mean_std, test_nll
@@ -39,6 +38,8 @@ def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path, envs: list
 def predict_file(checkpoint: str | Path, samples: str | Path, out: str | Path) -> Path:
     """Append mu_<o>, s2_ale_<o>, s2_epi_<o> (label units, de-normalised) for each label column
     (xi_x -> x) to the samples table and write it atomically to ``out``."""
+    if Path(out).is_dir():
+        raise OutputError(f"--out {out}: is a folder; give the Parquet file to write")
     ck = load_stage(checkpoint)
     cols = ck.columns
     table = load_samples(samples, cols["phi_columns"], cols["v_columns"])
@@ -65,7 +66,11 @@ def _load_metrics(run: Path) -> dict:
     path = run / "metrics.json"
     if not path.exists():
         raise DatasetError(f"{run}: no metrics.json (not a finished run)")
-    return json.loads(path.read_text())
+    m = read_run_json(path, "a run's metrics.json", DatasetError)
+    if not isinstance(m.get("envs"), list) or not isinstance(m.get("methods"), dict):
+        raise DatasetError(f"{path}: not a run's metrics.json (no envs list and methods "
+                           "mapping)")
+    return m
 
 
 def compare_runs(run_a: str | Path, run_b: str | Path) -> list[str]:
@@ -88,12 +93,19 @@ def compare_runs(run_a: str | Path, run_b: str | Path) -> list[str]:
             return "–" if mu is None else f"{mu:.2f} ± {sd:.2f}"
         return fmt(adapt), fmt(fm)
 
+    def checked(m: dict, run: str | Path, method: str) -> tuple[str, str]:
+        try:
+            return summary(m, method)
+        except (KeyError, TypeError, IndexError, ValueError, AttributeError) as err:
+            raise DatasetError(f"{Path(run) / 'metrics.json'}: method {method}: not the shape "
+                               f"ctl writes ({type(err).__name__}: {err})") from None
+
     names = list(dict.fromkeys(list(a["methods"]) + list(b["methods"])))
     head = (f"{'method':<10} {'A adapt n_jj':>15} {'B adapt n_jj':>15} {'A FM last':>15} "
             f"{'B FM last':>15}")
     lines = [f"A: {run_a} ({', '.join(a['envs'])})", f"B: {run_b} ({', '.join(b['envs'])})",
              head, "-" * len(head)]
     for name in names:
-        (aa, af), (ba, bf) = summary(a, name), summary(b, name)
+        (aa, af), (ba, bf) = checked(a, run_a, name), checked(b, run_b, name)
         lines.append(f"{name:<10} {aa:>15} {ba:>15} {af:>15} {bf:>15}")
     return lines

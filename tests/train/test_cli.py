@@ -193,7 +193,7 @@ def test_bad_input(run: Path, data: Path, tmp_path: Path) -> None:
         load_stage(ck)
     res = invoke("evaluate", ck, "--data", data, "--env", "d1")
     assert res.exit_code == 1
-    assert "corrupt or unreadable safetensors" in res.output
+    assert "traversability.safetensors: corrupt: its sha256" in res.output
 
 
 def test_workers_and_limits_fallback(data: Path, tmp_path: Path) -> None:
