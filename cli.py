@@ -207,7 +207,11 @@ def simulate(
     if out is not None and all_dir is None:
         done(record(env, out, secs, seed, overwrite, opts, topics))
     else:
-        record_all(all_dir or Path("bags"), secs, seed, overwrite, opts, topics, done=done)
+        from ctl_data.locks import output_lock
+
+        folder = all_dir or Path("bags")
+        with output_lock(folder, "simulate --all"):  # one writer of the folder at a time
+            record_all(folder, secs, seed, overwrite, opts, topics, done=done)
 
 
 @data_app.command()
