@@ -319,15 +319,16 @@ def lineage(folder: Path) -> list[dict[str, Any]]:
     """Metas of this stage and its ancestors (oldest first), following ``parent`` while the
     parent folders still exist; a chain that comes back to a stage it passed is refused."""
     chain: list[dict[str, Any]] = []
-    seen: dict[Path, Path] = {}
+    seen: set[Path] = set()
     cur: Path | None = folder
+    child = folder
     while cur is not None and (cur / "meta.json").exists():
         key = cur.resolve()
         if key in seen:
-            raise CheckpointError(f"{seen[key] / 'meta.json'}: parent chain loops back to "
-                                  f"{cur} (after {len(chain)} stage(s))")
+            raise CheckpointError(f"{child / 'meta.json'}: its parent {cur} loops back to a "
+                                  f"stage of the chain (after {len(chain)} stage(s))")
         meta = read_meta(cur)
-        seen[key] = cur
+        seen.add(key)
         chain.append(meta)
-        cur = Path(meta["parent"]) if meta.get("parent") else None
+        child, cur = cur, (Path(meta["parent"]) if meta.get("parent") else None)
     return chain[::-1]
