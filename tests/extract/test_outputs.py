@@ -121,8 +121,8 @@ def test_a_folder_in_use_is_refused(bag: Path, tmp_path: Path) -> None:
         assert "error: build-dataset: " in _error_line(r.output)
 
 
-def test_kill_9_mid_extraction_then_rerun_gives_the_same_bytes(bag: Path,
-                                                               tmp_path: Path) -> None:
+def test_concurrent_extract_then_kill_9_then_rerun_gives_the_same_bytes(
+        bag: Path, other_bag: Path, tmp_path: Path) -> None:
     cfg, stages = load_pipeline("sim", GEO_ONLY), parse_stages(GEOMETRY)
     clean = tmp_path / "clean"
     extract_bag(bag, cfg, clean, stages)
@@ -131,7 +131,16 @@ def test_kill_9_mid_extraction_then_rerun_gives_the_same_bytes(bag: Path,
            GEOMETRY, "--set", GEO_ONLY[0], "-q"]
     proc = subprocess.Popen(cmd, env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:  # kill it once its first product is written, while the maps are being made
+    try:
+        # once it holds the folder, a second extract (another bag, same --out) is refused
+        while proc.poll() is None and not (lock_path(out).exists()
+                                           and lock_path(out).read_text().strip()):
+            time.sleep(0.01)
+        r = runner.invoke(data_app, ["extract", str(other_bag), "--out", str(out), "--stages",
+                                     "traction", "-q"])
+        assert r.exit_code == 1
+        assert f"is in use by another run (pid {proc.pid} on " in _error_line(r.output)
+        # kill it once its first product is written, while the maps are being made
         while proc.poll() is None and not (out / "states.parquet").exists():
             time.sleep(0.01)
     finally:
