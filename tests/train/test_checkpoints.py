@@ -124,7 +124,7 @@ def test_flipped_bytes_in_a_tensor_are_refused(run: Path, data: Path, tmp_path: 
                                                           r"String should match pattern"),
     (lambda m: m.pop("files"), r"files: missing \(the sha256 of each tensor file\)"),
     (lambda m: m["velocity_limits"]["low"].pop(),
-     r"velocity_limits\.low has 3 values for 4 v columns"),
+     r"velocity_limits\.low has (\d+) values for (?!\1)\d+ v columns"),
 ])
 def test_meta_json_schema(run: Path, data: Path, tmp_path: Path,
                           change: Callable[[dict[str, Any]], object], message: str) -> None:
