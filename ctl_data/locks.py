@@ -16,6 +16,7 @@ too, as two processes are.
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
 import logging
@@ -86,6 +87,13 @@ def output_lock(folder: str | Path, what: str) -> Iterator[Path]:
             raise OutputError(f"{what}: {folder} is in use by another run ({holder}; lock "
                               f"{path}); wait for it to finish or choose another output"
                               ) from None
+        except OSError as err:  # a file system without locks (some network mounts)
+            if err.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.EINVAL):
+                os.close(fd)
+                raise OutputError(f"{what}: cannot lock {path}: {err.strerror or err}"
+                                  ) from None
+            log.warning("%s: %s cannot be locked on this file system (%s): running without "
+                        "the one-run-per-folder check", what, path, err.strerror)
         # the previous holder removes the file when it ends: make sure ours is still the one
         # at the path, else another run may lock a new file there at the same time
         try:

@@ -71,3 +71,21 @@ def test_a_file_in_place_of_the_folder(tmp_path: Path) -> None:
     with pytest.raises(OutputError, match=r"^extract: output .*/ex exists and is not a "
                                           r"folder$"), output_lock(tmp_path / "ex", "extract"):
         pass
+
+
+def test_a_file_system_without_locks_runs_with_a_warning(tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch,
+                                                         caplog: pytest.LogCaptureFixture
+                                                         ) -> None:
+    import errno
+    import fcntl
+    import logging
+
+    def no_locks(fd: int, op: int) -> None:
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    with caplog.at_level(logging.WARNING, logger="ctl_data"), output_lock(tmp_path / "ex", "x"):
+        pass
+    assert "cannot be locked on this file system (No locks available)" in caplog.text
+    assert not lock_path(tmp_path / "ex").exists()
