@@ -32,7 +32,7 @@ test: setup
 	$(BIN)/python -m pytest -q
 
 # One pipeline file and one command line: change the settings there.
-DEMO_PIPELINE ?= pipelines/sim.yaml
+DEMO_PIPELINE ?= sim
 DEMO_ARGS     ?= --duration 120 --seeds 3 --budget quick
 demo: setup
 	$(BIN)/python -m ctl_data.demo --pipeline $(DEMO_PIPELINE) --out demo $(DEMO_ARGS)

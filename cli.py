@@ -111,7 +111,7 @@ SetOpt = Annotated[
 ]
 PipelineOpt = Annotated[
     str,
-    typer.Option("--pipeline", "-p", help="Pipeline YAML, or a name in pipelines/ (sim, jackal)."),
+    typer.Option("--pipeline", "-p", help="Pipeline YAML, or a shipped name (sim, jackal)."),
 ]
 
 

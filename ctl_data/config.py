@@ -1,8 +1,9 @@
 """Typed pipeline config: what a robot is, where its data is in a bag, and every stage parameter.
 
-A pipeline is a YAML file (see ``pipelines/``). It is validated when loaded: an unknown key or a
-bad value is a :class:`~ctl_data.errors.ConfigError` naming the dotted key. Any key can be
-overridden from the command line with ``--set dotted.key=value`` (the value is parsed as YAML;
+A pipeline is a YAML file (the shipped ones, ``sim`` and ``jackal``, are package data in
+``ctl_data/pipelines/``). It is validated when loaded: an unknown key or a bad value is a
+:class:`~ctl_data.errors.ConfigError` naming the dotted key. Any key can be overridden from the
+command line with ``--set dotted.key=value`` (the value is parsed as YAML;
 the engine is :mod:`ctl_data.overrides`, shared with the train config).
 
 Each product is handed only the sections it reads, and its cache key and provenance hash are
@@ -24,9 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from ctl_data.errors import ConfigError
 from ctl_data.overrides import apply_overrides, validate
-
-REPO_ROOT = Path(__file__).resolve().parent.parent
-PIPELINES_DIR = REPO_ROOT / "pipelines"
+from ctl_data.package_data import PIPELINES_DIR, Traversable
 
 
 class _Section(BaseModel):
@@ -354,18 +353,29 @@ def section_hash(cfg: PipelineConfig, sections: Iterable[str]) -> str:
     return digest({s: d[s] for s in sorted(sections)})
 
 
-def resolve_pipeline_path(path: str | Path | None) -> Path:
-    """A pipeline path as given, or a name in ``pipelines/`` (``sim`` -> pipelines/sim.yaml)."""
+def shipped_pipelines() -> list[str]:
+    """Names of the pipelines shipped with ctl (``sim``, ``jackal``)."""
+    return sorted(f.name[:-5] for f in PIPELINES_DIR.iterdir() if f.name.endswith(".yaml"))
+
+
+def resolve_pipeline_path(path: str | Path | None) -> Path | Traversable:
+    """A pipeline file as given, or a shipped pipeline by name (``sim``; default ``sim``).
+
+    A relative ``pipelines/NAME.yaml`` where no such file exists is the shipped ``NAME``: the
+    path the shipped pipelines had in the repository before they became package data."""
     if path is None:
         return PIPELINES_DIR / "sim.yaml"
     p = Path(path)
     if p.exists():
         return p
-    named = PIPELINES_DIR / f"{path}.yaml"
-    if named.exists():
-        return named
-    raise ConfigError(f"pipeline {str(path)!r} not found (neither a file nor a name in "
-                      f"{PIPELINES_DIR})")
+    names = shipped_pipelines()
+    if str(path) in names:
+        return PIPELINES_DIR / f"{path}.yaml"
+    if len(p.parts) == 2 and p.parts[0] == "pipelines" and p.suffix == ".yaml" \
+            and p.stem in names:
+        return PIPELINES_DIR / p.name
+    raise ConfigError(f"pipeline {str(path)!r} not found (neither a file nor a shipped "
+                      f"pipeline: {', '.join(names)})")
 
 
 def load_pipeline(

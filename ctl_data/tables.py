@@ -1,4 +1,4 @@
-"""Versioned Arrow schemas (``schemas/*.json``) and atomic Parquet writes.
+"""Versioned Arrow schemas (``ctl_data/schemas/*.json``, package data) and atomic Parquet writes.
 
 A schema file looks like::
 
@@ -22,13 +22,14 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ctl_data import __version__
+from ctl_data import __version__, package_data
 from ctl_data.atomic import atomic_path
-from ctl_data.config import REPO_ROOT
 from ctl_data.errors import SchemaError
+from ctl_data.package_data import Traversable
 from ctl_data.versions import check_format
 
-SCHEMAS_DIR = REPO_ROOT / "schemas"
+#: Where the schemas are read from (package data; a test points it at a folder of its own).
+SCHEMAS_DIR: Traversable = package_data.SCHEMAS_DIR
 
 _SCALARS = {
     "int64": pa.int64(),
@@ -50,7 +51,7 @@ def _arrow_type(name: str, where: str) -> pa.DataType:
 
 @cache
 def schema_spec(name: str) -> dict[str, Any]:
-    """The parsed JSON schema ``schemas/<name>.json``."""
+    """The parsed JSON schema ``<name>.json`` of :data:`SCHEMAS_DIR`."""
     path = SCHEMAS_DIR / f"{name}.json"
     try:
         spec: dict[str, Any] = json.loads(path.read_text())
@@ -60,7 +61,7 @@ def schema_spec(name: str) -> dict[str, Any]:
 
 
 def arrow_schema(name: str, extra_fields: list[tuple[str, str]] | None = None) -> pa.Schema:
-    """Arrow schema of ``schemas/<name>.json``; ``extra_fields`` appends dynamic columns."""
+    """Arrow schema of the schema ``<name>``; ``extra_fields`` appends dynamic columns."""
     spec = schema_spec(name)
     fields = [
         pa.field(f["name"], _arrow_type(f["type"], f"schema {name} field {f['name']}"),

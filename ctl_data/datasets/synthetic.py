@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from ctl_data.config import REPO_ROOT, PipelineConfig, load_pipeline
+from ctl_data.config import PipelineConfig, load_pipeline
 from ctl_data.datasets.write import card_header, write_dataset
 from ctl_data.layout import LABEL_COLUMNS, SPLITS, VARIANCE_COLUMNS, WHEELS, phi_columns
 
@@ -92,11 +92,10 @@ def make_synthetic_dataset(out_dir: str | Path, envs: int = 5, n: int = 1000, se
                            pipeline: bool = True) -> Path:
     """Write (replacing) a dataset of ``envs`` environments ``d1, d2, ...`` of ``n`` samples each
     (random 80/10/10 split), distinct feature distributions and traction laws, with the pipeline
-    pipelines/sim.yaml (or the defaults) as its _pipeline.yaml unless ``pipeline=False``."""
+    the shipped ``sim`` pipeline as its _pipeline.yaml unless ``pipeline=False``."""
     out = Path(out_dir)
     rng = np.random.default_rng(seed)
-    sim = REPO_ROOT / "pipelines" / "sim.yaml"
-    cfg = load_pipeline(sim) if sim.exists() else PipelineConfig()
+    cfg = load_pipeline("sim")
     v_lim, w_lim = cfg.robot.v_limits, cfg.robot.w_limits
     phi_cols = phi_columns(LAYERS)
     parts: dict[str, dict[str, pa.Table]] = {}

@@ -61,7 +61,8 @@ class Steps:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ctl_data.demo", description=__doc__)
-    ap.add_argument("--pipeline", default="pipelines/sim.yaml")
+    ap.add_argument("--pipeline", default="sim",
+                    help="pipeline YAML, or a shipped name (sim, jackal)")
     ap.add_argument("--out", type=Path, default=Path("demo"))
     ap.add_argument("--duration", type=float, default=120.0, help="seconds per simulated bag")
     ap.add_argument("--seed", type=int, default=0, help="simulation seed")
