@@ -210,6 +210,31 @@ def simulate(
         record_all(all_dir or Path("bags"), secs, seed, overwrite, opts, topics, done=done)
 
 
+@data_app.command("init-pipeline")
+@domain_errors
+def init_pipeline_cmd(
+    bag: Annotated[Path, typer.Argument(help="A bag of the robot (.mcap, rosbag2 folder, .bag).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Pipeline YAML to write (never "
+                                      "overwritten), e.g. pipelines/myrobot.yaml.")],
+    name: Annotated[str | None, typer.Option(help="Pipeline name (default: --out's stem).")]
+    = None,
+) -> None:
+    """Write a first pipeline for BAG's robot: topics, frames and limits read off the bag."""
+    from ctl_data.init_pipeline import init_pipeline
+
+    d = init_pipeline(bag, out, name)
+    typer.echo(f"{out}: pipeline {d.name!r} for {bag}")
+    for key in ("odom", "cmd", "cloud", "image", "camera_info"):
+        off = " (commented out: geometry only)" if key in ("image", "camera_info") and \
+            d.topic(key) else ""
+        typer.echo(f"  {key + ':':<13}{d.topic(key) or '(none)'}{off}")
+    typer.echo(f"  {'frames:':<13}{d.odom_frame} -> {d.base_frame}")
+    if d.notes:
+        typer.echo(f"  not decided: {', '.join(n.key for n in d.notes)} (see the file's "
+                   "comments)")
+    typer.echo(f"next: ctl-data extract {bag} --pipeline {out}")
+
+
 @data_app.command()
 @domain_errors
 def extract(
