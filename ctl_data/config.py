@@ -359,7 +359,9 @@ def shipped_pipelines() -> list[str]:
 
 
 def resolve_pipeline_path(path: str | Path | None) -> Path | Traversable:
-    """A pipeline file as given, or a shipped pipeline by name (``sim``; default ``sim``).
+    """A pipeline file as given, or one by name (default ``sim``): ``NAME`` is
+    ``./pipelines/NAME.yaml`` where that file exists (where ``ctl-data init-pipeline --out
+    pipelines/NAME.yaml`` writes), else the shipped ``NAME``.
 
     A relative ``pipelines/NAME.yaml`` where no such file exists is the shipped ``NAME``: the
     path the shipped pipelines had in the repository before they became package data."""
@@ -369,13 +371,17 @@ def resolve_pipeline_path(path: str | Path | None) -> Path | Traversable:
     if p.exists():
         return p
     names = shipped_pipelines()
+    local = Path("pipelines") / f"{path}.yaml"
+    if p.name == str(path) and p.suffix != ".yaml" and local.is_file():
+        return local
     if str(path) in names:
         return PIPELINES_DIR / f"{path}.yaml"
     if len(p.parts) == 2 and p.parts[0] == "pipelines" and p.suffix == ".yaml" \
             and p.stem in names:
         return PIPELINES_DIR / p.name
-    raise ConfigError(f"pipeline {str(path)!r} not found (neither a file nor a shipped "
-                      f"pipeline: {', '.join(names)})")
+    raise ConfigError(f"pipeline {str(path)!r} not found (neither a file, nor "
+                      f"pipelines/{p.name}.yaml here, nor a shipped pipeline: "
+                      f"{', '.join(names)})")
 
 
 def load_pipeline(

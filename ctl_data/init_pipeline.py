@@ -54,10 +54,9 @@ IMAGE_NAMES = (re.compile(r"color|rgb"), re.compile(r"rect"), re.compile(r"compr
 IMAGE_AVOID = re.compile(r"depth|disparity|mono|ir(/|$)|infra")
 CMD_NAMES = (re.compile(r"(^|/)cmd_vel$"), re.compile(r"cmd"))
 
-#: Messages of a dynamic tf topic read for the tree (frames first published later are missed).
-TF_MESSAGES = 5000
-#: Messages of a velocity source read for the speed ranges.
-VELOCITY_MESSAGES = 5000
+#: Bytes of a bag read for its tf tree and velocities (a larger bag: its first seconds only,
+#: at least READ_MIN_S), so that init-pipeline takes well under 2 s on any bag.
+READ_BYTES, READ_MIN_S = 64_000_000, 20.0
 #: The robot section's values a bag cannot give (the defaults of :class:`RobotConfig`).
 ROBOT_DEFAULTS = PipelineConfig().robot
 
@@ -102,7 +101,11 @@ class Survey:
     duration_s: float
     topics: dict[str, TopicFacts]
     edges: dict[str, Edge]  # by child frame
-    tf_partial: list[str] = field(default_factory=list)  # tf topics not read to the end
+    read_s: float = 0.0  # seconds from the start read for tf and velocities
+
+    @property
+    def read_all(self) -> bool:
+        return self.read_s >= self.duration_s
 
     def of_types(self, types: Iterable[str]) -> list[TopicFacts]:
         wanted = set(types)
@@ -122,13 +125,29 @@ def _velocity(msg: Any, msgtype: str) -> tuple[float, float]:
     return float(t.linear.x), float(t.angular.z)
 
 
+def _bytes(path: Path) -> int:
+    if path.is_dir():
+        return sum(f.stat().st_size for f in path.iterdir() if f.is_file())
+    return path.stat().st_size
+
+
+def read_window_s(path: Path, duration_s: float) -> float:
+    """Seconds of the bag the second pass reads: all of it up to :data:`READ_BYTES`, else the
+    share of the bag those bytes hold (at least :data:`READ_MIN_S`). The light topics share
+    chunks with the images and clouds, so a pass over them reads the whole bag's bytes."""
+    size = _bytes(path)
+    if size <= READ_BYTES or duration_s <= 0:
+        return duration_s
+    return min(duration_s, max(READ_MIN_S, duration_s * READ_BYTES / size))
+
+
 def survey_bag(path: str | Path) -> Survey:
     """Read a bag's topics, the frames of their first messages, its tf tree and velocities.
 
-    Two passes over light topics only: the first message of each odometry, cloud, image and
-    camera-info topic; then tf (all of tf_static, the first :data:`TF_MESSAGES` of a dynamic tf
-    topic) and up to :data:`VELOCITY_MESSAGES` velocities of each Twist, TwistStamped and
-    Odometry topic."""
+    Two passes over the light topics: the first message of each odometry, cloud, image and
+    camera-info topic; then the tf topics and every Twist, TwistStamped and Odometry message
+    of the first :func:`read_window_s` seconds (the whole of any bag up to
+    :data:`READ_BYTES`)."""
     with open_bag(path) as bag:
         topics = {n: TopicFacts(i) for n, i in bag.topics.items()}
         framed = dec.ODOM_TYPES + dec.CLOUD_TYPES + dec.IMAGE_TYPES + dec.CAMERA_INFO_TYPES
@@ -143,43 +162,34 @@ def survey_bag(path: str | Path) -> Survey:
                 first.discard(name)
                 if not first:
                     break
+        duration = max(0, bag.end_ns - bag.start_ns) / 1e9
+        window = read_window_s(bag.path, duration)
+        stop_ns = bag.start_ns + int(window * 1e9)
         tf_topics = {n for n, t in topics.items() if t.msgtype in dec.TF_TYPES}
-        vel_types = dec.TWIST_TYPES + dec.ODOM_TYPES
-        velocity = {n for n, t in topics.items() if t.msgtype in vel_types}
+        velocity = {n for n, t in topics.items()
+                    if t.msgtype in dec.TWIST_TYPES + dec.ODOM_TYPES}
         edges: dict[str, Edge] = {}
-        seen: dict[str, int] = dict.fromkeys(tf_topics, 0)
-        open_topics = set(tf_topics) | velocity
-        if open_topics:
-            for name, msgtype, log_ns, msg in bag.messages(tf_topics | velocity):
-                if name in tf_topics:
-                    static = "static" in name
-                    seen[name] += 1
-                    if not static and seen[name] >= TF_MESSAGES:
-                        open_topics.discard(name)
-                    try:
-                        pairs = dec.tf_transforms(msg)
-                    except MessageError as err:
-                        raise MessageError(f"{bag.path}: topic {name}: {err}") from err
-                    for parent, child, m in pairs:
-                        if child not in edges:
-                            edges[child] = Edge(parent, child, name, static, m)
-                else:
-                    v, w = _velocity(msg, msgtype)
-                    facts = topics[name]
-                    facts.v.append(v)
-                    facts.w.append(w)
-                    if msgtype in dec.ODOM_TYPES:
-                        x, y, yaw, vx, vy, _ = dec.odometry_row(msg)
-                        facts.poses.append((dec.header_or_log_ns(msg, log_ns) / 1e9, x, y, yaw,
-                                            vx, vy))
-                    if len(facts.v) >= VELOCITY_MESSAGES:
-                        open_topics.discard(name)
-                if not open_topics:
-                    break
-        partial = sorted(n for n in tf_topics if "static" not in n
-                         and seen[n] < topics[n].info.count)
-        return Survey(str(path), bag.storage, max(0, bag.end_ns - bag.start_ns) / 1e9, topics,
-                      edges, partial)
+        for name, msgtype, log_ns, msg in bag.messages(tf_topics | velocity):
+            if log_ns > stop_ns:
+                break
+            if name in tf_topics:
+                try:
+                    pairs = dec.tf_transforms(msg)
+                except MessageError as err:
+                    raise MessageError(f"{bag.path}: topic {name} at stamp {log_ns} ns: "
+                                       f"{err}") from err
+                for parent, child, m in pairs:
+                    if child not in edges:
+                        edges[child] = Edge(parent, child, name, "static" in name, m)
+                continue
+            v, w = _velocity(msg, msgtype)
+            facts = topics[name]
+            facts.v.append(v)
+            facts.w.append(w)
+            if msgtype in dec.ODOM_TYPES:
+                x, y, yaw, vx, vy, _ = dec.odometry_row(msg)
+                facts.poses.append((dec.header_or_log_ns(msg, log_ns) / 1e9, x, y, yaw, vx, vy))
+        return Survey(str(path), bag.storage, duration, topics, edges, window)
 
 
 # ------------------------------------------------------------------------------ the decisions
@@ -242,7 +252,7 @@ def _wheel(t: TopicFacts) -> bool:
 
 
 def _describe(t: TopicFacts) -> str:
-    text = f"{t.msgtype}, {t.info.count} messages"
+    text = f"{t.msgtype}, {t.info.count} message{'' if t.info.count == 1 else 's'}"
     if t.info.rate_hz >= 0.1:
         text += f", {t.info.rate_hz:.1f} Hz"
     if t.child is not None:
@@ -519,6 +529,8 @@ def draft_pipeline(s: Survey, name: str) -> Draft:
                           "topics.cmd: check that traction reads the forward speed from it"))
     v_lim, w_lim, limits_why = _limits(cmd_t, cmd_twist is not None
                                        and cmd_twist.frame == "parent")
+    if limits_why and not s.read_all:
+        limits_why += f" in the first {s.read_s:.0f} s of the bag"
     notes.append(Note("robot.wheel_offsets", "a bag does not say where the wheels touch the "
                       f"ground: set the four contact points (x forward, y left, m) in {base}"))
     notes.append(Note("robot.height", "set the robot's height above the ground (m): the map "
@@ -663,8 +675,7 @@ def render(d: Draft, s: Survey) -> str:
         else:
             out.append(f"  {key}: {_scalar(p.topic)}")
     if s.edges:
-        read = f"; the first {TF_MESSAGES} messages of {', '.join(s.tf_partial)}" \
-            if s.tf_partial else ""
+        read = "" if s.read_all else f"; its first {s.read_s:.0f} s"
         out += ["", f"# The bag's tf tree (parent -> child; first transform of each edge{read}):"]
         out += _tree_lines(s)
     elif d.picks["cloud"].topic or d.picks["image"].topic:

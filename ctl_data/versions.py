@@ -4,7 +4,7 @@ cards, encoders, checkpoints.
 A version is ``MAJOR.MINOR``. Another major version is refused with a message that names the file
 and what to do; another minor version is read with a warning (minor changes only add). The
 current versions are in :data:`FORMATS`, except a Parquet schema's, which is the ``version`` of
-its ``schemas/<name>.json``.
+its ``ctl_data/schemas/<name>.json``.
 
 On disk the versions keep the form they were first written in: schemas, manifests and cards write
 strings (``"1.0"``), encoders and checkpoints an integer major (``1``, read as ``1.0``).
@@ -60,7 +60,7 @@ def current_version(kind: str) -> str:
     """The version this ``ctl`` writes of ``kind`` (a key of :data:`FORMATS` or a schema)."""
     if kind in FORMATS:
         return str(FORMATS[kind].current)
-    # a schema's version lives in schemas/<name>.json, which tables reads (and tests patch)
+    # a schema's version lives in ctl_data/schemas/<name>.json, which tables reads (and tests patch)
     from ctl_data.tables import schema_version
 
     return schema_version(kind)

@@ -47,6 +47,13 @@ def test_pipeline_names_paths_and_the_old_repository_path(tmp_path: Path,
         load_pipeline("pipelines/nosuch.yaml")
     with pytest.raises(ConfigError, match=r"pipeline 'other/sim.yaml' not found"):
         load_pipeline("other/sim.yaml")
+    # a name is ./pipelines/NAME.yaml where there is one (init-pipeline --out writes there)
+    with pytest.raises(ConfigError, match=r"pipeline 'mine' not found \(neither a file, nor "
+                                          r"pipelines/mine.yaml here, nor a shipped"):
+        load_pipeline("mine")
+    (tmp_path / "pipelines" / "mine.yaml").write_text("name: my-robot\n")
+    assert load_pipeline("mine").name == "my-robot"
+    assert load_pipeline("jackal").name == "mine"  # ./pipelines/jackal.yaml before the shipped
 
 
 def _fresh_venv(where: Path) -> Path:

@@ -76,7 +76,7 @@ class MapperSections(Protocol):
 class MapResult:
     """What :meth:`GridMapper.finish` returns."""
 
-    table: pa.Table  # gridmaps rows (schemas/gridmaps.json + feat_* list<float32> columns)
+    table: pa.Table  # gridmaps rows (ctl_data/schemas/gridmaps.json + feat_* list<float32> columns)
     stats: dict[str, int]
     metadata: dict[str, Any] = field(default_factory=dict)
 

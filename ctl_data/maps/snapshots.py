@@ -1,6 +1,6 @@
 """Local terrain snapshots (method.md section 2): square submaps of every map layer, stored at 2 Hz.
 
-Layout of one snapshot (one row of ``gridmaps.parquet``, schema ``schemas/gridmaps.json``)
+Layout of one snapshot (one row of ``gridmaps.parquet``, schema ``ctl_data/schemas/gridmaps.json``)
     ``rows = cols = round(snapshots.size / elevation.resolution)`` (3.0 m / 0.25 m = 12). Each
     layer is a flat ``list<float32>`` of ``rows * cols`` values, row-major (index
     ``r * cols + c``). x grows with the column, y with the row (odometry frame): cell ``(r, c)`` is
