@@ -77,20 +77,23 @@ def test_wheel_installs_and_runs_outside_the_repository(tmp_path: Path,
     src.mkdir()
     for name in ("pyproject.toml", "README.md", "cli.py"):
         shutil.copy(REPO / name, src / name)
-    shutil.copytree(REPO / "ctl_data", src / "ctl_data",  # follows the cli.py symlink
+    shutil.copytree(REPO / "ctl_data", src / "ctl_data", symlinks=True,  # cli.py: a symlink
                     ignore=shutil.ignore_patterns("__pycache__"))
     dist = tmp_path / "dist"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
                     "--no-index", "-q", "-w", str(dist), str(src)], check=True)
     (wheel,) = dist.glob("*.whl")
     assert wheel.name == f"ctl-{__version__}-py3-none-any.whl"
-    names = zipfile.ZipFile(wheel).namelist()
+    with zipfile.ZipFile(wheel) as z:
+        names = z.namelist()
     tops = {n.split("/")[0] for n in names}
     assert tops == {"ctl_data", f"ctl-{__version__}.dist-info"}  # no top-level cli module
     for f in ("cli.py", "pipelines/sim.yaml", "pipelines/jackal.yaml", "schemas/states.json",
               "schemas/gridmaps.json", "schemas/samples.json", "py.typed"):
         assert f"ctl_data/{f}" in names, f
-    entry = zipfile.ZipFile(wheel).read(f"ctl-{__version__}.dist-info/entry_points.txt").decode()
+    with zipfile.ZipFile(wheel) as z:
+        entry = z.read(f"ctl-{__version__}.dist-info/entry_points.txt").decode()
+        assert z.read("ctl_data/cli.py") == (REPO / "cli.py").read_bytes()  # the file, no link
     assert "ctl-data = ctl_data.cli:data_app" in entry
 
     py = _fresh_venv(tmp_path / "venv")
