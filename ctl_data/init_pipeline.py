@@ -709,7 +709,10 @@ def init_pipeline(bag: str | Path, out: str | Path, name: str | None = None) -> 
     d = draft_pipeline(s, name or out.stem)
     text = render(d, s)
     _check(text, str(out))
-    atomic_write_text(out, text)
+    try:
+        atomic_write_text(out, text)
+    except OSError as err:
+        raise ConfigError(f"{out}: cannot write the pipeline: {err}") from err
     for n in d.notes:
         log.warning("not decided: %s: %s", n.key, n.text)
     return d

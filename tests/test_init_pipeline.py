@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 from cli import data_app
 from ctl_data.bags import decode as dec
 from ctl_data.config import PipelineConfig, load_pipeline
-from ctl_data.errors import ConfigError
+from ctl_data.errors import BagError, ConfigError
 from ctl_data.init_pipeline import (
     _scalar,
     draft_pipeline,
@@ -249,6 +249,12 @@ def test_file_valid_commented_deterministic_never_overwritten(tmp_path: Path) ->
                                           r"overwrites"):
         init_pipeline(bag, out)
     assert out.read_text() == text
+    (tmp_path / "a-file").write_text("")
+    with pytest.raises(ConfigError, match=r"a-file/p.yaml: cannot write the pipeline"):
+        init_pipeline(bag, tmp_path / "a-file" / "p.yaml")
+    with pytest.raises(BagError, match=r"nosuch: no such file or folder"):
+        init_pipeline(tmp_path / "nosuch", tmp_path / "q.yaml")
+    assert not (tmp_path / "q.yaml").exists()
 
 
 def test_twist_frame_needs_motion_and_a_clear_fit() -> None:
