@@ -38,7 +38,13 @@ from ctl_data import __version__
 from ctl_data.atomic import atomic_write_text
 from ctl_data.bags import TopicInfo, open_bag
 from ctl_data.bags import decode as dec
-from ctl_data.config import PipelineConfig, TopicsConfig, pipeline_from_dict
+from ctl_data.config import (
+    ElevationConfig,
+    OdometryConfig,
+    PipelineConfig,
+    TopicsConfig,
+    pipeline_from_dict,
+)
 from ctl_data.errors import ConfigError, MessageError
 
 log = logging.getLogger(__name__)
@@ -59,6 +65,11 @@ CMD_NAMES = (re.compile(r"(^|/)cmd_vel$"), re.compile(r"cmd"))
 READ_BYTES, READ_MIN_S = 64_000_000, 20.0
 #: The robot section's values a bag cannot give (the defaults of :class:`RobotConfig`).
 ROBOT_DEFAULTS = PipelineConfig().robot
+#: A cloud whose first message's points (at least PLANAR_MIN_POINTS) span less height than
+#: PLANAR_Z_SPAN m is a planar scan: it never sees the floor the robot stands on.
+PLANAR_Z_SPAN, PLANAR_MIN_POINTS = 0.01, 10
+#: Frames of the robot's ground contacts in the tf tree, by name.
+CONTACT_NAMES = re.compile(r"wheel|caster")
 
 
 @dataclass(frozen=True)
@@ -82,6 +93,7 @@ class TopicFacts:
     v: list[float] = field(default_factory=list)
     w: list[float] = field(default_factory=list)
     poses: list[tuple[float, ...]] = field(default_factory=list)  # Odometry: t, x, y, yaw, vx, vy
+    z_span: float | None = None  # PointCloud2: max - min z of the first message's points
 
     @property
     def name(self) -> str:
@@ -159,6 +171,13 @@ def survey_bag(path: str | Path) -> Survey:
                 facts.frame = _frame(header.frame_id if header is not None else None)
                 if msgtype in dec.ODOM_TYPES:
                     facts.child = _frame(msg.child_frame_id)
+                if msgtype in dec.CLOUD_TYPES:
+                    try:
+                        z = dec.pointcloud2(msg).xyz[:, 2]
+                    except MessageError as err:
+                        raise MessageError(f"{bag.path}: topic {name}: {err}") from err
+                    facts.z_span = float(z.max() - z.min()) if z.size >= PLANAR_MIN_POINTS \
+                        else None
                 first.discard(name)
                 if not first:
                     break
@@ -229,6 +248,11 @@ class Draft:
     camera: bool  # an image and its camera info found (written commented out: see render)
     odom_twist: TwistFrame | None = None  # frame of topics.odom's twist
     cmd_twist: TwistFrame | None = None  # frame of topics.cmd's twist, when it is an Odometry
+    wheel_offsets: list[tuple[float, float]] | None = None  # FL, FR, RL, RR from tf
+    wheels_why: str = ""
+    footprint_radius: float | None = None  # a planar cloud: the disc the robot stands on, m
+    footprint_why: str = ""
+    rate_hz: float | None = None  # traction.rate_hz, where the odometry is slower than default
 
     def topic(self, key: str) -> str | None:
         return self.picks[key].topic
@@ -438,6 +462,47 @@ def twist_frame(poses: list[tuple[float, ...]]) -> TwistFrame:
     return TwistFrame(frame, n, e_body, e_parent)
 
 
+XY = tuple[float, float]
+
+
+def _contacts(s: Survey, base: str) -> tuple[dict[str, XY], str]:
+    """Positions (x, y) in ``base`` of the tf frames named as wheels or casters."""
+    frames = sorted(f for f in {*s.edges, *(e.parent for e in s.edges.values())}
+                    if CONTACT_NAMES.search(f.lower()))
+    out: dict[str, XY] = {}
+    for f in frames:
+        m = _pose_in(s, f, base)
+        if m is not None and math.hypot(m[0, 3], m[1, 3]) < 5.0:
+            out[f] = (round(float(m[0, 3]), 3), round(float(m[1, 3]), 3))
+    return out, ", ".join(f"{f} at ({x:.3f}, {y:.3f})" for f, (x, y) in out.items())
+
+
+def wheel_offsets_from_tf(points: dict[str, XY]) -> list[XY] | None:
+    """FL, FR, RL, RR from the wheel and caster frames: four or more wheels, the front-most and
+    rear-most of each side; two wheels (a differential drive), the wheels and, on each side,
+    the caster farthest along x from them. None when they do not make four contacts."""
+    wheels = {f: p for f, p in points.items() if "wheel" in f.lower()}
+    casters = {f: p for f, p in points.items() if "caster" in f.lower()}
+
+    def sides(pts: dict[str, XY]) -> tuple[list[XY], ...]:
+        left = sorted((p for p in pts.values() if p[1] > 0.01), reverse=True)
+        right = sorted((p for p in pts.values() if p[1] < -0.01), reverse=True)
+        return left, right
+
+    wl, wr = sides(wheels)
+    if len(wl) >= 2 and len(wr) >= 2 and wl[0][0] > wl[-1][0] and wr[0][0] > wr[-1][0]:
+        return [wl[0], wr[0], wl[-1], wr[-1]]
+    cl, cr = sides(casters)
+    if len(wl) == 1 and len(wr) == 1 and cl and cr:
+        far_l = max(cl, key=lambda p: abs(p[0] - wl[0][0]))
+        far_r = max(cr, key=lambda p: abs(p[0] - wr[0][0]))
+        if far_l[0] < wl[0][0] and far_r[0] < wr[0][0]:  # casters behind: the wheels are front
+            return [wl[0], wr[0], far_l, far_r]
+        if far_l[0] > wl[0][0] and far_r[0] > wr[0][0]:
+            return [far_l, far_r, wl[0], wr[0]]
+    return None
+
+
 def draft_pipeline(s: Survey, name: str) -> Draft:
     """Decide the pipeline of the robot that recorded ``s``: topics, frames, limits, notes."""
     notes: list[Note] = []
@@ -523,7 +588,7 @@ def draft_pipeline(s: Survey, name: str) -> Draft:
                           "frame"))
     cmd_t = s.topics.get(cmd.topic) if cmd.topic else None
     cmd_twist = twist_frame(cmd_t.poses) if cmd_t is not None and cmd_t.poses else None
-    if cmd_twist is not None and cmd_twist.frame == "parent":
+    if cmd_twist is not None and cmd_twist.frame == "parent" and not _has_cmd_twist_key():
         notes.append(Note("topics.cmd", f"{cmd_twist.text(cmd.topic or '')}; so its "
                           "twist.linear.x is not the forward speed, and no key says so for "
                           "topics.cmd: check that traction reads the forward speed from it"))
@@ -531,12 +596,37 @@ def draft_pipeline(s: Survey, name: str) -> Draft:
                                        and cmd_twist.frame == "parent")
     if limits_why and not s.read_all:
         limits_why += f" in the first {s.read_s:.0f} s of the bag"
-    notes.append(Note("robot.wheel_offsets", "a bag does not say where the wheels touch the "
-                      f"ground: set the four contact points (x forward, y left, m) in {base}"))
+    contacts, listed = _contacts(s, base)
+    offsets = wheel_offsets_from_tf(contacts)
+    if offsets is None:
+        notes.append(Note("robot.wheel_offsets", "a bag does not say where the wheels touch the "
+                          f"ground: set the four contact points (x forward, y left, m) in {base}"
+                          + (f" (its tf has {listed})" if listed else "")))
+        wheels_why = ""
+    else:
+        wheels_why = f"from the tf tree's wheel and caster frames, in {base}: {listed}"
+    footprint, footprint_why = None, ""
+    if cloud is not None and cloud.z_span is not None and cloud.z_span < PLANAR_Z_SPAN \
+            and "footprint_radius" in ElevationConfig.model_fields:
+        pts = list(contacts.values()) or [tuple(o) for o in (offsets or [])]
+        why = (f"{cloud.name} is a planar scan (its points span {cloud.z_span:.3f} m of height):"
+               " it never sees the floor the robot stands on")
+        if pts:
+            footprint = max(0.05, math.ceil(max(math.hypot(x, y) for x, y in pts) / 0.05
+                                            - 1e-9) * 0.05)
+            footprint = round(footprint, 2)
+            footprint_why = f"{why}; the disc around the ground contacts' frames, rounded up"
+        else:
+            notes.append(Note("elevation.footprint_radius", f"{why}: set the radius (m) of the "
+                              "ground the robot covers, or no wheel stands on an observed cell"))
+    rate = odom_t.info.rate_hz if odom_t else 0.0
+    default_rate = PipelineConfig().traction.rate_hz
+    rate_hz = float(max(1, round(rate))) if 0 < rate < default_rate - 0.5 else None
     notes.append(Note("robot.height", "set the robot's height above the ground (m): the map "
                       "keeps points up to it"))
     return Draft(name, picks, odom_frame, base, why, v_lim, w_lim, limits_why, notes,
-                 image is not None and info is not None, odom_twist, cmd_twist)
+                 image is not None and info is not None, odom_twist, cmd_twist, offsets,
+                 wheels_why, footprint, footprint_why, rate_hz)
 
 
 # ------------------------------------------------------------------------------ the YAML file
@@ -553,6 +643,11 @@ def _scalar(value: Any) -> str:
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(_scalar(v) for v in value) + "]"
     return yaml.safe_dump(value, default_flow_style=True).split("\n")[0].removesuffix(" ...")
+
+
+def _has_cmd_twist_key() -> bool:
+    """Whether the pipeline says the frame of a command Odometry's twist."""
+    return "cmd_twist_frame" in OdometryConfig.model_fields
 
 
 def _nullable(key: str) -> bool:
@@ -624,17 +719,16 @@ def render(d: Draft, s: Survey) -> str:
         for n in undecided:
             out += _comment(f"- {n.key}: {n.text}", "", 96)
     out += ["", f"name: {_scalar(d.name)}", "", "robot:"]
-    out += _comment("Not in a bag: wheel contact points (x forward, y left) in frames.base, m: "
-                    "FL, FR, RL, RR (the defaults: a Jackal's).", "  ")
-    wheels = sorted(f for f in {*s.edges, *(e.parent for e in s.edges.values())}
-                    if "wheel" in f.lower())
-    places = [(f, _pose_in(s, f, d.base_frame)) for f in wheels]
-    found = [f"{f} at ({m[0, 3]:.3f}, {m[1, 3]:.3f})" for f, m in places if m is not None]
-    if found:
-        out += _comment(f"The tf tree's wheel frames, in {d.base_frame}: {', '.join(found)}.",
-                        "  ")
     robot = ROBOT_DEFAULTS
-    out.append(f"  wheel_offsets: {_scalar([list(o) for o in robot.wheel_offsets])}")
+    if d.wheel_offsets is not None:
+        out += _comment(f"Ground contacts (x forward, y left, m) FL, FR, RL, RR {d.wheels_why}.",
+                        "  ")
+        offsets = d.wheel_offsets
+    else:
+        out += _comment("Not in the bag: wheel contact points (x forward, y left) in frames.base, "
+                        "m: FL, FR, RL, RR (the defaults: a Jackal's).", "  ")
+        offsets = list(robot.wheel_offsets)
+    out.append(f"  wheel_offsets: {_scalar([list(o) for o in offsets])}")
     if d.v_limits is not None and d.w_limits is not None:
         out += _comment(f"Limits {d.limits_why}; set the robot's own if you know them.", "  ")
         v_lim, w_lim = d.v_limits, d.w_limits
@@ -653,6 +747,20 @@ def render(d: Draft, s: Survey) -> str:
         out += ["", "odometry:"]
         out += _comment(_cap(d.odom_twist.text(d.topic("odom") or "")) + ".", "  ")
         out.append(f"  twist_frame: {d.odom_twist.frame or 'body'}")
+    if d.cmd_twist is not None and d.cmd_twist.frame is not None and _has_cmd_twist_key():
+        out += ["", "odometry:"] if d.odom_twist is None else []
+        out += _comment(f"Of topics.cmd: {d.cmd_twist.text(d.topic('cmd') or '')}.", "  ")
+        out.append(f"  cmd_twist_frame: {d.cmd_twist.frame}")
+    if d.rate_hz is not None:
+        odom_t = s.topics[d.topic("odom") or ""]
+        out += ["", "traction:"]
+        out += _comment(f"The filter clock at the odometry's rate ({odom_t.info.rate_hz:.1f} Hz; "
+                        "the default is faster).", "  ")
+        out.append(f"  rate_hz: {_scalar(d.rate_hz)}")
+    if d.footprint_radius is not None:
+        out += ["", "elevation:"]
+        out += _comment(_cap(d.footprint_why) + ".", "  ")
+        out.append(f"  footprint_radius: {_scalar(d.footprint_radius)}")
     out += ["", "topics:"]
     for key in ("odom", "cmd", "cloud", "image", "camera_info", "tf_static"):
         if key not in TopicsConfig.model_fields:  # pragma: no cover - a renamed key

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import yaml
 from rosbags.rosbag2 import StoragePlugin, Writer
@@ -18,7 +19,7 @@ from typer.testing import CliRunner
 
 from cli import data_app
 from ctl_data.bags import decode as dec
-from ctl_data.config import PipelineConfig, load_pipeline
+from ctl_data.config import ElevationConfig, OdometryConfig, PipelineConfig, load_pipeline
 from ctl_data.errors import BagError, ConfigError
 from ctl_data.init_pipeline import (
     _scalar,
@@ -27,6 +28,7 @@ from ctl_data.init_pipeline import (
     render,
     survey_bag,
     twist_frame,
+    wheel_offsets_from_tf,
 )
 from tests.conftest import SHARED, SimBags
 
@@ -271,6 +273,23 @@ def test_twist_frame_needs_motion_and_a_clear_fit() -> None:
     assert twist_frame(line).frame is None
 
 
+def test_wheel_offsets_from_wheel_and_caster_frames() -> None:
+    four = {"wheel_fl": (0.25, 0.28), "wheel_fr": (0.25, -0.28), "wheel_rl": (-0.25, 0.28),
+            "wheel_rr": (-0.25, -0.28)}
+    assert wheel_offsets_from_tf(four) == [(0.25, 0.28), (0.25, -0.28), (-0.25, 0.28),
+                                           (-0.25, -0.28)]
+    # a differential drive: the wheels and the casters farthest from them along x
+    diff = {"wheel_left": (0.0, 0.12), "wheel_right": (0.0, -0.12), "caster_fl": (0.08, 0.07),
+            "caster_fr": (0.08, -0.07), "caster_bl": (-0.11, 0.09), "caster_br": (-0.11, -0.09)}
+    assert wheel_offsets_from_tf(diff) == [(0.0, 0.12), (0.0, -0.12), (-0.11, 0.09),
+                                           (-0.11, -0.09)]
+    ahead = {"wheel_l": (-0.2, 0.2), "wheel_r": (-0.2, -0.2), "caster_l": (0.1, 0.1),
+             "caster_r": (0.1, -0.1)}
+    assert wheel_offsets_from_tf(ahead) == [(0.1, 0.1), (0.1, -0.1), (-0.2, 0.2), (-0.2, -0.2)]
+    assert wheel_offsets_from_tf({"wheel_left": (0.0, 0.12), "wheel_right": (0.0, -0.12)}) is None
+    assert wheel_offsets_from_tf({}) is None
+
+
 @pytest.mark.parametrize("value", ["/odom", "base_link", "a: b", "#x", "yes", "null", "1.5", "",
                                    " sp", "-dash", 'q"uote'])
 def test_scalar_reads_back(value: str) -> None:
@@ -338,7 +357,14 @@ def test_real_neato_bags(name: str, tmp_path: Path) -> None:
     assert "#   odom -> base_footprint  (dynamic, /tf)" in text
     assert "#       base_link -> base_laser_link  (static, /tf_static)" in text
     assert "wheel_left_link at (0.000, 0.124)" in text
-    assert "not decided: robot.wheel_offsets" in r.stderr
+    # the drive wheels and the rear casters of the tf tree; the odometry's 5 Hz as the clock
+    assert cfg.robot.wheel_offsets == [(0.0, 0.124), (0.0, -0.124), (-0.11, 0.09), (-0.11, -0.09)]
+    assert cfg.traction.rate_hz == 5.0
+    assert "not decided: robot.height" in r.stderr
+    assert "robot.wheel_offsets" not in r.stderr
+    if "footprint_radius" in ElevationConfig.model_fields:  # issue 13 part A's key
+        # a planar laser never sees the floor: the disc the robot stands on is its evidence
+        assert cfg.elevation.footprint_radius == 0.15
 
 
 @needs_real
@@ -356,6 +382,7 @@ def test_real_neato_pipeline_drives_extract_with_no_set(tmp_path: Path) -> None:
                                  str(tmp_path / "all"), "-q"])
     assert r.exit_code == 0, r.output
     assert "ran traction, gridmaps, contacts" in r.stdout
+    assert pq.read_metadata(tmp_path / "all" / "samples.parquet").num_rows > 0
 
 
 @needs_real
@@ -367,9 +394,12 @@ def test_real_husky_stereo_wheel_odometry_is_the_command(tmp_path: Path) -> None
     assert (cfg.topics.odom, cfg.topics.cmd) == ("/stereo_odometer/odometry", "/wheel_odometry")
     assert (cfg.frames.odom, cfg.frames.base) == ("utm", "mustang_base")
     assert cfg.odometry.twist_frame == "body"
-    # the wheel odometry's twist is in its parent frame: said, not hidden
-    assert "not decided: topics.cmd: the twist of /wheel_odometry matches its poses' velocity " \
-        "as parent" in r.stderr
+    # the wheel odometry's twist is in its parent frame: written where a key says it, else said
+    if "cmd_twist_frame" in OdometryConfig.model_fields:  # issue 13 part A's key
+        assert cfg.odometry.cmd_twist_frame == "parent"
+    else:
+        assert "not decided: topics.cmd: the twist of /wheel_odometry matches its poses' " \
+            "velocity as parent" in r.stderr
     if not HAS_ODOM_CMD:
         pytest.skip("commands from an Odometry come with issue 13 part A")
     r = runner.invoke(data_app, ["extract", str(bag), "--pipeline", str(out), "--out",
