@@ -608,7 +608,7 @@ def draft_pipeline(s: Survey, name: str) -> Draft:
     footprint, footprint_why = None, ""
     if cloud is not None and cloud.z_span is not None and cloud.z_span < PLANAR_Z_SPAN \
             and "footprint_radius" in ElevationConfig.model_fields:
-        pts = list(contacts.values()) or [tuple(o) for o in (offsets or [])]
+        pts = list(contacts.values())
         why = (f"{cloud.name} is a planar scan (its points span {cloud.z_span:.3f} m of height):"
                " it never sees the floor the robot stands on")
         if pts:
