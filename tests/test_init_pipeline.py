@@ -187,7 +187,11 @@ def test_wheel_odometry_is_the_command_without_twist(tmp_path: Path) -> None:
     assert d.cmd_twist.frame == "parent"
     # limits from the speed along the heading, not the parent-frame x velocity
     assert d.v_limits == (0.0, 0.5)
-    assert any(n.key == "topics.cmd" and "parent" in n.text for n in d.notes)
+    if "cmd_twist_frame" in OdometryConfig.model_fields:  # issue 13 part A's key: written
+        s = survey_bag(tmp_path / "b")
+        assert "  cmd_twist_frame: parent\n" in render(draft_pipeline(s, "robot"), s)
+    else:  # said
+        assert any(n.key == "topics.cmd" and "parent" in n.text for n in d.notes)
 
 
 def test_no_command_says_so_and_leaves_the_key_out(tmp_path: Path) -> None:

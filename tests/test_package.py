@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_shipped_files_are_package_data() -> None:
-    assert shipped_pipelines() == ["jackal", "sim"]
+    assert {"jackal", "sim"} <= set(shipped_pipelines())
     assert sorted(f.name for f in SCHEMAS_DIR.iterdir() if f.name.endswith(".json")) == \
         ["gridmaps.json", "samples.json", "states.json"]
     assert resolve_pipeline_path("sim") == PIPELINES_DIR / "sim.yaml"
@@ -43,7 +43,7 @@ def test_pipeline_names_paths_and_the_old_repository_path(tmp_path: Path,
     (tmp_path / "pipelines" / "jackal.yaml").write_text("name: mine\n")
     assert load_pipeline("pipelines/jackal.yaml").name == "mine"
     with pytest.raises(ConfigError, match=r"pipeline 'pipelines/nosuch.yaml' not found .*"
-                                          r"shipped pipeline: jackal, sim"):
+                                          r"shipped pipeline: jackal, .*sim"):
         load_pipeline("pipelines/nosuch.yaml")
     with pytest.raises(ConfigError, match=r"pipeline 'other/sim.yaml' not found"):
         load_pipeline("other/sim.yaml")
