@@ -207,7 +207,11 @@ def simulate(
     if out is not None and all_dir is None:
         done(record(env, out, secs, seed, overwrite, opts, topics))
     else:
-        record_all(all_dir or Path("bags"), secs, seed, overwrite, opts, topics, done=done)
+        from ctl_data.locks import output_lock
+
+        folder = all_dir or Path("bags")
+        with output_lock(folder, "simulate --all"):  # one writer of the folder at a time
+            record_all(folder, secs, seed, overwrite, opts, topics, done=done)
 
 
 @data_app.command("init-pipeline")
@@ -257,6 +261,9 @@ def extract(
         bool, typer.Option("--debug-mcap", help="Also write DIR/gridmaps.mcap (map layers as "
                            "nav_msgs/OccupancyGrid, labels) to open in Foxglove with the bag.")
     ] = False,
+    overwrite: Annotated[
+        bool, typer.Option(help="Replace another bag's extraction in the output folder.")
+    ] = False,
 ) -> None:
     """Extract traction labels (states), gridmaps and wheel-contact samples from bags."""
     from ctl_data.config import load_pipeline
@@ -267,7 +274,7 @@ def extract(
     chosen = parse_stages(stages)
     dest = out or (Path("extracted") / bag_id(bags[0]) if len(bags) == 1 else Path("extracted"))
     results = extract_many(bags, cfg, dest, chosen, workers=workers, progress=not quiet,
-                           debug_mcap=debug_mcap)
+                           debug_mcap=debug_mcap, overwrite=overwrite)
     for r in results:
         what = ", ".join(r.ran) or "nothing"
         line = f"{r.out_dir}: ran {what}"
@@ -396,7 +403,7 @@ def continual(
                      "or all (default with --from: the checkpoint's)."),
     ] = None,
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="Seeds 0..N-1.")] = 10,
-    budget: Annotated[str, typer.Option("--budget", help="paper or quick.")] = "paper",
+    budget: Annotated[str, typer.Option("--budget", help="paper, quick or benchmark.")] = "paper",
     out: Annotated[Path, typer.Option("--out", help="Parent folder of runs.")] = Path("runs"),
     run_id: Annotated[str | None, typer.Option("--run-id", help="Run folder name.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run.")] = False,
