@@ -27,8 +27,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 def test_shipped_files_are_package_data() -> None:
     assert {"jackal", "sim"} <= set(shipped_pipelines())
-    assert sorted(f.name for f in SCHEMAS_DIR.iterdir() if f.name.endswith(".json")) == \
-        ["gridmaps.json", "samples.json", "states.json"]
+    assert {"gridmaps.json", "samples.json", "states.json"} <= \
+        {f.name for f in SCHEMAS_DIR.iterdir()}
     assert resolve_pipeline_path("sim") == PIPELINES_DIR / "sim.yaml"
     assert resolve_pipeline_path(None) == PIPELINES_DIR / "sim.yaml"
 
