@@ -26,6 +26,7 @@ from typing import Any, NoReturn
 import yaml
 
 from ctl_data.errors import ConfigError
+from ctl_data.package_data import Traversable
 
 #: Most nodes (scalars and collections, aliases expanded) one document may stand for. The
 #: shipped pipelines have about 200.
@@ -126,9 +127,10 @@ def load_yaml(text: str, source: str) -> Any:
         raise ConfigError(f"{source}: not valid YAML: {_one_line(err)}") from err
 
 
-def read_text(path: str | Path, source: str | None = None) -> str:
-    """A UTF-8 text file; ConfigError naming ``source`` (default: the path) if it is not."""
-    p = Path(path)
+def read_text(path: str | Path | Traversable, source: str | None = None) -> str:
+    """A UTF-8 text file (a path, or a shipped file of :mod:`ctl_data.package_data`);
+    ConfigError naming ``source`` (default: the path) if it is not."""
+    p = Path(path) if isinstance(path, str) else path
     where = source or str(p)
     try:
         raw = p.read_bytes()
@@ -142,7 +144,7 @@ def read_text(path: str | Path, source: str | None = None) -> str:
                           f"at offset {err.start}); save the file as UTF-8") from err
 
 
-def read_yaml(path: str | Path, source: str | None = None) -> Any:
+def read_yaml(path: str | Path | Traversable, source: str | None = None) -> Any:
     """Read a UTF-8 YAML file with :func:`load_yaml`; ``source`` defaults to the path."""
     where = source or str(path)
     return load_yaml(read_text(path, where), where)
