@@ -44,3 +44,8 @@ class DatasetError(CtlError, ValueError):
 
 class CheckpointError(CtlError, ValueError):
     """A checkpoint is missing, corrupt, or incompatible with what is asked of it."""
+
+
+class TransformError(StageError):
+    """A frame transform cannot be had: frames not connected, a stamp outside the samples, two
+    parents or a loop in the tf tree (:mod:`ctl_data.tf`)."""
