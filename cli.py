@@ -253,6 +253,8 @@ def extract(
         typer.echo(line)
         for stage, why in r.skipped.items():
             typer.echo(f"  skipped {stage}: {why}")
+        for key, adj in r.manifest.get("adjusted", {}).items():
+            typer.echo(f"  {key} = {adj['value']}: {adj['why']}")
 
 
 @data_app.command("build-dataset")

@@ -110,15 +110,15 @@ def synthetic_clouds(n_clouds: int = 10, n_points: int = 200_000
 def bag_clouds(bag_path: Path, cfg: PipelineConfig, limit: int = 60
                ) -> list[tuple[dec.Cloud, np.ndarray, np.ndarray]]:
     """Decoded clouds of a bag with their (interpolated) poses and extrinsics."""
-    from ctl_data.frames import PoseTrack, StaticTransforms
+    from ctl_data.frames import PoseTrack
+    from ctl_data.tf import TransformBuffer
 
     track = PoseTrack()
-    tf = StaticTransforms(str(bag_path))
+    tf = TransformBuffer(str(bag_path))
     clouds = []
     with open_bag(bag_path) as bag:
-        for _, _, _, msg in bag.messages([cfg.topics.tf_static]):
-            for parent, child, m in dec.tf_transforms(msg):
-                tf.add(parent, child, m)
+        for topic, _, log_ns, msg in bag.messages([cfg.topics.tf_static]):
+            tf.add_message(msg, topic, static=True, log_ns=log_ns)
         for topic, _, log_ns, msg in bag.messages([cfg.topics.odom, cfg.topics.cloud]):
             if topic == cfg.topics.odom:
                 track.append(dec.header_or_log_ns(msg, log_ns), dec.odometry_pose(msg))

@@ -65,19 +65,26 @@ class RobotConfig(_Section):
 class FramesConfig(_Section):
     """Names of the coordinate frames."""
 
-    odom: str = Field("odom", description="Fixed frame the odometry pose is expressed in.")
-    base: str = Field("base_link", description="Robot body frame (odometry child frame).")
+    odom: str = Field("odom", description="Fixed frame the odometry pose is expressed in, where "
+                      "the odometry messages leave header.frame_id empty.")
+    base: str = Field("base_link", description="Robot body frame, where the odometry messages "
+                      "leave child_frame_id empty; the parent of the extrinsics.")
 
 
 class TopicsConfig(_Section):
     """Where each input lives in the bag. ``null`` means the robot has no such sensor."""
 
     odom: str = Field("/odom", description="nav_msgs/Odometry.")
-    cmd: str = Field("/cmd_vel", description="geometry_msgs/Twist or TwistStamped commands.")
+    cmd: str = Field(
+        "/cmd_vel", description="geometry_msgs/Twist or TwistStamped commands, or a "
+        "nav_msgs/Odometry taken as the nominal motion (e.g. wheel odometry, with a visual "
+        "odometry as topics.odom).")
     image: str | None = Field(None, description="sensor_msgs/CompressedImage or Image (RGB).")
     camera_info: str | None = Field(None, description="sensor_msgs/CameraInfo of the image.")
     cloud: str | None = Field(None, description="sensor_msgs/PointCloud2 (x, y, z[, rgb]).")
-    tf_static: str | None = Field("/tf_static", description="tf2_msgs/TFMessage, static.")
+    tf_static: str | None = Field(
+        "/tf_static", description="tf2_msgs/TFMessage, static; the dynamic tree is read from the "
+        "topic beside it without '_static' (/tf, /ns/tf) where the bag has it. null: no tree.")
 
 
 class Transform(_Section):
@@ -92,6 +99,10 @@ class OdometryConfig(_Section):
 
     twist_frame: Literal["body", "parent"] = Field(
         "body", description="Frame of nav_msgs/Odometry twist: body (REP 105) or parent."
+    )
+    cmd_twist_frame: Literal["body", "parent"] = Field(
+        "body", description="Frame of the twist of topics.cmd where it is a nav_msgs/Odometry "
+        "(e.g. wheel odometry as the nominal motion): body (REP 105) or parent."
     )
 
 
@@ -196,6 +207,11 @@ class ElevationConfig(_Section):
     )
     drift_variance: float = Field(
         0.0, ge=0, description="Added per second to every observed cell's variance (0: off), m^2/s."
+    )
+    footprint_radius: float = Field(
+        0.0, ge=0, description="Fuse the ground under the robot: the disc of this radius (m) "
+        "around the robot frame at its z = 0, at each cloud's pose, for a sensor that never sees "
+        "the ground (a planar laser). 0: off.",
     )
     geo_trav: GeoTravConfig = Field(default_factory=GeoTravConfig)
 
@@ -310,8 +326,8 @@ class PipelineConfig(_Section):
     topics: TopicsConfig = Field(default_factory=TopicsConfig)
     extrinsics: dict[str, Transform] = Field(
         default_factory=dict,
-        description="Base -> sensor-frame transforms by child frame name, used when the bag has "
-        "no tf_static for that frame.",
+        description="Base -> sensor-frame transforms by child frame name; each replaces the "
+        "bag's tf edge of that frame (an override), or adds it where the bag has none.",
     )
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     traction: TractionConfig = Field(default_factory=TractionConfig)

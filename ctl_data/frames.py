@@ -1,9 +1,12 @@
-"""Coordinate frames: the static transform tree and the odometry pose track.
+"""Rigid transforms and the odometry pose track.
 
-- :class:`StaticTransforms` resolves ``base -> frame`` from tf_static messages, falling back to
-  the pipeline's ``extrinsics`` section; a frame it cannot reach is an error naming the frame.
+- :func:`transform_matrix` / :func:`apply`: 4x4 matrices from a translation and a quaternion,
+  applied to (N, 3) points.
 - :class:`PoseTrack` holds the odometry poses (``odom_T_base``) read so far and interpolates
   them at any stamp inside its span (position linearly, orientation by slerp).
+
+The tree of frames a bag records (``/tf``, ``/tf_static``, the pipeline's extrinsics) is
+:class:`ctl_data.tf.TransformBuffer`.
 """
 
 from __future__ import annotations
@@ -13,8 +16,8 @@ from collections.abc import Iterable
 import numpy as np
 
 from ctl_data.bags.decode import quaternion_to_matrix
-from ctl_data.config import Transform
 from ctl_data.errors import StageError
+from ctl_data.tf import slerp as _slerp
 
 
 def transform_matrix(translation: Iterable[float], quaternion: Iterable[float]) -> np.ndarray:
@@ -28,80 +31,6 @@ def transform_matrix(translation: Iterable[float], quaternion: Iterable[float]) 
 def apply(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to (N, 3) points."""
     return pts @ m[:3, :3].T + m[:3, 3]
-
-
-class StaticTransforms:
-    """A tree of static transforms; ``lookup(parent, child)`` composes along the tree."""
-
-    def __init__(self, source: str = "") -> None:
-        self.source = source
-        self._edges: dict[str, tuple[str, np.ndarray]] = {}  # child -> (parent, parent_T_child)
-
-    def add(self, parent: str, child: str, parent_T_child: np.ndarray) -> None:
-        self._edges[child.lstrip("/")] = (parent.lstrip("/"), parent_T_child)
-
-    def add_extrinsics(self, base: str, extrinsics: dict[str, Transform]) -> None:
-        """Pipeline extrinsics (base -> child) for frames the bag's tf_static does not give."""
-        for child, t in extrinsics.items():
-            if child not in self._edges:
-                self.add(base, child, transform_matrix(t.translation, t.rotation))
-
-    @property
-    def frames(self) -> list[str]:
-        names = set(self._edges)
-        names.update(p for p, _ in self._edges.values())
-        return sorted(names)
-
-    def _to_root(self, frame: str) -> list[tuple[str, np.ndarray]]:
-        chain = []
-        seen = set()
-        while frame in self._edges and frame not in seen:
-            seen.add(frame)
-            parent, m = self._edges[frame]
-            chain.append((parent, m))
-            frame = parent
-        return chain
-
-    def lookup(self, parent: str, child: str) -> np.ndarray:
-        """``parent_T_child``, composing static edges; StageError naming the frames if absent."""
-        parent, child = parent.lstrip("/"), child.lstrip("/")
-        if parent == child:
-            return np.eye(4)
-        # root_T_x for every ancestor of child and of parent
-        def ancestors(f: str) -> dict[str, np.ndarray]:
-            out = {f: np.eye(4)}
-            acc = np.eye(4)
-            for p, m in self._to_root(f):
-                acc = m @ acc
-                out[p] = acc.copy()
-            return out
-
-        a_child = ancestors(child)  # frame -> frame_T_child
-        a_parent = ancestors(parent)  # frame -> frame_T_parent
-        common = [f for f in a_child if f in a_parent]
-        if not common:
-            known = ", ".join(self.frames) or "none"
-            where = f"{self.source}: " if self.source else ""
-            raise StageError(
-                f"{where}no transform from frame {parent!r} to {child!r} (tf_static has: "
-                f"{known}); add it under 'extrinsics.{child}' in the pipeline"
-            )
-        f = common[0]
-        return np.linalg.inv(a_parent[f]) @ a_child[f]
-
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Row-wise slerp between unit quaternions (N, 4) at fractions s (N,)."""
-    dot = np.sum(q0 * q1, axis=1)
-    q1 = np.where(dot[:, None] < 0, -q1, q1)
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    small = theta < 1e-6
-    sin_t = np.where(small, 1.0, np.sin(theta))
-    w0 = np.where(small, 1.0 - s, np.sin((1.0 - s) * theta) / sin_t)
-    w1 = np.where(small, s, np.sin(s * theta) / sin_t)
-    q = w0[:, None] * q0 + w1[:, None] * q1
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
 class PoseTrack:

@@ -29,16 +29,16 @@ matrices gives (``inv(common_T_target) @ common_T_source``).
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from ctl_data.bags.decode import quaternion_to_matrix, stamp_ns
-from ctl_data.errors import MessageError, TransformError
+from ctl_data.bags.decode import TF_TYPES, quaternion_to_matrix, stamp_ns
+from ctl_data.errors import MessageError, TopicError, TransformError
 
-__all__ = ["TransformBuffer", "quaternion_matrices", "rigid_inverse", "slerp"]
+__all__ = ["TransformBuffer", "quaternion_matrices", "rigid_inverse", "slerp", "tf_topics"]
 
 NS = 1_000_000_000
 _ZERO_NORM = 1e-12
@@ -83,6 +83,26 @@ def rigid_inverse(m: np.ndarray) -> np.ndarray:
     out[..., :3, 3] = -np.einsum("...ij,...j->...i", rt, m[..., :3, 3])
     out[..., 3, 3] = 1.0
     return out
+
+
+def tf_topics(tf_static: str | None, bag_topics: Mapping[str, Any], source: str = ""
+              ) -> tuple[str | None, str | None]:
+    """The (static, dynamic) tf topics to read from a bag whose topics are ``bag_topics``
+    (name -> :class:`~ctl_data.bags.reader.TopicInfo`): ``topics.tf_static`` where the bag has
+    it, and the dynamic tree beside it, named as tf2 names them (``/tf_static`` -> ``/tf``,
+    ``/robot1/tf_static`` -> ``/robot1/tf``) where the bag has that. ``tf_static: null``: the
+    bag's tree is not read at all. A present topic of another type is a TopicError."""
+    if tf_static is None:
+        return None, None
+    dynamic = tf_static[: -len("_static")] if tf_static.endswith("_static") else None
+    out: list[str | None] = []
+    for topic, key in ((tf_static, "topics.tf_static"), (dynamic, f"{tf_static} without _static")):
+        info = bag_topics.get(topic) if topic is not None else None
+        if info is not None and info.msgtype not in TF_TYPES:
+            raise TopicError(f"{source + ': ' if source else ''}topic {topic} ({key}) has type "
+                             f"{info.msgtype}, expected {', '.join(TF_TYPES)}")
+        out.append(topic if info is not None else None)
+    return out[0], out[1]
 
 
 def _stamps(stamps: int | Iterable[int] | np.ndarray) -> np.ndarray:
@@ -324,6 +344,10 @@ class TransformBuffer:
         while out[-1] in self._edges:
             out.append(self._edges[out[-1]].parent)
         return out
+
+    def ancestors(self, frame: str) -> list[str]:
+        """The frames above ``frame``: its parent, grandparent, ..., its tree's root."""
+        return self._ancestry(_clean(frame))[1:]
 
     def roots(self) -> dict[str, list[str]]:
         """Each tree of the buffer: root -> its frames."""

@@ -19,6 +19,9 @@ CLOUD_TYPES = ("sensor_msgs/msg/PointCloud2",)
 IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
 CAMERA_INFO_TYPES = ("sensor_msgs/msg/CameraInfo",)
 TF_TYPES = ("tf2_msgs/msg/TFMessage",)
+# topics.cmd: a velocity command, or an odometry taken as the nominal motion (wheel odometry
+# against a visual or lidar odometry as the measured one)
+CMD_TYPES = (*TWIST_TYPES, *ODOM_TYPES)
 
 
 def stamp_ns(header_stamp: Any) -> int:
@@ -75,6 +78,20 @@ def twist_row(msg: Any, msgtype: str) -> tuple[float, float]:
     """geometry_msgs/Twist or TwistStamped -> (v, w)."""
     t = msg.twist if msgtype.endswith("TwistStamped") else msg
     return float(t.linear.x), float(t.angular.z)
+
+
+def command_row(msg: Any, msgtype: str, twist_frame: str = "body") -> tuple[float, float]:
+    """A ``topics.cmd`` message -> (v, w): Twist, TwistStamped, or an Odometry's twist as the
+    body's forward speed and yaw rate (``twist_frame`` parent: rotated by the pose's yaw)."""
+    if msgtype in ODOM_TYPES:
+        t = msg.twist.twist
+        v = float(t.linear.x)
+        if twist_frame == "parent":
+            q = msg.pose.pose.orientation
+            yaw = yaw_from_quaternion(q.x, q.y, q.z, q.w)
+            v = float(np.cos(yaw) * t.linear.x + np.sin(yaw) * t.linear.y)
+        return v, float(t.angular.z)
+    return twist_row(msg, msgtype)
 
 
 _PF_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}

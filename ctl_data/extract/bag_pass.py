@@ -1,14 +1,27 @@
 """The single time-ordered pass over one bag (used by :mod:`ctl_data.extract.run`).
 
 Odometry and commands are collected into arrays (the traction stage needs the whole series);
-point clouds wait in a small heap until odometry has passed their stamp, so their pose can be
-interpolated, then go to the gridmap mapper with the nearest image; snapshots are taken every
-``1 / snapshots.rate_hz`` once odometry is ``SNAPSHOT_LATENCY_NS`` past them. Memory stays
-bounded: only the last few images (still compressed) and the pending clouds are held.
+point clouds wait in a small heap until odometry (and the tf tree between the robot and the
+cloud's frame) has passed their stamp, so their pose can be interpolated, then go to the gridmap
+mapper with the nearest image; snapshots are taken every ``1 / snapshots.rate_hz`` once odometry
+is ``SNAPSHOT_LATENCY_NS`` past them. Memory stays bounded: only the last few images (still
+compressed) and the pending clouds are held.
+
+Frames (:class:`~ctl_data.tf.TransformBuffer`, one per bag): the tree is ``topics.tf_static``
+(read first), the dynamic ``/tf`` beside it (:func:`~ctl_data.tf.tf_topics`, read in the pass),
+the pipeline's ``extrinsics`` (each replaces the bag's edge of its frame) and the odometry
+itself: its messages' ``header.frame_id`` (the world frame W) and ``child_frame_id`` (the robot
+frame R) name the edge ``W -> R`` they give, which the odometry owns (a ``/tf`` copy of it is
+dropped and counted), so a cloud registered in W and the robot's pose agree exactly. Where the
+messages leave the frames empty, ``frames.odom`` / ``frames.base`` name them. A cloud in frame F
+at stamp t is fused with ``odom_T_base`` = the odometry at t and ``base_T_sensor`` = the tree's
+``R_T_F`` at t, whatever F is: a sensor on the robot, R itself, or W (or a frame above it, e.g.
+``map``) where the cloud is already registered. A camera image is placed at its own stamp.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 from collections import deque
 from typing import TYPE_CHECKING, Any
@@ -18,9 +31,10 @@ import numpy as np
 from ctl_data.bags import Bag
 from ctl_data.bags import decode as dec
 from ctl_data.config import TopicsConfig
-from ctl_data.errors import MessageError, StageError
+from ctl_data.errors import MessageError, StageError, TransformError
 from ctl_data.extract.products import GridmapsView
-from ctl_data.frames import PoseTrack, StaticTransforms
+from ctl_data.frames import PoseTrack, transform_matrix
+from ctl_data.tf import TransformBuffer, tf_topics
 
 if TYPE_CHECKING:
     from tqdm import tqdm
@@ -33,6 +47,9 @@ SNAPSHOT_LATENCY_NS = 200_000_000
 # An image is paired with a cloud when their stamps differ by at most this much.
 IMAGE_PAIRING_NS = 50_000_000
 IMAGE_BUFFER = 8
+# A cloud whose frame the tree has not reached by its stamp waits; once the odometry is this far
+# past it the tree is taken to have stopped there (the cloud is counted, not fused).
+TF_WAIT_NS = 2_000_000_000
 
 
 class BagProgress:
@@ -73,12 +90,14 @@ class BagPass:
     of the config, and the mapper they are fed to)."""
 
     def __init__(self, bag: Bag, topics: TopicsConfig, commands: bool,
-                 maps: GridmapsView | None = None, mapper: GridMapper | None = None) -> None:
+                 maps: GridmapsView | None = None, mapper: GridMapper | None = None,
+                 cmd_twist_frame: str = "body") -> None:
         if (maps is None) != (mapper is None):
             # a caller's mistake, not bad input: no one-line `error:` for it
             raise ValueError("BagPass: the pass feeds a mapper with the gridmaps sections: give "
                              "both maps and mapper, or neither")
         self.bag, self.topics, self.commands = bag, topics, commands
+        self.cmd_twist_frame = cmd_twist_frame  # of an Odometry as the command (traction's)
         self.maps, self.mapper = maps, mapper
         self.visual = maps is not None and maps.visual is not None
         self.odom_ns: list[int] = []
@@ -96,22 +115,38 @@ class BagPass:
         self.next_snap: int | None = None
         self.counts = {"clouds": 0, "clouds_before_odom": 0, "clouds_after_odom": 0,
                        "images": 0, "images_failed": 0, "clouds_with_image": 0, "snapshots": 0}
-        self.tf = StaticTransforms(str(bag.path))
+        self.tf = TransformBuffer(str(bag.path))
+        self.tf_static_topic, self.tf_topic = tf_topics(topics.tf_static, bag.topics,
+                                                        str(bag.path))
+        self.world, self.robot = "", ""  # the odometry's frames (read_static)
+        self.odom_origin = f"odometry {topics.odom}"
+        self.tf_misses = {"clouds_outside_tf": 0, "images_outside_tf": 0}
+        self.first_tf_miss: str | None = None
+        self.counts_world_clouds = 0  # clouds registered in a world frame (odom, map)
         self.camera: dec.CameraModel | None = None
-        self.base_T_camera: np.ndarray | None = None
         self._seq = 0
 
     # -- static inputs read before the main pass --------------------------------------------
     def read_static(self) -> None:
-        """Transforms (tf_static, then the configured extrinsics) and the camera model."""
+        """The odometry's frames, the static tree (tf_static, then the pipeline's extrinsics)
+        and the camera model; the camera's frame must be connected to the robot's."""
         maps, topics = self.maps, self.topics
         if maps is None:  # odometry and commands need no frames
             return
-        if topics.tf_static and topics.tf_static in self.bag.topics:
-            for _, _, _, msg in self.bag.messages([topics.tf_static]):
-                for parent, child, m in dec.tf_transforms(msg):
-                    self.tf.add(parent, child, m)
-        self.tf.add_extrinsics(maps.frames.base, maps.extrinsics)
+        self.world, self.robot = maps.frames.odom, maps.frames.base
+        for _, _, _, msg in self.bag.messages([topics.odom]):
+            self.world = msg.header.frame_id.lstrip("/") or self.world
+            self.robot = msg.child_frame_id.lstrip("/") or self.robot
+            break
+        if self.tf_static_topic is not None:
+            for topic, _, log_ns, msg in self.bag.messages([self.tf_static_topic]):
+                self.tf.add_message(msg, topic, static=True, log_ns=log_ns)
+        self.tf.own(self.robot, self.odom_origin)
+        # frames.base names the robot frame where the bag's tree does not have it
+        parent = maps.frames.base if maps.frames.base in self.tf else self.robot
+        for child, t in maps.extrinsics.items():
+            self.tf.set_static(parent, child, transform_matrix(t.translation, t.rotation),
+                               origin=f"extrinsics.{child}", override=True)
         if self.visual:
             assert topics.camera_info is not None
             for _, _, _, msg in self.bag.messages([topics.camera_info]):
@@ -123,7 +158,15 @@ class BagPass:
                 break
             if self.camera is None:
                 raise StageError(f"{self.bag.path}: no message on {topics.camera_info}")
-            self.base_T_camera = self.tf.lookup(maps.frames.base, self.camera.frame_id)
+            self.tf.path(self.robot, self.camera.frame_id)  # connected, or a TransformError
+
+    def frames_used(self) -> dict[str, Any]:
+        """For the manifest: the frames the maps were made in and where the tree came from."""
+        return {"world": self.world, "robot": self.robot, "tf_static": self.tf_static_topic,
+                "tf": self.tf_topic, "tree": self.tf.describe(),
+                "dropped_tf_samples": dict(self.tf.dropped), **self.tf_misses,
+                "clouds_in_world_frame": self.counts_world_clouds,
+                "first_miss": self.first_tf_miss}
 
     # -- the main pass ----------------------------------------------------------------------
     def run(self, progress: BagProgress) -> None:
@@ -138,6 +181,8 @@ class BagPass:
         if self.visual:
             assert t.image is not None
             topics.append(t.image)
+        if maps and self.tf_topic is not None:
+            topics.append(self.tf_topic)
         for topic, msgtype, log_ns, msg in self.bag.messages(topics):
             progress.update(log_ns)
             if topic == t.odom:
@@ -147,13 +192,12 @@ class BagPass:
                 if maps:
                     pose = dec.odometry_pose(msg)
                     if np.all(np.isfinite(pose)):
-                        self.track.append(ns, pose)
-                        if self.next_snap is None:
-                            self.next_snap = ns + self.period_ns
-                        self._drain(self.track.last_ns)
+                        self._pose(ns, pose)
+            elif topic == self.tf_topic:
+                self.tf.add_message(msg, topic, static=False, log_ns=log_ns)
             elif topic == t.cmd:
                 self.cmd_ns.append(dec.header_or_log_ns(msg, log_ns))
-                self.cmd.append(dec.twist_row(msg, msgtype))
+                self.cmd.append(dec.command_row(msg, msgtype, self.cmd_twist_frame))
             elif topic == t.cloud:
                 try:
                     cloud = dec.pointcloud2(msg, log_ns)
@@ -169,12 +213,39 @@ class BagPass:
             self.counts["clouds_after_odom"] += len(self.pending)
             self.pending.clear()
 
+    def _pose(self, ns: int, pose: tuple[float, ...]) -> None:
+        """One odometry pose: the track, the tree's edge world -> robot, then due clouds."""
+        if sum(v * v for v in pose[3:]) < 1e-12:
+            raise MessageError(f"{self.bag.path}: topic {self.topics.odom}: the pose of "
+                               f"{self.robot!r} in {self.world!r} at stamp {ns} ns has a "
+                               f"zero-norm quaternion")
+        n = len(self.track)
+        self.track.append(ns, pose)
+        if len(self.track) == n:  # out of order or repeated: the traction stage counts those
+            return
+        self.tf.add_samples(self.world, self.robot, np.array([ns]), np.array([pose[:3]]),
+                            np.array([pose[3:]]), origin=self.odom_origin)
+        if self.next_snap is None:
+            self.next_snap = ns + self.period_ns
+        self._drain(self.track.last_ns)
+
+    def _tf_ready(self, cloud: dec.Cloud, now: int) -> bool:
+        """The tree reaches the cloud's frame at its stamp, or the odometry is TF_WAIT_NS past
+        it (stop waiting: a frame connected later, or a tree that stopped, misses the cloud)."""
+        try:
+            latest = self.tf.latest(self.robot, cloud.frame_id)
+        except TransformError:  # not connected (yet)
+            latest = -float("inf")
+        return cloud.stamp_ns <= latest or now - cloud.stamp_ns > TF_WAIT_NS
+
     def _drain(self, now: int, final: bool = False) -> None:
         while True:
             c = self.pending[0][0] if self.pending else None
             s = self.next_snap
             assert s is not None
             if c is not None and c <= min(now, s):
+                if not final and not self._tf_ready(self.pending[0][2], now):
+                    return  # the tree has not caught up with this cloud yet
                 self._integrate(heapq.heappop(self.pending)[2])
             elif s + SNAPSHOT_LATENCY_NS <= now and (not final or s <= self.track.last_ns):
                 assert self.mapper is not None
@@ -184,6 +255,11 @@ class BagPass:
             else:
                 return
 
+    def _miss(self, key: str, err: TransformError, what: str) -> None:
+        self.tf_misses[key] += 1
+        if self.first_tf_miss is None:
+            self.first_tf_miss = f"{err} ({what})"
+
     def _integrate(self, cloud: dec.Cloud) -> None:
         if cloud.stamp_ns < self.track.first_ns:
             self.counts["clouds_before_odom"] += 1
@@ -191,12 +267,28 @@ class BagPass:
         assert self.maps is not None
         assert self.mapper is not None
         odom_T_base = self.track.at(cloud.stamp_ns)
-        base_T_sensor = self.tf.lookup(self.maps.frames.base, cloud.frame_id)
+        try:
+            base_T_sensor = self.tf.lookup(self.robot, cloud.frame_id, cloud.stamp_ns)
+        except TransformError as err:  # not connected, or outside the tree's samples
+            self._miss("clouds_outside_tf", err,
+                       f"cloud on {self.topics.cloud} at stamp {cloud.stamp_ns} ns")
+            return
+        if cloud.frame_id.lstrip("/") in self.tf.ancestors(self.robot):
+            # registered in the world (odom, map): no sensor origin to measure ranges from, so
+            # the points are handed in the robot frame at their stamp (ranges from the robot)
+            pts = cloud.xyz.astype(np.float64) @ base_T_sensor[:3, :3].T + base_T_sensor[:3, 3]
+            cloud = dataclasses.replace(cloud, frame_id=self.robot,
+                                        xyz=pts.astype(np.float32))
+            base_T_sensor = np.eye(4)
+            self.counts_world_clouds += 1
         image = None
+        base_T_camera = None
         due = cloud.stamp_ns - self.last_image_ns >= self.image_period_ns
         if self.visual and self.images and due:
             stamp, msgtype, msg = min(self.images, key=lambda im: abs(im[0] - cloud.stamp_ns))
             if abs(stamp - cloud.stamp_ns) <= IMAGE_PAIRING_NS:
+                base_T_camera = self._camera_at(stamp, cloud.stamp_ns)
+            if base_T_camera is not None:
                 self.counts["images"] += 1
                 try:
                     image = dec.image_rgb(msg, msgtype)
@@ -207,10 +299,32 @@ class BagPass:
         self.mapper.add_cloud(
             cloud, odom_T_base, base_T_sensor,
             image=image, camera=self.camera if image is not None else None,
-            base_T_camera=self.base_T_camera if image is not None else None,
+            base_T_camera=base_T_camera if image is not None else None,
         )
 
+    def _camera_at(self, image_ns: int, cloud_ns: int) -> np.ndarray | None:
+        """The camera at the image's stamp, in the robot frame at the cloud's stamp (the mapper
+        places the cloud's points with the robot pose at the cloud's stamp); None (counted)
+        where the tree has no transform at that stamp."""
+        assert self.camera is not None
+        try:
+            base_T_camera = self.tf.lookup(self.robot, self.camera.frame_id, image_ns)
+        except TransformError as err:
+            self._miss("images_outside_tf", err, f"image on {self.topics.image} at stamp "
+                       f"{image_ns} ns")
+            return None
+        if image_ns == cloud_ns or not self.track.covers(image_ns):
+            return base_T_camera
+        # the robot moved between the two stamps: base(cloud) <- base(image) <- camera
+        moved: np.ndarray = (np.linalg.inv(self.track.at(cloud_ns)) @ self.track.at(image_ns)
+                             @ base_T_camera)
+        return moved
+
     def check(self) -> None:
+        if self.mapper is not None and self.first_tf_miss is not None and \
+                self.mapper.counts["clouds"] == 0:
+            raise TransformError(f"none of the {self.counts['clouds']} clouds could be placed "
+                                 f"in the robot frame {self.robot!r}: {self.first_tf_miss}")
         if self.visual and self.counts["images"] and self.counts["images_failed"] == \
                 self.counts["images"]:
             raise MessageError(f"{self.bag.path}: topic {self.topics.image}: none of the "

@@ -5,12 +5,16 @@ Nothing here names a product or a topic: what each product reads and when a miss
 skips it are declared in :data:`~ctl_data.extract.products.PRODUCTS`. As the table stands,
 odometry and commands are always required; point clouds and the camera are optional (a missing
 one skips what needs it, with the reason in the manifest) unless ``--stages`` was given: then
-what it selects must have its topics."""
+what it selects must have its topics. Without ``--stages`` a product may also narrow its own
+config to what the plan can feed (:attr:`~ctl_data.extract.products.Product.fallback`: contacts
+read the geometric layers only when the camera is missing); :attr:`Plan.config` is then the
+config the products are handed and :attr:`Plan.adjusted` says what changed and why."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from ctl_data.bags import Bag
 from ctl_data.config import PipelineConfig
@@ -26,6 +30,9 @@ class Plan:
     products: list[str] = field(default_factory=list)
     stages: set[str] = field(default_factory=set)
     skipped: dict[str, str] = field(default_factory=dict)
+    config: PipelineConfig | None = None  # what the products are handed (set by plan_stages)
+    # dotted key -> {"value": what the products are handed instead of the pipeline's, "why"}
+    adjusted: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def __contains__(self, name: object) -> bool:
         return name in self.products
@@ -101,7 +108,24 @@ def plan_stages(cfg: PipelineConfig, bag: Bag, requested: list[str] | None) -> P
                     plan.stages.add(opt.name)
                 else:
                     plan.skipped[opt.name] = why
+    plan.config = cfg
+    for p in PRODUCTS:
+        if p.name in plan and not explicit and p.fallback is not None:
+            for key, (value, why) in p.fallback(plan.config, plan).items():
+                plan.config = _with(plan.config, key, value)
+                plan.adjusted[key] = {"value": value, "why": why}
     for p in PRODUCTS:
         if p.name in plan:
-            p.check_plan(cfg, plan, bag)
+            p.check_plan(plan.config, plan, bag)
     return plan
+
+
+def _with(cfg: PipelineConfig, key: str, value: Any) -> PipelineConfig:
+    """A copy of ``cfg`` with the dotted ``key`` set (validated on assignment)."""
+    out = cfg.model_copy(deep=True)
+    *path, last = key.split(".")
+    node: Any = out
+    for part in path:
+        node = getattr(node, part)
+    setattr(node, last, value)
+    return out

@@ -12,7 +12,9 @@ Inputs are declared too, and planning (:mod:`ctl_data.extract.plan`) only walks 
 the accepted message types, and whether a missing topic skips the product, with the reason the
 manifest records, or is always an error); :attr:`Product.optional` the stages made only where
 their own topics are there (``visual``); :attr:`Product.check` a rule on the finished plan
-(contacts on feature layers need the visual stage).
+(contacts on feature layers need the visual stage); :attr:`Product.fallback` what a product reads
+instead when the plan lacks an optional input and ``--stages`` was not given (contacts on the
+geometric layers only when there is no camera).
 
 A product made from other products' files is one more entry here. One that reads the bag also
 declares its topics in ``needs``, and the bag pass must feed it: :class:`~ctl_data.extract.
@@ -178,6 +180,9 @@ class Product(Generic[V]):
     optional: tuple[OptionalStage, ...] = ()  # of ``stages``: made without them when unavailable
     # a rule on the finished plan, given this product's view; raises to refuse the plan
     check: Callable[[V, Plan, Bag], None] | None = None
+    # without --stages: config values to hand the product instead, so that it can run on what
+    # the plan has (dotted key -> (value, why)); the manifest records them under "adjusted"
+    fallback: Callable[[PipelineConfig, Plan], dict[str, tuple[Any, str]]] | None = None
 
     def __post_init__(self) -> None:
         if not set(self.optional_stages) <= set(self.stages):
@@ -227,7 +232,8 @@ def _run_gridmaps(view: GridmapsView, ctx: StageContext) -> StageOutput:
         mres.table, {**mres.stats, **ctx.bag_pass.counts}, f"{mres.table.num_rows} snapshots",
         metadata={f"map.{k}": v for k, v in (mres.metadata or {}).items()},
         extra_fields=[(n, "list<float32>") for n in feats],
-        manifest={"metadata": mres.metadata, "visual": view.visual is not None},
+        manifest={"metadata": mres.metadata, "visual": view.visual is not None,
+                  "frames": ctx.bag_pass.frames_used()},
     )
 
 
@@ -253,13 +259,23 @@ def _check_contacts(view: ContactsView, plan: Plan, bag: Bag) -> None:
         )
 
 
+def _contacts_geometry_only(cfg: PipelineConfig, plan: Plan) -> dict[str, tuple[Any, str]]:
+    """No camera (the visual stage skipped for a missing topic): read the geometric layers."""
+    layers = cfg.contacts.layers
+    geo = [layer for layer in layers if not layer.startswith("feat_")]
+    why = plan.skipped.get("visual")
+    if why is None or not geo or geo == layers:
+        return {}
+    return {"contacts.layers": (geo, f"{why}; the wheel contacts read {', '.join(geo)} only")}
+
+
 # odometry is read by every product fed by the bag (traction labels; poses for the maps)
 ODOM = TopicNeed("topics.odom", dec.ODOM_TYPES)
 NO_FEATURES = "{why}: feature layers are absent"
 
 PRODUCTS = (  # no annotation: mypy infers each entry's view type and checks its run and check
     Product("traction", "states.parquet", "states", ("traction",), TractionView, (),
-            _run_traction, needs=(ODOM, TopicNeed("topics.cmd", dec.TWIST_TYPES))),
+            _run_traction, needs=(ODOM, TopicNeed("topics.cmd", dec.CMD_TYPES))),
     Product("gridmaps", "gridmaps.parquet", "gridmaps", ("elevation", "visual", "snapshots"),
             GridmapsView, (), _run_gridmaps,
             needs=(ODOM, TopicNeed("topics.cloud", dec.CLOUD_TYPES,
@@ -268,7 +284,8 @@ PRODUCTS = (  # no annotation: mypy infers each entry's view type and checks its
                 TopicNeed("topics.image", dec.IMAGE_TYPES, skip=NO_FEATURES),
                 TopicNeed("topics.camera_info", dec.CAMERA_INFO_TYPES, skip=NO_FEATURES))),)),
     Product("contacts", "samples.parquet", "samples", ("contacts",), ContactsView,
-            ("traction", "gridmaps"), _run_contacts, check=_check_contacts),
+            ("traction", "gridmaps"), _run_contacts, check=_check_contacts,
+            fallback=_contacts_geometry_only),
 )
 BY_NAME: dict[str, Product[Any]] = {p.name: p for p in PRODUCTS}
 FILES = {p.name: p.file for p in PRODUCTS}

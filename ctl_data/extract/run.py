@@ -86,7 +86,8 @@ def extract_bag(
     with open_bag(bag_path) as bag:
         plan = plan_stages(cfg, bag, stages)
         fingerprint = bag_fingerprint(bag)
-        views = {name: BY_NAME[name].view(cfg, plan.stages) for name in plan.products}
+        handed = plan.config or cfg  # the pipeline less what the plan could not feed
+        views = {name: BY_NAME[name].view(handed, plan.stages) for name in plan.products}
         hashes = product_hashes(views)
         keys = product_keys(hashes, fingerprint)
         manifest = load_manifest(out)
@@ -110,6 +111,7 @@ def extract_bag(
             "ctl_version": __version__,
             "products": {n: manifest["products"][n] for n in cached},
             "skipped": plan.skipped,
+            "adjusted": plan.adjusted,
             "complete": False,
         }
         if not todo:
@@ -156,7 +158,9 @@ def _bag_pass(bag: Bag, views: dict[str, Any], todo: list[str], ctx: StageContex
     maps: GridmapsView | None = views["gridmaps"] if "gridmaps" in todo else None
     mapper = _mapper(maps, torch_threads) if maps is not None else None
     topics = (maps or views["traction"]).topics
-    p = BagPass(bag, topics, commands="traction" in todo, maps=maps, mapper=mapper)
+    traction = views["traction"] if "traction" in todo else None
+    p = BagPass(bag, topics, commands=traction is not None, maps=maps, mapper=mapper,
+                cmd_twist_frame=traction.odometry.cmd_twist_frame if traction else "body")
     t0 = time.perf_counter()
     p.read_static()
     bar = BagProgress(progress, (bag.end_ns - bag.start_ns) / 1e9, ctx.bag_id, position)

@@ -43,6 +43,15 @@ Height change and drift
     height with a large gain; the cell is invalid meanwhile. Optionally every observed cell's
     variance grows by ``drift_variance`` per second (off by default), so old cells lose weight.
 
+Ground under the robot (``footprint_radius`` > 0; off by default)
+    A sensor that never sees the ground (a planar laser parallel to the floor, as on a vacuum
+    robot) leaves every cell the robot drives on unobserved. With ``footprint_radius = r`` each
+    cloud also fuses the disc of radius ``r`` around the robot frame's origin at the robot
+    frame's ``z = 0`` (REP 120's ``base_footprint`` lies on the ground) as points of variance
+    ``noise_a`` on a lattice of half a cell, at the cloud's pose: the floor where the robot stood.
+    They pass the same gate (a cell already holding an obstacle rejects them) and are counted
+    apart (``ground_points``, ``ground_rejected``), not as ``points_kept``.
+
 Validity
     ``is_valid = count > 0 and s2 < max_variance``.
 
@@ -71,7 +80,8 @@ import numpy as np
 from ctl_data.config import ElevationConfig, GeoTravConfig
 
 STAT_KEYS = ("points_in", "points_range", "points_band", "points_voxel_removed",
-             "points_outside", "points_outliers", "points_kept", "cells_inflated")
+             "points_outside", "points_outliers", "points_kept", "cells_inflated",
+             "ground_points", "ground_rejected")
 
 
 def point_variance(r2: np.ndarray, cfg: ElevationConfig) -> np.ndarray:
@@ -205,6 +215,26 @@ class ElevationMap:
                   stamp_ns)
         points = loc.astype(np.float64) + corner
         return Integration(points, col + self.ix0, row + self.iy0)
+
+    def integrate_ground(self, odom_T_base: np.ndarray, stamp_ns: int) -> None:
+        """Fuse the disc under the robot at base z = 0 (``footprint_radius``, module doc)."""
+        r = float(self.cfg.footprint_radius)
+        g = np.arange(-r, r + 1e-9, self.res / 2)
+        gx, gy = np.meshgrid(g, g)
+        disc = gx**2 + gy**2 <= r * r
+        base = np.stack([gx[disc], gy[disc], np.zeros(int(disc.sum()))], axis=1)
+        corner = np.array([self.ix0 * self.res, self.iy0 * self.res, 0.0])
+        loc = base @ odom_T_base[:3, :3].T + (odom_T_base[:3, 3] - corner)
+        col = np.floor(loc[:, 0] / self.res).astype(np.int64)
+        row = np.floor(loc[:, 1] / self.res).astype(np.int64)
+        inside = (col >= 0) & (col < self.n) & (row >= 0) & (row < self.n)
+        st = self.stats
+        kept, outliers = st["points_kept"], st["points_outliers"]
+        self.fuse(row[inside] * self.n + col[inside], loc[inside, 2],
+                  np.full(int(inside.sum()), max(self.cfg.noise_a, 1e-12)), stamp_ns)
+        st["ground_points"] += st["points_kept"] - kept
+        st["ground_rejected"] += st["points_outliers"] - outliers
+        st["points_kept"], st["points_outliers"] = kept, outliers
 
     def fuse(self, flat: np.ndarray, z: np.ndarray, s2p: np.ndarray, stamp_ns: int) -> None:
         """Gate, aggregate and Kalman-fuse points already binned to flat window cells."""

@@ -132,6 +132,8 @@ class GridMapper:
         odom_T_base = _matrix(odom_T_base, "odom_T_base", cloud)
         base_T_sensor = _matrix(base_T_sensor, "base_T_sensor", cloud)
         integ = self.emap.integrate(cloud.xyz, odom_T_base, base_T_sensor, cloud.stamp_ns)
+        if self.cfg.elevation.footprint_radius > 0:
+            self.emap.integrate_ground(odom_T_base, cloud.stamp_ns)
         if image is None:
             return
         if self.features is None:

@@ -7,6 +7,7 @@ import json
 import shutil
 from pathlib import Path
 
+import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
@@ -111,11 +112,25 @@ def test_stage_selection_and_skips(bag: Path, tmp_path: Path) -> None:
     assert res.skipped["visual"].startswith("topics.image is not set")
     manifest = json.loads((tmp_path / "nocam2" / "manifest.json").read_text())
     assert "feature layers are absent" in manifest["skipped"]["visual"]
-    # contacts on feature layers without the visual stage: refused before any work
-    with pytest.raises(StageError, match=r"contacts\.layers has feat_0, feat_1, feat_2 but "
+    # the default layers without a camera: geometry only, the manifest says why
+    res = extract_bag(bag, load_pipeline("sim", ["topics.image=null"]), tmp_path / "n3", None)
+    assert res.ran == ["traction", "gridmaps", "contacts"]
+    manifest = json.loads((tmp_path / "n3" / "manifest.json").read_text())
+    assert manifest["adjusted"]["contacts.layers"]["value"] == ["geo_trav"]
+    assert manifest["adjusted"]["contacts.layers"]["why"].startswith("topics.image is not set")
+    samples = pq.read_table(tmp_path / "n3" / "samples.parquet")
+    assert [c for c in samples.column_names if c.startswith("phi_")] == [
+        f"phi_{w}_geo_trav" for w in ("fl", "fr", "rl", "rr")]
+    # the same products as asking for geometry only (the same sections handed, the same hashes)
+    geo = json.loads((tmp_path / "nocam2" / "manifest.json").read_text())
+    assert {n: p["pipeline_hash"] for n, p in manifest["products"].items()} == {
+        n: p["pipeline_hash"] for n, p in geo["products"].items()}
+    # contacts on feature layers only without the visual stage: refused before any work
+    with pytest.raises(StageError, match=r"contacts\.layers has feat_0 but "
                        r"topics\.image is not set"):
-        extract_bag(bag, load_pipeline("sim", ["topics.image=null"]), tmp_path / "n3", None)
-    assert not (tmp_path / "n3").exists()
+        extract_bag(bag, load_pipeline("sim", ["topics.image=null", "contacts.layers=[feat_0]"]),
+                    tmp_path / "n4", None)
+    assert not (tmp_path / "n4").exists()
     # asking for visual explicitly without a camera topic is refused, naming the key
     r = runner.invoke(data_app, ["extract", str(bag), "--out", str(tmp_path / "x"), "-q",
                                  "--stages", "visual", "--set", "topics.image=/nope"])

@@ -70,10 +70,19 @@ def test_bag_without_camera(no_camera: Path) -> None:
     assert plan.products == ["traction", "gridmaps", "contacts"]
     assert plan.stages == {"traction", "elevation", "snapshots", "contacts"}
     assert plan.skipped == {"visual": NO_FEATURES}
-    # feature layers without the camera: refused, with the reason it is absent
+    # the default layers (geo_trav + feat_*) without the camera: the contacts read geometry
+    # only, and the plan says why (the manifest records it as "adjusted")
+    plan = _plan(no_camera)
+    assert plan.products == ["traction", "gridmaps", "contacts"]
+    assert plan.config is not None
+    assert plan.config.contacts.layers == ["geo_trav"]
+    assert plan.adjusted == {"contacts.layers": {
+        "value": ["geo_trav"],
+        "why": f"{NO_FEATURES}; the wheel contacts read geo_trav only"}}
+    # feature layers only: nothing geometric to fall back to, refused with the reason
     with pytest.raises(StageError, match=rf"^{re.escape(str(no_camera))}: contacts\.layers has "
-                       rf"feat_0, feat_1, feat_2 but {re.escape(NO_FEATURES)}{FIX}"):
-        _plan(no_camera)
+                       rf"feat_0 but {re.escape(NO_FEATURES)}{FIX}"):
+        _plan(no_camera, sets=["contacts.layers=[feat_0]"])
     # --stages visual asks for the camera: an error naming the key, not a skip
     with pytest.raises(TopicError, match=_missing(no_camera, "topics.image", IMAGE)):
         _plan(no_camera, "visual")
