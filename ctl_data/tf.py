@@ -42,6 +42,8 @@ __all__ = ["TransformBuffer", "quaternion_matrices", "rigid_inverse", "slerp", "
 
 NS = 1_000_000_000
 _ZERO_NORM = 1e-12
+# tf2's message, and ROS 1 tf's older one of the same layout (rosbags names it so)
+MESSAGE_TYPES = (*TF_TYPES, "tf/msg/tfMessage")
 
 
 def slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -98,9 +100,9 @@ def tf_topics(tf_static: str | None, bag_topics: Mapping[str, Any], source: str 
     out: list[str | None] = []
     for topic, key in ((tf_static, "topics.tf_static"), (dynamic, f"{tf_static} without _static")):
         info = bag_topics.get(topic) if topic is not None else None
-        if info is not None and info.msgtype not in TF_TYPES:
+        if info is not None and info.msgtype not in MESSAGE_TYPES:
             raise TopicError(f"{source + ': ' if source else ''}topic {topic} ({key}) has type "
-                             f"{info.msgtype}, expected {', '.join(TF_TYPES)}")
+                             f"{info.msgtype}, expected {', '.join(MESSAGE_TYPES)}")
         out.append(topic if info is not None else None)
     return out[0], out[1]
 
@@ -404,14 +406,14 @@ class TransformBuffer:
         """``ancestor_T_frames[0]`` along ``frames`` (a list from :meth:`path`), static: (4, 4)
         with the same products as before, dynamic: (N, 4, 4)."""
         acc: np.ndarray = np.eye(4)
-        for f in frames:
+        for i, f in enumerate(frames):
             edge = self._edges[f]
             if isinstance(edge, _Static):
                 acc = edge.m @ acc
             else:
                 assert stamps is not None
                 m, _ = edge.at(stamps)
-                acc = m @ acc
+                acc = m if i == 0 else m @ acc  # (the product with the identity is skipped)
         return acc
 
     def lookup(self, target: str, source: str, stamps: int | Iterable[int] | np.ndarray = 0,

@@ -169,3 +169,20 @@ def test_messages_and_the_zero_norm_quaternion() -> None:
     with pytest.raises(MessageError, match=r"topic /tf_static: transform base -> cam at stamp "
                        r"5000000000 ns has a zero-norm"):
         tf.add_message(_tf_msg("base", "cam", 5, (0, 0, 0, 0)), "/tf_static", static=True)
+
+
+def test_tf_topics_beside_tf_static() -> None:
+    from types import SimpleNamespace
+
+    from ctl_data.errors import TopicError
+    from ctl_data.tf import tf_topics
+
+    tf2 = SimpleNamespace(msgtype="tf2_msgs/msg/TFMessage")
+    ros1 = SimpleNamespace(msgtype="tf/msg/tfMessage")
+    assert tf_topics("/tf_static", {"/tf_static": tf2, "/tf": ros1}) == ("/tf_static", "/tf")
+    assert tf_topics("/r1/tf_static", {"/r1/tf": tf2}) == (None, "/r1/tf")
+    assert tf_topics("/tf_static", {}) == (None, None)
+    assert tf_topics(None, {"/tf": tf2}) == (None, None)  # null: no tree at all
+    with pytest.raises(TopicError, match=r"b\.bag: topic /tf \(/tf_static without _static\) has "
+                       r"type std_msgs/msg/String"):
+        tf_topics("/tf_static", {"/tf": SimpleNamespace(msgtype="std_msgs/msg/String")}, "b.bag")

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import heapq
+import logging
 from collections import deque
 from typing import TYPE_CHECKING, Any
 
@@ -40,6 +41,8 @@ if TYPE_CHECKING:
     from tqdm import tqdm
 
     from ctl_data.maps.mapper import GridMapper
+
+log = logging.getLogger(__name__)
 
 # A snapshot at time s is taken once odometry has passed s + SNAPSHOT_LATENCY, so that clouds
 # stamped up to s (which may be logged a little after s) are fused into it.
@@ -121,7 +124,7 @@ class BagPass:
         self.world, self.robot = "", ""  # the odometry's frames (read_static)
         self.odom_origin = f"odometry {topics.odom}"
         self.tf_misses = {"clouds_outside_tf": 0, "images_outside_tf": 0}
-        self.first_tf_miss: str | None = None
+        self.first_miss: dict[str, str] = {}  # the first reason of each kind of miss
         self.counts_world_clouds = 0  # clouds registered in a world frame (odom, map)
         self.camera: dec.CameraModel | None = None
         self._seq = 0
@@ -158,7 +161,14 @@ class BagPass:
                 break
             if self.camera is None:
                 raise StageError(f"{self.bag.path}: no message on {topics.camera_info}")
-            self.tf.path(self.robot, self.camera.frame_id)  # connected, or a TransformError
+            if self.tf_topic is None:  # nothing can connect it later: refuse before the pass
+                self.tf.path(self.robot, self.camera.frame_id)
+        differ = [f"frames.{k} is {mine!r}" for k, mine, got in (
+            ("odom", maps.frames.odom, self.world), ("base", maps.frames.base, self.robot))
+            if mine != got]
+        if differ:
+            log.info("%s: the odometry's frames are %r -> %r (%s: used where a message leaves "
+                     "them empty)", self.bag.path, self.world, self.robot, ", ".join(differ))
 
     def frames_used(self) -> dict[str, Any]:
         """For the manifest: the frames the maps were made in and where the tree came from."""
@@ -166,7 +176,7 @@ class BagPass:
                 "tf": self.tf_topic, "tree": self.tf.describe(),
                 "dropped_tf_samples": dict(self.tf.dropped), **self.tf_misses,
                 "clouds_in_world_frame": self.counts_world_clouds,
-                "first_miss": self.first_tf_miss}
+                "first_miss": self.first_miss}
 
     # -- the main pass ----------------------------------------------------------------------
     def run(self, progress: BagProgress) -> None:
@@ -257,8 +267,7 @@ class BagPass:
 
     def _miss(self, key: str, err: TransformError, what: str) -> None:
         self.tf_misses[key] += 1
-        if self.first_tf_miss is None:
-            self.first_tf_miss = f"{err} ({what})"
+        self.first_miss.setdefault(key, f"{err} ({what})")
 
     def _integrate(self, cloud: dec.Cloud) -> None:
         if cloud.stamp_ns < self.track.first_ns:
@@ -321,10 +330,15 @@ class BagPass:
         return moved
 
     def check(self) -> None:
-        if self.mapper is not None and self.first_tf_miss is not None and \
+        if self.mapper is not None and "clouds_outside_tf" in self.first_miss and \
                 self.mapper.counts["clouds"] == 0:
             raise TransformError(f"none of the {self.counts['clouds']} clouds could be placed "
-                                 f"in the robot frame {self.robot!r}: {self.first_tf_miss}")
+                                 f"in the robot frame {self.robot!r}: "
+                                 f"{self.first_miss['clouds_outside_tf']}")
+        if self.visual and self.counts["images"] == 0 and self.tf_misses["images_outside_tf"]:
+            raise TransformError(f"none of the {self.tf_misses['images_outside_tf']} images "
+                                 f"paired with a cloud could be placed in the robot frame "
+                                 f"{self.robot!r}: {self.first_miss['images_outside_tf']}")
         if self.visual and self.counts["images"] and self.counts["images_failed"] == \
                 self.counts["images"]:
             raise MessageError(f"{self.bag.path}: topic {self.topics.image}: none of the "

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -14,11 +15,14 @@ from mcap.reader import make_reader
 from rosbags.typesys import Stores, get_typestore
 
 from ctl_data.bags import open_bag
-from ctl_data.bags.decode import tf_transforms
+from ctl_data.bags.decode import CameraModel, tf_transforms
 from ctl_data.bags.writer import McapBagWriter
-from ctl_data.config import load_pipeline
+from ctl_data.config import TopicsConfig, load_pipeline
 from ctl_data.errors import TransformError
 from ctl_data.extract import extract_bag
+from ctl_data.extract.bag_pass import BagPass
+from ctl_data.extract.run import ExtractResult
+from ctl_data.frames import transform_matrix
 from ctl_data.sim.messages import MessageFactory
 from tests.conftest import SimBags
 
@@ -29,6 +33,12 @@ STAGES = ["traction", "elevation", "snapshots", "contacts"]
 @pytest.fixture(scope="module")
 def bag(sim_bags: SimBags) -> Path:
     return sim_bags.get("park", 8, seed=1)
+
+
+@pytest.fixture(scope="module")
+def ref(bag: Path, tmp_path_factory: pytest.TempPathFactory) -> ExtractResult:
+    """The bag as simulated (its camera on tf_static), geometry only."""
+    return extract_bag(bag, load_pipeline("sim", GEO), tmp_path_factory.mktemp("ref"), STAGES)
 
 
 def _static(bag: Path) -> tuple[str, str, np.ndarray]:
@@ -71,10 +81,9 @@ def _rewrite(bag: Path, out: Path, start_s: float = 0.0) -> Path:
     return out
 
 
-def test_a_sensor_behind_dynamic_links_maps_as_the_static_tree(bag: Path,
+def test_a_sensor_behind_dynamic_links_maps_as_the_static_tree(bag: Path, ref: ExtractResult,
                                                                tmp_path: Path) -> None:
     cfg = load_pipeline("sim", GEO)
-    ref = extract_bag(bag, cfg, tmp_path / "ref", STAGES)
     res = extract_bag(_rewrite(bag, tmp_path / "dyn" / "park.mcap"), cfg, tmp_path / "dyn_out",
                       STAGES)
     frames = res.manifest["products"]["gridmaps"]["frames"]
@@ -102,7 +111,8 @@ def test_a_tree_that_starts_late_places_what_it_can(bag: Path, tmp_path: Path) -
     assert re_match(r"no transform from frame 'base_link' to 'camera_color_optical_frame': "
                     r"they are not connected \(tf has: camera_color_optical_frame -> \(nothing\)"
                     r"|mount -> camera_color_optical_frame; odom -> base_link\).* \(cloud on "
-                    r"/camera/depth/color/points at stamp \d+ ns\)$", frames["first_miss"])
+                    r"/camera/depth/color/points at stamp \d+ ns\)$",
+                    frames["first_miss"]["clouds_outside_tf"])
     stats = res.manifest["products"]["gridmaps"]["stats"]
     assert stats["clouds"] > 0  # the later clouds were fused
     # a tree that never reaches the clouds: stopped, with the reason
@@ -120,12 +130,32 @@ def re_match(pattern: str, text: str | None) -> bool:
     return text is not None and re.search(pattern, text) is not None
 
 
-def test_manifest_records_the_frames(bag: Path, tmp_path: Path) -> None:
-    res = extract_bag(bag, load_pipeline("sim", GEO), tmp_path / "ex", STAGES)
-    manifest = json.loads((res.out_dir / "manifest.json").read_text())
+def test_manifest_records_the_frames(ref: ExtractResult) -> None:
+    manifest = json.loads((ref.out_dir / "manifest.json").read_text())
     frames = manifest["products"]["gridmaps"]["frames"]
     assert (frames["world"], frames["robot"]) == ("odom", "base_link")
     assert frames["tf_static"] == "/tf_static"
     assert frames["tf"] is None
     assert frames["tree"] == "odom -> base_link, camera_color_optical_frame"
     assert frames["clouds_in_world_frame"] == 0
+
+
+def test_a_camera_is_placed_at_its_image_stamp() -> None:
+    """The mapper places a cloud's points with the robot pose at the cloud's stamp; an image
+    taken 0.1 s later, the robot driving at 1 m/s, sees them from 0.1 m further on."""
+
+    from types import SimpleNamespace
+
+    p = BagPass(cast(Any, SimpleNamespace(path=Path("b.mcap"), topics={})), TopicsConfig(),
+                commands=False)
+    p.robot = "base_link"
+    p.camera = CameraModel("cam", 10, 10, np.eye(3))
+    p.tf.set_static("base_link", "cam", transform_matrix((0.1, 0.0, 0.5), (0, 0, 0, 1)))
+    for i in range(3):
+        p.track.append(i * 100_000_000, (0.1 * i, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0))
+    same = p._camera_at(100_000_000, 100_000_000)
+    later = p._camera_at(200_000_000, 100_000_000)
+    assert same is not None
+    assert later is not None
+    np.testing.assert_allclose(same[:3, 3], [0.1, 0.0, 0.5])
+    np.testing.assert_allclose(later[:3, 3], [0.2, 0.0, 0.5], atol=1e-12)
