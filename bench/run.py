@@ -22,7 +22,7 @@ RESULTS = ROOT / "bench" / "results"
 # Order matters: later benchmarks reuse the bags and datasets the earlier ones leave in
 # bench/_data (see bench/common.py).
 ORDER = ["sim", "init_pipeline", "traction", "elevation", "visual", "dataset", "train",
-         "outputs", "inputs"]
+         "outputs", "tf", "inputs"]
 
 
 def _run(name: str) -> dict[str, Any]:
