@@ -17,10 +17,17 @@ messages leave the frames empty, ``frames.odom`` / ``frames.base`` name them. A 
 at stamp t is fused with ``odom_T_base`` = the odometry at t and ``base_T_sensor`` = the tree's
 ``R_T_F`` at t, whatever F is: a sensor on the robot, R itself, or W (or a frame above it, e.g.
 ``map``) where the cloud is already registered. A camera image is placed at its own stamp.
+
+Time is bounded by the data, not by the span of its stamps: an odometry gap longer than
+``snapshots.max_gap`` stops the snapshot clock (the stretch before it is finished, clouds
+stamped inside the gap are dropped and counted, the clock restarts with the odometry after it),
+and odometry going back by more than that is refused at once (a clock reset, or one wrong
+stamp: a stamp years ahead followed by the real ones).
 """
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import heapq
 import logging
@@ -111,13 +118,16 @@ class BagPass:
         self.pending: list[tuple[int, int, dec.Cloud]] = []  # heap by stamp
         self.images: deque[tuple[int, str, Any]] = deque(maxlen=IMAGE_BUFFER)
         self.period_ns = int(1e9 / maps.snapshots.rate_hz) if maps is not None else 0
+        self.gap_ns = int(round(maps.snapshots.max_gap * 1e9)) if maps is not None else 0
+        self.gaps: list[tuple[int, int]] = []  # (last stamp before, first after) of each gap
         # images through the backbone at visual.rate_hz (small slack for stamp jitter)
         self.image_period_ns = (int(0.9e9 / maps.visual.rate_hz)
                                 if maps is not None and maps.visual is not None else 0)
         self.last_image_ns = -(2**62)
         self.next_snap: int | None = None
         self.counts = {"clouds": 0, "clouds_before_odom": 0, "clouds_after_odom": 0,
-                       "images": 0, "images_failed": 0, "clouds_with_image": 0, "snapshots": 0}
+                       "images": 0, "images_failed": 0, "clouds_with_image": 0, "snapshots": 0,
+                       "odom_gaps": 0, "clouds_in_odom_gap": 0}
         self.tf = TransformBuffer(str(bag.path))
         self.tf_static_topic, self.tf_topic = tf_topics(topics.tf_static, bag.topics,
                                                         str(bag.path))
@@ -224,11 +234,22 @@ class BagPass:
             self.pending.clear()
 
     def _pose(self, ns: int, pose: tuple[float, ...]) -> None:
-        """One odometry pose: the track, the tree's edge world -> robot, then due clouds."""
+        """One odometry pose: the track, the tree's edge world -> robot, then due clouds;
+        across a gap the snapshot clock restarts, a step back beyond it is refused."""
         if sum(v * v for v in pose[3:]) < 1e-12:
             raise MessageError(f"{self.bag.path}: topic {self.topics.odom}: the pose of "
                                f"{self.robot!r} in {self.world!r} at stamp {ns} ns has a "
                                f"zero-norm quaternion")
+        if len(self.track):
+            last = self.track.last_ns
+            if last - ns > self.gap_ns:
+                raise MessageError(
+                    f"{self.bag.path}: topic {self.topics.odom} (topics.odom): time goes "
+                    f"backwards by {(last - ns) / 1e9:.3f} s at stamp {ns} ns (after {last} ns; "
+                    f"more than snapshots.max_gap={self.gap_ns / 1e9:g} s): a clock reset or a "
+                    "wrong stamp; split the bag there or fix the stamp")
+            if ns - last > self.gap_ns:
+                self._end_stretch(ns)
         n = len(self.track)
         self.track.append(ns, pose)
         if len(self.track) == n:  # out of order or repeated: the traction stage counts those
@@ -238,6 +259,23 @@ class BagPass:
         if self.next_snap is None:
             self.next_snap = ns + self.period_ns
         self._drain(self.track.last_ns)
+
+    def _end_stretch(self, resume_ns: int) -> None:
+        """An odometry gap up to ``resume_ns``: finish the snapshots of the stretch before it,
+        drop the clouds stamped inside it, restart the snapshot clock after it."""
+        last = self.track.last_ns
+        self._drain(last + SNAPSHOT_LATENCY_NS, final=True)
+        kept = [c for c in self.pending if c[0] >= resume_ns]
+        self.counts["clouds_in_odom_gap"] += len(self.pending) - len(kept)
+        heapq.heapify(kept)
+        self.pending = kept
+        self.gaps.append((last, resume_ns))
+        self.counts["odom_gaps"] += 1
+        self.next_snap = None
+
+    def _in_gap(self, ns: int) -> bool:
+        i = bisect.bisect_right(self.gaps, (ns, 2**63)) - 1
+        return i >= 0 and self.gaps[i][0] < ns < self.gaps[i][1]
 
     def _tf_ready(self, cloud: dec.Cloud, now: int) -> bool:
         """The tree reaches the cloud's frame at its stamp, or the odometry is TF_WAIT_NS past
@@ -259,7 +297,10 @@ class BagPass:
                 self._integrate(heapq.heappop(self.pending)[2])
             elif s + SNAPSHOT_LATENCY_NS <= now and (not final or s <= self.track.last_ns):
                 assert self.mapper is not None
-                self.mapper.snapshot(s, self.track.at(s))
+                try:
+                    self.mapper.snapshot(s, self.track.at(s))
+                except StageError as err:  # the mapper's messages do not know the bag
+                    raise StageError(f"{self.bag.path}: {err}") from err
                 self.counts["snapshots"] += 1
                 self.next_snap = s + self.period_ns
             else:
@@ -272,6 +313,9 @@ class BagPass:
     def _integrate(self, cloud: dec.Cloud) -> None:
         if cloud.stamp_ns < self.track.first_ns:
             self.counts["clouds_before_odom"] += 1
+            return
+        if self.gaps and self._in_gap(cloud.stamp_ns):  # no pose there to put it at
+            self.counts["clouds_in_odom_gap"] += 1
             return
         assert self.maps is not None
         assert self.mapper is not None
@@ -305,11 +349,14 @@ class BagPass:
                     self.last_image_ns = cloud.stamp_ns
                 except MessageError:
                     self.counts["images_failed"] += 1
-        self.mapper.add_cloud(
-            cloud, odom_T_base, base_T_sensor,
-            image=image, camera=self.camera if image is not None else None,
-            base_T_camera=base_T_camera if image is not None else None,
-        )
+        try:
+            self.mapper.add_cloud(
+                cloud, odom_T_base, base_T_sensor,
+                image=image, camera=self.camera if image is not None else None,
+                base_T_camera=base_T_camera if image is not None else None,
+            )
+        except (MessageError, StageError) as err:  # the mapper's messages do not know the bag
+            raise type(err)(f"{self.bag.path}: topic {self.topics.cloud}: {err}") from err
 
     def _camera_at(self, image_ns: int, cloud_ns: int) -> np.ndarray | None:
         """The camera at the image's stamp, in the robot frame at the cloud's stamp (the mapper
