@@ -381,6 +381,11 @@ def continual(
                      "stage-I-NAME on new data."),
     ] = None,
     workers: Annotated[int, typer.Option("--workers", min=1, help="Parallel processes.")] = 1,
+    seed_mode: Annotated[
+        str,
+        typer.Option("--seed-mode", help="vectorised: a method's seeds train together in one "
+                     "batched model (default); per-seed: one job per seed. Same numbers."),
+    ] = "vectorised",
     set_: TrainSetOpt = None,
 ) -> None:
     """Train T (and R) stage by stage over --seq for each method and seed; write checkpoints,
@@ -393,7 +398,7 @@ def continual(
     req = RunRequest(data_dir=data, seq=parse_seq(seq),
                      methods=parse_methods(method) if method else None,
                      seeds=list(range(seeds)), cfg=cfg, out=out, run_id=run_id, resume=resume,
-                     from_ckpt=from_, workers=workers)
+                     from_ckpt=from_, workers=workers, seed_mode=seed_mode)
     run_continual(req)
 
 

@@ -13,6 +13,7 @@ import json
 import logging
 import re
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
@@ -26,8 +27,6 @@ from ctl_data.datasets import Dataset, open_dataset
 from ctl_data.errors import CheckpointError, ConfigError
 from ctl_data.train.checkpoints import (
     StageCheckpoint,
-    build_ensemble,
-    build_recall,
     lineage,
     load_stage,
     save_stage,
@@ -42,9 +41,11 @@ from ctl_data.train.data import (
     train_columns,
     velocity_limits,
 )
-from ctl_data.train.ensemble import Normaliser
+from ctl_data.train.ensemble import Normaliser, VectorEnsemble, stack_ensembles
 from ctl_data.train.methods import (
+    FitResult,
     Previous,
+    SeedStreams,
     StageTensors,
     memory_bytes,
     sampler_for,
@@ -53,7 +54,7 @@ from ctl_data.train.methods import (
     update_memory,
 )
 from ctl_data.train.metrics import forgetting, nll_matrix, test_nll
-from ctl_data.train.recall import RecallCVAE, VelocitySampler, recall_quality
+from ctl_data.train.recall import RecallCVAE, RecallStack, VelocitySampler, recall_quality
 from ctl_data.train.registry import Method, method_named
 
 log = logging.getLogger(__name__)
@@ -82,6 +83,10 @@ def parse_seq(text: str) -> list[str]:
     return out
 
 
+#: How the seeds of a method run: together in one vectorised model, or one job each.
+SEED_MODES = ("vectorised", "per-seed")
+
+
 @dataclass
 class RunRequest:
     data_dir: Path
@@ -94,6 +99,9 @@ class RunRequest:
     resume: bool = False
     from_ckpt: Path | None = None
     workers: int = 1
+    #: ``vectorised``: one job per method trains all its seeds together (seeds as a batch
+    #: dimension); ``per-seed``: one job per (method, seed). Same numbers either way.
+    seed_mode: str = "vectorised"
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -147,11 +155,12 @@ RunPlan = TypedDict("RunPlan", {
 
 @dataclass(frozen=True)
 class Job:
-    """One (method, seed) lineage of a run: what a worker process is sent."""
+    """The (method, seed) lineages of one method that train together (all the run's seeds, or
+    one with ``--seed-mode per-seed``): what a worker process is sent."""
 
     run_dir: Path
     method: Method
-    seed: int
+    seeds: tuple[int, ...]
     plan: RunPlan
 
 
@@ -208,10 +217,15 @@ def run_continual(req: RunRequest) -> Path:
         raise ConfigError(f"{run_dir}: nothing to resume (no config.json)")
     run_dir.mkdir(parents=True, exist_ok=True)
     write_run_json(cfg_path, {"run_id": run_id, **plan})
-    jobs = [Job(run_dir, method_named(m), s, plan)
-            for m in plan["methods"] for s in plan["seeds"]]
+    if req.seed_mode not in SEED_MODES:
+        raise ConfigError(f"--seed-mode {req.seed_mode!r}: expected one of "
+                          f"{', '.join(SEED_MODES)}")
+    groups = [tuple(plan["seeds"])] if req.seed_mode == "vectorised" else \
+        [(s,) for s in plan["seeds"]]
+    jobs = [Job(run_dir, method_named(m), g, plan) for m in plan["methods"] for g in groups]
     log.info(f"run {run_dir}: {len(jobs)} job(s) ({', '.join(plan['methods'])} x seeds "
-             f"{plan['seeds']}) over {', '.join(req.seq)}, budget {req.cfg.budget}")
+             f"{plan['seeds']}, {req.seed_mode}) over {', '.join(req.seq)}, budget "
+             f"{req.cfg.budget}")
     log.debug("config: %s", cfg_path)
     t0 = time.perf_counter()
     if req.workers > 1 and len(jobs) > 1:
@@ -241,44 +255,57 @@ def _latest_or_new(out: Path, resume: bool) -> str:
     return time.strftime("%Y%m%d-%H%M%S")
 
 
-# ---------------------------------------------------------------- one (method, seed) lineage
+# ---------------------------------------------------------------- the lineages of one job
 
 def run_job(job: Job) -> None:
+    """Train the job's (method, seed) lineages stage by stage, all its seeds together (seeds as
+    a batch dimension); a stage finished earlier for a seed is kept and only the others train."""
     plan = job.plan
     cfg = train_config_from_dict(plan["train"])
     torch.set_num_threads(cfg.threads)
     data_dir, run_dir = Path(plan["data"]), job.run_dir
     card = open_dataset(data_dir)
-    method, seed = job.method, job.seed
-    prev = load_stage(plan["from"]) if plan["from"] else None
+    method = job.method
+    start = load_stage(plan["from"]) if plan["from"] else None
+    prevs: dict[int, StageCheckpoint | None] = {s: start for s in job.seeds}
     envs = list(plan["prior_envs"])
     cache: dict[str, Split] = {}
     for offset, env in enumerate(plan["seq"]):
         index = plan["start_index"] + offset
         envs.append(env)
-        folder = stage_dir(run_dir, method.name, seed, index, env)
-        tag = f"[{method.name} seed {seed}] stage {index} {env}"
-        if (folder / "meta.json").exists():
-            log.info(f"{tag}: finished earlier, kept")
-        else:
-            train_stage(folder, index, env, envs, data_dir, card, cfg, method, seed, prev,
-                        cache, tag)
-        prev = load_stage(folder)
+        folders = {s: stage_dir(run_dir, method.name, s, index, env) for s in job.seeds}
+        tag = f"[{method.name} seed{'s' if len(job.seeds) > 1 else ''} " \
+              f"{_seed_list(list(job.seeds))}] stage {index} {env}"
+        todo = [s for s in job.seeds if not (folders[s] / "meta.json").exists()]
+        if len(todo) < len(job.seeds):
+            done = [s for s in job.seeds if s not in todo]
+            log.info(f"{tag}: seed(s) {_seed_list(done)} finished earlier, kept")
+        if todo:
+            train_stage({s: folders[s] for s in todo}, index, env, envs, data_dir, card, cfg,
+                        method, {s: prevs[s] for s in todo}, cache, tag)
+        prevs = {s: load_stage(folders[s]) for s in job.seeds}
 
 
-def _seed(seed: int, index: int) -> None:
-    torch.manual_seed(seed * 100_003 + index)
+def _seed_list(seeds: list[int]) -> str:
+    return ",".join(str(s) for s in seeds)
 
 
-def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: Path, card: Dataset,
-                cfg: TrainConfig, method: str | Method, seed: int, prev: StageCheckpoint | None,
-                cache: dict[str, Split], tag: str) -> dict[str, Any]:
-    """Train T^i (and R^i) of one stage, evaluate on every test split seen, write the checkpoint.
+def train_stage(folders: dict[int, Path], index: int, env: str, envs: list[str], data_dir: Path,
+                card: Dataset, cfg: TrainConfig, method: str | Method,
+                prevs: dict[int, StageCheckpoint | None], cache: dict[str, Split], tag: str
+                ) -> dict[int, dict[str, Any]]:
+    """Train T^i (and R^i) of one stage for every seed of ``folders`` together, evaluate each on
+    every test split seen, and write one checkpoint per seed; the metas by seed.
 
-    ``tag`` starts the stage's log lines, e.g. ``[ewc seed 0] stage 1 d2``."""
+    ``prevs`` holds each seed's stage i-1 (None at stage 1). ``tag`` starts the stage's log
+    lines, e.g. ``[proposed seeds 0,1] stage 1 d2``."""
     spec = method_named(method)
     t0 = time.perf_counter()
-    _seed(seed, index)
+    seeds = list(folders)
+    if list(prevs) != seeds:
+        raise ConfigError(f"{tag}: previous stages given for seeds {list(prevs)}, "
+                          f"training seeds {seeds}")
+    streams = SeedStreams(tuple(seeds), index)
     cols = train_columns(card, cfg.v_columns)
 
     def split_of(e: str, name: str) -> Split:
@@ -286,34 +313,87 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
 
     train, val = split_of(env, "train"), split_of(env, "val")
     p = train.phi.shape[1]
-    if prev is None:
+    first = prevs[seeds[0]]
+    if first is None:
+        if any(v is not None for v in prevs.values()):
+            raise ConfigError(f"{tag}: seeds mix a first stage with continued ones")
         norm = Normaliser.fit(train.x, train.y)
         limits = velocity_limits(card, train.v, cfg.v_columns)
     else:
-        norm, limits = prev.norm, prev.meta["velocity_limits"]
+        # the same data for every seed: the stage-1 constants and limits are the same for all
+        norm, limits = first.norm, first.meta["velocity_limits"]
     data = StageTensors(norm.x(train.x), norm.y(train.y), norm.x(val.x), norm.y(val.y), p)
-    ens = build_ensemble(cfg, train.x.shape[1], train.y.shape[1])
+    old = [prevs[s] for s in seeds]
     previous = Previous()
-    if prev is not None:
-        ens.load_state_dict(prev.ensemble.state_dict())
-        teacher = prev.ensemble.eval().requires_grad_(False)
-        rec_prev = prev.recall.eval().requires_grad_(False) if prev.recall is not None else None
-        previous = Previous(teacher, rec_prev, prev.memory)
+    if first is None:
+        ens = stack_ensembles([_new_ensemble(cfg, train.x.shape[1], train.y.shape[1],
+                                             streams.generator(s, "init_t")) for s in seeds])
+    else:
+        ens = stack_ensembles([o.ensemble for o in old if o is not None])
+        teacher = stack_ensembles([o.ensemble for o in old if o is not None]).eval()
+        rec_models = [o.recall for o in old if o is not None and o.recall is not None]
+        rec_prev = RecallStack.from_models(rec_models).eval().requires_grad_(False) \
+            if len(rec_models) == len(seeds) else None
+        previous = Previous(teacher.requires_grad_(False), rec_prev,
+                            [o.memory for o in old if o is not None])
     sampler = sampler_for(cfg, limits, cols["v_columns"], torch.from_numpy(norm.x_mean[p:]),
                           torch.from_numpy(norm.x_std[p:]))
-    t_res = train_traversability(ens, data, cfg, spec, previous, sampler)
-    rec, r_res, samples = None, None, None
+    t_res = train_traversability(ens, data, cfg, spec, previous, sampler,
+                                 streams.generators("train_t"))
+    rec: RecallStack | None = None
+    r_res: list[FitResult | None] = [None] * len(seeds)
     if spec.uses_recall:
-        rec = build_recall(cfg, p, train.v.shape[1])
         if previous.recall is not None:
-            rec.load_state_dict(previous.recall.state_dict())
-        r_res = train_recall(rec, data, cfg, spec, previous, sampler)
-        samples = _recall_samples(rec, sampler, data, norm, cfg)
-        quality = _recall_quality(rec, sampler, norm, p, seed, index, env,
-                                  {e: val if e == env else split_of(e, "val")
-                                   for e in dict.fromkeys(envs) if e in card.envs})
-        r_res.extra.update(quality)
-    memory = update_memory(spec, previous.memory, data, cfg)
+            rec = RecallStack.from_models([previous.recall.model(k) for k in range(len(seeds))])
+        else:
+            r = cfg.recall
+            rec = RecallStack(len(seeds), p, train.v.shape[1], r.hidden, r.latent,
+                              r.negative_slope, streams.generators("init_r"))
+        r_res = list(train_recall(rec, data, cfg, spec, previous, sampler,
+                                  streams.generators("train_r")))
+    seconds = (time.perf_counter() - t0) / len(seeds)
+    metas = {}
+    for k, seed in enumerate(seeds):
+        t1 = time.perf_counter()
+        ens_k = ens.slice(k * cfg.ensemble.members, cfg.ensemble.members)
+        rec_k = rec.model(k) if rec is not None else None
+        samples = None
+        if rec_k is not None:
+            samples = _recall_samples(rec_k, sampler, data, norm, cfg,
+                                      streams.generator(seed, "samples"))
+            quality = _recall_quality(rec_k, sampler, norm, p, streams.generator(seed, "quality"),
+                                      env, {e: val if e == env else split_of(e, "val")
+                                            for e in dict.fromkeys(envs) if e in card.envs})
+            res = r_res[k]
+            assert res is not None
+            res.extra.update(quality)
+        memory = update_memory(spec, previous.memory[k] if previous.memory else {}, data, cfg,
+                               streams.generator(seed, "memory"))
+        prev = prevs[seed]
+        metas[seed] = _finish_stage(folders[seed], index, env, envs, data_dir, card, cfg, spec,
+                                    seed, prev, cache, split_of, cols, norm, limits, train, val,
+                                    ens_k, rec_k, memory, samples, t_res[k], r_res[k],
+                                    seconds + time.perf_counter() - t1,
+                                    f"[{spec.name} seed {seed}] stage {index} {env}")
+    return metas
+
+
+def _new_ensemble(cfg: TrainConfig, in_dim: int, out_dim: int,
+                  generator: torch.Generator) -> VectorEnsemble:
+    e = cfg.ensemble
+    return VectorEnsemble(in_dim, out_dim, e.hidden, e.members, e.negative_slope, e.min_variance,
+                          generator)
+
+
+def _finish_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: Path,
+                  card: Dataset, cfg: TrainConfig, spec: Method, seed: int,
+                  prev: StageCheckpoint | None, cache: dict[str, Split],
+                  split_of: Callable[[str, str], Split], cols: dict[str, list[str]],
+                  norm: Normaliser, limits: dict[str, Any], train: Split, val: Split,
+                  ens: VectorEnsemble, rec: RecallCVAE | None, memory: dict[str, torch.Tensor],
+                  samples: torch.Tensor | None, t_res: FitResult, r_res: FitResult | None,
+                  seconds: float, tag: str) -> dict[str, Any]:
+    """One seed's evaluation on every test split seen, its meta and checkpoint."""
     nll: dict[str, float | None] = {}
     for k_env in dict.fromkeys(envs):
         if k_env not in card.envs:
@@ -338,7 +418,7 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
             "train_losses": r_res.train_losses, "val_losses": r_res.val_losses,
             "epochs": r_res.epochs, "best_val_reconstruction": r_res.best_val, **r_res.extra},
         "memory_bytes": memory_bytes(ens, rec, memory),
-        "test_nll": nll, "seconds": round(time.perf_counter() - t0, 3),
+        "test_nll": nll, "seconds": round(seconds, 3),
     }
     save_stage(folder, meta, ens, rec, memory, samples)
     r_txt = "" if r_res is None else (f" | R {r_res.epochs} ep val {r_res.best_val:.3f} "
@@ -356,14 +436,30 @@ def train_stage(folder: Path, index: int, env: str, envs: list[str], data_dir: P
     return meta
 
 
+def _curve(values: list[float]) -> str:
+    return " ".join(f"{v:.3f}" for v in values)
+
+
+@torch.no_grad()
+def _recall_samples(rec: RecallCVAE, sampler: VelocitySampler, data: StageTensors,
+                    norm: Normaliser, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor:
+    n = cfg.recall.samples_saved
+    if n == 0:
+        return torch.empty(0)
+    rows = torch.randint(len(data.train_x), (max(1, n // cfg.recall.num_recall),), generator=gen)
+    v = sampler.sample(n, data.train_x[rows, data.phi_dim:], gen)[:n]
+    phi = rec.decode(v, torch.randn(len(v), rec.latent, generator=gen))
+    p = data.phi_dim
+    return phi * torch.from_numpy(norm.x_std[:p]) + torch.from_numpy(norm.x_mean[:p])
+
+
 @torch.no_grad()
 def _recall_quality(rec: RecallCVAE, sampler: VelocitySampler, norm: Normaliser, p: int,
-                    seed: int, index: int, env: str, vals: dict[str, Split]) -> dict[str, Any]:
+                    gen: torch.Generator, env: str, vals: dict[str, Split]) -> dict[str, Any]:
     """R^i's held-out quality on the val split of every environment seen (z-scored in stage 1's
     units; :func:`ctl_data.train.recall.recall_quality`), the current one's at the top level,
     and ``spread_sampler``: recalled phi std with v^r from the recall sampler over the current
     environment's real phi std. Own generator: the training draws do not depend on it."""
-    gen = torch.Generator().manual_seed(seed * 100_003 + index)
     per_env = {}
     for e, s in vals.items():
         x = norm.x(s.x)
@@ -374,23 +470,6 @@ def _recall_quality(rec: RecallCVAE, sampler: VelocitySampler, norm: Normaliser,
     fake = rec.decode(v_r, torch.randn(len(v_r), rec.latent, generator=gen))
     spread_sampler = float((fake.std(0) / x[:, :p].std(0).clamp_min(1e-8)).mean())
     return {"heldout": current, "spread_sampler": spread_sampler, "heldout_per_env": per_env}
-
-
-def _curve(values: list[float]) -> str:
-    return " ".join(f"{v:.3f}" for v in values)
-
-
-@torch.no_grad()
-def _recall_samples(rec: RecallCVAE, sampler: VelocitySampler, data: StageTensors,
-                    norm: Normaliser, cfg: TrainConfig) -> torch.Tensor:
-    n = cfg.recall.samples_saved
-    if n == 0:
-        return torch.empty(0)
-    rows = torch.randint(len(data.train_x), (max(1, n // cfg.recall.num_recall),))
-    v = sampler.sample(n, data.train_x[rows, data.phi_dim:])[:n]
-    phi = rec.decode(v, torch.randn(len(v), rec.latent))
-    p = data.phi_dim
-    return phi * torch.from_numpy(norm.x_std[:p]) + torch.from_numpy(norm.x_mean[:p])
 
 
 # ---------------------------------------------------------------- metrics over the run

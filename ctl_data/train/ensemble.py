@@ -7,6 +7,10 @@ optimisers (same maths as :class:`LoopEnsemble`, the reference used by the bench
 Members differ by their initialisation (independent draws per member) and by their batch order
 (one permutation per member, :func:`member_batches`).
 
+Seeds are a batch dimension too: S seeds x M members are one VectorEnsemble of S*M members, seed
+major (:func:`stack_ensembles`, :meth:`VectorEnsemble.slice`), each seed drawing its init and
+batch order from its own ``torch.Generator``; :func:`seed_moments` takes moments per seed.
+
 All tensors are in z-scored units (constants fixed at stage 1, :class:`Normaliser`).
 """
 
@@ -14,7 +18,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +33,8 @@ class VectorEnsemble(nn.Module):
     """M MLPs ``[in] -> hidden... -> (mu, s2)`` with batched weights ``(M, fan_in, fan_out)``."""
 
     def __init__(self, in_dim: int, out_dim: int, hidden: list[int], members: int = 5,
-                 negative_slope: float = 0.01, min_variance: float = 1e-5) -> None:
+                 negative_slope: float = 0.01, min_variance: float = 1e-5,
+                 generator: torch.Generator | None = None) -> None:
         super().__init__()
         self.in_dim, self.out_dim, self.members = in_dim, out_dim, members
         self.hidden = list(hidden)
@@ -38,11 +43,11 @@ class VectorEnsemble(nn.Module):
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for a, b in itertools.pairwise(dims):
-            w, bias = _member_init(members, a, b)
+            w, bias = _member_init(members, a, b, generator)
             self.weights.append(w)
             self.biases.append(bias)
-        self.w_mu, self.b_mu = _member_init(members, dims[-1], out_dim)
-        self.w_var, self.b_var = _member_init(members, dims[-1], out_dim)
+        self.w_mu, self.b_mu = _member_init(members, dims[-1], out_dim, generator)
+        self.w_var, self.b_var = _member_init(members, dims[-1], out_dim, generator)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``x`` (B, D) shared by all members, or (M, B, D) one batch per member.
@@ -73,12 +78,36 @@ class VectorEnsemble(nn.Module):
     def n_bytes(self) -> int:
         return sum(p.numel() * p.element_size() for p in self.parameters())
 
+    def slice(self, start: int, count: int) -> VectorEnsemble:
+        """Members ``start .. start + count - 1`` as an ensemble of their own (weights copied):
+        one seed's M members of a seed-major stack."""
+        out = VectorEnsemble(self.in_dim, self.out_dim, self.hidden, count, self.negative_slope,
+                             self.min_variance)
+        with torch.no_grad():
+            for mine, theirs in zip(out.parameters(), self.parameters(), strict=True):
+                mine.copy_(theirs[start:start + count])
+        return out
 
-def _member_init(members: int, fan_in: int, fan_out: int) -> tuple[nn.Parameter, nn.Parameter]:
+
+def stack_ensembles(models: Sequence[VectorEnsemble]) -> VectorEnsemble:
+    """One ensemble of all the members of ``models``, in order (seed major): the weights of each
+    are copied into rows of the stack, so its member ``s * M + m`` is member m of models[s]."""
+    first = models[0]
+    out = VectorEnsemble(first.in_dim, first.out_dim, first.hidden,
+                         sum(m.members for m in models), first.negative_slope, first.min_variance)
+    with torch.no_grad():
+        for mine, *theirs in zip(out.parameters(), *(m.parameters() for m in models),
+                                 strict=True):
+            mine.copy_(torch.cat([t.detach() for t in theirs]))
+    return out
+
+
+def _member_init(members: int, fan_in: int, fan_out: int,
+                 generator: torch.Generator | None = None) -> tuple[nn.Parameter, nn.Parameter]:
     """nn.Linear's default init, drawn independently for every member."""
     bound = 1.0 / math.sqrt(fan_in)
-    w = torch.empty(members, fan_in, fan_out).uniform_(-bound, bound)
-    b = torch.empty(members, 1, fan_out).uniform_(-bound, bound)
+    w = torch.empty(members, fan_in, fan_out).uniform_(-bound, bound, generator=generator)
+    b = torch.empty(members, 1, fan_out).uniform_(-bound, bound, generator=generator)
     return nn.Parameter(w), nn.Parameter(b)
 
 
@@ -164,6 +193,26 @@ def ensemble_moments(mu_m: Tensor, s2_m: Tensor) -> Moments:
     return Moments(mu=mu, s2_ale=s2_m.mean(0), s2_epi=((mu_m - mu) ** 2).mean(0))
 
 
+def seed_moments(mu_m: Tensor, s2_m: Tensor, seeds: int) -> Moments:
+    """Moments per seed of a seed-major stack: (S*M, B, O) -> mu, s2_ale, s2_epi of (S, B, O),
+    each seed over its own M members (as :func:`ensemble_moments`)."""
+    sm, b, o = mu_m.shape
+    mu_g, s2_g = mu_m.reshape(seeds, sm // seeds, b, o), s2_m.reshape(seeds, sm // seeds, b, o)
+    mu = mu_g.mean(1)
+    return Moments(mu=mu, s2_ale=s2_g.mean(1), s2_epi=((mu_g - mu.unsqueeze(1)) ** 2).mean(1))
+
+
+@torch.no_grad()
+def predict_seeds(model: VectorEnsemble, x: Tensor, seeds: int, chunk: int = 65536) -> Moments:
+    """Per-seed ensemble moments (S, N, O) of a seed-major stack over shared inputs ``x``."""
+    parts = []
+    for i in range(0, len(x), chunk):
+        mu_m, s2_m = model(x[i:i + chunk])
+        parts.append(seed_moments(mu_m, s2_m, seeds))
+    return Moments(torch.cat([p.mu for p in parts], 1), torch.cat([p.s2_ale for p in parts], 1),
+                   torch.cat([p.s2_epi for p in parts], 1))
+
+
 def ensemble_nll(mom: Moments, y: Tensor) -> Tensor:
     """Ensemble NLL, s2 = s2_ale + s2_epi, mean over samples and outputs (method.md section 7)."""
     return gaussian_nll(mom.mu, mom.s2, y)
@@ -181,9 +230,15 @@ def predict(model: VectorEnsemble, x: Tensor, chunk: int = 65536) -> Moments:
 
 
 def member_batches(n: int, members: int, batch_size: int,
-                   generator: torch.Generator | None = None) -> Iterator[Tensor]:
-    """Index batches (M, b): each member its own permutation of range(n) per epoch."""
-    perms = torch.stack([torch.randperm(n, generator=generator) for _ in range(members)])
+                   generator: torch.Generator | Sequence[torch.Generator | None] | None = None
+                   ) -> Iterator[Tensor]:
+    """Index batches (M, b): each member its own permutation of range(n) per epoch.
+
+    With a list of generators (one per seed), (S*M, b), seed major: seed s's M permutations
+    are drawn from its own generator, so they do not depend on the other seeds."""
+    gens = list(generator) if isinstance(generator, Sequence) else [generator]
+    perms = torch.cat([torch.stack([torch.randperm(n, generator=g) for _ in range(members)])
+                       for g in gens])
     for s in range(0, n, batch_size):
         yield perms[:, s:s + batch_size]
 

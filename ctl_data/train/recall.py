@@ -6,6 +6,12 @@ limits, the paper; or the current batch's v repeated ``num_recall`` times, the r
 z ~ N(0, I), decode phi^r, and label with the previous ensemble T^{i-1}: per member
 xi^r_m ~ N(mu_m, s2_m). Everything is in the z-scored units of stage 1.
 
+Training runs on :class:`RecallStack`, S CVAEs (one per seed) with batched weights, each seed
+drawing its noise from its own generator; a checkpoint stores one seed's :class:`RecallCVAE`
+(plain ``nn.Linear`` layers). A batch may carry per-sample weights 0/1 (recalls the filter
+removed are weighted 0), so seeds that keep different numbers of recalls stay one tensor; the
+losses below are then over the kept samples only, B their count.
+
 Losses (``recall.loss``), all with KL(q || N(0, I)) summed over z and averaged over the batch:
 
 - ``infovae`` (this project's variant): squared error summed over phi's features, mean over the
@@ -22,13 +28,14 @@ Losses (``recall.loss``), all with KL(q || N(0, I)) summed over z and averaged o
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
 from ctl_data.train.config import RecallConfig
-from ctl_data.train.ensemble import Moments, VectorEnsemble, ensemble_moments
+from ctl_data.train.ensemble import Moments, VectorEnsemble, _member_init, seed_moments
 
 
 def _mlp(dims: list[int], slope: float) -> nn.Sequential:
@@ -41,12 +48,15 @@ def _mlp(dims: list[int], slope: float) -> nn.Sequential:
 
 
 class RecallCVAE(nn.Module):
-    """CVAE with encoder [phi, v] -> hidden -> (mu_z, logvar_z), decoder [v, z] -> hidden -> phi."""
+    """CVAE with encoder [phi, v] -> hidden -> (mu_z, logvar_z), decoder [v, z] -> hidden -> phi.
+
+    One seed's model as a checkpoint stores it; trained inside a :class:`RecallStack`."""
 
     def __init__(self, phi_dim: int, v_dim: int, hidden: list[int], latent: int = 6,
                  negative_slope: float = 0.01) -> None:
         super().__init__()
         self.phi_dim, self.v_dim, self.latent = phi_dim, v_dim, latent
+        self.hidden, self.negative_slope = list(hidden), negative_slope
         self.encoder = _mlp([phi_dim + v_dim, *hidden, 2 * latent], negative_slope)
         self.decoder = _mlp([v_dim + latent, *hidden, phi_dim], negative_slope)
 
@@ -57,62 +67,160 @@ class RecallCVAE(nn.Module):
     def decode(self, v: Tensor, z: Tensor) -> Tensor:
         return self.decoder(torch.cat([v, z], -1))
 
-    def forward(self, phi: Tensor, v: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        mu, logvar = self.encode(phi, v)
-        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
-        return self.decode(v, z), z, mu, logvar
-
     def n_bytes(self) -> int:
         return sum(p.numel() * p.element_size() for p in self.parameters())
 
 
-def rbf_mmd_sum(a: Tensor, b: Tensor, bandwidth: float) -> Tensor:
-    """sum k(a,a) + sum k(b,b) - 2 sum k(a,b) with k = exp(-|x-y|^2 / bandwidth), off-diagonal
-    terms only in the two self sums."""
-    def k(x: Tensor, y: Tensor) -> Tensor:  # |x-y|^2 by one matmul: cheaper than cdist
-        d2 = (x * x).sum(-1, keepdim=True) + (y * y).sum(-1) - 2.0 * x @ y.T
-        return torch.exp(-d2.clamp_min(0.0) / bandwidth)
-    kaa, kbb = k(a, a), k(b, b)
-    off = kaa.sum() - kaa.diagonal().sum() + kbb.sum() - kbb.diagonal().sum()
-    return off - 2.0 * k(a, b).sum() * (len(a) - 1) / len(a)
+def _linears(seq: nn.Sequential) -> list[nn.Linear]:
+    return [m for m in seq if isinstance(m, nn.Linear)]
 
 
-def rbf_mmd_means(a: Tensor, b: Tensor, bandwidth: float) -> Tensor:
-    """mean k(a,a) + mean k(b,b) - 2 mean k(a,b), k = exp(-mean over dims (x-y)^2 / bandwidth),
-    diagonals included (the released code's ``compute_mmd``)."""
-    def k(x: Tensor, y: Tensor) -> Tensor:
-        return torch.exp(-((x.unsqueeze(-2) - y.unsqueeze(-3)) ** 2).mean(-1) / bandwidth)
-    return k(a, a).mean((-2, -1)) + k(b, b).mean((-2, -1)) - 2.0 * k(a, b).mean((-2, -1))
+class RecallStack(nn.Module):
+    """S recall CVAEs with batched weights ``(S, fan_in, fan_out)``; inputs ``(S, N, D)``."""
+
+    def __init__(self, seeds: int, phi_dim: int, v_dim: int, hidden: list[int], latent: int = 6,
+                 negative_slope: float = 0.01,
+                 generators: Sequence[torch.Generator | None] | None = None) -> None:
+        super().__init__()
+        self.seeds, self.phi_dim, self.v_dim, self.latent = seeds, phi_dim, v_dim, latent
+        self.hidden, self.negative_slope = list(hidden), negative_slope
+        gens: list[torch.Generator | None] = list(generators) if generators is not None \
+            else [None] * seeds
+        self.enc_w, self.enc_b = self._layers([phi_dim + v_dim, *hidden, 2 * latent], gens)
+        self.dec_w, self.dec_b = self._layers([v_dim + latent, *hidden, phi_dim], gens)
+
+    @staticmethod
+    def _layers(dims: list[int], gens: list[torch.Generator | None]
+                ) -> tuple[nn.ParameterList, nn.ParameterList]:
+        ws, bs = nn.ParameterList(), nn.ParameterList()
+        for a, b in itertools.pairwise(dims):
+            # nn.Linear's default init, each seed from its own generator
+            drawn = [_member_init(1, a, b, g) for g in gens]
+            ws.append(nn.Parameter(torch.cat([w.data for w, _ in drawn])))
+            bs.append(nn.Parameter(torch.cat([bias.data for _, bias in drawn])))
+        return ws, bs
+
+    def _run(self, ws: nn.ParameterList, bs: nn.ParameterList, h: Tensor) -> Tensor:
+        last = len(ws) - 1
+        for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = torch.nn.functional.leaky_relu(h, self.negative_slope)
+        return h
+
+    def encode(self, phi: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+        mu, logvar = self._run(self.enc_w, self.enc_b, torch.cat([phi, v], -1)).chunk(2, -1)
+        return mu, logvar.clamp(-12.0, 8.0)
+
+    def decode(self, v: Tensor, z: Tensor) -> Tensor:
+        return self._run(self.dec_w, self.dec_b, torch.cat([v, z], -1))
+
+    @classmethod
+    def from_models(cls, models: Sequence[RecallCVAE]) -> RecallStack:
+        """Stack one seed's model per row (weights copied)."""
+        f = models[0]
+        out = cls(len(models), f.phi_dim, f.v_dim, f.hidden, f.latent, f.negative_slope)
+        with torch.no_grad():
+            for ws, bs, name in ((out.enc_w, out.enc_b, "encoder"),
+                                 (out.dec_w, out.dec_b, "decoder")):
+                per = [_linears(getattr(m, name)) for m in models]
+                for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+                    w.copy_(torch.stack([lin[i].weight.T for lin in per]))
+                    b.copy_(torch.stack([lin[i].bias[None] for lin in per]))
+        return out
+
+    def model(self, s: int) -> RecallCVAE:
+        """Seed ``s``'s CVAE as a stand-alone module (weights copied)."""
+        out = RecallCVAE(self.phi_dim, self.v_dim, self.hidden, self.latent, self.negative_slope)
+        with torch.no_grad():
+            for ws, bs, name in ((self.enc_w, self.enc_b, "encoder"),
+                                 (self.dec_w, self.dec_b, "decoder")):
+                for lin, w, b in zip(_linears(getattr(out, name)), ws, bs, strict=True):
+                    lin.weight.copy_(w[s].T)
+                    lin.bias.copy_(b[s, 0])
+        return out
+
+
+def _randn(gens: Sequence[torch.Generator | None], n: int, d: int) -> Tensor:
+    """(S, n, d) standard normal draws, seed s's rows from generator s."""
+    return torch.stack([torch.randn(n, d, generator=g) for g in gens])
+
+
+def _kernel(a: Tensor, b: Tensor, bandwidth: float, mean_over_dims: bool) -> Tensor:
+    """exp(-|x-y|^2 / bandwidth) (or the mean over dims instead of the sum) of one seed's (N, L)
+    samples: (N, N); |x-y|^2 by one matmul."""
+    d2 = (a * a).sum(-1, keepdim=True) + (b * b).sum(-1) - 2.0 * a @ b.T
+    d2 = d2.clamp_min(0.0)
+    return torch.exp(-(d2 / a.shape[-1] if mean_over_dims else d2) / bandwidth)
+
+
+def _pair_sum(k: Tensor, wa: Tensor, wb: Tensor) -> Tensor:
+    """sum_ij wa_i wb_j k_ij of one seed's (N, N) kernel."""
+    return wa @ (k @ wb)
 
 
 #: The released code's MMD weight numerator: alpha + reg_weight - 1 with alpha 0, reg_weight 100.
 RELEASED_MMD = 99.0
 
 
-def recall_loss(model: RecallCVAE, phi: Tensor, v: Tensor, cfg: RecallConfig) -> Tensor:
-    """CVAE loss of ``cfg.loss`` (module docstring), mean over the batch."""
-    rec, z, mu, logvar = model(phi, v)
-    kl = (0.5 * (mu**2 + logvar.exp() - 1.0 - logvar)).sum(-1).mean()
-    b = len(z)
-    if cfg.loss == "released":
-        loss = ((rec - phi) ** 2).mean() + kl
-        if b > 1:
-            prior = torch.randn_like(z)
-            loss = loss + RELEASED_MMD / (b * (b - 1)) * rbf_mmd_means(prior, z,
-                                                                       2.0 * model.latent)
-        return loss
-    loss = ((rec - phi) ** 2).sum(-1).mean() + cfg.kl_weight * kl
-    if cfg.loss == "infovae" and b > 1:
-        prior = torch.randn_like(z)
-        loss = loss + cfg.mmd_weight / (b * (b - 1)) * rbf_mmd_sum(z, prior, 2.0 * model.latent)
-    return loss
+def recall_loss(model: RecallStack, phi: Tensor, v: Tensor, weight: Tensor, cfg: RecallConfig,
+                generators: Sequence[torch.Generator | None]) -> Tensor:
+    """CVAE loss of ``cfg.loss`` (module docstring) per seed, (S,), over the samples of weight 1
+    of ``phi, v`` (S, N, .); the reparameterisation and prior noise come from each seed's
+    generator (drawn for all N rows, so a seed's draws do not depend on its kept count).
+
+    The networks run batched over seeds; the sums over samples run per seed, so they are the
+    same floating-point operations whichever seeds run beside it (a reduction over a (1, N)
+    tensor may take another summation order than over an (S, N) one)."""
+    mu, logvar = model.encode(phi, v)
+    n, lat = mu.shape[1], mu.shape[2]
+    z = mu + _randn(generators, n, lat) * torch.exp(0.5 * logvar)
+    rec = model.decode(v, z)
+    se = ((rec - phi) ** 2).sum(-1)
+    kl = (0.5 * (mu**2 + logvar.exp() - 1.0 - logvar)).sum(-1)
+    bw = 2.0 * model.latent
+    prior = _randn(generators, n, lat) if cfg.loss in ("released", "infovae") else None
+    out = []
+    for s in range(len(generators)):
+        w = weight[s]
+        count = w.sum()
+        pairs = (count * (count - 1)).clamp_min(1.0)
+        kl_mean = (w * kl[s]).sum() / count
+        if cfg.loss == "released":
+            assert prior is not None
+            loss = (w * se[s]).sum() / (count * phi.shape[-1]) + kl_mean
+            zs, ps = z[s], prior[s]
+
+            def mean_k(a: Tensor, b: Tensor, w: Tensor = w, count: Tensor = count) -> Tensor:
+                return _pair_sum(_kernel(a, b, bw, True), w, w) / count**2
+            mmd = mean_k(ps, ps) + mean_k(zs, zs) - 2.0 * mean_k(ps, zs)
+            out.append(loss + torch.where(count > 1, RELEASED_MMD / pairs * mmd, 0.0))
+            continue
+        loss = (w * se[s]).sum() / count + cfg.kl_weight * kl_mean
+        if cfg.loss == "infovae":
+            assert prior is not None
+            zs, ps = z[s], prior[s]
+            kzz, kpp, kzp = (_kernel(a, b, bw, False) for a, b in ((zs, zs), (ps, ps), (zs, ps)))
+            diag = (w * (kzz.diagonal() + kpp.diagonal())).sum()
+            off = _pair_sum(kzz, w, w) + _pair_sum(kpp, w, w) - diag
+            mmd = off - 2.0 * _pair_sum(kzp, w, w) * (count - 1) / count
+            loss = loss + torch.where(count > 1, cfg.mmd_weight / pairs * mmd, 0.0)
+        out.append(loss)
+    return torch.stack(out)
 
 
 @torch.no_grad()
-def recall_reconstruction(model: RecallCVAE, phi: Tensor, v: Tensor) -> float:
-    """Validation score of R: squared error of the posterior-mean reconstruction."""
+def recall_reconstruction(model: RecallStack | RecallCVAE, phi: Tensor, v: Tensor) -> Tensor:
+    """Validation score of R: squared error of the posterior-mean reconstruction, summed over
+    features, mean over rows; per seed (S,) for a stack over shared (N, .) inputs."""
+    if isinstance(model, RecallStack):
+        phi_s = phi.unsqueeze(0).expand(model.seeds, -1, -1)
+        v_s = v.unsqueeze(0).expand(model.seeds, -1, -1)
+        mu, _ = model.encode(phi_s, v_s)
+        se = ((model.decode(v_s, mu) - phi_s) ** 2).sum(-1)
+        return torch.stack([row.mean() for row in se])  # per seed: see recall_loss
     mu, _ = model.encode(phi, v)
-    return float(((model.decode(v, mu) - phi) ** 2).sum(-1).mean())
+    return ((model.decode(v, mu) - phi) ** 2).sum(-1).mean(-1)
 
 
 @torch.no_grad()
@@ -131,8 +239,8 @@ def recall_quality(model: RecallCVAE, phi: Tensor, v: Tensor,
     z = torch.randn(len(v), model.latent, generator=generator)
     fake = model.decode(v, z)
     real_std = phi.std(0).clamp_min(1e-8)
-    return {"reconstruction": recall_reconstruction(model, phi, v), "mean_reference": mean_ref,
-            "spread": float((fake.std(0) / real_std).mean())}
+    return {"reconstruction": float(recall_reconstruction(model, phi, v)),
+            "mean_reference": mean_ref, "spread": float((fake.std(0) / real_std).mean())}
 
 
 @dataclass
@@ -170,7 +278,8 @@ class VelocitySampler:
 
 @dataclass
 class RecallBatch:
-    """Recalled inputs x^r = [phi^r, v^r] with the previous ensemble's per-member Gaussians."""
+    """Recalled inputs x^r = [phi^r, v^r] of S seeds, (S, n, D), with the previous ensemble's
+    per-member Gaussians (S*M, n, O), seed major."""
 
     x: Tensor
     mu_m: Tensor
@@ -178,29 +287,33 @@ class RecallBatch:
 
     @property
     def moments(self) -> Moments:
-        return ensemble_moments(self.mu_m, self.s2_m)
+        """Per-seed moments, (S, n, O)."""
+        return seed_moments(self.mu_m, self.s2_m, len(self.x))
 
-    def labels(self) -> Tensor:
-        """xi^r_m ~ N(mu_m, s2_m), one draw per member: (M, B, O)."""
-        return self.mu_m + torch.randn_like(self.mu_m) * self.s2_m.sqrt()
+    def labels(self, generators: Sequence[torch.Generator | None]) -> Tensor:
+        """xi^r_m ~ N(mu_m, s2_m), one draw per member: (S*M, n, O), seed s's members from its
+        generator."""
+        sm, n, o = self.mu_m.shape
+        noise = torch.cat([torch.randn(sm // len(generators), n, o, generator=g)
+                           for g in generators])
+        return self.mu_m + noise * self.s2_m.sqrt()
 
 
 @torch.no_grad()
-def recall(model: RecallCVAE, teacher: VectorEnsemble, sampler: VelocitySampler, n: int,
-           v_batch: Tensor | None = None) -> RecallBatch:
-    """Generate a recall batch with R^{i-1} and label it with T^{i-1}."""
-    v = sampler.sample(n, v_batch)
-    z = torch.randn(len(v), model.latent)
+def recall(model: RecallStack, teacher: VectorEnsemble, sampler: VelocitySampler, n: int,
+           v_batch: Tensor | None, generators: Sequence[torch.Generator | None]) -> RecallBatch:
+    """A recall batch per seed with R^{i-1} (a stack of S), labelled with T^{i-1} (a stack of
+    S*M members): v^r from the sampler (``v_batch`` (S, b, .) in mode ``batch``), z ~ N(0, I),
+    both from each seed's generator."""
+    v = torch.stack([sampler.sample(n, None if v_batch is None else v_batch[s], g)
+                     for s, g in enumerate(generators)])
+    z = _randn(generators, v.shape[1], model.latent)
     x = torch.cat([model.decode(v, z), v], -1)
-    mu_m, s2_m = teacher(x)
+    members = teacher.members // len(generators)
+    mu_m, s2_m = teacher(x.repeat_interleave(members, 0))
     return RecallBatch(x=x, mu_m=mu_m, s2_m=s2_m)
 
 
 def tau_filter(batch: RecallBatch, tau: float) -> Tensor:
-    """Mask of recalled samples with max over outputs of (s2_ale + s2_epi) < tau."""
+    """Mask (S, n) of recalled samples with max over outputs of (s2_ale + s2_epi) < tau."""
     return batch.moments.s2.max(-1).values < tau
-
-
-def phi_part(x: Tensor, phi_dim: int) -> tuple[Tensor, Tensor]:
-    return x[:, :phi_dim], x[:, phi_dim:]
-

@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
-from torch import Tensor
+from torch import Generator, Tensor
 
 from ctl_data.errors import ConfigError
 from ctl_data.train import methods as m
@@ -22,13 +22,16 @@ from ctl_data.train.config import TrainConfig
 from ctl_data.train.recall import RecallBatch
 
 #: ``term(ctx, xb, mu, s2)``: the extra loss per member (weight lambda) of one step of T^i in a
-#: stage i > 1, with ``xb`` the members' input batches and ``mu, s2`` T^i's outputs on them.
+#: stage i > 1, with ``xb`` the members' input batches and ``mu, s2`` T^i's outputs on them
+#: (S*M members of S seeds, seed major; the term is (S*M,)).
 ExtraLoss = Callable[[m.StageContext, Tensor, Tensor, Tensor], Tensor | float]
-#: ``update(memory, d^i, cfg)``: the memory to carry into stage i + 1.
-MemoryUpdate = Callable[[dict[str, Tensor], m.StageTensors, TrainConfig], dict[str, Tensor]]
+#: ``update(memory, d^i, cfg, generator)``: one seed's memory to carry into stage i + 1 (random
+#: draws from the seed's generator).
+MemoryUpdate = Callable[[dict[str, Tensor], m.StageTensors, TrainConfig, Generator | None],
+                        dict[str, Tensor]]
 #: ``training_set(prev, d^i, cfg)``: the (x, y) T^i is trained on, when not d^i alone.
 TrainingSet = Callable[[m.Previous, m.StageTensors, TrainConfig], tuple[Tensor, Tensor]]
-#: ``keep(recall_batch, cfg)``: mask of the recalls of R^{i-1} that train R^i.
+#: ``keep(recall_batch, cfg)``: mask (S, n) of the recalls of R^{i-1} that train R^i.
 RecallFilter = Callable[[RecallBatch, TrainConfig], Tensor]
 #: What the extra term does, for listings: none, distillation (T^{i-1} on d^i's inputs),
 #: adaptation (T^{i-1} on recalls of R^{i-1}) or replay (kept data).

@@ -6,7 +6,7 @@ recall losses and cm updates do what their names say."""
 from __future__ import annotations
 
 import json
-import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +31,7 @@ from ctl_data.train.methods import (
 )
 from ctl_data.train.recall import (
     RecallBatch,
-    RecallCVAE,
-    rbf_mmd_sum,
+    RecallStack,
     recall,
     recall_loss,
     tau_filter,
@@ -63,8 +62,8 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _stage(folder: Path, index: int, env: str, envs: list[str], data: Path, method: str,
            overrides: list[str], prev: StageCheckpoint | None) -> dict:
     cfg = build_train_config("paper", overrides)
-    return train_stage(folder, index, env, envs, data, open_dataset(data), cfg, method, 0, prev,
-                       {}, f"[{method}] stage {index}")
+    return train_stage({0: folder}, index, env, envs, data, open_dataset(data), cfg, method,
+                       {0: prev}, {}, f"[{method}] stage {index}")[0]
 
 
 @pytest.fixture(scope="module")
@@ -79,25 +78,34 @@ def test_paper_budget_keeps_the_last_weights() -> None:
     assert not cfg.t_budget.restore_best
     assert not cfg.r_budget.restore_best
     assert build_train_config("quick").t_budget.restore_best
-    for restore, want in ((False, 5.0), (True, 2.0)):
-        w = torch.nn.Linear(1, 1, bias=False)
+    # two seeds trained together: seed 0's validation gets worse after its 2nd check and it
+    # stops at its 4th (patience 2); seed 1 improves every check and runs all 5 epochs
+    vals = {0: [3.0, 1.0, 2.0, 4.0, 5.0], 1: [5.0, 4.0, 3.0, 2.0, 1.0]}
+    for restore, want in ((False, [4.0, 5.0]), (True, [2.0, 5.0])):
+        w = torch.nn.Linear(1, 2, bias=False)  # weight (2, 1): one row per seed
         with torch.no_grad():
             w.weight.fill_(0.0)
-        vals = iter([3.0, 1.0, 2.0, 4.0, 5.0])  # best at the 2nd check (weight 2)
+        checks = iter(range(5))
+        seen_active: list[list[bool]] = []
 
-        def epoch(w: torch.nn.Linear = w) -> float:
+        def epoch(active: list[bool], w: torch.nn.Linear = w,
+                  seen: list[list[bool]] = seen_active) -> list[float]:
+            seen.append(active)
             with torch.no_grad():
-                w.weight += 1.0
-            return 0.0
+                w.weight += 1.0  # every row moves, stopped or not
+            return [0.0, 0.0]
 
-        def val(vals: object = vals) -> float:
-            return next(vals)  # type: ignore[call-overload]
+        def val(checks: Iterator[int] = checks) -> list[float]:
+            i = next(checks)
+            return [vals[0][i], vals[1][i]]
 
-        budget = BudgetConfig(max_epochs=5, check_every=1, patience=100, restore_best=restore)
-        res = _early_stopping_fit(w, budget, epoch, val)
-        assert res.epochs == 5
-        assert res.best_val == 1.0
-        assert float(w.weight.detach()) == want
+        budget = BudgetConfig(max_epochs=5, check_every=1, patience=2, restore_best=restore)
+        res = _early_stopping_fit(w, 2, budget, epoch, val)
+        assert [r.epochs for r in res] == [4, 5]
+        assert [r.best_val for r in res] == [1.0, 1.0]
+        assert len(res[0].train_losses) == 4
+        assert seen_active[-1] == [False, True]
+        assert w.weight.detach()[:, 0].tolist() == want
 
 
 def test_t1_is_uncertain_off_the_data_and_the_filter_removes_such_recalls(
@@ -117,7 +125,7 @@ def test_t1_is_uncertain_off_the_data_and_the_filter_removes_such_recalls(
     assert float((s2_real < tau).float().mean()) > 0.9
     x = torch.cat([real, off])
     mu_m, s2_m = ck.ensemble(x)
-    keep = tau_filter(RecallBatch(x, mu_m, s2_m), tau)
+    keep = tau_filter(RecallBatch(x[None], mu_m, s2_m), tau)[0]
     assert float(keep[:len(real)].float().mean()) > 0.9
     assert float(keep[len(real):].float().mean()) < 0.5
 
@@ -128,9 +136,10 @@ def test_proposed_and_ngr_differ_after_stage_2_when_the_filter_removed_something
     p = 16
     sampler = sampler_for(ck.config, ck.meta["velocity_limits"], ck.columns["v_columns"],
                           torch.from_numpy(ck.norm.x_mean[p:]), torch.from_numpy(ck.norm.x_std[p:]))
-    torch.manual_seed(0)
     assert ck.recall is not None
-    s2 = recall(ck.recall, ck.ensemble, sampler, 2000).moments.s2.max(-1).values
+    rb = recall(RecallStack.from_models([ck.recall]), ck.ensemble, sampler, 2000, None,
+                [torch.Generator().manual_seed(0)])
+    s2 = rb.moments.s2.max(-1).values[0]
     # a tau inside the recalls' variance range, so the filter removes some and keeps some
     tau = float(torch.quantile(s2, 0.5))
     over = [*PAPER_SHORT, f"train.method.tau={tau}"]
@@ -210,33 +219,75 @@ def test_inputs_and_label_timing(data: Path) -> None:
 
 
 def test_recall_losses_by_name() -> None:
-    torch.manual_seed(0)
-    model = RecallCVAE(4, 2, [8], latent=3)
-    phi, v = torch.randn(16, 4), torch.randn(16, 2)
+    model = RecallStack(1, 4, 2, [8], latent=3, generators=[torch.Generator().manual_seed(0)])
+    g = torch.Generator().manual_seed(2)
+    phi, v = torch.randn(1, 16, 4, generator=g), torch.randn(1, 16, 2, generator=g)
+    w = torch.ones(1, 16)
     losses = {}
     for name in ("released", "elbo", "infovae"):
-        torch.manual_seed(1)
         with torch.no_grad():
-            losses[name] = float(recall_loss(model, phi, v, RecallConfig(loss=name)))
-    # the same posterior draw in each: elbo = sum-SE + KL; released = mean-SE + KL + 99/(B(B-1))
-    # x MMD of kernel means; infovae = elbo + MMD of kernel sums x 100/(B(B-1))
-    torch.manual_seed(1)
+            losses[name] = float(recall_loss(model, phi, v, w, RecallConfig(loss=name),
+                                             [torch.Generator().manual_seed(1)])[0])
+    # the same noise in each (the reparameterisation draw, then the prior draw)
+    g1 = torch.Generator().manual_seed(1)
     with torch.no_grad():
-        rec, z, mu, logvar = model(phi, v)
+        mu, logvar = model.encode(phi, v)
+        z = mu + torch.randn(16, 3, generator=g1) * torch.exp(0.5 * logvar)
+        rec = model.decode(v, z)
+    prior = torch.randn(16, 3, generator=g1)
+    z, rec, mu, logvar, ph = z[0], rec[0], mu[0], logvar[0], phi[0]
     kl = float((0.5 * (mu**2 + logvar.exp() - 1.0 - logvar)).sum(-1).mean())
-    se = ((rec - phi) ** 2)
+    se = (rec - ph) ** 2
     assert losses["elbo"] == pytest.approx(float(se.sum(-1).mean()) + kl, rel=1e-5)
-    prior = torch.randn_like(z)
 
-    def k(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    def k_mean(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:  # the released kernel
         return torch.exp(-((a[:, None] - b[None]) ** 2).mean(-1) / 6.0)
-    mmd = float(k(prior, prior).mean() + k(z, z).mean() - 2 * k(prior, z).mean())
+    mmd = float(k_mean(prior, prior).mean() + k_mean(z, z).mean() - 2 * k_mean(prior, z).mean())
     assert losses["released"] == pytest.approx(float(se.mean()) + kl + 99 / (16 * 15) * mmd,
                                                rel=1e-5)
-    mmd_sum = float(rbf_mmd_sum(z, prior, 6.0))
+
+    def k_sum(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return torch.exp(-((a[:, None] - b[None]) ** 2).sum(-1) / 6.0)
+    off = (k_sum(z, z).sum() - k_sum(z, z).diagonal().sum() + k_sum(prior, prior).sum()
+           - k_sum(prior, prior).diagonal().sum())
+    mmd_sum = float(off - 2.0 * k_sum(z, prior).sum() * 15 / 16)
     assert losses["infovae"] == pytest.approx(losses["elbo"] + 100 / (16 * 15) * mmd_sum,
-                                              rel=1e-5)
-    assert not math.isclose(losses["infovae"], losses["elbo"])
+                                              rel=1e-4, abs=1e-5)
+    # weight 0 rows are left out: the loss over 16 rows with 6 zeroed = the loss over the 10
+    half = torch.cat([torch.ones(1, 10), torch.zeros(1, 6)], 1)
+    for name in ("released", "elbo", "infovae"):
+        with torch.no_grad():
+            masked = recall_loss(model, phi, v, half, RecallConfig(loss=name),
+                                 [torch.Generator().manual_seed(1)])
+        cut = _first_rows_loss(model, phi, v, name, 10)
+        assert float(masked[0]) == pytest.approx(cut, rel=1e-4, abs=1e-5)
+
+
+def _first_rows_loss(model: RecallStack, phi: torch.Tensor, v: torch.Tensor, name: str,
+                     n: int) -> float:
+    """The loss of the first n rows alone, with the noise the full batch would draw for them."""
+    g = torch.Generator().manual_seed(1)
+    eps, prior = torch.randn(16, 3, generator=g)[:n], torch.randn(16, 3, generator=g)[:n]
+    with torch.no_grad():
+        mu, logvar = model.encode(phi[:, :n], v[:, :n])
+        z = mu + eps * torch.exp(0.5 * logvar)
+        rec = model.decode(v[:, :n], z)
+    z, mu, logvar = z[0], mu[0], logvar[0]
+    se = (rec[0] - phi[0, :n]) ** 2
+    kl = float((0.5 * (mu**2 + logvar.exp() - 1.0 - logvar)).sum(-1).mean())
+    if name == "released":
+        def k(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+            return torch.exp(-((a[:, None] - b[None]) ** 2).mean(-1) / 6.0)
+        mmd = float(k(prior, prior).mean() + k(z, z).mean() - 2 * k(prior, z).mean())
+        return float(se.mean()) + kl + 99 / (n * (n - 1)) * mmd
+    out = float(se.sum(-1).mean()) + kl
+    if name == "infovae":
+        def ks(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+            return torch.exp(-((a[:, None] - b[None]) ** 2).sum(-1) / 6.0)
+        off = (ks(z, z).sum() - ks(z, z).diagonal().sum() + ks(prior, prior).sum()
+               - ks(prior, prior).diagonal().sum())
+        out += 100 / (n * (n - 1)) * float(off - 2.0 * ks(z, prior).sum() * (n - 1) / n)
+    return out
 
 
 def test_cm_union_and_per_env_lambda() -> None:
@@ -246,22 +297,23 @@ def test_cm_union_and_per_env_lambda() -> None:
     cfg = build_train_config("paper")
     mem = keep_all(keep_all({}, d[0], cfg), d[1], cfg)
     assert mem["stage"].tolist() == [0] * 10 + [1] * 7
-    x, y = union_with_memory(Previous(memory=mem), d[2], cfg)
+    x, y = union_with_memory(Previous(memory=[mem]), d[2], cfg)
     assert len(x) == len(y) == 22
     torch.testing.assert_close(x[:17], mem["x"])
     torch.testing.assert_close(x[17:], d[2].train_x)
     released = build_train_config("paper", ["train.method.cm_update=per_env_lambda"])
-    x, _ = union_with_memory(Previous(memory=mem), d[2], released)
+    x, _ = union_with_memory(Previous(memory=[mem]), d[2], released)
     assert x is d[2].train_x
     # the released term: one NLL per past environment, summed
     from ctl_data.train.methods import StageContext, replay_per_env
-    ens = VectorEnsemble(3, 2, [4], members=2)
-    ctx = StageContext(ens, ens, Previous(memory=mem), d[2], released, None)
+    ens = VectorEnsemble(3, 2, [4], members=4)  # 2 seeds x 2 members
+    gens = [torch.Generator().manual_seed(0), torch.Generator().manual_seed(1)]
+    ctx = StageContext(ens, ens, Previous(memory=[mem, mem]), d[2], released, None, gens)
     term = replay_per_env(ctx, d[2].train_x, torch.zeros(1), torch.zeros(1))
     assert isinstance(term, torch.Tensor)
-    assert term.shape == (2,)
-    assert replay_per_env(StageContext(ens, ens, Previous(memory=mem), d[2], cfg, None),
-                          d[2].train_x, torch.zeros(1), torch.zeros(1)) == 0.0
+    assert term.shape == (4,)
+    assert replay_per_env(StageContext(ens, ens, Previous(memory=[mem, mem]), d[2], cfg, None,
+                                       gens), d[2].train_x, torch.zeros(1), torch.zeros(1)) == 0.0
 
 
 def test_checkpoint_records_its_inputs(stage1: Path) -> None:

@@ -92,10 +92,14 @@ def test_tau_filter_keeps_exactly_below_tau() -> None:
                        [[1.0, 0.2], [1.49, 1.4], [0.2, 0.2], [1.5, 0.1]]])
     # totals: sample0 max 1.0; sample1 max 1.5 (not < 1.5); sample2 0.2 + epi 1.0 = 1.2;
     # sample3 1.5 -> dropped
-    batch = RecallBatch(x=torch.zeros(4, 3), mu_m=mu, s2_m=s2)
-    assert tau_filter(batch, 1.5).tolist() == [True, False, True, False]
-    assert tau_filter(batch, 1.21).tolist() == [True, False, True, False]
-    assert tau_filter(batch, 1.19).tolist() == [True, False, False, False]
+    batch = RecallBatch(x=torch.zeros(1, 4, 3), mu_m=mu, s2_m=s2)  # one seed
+    assert tau_filter(batch, 1.5).tolist() == [[True, False, True, False]]
+    assert tau_filter(batch, 1.21).tolist() == [[True, False, True, False]]
+    assert tau_filter(batch, 1.19).tolist() == [[True, False, False, False]]
+    # two seeds: each seed's moments over its own members
+    two = RecallBatch(x=torch.zeros(2, 4, 3), mu_m=torch.cat([mu, torch.zeros_like(mu)]),
+                      s2_m=torch.cat([s2, torch.full_like(s2, 0.1)]))
+    assert tau_filter(two, 1.19).tolist() == [[True, False, False, False], [True] * 4]
 
 
 def test_imost_buffer_grows_only_with_new_distributions() -> None:

@@ -1,0 +1,107 @@
+"""Seeds as a batch dimension: all seeds of a method in one vectorised model give the same
+numbers as one run per seed, bit for bit (checkpoint tensors, metas, metrics), also when the
+seeds stop early at different epochs and the tau filter keeps different recalls per seed."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from ctl_data.datasets.synthetic import make_synthetic_dataset
+from ctl_data.train.config import build_train_config
+from ctl_data.train.continual import RunRequest, run_continual
+from ctl_data.train.ensemble import VectorEnsemble, stack_ensembles
+from ctl_data.train.recall import RecallCVAE, RecallStack
+
+#: Short, with early stopping per check (seeds stop at different epochs) and a tau that removes
+#: some recalls (kept fractions differ by seed).
+SHORT = ["train.t_budget.max_epochs=8", "train.t_budget.check_every=1",
+         "train.t_budget.patience=2", "train.t_budget.restore_best=true",
+         "train.r_budget.max_epochs=8", "train.r_budget.check_every=1",
+         "train.r_budget.patience=1", "train.batch_size=64", "train.recall.samples_saved=16",
+         "train.method.tau=0.8", "train.recall.loss=elbo"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread() -> object:
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _tensors(run: Path) -> dict[str, dict[str, torch.Tensor]]:
+    return {str(f.relative_to(run)): load_file(str(f)) for f in sorted(run.rglob("*.safetensors"))}
+
+
+def _metas(run: Path) -> dict[str, dict]:
+    out = {}
+    for f in sorted(run.rglob("meta.json")):
+        meta = json.loads(f.read_text())
+        for k in ("seconds", "parent"):
+            meta.pop(k)
+        out[str(f.relative_to(run))] = meta
+    return out
+
+
+def test_vectorised_seeds_equal_per_seed_runs(tmp_path: Path) -> None:
+    data = make_synthetic_dataset(tmp_path / "data", envs=2, n=300, seed=3)
+    cfg = build_train_config("quick", SHORT)
+    runs = {}
+    for mode in ("vectorised", "per-seed"):
+        runs[mode] = run_continual(RunRequest(data, ["d1", "d2"], ["proposed", "imost"],
+                                              [0, 1, 2], cfg, out=tmp_path / "runs",
+                                              run_id=mode, seed_mode=mode))
+    vec, per = _tensors(runs["vectorised"]), _tensors(runs["per-seed"])
+    assert vec.keys() == per.keys()
+    assert len(vec) > 10
+    for name, tensors in vec.items():
+        assert tensors.keys() == per[name].keys()
+        for k, t in tensors.items():
+            assert torch.equal(t, per[name][k]), f"{name} {k}"
+    m_vec, m_per = _metas(runs["vectorised"]), _metas(runs["per-seed"])
+    assert m_vec == m_per
+    for mode, run in runs.items():
+        assert json.loads((run / "metrics.json").read_text())["methods"] == \
+            json.loads((runs["vectorised"] / "metrics.json").read_text())["methods"], mode
+    # the cases the equality has to survive did occur: seeds stopped at different epochs, and
+    # the filter kept different fractions per seed (and not all)
+    t_epochs = {m["traversability"]["epochs"] for m in m_vec.values()}
+    r_epochs = {m["recall"]["epochs"] for m in m_vec.values() if m["recall"]}
+    assert len(t_epochs | r_epochs) > 1
+    kept = [m["recall"]["recall_kept_fraction"] for m in m_vec.values()
+            if m["recall"] and "recall_kept_fraction" in m["recall"]]
+    assert len(set(kept)) > 1
+    assert min(kept) < 1.0
+    # seeds differ from each other
+    a = vec["proposed/seed-0/stage-1-d1/traversability.safetensors"]
+    b = vec["proposed/seed-1/stage-1-d1/traversability.safetensors"]
+    assert any(not torch.equal(a[k], b[k]) for k in a)
+
+
+def test_stacks_round_trip() -> None:
+    torch.manual_seed(0)
+    ens = [VectorEnsemble(5, 2, [4, 3], members=3) for _ in range(2)]
+    stack = stack_ensembles(ens)
+    x = torch.randn(7, 5)
+    mu, s2 = stack(x)
+    for s, e in enumerate(ens):
+        back = stack.slice(3 * s, 3)
+        for p, q in zip(back.parameters(), e.parameters(), strict=True):
+            assert torch.equal(p, q)
+        mu_e, s2_e = e(x)
+        torch.testing.assert_close(mu[3 * s:3 * s + 3], mu_e)
+        torch.testing.assert_close(s2[3 * s:3 * s + 3], s2_e)
+    recs = [RecallCVAE(4, 2, [6, 5], latent=3) for _ in range(2)]
+    rs = RecallStack.from_models(recs)
+    phi, v = torch.randn(2, 7, 4), torch.randn(2, 7, 2)
+    mu_z, _ = rs.encode(phi, v)
+    for s, r in enumerate(recs):
+        torch.testing.assert_close(mu_z[s], r.encode(phi[s], v[s])[0])
+        back_r = rs.model(s)
+        for p, q in zip(back_r.parameters(), r.parameters(), strict=True):
+            assert torch.equal(p, q)
