@@ -147,16 +147,18 @@ def _randn(gens: Sequence[torch.Generator | None], n: int, d: int) -> Tensor:
 
 
 def _kernel(a: Tensor, b: Tensor, bandwidth: float, mean_over_dims: bool) -> Tensor:
-    """exp(-|x-y|^2 / bandwidth) (or the mean over dims instead of the sum) of one seed's (N, L)
-    samples: (N, N); |x-y|^2 by one matmul."""
-    d2 = (a * a).sum(-1, keepdim=True) + (b * b).sum(-1) - 2.0 * a @ b.T
+    """exp(-|x-y|^2 / bandwidth) (or the mean over dims instead of the sum) for (S, N, L)
+    batches: (S, N, N); |x-y|^2 by one batched matmul."""
+    d2 = (a * a).sum(-1, keepdim=True) + (b * b).sum(-1).unsqueeze(-2) \
+        - 2.0 * torch.bmm(a, b.transpose(1, 2))
     d2 = d2.clamp_min(0.0)
     return torch.exp(-(d2 / a.shape[-1] if mean_over_dims else d2) / bandwidth)
 
 
-def _pair_sum(k: Tensor, wa: Tensor, wb: Tensor) -> Tensor:
-    """sum_ij wa_i wb_j k_ij of one seed's (N, N) kernel."""
-    return wa @ (k @ wb)
+def _pair_sums(k: Tensor, w: Tensor) -> Tensor:
+    """sum_ij w_i w_j k_ij per seed, (S,), by batched matrix products (each seed's slice is the
+    same product whichever seeds run beside it)."""
+    return torch.bmm(w.unsqueeze(1), torch.bmm(k, w.unsqueeze(2)))[:, 0, 0]
 
 
 #: The released code's MMD weight numerator: alpha + reg_weight - 1 with alpha 0, reg_weight 100.
@@ -169,44 +171,40 @@ def recall_loss(model: RecallStack, phi: Tensor, v: Tensor, weight: Tensor, cfg:
     of ``phi, v`` (S, N, .); the reparameterisation and prior noise come from each seed's
     generator (drawn for all N rows, so a seed's draws do not depend on its kept count).
 
-    The networks run batched over seeds; the sums over samples run per seed, so they are the
-    same floating-point operations whichever seeds run beside it (a reduction over a (1, N)
-    tensor may take another summation order than over an (S, N) one)."""
+    Networks, kernels and pair sums run batched over seeds; the sums over samples run per seed,
+    so they are the same floating-point operations whichever seeds run beside it (a reduction
+    over a (1, N) tensor may take another summation order than one over an (S, N) tensor)."""
     mu, logvar = model.encode(phi, v)
     n, lat = mu.shape[1], mu.shape[2]
     z = mu + _randn(generators, n, lat) * torch.exp(0.5 * logvar)
     rec = model.decode(v, z)
-    se = ((rec - phi) ** 2).sum(-1)
-    kl = (0.5 * (mu**2 + logvar.exp() - 1.0 - logvar)).sum(-1)
-    bw = 2.0 * model.latent
-    prior = _randn(generators, n, lat) if cfg.loss in ("released", "infovae") else None
-    out = []
-    for s in range(len(generators)):
-        w = weight[s]
-        count = w.sum()
-        pairs = (count * (count - 1)).clamp_min(1.0)
-        kl_mean = (w * kl[s]).sum() / count
-        if cfg.loss == "released":
-            assert prior is not None
-            loss = (w * se[s]).sum() / (count * phi.shape[-1]) + kl_mean
-            zs, ps = z[s], prior[s]
+    w = weight
+    count = torch.stack([row.sum() for row in w])
 
-            def mean_k(a: Tensor, b: Tensor, w: Tensor = w, count: Tensor = count) -> Tensor:
-                return _pair_sum(_kernel(a, b, bw, True), w, w) / count**2
-            mmd = mean_k(ps, ps) + mean_k(zs, zs) - 2.0 * mean_k(ps, zs)
-            out.append(loss + torch.where(count > 1, RELEASED_MMD / pairs * mmd, 0.0))
-            continue
-        loss = (w * se[s]).sum() / count + cfg.kl_weight * kl_mean
-        if cfg.loss == "infovae":
-            assert prior is not None
-            zs, ps = z[s], prior[s]
-            kzz, kpp, kzp = (_kernel(a, b, bw, False) for a, b in ((zs, zs), (ps, ps), (zs, ps)))
-            diag = (w * (kzz.diagonal() + kpp.diagonal())).sum()
-            off = _pair_sum(kzz, w, w) + _pair_sum(kpp, w, w) - diag
-            mmd = off - 2.0 * _pair_sum(kzp, w, w) * (count - 1) / count
-            loss = loss + torch.where(count > 1, cfg.mmd_weight / pairs * mmd, 0.0)
-        out.append(loss)
-    return torch.stack(out)
+    def per_seed_sum(per_sample: Tensor) -> Tensor:
+        return torch.stack([row.sum() for row in w * per_sample])
+
+    se = per_seed_sum(((rec - phi) ** 2).sum(-1))
+    kl = per_seed_sum((0.5 * (mu**2 + logvar.exp() - 1.0 - logvar)).sum(-1)) / count
+    pairs = (count * (count - 1)).clamp_min(1.0)
+    bw = 2.0 * model.latent
+    if cfg.loss == "released":
+        prior = _randn(generators, n, lat)
+
+        def mean_k(a: Tensor, b: Tensor) -> Tensor:
+            return _pair_sums(_kernel(a, b, bw, True), w) / count**2
+        mmd = mean_k(prior, prior) + mean_k(z, z) - 2.0 * mean_k(prior, z)
+        return se / (count * phi.shape[-1]) + kl + \
+            torch.where(count > 1, RELEASED_MMD / pairs * mmd, 0.0)
+    loss = se / count + cfg.kl_weight * kl
+    if cfg.loss == "infovae":
+        prior = _randn(generators, n, lat)
+        kzz, kpp, kzp = (_kernel(a, b, bw, False) for a, b in ((z, z), (prior, prior), (z, prior)))
+        diag = per_seed_sum(kzz.diagonal(dim1=1, dim2=2) + kpp.diagonal(dim1=1, dim2=2))
+        off = _pair_sums(kzz, w) + _pair_sums(kpp, w) - diag
+        mmd = off - 2.0 * _pair_sums(kzp, w) * (count - 1) / count
+        loss = loss + torch.where(count > 1, cfg.mmd_weight / pairs * mmd, 0.0)
+    return loss
 
 
 @torch.no_grad()
