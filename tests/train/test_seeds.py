@@ -81,6 +81,15 @@ def test_vectorised_seeds_equal_per_seed_runs(tmp_path: Path) -> None:
     a = vec["proposed/seed-0/stage-1-d1/traversability.safetensors"]
     b = vec["proposed/seed-1/stage-1-d1/traversability.safetensors"]
     assert any(not torch.equal(a[k], b[k]) for k in a)
+    # a resume that finds stage 2 finished for seeds 0 and 2 trains seed 1 alone: same numbers
+    (runs["vectorised"] / "proposed" / "seed-1" / "stage-2-d2" / "meta.json").unlink()
+    run_continual(RunRequest(data, ["d1", "d2"], ["proposed", "imost"], [0, 1, 2], cfg,
+                             out=tmp_path / "runs", run_id="vectorised", resume=True))
+    again = _tensors(runs["vectorised"])
+    for name, tensors in vec.items():
+        for k, t in tensors.items():
+            assert torch.equal(t, again[name][k]), f"{name} {k}"
+    assert _metas(runs["vectorised"]) == m_vec
 
 
 def test_stacks_round_trip() -> None:
