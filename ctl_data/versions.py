@@ -39,6 +39,12 @@ FORMATS: dict[str, Format] = {
     # encoder.json "format_version"; 1: first version
     "encoder": Format("encoder format", 1, CheckpointError,
                       "retrain the encoder with this version (ctl-train encoder ...)"),
+    # a run's metrics.json "format_version"; 1.0: n and f per seed (written without a version);
+    # 2.0: the version, calibration and R's numbers per stage, statistics over seeds, paired
+    # differences (ctl_data.train.metrics)
+    "metrics": Format("run metrics format", "2.0", DatasetError,
+                      "rewrite it with this version: ctl-train continual with the run's --run-id, "
+                      "--resume and its other options (finished stages are kept)"),
     # stage meta.json "meta_version"; 1: first version
     "checkpoint": Format("checkpoint format", 1, CheckpointError,
                          "retrain with this version of ctl (ctl-train continual ...)"),

@@ -52,9 +52,18 @@ from ctl_data.train.methods import (
     train_traversability,
     update_memory,
 )
-from ctl_data.train.metrics import forgetting, nll_matrix, test_nll
+from ctl_data.train.metrics import (
+    PAIRED_REFERENCE,
+    diagnose_lineage,
+    lineage_folders,
+    paired_comparisons,
+    summarise_method,
+    test_nll,
+)
 from ctl_data.train.recall import RecallCVAE, VelocitySampler, recall_quality
 from ctl_data.train.registry import Method, method_named
+from ctl_data.train.stats import BOOTSTRAP
+from ctl_data.versions import current_version
 
 log = logging.getLogger(__name__)
 
@@ -407,17 +416,35 @@ def _last_stages(run_dir: Path, cfg: dict[str, Any]) -> dict[str, dict[str, Path
 
 
 def write_metrics(run_dir: Path) -> dict[str, Any]:
-    """Assemble ``metrics.json`` from the finished stage metas of every lineage."""
+    """Assemble ``metrics.json`` (format :data:`ctl_data.versions.FORMATS` ``metrics``) from the
+    finished stages of every lineage: per seed the n and f matrices, calibration and R's numbers
+    per stage (:func:`ctl_data.train.metrics.diagnose_lineage`, which evaluates every stage's
+    checkpoint on the test splits again), per method their statistics over seeds, and the paired
+    per-seed differences of proposed against every other method."""
     cfg = json.loads((run_dir / "config.json").read_text())
     envs = list(cfg["prior_envs"]) + list(cfg["seq"])
-    out: dict[str, Any] = {"envs": envs, "methods": {}}
+    card = open_dataset(cfg["data"])
+    splits: dict[tuple[str, str, tuple[str, ...], str], tuple[Any, Any]] = {}
+
+    def load(env: str, split: str, v_cols: list[str], timing: str) -> tuple[Any, Any]:
+        key = (env, split, tuple(v_cols), timing)
+        if key not in splits:
+            s = load_split(cfg["data"], env, split, card, v_cols, timing)
+            splits[key] = (s.x, s.y)
+        return splits[key]
+
+    methods: dict[str, Any] = {}
     for m, seeds in _last_stages(run_dir, cfg).items():
-        entry: dict[str, Any] = {"seeds": {}}
-        for s, folder in seeds.items():
-            chain = lineage(folder)[-len(envs):]
-            nll = nll_matrix(envs, chain)
-            entry["seeds"][s] = {"nll": nll, "fm": forgetting(nll)}
-        out["methods"][m] = entry
+        per_seed = {s: diagnose_lineage(envs, lineage_folders(folder)[-len(envs):], load)
+                    for s, folder in seeds.items()}
+        methods[m] = {"seeds": per_seed, "summary": summarise_method(per_seed)}
+    out: dict[str, Any] = {
+        "format_version": current_version("metrics"), "envs": envs,
+        "statistics": {"bootstrap": dict(BOOTSTRAP), "interval": "percentile bootstrap of the "
+                       "mean over seeds", "paired_test": "two-sided Wilcoxon signed-rank on the "
+                       "per-seed differences (zero differences dropped)",
+                       "reference": PAIRED_REFERENCE},
+        "methods": methods, "paired": paired_comparisons(methods),
+    }
     write_run_json(run_dir / "metrics.json", out)
     return out
-

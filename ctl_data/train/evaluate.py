@@ -17,6 +17,7 @@ from ctl_data.train.checkpoints import load_stage
 from ctl_data.train.data import load_samples, load_split
 from ctl_data.train.ensemble import predict
 from ctl_data.train.metrics import mean_std, test_nll
+from ctl_data.versions import check_format
 
 
 def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path, envs: list[str],
@@ -68,7 +69,19 @@ def _load_metrics(run: Path) -> dict:
     path = run / "metrics.json"
     if not path.exists():
         raise DatasetError(f"{run}: no metrics.json (not a finished run)")
-    return json.loads(path.read_text())
+    return read_metrics(path)
+
+
+def read_metrics(path: Path) -> dict:
+    """A run's ``metrics.json``, its format version checked (unversioned files are 1.0)."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise DatasetError(f"{path}: cannot read: {err}") from err
+    if not isinstance(data, dict):
+        raise DatasetError(f"{path}: not a run's metrics.json")
+    check_format("metrics", data.get("format_version", "1.0"), str(path))
+    return data
 
 
 def compare_runs(run_a: str | Path, run_b: str | Path) -> list[str]:

@@ -4,11 +4,17 @@
 on the test split of d^k after stage j, in the z-scored target space fixed at stage 1; null for
 k > j (not seen yet). ``fm[k][j]`` = f_{k,j} = max(0, n_{k,j} - min_{i<j} n_{k,i}) with i ranging
 over the stages k <= i < j where n_{k,i} exists; defined for j > k, null otherwise.
+
+:func:`calibration` adds what explains an NLL: the coverage of the ensemble's 95% interval
+(mu +- 1.96 s, s2 = s2_ale + s2_epi) and the median aleatoric and epistemic variances, in the same
+z-scored units.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,6 +30,26 @@ def test_nll(model: VectorEnsemble, norm: Normaliser, x: np.ndarray, y: np.ndarr
     model.eval()
     with torch.no_grad():
         return float(ensemble_nll(predict(model, norm.x(x)), norm.y(y)))
+
+
+#: Two-sided 95% quantile of the standard normal: the ensemble's 95% interval is mu +- Z95 s.
+Z95 = 1.959963984540054
+
+
+def calibration(model: VectorEnsemble, norm: Normaliser, x: np.ndarray, y: np.ndarray
+                ) -> dict[str, float]:
+    """On raw ``x`` (N, D), ``y`` (N, O), normalised with the stage-1 constants: ensemble NLL (as
+    :func:`test_nll`), ``coverage95`` = fraction of (sample, output) pairs with
+    |y - mu| <= 1.96 sqrt(s2), and the medians over (sample, output) of s2_epi and s2_ale."""
+    model.eval()
+    with torch.no_grad():
+        mom = predict(model, norm.x(x))
+        yt = norm.y(y)
+        z = (yt - mom.mu).abs() / mom.s2.sqrt()
+        return {"nll": float(ensemble_nll(mom, yt)),
+                "coverage95": float((z <= Z95).double().mean()),
+                "s2_epi_median": float(mom.s2_epi.median()),
+                "s2_ale_median": float(mom.s2_ale.median())}
 
 
 def forgetting(nll: Matrix) -> Matrix:
@@ -58,3 +84,131 @@ def mean_std(values: list[float | None]) -> tuple[float | None, float | None, in
     m = sum(vals) / len(vals)
     sd = math.sqrt(sum((v - m) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) > 1 else 0.0
     return m, sd, len(vals)
+
+
+# ---------------------------------------------------------------- a run's metrics.json
+
+#: What ``diagnose_lineage`` measures on every test split after every stage (calibration keys).
+DIAGNOSTICS = ("coverage95", "s2_epi_median", "s2_ale_median")
+
+#: Per-stage numbers of R read from the stage metas (``recall`` section): metrics key -> path.
+RECALL_KEYS = {
+    "kept_fraction": ("recall_kept_fraction",),
+    "recall_reconstruction": ("heldout", "reconstruction"),
+    "recall_mean_reference": ("heldout", "mean_reference"),
+    "recall_spread": ("heldout", "spread"),
+    "recall_spread_sampler": ("spread_sampler",),
+}
+
+
+def lineage_folders(folder: Path) -> list[Path]:
+    """The stage folders of this stage and its ancestors (oldest first), following ``parent``
+    while the parent folders still exist."""
+    from ctl_data.train.checkpoints import read_meta
+
+    chain: list[Path] = []
+    cur: Path | None = folder
+    while cur is not None and (cur / "meta.json").exists():
+        chain.append(cur)
+        parent = read_meta(cur).get("parent")
+        cur = Path(parent) if parent else None
+    return chain[::-1]
+
+
+def _dig(d: Any, path: tuple[str, ...]) -> float | None:
+    for key in path:
+        if not isinstance(d, dict) or key not in d:
+            return None
+        d = d[key]
+    return float(d) if isinstance(d, int | float) and math.isfinite(d) else None
+
+
+SplitLoader = Callable[[str, str, list[str], str], tuple[np.ndarray, np.ndarray]]
+
+
+def diagnose_lineage(envs: list[str], folders: list[Path], load: SplitLoader) -> dict[str, Any]:
+    """Per-seed numbers of one lineage (stage folders oldest first, one per env of ``envs``):
+    the n and f matrices, :data:`DIAGNOSTICS` per (test env k, stage j) as matrices, R's numbers
+    per stage (:data:`RECALL_KEYS`) and :func:`calibration` of the first stage on its own
+    environment's train, val and test splits. ``load(env, split, v_columns, label_timing)``
+    gives raw (x, y) of a split as the checkpoint was trained on it."""
+    from ctl_data.train.checkpoints import load_stage
+
+    size = len(envs)
+    metas, diag = [], {k: [[None] * size for _ in range(size)] for k in DIAGNOSTICS}
+    first: dict[str, Any] = {}
+    for j, folder in enumerate(folders):
+        ck = load_stage(folder)
+        metas.append(ck.meta)
+        v_cols, timing = list(ck.columns["v_columns"]), ck.config.label_timing
+        for k, env in enumerate(envs[: j + 1]):
+            if ck.meta.get("test_nll", {}).get(env) is None:
+                continue  # not in the dataset (a --from run's earlier environment)
+            cal = calibration(ck.ensemble, ck.norm, *load(env, "test", v_cols, timing))
+            for key in DIAGNOSTICS:
+                diag[key][k][j] = cal[key]
+        if j == 0:
+            first = {"env": ck.meta["env"],
+                     **{split: calibration(ck.ensemble, ck.norm,
+                                           *load(ck.meta["env"], split, v_cols, timing))
+                        for split in ("train", "val", "test")}}
+    nll = nll_matrix(envs, metas)
+    out: dict[str, Any] = {"nll": nll, "fm": forgetting(nll), **diag}
+    for key, path in RECALL_KEYS.items():
+        out[key] = [_dig(m.get("recall"), path) for m in metas]
+    out["first_stage"] = first
+    return out
+
+
+def fm_mean_last(fm: Matrix) -> float | None:
+    """Mean over the earlier environments k of f_{k,last} (None if none is defined)."""
+    last = len(fm) - 1
+    vals = [v for v in (fm[k][last] for k in range(last)) if v is not None]
+    return sum(vals) / len(vals) if vals else None
+
+
+def summarise_method(seeds: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Statistics over seeds of one method's per-seed entries (:mod:`ctl_data.train.stats`)."""
+    from ctl_data.train import stats
+
+    entries = list(seeds.values())
+    out: dict[str, Any] = {key: stats.matrix([e[key] for e in entries])
+                           for key in ("nll", "fm", *DIAGNOSTICS)}
+    out["fm_mean_last"] = stats.describe([fm_mean_last(e["fm"]) for e in entries])
+    for key in RECALL_KEYS:
+        out[key] = stats.series([e[key] for e in entries])
+    firsts = [e["first_stage"] for e in entries if e.get("first_stage")]
+    out["first_stage"] = {} if not firsts else {
+        "env": firsts[0]["env"],
+        **{split: {key: stats.describe([f[split][key] for f in firsts])
+                   for key in ("nll", *DIAGNOSTICS)} for split in ("train", "val", "test")}}
+    return out
+
+
+#: The reference method of the paired comparisons: every other method is compared with it.
+PAIRED_REFERENCE = "proposed"
+
+
+def paired_comparisons(methods: dict[str, dict[str, Any]],
+                       reference: str = PAIRED_REFERENCE) -> dict[str, Any]:
+    """``"<reference>-<other>"``: per-seed differences reference - other of n, f and the mean
+    forgetting after the last stage (:func:`ctl_data.train.stats.paired`)."""
+    from ctl_data.train import stats
+
+    if reference not in methods:
+        return {}
+    ref = methods[reference]["seeds"]
+    out = {}
+    for name, entry in methods.items():
+        if name == reference:
+            continue
+        other = entry["seeds"]
+        out[f"{reference}-{name}"] = {
+            "nll": stats.paired_matrix({s: e["nll"] for s, e in ref.items()},
+                                       {s: e["nll"] for s, e in other.items()}),
+            "fm": stats.paired_matrix({s: e["fm"] for s, e in ref.items()},
+                                      {s: e["fm"] for s, e in other.items()}),
+            "fm_mean_last": stats.paired({s: fm_mean_last(e["fm"]) for s, e in ref.items()},
+                                         {s: fm_mean_last(e["fm"]) for s, e in other.items()}),
+        }
+    return out

@@ -1,7 +1,11 @@
 """``runs/ID/report.md`` with PNG figures, from ``metrics.json`` and the stage metas.
 
 Tables in the layout of the paper: Table II (adaptation n_{j,j}) and Table III (forgetting
-f_{k,j} per test environment k and stage j), mean +- std over seeds; memory kept per method;
+f_{k,j} per test environment k and stage j), mean +- std [95% bootstrap interval] over seeds; the
+paired per-seed differences of proposed against each other method (bootstrap interval, Wilcoxon
+signed-rank p); the filter's kept fraction and R's held-out quality per stage; calibration (95%
+interval coverage, median epistemic and aleatoric variance per test split and stage, and the first
+stage's train/val/test NLL); memory kept per method;
 a heat map of n_{k,j} per method; the PCA of real vs recalled phi per stage (paper Fig. 5) for
 the methods that train a recall model (proposed vs ngr). The summary paragraph is computed from
 the numbers; what it says of a method (keeps no data, upper bound) comes from the registry.
@@ -25,7 +29,9 @@ from ctl_data.datasets import open_dataset
 from ctl_data.errors import CtlError
 from ctl_data.train.checkpoints import SAMPLES_FILE, load_tensors, read_meta, stage_dir
 from ctl_data.train.data import load_split
-from ctl_data.train.metrics import mean_std
+from ctl_data.train import stats
+from ctl_data.train.evaluate import read_metrics
+from ctl_data.train.metrics import DIAGNOSTICS, mean_std
 from ctl_data.train.registry import Method, lookup, registered
 
 
@@ -45,19 +51,18 @@ def _neither(names: list[str]) -> str:
     return f"none of {', '.join(names)} was run" if len(names) > 1 else f"{names[0]} was not run"
 
 
-def _fmt(values: list[float | None], digits: int = 2) -> str:
-    m, sd, n = mean_std(values)
-    if m is None or sd is None:
-        return "–"
-    return f"{m:.{digits}f} ± {sd:.{digits}f}" if n > 1 else f"{m:.{digits}f}"
-
-
 def _cell(metrics: dict[str, Any], method: str, key: str, k: int, j: int) -> list[float | None]:
     return [s[key][k][j] for s in metrics["methods"][method]["seeds"].values()]
 
 
 def _mean(metrics: dict[str, Any], method: str, key: str, k: int, j: int) -> float | None:
     return mean_std(_cell(metrics, method, key, k, j))[0]
+
+
+def _stat(metrics: dict[str, Any], method: str, key: str, k: int, j: int
+          ) -> stats.Stat | None:
+    cells = metrics["methods"][method]["summary"][key]
+    return cells[k][j] if k < len(cells) and j < len(cells[k]) else None
 
 
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
@@ -88,6 +93,14 @@ def summary(metrics: dict[str, Any]) -> list[str]:
             lines.append(f"{ub.label} ({ub.name}) " + ("has" if best else "does not have")
                          + " the lowest forgetting, as expected of the upper bound"
                          + ("." if best else f" (lowest: {order[0]})."))
+    for name, pair in (metrics.get("paired") or {}).items():
+        cell = pair["fm"][0][last] if pair["fm"] else None
+        if cell and cell["mean"] is not None and cell["n"] > 1:
+            ref, other = name.split("-", 1)
+            lo, hi = cell["ci95"]
+            lines.append(f"Paired over {cell['n']} seeds, {ref} − {other} forgetting on "
+                         f"{envs[0]} is {cell['mean']:+.2f} (95% interval {lo:+.2f} to "
+                         f"{hi:+.2f}, Wilcoxon p = {stats.fmt_p(cell['wilcoxon_p'])}).")
     mean_fm = {}
     for m in methods:
         vals = [v for v in (_mean(metrics, m, "fm", k, last) for k in range(last))
@@ -113,7 +126,7 @@ def summary(metrics: dict[str, Any]) -> list[str]:
 def write_report(run_dir: str | Path) -> Path:
     run_dir = Path(run_dir)
     cfg = json.loads((run_dir / "config.json").read_text())
-    metrics = json.loads((run_dir / "metrics.json").read_text())
+    metrics = read_metrics(run_dir / "metrics.json")
     envs, methods = metrics["envs"], list(metrics["methods"])
     seeds = sorted({s for m in methods for s in metrics["methods"][m]["seeds"]}, key=int)
     md = [f"# Continual traversability run `{run_dir.name}`", "",
@@ -124,32 +137,27 @@ def write_report(run_dir: str | Path) -> Path:
           "test split, in the target units z-scored with the first stage's constants; lower is "
           "better. Forgetting f_kj = max(0, n_kj - min_{i<j} n_ki).", "",
           "## What this shows", "", *summary(metrics), ""]
-    md += ["## Table II: adaptation n_jj (mean ± std over seeds)", ""]
-    md += _table(["method", *envs], [[m, *(_fmt(_cell(metrics, m, "nll", j, j))
+    md += ["## Table II: adaptation n_jj (mean ± std [95% bootstrap interval] over seeds)", ""]
+    md += _table(["method", *envs], [[m, *(stats.fmt(_stat(metrics, m, "nll", j, j))
                                           for j in range(len(envs)))] for m in methods])
     md += ["", "## Table III: forgetting f_kj on test environment k after stage j", ""]
     for k in range(len(envs) - 1):
         md += [f"Test environment {envs[k]}:", ""]
         md += _table(["method", *(f"after {envs[j]}" for j in range(k + 1, len(envs)))],
-                     [[m, *(_fmt(_cell(metrics, m, "fm", k, j)) for j in range(k + 1, len(envs)))]
-                      for m in methods])
+                     [[m, *(stats.fmt(_stat(metrics, m, "fm", k, j))
+                            for j in range(k + 1, len(envs)))] for m in methods])
         md.append("")
+    md += _paired_section(metrics)
+    md += _recall_section(metrics)
+    md += _calibration_section(metrics)
     md += ["## Memory kept between stages (KiB, seed " + (seeds[0] if seeds else "-") + ")", "",
            "Model parameters plus data/buffers the method carries into the next stage.", ""]
-    mem_rows, kept_rows = [], []
+    mem_rows = []
     for m in methods:
         metas = _metas(run_dir, cfg, m, int(seeds[0])) if seeds else []
         mem_rows.append([m, *(f"{x['memory_bytes']['total'] / 1024:.1f}"
                               f" (data {x['memory_bytes']['data'] / 1024:.1f})" for x in metas)])
-        if _is(m, lambda x: x.uses_recall):
-            kept_rows.append([m, *(f"{x['recall']['recall_kept_fraction']:.2f}"
-                                   if (x.get("recall") or {}).get("recall_kept_fraction")
-                                   is not None else "–" for x in metas)])
     md += _table(["method", *cfg["seq"]], mem_rows)
-    if kept_rows:
-        notes = "; ".join(f"{x.name}: {x.recall_kept}" for x in _recall_methods())
-        md += ["", f"Fraction of recalled samples used to train R^i ({notes}):", ""]
-        md += _table(["method", *cfg["seq"]], kept_rows)
     md += ["", "## Figures", "", "![NLL heat maps](nll_heatmap.png)", ""]
     _heatmaps(run_dir / "nll_heatmap.png", metrics)
     pca_note = _pca_figure(run_dir / "recall_pca.png", run_dir, cfg, seeds)
@@ -157,6 +165,105 @@ def write_report(run_dir: str | Path) -> Path:
     out = run_dir / "report.md"
     atomic_write_text(out, "\n".join(md) + "\n")
     return out
+
+
+def _paired_section(metrics: dict[str, Any]) -> list[str]:
+    """Per-seed differences reference - other: FM on the first env and mean FM after the last
+    stage, and n_jj averaged over nothing (each stage's adaptation is in Table II)."""
+    pairs, envs = metrics.get("paired") or {}, metrics["envs"]
+    last = len(envs) - 1
+    if not pairs or last < 1:
+        return []
+    ref = metrics["statistics"]["reference"]
+    md = [f"## Paired differences over seeds ({ref} − other)", "",
+          f"Seed s of {ref} against seed s of the other method (the same stage-1 model and data "
+          "order): mean ± std [95% bootstrap interval] of the differences and the two-sided "
+          "Wilcoxon signed-rank p-value. Negative = "
+          f"{ref} forgets less.", ""]
+    rows = []
+    for name, pair in pairs.items():
+        other = name.split("-", 1)[1]
+        d1 = pair["fm"][0][last] if pair["fm"] else None
+        mean = pair["fm_mean_last"]
+        rows.append([other, stats.fmt(d1), stats.fmt_p(d1["wilcoxon_p"] if d1 else None),
+                     str(d1["n"] if d1 else 0), stats.fmt(mean), stats.fmt_p(mean["wilcoxon_p"])])
+    md += _table(["other", f"Δ FM {envs[0]} after {envs[last]}", "p", "seeds",
+                  f"Δ mean FM after {envs[last]}", "p"], rows)
+    return [*md, ""]
+
+
+def _recall_section(metrics: dict[str, Any]) -> list[str]:
+    """The filter's kept fraction and R's held-out quality per stage (mean ± std over seeds)."""
+    which = [m for m in metrics["methods"] if _is(m, lambda x: x.uses_recall)]
+    if not which:
+        return []
+    envs = metrics["envs"]
+    notes = "; ".join(f"{x.name}: {x.recall_kept}" for x in _recall_methods())
+    md = ["## The recall model R and the filter per stage (mean ± std over seeds)", "",
+          f"Kept fraction: recalled samples used to train R^i ({notes}). Held-out "
+          "reconstruction: squared error of R's reconstruction of the current environment's "
+          "val phi, summed over the features (z-scored), against predicting the mean "
+          "(the sum of the features' variances; R knows nothing at 100%). Spread: std of "
+          "recalled phi / std of real phi, mean over features (1 = as varied as the data).", ""]
+    rows = []
+    for m in which:
+        s = metrics["methods"][m]["summary"]
+        for label, key in (("kept fraction", "kept_fraction"),
+                           ("reconstruction", "recall_reconstruction"),
+                           ("predict-the-mean", "recall_mean_reference"),
+                           ("spread", "recall_spread")):
+            cells = [stats.fmt(v, interval=False) for v in s[key]]
+            rows.append([m, label, *cells, *["–"] * (len(envs) - len(cells))])
+        ratio = [_ratio(a, b) for a, b in zip(s["recall_reconstruction"],
+                                              s["recall_mean_reference"], strict=False)]
+        rows.append([m, "reconstruction / mean", *ratio, *["–"] * (len(envs) - len(ratio))])
+    md += _table(["method", "quantity", *envs], rows)
+    return [*md, ""]
+
+
+def _ratio(a: stats.Stat | None, b: stats.Stat | None) -> str:
+    if not a or not b or a.get("mean") is None or not b.get("mean"):
+        return "–"
+    return f"{100 * a['mean'] / b['mean']:.0f}%"
+
+
+def _calibration_section(metrics: dict[str, Any]) -> list[str]:
+    """First stage train/val/test NLL and coverage; per method the coverage and the median
+    variances on every test split after every stage."""
+    envs, methods = metrics["envs"], list(metrics["methods"])
+    md = ["## Calibration (mean over seeds)", "",
+          "Coverage: fraction of test (sample, output) pairs inside the ensemble's 95% interval "
+          "mu ± 1.96 s, s2 = s2_ale + s2_epi (0.95 = calibrated; lower = over-confident). "
+          "s2_epi / s2_ale: medians of the epistemic and aleatoric variance (z-scored units) on "
+          "the test split, which is what the tau filter thresholds (their sum).", ""]
+    rows = []
+    for m in methods:
+        first = metrics["methods"][m]["summary"].get("first_stage") or {}
+        if not first:
+            continue
+        rows.append([m, first["env"], *(f"{stats.fmt(first[sp]['nll'], interval=False)} "
+                                         f"({stats.fmt(first[sp]['coverage95'], interval=False)})"
+                                         for sp in ("train", "val", "test"))])
+    if rows:
+        md += ["First stage on its own environment: NLL (coverage of the 95% interval):", ""]
+        md += _table(["method", "env", "train", "val", "test"], rows)
+        md.append("")
+    for m in methods:
+        s = metrics["methods"][m]["summary"]
+        md += [f"{m}: coverage / median s2_epi / median s2_ale on test env k (rows) after stage "
+               "j (columns):", ""]
+        body = []
+        for k, env in enumerate(envs):
+            cells = []
+            for j in range(len(envs)):
+                parts = [s[key][k][j] if k < len(s[key]) else None for key in DIAGNOSTICS]
+                cells.append("–" if any(p is None or p["mean"] is None for p in parts) else
+                             f"{parts[0]['mean']:.2f} / {parts[1]['mean']:.3f} / "
+                             f"{parts[2]['mean']:.3f}")
+            body.append([env, *cells])
+        md += _table(["test env", *(f"after {e}" for e in envs)], body)
+        md.append("")
+    return md
 
 
 def _metas(run_dir: Path, cfg: dict[str, Any], method: str, seed: int) -> list[dict[str, Any]]:

@@ -49,11 +49,13 @@ def test_run_layout_and_metrics(run: Path) -> None:
     assert cfg["seq"] == ["d1", "d2", "d3"]
     assert cfg["train"]["budget"] == "quick"
     m = json.loads((run / "metrics.json").read_text())
-    assert set(m) == {"envs", "methods"}
+    assert set(m) == {"format_version", "envs", "statistics", "methods", "paired"}
+    assert m["format_version"] == "2.0"
     assert m["envs"] == ["d1", "d2", "d3"]
     assert set(m["methods"]) == {"proposed", "ngr", "lwf", "wvn", "imost", "cm"}
     s = m["methods"]["proposed"]["seeds"]["0"]
-    assert set(s) == {"nll", "fm"}
+    assert {"nll", "fm", "coverage95", "s2_epi_median", "s2_ale_median", "kept_fraction",
+            "first_stage"} <= set(s)
     assert s["nll"][1][0] is None
     assert s["nll"][0][2] is not None
     assert s["fm"][0][0] is None
