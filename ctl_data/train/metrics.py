@@ -135,7 +135,8 @@ def diagnose_lineage(envs: list[str], folders: list[Path], load: SplitLoader) ->
     from ctl_data.train.checkpoints import load_stage
 
     size = len(envs)
-    metas, diag = [], {k: [[None] * size for _ in range(size)] for k in DIAGNOSTICS}
+    metas: list[dict[str, Any]] = []
+    diag: dict[str, Matrix] = {k: [[None] * size for _ in range(size)] for k in DIAGNOSTICS}
     first: dict[str, Any] = {}
     for j, folder in enumerate(folders):
         ck = load_stage(folder)

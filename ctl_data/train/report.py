@@ -27,9 +27,9 @@ import numpy as np
 from ctl_data.atomic import atomic_write_text
 from ctl_data.datasets import open_dataset
 from ctl_data.errors import CtlError
+from ctl_data.train import stats
 from ctl_data.train.checkpoints import SAMPLES_FILE, load_tensors, read_meta, stage_dir
 from ctl_data.train.data import load_split
-from ctl_data.train import stats
 from ctl_data.train.evaluate import read_metrics
 from ctl_data.train.metrics import DIAGNOSTICS, mean_std
 from ctl_data.train.registry import Method, lookup, registered
@@ -98,7 +98,7 @@ def summary(metrics: dict[str, Any]) -> list[str]:
         if cell and cell["mean"] is not None and cell["n"] > 1:
             ref, other = name.split("-", 1)
             lo, hi = cell["ci95"]
-            lines.append(f"Paired over {cell['n']} seeds, {ref} − {other} forgetting on "
+            lines.append(f"Paired over {cell['n']} seeds, {ref} - {other} forgetting on "
                          f"{envs[0]} is {cell['mean']:+.2f} (95% interval {lo:+.2f} to "
                          f"{hi:+.2f}, Wilcoxon p = {stats.fmt_p(cell['wilcoxon_p'])}).")
     mean_fm = {}
@@ -175,7 +175,7 @@ def _paired_section(metrics: dict[str, Any]) -> list[str]:
     if not pairs or last < 1:
         return []
     ref = metrics["statistics"]["reference"]
-    md = [f"## Paired differences over seeds ({ref} − other)", "",
+    md = [f"## Paired differences over seeds ({ref} - other)", "",
           f"Seed s of {ref} against seed s of the other method (the same stage-1 model and data "
           "order): mean ± std [95% bootstrap interval] of the differences and the two-sided "
           "Wilcoxon signed-rank p-value. Negative = "
@@ -256,10 +256,10 @@ def _calibration_section(metrics: dict[str, Any]) -> list[str]:
         for k, env in enumerate(envs):
             cells = []
             for j in range(len(envs)):
-                parts = [s[key][k][j] if k < len(s[key]) else None for key in DIAGNOSTICS]
-                cells.append("–" if any(p is None or p["mean"] is None for p in parts) else
-                             f"{parts[0]['mean']:.2f} / {parts[1]['mean']:.3f} / "
-                             f"{parts[2]['mean']:.3f}")
+                means = [(s[key][k][j] or {}).get("mean") if k < len(s[key]) else None
+                         for key in DIAGNOSTICS]
+                cells.append("–" if any(v is None for v in means) else
+                             f"{means[0]:.2f} / {means[1]:.3f} / {means[2]:.3f}")
             body.append([env, *cells])
         md += _table(["test env", *(f"after {e}" for e in envs)], body)
         md.append("")

@@ -1,0 +1,148 @@
+"""The paper's claim on the simulated d1..d5 of ``make demo`` -> bench/results/claim_check.json.
+
+For each input set (the paper's [vx, wz] and the released code's [vx, wz, v_cmd, w_cmd]) it runs
+``ctl-train continual --seq d1..d5`` with every method (or ``--methods``), ``--seeds`` seeds and
+the ``benchmark`` budget, and writes, per input set: Table II (n_jj) and Table III (f_kj) as
+mean, std and 95% bootstrap interval over seeds, forgetting on d1 after d5 per method, the paired
+per-seed differences proposed - other (bootstrap interval, Wilcoxon p), the first stage's
+train/val/test NLL and 95% coverage on d1, the kept fraction and R's held-out quality per stage,
+and the wall time with the load average. The runs' own report.md have the full tables.
+
+The dataset: ``--data DIR`` (built once, reused), else it is built from ``--bags`` (the demo's
+``demo/bags``; ``--encoder`` the demo's encoder) into ``--out``/dataset with the paper's random
+80/10/10 split (``--split``; see docs/train.md "Calibration" for why the block split of 120 s bags
+cannot be the claim's test set).
+
+    # the full claim check (10 seeds, every method, both input sets)
+    .venv/bin/python bench/claim_check.py --bags demo/bags --encoder demo/encoders/mixed \\
+        --out /tmp/claim --seeds 10 --workers 2
+    # smaller: fewer seeds / methods / one input set
+    .venv/bin/python bench/claim_check.py --data /tmp/claim/dataset --seeds 3 \\
+        --methods proposed,ngr,wvn --inputs paper
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from ctl_data.train.config import build_train_config
+from ctl_data.train.continual import RunRequest, parse_seq, run_continual
+from ctl_data.train.registry import parse_methods
+
+RESULTS = Path(__file__).resolve().parent / "results" / "claim_check.json"
+ENVS = ["park", "gravel", "sand", "bikepath", "forest"]
+INPUTS = {"paper": ["vx", "wz"], "code": ["vx", "wz", "v_cmd", "w_cmd"]}
+
+
+def build(bags: Path, encoder: Path, out: Path, split: str, pipeline: str) -> Path:
+    """ctl-data build-dataset d1..d5 from the demo's bags (extraction cached under out/work)."""
+    data = out / "dataset"
+    if (data / "_card.json").exists():
+        return data
+    argv = [sys.executable, "-m", "cli", "build-dataset",
+            *(f"d{i + 1}={bags / e}.mcap" for i, e in enumerate(ENVS)), "--out", str(data),
+            "--work", str(out / "work"), "--workers", "2", "--pipeline", pipeline,
+            "--set", f"visual.encoder={encoder}", "--set", f"dataset.split={split}"]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+    subprocess.run(argv, check=True, env=env)
+    return data
+
+
+def _mean(stat: dict[str, Any] | None) -> float | None:
+    return None if not stat else stat.get("mean")
+
+
+def digest(metrics: dict[str, Any]) -> dict[str, Any]:
+    """The claim's numbers from a run's metrics.json (format 2.0)."""
+    envs = metrics["envs"]
+    last = len(envs) - 1
+    out: dict[str, Any] = {"envs": envs, "table_ii": {}, "table_iii": {}, "fm_d1_after_last": {},
+                           "fm_mean_after_last": {}, "first_stage": {}, "recall": {}}
+    for m, entry in metrics["methods"].items():
+        s = entry["summary"]
+        out["table_ii"][m] = [s["nll"][j][j] for j in range(len(envs))]
+        out["table_iii"][m] = {envs[k]: s["fm"][k][k + 1:] for k in range(last)}
+        out["fm_d1_after_last"][m] = s["fm"][0][last]
+        out["fm_mean_after_last"][m] = s["fm_mean_last"]
+        out["first_stage"][m] = s["first_stage"]
+        if any(v is not None for v in s["kept_fraction"] + s["recall_reconstruction"]):
+            out["recall"][m] = {k: s[k] for k in ("kept_fraction", "recall_reconstruction",
+                                                  "recall_mean_reference", "recall_spread")}
+    out["paired"] = {name: {"fm_d1_after_last": p["fm"][0][last] if p["fm"] else None,
+                            "fm_mean_after_last": p["fm_mean_last"]}
+                     for name, p in metrics["paired"].items()}
+    means = {m: _mean(v) for m, v in out["fm_d1_after_last"].items()}
+    known = {m: v for m, v in means.items() if v is not None}
+    out["order_fm_d1"] = sorted(known, key=lambda m: known[m])
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", type=Path, help="A built d1..d5 dataset.")
+    src.add_argument("--bags", type=Path, help="The demo's bags folder (park.mcap, ...).")
+    ap.add_argument("--encoder", type=Path, default=Path("demo/encoders/mixed"))
+    ap.add_argument("--pipeline", default="pipelines/sim.yaml")
+    ap.add_argument("--split", default="random", help="dataset.split of a dataset built here.")
+    ap.add_argument("--out", type=Path, default=Path("/tmp/claim"))
+    ap.add_argument("--seq", default="d1..d5")
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--methods", default="all")
+    ap.add_argument("--inputs", default="paper,code", help="paper, code or both (comma list).")
+    ap.add_argument("--budget", default="benchmark")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--set", dest="overrides", action="append", default=[],
+                    help="train.key=value override (repeatable).")
+    ap.add_argument("--tag", default="", help="Suffix of the results file.")
+    args = ap.parse_args()
+    data = args.data or build(args.bags, args.encoder, args.out, args.split, args.pipeline)
+    methods = parse_methods(args.methods)
+    result: dict[str, Any] = {
+        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]), "data": str(data),
+        "budget": args.budget, "seeds": args.seeds, "methods": methods,
+        "overrides": args.overrides, "inputs": {}}
+    for name in args.inputs.split(","):
+        cols = INPUTS[name]
+        cfg = build_train_config(args.budget, [*args.overrides,
+                                               f"train.v_columns={json.dumps(cols)}"])
+        run_id = f"claim-{name}-{args.budget}-{args.seeds}s{args.tag}"
+        load0, t0 = os.getloadavg(), time.perf_counter()
+        cpu0 = os.times()
+        run_dir = run_continual(RunRequest(Path(data), parse_seq(args.seq), methods,
+                                           list(range(args.seeds)), cfg, out=args.out,
+                                           run_id=run_id, workers=args.workers,
+                                           resume=(args.out / run_id / "config.json").exists()))
+        cpu1 = os.times()
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+        result["inputs"][name] = {
+            "v_columns": cols, "run_dir": str(run_dir),
+            "wall_s": round(time.perf_counter() - t0, 1),
+            "cpu_s_children": round((cpu1.children_user + cpu1.children_system)
+                                    - (cpu0.children_user + cpu0.children_system), 1),
+            "cpu_s_self": round((cpu1.user + cpu1.system) - (cpu0.user + cpu0.system), 1),
+            "loadavg_start": [round(x, 2) for x in load0],
+            "loadavg_end": [round(x, 2) for x in os.getloadavg()],
+            **digest(metrics)}
+    dest = RESULTS.with_name(f"claim_check{args.tag}.json")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    dest.write_text(json.dumps(result, indent=1) + "\n")
+    for name, r in result["inputs"].items():
+        fm = ", ".join(f"{m} {_mean(r['fm_d1_after_last'][m]) or 0:.2f}"
+                       for m in r["order_fm_d1"])
+        print(f"{name} inputs: FM {r['envs'][0]} after {r['envs'][-1]} (lowest first): {fm}; "
+              f"{r['wall_s']} s")
+    print(dest)
+
+
+if __name__ == "__main__":
+    main()
