@@ -35,6 +35,10 @@ from ctl_data.train.metrics import DIAGNOSTICS, mean_std
 from ctl_data.train.registry import Method, lookup, registered
 
 
+#: The paired comparisons the summary states (issue 12: against ngr and wvn; the table has all).
+SUMMARY_PAIRS = ("ngr", "wvn")
+
+
 def _is(name: str, test: Callable[[Method], bool]) -> bool:
     """Whether the registered method ``name`` passes ``test`` (False for unregistered ones)."""
     found = lookup(name)
@@ -94,6 +98,8 @@ def summary(metrics: dict[str, Any]) -> list[str]:
                          + " the lowest forgetting, as expected of the upper bound"
                          + ("." if best else f" (lowest: {order[0]})."))
     for name, pair in (metrics.get("paired") or {}).items():
+        if name.split("-", 1)[1] not in SUMMARY_PAIRS:
+            continue  # the paired table has every method
         cell = pair["fm"][0][last] if pair["fm"] else None
         if cell and cell["mean"] is not None and cell["n"] > 1:
             ref, other = name.split("-", 1)
