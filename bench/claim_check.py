@@ -43,14 +43,14 @@ ENVS = ["park", "gravel", "sand", "bikepath", "forest"]
 INPUTS = {"paper": ["vx", "wz"], "code": ["vx", "wz", "v_cmd", "w_cmd"]}
 
 
-def build(bags: Path, encoder: Path, out: Path, split: str, pipeline: str) -> Path:
-    """ctl-data build-dataset d1..d5 from the demo's bags (extraction cached under out/work)."""
+def build(bags: Path, encoder: Path, out: Path, split: str, pipeline: str, work: Path) -> Path:
+    """ctl-data build-dataset d1..d5 from the demo's bags (extraction cached in ``work``)."""
     data = out / "dataset"
     if (data / "_card.json").exists():
         return data
     argv = [sys.executable, "-m", "cli", "build-dataset",
             *(f"d{i + 1}={bags / e}.mcap" for i, e in enumerate(ENVS)), "--out", str(data),
-            "--work", str(out / "work"), "--workers", "2", "--pipeline", pipeline,
+            "--work", str(work), "--workers", "2", "--pipeline", pipeline,
             "--set", f"visual.encoder={encoder}", "--set", f"dataset.split={split}"]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
     subprocess.run(argv, check=True, env=env)
@@ -93,6 +93,8 @@ def main() -> None:
     src.add_argument("--bags", type=Path, help="The demo's bags folder (park.mcap, ...).")
     ap.add_argument("--encoder", type=Path, default=Path("demo/encoders/mixed"))
     ap.add_argument("--pipeline", default="pipelines/sim.yaml")
+    ap.add_argument("--work", type=Path, default=Path("demo/extracted"),
+                    help="Extraction cache (the demo's: reused where up to date).")
     ap.add_argument("--split", default="random", help="dataset.split of a dataset built here.")
     ap.add_argument("--out", type=Path, default=Path("/tmp/claim"))
     ap.add_argument("--seq", default="d1..d5")
@@ -105,7 +107,8 @@ def main() -> None:
                     help="train.key=value override (repeatable).")
     ap.add_argument("--tag", default="", help="Suffix of the results file.")
     args = ap.parse_args()
-    data = args.data or build(args.bags, args.encoder, args.out, args.split, args.pipeline)
+    data = args.data or build(args.bags, args.encoder, args.out, args.split, args.pipeline,
+                                  args.work)
     methods = parse_methods(args.methods)
     result: dict[str, Any] = {
         "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]), "data": str(data),

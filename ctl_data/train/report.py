@@ -34,7 +34,6 @@ from ctl_data.train.evaluate import read_metrics
 from ctl_data.train.metrics import DIAGNOSTICS, mean_std
 from ctl_data.train.registry import Method, lookup, registered
 
-
 #: The paired comparisons the summary states (issue 12: against ngr and wvn; the table has all).
 SUMMARY_PAIRS = ("ngr", "wvn")
 
