@@ -59,7 +59,9 @@ class RecallConfig(_Section):
     latent: int = Field(6, ge=1, description="Latent dimension of z.")
     negative_slope: float = Field(0.01, ge=0, description="LeakyReLU slope.")
     loss: Literal["infovae", "released", "elbo"] = Field(
-        "infovae", description="infovae = squared error summed over phi + KL + MMD of kernel "
+        "elbo", description="Default elbo: the best held-out reconstruction measured on the "
+        "demo's d1 (docs/train.md, Budgets). infovae = squared error summed over phi + KL + MMD "
+        "of kernel "
         "sums weighted mmd_weight / (B (B-1)) (this project's variant); released = the released "
         "code's loss exactly (MSE mean over features and samples + KL + 99 / (B (B-1)) x MMD of "
         "kernel means, kernel exp(-mean((a-b)^2) / (2 latent))); elbo = squared error summed "
@@ -153,9 +155,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "r_budget": {"max_epochs": 60, "check_every": 5, "patience": 12, "restore_best": True},
     },
     "benchmark": {
-        "description": "Claim check on 2 cores (first values, to be measured): the paper's "
-        "schedule shortened, T 300 epochs and R 200 epochs without early stop, last weights "
-        "kept, R trained with the plain ELBO.",
+        "description": "Claim check on 2 cores: the paper's schedule shortened, T 300 epochs "
+        "and R 200 epochs without early stop, last weights kept, R trained with the plain ELBO "
+        "(measured on the demo's d1: T^1 uncertain on 97-100% of unseen environments, R^1 "
+        "held-out reconstruction 13% of predicting the mean, spread 0.89; docs/train.md).",
         "t_budget": {"max_epochs": 300, "check_every": 20, "patience": 1000,
                      "restore_best": False},
         "r_budget": {"max_epochs": 200, "check_every": 10, "patience": 1000,
