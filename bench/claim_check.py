@@ -92,7 +92,7 @@ def main() -> None:
     src.add_argument("--data", type=Path, help="A built d1..d5 dataset.")
     src.add_argument("--bags", type=Path, help="The demo's bags folder (park.mcap, ...).")
     ap.add_argument("--encoder", type=Path, default=Path("demo/encoders/mixed"))
-    ap.add_argument("--pipeline", default="pipelines/sim.yaml")
+    ap.add_argument("--pipeline", default="sim", help="Pipeline YAML or a shipped name.")
     ap.add_argument("--work", type=Path, default=Path("demo/extracted"),
                     help="Extraction cache (the demo's: reused where up to date).")
     ap.add_argument("--split", default="random", help="dataset.split of a dataset built here.")
