@@ -99,7 +99,8 @@ def _extract_locked(bag_path: str | Path, cfg: PipelineConfig, out: Path, bid: s
     with open_bag(bag_path) as bag:
         plan = plan_stages(cfg, bag, stages)
         fingerprint = bag_fingerprint(bag)
-        views = {name: BY_NAME[name].view(cfg, plan.stages) for name in plan.products}
+        handed = plan.config or cfg  # the pipeline less what the plan could not feed
+        views = {name: BY_NAME[name].view(handed, plan.stages) for name in plan.products}
         hashes = product_hashes(views)
         keys = product_keys(hashes, fingerprint)
         manifest = load_manifest(out)
@@ -131,6 +132,7 @@ def _extract_locked(bag_path: str | Path, cfg: PipelineConfig, out: Path, bid: s
             "ctl_version": __version__,
             "products": {n: manifest["products"][n] for n in cached},
             "skipped": plan.skipped,
+            "adjusted": plan.adjusted,
             "complete": False,
         }
         if not todo:
@@ -178,7 +180,9 @@ def _bag_pass(bag: Bag, views: dict[str, Any], todo: list[str], ctx: StageContex
     maps: GridmapsView | None = views["gridmaps"] if "gridmaps" in todo else None
     mapper = _mapper(maps, torch_threads) if maps is not None else None
     topics = (maps or views["traction"]).topics
-    p = BagPass(bag, topics, commands="traction" in todo, maps=maps, mapper=mapper)
+    traction = views["traction"] if "traction" in todo else None
+    p = BagPass(bag, topics, commands=traction is not None, maps=maps, mapper=mapper,
+                cmd_twist_frame=traction.odometry.cmd_twist_frame if traction else "body")
     t0 = time.perf_counter()
     p.read_static()
     bar = BagProgress(progress, (bag.end_ns - bag.start_ns) / 1e9, ctx.bag_id, position)
@@ -217,6 +221,24 @@ def bag_id(path: str | Path) -> str:
     """A bag's id: its file (or folder) name without the extension."""
     p = Path(path)
     return p.stem if p.is_file() or p.suffix in {".mcap", ".bag", ".db3"} else p.name
+
+
+def check_bag_id(path: str | Path) -> str:
+    """The bag's id when it can name a folder of its own (not empty, ``.`` or ``..``, no path
+    separator or control character: ``...mcap`` would write into the parent of --out)."""
+    bid = bag_id(path)
+    bad = (bid.strip(".") == "" or "/" in bid or "\\" in bid
+           or any(ord(ch) < 32 or ord(ch) == 127 for ch in bid))
+    if bad:
+        raise ConfigError(f"{path}: the bag's name gives the id {bid!r}, which cannot name its "
+                          "output folder (empty, dots only, a path separator or a control "
+                          "character); rename the bag")
+    return bid
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder; choose a folder")
 
 
 @dataclass(frozen=True)
@@ -258,12 +280,14 @@ def extract_many(
     out = Path(out_dir)
     if not bags:
         raise ConfigError("extract: no bag given")
-    ids = [bag_id(b) for b in bags]
+    ids = [check_bag_id(b) for b in bags]
     dupes = sorted({i for i in ids if ids.count(i) > 1})
     if dupes:
         raise ConfigError(f"extract: several bags share the id {dupes[0]!r}; their outputs "
                           "would collide (rename one)")
     dests = [out] if len(bags) == 1 else [out / i for i in ids]
+    for d in {out, *dests}:  # before any work: a file in the way fails at the end otherwise
+        _check_out(d)
     if workers <= 1 or len(bags) == 1:
         return [extract_bag(b, cfg, d, stages, progress=progress, debug_mcap=debug_mcap,
                             overwrite=overwrite)
