@@ -148,7 +148,8 @@ def diagnose_lineage(envs: list[str], folders: list[Path], load: SplitLoader) ->
             cal = calibration(ck.ensemble, ck.norm, *load(env, "test", v_cols, timing))
             for key in DIAGNOSTICS:
                 diag[key][k][j] = cal[key]
-        if j == 0:
+        if j == 0 and ck.meta.get("test_nll", {}).get(ck.meta["env"]) is not None:
+            # (a --from run's first stage may lie on an environment this dataset lacks)
             first = {"env": ck.meta["env"],
                      **{split: calibration(ck.ensemble, ck.norm,
                                            *load(ck.meta["env"], split, v_cols, timing))
