@@ -25,6 +25,8 @@ from ctl_data.errors import CtlError
 
 log = logging.getLogger(__name__)
 
+WORKERS_HELP = ("Jobs at once: local, the processes (default 1); ray, at most this many tasks "
+                "in flight (default: as many as the cluster's CPUs take).")
 VERBOSE_HELP = "More log detail: -v the DEBUG records, -vv other libraries' too."
 QUIET_HELP = "Warnings and errors only, no progress bars."
 VerboseOpt = Annotated[int, typer.Option("--verbose", "-v", count=True, help=VERBOSE_HELP)]
@@ -113,6 +115,22 @@ PipelineOpt = Annotated[
     str,
     typer.Option("--pipeline", "-p", help="Pipeline YAML, or a name in pipelines/ (sim, jackal)."),
 ]
+ExecutorOpt = Annotated[
+    str,
+    typer.Option("--executor", help="Where jobs run: local (processes on this machine) or ray "
+                 "(one task per job on a Ray cluster; pip install 'ctl[ray]')."),
+]
+RayAddressOpt = Annotated[
+    str | None,
+    typer.Option("--ray-address", help="Ray cluster to join, HOST:PORT (default: RAY_ADDRESS, "
+                 "else a Ray started on 127.0.0.1 for this run)."),
+]
+
+
+def _executor(kind: str, workers: int | None, address: str | None) -> Any:
+    from ctl_data.executor import ExecutorSpec
+
+    return ExecutorSpec(kind, workers, address)
 
 
 def domain_errors(fn: F) -> F:
@@ -123,6 +141,8 @@ def domain_errors(fn: F) -> F:
         try:
             return fn(*args, **kwargs)
         except CtlError as err:
+            for line in getattr(err, "table", []):  # JobsFailed: the per-job table first
+                typer.echo(line)
             typer.echo(f"error: {err}", err=True)
             raise typer.Exit(1) from None
         except KeyboardInterrupt:
@@ -173,7 +193,12 @@ def simulate(
         Path | None, typer.Option("--all", help="Write all six environments to DIR/<env>.mcap.")
     ] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace existing outputs.")] = False,
-    workers: Annotated[int, typer.Option(min=0, help="Render processes (0: up to 2).")] = 0,
+    workers: Annotated[int, typer.Option(min=0, help="Render processes (0: up to 2; on Ray, "
+                                         "per task, 0: 1).")] = 0,
+    executor: Annotated[str, typer.Option(
+        "--executor", help="With --all: local (one environment after the other) or ray (one "
+        "task per environment; pip install 'ctl[ray]').")] = "local",
+    ray_address: RayAddressOpt = None,
     pipeline: PipelineOpt = "sim",
     set_: SetOpt = None,
 ) -> None:
@@ -190,6 +215,10 @@ def simulate(
     )
 
     secs = parse_duration(duration)
+    spec = _executor(executor, None, ray_address)
+    if all_dir is None and spec.kind != "local":
+        raise ConfigError(f"simulate: --executor {executor} runs --all (one task per "
+                          "environment); one bag is simulated here")
     if all_dir is None:
         check_env(env)
     if all_dir is None and out is None:
@@ -207,7 +236,8 @@ def simulate(
     if out is not None and all_dir is None:
         done(record(env, out, secs, seed, overwrite, opts, topics))
     else:
-        record_all(all_dir or Path("bags"), secs, seed, overwrite, opts, topics, done=done)
+        record_all(all_dir or Path("bags"), secs, seed, overwrite, opts, topics, done=done,
+                   executor=spec)
 
 
 @data_app.command()
@@ -225,7 +255,9 @@ def extract(
         typer.Option(help="Comma-separated: traction, elevation, visual, snapshots, contacts "
                      "(default: every stage the bag has inputs for)."),
     ] = None,
-    workers: Annotated[int, typer.Option(min=1, help="Bags processed in parallel.")] = 1,
+    workers: Annotated[int | None, typer.Option(min=1, help=WORKERS_HELP)] = None,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
     set_: SetOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
     debug_mcap: Annotated[
@@ -236,21 +268,17 @@ def extract(
     """Extract traction labels (states), gridmaps and wheel-contact samples from bags."""
     from ctl_data.config import load_pipeline
     from ctl_data.extract import bag_id, extract_many, parse_stages
+    from ctl_data.extract.run import result_line
 
     quiet = quiet or logs.current().quiet
+    spec = _executor(executor, workers, ray_address)
     cfg = load_pipeline(pipeline, set_ or [])
     chosen = parse_stages(stages)
     dest = out or (Path("extracted") / bag_id(bags[0]) if len(bags) == 1 else Path("extracted"))
-    results = extract_many(bags, cfg, dest, chosen, workers=workers, progress=not quiet,
-                           debug_mcap=debug_mcap)
+    results = extract_many(bags, cfg, dest, chosen, progress=not quiet, debug_mcap=debug_mcap,
+                           executor=spec)
     for r in results:
-        what = ", ".join(r.ran) or "nothing"
-        line = f"{r.out_dir}: ran {what}"
-        if r.cached:
-            line += f"; up to date: {', '.join(r.cached)}"
-        if not r.ran:
-            line += " (same inputs and config: nothing to do)"
-        typer.echo(line)
+        typer.echo(f"{r.out_dir}: {result_line(r)}")
         for stage, why in r.skipped.items():
             typer.echo(f"  skipped {stage}: {why}")
 
@@ -273,7 +301,9 @@ def build_dataset_cmd(
         Path | None,
         typer.Option(help="Folder for extracted bags (default: <out parent>/_extracted/<NAME>)."),
     ] = None,
-    workers: Annotated[int, typer.Option(min=1, help="Bags extracted in parallel.")] = 1,
+    workers: Annotated[int | None, typer.Option(min=1, help=WORKERS_HELP)] = None,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing dataset.")] = False,
     set_: SetOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
@@ -283,12 +313,13 @@ def build_dataset_cmd(
     from ctl_data.datasets import build_dataset, load_envs_yaml, merge_envs, parse_env_args
 
     quiet = quiet or logs.current().quiet
+    spec = _executor(executor, workers, ray_address)
     cfg = load_pipeline(pipeline, set_ or [])
     groups = [parse_env_args(envs or [])]
     if envs_file is not None:
         groups.append(load_envs_yaml(envs_file))
-    card = build_dataset(out, merge_envs(*groups), cfg, work=work, workers=workers,
-                         overwrite=overwrite, progress=not quiet)
+    card = build_dataset(out, merge_envs(*groups), cfg, work=work, overwrite=overwrite,
+                         progress=not quiet, executor=spec)
     total = sum(e["samples_total"] for e in card["envs"].values())
     typer.echo(f"{out}: {len(card['envs'])} environment(s), {total} samples "
                f"(split {card['split']['split']}); card: {out / '_card.json'}")
@@ -380,7 +411,9 @@ def continual(
         typer.Option("--from", help="Continue from a stage checkpoint runs/ID/METHOD/seed-S/"
                      "stage-I-NAME on new data."),
     ] = None,
-    workers: Annotated[int, typer.Option("--workers", min=1, help="Parallel processes.")] = 1,
+    workers: Annotated[int | None, typer.Option("--workers", min=1, help=WORKERS_HELP)] = None,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
     set_: TrainSetOpt = None,
 ) -> None:
     """Train T (and R) stage by stage over --seq for each method and seed; write checkpoints,
@@ -393,7 +426,8 @@ def continual(
     req = RunRequest(data_dir=data, seq=parse_seq(seq),
                      methods=parse_methods(method) if method else None,
                      seeds=list(range(seeds)), cfg=cfg, out=out, run_id=run_id, resume=resume,
-                     from_ckpt=from_, workers=workers)
+                     from_ckpt=from_, workers=workers or 1,
+                     executor=_executor(executor, workers, ray_address))
     run_continual(req)
 
 

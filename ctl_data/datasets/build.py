@@ -16,7 +16,7 @@ import json
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
@@ -35,6 +35,9 @@ from ctl_data.errors import ConfigError, DatasetError
 from ctl_data.layout import CARD_FILE, LABEL_COLUMNS, SPLITS, VARIANCE_COLUMNS
 from ctl_data.tables import read_table
 from ctl_data.versions import check_format
+
+if TYPE_CHECKING:
+    from ctl_data.executor import ExecutorSpec
 
 log = logging.getLogger(__name__)
 
@@ -170,8 +173,12 @@ def build_dataset(
     workers: int = 1,
     overwrite: bool = False,
     progress: bool = False,
+    executor: ExecutorSpec | None = None,
 ) -> dict[str, Any]:
-    """Build ``out`` from ``envs`` (name -> bags / extracted folders / globs); return the card."""
+    """Build ``out`` from ``envs`` (name -> bags / extracted folders / globs); return the card.
+
+    Bags are extracted one job per bag on ``executor`` (default: the local pool of
+    ``workers``); the splits, parts and card are this process's work, the card last."""
     out = Path(out)
     _prepare_target(out, overwrite)  # before any work: fail fast
     sources = resolve_sources(envs)
@@ -179,7 +186,8 @@ def build_dataset(
     if given:  # refuse mixed pipelines before extracting anything
         _check_pipelines(given, cfg)
     work_dir = Path(work) if work is not None else out.parent / "_extracted" / out.name
-    paths = extracted_folders(sources, cfg, work_dir, workers=workers, progress=progress)
+    paths = extracted_folders(sources, cfg, work_dir, workers=workers, progress=progress,
+                              executor=executor)
     folders = {env: [_Folder(p) for p in ps] for env, ps in paths.items()}
     every = [f for fs in folders.values() for f in fs]
     check_unique_bags({e: [f.path for f in fs] for e, fs in folders.items()},

@@ -17,12 +17,15 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError, DatasetError
+
+if TYPE_CHECKING:
+    from ctl_data.executor import ExecutorSpec
 
 ENV_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 BAG_SUFFIXES = {".mcap", ".bag", ".db3"}
@@ -152,8 +155,10 @@ def extracted_folders(
     work: Path,
     workers: int = 1,
     progress: bool = False,
+    executor: ExecutorSpec | None = None,
 ) -> dict[str, list[Path]]:
-    """One extracted folder per input; bags are extracted (cached) into ``work/<bag id>/``."""
+    """One extracted folder per input; bags are extracted (cached) into ``work/<bag id>/``
+    (one job per bag on ``executor``, default the local pool of ``workers``)."""
     from ctl_data.extract import bag_id, extract_many
 
     bags = [s.path for srcs in sources.values() for s in srcs if s.kind == "bag"]
@@ -168,7 +173,7 @@ def extracted_folders(
         # extract_many writes into out for one bag, out/<id>/ for several: keep <id>/ always
         target = work / ids[0] if len(bags) == 1 else work
         results = extract_many(bags, cfg, target, stages=None, workers=workers,
-                               progress=progress)
+                               progress=progress, executor=executor)
         for b, r in zip(bags, results, strict=True):
             dest[b] = Path(r.out_dir)
     out: dict[str, list[Path]] = {}

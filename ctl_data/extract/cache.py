@@ -121,6 +121,11 @@ def is_cached(manifest: dict[str, Any], name: str, key: str, pipeline_hash: str,
                 and (out_dir / BY_NAME[name].file).exists())
 
 
-def write_manifest(out: Path, base: dict[str, Any], timing: dict[str, float]) -> None:
-    atomic_write_json(out / MANIFEST, {**base, "timing_s": {k: round(v, 4)
-                                                            for k, v in timing.items()}})
+def write_manifest(out: Path, base: dict[str, Any], timing: dict[str, float],
+                   worker: dict[str, Any] | None = None) -> None:
+    """Write the manifest; ``timing_s`` holds seconds per step and, under ``worker``, which
+    engine, node, host and process ran the extraction (:func:`ctl_data.executor.where`)."""
+    timing_s: dict[str, Any] = {k: round(v, 4) for k, v in timing.items()}
+    if worker is not None:
+        timing_s["worker"] = worker
+    atomic_write_json(out / MANIFEST, {**base, "timing_s": timing_s})

@@ -32,11 +32,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ctl_data import __version__, logs
+from ctl_data import __version__
 from ctl_data.atomic import atomic_write_json
 from ctl_data.bags import open_bag
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError
+from ctl_data.executor import (
+    ExecutorSpec,
+    JobsFailed,
+    Resources,
+    failure_table,
+    run_jobs,
+    where,
+)
 from ctl_data.extract.bag_pass import BagPass, BagProgress
 from ctl_data.extract.cache import (
     MANIFEST,
@@ -137,11 +145,11 @@ def extract_bag(
                           "rows": res.table.num_rows, "stats": res.stats, **res.manifest}
         timing[name] = time.perf_counter() - t0
         if name != todo[-1]:
-            write_manifest(out, base, timing)
+            write_manifest(out, base, timing, where())
         log.info("%s: %s: %s -> %s", bid, name, res.summary, out / product.file)
         log.debug("%s: %s took %.2f s", bid, name, timing[name])
     base["complete"] = True
-    write_manifest(out, base, timing)
+    write_manifest(out, base, timing, where())
     if debug_mcap and "gridmaps" in plan:
         _debug(out, cfg)
     log.debug("%s: done: ran %s%s", bid, ", ".join(todo),
@@ -199,7 +207,7 @@ def bag_id(path: str | Path) -> str:
 
 @dataclass(frozen=True)
 class ExtractJob:
-    """One bag for a worker process (picklable: the config travels as its dict)."""
+    """One bag for a worker (picklable: paths and the config as its dict, never arrays)."""
 
     bag: str
     pipeline: dict[str, Any]
@@ -208,7 +216,7 @@ class ExtractJob:
     progress: bool
     position: int
     debug_mcap: bool
-    torch_threads: int
+    torch_threads: int | None
 
 
 def _extract_worker(job: ExtractJob) -> ExtractResult:
@@ -220,6 +228,16 @@ def _extract_worker(job: ExtractJob) -> ExtractResult:
                        torch_threads=job.torch_threads)
 
 
+def result_line(r: ExtractResult) -> str:
+    """What one extraction did, in a line: what ran and what was up to date."""
+    line = f"ran {', '.join(r.ran) or 'nothing'}"
+    if r.cached:
+        line += f"; up to date: {', '.join(r.cached)}"
+    if not r.ran:
+        line += " (same inputs and config: nothing to do)"
+    return line
+
+
 def extract_many(
     bags: Sequence[str | Path],
     cfg: PipelineConfig,
@@ -228,8 +246,13 @@ def extract_many(
     workers: int = 1,
     progress: bool = False,
     debug_mcap: bool = False,
+    executor: ExecutorSpec | None = None,
 ) -> list[ExtractResult]:
-    """Extract several bags: into ``out_dir`` for one bag, ``out_dir/<bag id>/`` for several."""
+    """Extract several bags: into ``out_dir`` for one bag, ``out_dir/<bag id>/`` for several.
+
+    One job per bag on ``executor`` (default: the local pool of ``workers`` processes). A bag
+    that fails fails alone: the others finish, then :class:`~ctl_data.executor.JobsFailed`
+    carries the per-bag table (a lone bag's error is raised as it is)."""
     out = Path(out_dir)
     if not bags:
         raise ConfigError("extract: no bag given")
@@ -238,21 +261,39 @@ def extract_many(
     if dupes:
         raise ConfigError(f"extract: several bags share the id {dupes[0]!r}; their outputs "
                           "would collide (rename one)")
+    spec = executor or ExecutorSpec("local", workers)
     dests = [out] if len(bags) == 1 else [out / i for i in ids]
-    if workers <= 1 or len(bags) == 1:
-        return [extract_bag(b, cfg, d, stages, progress=progress, debug_mcap=debug_mcap)
-                for b, d in zip(bags, dests, strict=True)]
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    # Processes, not threads, share the cores: more torch threads than cores per process make
-    # every worker spin (several times slower than one thread each).
-    per_worker = max(1, (os.cpu_count() or 1) // workers)
-    threads = min(cfg.visual.num_threads, per_worker)
-    jobs = [ExtractJob(str(b), cfg.to_dict(), str(d), stages, progress, i, debug_mcap, threads)
+    res = Resources(cpus=float(cfg.visual.num_threads) if _uses_visual(cfg, stages) else 1.0)
+    if spec.kind == "ray":
+        # a task's torch threads are the CPUs it declared; bars of remote tasks would interleave
+        threads: int | None = min(cfg.visual.num_threads, res.threads)
+        progress = False
+    elif spec.parallel > 1 and len(bags) > 1:
+        # Processes, not threads, share the cores: more torch threads than cores per process
+        # make every worker spin (several times slower than one thread each).
+        threads = min(cfg.visual.num_threads, max(1, (os.cpu_count() or 1) // spec.parallel))
+    else:
+        threads = None  # this process: the config's own
+    pipeline = cfg.to_dict()
+    # a Ray worker's folder is not this one: it is sent absolute paths
+    place = (lambda p: str(Path(p).resolve())) if spec.kind == "ray" else str
+    jobs = [ExtractJob(place(b), pipeline, place(d), stages, progress, i, debug_mcap, threads)
             for i, (b, d) in enumerate(zip(bags, dests, strict=True))]
-    # spawned workers start with logging unconfigured: hand them the parent's levels
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                             initializer=logs.init_worker,
-                             initargs=(logs.worker_verbosity(),)) as ex:
-        return list(ex.map(_extract_worker, jobs))
+    outcomes = run_jobs(_extract_worker, jobs, [str(b) for b in bags], spec, res)
+    for o, d in zip(outcomes, dests, strict=True):
+        if o.result is not None:
+            o.result.out_dir = d  # as the caller named it
+    failed = [o for o in outcomes if not o.ok]
+    if len(bags) == 1 and failed and failed[0].exception is not None:
+        raise failed[0].exception
+    if failed:
+        table = failure_table(outcomes, lambda r: f"{result_line(r)} -> {r.out_dir}")
+        raise JobsFailed(f"{len(failed)} of {len(bags)} bags failed: "
+                         f"{', '.join(o.name for o in failed)} (why: the table above); the "
+                         "others are kept, a rerun redoes only what is missing", table)
+    return [o.result for o in outcomes if o.result is not None]
+
+
+def _uses_visual(cfg: PipelineConfig, stages: list[str] | None) -> bool:
+    """Whether the visual stage may run (it is the one that uses several torch threads)."""
+    return (stages is None or "visual" in stages) and cfg.topics.image is not None

@@ -26,7 +26,7 @@ import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -39,6 +39,9 @@ from ctl_data.sim.messages import MessageFactory
 from ctl_data.sim.robot import RobotModel, Trajectory, simulate_motion
 from ctl_data.sim.terrain import CLASS_NAMES
 from ctl_data.sim.world import World
+
+if TYPE_CHECKING:
+    from ctl_data.executor import ExecutorSpec
 
 EPOCH_NS = 1_700_000_000_000_000_000
 CAMERA_FRAME = "camera_color_optical_frame"
@@ -241,12 +244,36 @@ def _write_messages(bag: McapBagWriter, world: World, traj: Trajectory, opts: Si
         bag.write(tp.pose, ns, mf.pose_stamped(ns, tp.odom_frame, true_m))
 
 
+@dataclass(frozen=True)
+class SimJob:
+    """One environment's recording for a worker (picklable; the world is built there)."""
+
+    env: str
+    out: str
+    duration: float
+    seed: int
+    overwrite: bool
+    options: SimOptions | None
+    topics: Topics | None
+
+
+def _record_job(job: SimJob) -> Path:
+    return record(job.env, job.out, job.duration, job.seed, job.overwrite, job.options,
+                  job.topics)
+
+
 def record_all(out_dir: str | Path, duration: float, seed: int = 0, overwrite: bool = False,
                options: SimOptions | None = None, topics: Topics | None = None,
-               done: Callable[[Path], None] | None = None) -> list[Path]:
+               done: Callable[[Path], None] | None = None,
+               executor: ExecutorSpec | None = None) -> list[Path]:
     """Write every environment to ``out_dir/<env>.mcap``; checks all outputs before writing.
 
-    ``done(path)`` is called as each bag is finished (the CLI prints progress with it)."""
+    One job per environment on ``executor`` (default: one after the other in this process;
+    on Ray, one task each with its render processes as its CPUs). ``done(path)`` is called as
+    each bag is finished (the CLI prints progress with it). An environment that fails fails
+    alone: :class:`~ctl_data.executor.JobsFailed` names it once the others are written."""
+    from ctl_data.executor import ExecutorSpec, JobsFailed, Resources, failure_table, iter_jobs
+
     duration = parse_duration(duration)
     d = Path(out_dir)
     outs = [d / f"{e}.mcap" for e in ENVIRONMENTS]
@@ -254,9 +281,24 @@ def record_all(out_dir: str | Path, duration: float, seed: int = 0, overwrite: b
         check_output(p, overwrite)
         if truth_path(p).exists() and not overwrite:
             raise BagError(f"{truth_path(p)}: already exists (use --overwrite to replace it)")
-    paths = []
-    for e, p in zip(ENVIRONMENTS, outs, strict=True):
-        paths.append(record(e, p, duration, seed, overwrite, options, topics))
-        if done is not None:
-            done(paths[-1])
-    return paths
+    spec = executor or ExecutorSpec()
+    opts = options
+    if spec.kind == "ray":  # a task renders with the CPUs it declares (1 unless --workers)
+        opts = SimOptions(**{**(options or SimOptions()).__dict__,
+                             "workers": (options.workers if options else 0) or 1})
+        outs = [p.resolve() for p in outs]  # a worker's folder is not this one
+    cpus = float(opts.workers) if opts is not None and opts.workers else 1.0
+    jobs = [SimJob(e, str(p), duration, seed, overwrite, opts, topics)
+            for e, p in zip(ENVIRONMENTS, outs, strict=True)]
+    outcomes = []
+    for o in iter_jobs(_record_job, jobs, list(ENVIRONMENTS), spec, Resources(cpus=cpus)):
+        outcomes.append(o)
+        if o.ok and done is not None:
+            done(Path(d / f"{o.name}.mcap"))
+    outcomes.sort(key=lambda o: o.index)
+    failed = [o for o in outcomes if not o.ok]
+    if failed:
+        raise JobsFailed(f"{len(failed)} of {len(jobs)} environments failed: "
+                         f"{', '.join(o.name for o in failed)} (why: the table above)",
+                         failure_table(outcomes, str, "environment"))
+    return [d / f"{e}.mcap" for e in ENVIRONMENTS]

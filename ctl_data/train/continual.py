@@ -2,28 +2,29 @@
 
 A run is ``runs/ID/``: ``config.json`` (written before any training), one lineage of stage
 checkpoints per (method, seed), then ``metrics.json`` and ``report.md``. Every (method, seed) is
-an independent job; ``workers > 1`` runs jobs in spawned processes (one torch thread each).
+an independent job; ``workers > 1`` runs jobs in spawned processes (one torch thread each), and
+``executor`` Ray (one task per job, :mod:`ctl_data.executor`).
 A stage is finished when its ``meta.json`` exists (written last, atomically), so ``resume`` skips
 finished stages and redoes only the interrupted one.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import re
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, TypedDict
 
 import torch
 
-from ctl_data import __version__, logs
+from ctl_data import __version__
 from ctl_data.datasets import Dataset, open_dataset
 from ctl_data.errors import CheckpointError, ConfigError
+from ctl_data.executor import ExecutorSpec, JobsFailed, Resources, failure_table, run_jobs
 from ctl_data.train.checkpoints import (
     StageCheckpoint,
     build_ensemble,
@@ -89,6 +90,8 @@ class RunRequest:
     from_ckpt: Path | None = None
     workers: int = 1
     extra: dict[str, Any] = field(default_factory=dict)
+    #: where the (method, seed) jobs run; None: the local pool of ``workers`` processes
+    executor: ExecutorSpec | None = None
 
 
 def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
@@ -189,16 +192,20 @@ def run_continual(req: RunRequest) -> Path:
              f"{plan['seeds']}) over {', '.join(req.seq)}, budget {req.cfg.budget}")
     log.debug("config: %s", cfg_path)
     t0 = time.perf_counter()
-    if req.workers > 1 and len(jobs) > 1:
-        # spawned workers start with logging unconfigured: hand them this process's levels
-        with ProcessPoolExecutor(max_workers=req.workers, mp_context=get_context("spawn"),
-                                 initializer=logs.init_worker,
-                                 initargs=(logs.worker_verbosity(),)) as ex:
-            for fut in [ex.submit(run_job, j) for j in jobs]:
-                fut.result()
-    else:
-        for j in jobs:
-            run_job(j)
+    spec = req.executor or ExecutorSpec("local", req.workers)
+    if spec.kind == "ray":  # a worker's folder is not this one
+        jobs = [dataclasses.replace(j, run_dir=run_dir.resolve()) for j in jobs]
+    # one job per (method, seed) lineage, its torch threads the CPUs it declares
+    outcomes = run_jobs(run_job, jobs, [f"{j.method.name} seed {j.seed}" for j in jobs], spec,
+                        Resources(cpus=float(req.cfg.threads)))
+    failed = [o for o in outcomes if not o.ok]
+    if len(jobs) == 1 and failed and failed[0].exception is not None:
+        raise failed[0].exception
+    if failed:
+        raise JobsFailed(f"{len(failed)} of {len(jobs)} jobs failed: "
+                         f"{', '.join(o.name for o in failed)} (why: the table above); "
+                         "finished stages are kept, --resume reruns the others",
+                         failure_table(outcomes, lambda _: "done", "job"))
     write_metrics(run_dir)
     from ctl_data.train.report import write_report
     write_report(run_dir)

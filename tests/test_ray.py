@@ -1,0 +1,333 @@
+"""``--executor ray`` on a real two-node Ray cluster on this machine (127.0.0.1 only).
+
+One cluster per module: a head started with ``ray start --head`` and a second node with its own
+resources (:mod:`tests.ray_node`), each with one CPU, so that two tasks at once run on two nodes.
+Each command joins it with ``--ray-address`` and must give the bytes ``--executor local
+--workers 1`` gives; one test starts its own local Ray (no address). The fixture stops every
+process the cluster started, by process id, whatever happens.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import data_app, train_app
+from tests.conftest import SHARED
+
+pytest.importorskip("ray", reason="Ray is an optional extra: pip install 'ctl[ray]'")
+
+ROOT = Path(__file__).resolve().parents[1]
+NEATO = SHARED / "realdata" / "neato"
+GEOMETRY = ["--set", "topics.image=null", "--set", "contacts.layers=[geo_trav]",
+            "--set", "dataset.block_seconds=1", "--set", "dataset.guard_seconds=0.2"]
+LOOPBACK = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}  # Ray's single-machine mode
+
+
+@dataclass
+class Cluster:
+    address: str
+    temp: Path
+    nodes: set[str]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _ray_bin() -> str:
+    return str(Path(sys.executable).parent / "ray")
+
+
+def _processes_of(temp: Path) -> list[int]:
+    """Processes started for the cluster of ``temp``: those naming it, and their children."""
+    parent: dict[int, int] = {}
+    mine: set[int] = set()
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ")
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        parent[int(d.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+        if str(temp).encode() in cmd:
+            mine.add(int(d.name))
+    grew = True
+    while grew:
+        kids = {p for p, pp in parent.items() if pp in mine} - mine
+        grew = bool(kids)
+        mine |= kids
+    return sorted(mine - {os.getpid()})
+
+
+def _stop(pids: list[int]) -> None:
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        for p in pids:
+            try:
+                os.kill(p, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(Path(f"/proc/{p}").exists() and
+                                                   "Z" not in _state(p) for p in pids):
+            time.sleep(0.2)
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return "Z"
+
+
+@pytest.fixture(scope="module")
+def cluster() -> Iterator[Cluster]:
+    # a short own folder: Ray's socket paths must stay under 108 characters
+    temp = Path(tempfile.mkdtemp(prefix="ctl-ray-test-"))
+    port = _free_port()
+    env = {**os.environ, **LOOPBACK, "PYTHONPATH": os.pathsep.join(
+        [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    second: subprocess.Popen[str] | None = None
+    try:
+        subprocess.run([_ray_bin(), "start", "--head", "--node-ip-address", "127.0.0.1",
+                        "--port", str(port), "--temp-dir", str(temp), "--num-cpus", "1",
+                        "--num-gpus", "0", "--include-dashboard", "false",
+                        "--disable-usage-stats"],
+                       env=env, check=True, capture_output=True, text=True, timeout=180)
+        address = f"127.0.0.1:{port}"
+        second = subprocess.Popen([sys.executable, "-m", "tests.ray_node", address, str(temp),
+                                   "1"], cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
+        assert second.stdout is not None
+        node2 = second.stdout.readline().strip()
+        assert node2, "the second Ray node did not start"
+        head = json.loads(subprocess.run(
+            [sys.executable, "-c", "import json, ray; ray.init(address='" + address +
+             "', logging_level='ERROR'); print(json.dumps([n['NodeID'] for n in ray.nodes() "
+             "if n['Alive']]))"], env=env, check=True, capture_output=True, text=True,
+            timeout=120).stdout.strip().splitlines()[-1])
+        assert node2 in head and len(head) == 2, head
+        yield Cluster(address, temp, set(head))
+    finally:
+        if second is not None and second.poll() is None:
+            second.terminate()
+            try:
+                second.wait(30)
+            except subprocess.TimeoutExpired:
+                second.kill()
+        _stop(_processes_of(temp))
+        import shutil
+
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def _tree(root: Path) -> dict[str, object]:
+    """Every file under ``root``: Parquet and YAML as bytes, JSON without its timing section
+    and with ``root`` written as ROOT (the paths are the one thing two runs may differ in)."""
+    out: dict[str, object] = {}
+    for p in sorted(root.rglob("*")):
+        if not p.is_file() or p.name.endswith(".lock"):
+            continue
+        rel = str(p.relative_to(root))
+        if p.suffix == ".json":
+            d = json.loads(p.read_text().replace(str(root), "ROOT"))
+            if isinstance(d, dict):
+                d.pop("timing_s", None)
+                d.pop("seconds", None)
+            out[rel] = d
+        else:
+            out[rel] = p.read_bytes()
+    return out
+
+
+def _nodes(work: Path) -> dict[str, str]:
+    return {m.parent.name: json.loads(m.read_text())["timing_s"]["worker"]["node"]
+            for m in sorted(work.glob("*/manifest.json"))}
+
+
+def _build(out: Path, envs: list[str], *extra: str) -> tuple[int, str]:
+    r = CliRunner().invoke(data_app, ["build-dataset", "--out", str(out / "ds"), "--work",
+                                      str(out / "work"), "-q", *GEOMETRY, *extra, *envs])
+    return r.exit_code, r.output
+
+
+def test_build_dataset_on_two_nodes_same_bytes(cluster: Cluster, sim_bags, tmp_path: Path
+                                               ) -> None:
+    """build-dataset over two simulated bags on the two-node cluster = --workers 1 locally;
+    every bag's manifest names the node that ran it, and both nodes ran one."""
+    bags = [sim_bags.get("park", 6, seed=0, name="park_01"),
+            sim_bags.get("bikepath", 8, seed=1, name="bikepath_01")]
+    envs = [f"d1={bags[0]}", f"d2={bags[1]}"]
+    code, text = _build(tmp_path / "local", envs, "--workers", "1")
+    assert code == 0, text
+    code, text = _build(tmp_path / "ray", envs, "--executor", "ray", "--ray-address",
+                        cluster.address)
+    assert code == 0, text
+    local, ray = _tree(tmp_path / "local"), _tree(tmp_path / "ray")
+    assert local.keys() == ray.keys()
+    for k in local:
+        assert local[k] == ray[k], k
+    nodes = _nodes(tmp_path / "ray" / "work")
+    assert set(nodes.values()) == cluster.nodes  # two bags, spread: one per node
+    assert all(v == socket.gethostname() for v in _nodes(tmp_path / "local" / "work").values())
+
+
+@pytest.mark.skipif(not NEATO.exists(), reason=f"real Neato bags not found at {NEATO}")
+def test_real_bags_on_two_nodes(cluster: Cluster, tmp_path: Path) -> None:
+    """The five real Neato rosbag2 folders, traction (what they give on main: their clouds
+    need the tf work of issue 13), on the cluster and locally: the same bytes; both nodes."""
+    bags = sorted(str(p) for p in NEATO.iterdir() if (p / "metadata.yaml").exists())
+    assert len(bags) == 5
+    args = ["extract", *bags, "--stages", "traction", "-q"]
+    r = CliRunner().invoke(data_app, [*args, "--out", str(tmp_path / "local"), "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(data_app, [*args, "--out", str(tmp_path / "ray"), "--executor", "ray",
+                                      "--ray-address", cluster.address])
+    assert r.exit_code == 0, r.output
+    assert _tree(tmp_path / "local") == _tree(tmp_path / "ray")
+    assert set(_nodes(tmp_path / "ray").values()) == cluster.nodes
+
+
+def test_bad_bag_fails_alone_killed_worker_is_retried(cluster: Cluster, sim_bags,
+                                                      tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """Three bags on the cluster: a good one, a garbage one, and one whose first worker dies
+    mid-task (os._exit). The dead worker's bag is retried and gives the bytes of a local run;
+    the bad bag fails alone, the table says which and why, exit 1; a rerun skips the good."""
+    good = sim_bags.get("park", 6, seed=0, name="park_01")
+    crash = sim_bags.get("bikepath", 8, seed=1, name="bikepath_01")
+    bad = tmp_path / "bags" / "broken.mcap"
+    bad.parent.mkdir()
+    bad.write_bytes(b"\x89MCAP0\r\n" + b"\0" * 64)
+    flag = tmp_path / "crashed-once"
+    monkeypatch.setenv("CTL_EXECUTOR_CRASH_ONCE", f"{crash}:{flag}")
+    args = ["extract", str(good), str(bad), str(crash), "-q", *GEOMETRY[:4]]
+    r = CliRunner().invoke(data_app, [*args, "--out", str(tmp_path / "ray"), "--executor", "ray",
+                                      "--ray-address", cluster.address])
+    assert r.exit_code == 1, r.output
+    assert flag.exists()  # the first attempt of the crash bag's task did die
+    lines = r.output.strip().splitlines()  # Ray's own lines on the dead worker come first
+    table = lines[next(i for i, ln in enumerate(lines) if ln.startswith("bag ")):]
+    assert table[0].split()[:3] == ["bag", "status", "node"]
+    rows = {ln.split()[0]: ln for ln in table[1:4]}
+    assert rows[str(good)].split()[1] == "ok" and rows[str(crash)].split()[1] == "ok"
+    assert rows[str(bad)].split()[1] == "FAILED" and str(bad) in rows[str(bad)].split(
+        "FAILED", 1)[1]
+    assert table[-1].startswith(f"error: 1 of 3 bags failed: {bad}")
+    monkeypatch.delenv("CTL_EXECUTOR_CRASH_ONCE")
+    r = CliRunner().invoke(data_app, ["extract", str(good), str(crash), "-q", *GEOMETRY[:4],
+                                      "--out", str(tmp_path / "local"), "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    ray = _tree(tmp_path / "ray")
+    assert {k: v for k, v in ray.items() if not k.startswith("broken")} == \
+        _tree(tmp_path / "local")
+    # resume: the two finished bags are skipped, the broken one fails again
+    r = CliRunner().invoke(data_app, [*args, "--out", str(tmp_path / "ray"), "--executor", "ray",
+                                      "--ray-address", cluster.address])
+    assert r.exit_code == 1
+    assert r.output.count("nothing to do") == 2, r.output
+
+
+def test_continual_and_simulate_on_the_cluster(cluster: Cluster, tmp_path: Path) -> None:
+    """ctl-train continual (one task per method and seed) and simulate --all (one task per
+    environment) on the cluster: the checkpoints, metrics and bags of the local runs."""
+    from ctl_data.datasets.synthetic import make_synthetic_dataset
+    from ctl_data.executor import ExecutorSpec
+    from ctl_data.sim import CameraSpec, SimOptions, record, record_all
+
+    data = make_synthetic_dataset(tmp_path / "data", envs=2, n=200, seed=3)
+    tiny = ["--budget", "quick", "--set", "train.t_budget.max_epochs=2", "--set",
+            "train.t_budget.check_every=1", "--set", "train.r_budget.max_epochs=2", "--set",
+            "train.r_budget.check_every=1", "--set", "train.batch_size=64", "--set",
+            "train.recall.samples_saved=16"]
+    args = ["continual", "--data", str(data), "--seq", "d1..d2", "--method", "proposed,cm",
+            "--seeds", "1", "--run-id", "r", *tiny]
+    r = CliRunner().invoke(train_app, [*args, "--out", str(tmp_path / "local"),
+                                       "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(train_app, [*args, "--out", str(tmp_path / "ray"), "--executor",
+                                       "ray", "--ray-address", cluster.address])
+    assert r.exit_code == 0, r.output
+    local, ray = _tree(tmp_path / "local"), _tree(tmp_path / "ray")
+    assert local.keys() == ray.keys()
+    assert any(k.endswith(".safetensors") for k in local)
+    for k in local:
+        assert local[k] == ray[k], k
+
+    opts = SimOptions(camera=CameraSpec(width=160, height=90), workers=1)
+    record_all(tmp_path / "sim", 0.3, 0, False, opts, executor=ExecutorSpec(
+        "ray", address=cluster.address))
+    for env in ("gravel", "sand"):
+        ref = record(env, tmp_path / "ref" / f"{env}.mcap", 0.3, 0, False, opts)
+        assert (tmp_path / "sim" / f"{env}.mcap").read_bytes() == ref.read_bytes()
+
+
+def test_local_ray_starts_on_loopback_and_stops(tmp_path: Path) -> None:
+    """Without an address, a Ray starts for the run on 127.0.0.1 and is gone after it."""
+    from ctl_data.executor import ExecutorSpec, run_jobs
+
+    before = set(Path(tempfile.gettempdir()).glob("ctl-ray-*"))
+    out = run_jobs(_where_and_listeners, [0, 1], ["a", "b"], ExecutorSpec("ray"))
+    assert all(o.ok for o in out), [o.error for o in out]
+    for o in out:
+        assert o.result is not None
+        ran, outside = o.result
+        assert ran["executor"] == "ray" and ran["node"]
+        assert outside == [], outside  # nothing of the session listens beyond 127.0.0.1
+    assert set(Path(tempfile.gettempdir()).glob("ctl-ray-*")) == before  # session folder gone
+    assert os.environ.get("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER") is None
+
+
+def _where_and_listeners(_: int) -> tuple[dict[str, object], list[str]]:
+    """In a task: where it runs, and the TCP ports its session's processes listen on outside
+    127.0.0.1 (from /proc/net/tcp, matched to the session's processes by socket inode)."""
+    import ray
+
+    from ctl_data.executor import where
+
+    pids = _processes_of(Path(ray.get_runtime_context().get_temp_dir()))
+    inodes: set[str] = set()
+    for p in pids:
+        try:
+            for fd in Path(f"/proc/{p}/fd").iterdir():
+                link = os.readlink(fd)
+                if link.startswith("socket:["):
+                    inodes.add(link[8:-1])
+        except OSError:
+            continue
+    outside = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            rows = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            f = row.split()
+            if f[3] == "0A" and f[9] in inodes and not _loopback_hex(f[1].split(":")[0]):
+                outside.append(f[1])  # LISTEN, not on a loopback address
+    return where(), outside
+
+
+def _loopback_hex(text: str) -> bool:
+    """An address of /proc/net/tcp{,6} (32-bit words in host order) is a loopback one."""
+    import ipaddress
+
+    raw = b"".join(bytes.fromhex(text[i:i + 8])[::-1] for i in range(0, len(text), 8))
+    ip = ipaddress.ip_address(raw)
+    mapped = getattr(ip, "ipv4_mapped", None)
+    return bool(ip.is_loopback or (mapped is not None and mapped.is_loopback))
