@@ -286,14 +286,15 @@ def test_local_ray_starts_on_loopback_and_stops(tmp_path: Path) -> None:
     assert all(o.ok for o in out), [o.error for o in out]
     for o in out:
         assert o.result is not None
-        ran, outside = o.result
+        ran, outside, listening = o.result
         assert ran["executor"] == "ray" and ran["node"]
-        assert outside == [], outside  # nothing of the session listens beyond 127.0.0.1
+        assert listening > 0  # the session's servers were found ...
+        assert outside == [], outside  # ... and none listens beyond 127.0.0.1
     assert set(Path(tempfile.gettempdir()).glob("ctl-ray-*")) == before  # session folder gone
     assert os.environ.get("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER") is None
 
 
-def _where_and_listeners(_: int) -> tuple[dict[str, object], list[str]]:
+def _where_and_listeners(_: int) -> tuple[dict[str, object], list[str], int]:
     """In a task: where it runs, and the TCP ports its session's processes listen on outside
     127.0.0.1 (from /proc/net/tcp, matched to the session's processes by socket inode)."""
     import ray
@@ -310,7 +311,7 @@ def _where_and_listeners(_: int) -> tuple[dict[str, object], list[str]]:
                     inodes.add(link[8:-1])
         except OSError:
             continue
-    outside = []
+    outside, listening = [], 0
     for table in ("/proc/net/tcp", "/proc/net/tcp6"):
         try:
             rows = Path(table).read_text().splitlines()[1:]
@@ -318,9 +319,11 @@ def _where_and_listeners(_: int) -> tuple[dict[str, object], list[str]]:
             continue
         for row in rows:
             f = row.split()
-            if f[3] == "0A" and f[9] in inodes and not _loopback_hex(f[1].split(":")[0]):
-                outside.append(f[1])  # LISTEN, not on a loopback address
-    return where(), outside
+            if f[3] == "0A" and f[9] in inodes:  # LISTEN
+                listening += 1
+                if not _loopback_hex(f[1].split(":")[0]):
+                    outside.append(f[1])
+    return where(), outside, listening
 
 
 def _loopback_hex(text: str) -> bool:
