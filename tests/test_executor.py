@@ -30,8 +30,10 @@ def test_a_failing_job_fails_alone(workers: int) -> None:
                         ExecutorSpec("local", workers))
     assert [o.name for o in outcomes] == ["a", "b", "c", "d"]
     assert [o.ok for o in outcomes] == [True, False, False, True]
-    assert outcomes[0].result is not None and outcomes[0].result["x"] == 10
-    assert outcomes[3].result is not None and outcomes[3].result["x"] == 40
+    assert outcomes[0].result is not None
+    assert outcomes[0].result["x"] == 10
+    assert outcomes[3].result is not None
+    assert outcomes[3].result["x"] == 40
     assert outcomes[1].error == "bag 2: truncated"  # a domain error: its own message
     assert outcomes[2].error == "ZeroDivisionError: division by zero"  # one line
     assert isinstance(outcomes[1].exception, BagError)
@@ -47,8 +49,10 @@ def test_failure_table_lists_every_job() -> None:
     outcomes = run_jobs(_job, [1, 2], ["bags/a.mcap", "bags/b.mcap"], ExecutorSpec())
     table = failure_table(outcomes, lambda r: f"x={r['x']}")
     assert table[0].split() == ["bag", "status", "node", "result", "/", "why"]
-    assert table[1].startswith("bags/a.mcap  ok") and table[1].endswith("x=10")
-    assert table[2].startswith("bags/b.mcap  FAILED") and table[2].endswith("bag 2: truncated")
+    assert table[1].startswith("bags/a.mcap  ok")
+    assert table[1].endswith("x=10")
+    assert table[2].startswith("bags/b.mcap  FAILED")
+    assert table[2].endswith("bag 2: truncated")
 
 
 @pytest.mark.parametrize(("spec", "message"), [
@@ -108,4 +112,5 @@ def test_ray_not_installed_trainer(monkeypatch: pytest.MonkeyPatch, tmp_path: Pa
 
 def test_jobs_failed_is_a_domain_error() -> None:
     err = JobsFailed("1 of 2 bags failed", ["bag  status"])
-    assert str(err) == "1 of 2 bags failed" and err.table == ["bag  status"]
+    assert str(err) == "1 of 2 bags failed"
+    assert err.table == ["bag  status"]

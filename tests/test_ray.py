@@ -11,12 +11,9 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import socket
 import subprocess
-import sys
 import tempfile
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,14 +23,13 @@ from typer.testing import CliRunner
 
 from cli import data_app, train_app
 from tests.conftest import SHARED
+from tests.ray_node import processes_of, start_cluster, stop_cluster
 
 pytest.importorskip("ray", reason="Ray is an optional extra: pip install 'ctl[ray]'")
 
-ROOT = Path(__file__).resolve().parents[1]
 NEATO = SHARED / "realdata" / "neato"
 GEOMETRY = ["--set", "topics.image=null", "--set", "contacts.layers=[geo_trav]",
             "--set", "dataset.block_seconds=1", "--set", "dataset.guard_seconds=0.2"]
-LOOPBACK = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}  # Ray's single-machine mode
 
 
 @dataclass
@@ -43,97 +39,16 @@ class Cluster:
     nodes: set[str]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _ray_bin() -> str:
-    return str(Path(sys.executable).parent / "ray")
-
-
-def _processes_of(temp: Path) -> list[int]:
-    """Processes started for the cluster of ``temp``: those naming it, and their children."""
-    parent: dict[int, int] = {}
-    mine: set[int] = set()
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ")
-            stat = (d / "stat").read_text()
-        except OSError:
-            continue
-        parent[int(d.name)] = int(stat.rsplit(")", 1)[1].split()[1])
-        if str(temp).encode() in cmd:
-            mine.add(int(d.name))
-    grew = True
-    while grew:
-        kids = {p for p, pp in parent.items() if pp in mine} - mine
-        grew = bool(kids)
-        mine |= kids
-    return sorted(mine - {os.getpid()})
-
-
-def _stop(pids: list[int]) -> None:
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        for p in pids:
-            try:
-                os.kill(p, sig)
-            except ProcessLookupError:
-                pass
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and any(Path(f"/proc/{p}").exists() and
-                                                   "Z" not in _state(p) for p in pids):
-            time.sleep(0.2)
-
-
-def _state(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return "Z"
-
-
 @pytest.fixture(scope="module")
 def cluster() -> Iterator[Cluster]:
     # a short own folder: Ray's socket paths must stay under 108 characters
     temp = Path(tempfile.mkdtemp(prefix="ctl-ray-test-"))
-    port = _free_port()
-    env = {**os.environ, **LOOPBACK, "PYTHONPATH": os.pathsep.join(
-        [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
     second: subprocess.Popen[str] | None = None
     try:
-        subprocess.run([_ray_bin(), "start", "--head", "--node-ip-address", "127.0.0.1",
-                        "--port", str(port), "--temp-dir", str(temp), "--num-cpus", "1",
-                        "--num-gpus", "0", "--include-dashboard", "false",
-                        "--disable-usage-stats"],
-                       env=env, check=True, capture_output=True, text=True, timeout=180)
-        address = f"127.0.0.1:{port}"
-        second = subprocess.Popen([sys.executable, "-m", "tests.ray_node", address, str(temp),
-                                   "1"], cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
-        assert second.stdout is not None
-        node2 = second.stdout.readline().strip()
-        assert node2, "the second Ray node did not start"
-        head = json.loads(subprocess.run(
-            [sys.executable, "-c", "import json, ray; ray.init(address='" + address +
-             "', logging_level='ERROR'); print(json.dumps([n['NodeID'] for n in ray.nodes() "
-             "if n['Alive']]))"], env=env, check=True, capture_output=True, text=True,
-            timeout=120).stdout.strip().splitlines()[-1])
-        assert node2 in head and len(head) == 2, head
-        yield Cluster(address, temp, set(head))
+        address, second, nodes = start_cluster(temp, head_cpus=1, second_cpus=1)
+        yield Cluster(address, temp, nodes)
     finally:
-        if second is not None and second.poll() is None:
-            second.terminate()
-            try:
-                second.wait(30)
-            except subprocess.TimeoutExpired:
-                second.kill()
-        _stop(_processes_of(temp))
-        import shutil
-
-        shutil.rmtree(temp, ignore_errors=True)
+        stop_cluster(temp, second)
 
 
 def _tree(root: Path) -> dict[str, object]:
@@ -225,8 +140,10 @@ def test_bad_bag_fails_alone_killed_worker_is_retried(cluster: Cluster, sim_bags
     table = lines[next(i for i, ln in enumerate(lines) if ln.startswith("bag ")):]
     assert table[0].split()[:3] == ["bag", "status", "node"]
     rows = {ln.split()[0]: ln for ln in table[1:4]}
-    assert rows[str(good)].split()[1] == "ok" and rows[str(crash)].split()[1] == "ok"
-    assert rows[str(bad)].split()[1] == "FAILED" and str(bad) in rows[str(bad)].split(
+    assert rows[str(good)].split()[1] == "ok"
+    assert rows[str(crash)].split()[1] == "ok"
+    assert rows[str(bad)].split()[1] == "FAILED"
+    assert str(bad) in rows[str(bad)].split(
         "FAILED", 1)[1]
     assert table[-1].startswith(f"error: 1 of 3 bags failed: {bad}")
     monkeypatch.delenv("CTL_EXECUTOR_CRASH_ONCE")
@@ -287,7 +204,8 @@ def test_local_ray_starts_on_loopback_and_stops(tmp_path: Path) -> None:
     for o in out:
         assert o.result is not None
         ran, outside, listening = o.result
-        assert ran["executor"] == "ray" and ran["node"]
+        assert ran["executor"] == "ray"
+        assert ran["node"]
         assert listening > 0  # the session's servers were found ...
         assert outside == [], outside  # ... and none listens beyond 127.0.0.1
     assert set(Path(tempfile.gettempdir()).glob("ctl-ray-*")) == before  # session folder gone
@@ -301,7 +219,7 @@ def _where_and_listeners(_: int) -> tuple[dict[str, object], list[str], int]:
 
     from ctl_data.executor import where
 
-    pids = _processes_of(Path(ray.get_runtime_context().get_temp_dir()))
+    pids = processes_of(Path(ray.get_runtime_context().get_temp_dir()))
     inodes: set[str] = set()
     for p in pids:
         try:

@@ -7,7 +7,10 @@ Layout (names in :mod:`ctl_data.layout`)::
     _card.json                                        written last: the dataset is complete
 
 The folder is written in a temporary sibling and renamed into place
-(:func:`ctl_data.atomic.atomic_folder`), so a reader never sees half a dataset.
+(:func:`ctl_data.atomic.atomic_folder`), so a reader never sees half a dataset. The card is
+written last, by this process, once every part has been read back (schema and row count): the
+extraction jobs (local or on Ray, :mod:`ctl_data.executor`) only ever write their own bag's
+folder, never the dataset.
 """
 
 from __future__ import annotations
@@ -22,9 +25,23 @@ import yaml
 from ctl_data import __version__
 from ctl_data.atomic import atomic_folder, atomic_write_json, atomic_write_text
 from ctl_data.config import PipelineConfig
+from ctl_data.errors import DatasetError
 from ctl_data.layout import CARD_FILE, CARD_FORMAT, PART_FILE, PIPELINE_FILE, SPLITS, partition_dir
-from ctl_data.tables import schema_version, write_table
+from ctl_data.tables import read_table, schema_version, write_table
 from ctl_data.versions import FORMATS
+
+
+def _validate_parts(root: Path, parts: Mapping[str, Mapping[str, pa.Table]]) -> None:
+    """Read every part back before the card marks the dataset complete: its schema (version)
+    and its rows must be what was meant to be written."""
+    for env, splits in parts.items():
+        for s in SPLITS:
+            path = partition_dir(root, env, s) / PART_FILE
+            got = read_table(path, "samples").num_rows  # decodes it whole: checks it too
+            if got != splits[s].num_rows:
+                raise DatasetError(f"{path}: {got} rows written, {splits[s].num_rows} meant; "
+                                   "the dataset is not published")
+
 
 PARTITIONING = "hive: env=<name>/split=<train|val|test>/part-0.parquet"
 
@@ -62,6 +79,7 @@ def write_dataset(out: str | Path, parts: Mapping[str, Mapping[str, pa.Table]],
                              "pipeline_hash": card["pipeline_hash"],
                              "phi_columns": phi_columns, "v_columns": v_columns},
                             extra_fields=extra)
+        _validate_parts(tmp, parts)
         if pipeline_file:
             atomic_write_text(tmp / PIPELINE_FILE,
                               f"# Resolved pipeline of dataset {out.name} (hash "
