@@ -68,7 +68,8 @@ def stage_times(work: Path) -> dict[str, float]:
     total: dict[str, float] = {}
     for m in sorted(work.glob("*/manifest.json")):
         for k, v in json.loads(m.read_text()).get("timing_s", {}).items():
-            total[k] = round(total.get(k, 0.0) + v, 3)
+            if isinstance(v, (int, float)):  # not "worker" (where it ran)
+                total[k] = round(total.get(k, 0.0) + v, 3)
     return total
 
 

@@ -416,3 +416,25 @@ def test_end_to_end_simulate_extract_build_read(tmp_path, sim_bags):
                                       f"d1={work / 'park_01'}", f"d2={work / 'bikepath_01'}"])
     assert r.exit_code == 1
     assert "but --pipeline gives" in r.output
+
+
+def test_card_is_written_only_after_every_part_reads_back(tmp_path, monkeypatch):
+    """A part that does not read back as meant (here: a row short) publishes no dataset: no
+    card, no folder; an existing dataset stays as it was."""
+    from ctl_data.datasets import synthetic, write
+
+    out = synthetic.make_synthetic_dataset(tmp_path / "ds", envs=1, n=50, seed=0)
+    card = (out / "_card.json").read_bytes()
+    real = write.write_table
+
+    def short(table, path, *args, **kwargs):  # type: ignore[no-untyped-def]
+        return real(table.slice(0, max(0, table.num_rows - 1)), path, *args, **kwargs)
+
+    monkeypatch.setattr(write, "write_table", short)
+    with pytest.raises(DatasetError, match=r"part-0\.parquet: \d+ rows written, \d+ meant; "
+                       "the dataset is not published"):
+        synthetic.make_synthetic_dataset(tmp_path / "new", envs=1, n=50, seed=0)
+    assert not (tmp_path / "new").exists()
+    with pytest.raises(DatasetError, match="not published"):
+        synthetic.make_synthetic_dataset(out, envs=1, n=50, seed=1)
+    assert (out / "_card.json").read_bytes() == card
