@@ -227,6 +227,9 @@ class VisualConfig(_Section):
     image_size: tuple[int, int] = Field((224, 308), description="Backbone input (H, W), /14.")
     batch_size: int = Field(4, ge=1, description="Images per backbone batch.")
     num_threads: int = Field(2, ge=1, description="torch.set_num_threads for the backbone.")
+    device: Literal["cpu", "cuda"] = Field(
+        "cpu", description="Where the backbone runs: cuda on a GPU where the process has one "
+        "(an --executor ray task asks the cluster for one when it has GPUs), else the CPU.")
     fusion: Literal["exponential", "mean"] = Field("exponential", description="Cell fusion.")
     alpha: float = Field(0.3, gt=0, le=1, description="Weight of a new latent (exponential).")
     seed: int = Field(0, description="Seed of the random-vit backbone.")

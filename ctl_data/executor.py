@@ -303,6 +303,8 @@ def _ray_jobs(fn: Callable[[J], R], jobs: Sequence[J], names: Sequence[str], spe
               res: Resources) -> Iterator[Outcome[R]]:
     with _ray_session(spec) as ray:
         gpus = res.gpus if ray.cluster_resources().get("GPU", 0) >= res.gpus else 0.0
+        if gpus < res.gpus:
+            log.info("ray: the cluster has no GPU: the tasks run on CPUs")
         task = ray.remote(_ray_call).options(
             num_cpus=res.cpus, num_gpus=gpus, max_retries=RAY_RETRIES, retry_exceptions=False,
             scheduling_strategy="SPREAD")

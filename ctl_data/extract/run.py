@@ -186,10 +186,20 @@ def _mapper(view: GridmapsView, torch_threads: int | None) -> GridMapper:
         vis = view.visual
         if torch_threads is not None:  # a resource setting: not part of the config
             vis = vis.model_copy(update={"num_threads": torch_threads})
+        if vis.device == "cuda" and not _has_cuda():
+            log.info("visual.device=cuda but this process has no GPU: the backbone runs on the "
+                     "CPU")
+            vis = vis.model_copy(update={"device": "cpu"})
         features = FeatureExtractor.from_config(vis)
     from ctl_data.maps import mapper  # looked up at run time: benchmarks put a probe there
 
     return mapper.GridMapper(view, features)
+
+
+def _has_cuda() -> bool:
+    import torch
+
+    return bool(torch.cuda.is_available())
 
 
 def _debug(out: Path, cfg: PipelineConfig) -> None:
@@ -263,7 +273,10 @@ def extract_many(
                           "would collide (rename one)")
     spec = executor or ExecutorSpec("local", workers)
     dests = [out] if len(bags) == 1 else [out / i for i in ids]
-    res = Resources(cpus=float(cfg.visual.num_threads) if _uses_visual(cfg, stages) else 1.0)
+    visual = _uses_visual(cfg, stages)
+    # a GPU is asked for when the cluster has one (executor); the task runs on CPU otherwise
+    res = Resources(cpus=float(cfg.visual.num_threads) if visual else 1.0,
+                    gpus=1.0 if visual and cfg.visual.device == "cuda" else 0.0)
     if spec.kind == "ray":
         # a task's torch threads are the CPUs it declared; bars of remote tasks would interleave
         threads: int | None = min(cfg.visual.num_threads, res.threads)

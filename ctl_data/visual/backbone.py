@@ -348,6 +348,8 @@ class Backbone:
         self.batch_size = cfg.batch_size
         self.num_threads = cfg.num_threads
         self.metadata = metadata
+        self.device = torch.device(cfg.device)
+        self.model.to(self.device)
         torch.set_num_threads(cfg.num_threads)
 
     @property
@@ -408,6 +410,6 @@ class Backbone:
         with torch.inference_mode():
             for s in range(0, len(images), self.batch_size):
                 x = self.preprocess(images[s:s + self.batch_size])
-                seq = self.model(pixel_values=x).last_hidden_state[:, skip:]
-                out[s:s + len(x)] = seq.reshape(len(x), hp, wp, -1).numpy()
+                seq = self.model(pixel_values=x.to(self.device)).last_hidden_state[:, skip:]
+                out[s:s + len(x)] = seq.reshape(len(x), hp, wp, -1).cpu().numpy()
         return out
