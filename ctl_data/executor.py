@@ -353,6 +353,23 @@ def _node(info: dict[str, Any]) -> str:
     return node[:12] if info.get("executor") == "ray" else node
 
 
+def raise_failures(outcomes: Sequence[Outcome[Any]], spec: ExecutorSpec, what: str,
+                   ok_text: Callable[[Any], str], then: str) -> None:
+    """Raise if a job failed: a lone job's own error as it was raised (a domain error, or any
+    error on the local engine, traceback and all), else :class:`JobsFailed` with the table.
+    ``what`` names the jobs in the message (bags, jobs); ``then`` ends it (what is kept)."""
+    failed = [o for o in outcomes if not o.ok]
+    if not failed:
+        return
+    exc = failed[0].exception
+    if len(outcomes) == 1 and exc is not None and (isinstance(exc, CtlError)
+                                                   or spec.kind == "local"):
+        raise exc
+    raise JobsFailed(f"{len(failed)} of {len(outcomes)} {what} failed: "
+                     f"{', '.join(o.name for o in failed)} (why: the table above); {then}",
+                     failure_table(outcomes, ok_text, what.rstrip("s")))
+
+
 class JobsFailed(CtlError):
     """Some jobs of a run failed; the others' outputs are kept. ``table`` says which and why."""
 

@@ -39,9 +39,8 @@ from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError
 from ctl_data.executor import (
     ExecutorSpec,
-    JobsFailed,
     Resources,
-    failure_table,
+    raise_failures,
     run_jobs,
     where,
 )
@@ -296,14 +295,8 @@ def extract_many(
     for o, d in zip(outcomes, dests, strict=True):
         if o.result is not None:
             o.result.out_dir = d  # as the caller named it
-    failed = [o for o in outcomes if not o.ok]
-    if len(bags) == 1 and failed and failed[0].exception is not None:
-        raise failed[0].exception
-    if failed:
-        table = failure_table(outcomes, lambda r: f"{result_line(r)} -> {r.out_dir}")
-        raise JobsFailed(f"{len(failed)} of {len(bags)} bags failed: "
-                         f"{', '.join(o.name for o in failed)} (why: the table above); the "
-                         "others are kept, a rerun redoes only what is missing", table)
+    raise_failures(outcomes, spec, "bags", lambda r: f"{result_line(r)} -> {r.out_dir}",
+                   "the others are kept, a rerun redoes only what is missing")
     return [o.result for o in outcomes if o.result is not None]
 
 

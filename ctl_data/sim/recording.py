@@ -272,7 +272,7 @@ def record_all(out_dir: str | Path, duration: float, seed: int = 0, overwrite: b
     on Ray, one task each with its render processes as its CPUs). ``done(path)`` is called as
     each bag is finished (the CLI prints progress with it). An environment that fails fails
     alone: :class:`~ctl_data.executor.JobsFailed` names it once the others are written."""
-    from ctl_data.executor import ExecutorSpec, JobsFailed, Resources, failure_table, iter_jobs
+    from ctl_data.executor import ExecutorSpec, Resources, iter_jobs, raise_failures
 
     duration = parse_duration(duration)
     d = Path(out_dir)
@@ -296,9 +296,5 @@ def record_all(out_dir: str | Path, duration: float, seed: int = 0, overwrite: b
         if o.ok and done is not None:
             done(Path(d / f"{o.name}.mcap"))
     outcomes.sort(key=lambda o: o.index)
-    failed = [o for o in outcomes if not o.ok]
-    if failed:
-        raise JobsFailed(f"{len(failed)} of {len(jobs)} environments failed: "
-                         f"{', '.join(o.name for o in failed)} (why: the table above)",
-                         failure_table(outcomes, str, "environment"))
+    raise_failures(outcomes, spec, "environments", str, "the others are written")
     return [d / f"{e}.mcap" for e in ENVIRONMENTS]

@@ -24,7 +24,7 @@ import torch
 from ctl_data import __version__
 from ctl_data.datasets import Dataset, open_dataset
 from ctl_data.errors import CheckpointError, ConfigError
-from ctl_data.executor import ExecutorSpec, JobsFailed, Resources, failure_table, run_jobs
+from ctl_data.executor import ExecutorSpec, Resources, raise_failures, run_jobs
 from ctl_data.train.checkpoints import (
     StageCheckpoint,
     build_ensemble,
@@ -223,14 +223,8 @@ def run_continual(req: RunRequest) -> Path:
     # one job per (method, seed) lineage, its torch threads the CPUs it declares
     outcomes = run_jobs(run_job, jobs, [f"{j.method.name} seed {j.seed}" for j in jobs], spec,
                         Resources(cpus=float(req.cfg.threads)))
-    failed = [o for o in outcomes if not o.ok]
-    if len(jobs) == 1 and failed and failed[0].exception is not None:
-        raise failed[0].exception
-    if failed:
-        raise JobsFailed(f"{len(failed)} of {len(jobs)} jobs failed: "
-                         f"{', '.join(o.name for o in failed)} (why: the table above); "
-                         "finished stages are kept, --resume reruns the others",
-                         failure_table(outcomes, lambda _: "done", "job"))
+    raise_failures(outcomes, spec, "jobs", lambda _: "done",
+                   "finished stages are kept, --resume reruns the others")
     write_metrics(run_dir)
     from ctl_data.train.report import write_report
     write_report(run_dir)
