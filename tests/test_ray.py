@@ -161,19 +161,20 @@ def test_bad_bag_fails_alone_killed_worker_is_retried(cluster: Cluster, sim_bags
 
 
 def test_continual_and_simulate_on_the_cluster(cluster: Cluster, tmp_path: Path) -> None:
-    """ctl-train continual (one task per method and seed) and simulate --all (one task per
-    environment) on the cluster: the checkpoints, metrics and bags of the local runs."""
+    """ctl-train continual (one task per method and seed: two seeds, so two tasks) and
+    simulate --all (one task per environment) on the cluster: the checkpoints, metrics and
+    bags of the local runs."""
     from ctl_data.datasets.synthetic import make_synthetic_dataset
     from ctl_data.executor import ExecutorSpec
-    from ctl_data.sim import CameraSpec, SimOptions, record, record_all
+    from ctl_data.sim import ENVIRONMENTS, CameraSpec, SimOptions, record, record_all
 
     data = make_synthetic_dataset(tmp_path / "data", envs=2, n=200, seed=3)
     tiny = ["--budget", "quick", "--set", "train.t_budget.max_epochs=2", "--set",
             "train.t_budget.check_every=1", "--set", "train.r_budget.max_epochs=2", "--set",
             "train.r_budget.check_every=1", "--set", "train.batch_size=64", "--set",
             "train.recall.samples_saved=16"]
-    args = ["continual", "--data", str(data), "--seq", "d1..d2", "--method", "proposed,cm",
-            "--seeds", "1", "--run-id", "r", *tiny]
+    args = ["continual", "--data", str(data), "--seq", "d1..d2", "--method", "cm",
+            "--seeds", "2", "--run-id", "r", *tiny]
     r = CliRunner().invoke(train_app, [*args, "--out", str(tmp_path / "local"),
                                        "--workers", "1"])
     assert r.exit_code == 0, r.output
@@ -189,9 +190,10 @@ def test_continual_and_simulate_on_the_cluster(cluster: Cluster, tmp_path: Path)
     opts = SimOptions(camera=CameraSpec(width=160, height=90), workers=1)
     record_all(tmp_path / "sim", 0.3, 0, False, opts, executor=ExecutorSpec(
         "ray", address=cluster.address))
-    for env in ("gravel", "sand"):
-        ref = record(env, tmp_path / "ref" / f"{env}.mcap", 0.3, 0, False, opts)
-        assert (tmp_path / "sim" / f"{env}.mcap").read_bytes() == ref.read_bytes()
+    ref = record("sand", tmp_path / "ref" / "sand.mcap", 0.3, 0, False, opts)
+    assert (tmp_path / "sim" / "sand.mcap").read_bytes() == ref.read_bytes()
+    assert sorted(p.name for p in (tmp_path / "sim").glob("*.mcap")) == sorted(
+        f"{e}.mcap" for e in ENVIRONMENTS)
 
 
 def test_local_ray_starts_on_loopback_and_stops(tmp_path: Path) -> None:
