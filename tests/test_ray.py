@@ -56,7 +56,7 @@ def _tree(root: Path) -> dict[str, object]:
     and with ``root`` written as ROOT (the paths are the one thing two runs may differ in)."""
     out: dict[str, object] = {}
     for p in sorted(root.rglob("*")):
-        if not p.is_file() or p.name.endswith(".lock"):
+        if not p.is_file() or p.name.endswith((".lock", ".ctl-lock")):
             continue
         rel = str(p.relative_to(root))
         if p.suffix == ".json":

@@ -33,10 +33,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ctl_data import __version__
-from ctl_data.atomic import atomic_write_json
+from ctl_data.atomic import atomic_write_json, file_sha256
 from ctl_data.bags import open_bag
 from ctl_data.config import PipelineConfig
-from ctl_data.errors import ConfigError
+from ctl_data.errors import ConfigError, OutputError
 from ctl_data.executor import (
     ExecutorSpec,
     Resources,
@@ -57,6 +57,7 @@ from ctl_data.extract.cache import (
 )
 from ctl_data.extract.plan import plan_stages
 from ctl_data.extract.products import BY_NAME, GridmapsView, StageContext
+from ctl_data.locks import output_lock
 from ctl_data.tables import write_table
 
 if TYPE_CHECKING:
@@ -84,12 +85,24 @@ def extract_bag(
     position: int = 0,
     debug_mcap: bool = False,
     torch_threads: int | None = None,
+    overwrite: bool = False,
 ) -> ExtractResult:
     """Run the planned stages over one bag into ``out_dir`` (cached, atomic, manifest last).
 
-    ``debug_mcap`` also writes ``out_dir/gridmaps.mcap`` (:mod:`ctl_data.extract.debug_mcap`)."""
+    The folder's lock (:func:`ctl_data.locks.output_lock`) is held for the run: a second run
+    into it is refused. A folder holding another bag's extraction is refused unless
+    ``overwrite`` (then its products are recomputed). ``debug_mcap`` also writes
+    ``out_dir/gridmaps.mcap`` (:mod:`ctl_data.extract.debug_mcap`)."""
     out = Path(out_dir)
     bid = bag_id(bag_path)
+    with output_lock(out, f"extract {bid}"):
+        return _extract_locked(bag_path, cfg, out, bid, stages, progress, position, debug_mcap,
+                               torch_threads, overwrite)
+
+
+def _extract_locked(bag_path: str | Path, cfg: PipelineConfig, out: Path, bid: str,
+                    stages: list[str] | None, progress: bool, position: int, debug_mcap: bool,
+                    torch_threads: int | None, overwrite: bool) -> ExtractResult:
     with open_bag(bag_path) as bag:
         plan = plan_stages(cfg, bag, stages)
         fingerprint = bag_fingerprint(bag)
@@ -98,9 +111,17 @@ def extract_bag(
         keys = product_keys(hashes, fingerprint)
         manifest = load_manifest(out)
         if manifest.get("fingerprint") not in (None, fingerprint):
-            manifest = {}  # another bag was extracted here before: start over
-        todo = [n for n in plan.products
-                if not is_cached(manifest, n, keys[n], hashes[n], out)]
+            if not overwrite:
+                raise OutputError(
+                    f"{out}: holds the extraction of another bag ({manifest.get('bag')}, "
+                    f"fingerprint {manifest.get('fingerprint')}; {bag_path} has {fingerprint}); "
+                    "pass --overwrite to replace it, or choose another --out")
+            manifest = {}  # replace the other bag's extraction: start over
+        todo: list[str] = []
+        for n in plan.products:  # a product recomputed recomputes what depends on it
+            if not is_cached(manifest, n, keys[n], hashes[n], out) or \
+                    any(d in todo for d in BY_NAME[n].depends_on):
+                todo.append(n)
         cached = [n for n in plan.products if n not in todo]
         # DEBUG, as the other lines the extract command prints itself from the ExtractResult
         for name in cached:
@@ -141,6 +162,7 @@ def extract_bag(
                     {"pipeline_hash": hashes[name], "stage_key": keys[name], "bag_id": bid,
                      **res.metadata}, extra_fields=res.extra_fields)
         products[name] = {"key": keys[name], "pipeline_hash": hashes[name], "file": product.file,
+                          "sha256": file_sha256(out / product.file),
                           "rows": res.table.num_rows, "stats": res.stats, **res.manifest}
         timing[name] = time.perf_counter() - t0
         if name != todo[-1]:
@@ -226,6 +248,7 @@ class ExtractJob:
     position: int
     debug_mcap: bool
     torch_threads: int | None
+    overwrite: bool = False
 
 
 def _extract_worker(job: ExtractJob) -> ExtractResult:
@@ -234,7 +257,7 @@ def _extract_worker(job: ExtractJob) -> ExtractResult:
     cfg = pipeline_from_dict(job.pipeline)
     return extract_bag(job.bag, cfg, job.out_dir, job.stages, progress=job.progress,
                        position=job.position, debug_mcap=job.debug_mcap,
-                       torch_threads=job.torch_threads)
+                       torch_threads=job.torch_threads, overwrite=job.overwrite)
 
 
 def result_line(r: ExtractResult) -> str:
@@ -255,9 +278,11 @@ def extract_many(
     workers: int = 1,
     progress: bool = False,
     debug_mcap: bool = False,
+    overwrite: bool = False,
     executor: ExecutorSpec | None = None,
 ) -> list[ExtractResult]:
-    """Extract several bags: into ``out_dir`` for one bag, ``out_dir/<bag id>/`` for several.
+    """Extract several bags: into ``out_dir`` for one bag, ``out_dir/<bag id>/`` for several
+    (``overwrite``: replace another bag's extraction there, see :func:`extract_bag`).
 
     One job per bag on ``executor`` (default: the local pool of ``workers`` processes). A bag
     that fails fails alone: the others finish, then :class:`~ctl_data.executor.JobsFailed`
@@ -289,8 +314,8 @@ def extract_many(
     pipeline = cfg.to_dict()
     # a Ray worker's folder is not this one: it is sent absolute paths
     place = (lambda p: str(Path(p).resolve())) if spec.kind == "ray" else str
-    jobs = [ExtractJob(place(b), pipeline, place(d), stages, progress, i, debug_mcap, threads)
-            for i, (b, d) in enumerate(zip(bags, dests, strict=True))]
+    jobs = [ExtractJob(place(b), pipeline, place(d), stages, progress, i, debug_mcap, threads,
+                       overwrite) for i, (b, d) in enumerate(zip(bags, dests, strict=True))]
     outcomes = run_jobs(_extract_worker, jobs, [str(b) for b in bags], spec, res)
     for o, d in zip(outcomes, dests, strict=True):
         if o.result is not None:
