@@ -200,7 +200,6 @@ def test_local_ray_starts_on_loopback_and_stops(tmp_path: Path) -> None:
     """Without an address, a Ray starts for the run on 127.0.0.1 and is gone after it."""
     from ctl_data.executor import ExecutorSpec, run_jobs
 
-    before = set(Path(tempfile.gettempdir()).glob("ctl-ray-*"))
     out = run_jobs(_where_and_listeners, [0, 1], ["a", "b"], ExecutorSpec("ray"))
     assert all(o.ok for o in out), [o.error for o in out]
     for o in out:
@@ -210,7 +209,11 @@ def test_local_ray_starts_on_loopback_and_stops(tmp_path: Path) -> None:
         assert ran["node"]
         assert listening > 0  # the session's servers were found ...
         assert outside == [], outside  # ... and none listens beyond 127.0.0.1
-    assert set(Path(tempfile.gettempdir()).glob("ctl-ray-*")) == before  # session folder gone
+    assert out[0].result is not None
+    temp = Path(str(out[0].result[0]["temp"]))
+    temp = next(p for p in [temp, *temp.parents] if p.name.startswith("ctl-ray-"))
+    assert not temp.exists()  # its session folder is gone
+    assert processes_of(temp) == []  # and so is every process of it
     assert os.environ.get("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER") is None
 
 
@@ -221,7 +224,8 @@ def _where_and_listeners(_: int) -> tuple[dict[str, object], list[str], int]:
 
     from ctl_data.executor import where
 
-    pids = processes_of(Path(ray.get_runtime_context().get_temp_dir()))
+    temp = Path(ray.get_runtime_context().get_temp_dir())
+    pids = processes_of(temp)
     inodes: set[str] = set()
     for p in pids:
         try:
@@ -243,7 +247,7 @@ def _where_and_listeners(_: int) -> tuple[dict[str, object], list[str], int]:
                 listening += 1
                 if not _loopback_hex(f[1].split(":")[0]):
                     outside.append(f[1])
-    return where(), outside, listening
+    return {**where(), "temp": str(temp)}, outside, listening
 
 
 def _loopback_hex(text: str) -> bool:
