@@ -42,7 +42,9 @@ sys.path.insert(0, str(ROOT))
 from ctl_data.datasets import open_dataset  # noqa: E402
 from ctl_data.executor import ExecutorSpec, run_jobs  # noqa: E402
 
-BIN = Path(sys.executable).parent
+# this checkout's command line (`python -m cli` from ROOT), not whatever `ctl-data` the
+# environment's script points at
+CTL = [sys.executable, "-m", "cli"]
 DATA = ROOT / "bench" / "_data" / "executor"
 ENVS = ["park", "gravel", "sand", "bikepath", "forest"]
 GEOMETRY = ["--set", "topics.image=null", "--set", "contacts.layers=[geo_trav]"]
@@ -56,7 +58,7 @@ def _ctl(args: list[str], env: dict[str, str] | None = None) -> tuple[float, flo
     """Wall time, CPU time (user + sys of the command and its children) and stderr."""
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    p = subprocess.run([str(BIN / "ctl-data"), *args], cwd=ROOT, env=env, text=True,
+    p = subprocess.run([*CTL, *args], cwd=ROOT, env=env, text=True,
                        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, check=False)
     wall = time.perf_counter() - t0
     if p.returncode:
@@ -71,7 +73,7 @@ def simulate(n: int, duration: float) -> list[Path]:
     todo = [(i, b) for i, b in enumerate(bags) if not b.exists()]
     procs: list[subprocess.Popen[bytes]] = []
     for i, b in todo:  # two at a time, one render process each
-        procs.append(subprocess.Popen([str(BIN / "ctl-data"), "simulate", "--env",
+        procs.append(subprocess.Popen([*CTL, "simulate", "--env",
                                        ENVS[i % len(ENVS)], "--duration", f"{duration:g}",
                                        "--seed", str(i), "--out", str(b), "--workers", "1",
                                        "-q"], cwd=ROOT))
