@@ -1,8 +1,9 @@
 """Typed pipeline config: what a robot is, where its data is in a bag, and every stage parameter.
 
-A pipeline is a YAML file (see ``pipelines/``). It is validated when loaded: an unknown key or a
-bad value is a :class:`~ctl_data.errors.ConfigError` naming the dotted key. Any key can be
-overridden from the command line with ``--set dotted.key=value`` (the value is parsed as YAML;
+A pipeline is a YAML file (the shipped ones, ``sim`` and ``jackal``, are package data in
+``ctl_data/pipelines/``). It is validated when loaded: an unknown key or a bad value is a
+:class:`~ctl_data.errors.ConfigError` naming the dotted key. Any key can be overridden from the
+command line with ``--set dotted.key=value`` (the value is parsed as YAML;
 the engine is :mod:`ctl_data.overrides`, shared with the train config).
 
 Each product is handed only the sections it reads, and its cache key and provenance hash are
@@ -24,9 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from ctl_data.errors import ConfigError
 from ctl_data.overrides import apply_overrides, validate
-
-REPO_ROOT = Path(__file__).resolve().parent.parent
-PIPELINES_DIR = REPO_ROOT / "pipelines"
+from ctl_data.package_data import PIPELINES_DIR, Traversable
 
 
 class _Section(BaseModel):
@@ -65,19 +64,26 @@ class RobotConfig(_Section):
 class FramesConfig(_Section):
     """Names of the coordinate frames."""
 
-    odom: str = Field("odom", description="Fixed frame the odometry pose is expressed in.")
-    base: str = Field("base_link", description="Robot body frame (odometry child frame).")
+    odom: str = Field("odom", description="Fixed frame the odometry pose is expressed in, where "
+                      "the odometry messages leave header.frame_id empty.")
+    base: str = Field("base_link", description="Robot body frame, where the odometry messages "
+                      "leave child_frame_id empty; the parent of the extrinsics.")
 
 
 class TopicsConfig(_Section):
     """Where each input lives in the bag. ``null`` means the robot has no such sensor."""
 
     odom: str = Field("/odom", description="nav_msgs/Odometry.")
-    cmd: str = Field("/cmd_vel", description="geometry_msgs/Twist or TwistStamped commands.")
+    cmd: str = Field(
+        "/cmd_vel", description="geometry_msgs/Twist or TwistStamped commands, or a "
+        "nav_msgs/Odometry taken as the nominal motion (e.g. wheel odometry, with a visual "
+        "odometry as topics.odom).")
     image: str | None = Field(None, description="sensor_msgs/CompressedImage or Image (RGB).")
     camera_info: str | None = Field(None, description="sensor_msgs/CameraInfo of the image.")
     cloud: str | None = Field(None, description="sensor_msgs/PointCloud2 (x, y, z[, rgb]).")
-    tf_static: str | None = Field("/tf_static", description="tf2_msgs/TFMessage, static.")
+    tf_static: str | None = Field(
+        "/tf_static", description="tf2_msgs/TFMessage, static; the dynamic tree is read from the "
+        "topic beside it without '_static' (/tf, /ns/tf) where the bag has it. null: no tree.")
 
 
 class Transform(_Section):
@@ -92,6 +98,10 @@ class OdometryConfig(_Section):
 
     twist_frame: Literal["body", "parent"] = Field(
         "body", description="Frame of nav_msgs/Odometry twist: body (REP 105) or parent."
+    )
+    cmd_twist_frame: Literal["body", "parent"] = Field(
+        "body", description="Frame of the twist of topics.cmd where it is a nav_msgs/Odometry "
+        "(e.g. wheel odometry as the nominal motion): body (REP 105) or parent."
     )
 
 
@@ -196,6 +206,11 @@ class ElevationConfig(_Section):
     )
     drift_variance: float = Field(
         0.0, ge=0, description="Added per second to every observed cell's variance (0: off), m^2/s."
+    )
+    footprint_radius: float = Field(
+        0.0, ge=0, description="Fuse the ground under the robot: the disc of this radius (m) "
+        "around the robot frame at its z = 0, at each cloud's pose, for a sensor that never sees "
+        "the ground (a planar laser). 0: off.",
     )
     geo_trav: GeoTravConfig = Field(default_factory=GeoTravConfig)
 
@@ -313,8 +328,8 @@ class PipelineConfig(_Section):
     topics: TopicsConfig = Field(default_factory=TopicsConfig)
     extrinsics: dict[str, Transform] = Field(
         default_factory=dict,
-        description="Base -> sensor-frame transforms by child frame name, used when the bag has "
-        "no tf_static for that frame.",
+        description="Base -> sensor-frame transforms by child frame name; each replaces the "
+        "bag's tf edge of that frame (an override), or adds it where the bag has none.",
     )
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     traction: TractionConfig = Field(default_factory=TractionConfig)
@@ -357,18 +372,35 @@ def section_hash(cfg: PipelineConfig, sections: Iterable[str]) -> str:
     return digest({s: d[s] for s in sorted(sections)})
 
 
-def resolve_pipeline_path(path: str | Path | None) -> Path:
-    """A pipeline path as given, or a name in ``pipelines/`` (``sim`` -> pipelines/sim.yaml)."""
+def shipped_pipelines() -> list[str]:
+    """Names of the pipelines shipped with ctl (``sim``, ``jackal``)."""
+    return sorted(f.name[:-5] for f in PIPELINES_DIR.iterdir() if f.name.endswith(".yaml"))
+
+
+def resolve_pipeline_path(path: str | Path | None) -> Path | Traversable:
+    """A pipeline file as given, or one by name (default ``sim``): ``NAME`` is
+    ``./pipelines/NAME.yaml`` where that file exists (where ``ctl-data init-pipeline --out
+    pipelines/NAME.yaml`` writes), else the shipped ``NAME``.
+
+    A relative ``pipelines/NAME.yaml`` where no such file exists is the shipped ``NAME``: the
+    path the shipped pipelines had in the repository before they became package data."""
     if path is None:
         return PIPELINES_DIR / "sim.yaml"
     p = Path(path)
     if p.exists():
         return p
-    named = PIPELINES_DIR / f"{path}.yaml"
-    if named.exists():
-        return named
-    raise ConfigError(f"pipeline {str(path)!r} not found (neither a file nor a name in "
-                      f"{PIPELINES_DIR})")
+    names = shipped_pipelines()
+    local = Path("pipelines") / f"{path}.yaml"
+    if p.name == str(path) and p.suffix != ".yaml" and local.is_file():
+        return local
+    if str(path) in names:
+        return PIPELINES_DIR / f"{path}.yaml"
+    if len(p.parts) == 2 and p.parts[0] == "pipelines" and p.suffix == ".yaml" \
+            and p.stem in names:
+        return PIPELINES_DIR / p.name
+    raise ConfigError(f"pipeline {str(path)!r} not found (neither a file, nor "
+                      f"pipelines/{p.name}.yaml here, nor a shipped pipeline: "
+                      f"{', '.join(names)})")
 
 
 def load_pipeline(

@@ -76,7 +76,7 @@ class MapperSections(Protocol):
 class MapResult:
     """What :meth:`GridMapper.finish` returns."""
 
-    table: pa.Table  # gridmaps rows (schemas/gridmaps.json + feat_* list<float32> columns)
+    table: pa.Table  # gridmaps rows (ctl_data/schemas/gridmaps.json + feat_* list<float32> columns)
     stats: dict[str, int]
     metadata: dict[str, Any] = field(default_factory=dict)
 
@@ -132,6 +132,8 @@ class GridMapper:
         odom_T_base = _matrix(odom_T_base, "odom_T_base", cloud)
         base_T_sensor = _matrix(base_T_sensor, "base_T_sensor", cloud)
         integ = self.emap.integrate(cloud.xyz, odom_T_base, base_T_sensor, cloud.stamp_ns)
+        if self.cfg.elevation.footprint_radius > 0:
+            self.emap.integrate_ground(odom_T_base, cloud.stamp_ns)
         if image is None:
             return
         if self.features is None:
