@@ -3,7 +3,9 @@
 One cluster per module: a head started with ``ray start --head`` and a second node with its own
 resources (:mod:`tests.ray_node`), each with one CPU, so that two tasks at once run on two nodes.
 Each command joins it with ``--ray-address`` and must give the bytes ``--executor local
---workers 1`` gives; one test starts its own local Ray (no address). The fixture stops every
+--workers 1`` gives: build-dataset over simulated bags and over the five real Neato bags
+(pipeline neato), extract with a bad bag and a killed worker, continual, simulate --all. One
+test starts its own local Ray (no address). The fixture stops every
 process the cluster started, by process id, whatever happens.
 """
 
@@ -104,18 +106,27 @@ def test_build_dataset_on_two_nodes_same_bytes(cluster: Cluster, sim_bags, tmp_p
 
 @pytest.mark.skipif(not NEATO.exists(), reason=f"real Neato bags not found at {NEATO}")
 def test_real_bags_on_two_nodes(cluster: Cluster, tmp_path: Path) -> None:
-    """The five real Neato rosbag2 folders, traction (what they give on main: their clouds
-    need the tf work of issue 13), on the cluster and locally: the same bytes; both nodes."""
-    bags = sorted(str(p) for p in NEATO.iterdir() if (p / "metadata.yaml").exists())
+    """build-dataset over the five real Neato rosbag2 folders (pipeline neato: laser cloud,
+    no camera), one environment each, on the cluster and locally: the same bytes; both nodes
+    ran bags. (They need their own pipeline, so the simulated bags are another dataset.)"""
+    bags = sorted(p for p in NEATO.iterdir() if (p / "metadata.yaml").exists())
     assert len(bags) == 5
-    args = ["extract", *bags, "--stages", "traction", "-q"]
-    r = CliRunner().invoke(data_app, [*args, "--out", str(tmp_path / "local"), "--workers", "1"])
+    envs = [f"{b.name}={b}" for b in bags]
+    r = CliRunner().invoke(data_app, ["build-dataset", "--pipeline", "neato", "-q",
+                                      "--out", str(tmp_path / "local" / "ds"), "--work",
+                                      str(tmp_path / "local" / "work"), "--workers", "1", *envs])
     assert r.exit_code == 0, r.output
-    r = CliRunner().invoke(data_app, [*args, "--out", str(tmp_path / "ray"), "--executor", "ray",
-                                      "--ray-address", cluster.address])
+    r = CliRunner().invoke(data_app, ["build-dataset", "--pipeline", "neato", "-q",
+                                      "--out", str(tmp_path / "ray" / "ds"), "--work",
+                                      str(tmp_path / "ray" / "work"), "--executor", "ray",
+                                      "--ray-address", cluster.address, *envs])
     assert r.exit_code == 0, r.output
-    assert _tree(tmp_path / "local") == _tree(tmp_path / "ray")
-    assert set(_nodes(tmp_path / "ray").values()) == cluster.nodes
+    local, ray = _tree(tmp_path / "local"), _tree(tmp_path / "ray")
+    assert local.keys() == ray.keys()
+    assert any(k.endswith("samples.parquet") for k in local)
+    for k in local:
+        assert local[k] == ray[k], k
+    assert set(_nodes(tmp_path / "ray" / "work").values()) == cluster.nodes
 
 
 def test_bad_bag_fails_alone_killed_worker_is_retried(cluster: Cluster, sim_bags,
