@@ -30,8 +30,9 @@ from tests.ray_node import processes_of, start_cluster, stop_cluster
 pytest.importorskip("ray", reason="Ray is an optional extra: pip install 'ctl[ray]'")
 
 NEATO = SHARED / "realdata" / "neato"
+# short bags: random splits, so that every split gets samples
 GEOMETRY = ["--set", "topics.image=null", "--set", "contacts.layers=[geo_trav]",
-            "--set", "dataset.block_seconds=1", "--set", "dataset.guard_seconds=0.2"]
+            "--set", "dataset.split=random"]
 
 
 @dataclass
