@@ -18,7 +18,7 @@ import json
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
@@ -39,6 +39,9 @@ from ctl_data.layout import CARD_FILE, LABEL_COLUMNS, SPLITS, VARIANCE_COLUMNS
 from ctl_data.locks import output_lock
 from ctl_data.tables import read_table
 from ctl_data.versions import check_format
+
+if TYPE_CHECKING:
+    from ctl_data.executor import ExecutorSpec
 
 log = logging.getLogger(__name__)
 
@@ -208,26 +211,30 @@ def build_dataset(
     workers: int = 1,
     overwrite: bool = False,
     progress: bool = False,
+    executor: ExecutorSpec | None = None,
 ) -> dict[str, Any]:
     """Build ``out`` from ``envs`` (name -> bags / extracted folders / globs); return the card.
 
-    The dataset's lock (:func:`ctl_data.locks.output_lock`) is held for the build: a second
-    build into the same folder is refused."""
+    Bags are extracted one job per bag on ``executor`` (default: the local pool of
+    ``workers``); the splits, parts and card are this process's work, the card last. The
+    dataset's lock (:func:`ctl_data.locks.output_lock`) is held for the build: a second build
+    into the same folder is refused."""
     out = Path(out)
     with output_lock(out, "build-dataset"):
-        return _build_locked(out, envs, cfg, work, workers, overwrite, progress)
+        return _build_locked(out, envs, cfg, work, workers, overwrite, progress, executor)
 
 
 def _build_locked(out: Path, envs: Mapping[str, Sequence[str | Path]], cfg: PipelineConfig,
-                  work: str | Path | None, workers: int, overwrite: bool, progress: bool
-                  ) -> dict[str, Any]:
+                  work: str | Path | None, workers: int, overwrite: bool, progress: bool,
+                  executor: ExecutorSpec | None) -> dict[str, Any]:
     _prepare_target(out, overwrite)  # before any work: fail fast
     sources = resolve_sources(envs)
     given = [_Folder(s.path) for ss in sources.values() for s in ss if s.kind == "extracted"]
     if given:  # refuse mixed pipelines before extracting anything
         _check_pipelines(given, cfg)
     work_dir = Path(work) if work is not None else out.parent / "_extracted" / out.name
-    paths = extracted_folders(sources, cfg, work_dir, workers=workers, progress=progress)
+    paths = extracted_folders(sources, cfg, work_dir, workers=workers, progress=progress,
+                              executor=executor)
     folders = {env: [_Folder(p) for p in ps] for env, ps in paths.items()}
     every = [f for fs in folders.values() for f in fs]
     check_unique_bags({e: [f.path for f in fs] for e, fs in folders.items()},

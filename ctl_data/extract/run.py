@@ -32,11 +32,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ctl_data import __version__, logs
+from ctl_data import __version__
 from ctl_data.atomic import atomic_write_json, file_sha256
 from ctl_data.bags import open_bag
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError, OutputError
+from ctl_data.executor import (
+    ExecutorSpec,
+    Resources,
+    raise_failures,
+    run_jobs,
+    where,
+)
 from ctl_data.extract.bag_pass import BagPass, BagProgress
 from ctl_data.extract.cache import (
     MANIFEST,
@@ -161,11 +168,11 @@ def _extract_locked(bag_path: str | Path, cfg: PipelineConfig, out: Path, bid: s
                           "rows": res.table.num_rows, "stats": res.stats, **res.manifest}
         timing[name] = time.perf_counter() - t0
         if name != todo[-1]:
-            write_manifest(out, base, timing)
+            write_manifest(out, base, timing, where())
         log.info("%s: %s: %s -> %s", bid, name, res.summary, out / product.file)
         log.debug("%s: %s took %.2f s", bid, name, timing[name])
     base["complete"] = True
-    write_manifest(out, base, timing)
+    write_manifest(out, base, timing, where())
     if debug_mcap and "gridmaps" in plan:
         _debug(out, cfg)
     log.debug("%s: done: ran %s%s", bid, ", ".join(todo),
@@ -204,10 +211,20 @@ def _mapper(view: GridmapsView, torch_threads: int | None) -> GridMapper:
         vis = view.visual
         if torch_threads is not None:  # a resource setting: not part of the config
             vis = vis.model_copy(update={"num_threads": torch_threads})
+        if vis.device == "cuda" and not _has_cuda():
+            log.info("visual.device=cuda but this process has no GPU: the backbone runs on the "
+                     "CPU")
+            vis = vis.model_copy(update={"device": "cpu"})
         features = FeatureExtractor.from_config(vis)
     from ctl_data.maps import mapper  # looked up at run time: benchmarks put a probe there
 
     return mapper.GridMapper(view, features)
+
+
+def _has_cuda() -> bool:
+    import torch
+
+    return bool(torch.cuda.is_available())
 
 
 def _debug(out: Path, cfg: PipelineConfig) -> None:
@@ -243,7 +260,7 @@ def _check_out(out: Path) -> None:
 
 @dataclass(frozen=True)
 class ExtractJob:
-    """One bag for a worker process (picklable: the config travels as its dict)."""
+    """One bag for a worker (picklable: paths and the config as its dict, never arrays)."""
 
     bag: str
     pipeline: dict[str, Any]
@@ -252,7 +269,7 @@ class ExtractJob:
     progress: bool
     position: int
     debug_mcap: bool
-    torch_threads: int
+    torch_threads: int | None
     overwrite: bool = False
 
 
@@ -265,6 +282,16 @@ def _extract_worker(job: ExtractJob) -> ExtractResult:
                        torch_threads=job.torch_threads, overwrite=job.overwrite)
 
 
+def result_line(r: ExtractResult) -> str:
+    """What one extraction did, in a line: what ran and what was up to date."""
+    line = f"ran {', '.join(r.ran) or 'nothing'}"
+    if r.cached:
+        line += f"; up to date: {', '.join(r.cached)}"
+    if not r.ran:
+        line += " (same inputs and config: nothing to do)"
+    return line
+
+
 def extract_many(
     bags: Sequence[str | Path],
     cfg: PipelineConfig,
@@ -274,9 +301,14 @@ def extract_many(
     progress: bool = False,
     debug_mcap: bool = False,
     overwrite: bool = False,
+    executor: ExecutorSpec | None = None,
 ) -> list[ExtractResult]:
     """Extract several bags: into ``out_dir`` for one bag, ``out_dir/<bag id>/`` for several
-    (``overwrite``: replace another bag's extraction there, see :func:`extract_bag`)."""
+    (``overwrite``: replace another bag's extraction there, see :func:`extract_bag`).
+
+    One job per bag on ``executor`` (default: the local pool of ``workers`` processes). A bag
+    that fails fails alone: the others finish, then :class:`~ctl_data.executor.JobsFailed`
+    carries the per-bag table (a lone bag's error is raised as it is)."""
     out = Path(out_dir)
     if not bags:
         raise ConfigError("extract: no bag given")
@@ -285,24 +317,38 @@ def extract_many(
     if dupes:
         raise ConfigError(f"extract: several bags share the id {dupes[0]!r}; their outputs "
                           "would collide (rename one)")
+    spec = executor or ExecutorSpec("local", workers)
     dests = [out] if len(bags) == 1 else [out / i for i in ids]
     for d in {out, *dests}:  # before any work: a file in the way fails at the end otherwise
         _check_out(d)
-    if workers <= 1 or len(bags) == 1:
-        return [extract_bag(b, cfg, d, stages, progress=progress, debug_mcap=debug_mcap,
-                            overwrite=overwrite)
-                for b, d in zip(bags, dests, strict=True)]
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    # Processes, not threads, share the cores: more torch threads than cores per process make
-    # every worker spin (several times slower than one thread each).
-    per_worker = max(1, (os.cpu_count() or 1) // workers)
-    threads = min(cfg.visual.num_threads, per_worker)
-    jobs = [ExtractJob(str(b), cfg.to_dict(), str(d), stages, progress, i, debug_mcap, threads,
+    visual = _uses_visual(cfg, stages)
+    # a GPU is asked for when the cluster has one (executor); the task runs on CPU otherwise
+    res = Resources(cpus=float(cfg.visual.num_threads) if visual else 1.0,
+                    gpus=1.0 if visual and cfg.visual.device == "cuda" else 0.0)
+    if spec.kind == "ray":
+        # a task's torch threads are the CPUs it declared; bars of remote tasks would interleave
+        threads: int | None = min(cfg.visual.num_threads, res.threads)
+        progress = False
+    elif spec.parallel > 1 and len(bags) > 1:
+        # Processes, not threads, share the cores: more torch threads than cores per process
+        # make every worker spin (several times slower than one thread each).
+        threads = min(cfg.visual.num_threads, max(1, (os.cpu_count() or 1) // spec.parallel))
+    else:
+        threads = None  # this process: the config's own
+    pipeline = cfg.to_dict()
+    # a Ray worker's folder is not this one: it is sent absolute paths
+    place = (lambda p: str(Path(p).resolve())) if spec.kind == "ray" else str
+    jobs = [ExtractJob(place(b), pipeline, place(d), stages, progress, i, debug_mcap, threads,
                        overwrite) for i, (b, d) in enumerate(zip(bags, dests, strict=True))]
-    # spawned workers start with logging unconfigured: hand them the parent's levels
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                             initializer=logs.init_worker,
-                             initargs=(logs.worker_verbosity(),)) as ex:
-        return list(ex.map(_extract_worker, jobs))
+    outcomes = run_jobs(_extract_worker, jobs, [str(b) for b in bags], spec, res)
+    for o, d in zip(outcomes, dests, strict=True):
+        if o.result is not None:
+            o.result.out_dir = d  # as the caller named it
+    raise_failures(outcomes, spec, "bags", lambda r: f"{result_line(r)} -> {r.out_dir}",
+                   "the others are kept, a rerun redoes only what is missing")
+    return [o.result for o in outcomes if o.result is not None]
+
+
+def _uses_visual(cfg: PipelineConfig, stages: list[str] | None) -> bool:
+    """Whether the visual stage may run (it is the one that uses several torch threads)."""
+    return (stages is None or "visual" in stages) and cfg.topics.image is not None

@@ -2,29 +2,30 @@
 
 A run is ``runs/ID/``: ``config.json`` (written before any training), one lineage of stage
 checkpoints per (method, seed), then ``metrics.json`` and ``report.md``. Every (method, seed) is
-an independent job; ``workers > 1`` runs jobs in spawned processes (one torch thread each).
+an independent job; ``workers > 1`` runs jobs in spawned processes (one torch thread each), and
+``executor`` Ray (one task per job, :mod:`ctl_data.executor`).
 A stage is finished when its ``meta.json`` exists (written last, atomically), so ``resume`` skips
 finished stages and redoes only the interrupted one.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import re
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, TypedDict
 
 import torch
 
-from ctl_data import __version__, logs
+from ctl_data import __version__
 from ctl_data.datasets import Dataset, open_dataset
 from ctl_data.errors import CheckpointError, ConfigError
+from ctl_data.executor import ExecutorSpec, Resources, raise_failures, run_jobs
 from ctl_data.locks import output_lock
 from ctl_data.train.checkpoints import (
     StageCheckpoint,
@@ -114,6 +115,8 @@ class RunRequest:
     #: dimension); ``per-seed``: one job per (method, seed). Same numbers either way.
     seed_mode: str = "vectorised"
     extra: dict[str, Any] = field(default_factory=dict)
+    #: where the jobs run; None: the local pool of ``workers`` processes
+    executor: ExecutorSpec | None = None
 
 
 def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
@@ -244,16 +247,16 @@ def _run_locked(req: RunRequest, plan: RunPlan, run_id: str, run_dir: Path) -> P
              f"{req.cfg.budget}")
     log.debug("config: %s", cfg_path)
     t0 = time.perf_counter()
-    if req.workers > 1 and len(jobs) > 1:
-        # spawned workers start with logging unconfigured: hand them this process's levels
-        with ProcessPoolExecutor(max_workers=req.workers, mp_context=get_context("spawn"),
-                                 initializer=logs.init_worker,
-                                 initargs=(logs.worker_verbosity(),)) as ex:
-            for fut in [ex.submit(run_job, j) for j in jobs]:
-                fut.result()
-    else:
-        for j in jobs:
-            run_job(j)
+    spec = req.executor or ExecutorSpec("local", req.workers)
+    if spec.kind == "ray":  # a worker's folder is not this one
+        jobs = [dataclasses.replace(j, run_dir=run_dir.resolve()) for j in jobs]
+    # one job per method (its seeds together) or per (method, seed), its torch threads the
+    # CPUs it declares
+    names = [f"{j.method.name} seed{'s' if len(j.seeds) > 1 else ''} "
+             f"{','.join(map(str, j.seeds))}" for j in jobs]
+    outcomes = run_jobs(run_job, jobs, names, spec, Resources(cpus=float(req.cfg.threads)))
+    raise_failures(outcomes, spec, "jobs", lambda _: "done",
+                   "finished stages are kept, --resume reruns the others")
     write_metrics(run_dir)
     from ctl_data.train.report import write_report
     write_report(run_dir)
