@@ -195,9 +195,16 @@ class GridMapper:
     # -- output -----------------------------------------------------------------------------
     def snapshot(self, stamp_ns: int, odom_T_base: np.ndarray) -> None:
         """Store the submap centred on the robot (centre snapped to the lattice, see snapshots)."""
-        self._flush()
         x, y = float(odom_T_base[0, 3]), float(odom_T_base[1, 3])
-        res, n = self.emap.res, self.cells
+        self.store.add(self.local_map(stamp_ns, x, y, self.cells))
+        self.counts["snapshots"] += 1
+
+    def local_map(self, stamp_ns: int, x: float, y: float, cells: int) -> Snapshot:
+        """The ``cells`` x ``cells`` submap around (x, y) now, every layer, images fused first;
+        not stored. What :meth:`snapshot` stores, and what an online reader (closed-loop
+        navigation, :mod:`ctl_data.nav`) reads at any size."""
+        self._flush()
+        res, n = self.emap.res, cells
         cx, cy = snap_center(x, res, n), snap_center(y, res, n)
         layers = self.emap.submap(cx, cy, n, n)
         if self.p:
@@ -206,10 +213,8 @@ class GridMapper:
             feat = self.emap.crop("feat", ix_s, iy_s, n, n)
             for j, name in enumerate(feature_layers(self.p)):
                 layers[name] = feat[..., j]
-        snap = Snapshot(int(stamp_ns), cx, cy, res, n, n,
+        return Snapshot(int(stamp_ns), cx, cy, res, n, n,
                         {k: np.asarray(v, dtype=np.float32) for k, v in layers.items()})
-        self.store.add(snap)
-        self.counts["snapshots"] += 1
 
     @property
     def stats(self) -> dict[str, int]:

@@ -195,6 +195,20 @@ def _truth_trajectory(traj: Trajectory) -> dict[str, np.ndarray]:
     return {f"traj_{k}": v for k, v in traj.__dict__.items()}
 
 
+def odometry_reading(pose: tuple[float, float, float, float, float, float], vx: float,
+                     wz: float, opts: SimOptions, e: np.ndarray
+                     ) -> tuple[np.ndarray, tuple[float, ...]]:
+    """What /odom reports of a true pose (x, y, z, roll, pitch, yaw) and body rates: the 4x4
+    pose and the twist with the odometry noise of ``opts``, ``e`` 10 standard normal draws."""
+    x, y, z, roll, pitch, yaw = pose
+    noisy = pose_matrix(x + opts.odom_pos_std * e[0], y + opts.odom_pos_std * e[1],
+                        z + opts.odom_pos_std * e[2], roll + opts.odom_yaw_std * e[3],
+                        pitch + opts.odom_yaw_std * e[4], yaw + opts.odom_yaw_std * e[5])
+    twist = (vx + opts.odom_vel_std * e[6], opts.odom_vel_std * e[7], 0.0, 0.0, 0.0,
+             wz + opts.odom_rate_std * e[8])
+    return noisy, twist
+
+
 def _write_messages(bag: McapBagWriter, world: World, traj: Trajectory, opts: SimOptions,
                     tp: Topics, seed: int, env_id: int) -> None:
     mf = MessageFactory(bag.types)
@@ -218,13 +232,9 @@ def _write_messages(bag: McapBagWriter, world: World, traj: Trajectory, opts: Si
         ns = EPOCH_NS + int(round(traj.t[k] * 1e9))
         true_m = pose_matrix(traj.x[k], traj.y[k], traj.z[k], traj.roll[k], traj.pitch[k],
                              traj.yaw[k])
-        e = rng.standard_normal(10)
-        noisy = pose_matrix(
-            traj.x[k] + opts.odom_pos_std * e[0], traj.y[k] + opts.odom_pos_std * e[1],
-            traj.z[k] + opts.odom_pos_std * e[2], traj.roll[k] + opts.odom_yaw_std * e[3],
-            traj.pitch[k] + opts.odom_yaw_std * e[4], traj.yaw[k] + opts.odom_yaw_std * e[5])
-        twist = (traj.vx[k] + opts.odom_vel_std * e[6], opts.odom_vel_std * e[7], 0.0, 0.0, 0.0,
-                 traj.wz[k] + opts.odom_rate_std * e[8])
+        noisy, twist = odometry_reading(
+            (traj.x[k], traj.y[k], traj.z[k], traj.roll[k], traj.pitch[k], traj.yaw[k]),
+            traj.vx[k], traj.wz[k], opts, rng.standard_normal(10))
         bag.write(tp.odom, ns, mf.odometry(ns, tp.odom_frame, tp.base_frame, noisy, twist, pv, tv))
         if k % opts.cmd_every == 0:
             j = k // opts.cmd_every

@@ -176,6 +176,93 @@ class Driver:
         return self.v_cmd, self.w_cmd
 
 
+@dataclass
+class PhysicsStep:
+    """The true state at one physics step (before the motion of that step)."""
+
+    x: float
+    y: float
+    z: float
+    yaw: float
+    roll: float
+    pitch: float
+    v_act: float
+    w_act: float
+    xi_x: float
+    xi_z: float
+    vx: float
+    wz: float
+    terrain: int  # class index under the robot centre
+
+
+STEP_FIELDS = ("x", "y", "z", "yaw", "roll", "pitch", "v_act", "w_act", "xi_x", "xi_z", "vx",
+               "wz")
+
+
+class RobotPhysics:
+    """The robot of :func:`simulate_motion` one physics step at a time (the module docstring's
+    equations): the recorder drives it with its :class:`Driver`, closed-loop navigation
+    (:mod:`ctl_data.nav`) with its controller."""
+
+    def __init__(self, world: World, robot: RobotModel, pose: tuple[float, float, float],
+                 noise_rng: np.random.Generator, dt: float) -> None:
+        self.world, self.robot, self.dt = world, robot, dt
+        self.rng = noise_rng
+        self.offs = np.asarray(robot.wheel_offsets, np.float64)
+        self.x, self.y, self.yaw = pose
+        self.av = self.aw = 0.0
+        self.a_v, self.a_w = 1 - np.exp(-dt / robot.tau_v), 1 - np.exp(-dt / robot.tau_w)
+        self.ou_a = np.exp(-dt / NOISE_TAU)
+        self.ou = noise_rng.standard_normal((len(self.offs), 2))
+        self.wb = float(self.offs[0, 0] - self.offs[2, 0])  # wheelbase
+        self.tr = float(self.offs[0, 1] - self.offs[1, 1])  # track
+
+    def _contacts(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ground height and class under the four wheels and the centre (5,) each."""
+        offs, world, x, y, yaw = self.offs, self.world, self.x, self.y, self.yaw
+        c, s = np.cos(yaw), np.sin(yaw)
+        wx = x + c * offs[:, 0] - s * offs[:, 1]
+        wy = y + s * offs[:, 0] + c * offs[:, 1]
+        pts_x = np.append(wx, x)
+        pts_y = np.append(wy, y)
+        return world.sample(world.ground, pts_x, pts_y), world.class_at(pts_x, pts_y)
+
+    def pose(self) -> tuple[float, float, float, float, float, float]:
+        """The true pose now (x, y, z, roll, pitch, yaw): z, roll and pitch from the ground
+        under the wheels, as :meth:`step` records them."""
+        hz, _ = self._contacts()
+        front, rear = hz[[0, 1]].mean(), hz[[2, 3]].mean()
+        left, right = hz[[0, 2]].mean(), hz[[1, 3]].mean()
+        return (self.x, self.y, float(hz[:4].mean()), float(np.arctan2(left - right, self.tr)),
+                float(np.arctan2(rear - front, self.wb)), self.yaw)
+
+    def step(self, u: tuple[float, float]) -> PhysicsStep:
+        """Lag the command ``u`` into the actuator, read the traction under the wheels, move."""
+        x, y, yaw = self.x, self.y, self.yaw
+        self.av += self.a_v * (u[0] - self.av)
+        self.aw += self.a_w * (u[1] - self.aw)
+        av, aw = self.av, self.aw
+        c, s = np.cos(yaw), np.sin(yaw)
+        hz, classes = self._contacts()
+        front, rear = hz[[0, 1]].mean(), hz[[2, 3]].mean()
+        left, right = hz[[0, 2]].mean(), hz[[1, 3]].mean()
+        slope = float((front - rear) / self.wb)  # along the heading, uphill > 0
+        lx, lz = traction_law(classes[:4], av, aw, slope)
+        self.ou = self.ou_a * self.ou + np.sqrt(1 - self.ou_a**2) * self.rng.standard_normal(
+            self.ou.shape)
+        std = NOISE_STD[classes[:4]]
+        xi_x = float(np.clip(np.mean(lx + std[:, 0] * self.ou[:, 0]), *XI_CLIP))
+        xi_z = float(np.clip(np.mean(lz + std[:, 1] * self.ou[:, 1]), *XI_CLIP))
+        out = PhysicsStep(x, y, float(hz[:4].mean()), yaw, float(np.arctan2(left - right, self.tr)),
+                          float(np.arctan2(rear - front, self.wb)), av, aw, xi_x, xi_z,
+                          xi_x * av, xi_z * aw, int(classes[4]))
+        dt = self.dt
+        self.x = x + dt * xi_x * av * c
+        self.y = y + dt * xi_x * av * s
+        self.yaw = _wrap(yaw + dt * xi_z * aw)
+        return out
+
+
 def simulate_motion(
     world: World,
     robot: RobotModel,
@@ -190,52 +277,22 @@ def simulate_motion(
     drv_rng = np.random.default_rng([int(seed), 1])
     noise_rng = np.random.default_rng([int(seed), 2])
     driver = Driver(world, robot, drv_rng)
-    offs = np.asarray(robot.wheel_offsets, np.float64)
-    out = {k: np.zeros(n) for k in ("x", "y", "z", "yaw", "roll", "pitch", "v_act", "w_act",
-                                   "xi_x", "xi_z", "vx", "wz")}
+    out = {k: np.zeros(n) for k in STEP_FIELDS}
     terrain = np.zeros(n, np.uint8)
     t_cmd, v_cmds, w_cmds = [], [], []
-    x, y, yaw = world.start
-    av = aw = 0.0
+    physics = RobotPhysics(world, robot, world.start, noise_rng, dt)
     u = (0.0, 0.0)
-    a_v, a_w = 1 - np.exp(-dt / robot.tau_v), 1 - np.exp(-dt / robot.tau_w)
-    ou_a = np.exp(-dt / NOISE_TAU)
-    ou = noise_rng.standard_normal((len(offs), 2))
-    wb = float(offs[0, 0] - offs[2, 0])  # wheelbase
-    tr = float(offs[0, 1] - offs[1, 1])  # track
     for k in range(n):
         t = k * dt
         if k % cmd_every == 0:
-            u = driver.command(t, x, y, yaw, cmd_every * dt)
+            u = driver.command(t, physics.x, physics.y, physics.yaw, cmd_every * dt)
             t_cmd.append(t)
             v_cmds.append(u[0])
             w_cmds.append(u[1])
-        av += a_v * (u[0] - av)
-        aw += a_w * (u[1] - aw)
-        c, s = np.cos(yaw), np.sin(yaw)
-        wx = x + c * offs[:, 0] - s * offs[:, 1]
-        wy = y + s * offs[:, 0] + c * offs[:, 1]
-        pts_x = np.append(wx, x)
-        pts_y = np.append(wy, y)
-        hz = world.sample(world.ground, pts_x, pts_y)
-        classes = world.class_at(pts_x, pts_y)
-        front, rear = hz[[0, 1]].mean(), hz[[2, 3]].mean()
-        left, right = hz[[0, 2]].mean(), hz[[1, 3]].mean()
-        slope = float((front - rear) / wb)  # along the heading, uphill > 0
-        lx, lz = traction_law(classes[:4], av, aw, slope)
-        ou = ou_a * ou + np.sqrt(1 - ou_a**2) * noise_rng.standard_normal(ou.shape)
-        std = NOISE_STD[classes[:4]]
-        xi_x = float(np.clip(np.mean(lx + std[:, 0] * ou[:, 0]), *XI_CLIP))
-        xi_z = float(np.clip(np.mean(lz + std[:, 1] * ou[:, 1]), *XI_CLIP))
-        vals = (x, y, float(hz[:4].mean()), yaw, float(np.arctan2(left - right, tr)),
-                float(np.arctan2(rear - front, wb)), av, aw, xi_x, xi_z, xi_x * av, xi_z * aw)
-        for key, val in zip(("x", "y", "z", "yaw", "roll", "pitch", "v_act", "w_act", "xi_x",
-                             "xi_z", "vx", "wz"), vals, strict=True):
-            out[key][k] = val
-        terrain[k] = classes[4]
-        x += dt * xi_x * av * c
-        y += dt * xi_x * av * s
-        yaw = _wrap(yaw + dt * xi_z * aw)
+        st = physics.step(u)
+        for key in STEP_FIELDS:
+            out[key][k] = getattr(st, key)
+        terrain[k] = st.terrain
     return Trajectory(
         t=np.arange(n) * dt, terrain=terrain, t_cmd=np.asarray(t_cmd), v_cmd=np.asarray(v_cmds),
         w_cmd=np.asarray(w_cmds), **out,

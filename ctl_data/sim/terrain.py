@@ -104,9 +104,11 @@ def cls(name: str) -> int:
 
 
 def traction_law(
-    classes: np.ndarray, v: float, w: float, slope: float
+    classes: np.ndarray, v: float | np.ndarray, w: float | np.ndarray,
+    slope: float | np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Noise-free traction (xi_x, xi_z) of wheels on ``classes`` (any shape)."""
+    """Noise-free traction (xi_x, xi_z) of wheels on ``classes`` (any shape); ``v``, ``w`` and
+    ``slope`` are scalars or arrays that broadcast against ``classes``."""
     kx = _KX[classes]
     kz = _KZ[classes]
     aw = abs(w)
