@@ -453,6 +453,45 @@ def compare(
         typer.echo(line)
 
 
+@train_app.command()
+@domain_errors
+def navigate(
+    checkpoints: Annotated[
+        list[Path] | None,
+        typer.Argument(help="Stage checkpoints to drive (runs/ID/METHOD/seed-S/stage-I-NAME).")
+    ] = None,
+    out: Annotated[Path, typer.Option("--out", help="Output folder (nav.json, nav.md, "
+                                      "figures).")] = Path("nav"),
+    env: Annotated[str, typer.Option("--env", help="Simulated environment with a trail.")] = "park",
+    trials: Annotated[int, typer.Option("--trials", min=1, help="Start/goal pairs (the same "
+                                        "for every method).")] = 3,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the pairs and the noise.")] = 0,
+    world_seed: Annotated[int, typer.Option("--world-seed", help="`simulate --seed` of the "
+                                            "training bags: the same world.")] = 0,
+    pipeline: Annotated[str, typer.Option("--pipeline", help="Pipeline of the simulated robot "
+                                          "(file or name).")] = "sim",
+    references: Annotated[bool, typer.Option("--references/--no-references",
+                                             help="Also drive the oracle and constant-traction "
+                                             "references.")] = True,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an earlier nav.json "
+                                            "in --out.")] = False,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Override a navigation key: nav.dotted.key=value "
+                     "(repeatable), e.g. nav.cost.w_slip=5."),
+    ] = None,
+) -> None:
+    """Drive each checkpoint in the simulator (MPPI over its online map, paper IV.F) and the
+    references through the same start/goal pairs; write nav.json, nav.md and the paths."""
+    from ctl_data.nav import NavRequest, build_nav_config
+    from ctl_data.nav import navigate as run_navigation
+
+    cfg = build_nav_config(set_ or [])
+    path = run_navigation(NavRequest(list(checkpoints or []), out, env, trials, seed, world_seed,
+                                     pipeline, references, overwrite, cfg))
+    typer.echo(str(path))
+
+
 def main() -> None:  # pragma: no cover - convenience for `python cli.py`
     data_app(prog_name="ctl-data")
 

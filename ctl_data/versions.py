@@ -42,6 +42,9 @@ FORMATS: dict[str, Format] = {
     # stage meta.json "meta_version"; 1: first version
     "checkpoint": Format("checkpoint format", 1, CheckpointError,
                          "retrain with this version of ctl (ctl-train continual ...)"),
+    # nav.json "format_version" (ctl-train navigate); 1.0: first version
+    "nav": Format("navigation results format", "1.0", SchemaError,
+                  "rerun ctl-train navigate with this version"),
 }
 
 #: Fix for a Parquet file of an unknown schema version.

@@ -50,7 +50,7 @@ def test_check_format_integer_versions_and_garbage() -> None:
     with pytest.raises(DatasetError, match=r"v9\.0, this ctl reads v1\.0; rebuild it"):
         check_format("samples", "9.0", "_card.json", fix="rebuild it", error=DatasetError)
     assert current_version("samples") == schema_version("samples")
-    assert set(FORMATS) == {"manifest", "dataset", "encoder", "checkpoint"}
+    assert set(FORMATS) == {"manifest", "dataset", "encoder", "checkpoint", "nav"}
 
 
 def test_every_reader_checks(tmp_path: Path) -> None:

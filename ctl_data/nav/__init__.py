@@ -1,0 +1,19 @@
+"""Closed-loop navigation in the simulator with a learned traction model (paper IV.F, Table IV).
+
+- :mod:`~ctl_data.nav.config`: :class:`NavConfig` (MPPI, cost weights, scenarios, loop);
+- :mod:`~ctl_data.nav.rollout`: Eq. 1 mean propagation and wheel contacts, batched in torch;
+- :mod:`~ctl_data.nav.models`: what the controller asks of traction: a checkpoint's ensemble
+  over the online map, the oracle, the constant;
+- :mod:`~ctl_data.nav.mppi`: the sampling MPC;
+- :mod:`~ctl_data.nav.scenarios`: start/goal pairs on the park's asphalt across its grass;
+- :mod:`~ctl_data.nav.loop`: one trial: physics, sensors, online mapping, control at 10 Hz;
+- :mod:`~ctl_data.nav.run`, :mod:`~ctl_data.nav.results`, :mod:`~ctl_data.nav.report`:
+  ``ctl-train navigate``, its scores, ``nav.json`` and ``nav.md``.
+
+See ``docs/navigation.md``.
+"""
+
+from ctl_data.nav.config import NavConfig, build_nav_config
+from ctl_data.nav.run import NavRequest, navigate
+
+__all__ = ["NavConfig", "NavRequest", "build_nav_config", "navigate"]

@@ -1,0 +1,234 @@
+"""What the controller asks of traction: mu_t and s2_t at the four wheel contacts of a state.
+
+- :class:`EnsembleTraction`: a trained T^i (a stage checkpoint). Its terrain features are looked
+  up in the robot's own local map (:class:`LocalMap`, built online by the gridmap mapper, the
+  code of ``extract``), its state inputs named by the checkpoint's ``v_columns``.
+- :class:`OracleTraction`: the simulator's noise-free traction law under the wheels (upper
+  reference: it knows the terrain, reads no map).
+- :class:`ConstantTraction`: mu = 1, s2 = 0 everywhere (lower reference: Eq. 1 without slip).
+
+State inputs of a rolled-out state (``v_columns``): ``v_cmd``, ``w_cmd`` are the rollout's own
+control at that step; ``vx``, ``wz`` its propagated mean velocity: the odometry twist at t = 0,
+then ``mu_{t-1} * u_{t-1}`` (the velocity with which Eq. 1 moved it into x_t). Any other column
+is refused. A model with both ``vx`` and ``v_cmd`` (or ``wz`` and ``w_cmd``) is refused unless
+``nav.allow_velocity_ratio``: in a rollout vx / v_cmd is the previous step's mu, so such a model
+reads the traction it already has, not the terrain ahead (SPEC section 3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.nn import functional as F
+
+from ctl_data.errors import CheckpointError
+from ctl_data.layout import WHEELS
+from ctl_data.maps.snapshots import Snapshot
+from ctl_data.sim.terrain import XI_CLIP, traction_law
+from ctl_data.sim.world import World
+from ctl_data.train.checkpoints import StageCheckpoint
+from ctl_data.train.ensemble import VectorEnsemble
+
+#: State-input columns a rollout can give, and where each comes from.
+ROLLOUT_INPUTS = {"vx": "velocity", "wz": "velocity", "v_cmd": "command", "w_cmd": "command"}
+
+
+@dataclass
+class Prediction:
+    """Per rollout (K,): mean traction (K, 2) in label units, variance (K, 2) in the model's
+    z-scored target units, and the fraction of the four wheel cells the map has not seen."""
+
+    mu: Tensor
+    s2: Tensor
+    unseen: Tensor
+
+
+class TractionModel(Protocol):
+    """What :class:`ctl_data.nav.mppi.Mppi` rolls out with."""
+
+    name: str
+    needs_map: bool  # read the online map (the loop then renders and maps every step)
+
+    def set_map(self, local: LocalMap) -> None: ...
+
+    def predict(self, wx: Tensor, wy: Tensor, velocity: Tensor, command: Tensor) -> Prediction:
+        """Wheel points (K, 4) x and y, state velocity (K, 2) = (vx, wz), command (K, 2)."""
+        ...
+
+
+class LocalMap:
+    """A local map as flat tensors for batched lookups (the snapshot layout and its nearest-cell
+    convention, :meth:`ctl_data.maps.snapshots.Snapshot.lookup`)."""
+
+    def __init__(self, snap: Snapshot, layers: list[str]) -> None:
+        missing = [n for n in layers if n not in snap.layers]
+        if missing:
+            raise CheckpointError(f"the online map has no layer(s) {', '.join(missing)} the "
+                                  f"model reads (it has: {', '.join(snap.layers)})")
+        self.cx, self.cy, self.res = snap.center_x, snap.center_y, snap.resolution
+        self.rows, self.cols = snap.rows, snap.cols
+        vals = np.stack([snap.layers[n].reshape(-1) for n in layers]).astype(np.float32)
+        seen = (snap.layers["is_valid"].reshape(-1) > 0.5) & np.isfinite(vals).all(0)
+        self.values = torch.from_numpy(np.where(seen, vals, 0.0).astype(np.float32))  # (L, n)
+        self.seen = torch.from_numpy(seen)
+        self.snapshot = snap
+
+    def lookup(self, wx: Tensor, wy: Tensor) -> tuple[Tensor, Tensor]:
+        """Layer values (L, *shape) and seen mask (*shape) at points; outside = unseen."""
+        c = torch.floor((wx - self.cx) / self.res + self.cols / 2).long()
+        r = torch.floor((wy - self.cy) / self.res + self.rows / 2).long()
+        inside = (c >= 0) & (c < self.cols) & (r >= 0) & (r < self.rows)
+        flat = torch.where(inside, r * self.cols + c, torch.zeros_like(c))
+        return self.values[:, flat], self.seen[flat] & inside
+
+
+def _phi_layout(phi_columns: list[str]) -> tuple[list[str], list[int], list[int]]:
+    """Layers read, and per phi column its layer index and wheel index."""
+    layers: list[str] = []
+    li, wi = [], []
+    for col in phi_columns:
+        parts = col.split("_", 2)
+        if len(parts) != 3 or parts[0] != "phi" or parts[1] not in WHEELS:
+            raise CheckpointError(f"phi column {col!r} is not phi_<wheel>_<layer> with a wheel "
+                                  f"of {', '.join(WHEELS)}")
+        if parts[2] not in layers:
+            layers.append(parts[2])
+        li.append(layers.index(parts[2]))
+        wi.append(WHEELS.index(parts[1]))
+    return layers, li, wi
+
+
+def check_inputs(v_columns: list[str], where: str, allow_ratio: bool) -> None:
+    """Refuse state inputs a rollout cannot give (module docstring)."""
+    unknown = [c for c in v_columns if c not in ROLLOUT_INPUTS]
+    if unknown:
+        raise CheckpointError(f"{where}: state input(s) {', '.join(unknown)} cannot be given "
+                              f"in a rollout (known: {', '.join(ROLLOUT_INPUTS)})")
+    pairs = [(a, b) for a, b in (("vx", "v_cmd"), ("wz", "w_cmd"))
+             if a in v_columns and b in v_columns]
+    if pairs and not allow_ratio:
+        both = ", ".join(f"{a} with {b}" for a, b in pairs)
+        raise CheckpointError(
+            f"{where}: trained on the measured velocity beside the command ({both}); in a "
+            f"rollout their ratio is the rollout's own last traction, so the model cannot see "
+            f"the terrain ahead; train with the paper's inputs (train.v_columns=[vx,wz]) or pass "
+            f"--set nav.allow_velocity_ratio=true")
+
+
+class MemberStack:
+    """A :class:`~ctl_data.train.ensemble.VectorEnsemble`'s forward for inference on one shared
+    batch, faster on a CPU: the first layer of all members as one matmul, the two heads as one
+    bmm, activations in place. Same maths (a test keeps the two equal)."""
+
+    def __init__(self, ens: VectorEnsemble) -> None:
+        m = ens.members
+        self.members, self.out = m, ens.out_dim
+        self.slope, self.min_var = ens.negative_slope, ens.min_variance
+        w0, b0 = ens.weights[0].detach(), ens.biases[0].detach()
+        self.w0 = w0.permute(1, 0, 2).reshape(w0.shape[1], -1).contiguous()  # (D, M * H0)
+        self.b0 = b0.permute(1, 0, 2).reshape(1, -1).contiguous()
+        self.w = [w.detach().contiguous() for w in list(ens.weights)[1:]]
+        self.b = [b.detach().contiguous() for b in list(ens.biases)[1:]]
+        self.wh = torch.cat([ens.w_mu, ens.w_var], -1).detach().contiguous()
+        self.bh = torch.cat([ens.b_mu, ens.b_var], -1).detach().contiguous()
+
+    @torch.no_grad()
+    def __call__(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``x`` (B, D) -> per-member mu, s2 (M, B, out)."""
+        k = x.shape[0]
+        h = torch.addmm(self.b0, x, self.w0).view(k, self.members, -1).transpose(0, 1)
+        h = F.leaky_relu_(h.contiguous(), self.slope)
+        for w, b in zip(self.w, self.b, strict=True):
+            h = torch.bmm(h, w)
+            h += b
+            F.leaky_relu_(h, self.slope)
+        o = torch.bmm(h, self.wh)
+        o += self.bh
+        return o[..., :self.out], F.softplus(o[..., self.out:]) + self.min_var
+
+
+class EnsembleTraction:
+    """A stage checkpoint's ensemble over the online local map (module docstring)."""
+
+    needs_map = True
+
+    def __init__(self, ck: StageCheckpoint, name: str, allow_ratio: bool = False) -> None:
+        cols = ck.columns
+        self.name = name
+        self.v_columns = list(cols["v_columns"])
+        check_inputs(self.v_columns, str(ck.folder), allow_ratio)
+        self.layers, li, wi = _phi_layout(list(cols["phi_columns"]))
+        self.layer_idx, self.wheel_idx = torch.tensor(li), torch.tensor(wi)
+        self.ens = MemberStack(ck.ensemble)
+        n = ck.norm
+        self.x_mean, self.x_std = torch.from_numpy(n.x_mean), torch.from_numpy(n.x_std)
+        self.y_mean, self.y_std = torch.from_numpy(n.y_mean), torch.from_numpy(n.y_std)
+        self.v_src = [(0 if ROLLOUT_INPUTS[c] == "velocity" else 1, 0 if c in ("vx", "v_cmd")
+                       else 1) for c in self.v_columns]
+        self.local: LocalMap | None = None
+
+    def set_map(self, local: LocalMap) -> None:
+        self.local = local
+
+    @torch.no_grad()
+    def predict(self, wx: Tensor, wy: Tensor, velocity: Tensor, command: Tensor) -> Prediction:
+        if self.local is None:
+            raise RuntimeError("EnsembleTraction.predict before set_map")
+        vals, seen = self.local.lookup(wx, wy)  # (L, K, 4), (K, 4)
+        p = len(self.layer_idx)
+        phi = vals[self.layer_idx, :, self.wheel_idx].T  # (K, P)
+        z_phi = (phi - self.x_mean[:p]) / self.x_std[:p]
+        z_phi = torch.where(seen[:, self.wheel_idx], z_phi, torch.zeros_like(z_phi))
+        src = (velocity, command)
+        v = torch.stack([src[s][:, i] for s, i in self.v_src], 1)
+        z_v = (v - self.x_mean[p:]) / self.x_std[p:]
+        mu_m, s2_m = self.ens(torch.cat([z_phi, z_v], 1))
+        mu_z = mu_m.mean(0)
+        s2 = s2_m.mean(0) + ((mu_m - mu_z) ** 2).mean(0)  # ensemble_moments: ale + epi
+        mu = mu_z * self.y_std + self.y_mean
+        return Prediction(mu, s2, 1.0 - seen.float().mean(1))
+
+
+class OracleTraction:
+    """The simulator's noise-free traction law under the wheels (it knows the true terrain)."""
+
+    needs_map = False
+    name = "oracle"
+
+    def __init__(self, world: World, wheelbase: float) -> None:
+        self.world, self.wheelbase = world, wheelbase
+
+    def set_map(self, local: LocalMap) -> None:
+        del local  # knows the terrain; reads no map
+
+    @torch.no_grad()
+    def predict(self, wx: Tensor, wy: Tensor, velocity: Tensor, command: Tensor) -> Prediction:
+        x, y = wx.double().numpy(), wy.double().numpy()
+        classes = self.world.class_at(x, y)
+        hz = self.world.sample(self.world.ground, x, y)
+        slope = ((hz[:, :2].mean(1) - hz[:, 2:].mean(1)) / self.wheelbase)[:, None]
+        u = command.double().numpy()
+        # The law's v and w are the actuator's; a rollout has no lag: its command stands in.
+        lx, lz = traction_law(classes, u[:, :1], u[:, 1:], slope)
+        mu_np = np.clip(np.stack([lx.mean(1), lz.mean(1)], 1), *XI_CLIP)  # as the simulator
+        mu = torch.from_numpy(mu_np.astype(np.float32))
+        k = len(mu)
+        return Prediction(mu, torch.zeros(k, 2), torch.zeros(k))
+
+
+class ConstantTraction:
+    """mu = 1, s2 = 0: Eq. 1 with perfect traction."""
+
+    needs_map = False
+    name = "constant"
+
+    def set_map(self, local: LocalMap) -> None:
+        del local
+
+    def predict(self, wx: Tensor, wy: Tensor, velocity: Tensor, command: Tensor) -> Prediction:
+        k = wx.shape[0]
+        return Prediction(torch.ones(k, 2), torch.zeros(k, 2), torch.zeros(k))

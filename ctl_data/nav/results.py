@@ -1,0 +1,179 @@
+"""Scores of a navigation run: per trial, per method (paper Table IV), and the files.
+
+Per trial (all from the simulator's truth, which the controller never sees):
+
+- ``reached``: the robot's true position came within ``scenario.goal_radius`` of the goal
+  before the scenario's time limit; ``time_to_goal_s`` then (else null);
+- ``path_length_m``: length of the true path (physics rate);
+- ``ood_fraction``: fraction of that length driven with the robot's centre on an OoD class
+  (``scenario.ood_classes``: the park's grass); ``entered_ood``: any of it; the paper's "OoD
+  avoided" counts trials with ``entered_ood`` false;
+- ``mean_slip_x``, ``mean_slip_z``: mean of 1 - xi (true traction) over the physics steps;
+- ``mean_s2``: mean over control steps of the predicted variance at the robot's own wheels
+  (s2_x + s2_z, the model's z-scored target units; 0 for the references, which predict none);
+- ``final_distance_m``, ``sim_s``, ``fallbacks`` (control steps that used the buffered plan),
+  and the path at the control rate.
+
+``nav.json`` is a :class:`NavDocument` (pydantic: its JSON schema is
+``NavDocument.model_json_schema()``), versioned as ``FORMATS["nav"]``
+(:mod:`ctl_data.versions`); ``timing`` is the only part that changes between identical runs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+from ctl_data.atomic import atomic_write_json, atomic_write_text
+from ctl_data.errors import SchemaError
+from ctl_data.versions import FORMATS, check_format
+
+if TYPE_CHECKING:
+    from ctl_data.nav.config import NavConfig
+    from ctl_data.nav.loop import TrialLog
+    from ctl_data.nav.scenarios import Scenario
+    from ctl_data.sim.world import World
+
+NAV_FILE = "nav.json"
+REPORT_FILE = "nav.md"
+NAV_VERSION = str(FORMATS["nav"].current)
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class TrialResult(_Model):
+    trial: int
+    reached: bool
+    time_to_goal_s: float | None
+    path_length_m: float
+    ood_fraction: float
+    entered_ood: bool
+    mean_slip_x: float
+    mean_slip_z: float
+    mean_s2: float | None
+    final_distance_m: float
+    sim_s: float
+    fallbacks: int
+    path: list[list[float]]  # [[x, y], ...] at the control rate, true positions
+
+
+class Summary(_Model):
+    trials: int
+    goal_reached: int  # Table IV "goal reached": trials
+    ood_avoided: int  # Table IV "OoD avoided": trials that never entered an OoD class
+    mean_time_to_goal_s: float | None  # over the trials that reached it
+    mean_path_length_m: float
+    mean_ood_fraction: float
+    mean_slip_x: float
+    mean_slip_z: float
+    mean_s2: float | None
+
+
+class MethodResult(_Model):
+    name: str
+    kind: str  # model | oracle | constant
+    info: dict[str, Any]
+    trials: list[TrialResult]
+    summary: Summary
+
+
+class NavDocument(_Model):
+    format_version: str
+    ctl_version: str
+    env: str
+    world_seed: int
+    seed: int
+    trials: int
+    pipeline: str
+    config: dict[str, Any]
+    scenarios: list[dict[str, Any]]
+    methods: list[MethodResult]
+    timing: dict[str, Any]
+
+    @classmethod
+    def build(cls, **kw: Any) -> NavDocument:
+        return cls(format_version=NAV_VERSION, **kw)
+
+
+def _r(v: Any, nd: int = 4) -> float:
+    return round(float(v), nd)
+
+
+def trial_result(tl: TrialLog, sc: Scenario, ood: np.ndarray, every: int = 5) -> TrialResult:
+    """Score one trial (module docstring)."""
+    x, y = np.asarray(tl.x), np.asarray(tl.y)
+    seg = np.hypot(np.diff(x), np.diff(y))
+    length = float(seg.sum())
+    on = np.isin(np.asarray(tl.terrain), ood)
+    ood_len = float((seg * on[:-1]).sum())
+    frac = ood_len / length if length > 0 else float(on[0])
+    s2 = [v for v in tl.s2_now if math.isfinite(v)]
+    gx, gy = sc.goal
+    idx = list(range(0, len(x), every))
+    if idx[-1] != len(x) - 1:
+        idx.append(len(x) - 1)
+    return TrialResult(
+        trial=sc.index, reached=tl.reached_at is not None,
+        time_to_goal_s=_r(tl.reached_at, 2) if tl.reached_at is not None else None,
+        path_length_m=_r(length, 3), ood_fraction=_r(frac), entered_ood=bool(on.any()),
+        mean_slip_x=_r(1.0 - np.mean(tl.xi_x)), mean_slip_z=_r(1.0 - np.mean(tl.xi_z)),
+        mean_s2=_r(np.mean(s2)) if s2 else None,
+        final_distance_m=_r(math.hypot(x[-1] - gx, y[-1] - gy), 3),
+        sim_s=_r(tl.sim_seconds, 2), fallbacks=tl.fallbacks,
+        path=[[_r(x[i], 3), _r(y[i], 3)] for i in idx])
+
+
+def summarise(trials: list[TrialResult]) -> Summary:
+    """Table IV counts and the means over trials."""
+    reached = [t.time_to_goal_s for t in trials if t.time_to_goal_s is not None]
+    s2 = [t.mean_s2 for t in trials if t.mean_s2 is not None]
+    return Summary(
+        trials=len(trials), goal_reached=sum(t.reached for t in trials),
+        ood_avoided=sum(not t.entered_ood for t in trials),
+        mean_time_to_goal_s=_r(np.mean(reached), 2) if reached else None,
+        mean_path_length_m=_r(np.mean([t.path_length_m for t in trials]), 3),
+        mean_ood_fraction=_r(np.mean([t.ood_fraction for t in trials])),
+        mean_slip_x=_r(np.mean([t.mean_slip_x for t in trials])),
+        mean_slip_z=_r(np.mean([t.mean_slip_z for t in trials])),
+        mean_s2=_r(np.mean(s2)) if s2 else None)
+
+
+def read_nav(path: str | Path) -> NavDocument:
+    """Read a nav.json back; refuse another major format version."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise SchemaError(f"{p}: cannot read: {err}") from err
+    if not isinstance(data, dict):
+        raise SchemaError(f"{p}: not a nav.json document")
+    check_format("nav", data.get("format_version", "0.0"), str(p))
+    try:
+        return NavDocument.model_validate(data)
+    except ValueError as err:
+        raise SchemaError(f"{p}: does not match the nav.json schema: "
+                          f"{str(err).splitlines()[0]}") from err
+
+
+def figure_name(method: str) -> str:
+    return "nav_" + "".join(c if c.isalnum() or c in "-_" else "-" for c in method) + ".png"
+
+
+def write_outputs(out: Path, doc: NavDocument, world: World, scenarios: list[Scenario],
+                  cfg: NavConfig) -> Path:
+    """Figures first, then nav.md, then nav.json (last: the run is complete)."""
+    from ctl_data.nav.report import render_markdown, render_method
+
+    out.mkdir(parents=True, exist_ok=True)
+    for m in doc.methods:
+        render_method(out / figure_name(m.name), m, world, scenarios, cfg)
+    atomic_write_text(out / REPORT_FILE, render_markdown(doc))
+    atomic_write_json(out / NAV_FILE, doc.model_dump(mode="json"), sort_keys=False)
+    return out / NAV_FILE
