@@ -38,7 +38,7 @@ class CostConfig(_Section):
     w_variance: float = Field(1.0, ge=0, description="w2: per unit of predicted variance s2 "
                               "(aleatoric + epistemic, in the model's z-scored target units, "
                               "summed over xi_x and xi_z), per step.")
-    w_slip: float = Field(10.0, ge=0, description="w3: per unit of |1 - mu| (label units, "
+    w_slip: float = Field(3.0, ge=0, description="w3: per unit of |1 - mu| (label units, "
                           "summed over xi_x and xi_z), per step.")
     unseen: float = Field(2.0, ge=0, description="Per step, times the fraction of the four wheel "
                           "cells the map has not seen (not valid, or a read layer NaN); such "

@@ -29,6 +29,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
@@ -77,6 +78,15 @@ class TrialLog:
         return self.t[-1] if self.t else 0.0
 
 
+class MapSource(Protocol):
+    """Where the loop's map comes from: :class:`OnlineMapper`, or a fixed map in tests."""
+
+    def observe(self, tick: int, ns: int, true_pose: tuple[float, ...],
+                odom_T_base: np.ndarray) -> None: ...
+
+    def local(self, ns: int, x: float, y: float, size: float) -> Snapshot: ...
+
+
 class OnlineMapper:
     """The mapping half of the loop: sensors rendered as a bag's messages, into a GridMapper."""
 
@@ -123,7 +133,7 @@ class OnlineMapper:
 
 def run_trial(world: World, robot: RobotModel, opts: SimOptions, topics: Topics,
               scenario: Scenario, model: TractionModel, cfg: NavConfig, seed: int,
-              mapper_factory: Callable[[], OnlineMapper] | None = None) -> TrialLog:
+              mapper_factory: Callable[[], MapSource] | None = None) -> TrialLog:
     """Drive one scenario with one model (module docstring); deterministic in ``seed``."""
     t_start = time.perf_counter()
     lc, mc = cfg.loop, cfg.mppi

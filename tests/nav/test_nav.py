@@ -1,0 +1,313 @@
+"""Closed-loop navigation: rollout dynamics, the loop, avoidance, determinism, inputs, outputs.
+
+Small worlds built here (flat asphalt, 0.1 m cells) and few rollouts where the property does not
+need 1024; the park (the scenarios, the CLI) is built once per module.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli import train_app
+from ctl_data.errors import CheckpointError, SchemaError
+from ctl_data.maps.snapshots import Snapshot
+from ctl_data.nav.config import build_nav_config
+from ctl_data.nav.loop import run_trial
+from ctl_data.nav.models import (
+    ConstantTraction,
+    EnsembleTraction,
+    LocalMap,
+    MemberStack,
+    OracleTraction,
+    Prediction,
+    check_inputs,
+)
+from ctl_data.nav.mppi import Mppi
+from ctl_data.nav.results import read_nav
+from ctl_data.nav.scenarios import Scenario, line_classes, make_scenarios, ood_indices
+from ctl_data.sim.environments import build_world
+from ctl_data.sim.recording import SimOptions, Topics
+from ctl_data.sim.robot import RobotModel, RobotPhysics
+from ctl_data.sim.terrain import CLASS_NAMES, cls
+from ctl_data.sim.world import Lighting, World
+from ctl_data.train.checkpoints import StageCheckpoint, save_stage
+from ctl_data.train.config import TrainConfig
+from ctl_data.train.ensemble import Normaliser, VectorEnsemble
+
+WHEELS = ((0.15, 0.20), (0.15, -0.20), (-0.15, 0.20), (-0.15, -0.20))
+
+
+@pytest.fixture(autouse=True)
+def one_thread():  # type: ignore[no-untyped-def]
+    """The controller runs on one thread (as navigate sets it): no contention between tests."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def flat_world(size: float = 24.0, res: float = 0.1, terrain: str = "asphalt") -> World:
+    n = int(round(size / res))
+    half = (n - 1) * res / 2
+    z = np.zeros((n, n), np.float32)
+    return World(env="flat", resolution=res, origin=(-half, -half), ground=z, surface=z,
+                 classes=np.full((n, n), cls(terrain), np.uint8),
+                 albedo=np.full((n, n, 3), 0.4, np.float32), allowed=np.ones((n, n), bool),
+                 lighting=Lighting(), start=(0.0, 0.0, 0.0))
+
+
+def small_cfg(*extra: str):  # type: ignore[no-untyped-def]
+    return build_nav_config(["nav.mppi.rollouts=128", "nav.mppi.horizon=20", *extra])
+
+
+def scenario(start: tuple[float, float, float], goal: tuple[float, float],
+             limit: float = 30.0) -> Scenario:
+    d = math.hypot(goal[0] - start[0], goal[1] - start[1])
+    return Scenario(0, start, goal, d, d, 0.0, 0.0, limit)
+
+
+class Scripted:
+    """A traction model that replays given traction, one row per rollout step."""
+
+    name, needs_map = "scripted", False
+
+    def __init__(self, xi: np.ndarray) -> None:
+        self.xi, self.t = torch.from_numpy(xi.astype(np.float32)), 0
+
+    def set_map(self, local: LocalMap) -> None:
+        del local
+
+    def predict(self, wx: torch.Tensor, wy: torch.Tensor, velocity: torch.Tensor,
+                command: torch.Tensor) -> Prediction:
+        mu = self.xi[self.t].expand(wx.shape[0], 2)
+        self.t += 1
+        return Prediction(mu, torch.zeros_like(mu), torch.zeros(wx.shape[0]))
+
+
+def test_rollout_is_eq1_of_the_simulated_robot() -> None:
+    # The simulator's robot without actuator lag at the rollout's dt: its path is Eq. 1 with its
+    # own true traction; the controller's rollout with that traction must give the same path.
+    world = flat_world(terrain="lawn")  # noisy traction: every step differs
+    robot = RobotModel(wheel_offsets=WHEELS, tau_v=1e-12, tau_w=1e-12)
+    phys = RobotPhysics(world, robot, (1.0, -2.0, 0.3), np.random.default_rng(0), 0.1)
+    rng = np.random.default_rng(1)
+    u = np.stack([rng.uniform(0.0, 1.0, 30), rng.uniform(-0.5, 0.5, 30)], 1)
+    poses, xi = [], []
+    for t in range(30):
+        poses.append((phys.x, phys.y, phys.yaw))
+        st = phys.step((float(u[t, 0]), float(u[t, 1])))
+        xi.append((st.xi_x, st.xi_z))
+    poses.append((phys.x, phys.y, phys.yaw))
+    cfg = build_nav_config(["nav.mppi.rollouts=2", "nav.mppi.horizon=30"])
+    mppi = Mppi(Scripted(np.array(xi)), cfg.mppi, cfg.cost, (0, 1), (-0.5, 0.5), WHEELS, 0)
+    controls = torch.from_numpy(u.astype(np.float32))[None]
+    _, path, _, _ = mppi.rollout((1.0, -2.0, 0.3, 0.0, 0.0), (5.0, 5.0), controls, True)
+    assert path is not None
+    want = np.array(poses)
+    np.testing.assert_allclose(path[0].numpy(), want[:, :2], atol=2e-5)
+    assert abs(np.ptp(np.array(xi)[:, 0])) > 0.01  # the traction did vary
+
+
+def test_member_stack_equals_the_ensemble() -> None:
+    torch.manual_seed(0)
+    ens = VectorEnsemble(18, 2, [16, 32, 32, 16], 5)
+    x = torch.randn(300, 18)
+    with torch.no_grad():
+        mu, s2 = ens(x)
+    fmu, fs2 = MemberStack(ens)(x)
+    torch.testing.assert_close(fmu, mu)
+    torch.testing.assert_close(fs2, s2)
+
+
+def test_local_map_lookup_is_the_snapshot_lookup() -> None:
+    rng = np.random.default_rng(0)
+    layers = {n: rng.normal(size=(8, 8)).astype(np.float32) for n in ("geo_trav", "feat_0")}
+    valid = np.ones((8, 8), np.float32)
+    valid[2, 3] = 0.0
+    layers["feat_0"][5, 5] = np.nan
+    layers["is_valid"] = valid
+    snap = Snapshot(0, 1.0, -2.0, 0.25, 8, 8, layers)
+    lm = LocalMap(snap, ["geo_trav", "feat_0"])
+    x = rng.uniform(-0.5, 2.5, 500)
+    y = rng.uniform(-3.5, -0.5, 500)
+    vals, seen = lm.lookup(torch.from_numpy(x), torch.from_numpy(y))
+    want_valid = (snap.lookup("is_valid", x, y) > 0.5) & np.isfinite(snap.lookup("feat_0", x, y))
+    np.testing.assert_array_equal(seen.numpy(), want_valid)
+    ok = want_valid
+    np.testing.assert_array_equal(vals[0].numpy()[ok], snap.lookup("geo_trav", x, y)[ok])
+    np.testing.assert_array_equal(vals[1].numpy()[ok], snap.lookup("feat_0", x, y)[ok])
+
+
+def test_oracle_reaches_a_goal_on_flat_asphalt() -> None:
+    world = flat_world()
+    robot = RobotModel(wheel_offsets=WHEELS)
+    cfg = small_cfg()
+    sc = scenario((-4.0, -1.0, 0.0), (3.0, 2.0))
+    log = run_trial(world, robot, SimOptions(), Topics(), sc, OracleTraction(world, 0.3), cfg, 3)
+    assert log.reached_at is not None
+    assert math.hypot(log.x[-1] - 3.0, log.y[-1] - 2.0) <= cfg.scenario.goal_radius
+    straight = math.hypot(7.0, 3.0)
+    length = float(np.hypot(np.diff(log.x), np.diff(log.y)).sum())
+    assert straight - cfg.scenario.goal_radius <= length < 1.3 * straight
+
+
+def test_a_trial_is_deterministic_in_its_seed() -> None:
+    world = flat_world(terrain="lawn")
+    robot = RobotModel(wheel_offsets=WHEELS)
+    cfg = small_cfg("nav.mppi.rollouts=32")
+    sc = scenario((0.0, 0.0, 0.5), (4.0, 3.0), limit=2.0)
+    runs = [run_trial(world, robot, SimOptions(), Topics(), sc, ConstantTraction(), cfg, s)
+            for s in (7, 7, 8)]
+    assert runs[0].x == runs[1].x and runs[0].u == runs[1].u and runs[0].xi_x == runs[1].xi_x
+    assert runs[0].x != runs[2].x
+
+
+# -- a model built to be unsure about one region ------------------------------------------------
+
+def unsure_checkpoint(folder: Path, v_columns: list[str] | None = None,
+                      dataset: str = "") -> StageCheckpoint:
+    """An ensemble over phi = feat_0 at the four wheels and v: the members agree (mu = 1) where
+    feat_0 = 0 and disagree by 3 (m - 2) sum(feat_0) where it is 1: s2_epi = 18 sum^2."""
+    v_columns = v_columns or ["vx", "wz"]
+    d = 4 + len(v_columns)
+    ens = VectorEnsemble(d, 2, [1], members=5)
+    with torch.no_grad():
+        for p in ens.parameters():
+            p.zero_()
+        ens.weights[0][:, :4, 0] = 1.0  # h = sum of feat_0 under the wheels (>= 0)
+        for m in range(5):
+            ens.w_mu[m, 0, :] = 3.0 * (m - 2)
+        ens.b_var.fill_(-12.0)  # aleatoric ~ 0
+    norm = Normaliser(np.zeros(d, np.float32), np.ones(d, np.float32),
+                      np.ones(2, np.float32), np.ones(2, np.float32))
+    meta = {"method": "unsure", "seed": 0, "stage": 1, "env": "d1", "parent": None,
+            "config": TrainConfig(ensemble={"hidden": [1]}).to_dict(),  # type: ignore[arg-type]
+            "columns": {"phi_columns": [f"phi_{w}_feat_0" for w in ("fl", "fr", "rl", "rr")],
+                        "v_columns": v_columns, "label_columns": ["xi_x", "xi_z"]},
+            "normalisation": norm.to_dict(), "dataset": {"path": dataset}}
+    save_stage(folder, meta, ens, None, {}, None)
+    from ctl_data.train.checkpoints import load_stage
+
+    return load_stage(folder)
+
+
+class FixedMap:
+    """A map source that always shows the same snapshot (feat_0 = 1 on a disc)."""
+
+    def __init__(self, centre: tuple[float, float], radius: float) -> None:
+        n, res = 96, 0.25
+        xs = (np.arange(n) - (n - 1) / 2) * res
+        gx, gy = np.meshgrid(xs, xs)
+        disc = (np.hypot(gx - centre[0], gy - centre[1]) < radius).astype(np.float32)
+        self.snap = Snapshot(0, 0.0, 0.0, res, n, n,
+                             {"is_valid": np.ones((n, n), np.float32), "feat_0": disc})
+
+    def observe(self, tick: int, ns: int, true_pose: tuple[float, ...],
+                odom_T_base: np.ndarray) -> None:
+        del tick, ns, true_pose, odom_T_base
+
+    def local(self, ns: int, x: float, y: float, size: float) -> Snapshot:
+        return self.snap
+
+
+def test_high_variance_region_is_driven_around(tmp_path: Path) -> None:
+    world = flat_world()
+    robot = RobotModel(wheel_offsets=WHEELS)
+    model = EnsembleTraction(unsure_checkpoint(tmp_path / "ck"), "unsure")
+    centre, radius = (0.0, 0.4), 1.0  # off the straight line: a side to pass on
+    sc = scenario((-3.5, 0.0, 0.0), (3.5, 0.0))
+
+    def closest(log_x: list[float], log_y: list[float]) -> float:
+        return float(np.min(np.hypot(np.asarray(log_x) - centre[0],
+                                     np.asarray(log_y) - centre[1])))
+
+    cfg = small_cfg("nav.mppi.horizon=30")
+    log = run_trial(world, robot, SimOptions(), Topics(), sc, model, cfg, 0,
+                    lambda: FixedMap(centre, radius))
+    assert log.reached_at is not None
+    assert closest(log.x, log.y) > radius  # went around the region
+    # the same model with the variance term off drives through it
+    blind = small_cfg("nav.mppi.horizon=30", "nav.cost.w_variance=0")
+    log2 = run_trial(world, robot, SimOptions(), Topics(), sc, model, blind, 0,
+                     lambda: FixedMap(centre, radius))
+    assert closest(log2.x, log2.y) < radius
+
+
+def test_inputs_a_rollout_cannot_give_are_refused(tmp_path: Path) -> None:
+    check_inputs(["vx", "wz"], "ck", False)
+    check_inputs(["v_cmd", "w_cmd"], "ck", False)
+    check_inputs(["vx", "wz", "v_cmd", "w_cmd"], "ck", True)
+    with pytest.raises(CheckpointError, match=r"ck: trained on the measured velocity beside the "
+                       r"command \(vx with v_cmd, wz with w_cmd\).*allow_velocity_ratio"):
+        check_inputs(["vx", "wz", "v_cmd", "w_cmd"], "ck", False)
+    with pytest.raises(CheckpointError, match=r"state input\(s\) slope cannot be given"):
+        check_inputs(["vx", "slope"], "ck", False)
+    ck = unsure_checkpoint(tmp_path / "four", ["vx", "wz", "v_cmd", "w_cmd"])
+    r = CliRunner().invoke(train_app, ["navigate", str(ck.folder), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 1
+    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and "allow_velocity_ratio" in lines[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_checkpoint_without_its_dataset_is_refused(tmp_path: Path) -> None:
+    ck = unsure_checkpoint(tmp_path / "ck", dataset=str(tmp_path / "gone"))
+    r = CliRunner().invoke(train_app, ["navigate", str(ck.folder), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 1
+    assert f"error: {ck.folder}: its dataset {tmp_path / 'gone'}" in r.output
+
+
+# -- the park: scenarios and the command end to end -------------------------------------------
+
+@pytest.fixture(scope="module")
+def park() -> World:
+    return build_world("park", 0)
+
+
+def test_scenarios_cross_grass_between_asphalt_ends(park: World) -> None:
+    cfg = build_nav_config().scenario
+    scs = make_scenarios(park, cfg, 4, seed=3)
+    assert scs == make_scenarios(park, cfg, 4, seed=3)
+    assert len({sc.start for sc in scs}) == 4
+    ood = ood_indices(cfg.ood_classes)
+    for sc in scs:
+        ends = park.class_at(np.array([sc.start[0], sc.goal[0]]),
+                             np.array([sc.start[1], sc.goal[1]]))
+        assert [CLASS_NAMES[c] for c in ends] == ["asphalt", "asphalt"]
+        classes, length = line_classes(park, np.array(sc.start[:2]), np.array(sc.goal))
+        assert np.isin(classes, ood).mean() * length >= cfg.min_grass
+        assert sc.depth_m >= cfg.min_depth
+        assert cfg.arc_min <= sc.route_m <= cfg.arc_max
+
+
+def test_navigate_writes_nav_json_and_md(tmp_path: Path) -> None:
+    args = ["navigate", "--trials", "1", "--seed", "1", "--set", "nav.mppi.rollouts=48",
+            "--set", "nav.mppi.horizon=15", "--set", "nav.scenario.arc_min=8",
+            "--set", "nav.scenario.arc_max=12", "--set", "nav.scenario.min_grass=0.5",
+            "--set", "nav.scenario.min_depth=0.2", "--set", "nav.scenario.time_per_m=1.5"]
+    out = tmp_path / "nav"
+    r = CliRunner().invoke(train_app, [*args, "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert str(out / "nav.json") in r.output.splitlines()
+    doc = read_nav(out / "nav.json")
+    assert [m.name for m in doc.methods] == ["oracle", "constant"]
+    assert all(m.summary.trials == 1 and len(m.trials[0].path) > 2 for m in doc.methods)
+    assert doc.scenarios[0]["index"] == 0 and doc.config["mppi"]["rollouts"] == 48
+    md = (out / "nav.md").read_text()
+    assert "## Table IV" in md and "![oracle](nav_oracle.png)" in md
+    assert (out / "nav_oracle.png").stat().st_size > 1000
+    r = CliRunner().invoke(train_app, [*args, "--out", str(out)])
+    assert r.exit_code == 1 and "already exists (use --overwrite" in r.output
+    raw = json.loads((out / "nav.json").read_text())
+    raw["format_version"] = "2.0"
+    (out / "nav.json").write_text(json.dumps(raw))
+    with pytest.raises(SchemaError, match=r"navigation results format v2.0, this ctl reads "
+                       r"v1.0"):
+        read_nav(out / "nav.json")
