@@ -165,7 +165,9 @@ def test_a_trial_is_deterministic_in_its_seed() -> None:
     sc = scenario((0.0, 0.0, 0.5), (4.0, 3.0), limit=2.0)
     runs = [run_trial(world, robot, SimOptions(), Topics(), sc, ConstantTraction(), cfg, s)
             for s in (7, 7, 8)]
-    assert runs[0].x == runs[1].x and runs[0].u == runs[1].u and runs[0].xi_x == runs[1].xi_x
+    assert runs[0].x == runs[1].x
+    assert runs[0].u == runs[1].u
+    assert runs[0].xi_x == runs[1].xi_x
     assert runs[0].x != runs[2].x
 
 
@@ -253,7 +255,8 @@ def test_inputs_a_rollout_cannot_give_are_refused(tmp_path: Path) -> None:
     r = CliRunner().invoke(train_app, ["navigate", str(ck.folder), "--out", str(tmp_path / "o")])
     assert r.exit_code == 1
     lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
-    assert len(lines) == 1 and "allow_velocity_ratio" in lines[0]
+    assert len(lines) == 1
+    assert "allow_velocity_ratio" in lines[0]
     assert not (tmp_path / "o").exists()
 
 
@@ -299,12 +302,15 @@ def test_navigate_writes_nav_json_and_md(tmp_path: Path) -> None:
     doc = read_nav(out / "nav.json")
     assert [m.name for m in doc.methods] == ["oracle", "constant"]
     assert all(m.summary.trials == 1 and len(m.trials[0].path) > 2 for m in doc.methods)
-    assert doc.scenarios[0]["index"] == 0 and doc.config["mppi"]["rollouts"] == 48
+    assert doc.scenarios[0]["index"] == 0
+    assert doc.config["mppi"]["rollouts"] == 48
     md = (out / "nav.md").read_text()
-    assert "## Table IV" in md and "![oracle](nav_oracle.png)" in md
+    assert "## Table IV" in md
+    assert "![oracle](nav_oracle.png)" in md
     assert (out / "nav_oracle.png").stat().st_size > 1000
     r = CliRunner().invoke(train_app, [*args, "--out", str(out)])
-    assert r.exit_code == 1 and "already exists (use --overwrite" in r.output
+    assert r.exit_code == 1
+    assert "already exists (use --overwrite" in r.output
     raw = json.loads((out / "nav.json").read_text())
     raw["format_version"] = "2.0"
     (out / "nav.json").write_text(json.dumps(raw))
