@@ -69,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", default="quick", help="training budget: quick or paper")
     ap.add_argument("--methods", default="all")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--nav-trials", type=int, default=2,
+                    help="closed-loop navigation trials of proposed, wvn and the references in "
+                    "the park (0: none)")
     ap.add_argument("-v", "--verbose", action="count", default=0, help="DEBUG records too")
     ap.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     args = ap.parse_args(argv)
@@ -107,10 +110,24 @@ def main(argv: list[str] | None = None) -> int:
                "--out", str(runs), "--run-id", "demo", "--workers", str(args.workers), *loud,
                *(["--resume"] if (runs / "demo" / "config.json").exists() else [])])
 
+    nav = out / "nav"
+    last = f"stage-{len(ENVS)}-d{len(ENVS)}"
+    wanted = ["proposed", "wvn"] if args.methods == "all" else \
+        [m for m in ("proposed", "wvn") if m in args.methods.split(",")]
+    if args.nav_trials > 0:
+        steps.run("Closed-loop navigation in the park: MPPI with T^5 over the online map, and "
+                  "the oracle / constant-traction references",
+                  [ctl_train, "navigate", *[str(runs / "demo" / m / "seed-0" / last)
+                                            for m in wanted],
+                   "--env", "park", "--trials", str(args.nav_trials), "--seed", "0",
+                   "--world-seed", str(args.seed), "--pipeline", args.pipeline,
+                   "--out", str(nav), "--overwrite", *loud])
+
     from ctl_data.demo.report import write_report
 
     t0 = time.perf_counter()
-    report = write_report(out, ENVS, bags, work, data, runs / "demo", steps.log)
+    report = write_report(out, ENVS, bags, work, data, runs / "demo", steps.log,
+                          nav if args.nav_trials > 0 else None)
     total = time.perf_counter() - steps.t_start
     log.info(f"\n[{len(steps.log) + 1}] Report written in {time.perf_counter() - t0:.0f} s")
     log.info(f"\nDemo finished in {total / 60:.1f} min.")

@@ -116,8 +116,16 @@ def _trainer_section(run_dir: Path, figures: Path) -> tuple[list[str], list[str]
     return lines, summary
 
 
+def _nav_section(nav: Path, out: Path) -> list[str]:
+    """nav.md without its title, headings one level down, figures linked from the report."""
+    text = (nav / "nav.md").read_text()
+    rel = nav.relative_to(out) if nav.is_relative_to(out) else nav
+    text = re.sub(r"\]\(([^)/]+\.png)\)", lambda m: f"]({rel / m.group(1)})", text)
+    return [("#" + ln if ln.startswith("#") else ln) for ln in text.splitlines()[1:]]
+
+
 def write_report(out: Path, envs: list[str], bags: Path, work: Path, data: Path, run_dir: Path,
-                 steps: list[dict[str, Any]]) -> Path:
+                 steps: list[dict[str, Any]], nav: Path | None = None) -> Path:
     from ctl_data.maps import show_map
 
     figures = out / "figures"
@@ -136,7 +144,10 @@ def write_report(out: Path, envs: list[str], bags: Path, work: Path, data: Path,
     for s in steps:
         secs = "skipped (up to date)" if s.get("skipped") else f"{s['seconds']}"
         md.append(f"| {s['step']} | `{s['command']}` | {secs} |")
-    md += ["", "## Continual learning", "", *trainer, "", "## Dataset", "", *_card_section(card)]
+    md += ["", "## Continual learning", "", *trainer]
+    if nav is not None and (nav / "nav.md").exists():
+        md += ["", "## Closed-loop navigation (paper Table IV)", "", *_nav_section(nav, out)]
+    md += ["", "## Dataset", "", *_card_section(card)]
     md += ["", "## Gridmaps", "",
            "One 2 Hz local snapshot per environment, halfway through the drive: elevation, "
            "variance, validity, geometric traversability and the three visual latents, with the "

@@ -59,7 +59,7 @@ class ScenarioConfig(_Section):
     goal_radius: float = Field(1.0, gt=0, description="Goal reached within this distance, m.")
     time_base: float = Field(10.0, gt=0, description="Time limit = time_base + time_per_m * "
                              "straight distance, s.")
-    time_per_m: float = Field(3.0, gt=0, description="See time_base, s per metre.")
+    time_per_m: float = Field(3.0, ge=0, description="See time_base, s per metre.")
 
 
 class LoopConfig(_Section):

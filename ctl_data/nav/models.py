@@ -62,7 +62,8 @@ class TractionModel(Protocol):
 
 class LocalMap:
     """A local map as flat tensors for batched lookups (the snapshot layout and its nearest-cell
-    convention, :meth:`ctl_data.maps.snapshots.Snapshot.lookup`)."""
+    convention, :meth:`ctl_data.maps.snapshots.Snapshot.lookup`). Flat cell ``rows * cols`` is
+    the outside: unseen, value 0."""
 
     def __init__(self, snap: Snapshot, layers: list[str]) -> None:
         missing = [n for n in layers if n not in snap.layers]
@@ -73,17 +74,22 @@ class LocalMap:
         self.rows, self.cols = snap.rows, snap.cols
         vals = np.stack([snap.layers[n].reshape(-1) for n in layers]).astype(np.float32)
         seen = (snap.layers["is_valid"].reshape(-1) > 0.5) & np.isfinite(vals).all(0)
-        self.values = torch.from_numpy(np.where(seen, vals, 0.0).astype(np.float32))  # (L, n)
-        self.seen = torch.from_numpy(seen)
+        vals = np.concatenate([np.where(seen, vals, 0.0), np.zeros((len(layers), 1))], 1)
+        self.values = torch.from_numpy(vals.astype(np.float32))  # (L, n + 1)
+        self.seen = torch.from_numpy(np.append(seen, False))
         self.snapshot = snap
 
-    def lookup(self, wx: Tensor, wy: Tensor) -> tuple[Tensor, Tensor]:
-        """Layer values (L, *shape) and seen mask (*shape) at points; outside = unseen."""
+    def cells(self, wx: Tensor, wy: Tensor) -> Tensor:
+        """Flat cell index of points (any shape); ``rows * cols`` where outside."""
         c = torch.floor((wx - self.cx) / self.res + self.cols / 2).long()
         r = torch.floor((wy - self.cy) / self.res + self.rows / 2).long()
         inside = (c >= 0) & (c < self.cols) & (r >= 0) & (r < self.rows)
-        flat = torch.where(inside, r * self.cols + c, torch.zeros_like(c))
-        return self.values[:, flat], self.seen[flat] & inside
+        return torch.where(inside, r * self.cols + c, self.rows * self.cols)
+
+    def lookup(self, wx: Tensor, wy: Tensor) -> tuple[Tensor, Tensor]:
+        """Layer values (L, *shape) and seen mask (*shape) at points; outside = unseen."""
+        flat = self.cells(wx, wy)
+        return self.values[:, flat], self.seen[flat]
 
 
 def _phi_layout(phi_columns: list[str]) -> tuple[list[str], list[int], list[int]]:
@@ -172,17 +178,20 @@ class EnsembleTraction:
         self.local: LocalMap | None = None
 
     def set_map(self, local: LocalMap) -> None:
+        """Take the map, and z-score it once per phi column (unseen cells: 0, the mean)."""
         self.local = local
+        p = len(self.layer_idx)
+        z = (local.values[self.layer_idx] - self.x_mean[:p, None]) / self.x_std[:p, None]
+        self.z_map = torch.where(local.seen, z, torch.zeros_like(z))  # (P, n + 1)
 
     @torch.no_grad()
     def predict(self, wx: Tensor, wy: Tensor, velocity: Tensor, command: Tensor) -> Prediction:
         if self.local is None:
             raise RuntimeError("EnsembleTraction.predict before set_map")
-        vals, seen = self.local.lookup(wx, wy)  # (L, K, 4), (K, 4)
+        flat = self.local.cells(wx, wy)  # (K, 4)
+        seen = self.local.seen[flat]
         p = len(self.layer_idx)
-        phi = vals[self.layer_idx, :, self.wheel_idx].T  # (K, P)
-        z_phi = (phi - self.x_mean[:p]) / self.x_std[:p]
-        z_phi = torch.where(seen[:, self.wheel_idx], z_phi, torch.zeros_like(z_phi))
+        z_phi = torch.gather(self.z_map, 1, flat[:, self.wheel_idx].T).T  # (K, P)
         src = (velocity, command)
         v = torch.stack([src[s][:, i] for s, i in self.v_src], 1)
         z_v = (v - self.x_mean[p:]) / self.x_std[p:]
