@@ -122,7 +122,8 @@ def bench_loop(seconds: float, checkpoint: str | None) -> dict[str, Any]:
         load0 = os.getloadavg()
         log = run_trial(world, robot, opts, topics, sc, model, cfg, 0, factory)
         out.append({"model": name, "sim_s": round(log.sim_seconds, 2),
-                    "wall_s": round(log.seconds_wall, 2),
+                    "wall_s": round(log.seconds_wall, 2), "cpu_s": round(log.seconds_cpu, 2),
+                    "sim_s_per_cpu_s": round(log.sim_seconds / log.seconds_cpu, 3),
                     "sim_s_per_wall_s": round(log.sim_seconds / log.seconds_wall, 3),
                     "mapping_s": round(log.seconds_mapping, 2),
                     "control_s": round(log.seconds_control, 2),

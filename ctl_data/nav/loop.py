@@ -70,6 +70,7 @@ class TrialLog:
     reached_at: float | None = None
     fallbacks: int = 0
     seconds_wall: float = 0.0
+    seconds_cpu: float = 0.0  # process CPU time (this process only; torch runs one thread)
     seconds_mapping: float = 0.0
     seconds_control: float = 0.0
 
@@ -135,7 +136,7 @@ def run_trial(world: World, robot: RobotModel, opts: SimOptions, topics: Topics,
               scenario: Scenario, model: TractionModel, cfg: NavConfig, seed: int,
               mapper_factory: Callable[[], MapSource] | None = None) -> TrialLog:
     """Drive one scenario with one model (module docstring); deterministic in ``seed``."""
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     lc, mc = cfg.loop, cfg.mppi
     dt = 1.0 / lc.physics_hz
     every = max(1, int(round(mc.dt * lc.physics_hz)))
@@ -166,7 +167,7 @@ def run_trial(world: World, robot: RobotModel, opts: SimOptions, topics: Topics,
             t0 = time.perf_counter()
             online.observe(tick, ns, true_pose, track.at(ns))
             snap = online.local(ns, ox, oy, lc.map_size)
-            model.set_map(LocalMap(snap, getattr(model, "layers", [])))
+            model.set_map(LocalMap(snap, model.layers))
             log.seconds_mapping += time.perf_counter() - t0
         t0 = time.perf_counter()
         plan = mppi.step((ox, oy, oyaw, ovx, owz), (gx, gy))
@@ -194,4 +195,5 @@ def run_trial(world: World, robot: RobotModel, opts: SimOptions, topics: Topics,
     log.terrain.append(int(world.class_at(np.array([physics.x]), np.array([physics.y]))[0]))
     log.fallbacks = mppi.fallbacks
     log.seconds_wall = time.perf_counter() - t_start
+    log.seconds_cpu = time.process_time() - c_start
     return log

@@ -52,6 +52,7 @@ class TractionModel(Protocol):
 
     name: str
     needs_map: bool  # read the online map (the loop then renders and maps every step)
+    layers: list[str]  # the map layers it reads
 
     def set_map(self, local: LocalMap) -> None: ...
 
@@ -210,6 +211,7 @@ class OracleTraction:
 
     def __init__(self, world: World, wheelbase: float) -> None:
         self.world, self.wheelbase = world, wheelbase
+        self.layers: list[str] = []
 
     def set_map(self, local: LocalMap) -> None:
         del local  # knows the terrain; reads no map
@@ -234,6 +236,9 @@ class ConstantTraction:
 
     needs_map = False
     name = "constant"
+
+    def __init__(self) -> None:
+        self.layers: list[str] = []
 
     def set_map(self, local: LocalMap) -> None:
         del local

@@ -227,6 +227,7 @@ def navigate(req: NavRequest) -> Path:
         sim_s = sum(t.sim_seconds for t in logs)
         wall = sum(t.seconds_wall for t in logs)
         timing[d.name] = {"sim_s": round(sim_s, 2), "wall_s": round(wall, 2),
+                          "cpu_s": round(sum(t.seconds_cpu for t in logs), 2),
                           "mapping_s": round(sum(t.seconds_mapping for t in logs), 2),
                           "control_s": round(sum(t.seconds_control for t in logs), 2),
                           "sim_s_per_wall_s": round(sim_s / wall, 3) if wall > 0 else None}

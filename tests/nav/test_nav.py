@@ -80,6 +80,7 @@ class Scripted:
 
     def __init__(self, xi: np.ndarray) -> None:
         self.xi, self.t = torch.from_numpy(xi.astype(np.float32)), 0
+        self.layers: list[str] = []
 
     def set_map(self, local: LocalMap) -> None:
         del local
