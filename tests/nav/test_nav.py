@@ -190,11 +190,13 @@ def unsure_checkpoint(folder: Path, v_columns: list[str] | None = None,
         ens.b_var.fill_(-12.0)  # aleatoric ~ 0
     norm = Normaliser(np.zeros(d, np.float32), np.ones(d, np.float32),
                       np.ones(2, np.float32), np.ones(2, np.float32))
-    meta = {"method": "unsure", "seed": 0, "stage": 1, "env": "d1", "parent": None,
+    meta = {"method": "proposed", "seed": 0, "stage": 1, "env": "d1", "parent": None,
             "config": TrainConfig(ensemble={"hidden": [1]}).to_dict(),  # type: ignore[arg-type]
             "columns": {"phi_columns": [f"phi_{w}_feat_0" for w in ("fl", "fr", "rl", "rr")],
                         "v_columns": v_columns, "label_columns": ["xi_x", "xi_z"]},
-            "normalisation": norm.to_dict(), "dataset": {"path": dataset}}
+            "normalisation": norm.to_dict(), "normalised_at": "d1",
+            "velocity_limits": {"low": [0.0] * len(v_columns), "high": [1.0] * len(v_columns)},
+            "test_nll": {"d1": None}, "dataset": {"path": dataset}}
     save_stage(folder, meta, ens, None, {}, None)
     from ctl_data.train.checkpoints import load_stage
 
