@@ -70,9 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", default="quick", help="training budget: quick or paper")
     ap.add_argument("--methods", default="all")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--nav-trials", type=int, default=2,
+    # 0 by default: on the shared 2-core machine one model trial (66 s simulated, mapping every
+    # step) took 976 s wall at load 25, far over the demo's time (docs/navigation.md)
+    ap.add_argument("--nav-trials", type=int, default=0,
                     help="closed-loop navigation trials of proposed, wvn and the references in "
-                    "the park (0: none)")
+                    "the park, added to the report (default 0: none; e.g. 2)")
     ap.add_argument("-v", "--verbose", action="count", default=0, help="DEBUG records too")
     ap.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     args = ap.parse_args(argv)
