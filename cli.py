@@ -18,6 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
+import click
 import typer
 
 from ctl_data import __version__, logs
@@ -116,20 +117,42 @@ PipelineOpt = Annotated[
 
 
 def domain_errors(fn: F) -> F:
-    """Turn a CtlError (and Ctrl-C) into one line on stderr and a non-zero exit."""
+    """Turn a CtlError (and Ctrl-C) into one line on stderr and a non-zero exit.
+
+    The last guard: any other exception (a bug, or an input no check foresaw) is one line too,
+    naming its type, with a hint to rerun with -v, which prints the traceback after it."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
         except CtlError as err:
-            typer.echo(f"error: {err}", err=True)
+            typer.echo(f"error: {_one_line(err)}", err=True)
             raise typer.Exit(1) from None
         except KeyboardInterrupt:
             typer.echo("interrupted: finished outputs are kept; rerun to complete", err=True)
             raise typer.Exit(130) from None
+        except (typer.Exit, typer.Abort, click.exceptions.Exit, click.exceptions.Abort,
+                click.ClickException):
+            raise  # typer's and click's own exits and usage errors
+        except Exception as err:
+            import traceback
+
+            verbose = logs.current().verbose > 0
+            hint = "traceback below" if verbose else "rerun with -v for the traceback"
+            typer.echo(f"error: unexpected {type(err).__name__}: {_one_line(err)} (a bug in "
+                       f"ctl, please report it; {hint})", err=True)
+            if verbose:
+                typer.echo("".join(traceback.format_exception(err)).rstrip(), err=True)
+            raise typer.Exit(1) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def _one_line(err: BaseException) -> str:
+    """An exception's message on one line (an error line never spans several)."""
+    text = " ".join(line.strip() for line in str(err).splitlines() if line.strip())
+    return text or type(err).__name__
 
 
 def _fmt_stamp(ns: int) -> str:
@@ -285,6 +308,8 @@ def extract(
         typer.echo(line)
         for stage, why in r.skipped.items():
             typer.echo(f"  skipped {stage}: {why}")
+        for key, adj in r.manifest.get("adjusted", {}).items():
+            typer.echo(f"  {key} = {adj['value']}: {adj['why']}")
 
 
 @data_app.command("build-dataset")
@@ -413,6 +438,11 @@ def continual(
                      "stage-I-NAME on new data."),
     ] = None,
     workers: Annotated[int, typer.Option("--workers", min=1, help="Parallel processes.")] = 1,
+    seed_mode: Annotated[
+        str,
+        typer.Option("--seed-mode", help="vectorised: a method's seeds train together in one "
+                     "batched model (default); per-seed: one job per seed. Same numbers."),
+    ] = "vectorised",
     set_: TrainSetOpt = None,
 ) -> None:
     """Train T (and R) stage by stage over --seq for each method and seed; write checkpoints,
@@ -425,7 +455,7 @@ def continual(
     req = RunRequest(data_dir=data, seq=parse_seq(seq),
                      methods=parse_methods(method) if method else None,
                      seeds=list(range(seeds)), cfg=cfg, out=out, run_id=run_id, resume=resume,
-                     from_ckpt=from_, workers=workers)
+                     from_ckpt=from_, workers=workers, seed_mode=seed_mode)
     run_continual(req)
 
 

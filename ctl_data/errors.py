@@ -49,3 +49,8 @@ class CheckpointError(CtlError, ValueError):
 class OutputError(CtlError, OSError):
     """An output cannot be written: a folder where a file goes, an output folder in use by
     another run (its lock), another bag's extraction in the way, no permission."""
+
+
+class TransformError(StageError):
+    """A frame transform cannot be had: frames not connected, a stamp outside the samples, two
+    parents or a loop in the tf tree (:mod:`ctl_data.tf`)."""

@@ -12,10 +12,10 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any, TypeVar
 
-import yaml
 from pydantic import BaseModel, ValidationError
 
 from ctl_data.errors import ConfigError
+from ctl_data.yamlio import load_yaml
 
 Model = TypeVar("Model", bound=BaseModel)
 Overrides = Sequence[str] | Mapping[str, Any]
@@ -29,10 +29,7 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
         key = key.strip()
         if not sep or not key:
             raise ConfigError(f"--set {item!r}: expected dotted.key=value")
-        try:
-            out[key] = yaml.safe_load(raw) if raw.strip() else None
-        except yaml.YAMLError as err:
-            raise ConfigError(f"--set {key}: value {raw!r} is not valid YAML: {err}") from err
+        out[key] = load_yaml(raw, f"--set {key}: value {raw!r}") if raw.strip() else None
     return out
 
 
@@ -85,7 +82,10 @@ def format_validation(err: ValidationError, source: str, prefix: str = "") -> st
     if first["type"] == "extra_forbidden":
         return f"{source}: unknown key {loc!r}"
     more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
-    return f"{source}: key {loc!r}: {first['msg']} (got {first.get('input')!r}){more}"
+    got = repr(first.get("input"))
+    if len(got) > 100:  # a whole section, when a rule across its keys fails
+        got = got[:97] + "..."
+    return f"{source}: key {loc!r}: {first['msg']} (got {got}){more}"
 
 
 def validate(model: type[Model], data: Any, source: str, prefix: str = "") -> Model:
