@@ -36,7 +36,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from ctl_data.bags import decode as dec
 from ctl_data.config import PipelineConfig
-from ctl_data.frames import PoseTrack, StaticTransforms
+from ctl_data.frames import PoseTrack
 from ctl_data.maps.mapper import GridMapper
 from ctl_data.maps.snapshots import Snapshot, submap_cells
 from ctl_data.nav.config import NavConfig
@@ -48,6 +48,7 @@ from ctl_data.sim.messages import MessageFactory
 from ctl_data.sim.recording import CAMERA_FRAME, EPOCH_NS, SimOptions, Topics, odometry_reading
 from ctl_data.sim.robot import RobotModel, RobotPhysics
 from ctl_data.sim.world import World
+from ctl_data.tf import TransformBuffer
 from ctl_data.visual import FeatureExtractor
 
 NS = 1_000_000_000
@@ -98,11 +99,10 @@ class OnlineMapper:
         self.mf = MessageFactory(get_typestore(Stores.ROS2_HUMBLE).types)
         self.features = features
         self.mapper = GridMapper(pipeline, features)
-        tf = StaticTransforms("navigate")
-        for parent, child, m in dec.tf_transforms(
-                self.mf.tf_static(EPOCH_NS, topics.base_frame, CAMERA_FRAME,
-                                  opts.camera.base_T_camera)):
-            tf.add(parent, child, m)
+        tf = TransformBuffer("navigate")
+        tf.add_message(self.mf.tf_static(EPOCH_NS, topics.base_frame, CAMERA_FRAME,
+                                         opts.camera.base_T_camera),
+                       topics.tf_static, static=True, log_ns=EPOCH_NS)
         self.base_T_camera = tf.lookup(pipeline.frames.base, CAMERA_FRAME)
         self.camera = dec.camera_info(self.mf.camera_info(EPOCH_NS, CAMERA_FRAME, opts.camera))
         vis = pipeline.visual
