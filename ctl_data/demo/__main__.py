@@ -72,6 +72,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     # 0 by default: on the shared 2-core machine one model trial (66 s simulated, mapping every
     # step) took 976 s wall at load 25, far over the demo's time (docs/navigation.md)
+    ap.add_argument("--split", default="random", choices=["random", "block"],
+                    help="dataset.split: random (the paper's and the released code's) or block "
+                    "(held-out places; over-confident on 120 s bags, see docs/train.md)")
     ap.add_argument("--nav-trials", type=int, default=0,
                     help="closed-loop navigation trials of proposed, wvn and the references in "
                     "the park, added to the report (default 0: none; e.g. 2)")
@@ -106,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     steps.run("Extract the five bags and build the dataset d1..d5 (cached per bag and stage)",
               [ctl_data, "build-dataset", *env_args, "--out", str(data), "--work", str(work),
                "--workers", str(args.workers), "--overwrite", *pipe,
-               "--set", f"visual.encoder={enc}"])
+               "--set", f"visual.encoder={enc}", "--set", f"dataset.split={args.split}"])
     steps.run("Continual training: every method, stage by stage over d1..d5",
               [ctl_train, "continual", "--data", str(data), "--seq", f"d1..d{len(ENVS)}",
                "--method", args.methods, "--seeds", str(args.seeds), "--budget", args.budget,
