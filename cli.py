@@ -345,7 +345,7 @@ def train_encoder_cmd(
     random = " (random init)" if bb["random_init"] else ""
     typer.echo(f"Encoder:      {rep.out} ({rep.method}, {bb['token_dim']} -> "
                f"{rep.metadata['latent_dim']})")
-    typer.echo(f"Backbone:     {bb['backbone']}{random}")
+    typer.echo(f"Backbone:     {bb['backbone']}{random}, {bb['precision']}")
     typer.echo(f"Tokens:       {rep.n_tokens} ({r.n_train} train, {r.n_val} held out) from "
                f"{sum(b.images_used for b in rep.bags)} images of {len(rep.bags)} bag(s)")
     if r.loss_curve:

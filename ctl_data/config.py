@@ -227,6 +227,11 @@ class VisualConfig(_Section):
     image_size: tuple[int, int] = Field((224, 308), description="Backbone input (H, W), /14.")
     batch_size: int = Field(4, ge=1, description="Images per backbone batch.")
     num_threads: int = Field(2, ge=1, description="torch.set_num_threads for the backbone.")
+    precision: Literal["fp32", "bf16", "auto"] = Field(
+        "fp32", description="Backbone arithmetic: fp32, bf16 (autocast: matrix products in "
+        "bfloat16, norms and softmax in fp32), or auto = bf16 where the CPU has native bfloat16 "
+        "(AVX512_BF16 or AMX), fp32 elsewhere. The precision used is recorded in the outputs."
+    )
     fusion: Literal["exponential", "mean"] = Field("exponential", description="Cell fusion.")
     alpha: float = Field(0.3, gt=0, le=1, description="Weight of a new latent (exponential).")
     seed: int = Field(0, description="Seed of the random-vit backbone.")

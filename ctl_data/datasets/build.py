@@ -141,7 +141,8 @@ def _visual(folders: list[_Folder]) -> dict[str, Any]:
     return {
         "backbone": {"id": m.get("backbone"), "random_init": bool(m.get("random_init")),
                      "seed": m.get("seed"), "weights": m.get("weights"),
-                     "weights_sha256": m.get("weights_sha256")},
+                     "weights_sha256": m.get("weights_sha256"),
+                     "precision": m.get("precision")},
         "encoder": {"path": m.get("encoder"), "sha256": m.get("encoder_sha256"),
                     "method": m.get("encoder_method"), "latent_dim": m.get("latent_dim")},
         "random_vit": m.get("backbone") == "random-vit" or bool(m.get("random_init")),

@@ -86,10 +86,15 @@ class GridmapsView:
         ONLY_WITH: "visual", HASH_EXCLUDE: ("num_threads", "encoder_training")})
 
     def input_files(self) -> dict[str, str | None]:
-        """What the stage reads besides the config, by content hash (for the cache)."""
+        """What the stage reads besides the config, by content hash (for the cache), and the
+        backbone precision ``visual.precision: auto`` resolves to on this machine."""
+        if self.visual is None:
+            return {}
         from ctl_data.extract.cache import encoder_hash
+        from ctl_data.visual.backbone import resolve_precision
 
-        return {} if self.visual is None else {"encoder": encoder_hash(self.visual)}
+        return {"encoder": encoder_hash(self.visual),
+                "precision": resolve_precision(self.visual.precision)[0]}
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,11 @@ backbone. The FLOPs are the same either way. Loaded weights bring their own Laye
 
 The model config is built in code (never fetched from the hub), and the ``.pth`` is read with
 ``torch.load(weights_only=True)`` only, so a weight file can never run code.
+
+Precision (``visual.precision``): ``fp32``, or ``bf16`` under ``torch.autocast`` (the matrix
+products in bfloat16 on the CPU's AVX-512 BF16 / AMX units, LayerNorm, softmax and the output in
+fp32); ``auto`` picks bf16 where the CPU has native bfloat16 (:func:`resolve_precision`). The
+precision used is part of the backbone's metadata, so every output records it.
 """
 
 from __future__ import annotations
@@ -335,6 +340,48 @@ def _load_one(path: Path) -> dict[str, torch.Tensor]:
         raise ConfigError(f"visual.weights {path}: cannot read safetensors: {err}") from err
 
 
+# -- arithmetic precision ----------------------------------------------------------------------
+
+# CPU flags of native bfloat16 arithmetic (/proc/cpuinfo): AVX-512 BF16 dot products, AMX tiles.
+BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")
+
+
+def cpu_bf16_flags(cpuinfo: str | None = None) -> list[str]:
+    """The native-bfloat16 flags this CPU reports (empty where none, or no /proc/cpuinfo)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return []
+    flags: set[str] = set()
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            flags.update(line.split(":", 1)[-1].split())
+            break
+    return [f for f in BF16_CPU_FLAGS if f in flags]
+
+
+def onednn_bf16() -> bool:
+    """Whether torch's oneDNN (mkldnn) build runs bfloat16 kernels."""
+    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    return bool(torch.backends.mkldnn.is_available()) and bool(check is not None and check())
+
+
+def resolve_precision(requested: str, cpuinfo: str | None = None) -> tuple[str, str]:
+    """``visual.precision`` -> (``fp32`` | ``bf16``, why). ``auto`` is bf16 only where the CPU
+    does bfloat16 natively (oneDNN emulates it elsewhere, slower than fp32) and torch's oneDNN
+    build has bf16 kernels; the backbone runs on the CPU, so no GPU is consulted."""
+    if requested in ("fp32", "bf16"):
+        return requested, "set in the config"
+    if requested != "auto":
+        raise ConfigError(f"visual.precision {requested!r}: expected fp32, bf16 or auto")
+    flags = cpu_bf16_flags(cpuinfo)
+    if flags and onednn_bf16():
+        return "bf16", f"auto: CPU has {', '.join(flags)}"
+    return "fp32", ("auto: CPU lacks native bfloat16 (no avx512_bf16 / amx_bf16)" if not flags
+                    else "auto: torch's oneDNN has no bf16 kernels")
+
+
 # -- the backbone ------------------------------------------------------------------------------
 
 class Backbone:
@@ -347,7 +394,9 @@ class Backbone:
         self.image_size = tuple(cfg.image_size)
         self.batch_size = cfg.batch_size
         self.num_threads = cfg.num_threads
-        self.metadata = metadata
+        self.precision, why = resolve_precision(cfg.precision)
+        self.metadata = {**metadata, "precision": self.precision,
+                         "precision_requested": cfg.precision, "precision_why": why}
         torch.set_num_threads(cfg.num_threads)
 
     @property
@@ -405,9 +454,10 @@ class Backbone:
         skip = 1 + self.arch.registers
         if torch.get_num_threads() != self.num_threads:
             torch.set_num_threads(self.num_threads)
-        with torch.inference_mode():
+        bf16 = self.precision == "bf16"
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             for s in range(0, len(images), self.batch_size):
                 x = self.preprocess(images[s:s + self.batch_size])
                 seq = self.model(pixel_values=x).last_hidden_state[:, skip:]
-                out[s:s + len(x)] = seq.reshape(len(x), hp, wp, -1).numpy()
+                out[s:s + len(x)] = seq.reshape(len(x), hp, wp, -1).float().numpy()
         return out

@@ -144,7 +144,8 @@ def train_encoder(cfg: PipelineConfig, bags: Sequence[Path], out: Path, method: 
     bm = backbone.metadata
     extra = {
         "backbone": {k: bm[k] for k in ("backbone", "random_init", "seed", "weights",
-                                        "weights_sha256", "image_size", "token_dim")},
+                                        "weights_sha256", "image_size", "token_dim",
+                                        "precision")},
         "bags": [vars(s) for s in stats],
         "pipeline": cfg.name,
         "training": tc.model_dump(mode="json"),

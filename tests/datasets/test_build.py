@@ -34,7 +34,8 @@ from tests.test_contacts import make_grids, make_states
 
 NS = 1_000_000_000
 FEATURES = {"backbone": "random-vit", "random_init": True, "seed": 0, "weights": None,
-            "weights_sha256": None, "encoder": "encoders/e1", "encoder_sha256": "abc",
+            "weights_sha256": None, "precision": "bf16", "encoder": "encoders/e1",
+            "encoder_sha256": "abc",
             "encoder_method": "ae", "latent_dim": 3}
 
 
@@ -103,6 +104,7 @@ def test_build_layout_card_and_readers(tmp_path, folders, caplog):
     assert on_disk["format_version"] == "1.0"
     assert on_disk["random_vit"] is True
     assert on_disk["backbone"]["id"] == "random-vit"
+    assert on_disk["backbone"]["precision"] == "bf16"
     assert on_disk["encoder"]["sha256"] == "abc"
     assert on_disk["pipeline_hash"] == cfg.hash()
     d1 = on_disk["envs"]["d1"]

@@ -212,3 +212,61 @@ def test_feature_extractor_end_to_end(tiny: None, tmp_path: Path) -> None:
     wrong = cfg.model_copy(update={"encoder": str(tmp_path / "enc"), "latent_dim": 4})
     with pytest.raises(ConfigError, match=r"has 3 latent dimensions, visual\.latent_dim is 4"):
         FeatureExtractor.from_config(wrong)
+
+
+CPUINFO = "processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f {extra}\nbugs\t\t: none\n"
+
+
+def test_auto_precision_follows_the_cpu_flags(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(bb, "onednn_bf16", lambda: True)
+    assert bb.resolve_precision("auto", CPUINFO.format(extra="amx_bf16 amx_tile"))[0] == "bf16"
+    assert bb.resolve_precision("auto", CPUINFO.format(extra="avx512_bf16"))[0] == "bf16"
+    p, why = bb.resolve_precision("auto", CPUINFO.format(extra="avx512_vnni"))
+    assert (p, "lacks native bfloat16" in why) == ("fp32", True)
+    monkeypatch.setattr(bb, "onednn_bf16", lambda: False)
+    assert bb.resolve_precision("auto", CPUINFO.format(extra="amx_bf16"))[0] == "fp32"
+    assert bb.resolve_precision("bf16", CPUINFO.format(extra=""))[0] == "bf16"  # as asked
+    assert bb.resolve_precision("fp32", CPUINFO.format(extra="amx_bf16"))[0] == "fp32"
+    with pytest.raises(ConfigError, match=r"visual\.precision 'fp16'"):
+        bb.resolve_precision("fp16")
+    with pytest.raises(ValueError, match="precision"):
+        VisualConfig(precision="fp16")  # type: ignore[arg-type]
+
+
+def test_bf16_tokens_are_close_to_fp32_and_recorded(tiny: None) -> None:
+    cfg = VisualConfig(backbone="random-vit", image_size=SIZE, batch_size=2)
+    imgs = _images(3)
+    b32 = bb.Backbone.from_config(cfg)
+    b16 = bb.Backbone.from_config(cfg.model_copy(update={"precision": "bf16"}))
+    a, b = b32.patch_tokens(imgs), b16.patch_tokens(imgs)
+    assert b.dtype == np.float32
+    assert b.shape == a.shape
+    assert not np.array_equal(a, b)  # bfloat16 really ran
+    cos = (a * b).sum(-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
+    assert cos.min() > 0.99
+    np.testing.assert_array_equal(b, b16.patch_tokens(imgs))  # deterministic
+    assert (b32.metadata["precision"], b16.metadata["precision"]) == ("fp32", "bf16")
+    assert b16.metadata["precision_requested"] == "bf16"
+    assert b16.metadata["random_init"] is True  # beside the init's provenance
+
+
+def test_gridmaps_cache_key_follows_the_resolved_precision(monkeypatch: pytest.MonkeyPatch,
+                                                            tmp_path: Path) -> None:
+    """`auto` resolves per machine: the gridmaps key must change where it resolves otherwise."""
+    from ctl_data.config import PipelineConfig
+    from ctl_data.extract.cache import sections_hash
+    from ctl_data.extract.products import BY_NAME
+
+    enc, _ = fit_encoder(np.random.default_rng(0).normal(size=(64, 24)).astype(np.float32), 3,
+                         "pca")
+    enc.save(tmp_path / "enc", {"backbone": {"backbone": "random-vit", "seed": 0}})
+    cfg = PipelineConfig().model_copy(update={"visual": VisualConfig(
+        backbone="random-vit", precision="auto", encoder=str(tmp_path / "enc"))})
+    view = BY_NAME["gridmaps"].view(cfg, {"elevation", "visual", "snapshots"})
+    monkeypatch.setattr(bb, "resolve_precision", lambda p, c=None: ("bf16", "test"))
+    with_bf16 = sections_hash(view)
+    assert view.input_files()["precision"] == "bf16"
+    monkeypatch.setattr(bb, "resolve_precision", lambda p, c=None: ("fp32", "test"))
+    assert sections_hash(view) != with_bf16
+    geometry = BY_NAME["gridmaps"].view(cfg, {"elevation", "snapshots"})
+    assert geometry.input_files() == {}  # geometry only: no backbone, no torch import needed

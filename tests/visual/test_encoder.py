@@ -141,6 +141,7 @@ def test_cli_train_encoder_on_tiny_bag(tmp_path: Path, monkeypatch: pytest.Monke
     meta = json.loads((out / "encoder.json").read_text())
     assert meta["backbone"]["backbone"] == "random-vit"
     assert meta["backbone"]["random_init"]
+    assert meta["backbone"]["precision"] == "fp32"
     assert meta["bags"][0]["images_used"] == 5
     assert meta["bags"][0]["images_failed"] == 1
     assert meta["n_tokens"] == 5 * 24

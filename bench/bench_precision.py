@@ -1,0 +1,357 @@
+"""Backbone arithmetic: deviation of bf16 (and int8) from fp32, and frames/s against the peak.
+
+    python bench/bench_precision.py                 # deviation + speed (interleaved rounds)
+    python bench/bench_precision.py --only deviation
+    python bench/bench_precision.py --compile       # also try torch.compile (slow to build)
+
+Deviation: ``Backbone.patch_tokens`` of random-vit (ViT-S/14, 4 registers, 224x308) on
+``--frames`` images of the simulator (the ``mixed`` 30 s bag of bench_visual if it is there, else
+blocky random texture), fp32 against each other variant: per-token cosine similarity (mean and
+minimum), relative L2 error of the tokens, and the error of the latents a ``pca`` and an ``ae``
+encoder (fitted on the fp32 tokens, as ``ctl-train encoder`` does) give, in units of the fp32
+latents' standard deviation. Two backbones: the default random-vit (LayerScale 1e-5: each token
+mostly its own patch) and LayerScale 1.0 (the stress case: twelve blocks really mix, so rounding
+errors travel through every attention and MLP).
+
+Variants: ``fp32``; ``bf16`` (what ``visual.precision: bf16`` does: ``torch.autocast`` on the CPU,
+matrix products in bfloat16, norms and softmax in fp32); ``bf16_weights`` (the whole model and
+input cast to bfloat16, norms included); ``int8_dynamic`` (``torch.ao`` dynamic quantisation of
+every Linear: int8 weights, activations quantised per batch; the patch convolution stays fp32).
+
+Speed: frames/s per variant at batch 1, 4 and 8 (``visual.num_threads`` threads), rounds
+interleaved so that load from other jobs falls on every variant alike, best round kept; achieved
+GFLOP/s = frames/s x the model's FLOPs per frame (counted from the architecture: every matrix
+product of the 12 blocks, the attention's two products and the patch embedding, 2 FLOP per
+multiply-add), against this machine's peak: cores x clock x FLOP per cycle, 64 for fp32 AVX-512
+(two 16-lane FMA ports) and 2048 for AMX bf16 (one 16x32 by 32x16 tile product, 16 cycles per
+16x16x32 multiply-adds = 1024 multiply-adds per cycle). The clock is /proc/cpuinfo's ``cpu MHz``.
+
+Writes ``bench/results/precision.json`` (with the load average before and after each part).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+import torch  # noqa: E402
+
+from ctl_data.config import VisualConfig  # noqa: E402
+from ctl_data.visual import backbone as bb  # noqa: E402
+from ctl_data.visual.encoder import fit_encoder  # noqa: E402
+
+RESULTS = ROOT / "bench" / "results"
+DATA = ROOT / "bench" / "_data"
+VARIANTS = ("fp32", "bf16", "bf16_weights", "int8_dynamic")
+
+
+def flops_per_frame(arch: bb.VitArch, image_size: tuple[int, int]) -> float:
+    """Multiply-adds x 2 of one image: patch embedding, then per block qkv, attention, proj, MLP."""
+    hp, wp = image_size[0] // arch.patch, image_size[1] // arch.patch
+    n = hp * wp + 1 + arch.registers
+    d = arch.hidden
+    patch = hp * wp * (3 * arch.patch ** 2) * d
+    block = n * (3 * d * d + d * d + 2 * 4 * d * d) + 2 * n * n * d
+    return 2.0 * (patch + arch.layers * block)
+
+
+def peak_gflops(threads: int) -> dict[str, Any]:
+    mhz = 0.0
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("cpu MHz"):
+                mhz = float(line.split(":")[1])
+                break
+    except OSError:
+        pass
+    ghz = mhz / 1000
+    return {"cores": threads, "clock_ghz": ghz, "fp32_avx512_flop_per_cycle": 64,
+            "bf16_amx_flop_per_cycle": 2048,
+            "fp32_peak_gflops": round(threads * ghz * 64, 1),
+            "bf16_amx_peak_gflops": round(threads * ghz * 2048, 1),
+            "bf16_flags": bb.cpu_bf16_flags()}
+
+
+def images(n: int) -> tuple[list[np.ndarray], str]:
+    bag = DATA / "visual_mixed_30s_seed0.mcap"
+    if bag.exists():
+        from ctl_data.bags import decode as dec
+        from ctl_data.bags import open_bag
+        from ctl_data.config import load_pipeline
+
+        topic = load_pipeline("sim", []).topics.image
+        out = []
+        with open_bag(bag) as b:
+            for i, (_, msgtype, _, msg) in enumerate(b.messages([topic])):
+                if i % 7 == 0:
+                    out.append(dec.image_rgb(msg, msgtype))
+                if len(out) == n:
+                    break
+        if len(out) == n:
+            return out, f"{bag.name}, every 7th image"
+    rng = np.random.default_rng(0)
+    import cv2
+
+    out = []
+    for _ in range(n):
+        small = rng.integers(0, 256, (45, 80, 3), dtype=np.uint8)
+        out.append(cv2.resize(small, (640, 360), interpolation=cv2.INTER_LINEAR))
+    return out, "blocky random texture 640x360"
+
+
+class Variant:
+    """A backbone run one way; ``tokens(images)`` -> (B, Hp, Wp, D) float32."""
+
+    def __init__(self, name: str, layerscale: float, batch: int, threads: int,
+                 compiled: bool = False) -> None:
+        self.name = name
+        cfg = VisualConfig(backbone="random-vit", batch_size=batch, num_threads=threads,
+                           precision="bf16" if name == "bf16" else "fp32")
+        arch = bb.ARCHITECTURES["random-vit"]
+        model = bb.build_model(arch, seed=cfg.seed, layerscale=layerscale)
+        if name == "bf16_weights":
+            model = model.to(torch.bfloat16)
+        elif name == "int8_dynamic":
+            from torch.ao.quantization import quantize_dynamic
+
+            model = quantize_dynamic(model, {torch.nn.Linear}, dtype=torch.qint8)
+        if compiled:
+            model = torch.compile(model)  # type: ignore[assignment]
+        self.b = bb.Backbone(model, arch, cfg, {})
+        if name == "bf16_weights":
+            pre = self.b.preprocess
+            self.b.preprocess = lambda ims: pre(ims).to(torch.bfloat16)  # type: ignore[method-assign]
+
+    def tokens(self, ims: list[np.ndarray]) -> np.ndarray:
+        return self.b.patch_tokens(ims)
+
+
+def _cos(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    a, b = a.reshape(-1, a.shape[-1]).astype(np.float64), b.reshape(-1, b.shape[-1])
+    return (a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) + 1e-30)
+
+
+def deviation(ims: list[np.ndarray], threads: int) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for ls_name, ls in (("layerscale_1e-5_default", bb.RANDOM_LAYERSCALE),
+                        ("layerscale_1.0_stress", 1.0)):
+        ref = Variant("fp32", ls, 4, threads).tokens(ims)
+        flat = ref.reshape(-1, ref.shape[-1])
+        encs = {m: fit_encoder(flat, 3, m, seed=0, epochs=15)[0] for m in ("pca", "ae")}
+        lat_ref = {m: e.encode(flat) for m, e in encs.items()}
+        entry: dict[str, Any] = {}
+        for name in VARIANTS[1:]:
+            tok = Variant(name, ls, 4, threads).tokens(ims)
+            cos = _cos(ref, tok)
+            rel = float(np.linalg.norm(tok - ref) / np.linalg.norm(ref))
+            lat = {}
+            for m, e in encs.items():
+                lt = e.encode(tok.reshape(-1, tok.shape[-1]))
+                sd = lat_ref[m].std(axis=0)
+                err = np.abs(lt - lat_ref[m]) / sd
+                lat[m] = {"mean_abs_err_per_std": round(float(err.mean()), 5),
+                          "max_abs_err_per_std": round(float(err.max()), 4)}
+            entry[name] = {"token_cosine_mean": round(float(cos.mean()), 6),
+                           "token_cosine_min": round(float(cos.min()), 6),
+                           "token_rel_l2_error": round(rel, 5), "latent": lat}
+            print(f"deviation: {ls_name}: {name}: cosine mean {cos.mean():.6f} min "
+                  f"{cos.min():.6f}, rel L2 {rel:.4f}, latent pca {lat['pca']} ae {lat['ae']}",
+                  flush=True)
+        out[ls_name] = entry
+    # fp32 against fp32 at another batch size: is the fp32 arithmetic batch-independent?
+    a = Variant("fp32", bb.RANDOM_LAYERSCALE, 1, threads).tokens(ims[:8])
+    b = Variant("fp32", bb.RANDOM_LAYERSCALE, 8, threads).tokens(ims[:8])
+    out["fp32_batch1_vs_batch8_identical"] = bool(np.array_equal(a, b))
+    out["fp32_batch1_vs_batch8_max_abs"] = float(np.abs(a - b).max())
+    return out
+
+
+def speed(ims: list[np.ndarray], threads: int, rounds: int, names: list[str],
+          compiled: bool) -> dict[str, Any]:
+    arch = bb.ARCHITECTURES["random-vit"]
+    fl = flops_per_frame(arch, (224, 308))
+    peak = peak_gflops(threads)
+    res: dict[str, Any] = {"gflop_per_frame": round(fl / 1e9, 3), "peak": peak,
+                           "threads": threads, "rounds": rounds, "frames": len(ims),
+                           "compiled": compiled, "load_avg_before": list(os.getloadavg())}
+    for batch in (1, 4, 8):
+        vs = {n: Variant(n, bb.RANDOM_LAYERSCALE, batch, threads, compiled) for n in names}
+        for v in vs.values():
+            v.tokens(ims[:batch])  # warm-up (and the compile, where asked)
+        best = dict.fromkeys(vs, float("inf"))
+        for _ in range(rounds):
+            for n, v in vs.items():
+                t0 = time.perf_counter()
+                v.tokens(ims)
+                best[n] = min(best[n], time.perf_counter() - t0)
+        for n in vs:
+            fps = len(ims) / best[n]
+            pk = peak["fp32_peak_gflops"] if n in ("fp32",) else peak["bf16_amx_peak_gflops"]
+            res[f"{n}_batch{batch}"] = {"frames_per_s": round(fps, 2),
+                                        "gflops": round(fps * fl / 1e9, 1),
+                                        "of_peak": round(fps * fl / 1e9 / pk, 4) if pk else None}
+            print(f"speed: batch {batch}: {n}: {fps:.2f} frames/s, {fps * fl / 1e9:.0f} GFLOP/s",
+                  flush=True)
+        res[f"bf16_over_fp32_batch{batch}"] = round(best["fp32"] / best["bf16"], 3) \
+            if "bf16" in best and "fp32" in best else None
+    res["load_avg_after"] = list(os.getloadavg())
+    return res
+
+
+def probe(seconds: float, methods: list[str], splits: int) -> dict[str, Any]:
+    """bench_visual's terrain-class probe, the whole pipeline (encoder + extract) per precision."""
+    import bench_visual as bv
+
+    bv.DATA = DATA
+    out: dict[str, Any] = {"bag_seconds": seconds, "splits": splits,
+                           "load_avg_before": list(os.getloadavg())}
+    mixed = bv.sim_bag("mixed", seconds, 0)
+    bags = {env: bv.sim_bag(env, seconds, 0) for env in bv.ENVS}
+    for prec in ("fp32", "bf16"):
+        sets = [f"visual.precision={prec}"]
+        for method in methods:
+            t0 = time.perf_counter()
+            enc, _ = bv.bench_encoder(mixed, method, sets)
+            r = bv.bench_probe(bags, enc, sets, 2.0, list(range(splits)))
+            out.setdefault(prec, {})[method] = {
+                "pooled_accuracy": r["pooled"]["accuracy"],
+                "mean_per_env_accuracy": r["mean_per_env_accuracy"],
+                "per_env": {e: v["accuracy"] for e, v in r["per_env"].items()},
+                "wall_s": round(time.perf_counter() - t0, 1)}
+    for method in methods:
+        a, b = out["fp32"][method], out["bf16"][method]
+        out[f"bf16_minus_fp32_points_{method}"] = {
+            "pooled": round(100 * (b["pooled_accuracy"] - a["pooled_accuracy"]), 2),
+            "mean_per_env": round(100 * (b["mean_per_env_accuracy"] -
+                                         a["mean_per_env_accuracy"]), 2),
+            "max_abs_per_env": round(max(abs(100 * (b["per_env"][e] - a["per_env"][e]))
+                                         for e in a["per_env"]), 2)}
+    out["load_avg_after"] = list(os.getloadavg())
+    return out
+
+
+def extract_speed(bag: Path, encoder: Path, before: Path | None) -> dict[str, Any]:
+    """``ctl-data extract`` (every stage but contacts, the visual stage at 2 Hz) of one bag per
+    precision, child processes side by side; with ``before`` (another checkout) the same run of
+    that code too, for the output comparison. Real-time factor bounds on 2 idle cores from CPU
+    time: bag_s / cpu_s if nothing ran in parallel, 2 x that if everything used both cores."""
+    import bench_scaling as bs
+
+    from ctl_data.bags import open_bag
+
+    with open_bag(bag) as b:
+        bag_s = (b.end_ns - b.start_ns) / 1e9
+    stages = "traction,elevation,visual,snapshots"
+    out: dict[str, Any] = {"bag": bag.name, "bag_s": round(bag_s, 2), "stages": stages,
+                           "visual_rate_hz": 2.0, "runs": {}}
+    runs: list[tuple[str, Path, str]] = [(p, ROOT, p) for p in ("fp32", "bf16")]
+    if before is not None:
+        runs.insert(0, ("before_fp32", before, "fp32"))
+    for name, root, prec in runs:
+        dest = DATA / "extract_speed" / name
+        import shutil
+
+        shutil.rmtree(dest, ignore_errors=True)
+        sets = ["--set", f"visual.encoder={encoder}"]
+        if root == ROOT:
+            sets += ["--set", f"visual.precision={prec}"]
+        cmd = [sys.executable, "-m", "cli", "extract", str(bag), "--out", str(dest), "--stages",
+               stages, "--quiet", *sets]
+        m = bs.measure(cmd, env={"PYTHONPATH": str(root)}, cwd=root)
+        timing = json.loads((dest / "manifest.json").read_text())["timing_s"]
+        m.update({"timing_s": {k: round(v, 2) for k, v in timing.items()},
+                  "rtf_wall_under_load": round(bag_s / m["wall_s"], 2),
+                  "rtf_2_idle_cores_bounds_from_cpu": [round(bag_s / m["cpu_s"], 2),
+                                                       round(2 * bag_s / m["cpu_s"], 2)],
+                  "code": str(root), "out": str(dest)})
+        out["runs"][name] = m
+        print(f"extract {name}: wall {m['wall_s']} s, cpu {m['cpu_s']} s, timing {timing}",
+              flush=True)
+    r = out["runs"]
+    out["bf16_over_fp32_cpu"] = round(r["fp32"]["cpu_s"] / r["bf16"]["cpu_s"], 3)
+    out["bf16_over_fp32_wall"] = round(r["fp32"]["wall_s"] / r["bf16"]["wall_s"], 3)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", choices=["deviation", "speed", "probe", "extract"],
+                    action="append")
+    ap.add_argument("--bag", type=Path, default=DATA / "visual_park_30s_seed0.mcap")
+    ap.add_argument("--encoder", type=Path, help="For --only extract (a random-vit encoder).")
+    ap.add_argument("--before", type=Path, help="Another checkout to extract with, too.")
+    ap.add_argument("--probe-seconds", type=float, default=30.0)
+    ap.add_argument("--probe-method", action="append", choices=["ae", "pca"])
+    ap.add_argument("--splits", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--variant", action="append", choices=VARIANTS,
+                    help="Variants to time (default all).")
+    ap.add_argument("--compile", action="store_true",
+                    help="Time torch.compile'd fp32 and bf16 (a child process, --compile-timeout).")
+    ap.add_argument("--compile-timeout", type=float, default=600)
+    ap.add_argument("--compiled-child", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    ims, source = images(args.frames)
+    if args.compiled_child:
+        print(json.dumps(speed(ims, args.threads, args.rounds, ["fp32", "bf16"], True)))
+        return 0
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / "precision.json"
+    results: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
+    results["images"] = source
+    todo = set(args.only or ["deviation", "speed"])
+    if "deviation" in todo:
+        la = list(os.getloadavg())
+        results["deviation"] = {**deviation(ims, args.threads), "load_avg_before": la,
+                                "load_avg_after": list(os.getloadavg())}
+    if "probe" in todo:
+        results["probe"] = probe(args.probe_seconds, args.probe_method or ["pca", "ae"],
+                                 args.splits)
+    if "extract" in todo:
+        if args.encoder is None:
+            ap.error("--only extract needs --encoder")
+        results["extract"] = extract_speed(args.bag, args.encoder, args.before)
+    if "speed" in todo:
+        results["speed"] = speed(ims, args.threads, args.rounds,
+                                 list(args.variant or VARIANTS), False)
+    if args.compile:
+        cmd = [sys.executable, __file__, "--compiled-child", "--frames", str(args.frames),
+               "--threads", str(args.threads), "--rounds", str(args.rounds)]
+        t0 = time.perf_counter()
+        try:
+            p = subprocess.run(cmd, capture_output=True, text=True, timeout=args.compile_timeout)
+            lines = p.stdout.strip().splitlines()
+            results["compiled"] = (json.loads(lines[-1]) if p.returncode == 0 and lines else
+                                   {"error": (p.stderr.strip().splitlines() or ["?"])[-1]})
+        except subprocess.TimeoutExpired:
+            results["compiled"] = {"error": f"not finished in {args.compile_timeout:.0f} s"}
+        results["compiled"]["wall_s_with_compile"] = round(time.perf_counter() - t0, 1)
+    cmd = "python bench/bench_precision.py " + " ".join(sys.argv[1:])
+    for key in results:
+        if isinstance(results[key], dict):
+            results[key].setdefault("command", cmd)
+    # re-read: another run of this script may have written other parts meanwhile
+    now = json.loads(path.read_text()) if path.exists() else {}
+    path.write_text(json.dumps({**now, **results}, indent=2) + "\n")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,288 @@
+"""Cost that grows linearly: extract, build-dataset and the trainer against the size of the input.
+
+    python bench/bench_scaling.py                       # bags, then every part
+    python bench/bench_scaling.py --only extract --seconds 30 120 480
+    python bench/bench_scaling.py --only dataset --bags 1 2 4 8
+    python bench/bench_scaling.py --only train --samples 5000 20000 80000
+    python bench/bench_scaling.py --plot                # only redraw the plots from the JSON
+
+Every point is its own child process, measured with ``os.wait4``: wall time, CPU time (user +
+system, the child and its threads) and peak RSS; the load average before and after is recorded
+with it. The machine is shared, so CPU time per unit is the figure that load moves least; wall
+time is given too.
+
+- ``extract``: ``ctl-data extract`` of simulated ``park`` bags of ``--seconds`` (seed 0, camera
+  ``--camera`` WxH, default 320x180 to keep the simulation short: the backbone still sees
+  224x308), geometry (``traction,elevation,snapshots``) and with the visual stage
+  (``+visual``, random-vit, a pca encoder fitted on the 30 s bag, ``visual.rate_hz``
+  ``--visual-rate``, ``visual.precision`` ``--precision``). Per bag-second: the process's wall
+  and CPU time and the stages' own time (manifest ``timing_s``, without the interpreter start and
+  imports, a fixed cost). Target: time per bag-second constant within 15 % and peak RSS within
+  1.2x from the shortest to the longest bag.
+- ``dataset``: ``ctl-data build-dataset`` over 1, 2, 4, 8 already extracted 30 s bags (geometry
+  and contacts on ``geo_trav``, one env per bag): the build's own cost (reading, split, writing),
+  per bag.
+- ``train``: ``run_continual`` (``proposed``, 1 seed, d1..d2, budget quick with a fixed number of
+  epochs: ``--epochs`` for T and R, no early stop, so the work per sample is fixed) on synthetic
+  datasets of 5k, 20k, 80k samples per environment; per sample.
+
+Writes ``bench/results/scaling.json`` and ``bench/scaling_{extract,dataset,train}.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+DATA = ROOT / "bench" / "_data" / "scaling"
+RESULTS = ROOT / "bench" / "results"
+PY = sys.executable
+
+
+def measure(cmd: list[str], env: dict[str, str] | None = None, cwd: Path = ROOT
+            ) -> dict[str, Any]:
+    """Run ``cmd`` as a child; its wall, CPU (user + sys) seconds and peak RSS (MB)."""
+    la = os.getloadavg()
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=cwd, env={**os.environ, **(env or {})},
+                            stdout=subprocess.DEVNULL)
+    _, status, ru = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    rc = os.waitstatus_to_exitcode(status)
+    if rc != 0:
+        raise SystemExit(f"bench_scaling: {' '.join(cmd)}: exit {rc}")
+    return {"wall_s": round(wall, 2), "cpu_s": round(ru.ru_utime + ru.ru_stime, 2),
+            "peak_rss_mb": round(ru.ru_maxrss / 1024, 1),
+            "load_avg_before": [round(x, 2) for x in la],
+            "load_avg_after": [round(x, 2) for x in os.getloadavg()]}
+
+
+def sim_bag(seconds: float, seed: int, camera: tuple[int, int]) -> Path:
+    path = DATA / "bags" / f"park_{int(seconds)}s_seed{seed}_{camera[0]}x{camera[1]}.mcap"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        code = ("import sys; from ctl_data.sim.recording import record, SimOptions; "
+                "from ctl_data.sim.camera import CameraSpec; "
+                f"record('park', sys.argv[1], {seconds}, {seed}, True, "
+                f"SimOptions(camera=CameraSpec(width={camera[0]}, height={camera[1]}), "
+                "workers=1))")
+        subprocess.run([PY, "-c", code, str(path)], cwd=ROOT, check=True,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+    return path
+
+
+def encoder_for(bag: Path, overrides: list[str]) -> Path:
+    out = DATA / "encoder_pca"
+    if not (out / "encoder.json").exists():
+        subprocess.run([PY, "-c", "from cli import train_app; train_app(prog_name='ctl-train')",
+                        "encoder", "--out", str(out), "--method", "pca", "--overwrite",
+                        *[a for o in overrides for a in ("--set", o)], str(bag)],
+                       cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+    return out
+
+
+def _stage_seconds(out: Path) -> float:
+    return float(sum(json.loads((out / "manifest.json").read_text())["timing_s"].values()))
+
+
+def bench_extract(seconds: list[float], camera: tuple[int, int], rate: float, precision: str
+                  ) -> dict[str, Any]:
+    bags = {s: sim_bag(s, 0, camera) for s in seconds}
+    vis = [f"visual.rate_hz={rate}", f"visual.precision={precision}"]
+    enc = encoder_for(bags[min(seconds)], vis)
+    runs: dict[str, list[dict[str, Any]]] = {"geometry": [], "visual": []}
+    for kind, stages, sets in (
+            ("geometry", "traction,elevation,snapshots", []),
+            ("visual", "traction,elevation,visual,snapshots", [*vis, f"visual.encoder={enc}"])):
+        for s in seconds:
+            out = DATA / "extract" / f"{kind}_{int(s)}"
+            shutil.rmtree(out, ignore_errors=True)
+            cmd = [PY, "-m", "cli", "extract", str(bags[s]), "--out", str(out), "--stages",
+                   stages, "--quiet", *[a for o in sets for a in ("--set", o)]]
+            m = measure(cmd)
+            st = _stage_seconds(out)
+            m.update({"bag_s": s, "stages_s": round(st, 2),
+                      "wall_per_bag_s": round(m["wall_s"] / s, 4),
+                      "cpu_per_bag_s": round(m["cpu_s"] / s, 4),
+                      "stages_per_bag_s": round(st / s, 4)})
+            runs[kind].append(m)
+            print(f"extract {kind} {s:g} s: wall {m['wall_s']} s, cpu {m['cpu_s']} s, stages "
+                  f"{st:.1f} s, peak RSS {m['peak_rss_mb']} MB", flush=True)
+    return {"camera": list(camera), "visual_rate_hz": rate, "precision": precision,
+            "command": "python -m cli extract BAG --out OUT --stages S --quiet [--set ...]",
+            "runs": runs, "checks": {k: _checks(v, "bag_s") for k, v in runs.items()}}
+
+
+def bench_dataset(counts: list[int], camera: tuple[int, int]) -> dict[str, Any]:
+    n = max(counts)
+    folders = []
+    for i in range(n):
+        bag = sim_bag(30, i, camera)
+        out = DATA / "extracted30" / bag.stem
+        if not (out / "samples.parquet").exists():
+            subprocess.run([PY, "-m", "cli", "extract", str(bag), "--out", str(out), "--quiet",
+                            "--overwrite", "--set", "topics.image=null", "--set",
+                            "contacts.layers=[geo_trav]"], cwd=ROOT, check=True)
+        folders.append(out)
+    runs = []
+    for k in counts:
+        out = DATA / "datasets" / f"n{k}"
+        shutil.rmtree(out, ignore_errors=True)
+        cmd = [PY, "-m", "cli", "build-dataset", "--pipeline", "sim", "--set",
+               "topics.image=null", "--set", "contacts.layers=[geo_trav]", "--out", str(out),
+               "-q", "--workers", "1", *[f"d{i + 1}={folders[i]}" for i in range(k)]]
+        m = measure(cmd)
+        m.update({"bags": k, "wall_per_bag": round(m["wall_s"] / k, 3),
+                  "cpu_per_bag": round(m["cpu_s"] / k, 3)})
+        runs.append(m)
+        print(f"build-dataset {k} bags: wall {m['wall_s']} s, cpu {m['cpu_s']} s, peak RSS "
+              f"{m['peak_rss_mb']} MB", flush=True)
+    return {"bag_s": 30, "camera": list(camera), "runs": runs, "checks": _checks(runs, "bags"),
+            "command": "python -m cli build-dataset --pipeline sim --set topics.image=null --set "
+                       "contacts.layers=[geo_trav] --out OUT -q --workers 1 d1=F1 ..."}
+
+
+TRAIN_CHILD = """
+import sys, tempfile
+from pathlib import Path
+from ctl_data.datasets.synthetic import make_synthetic_dataset
+from ctl_data.train.config import build_train_config
+from ctl_data.train.continual import RunRequest, run_continual
+n, epochs, tmp = int(sys.argv[1]), int(sys.argv[2]), Path(sys.argv[3])
+data = make_synthetic_dataset(tmp / "data", envs=2, n=n, seed=0)
+cfg = build_train_config("quick", {"t_budget": {"max_epochs": epochs, "check_every": epochs,
+    "patience": 1000, "restore_best": False}, "r_budget": {"max_epochs": epochs,
+    "check_every": epochs, "patience": 1000, "restore_best": False}})
+run_continual(RunRequest(data, ["d1", "d2"], ["proposed"], [0], cfg, out=tmp / "runs",
+                         run_id="scaling", workers=1))
+"""
+
+
+def bench_train(samples: list[int], epochs: int) -> dict[str, Any]:
+    runs = []
+    for n in samples:
+        tmp = DATA / "train" / f"n{n}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        m = measure([PY, "-c", TRAIN_CHILD, str(n), str(epochs), str(tmp)],
+                    env={"PYTHONPATH": str(ROOT)})
+        m.update({"samples_per_env": n, "wall_per_1k": round(m["wall_s"] / n * 1000, 4),
+                  "cpu_per_1k": round(m["cpu_s"] / n * 1000, 4)})
+        runs.append(m)
+        print(f"train {n} samples/env: wall {m['wall_s']} s, cpu {m['cpu_s']} s, peak RSS "
+              f"{m['peak_rss_mb']} MB", flush=True)
+    return {"envs": 2, "method": "proposed", "seeds": 1, "epochs_t_and_r": epochs,
+            "runs": runs, "checks": _checks(runs, "samples_per_env"),
+            "command": "run_continual(proposed, seed 0, d1..d2, quick, fixed epochs) on "
+                       "make_synthetic_dataset(envs=2, n=N)"}
+
+
+def _checks(runs: list[dict[str, Any]], size_key: str) -> dict[str, Any]:
+    """Spread of per-unit cost (max/min - 1) and peak RSS ratio largest/smallest size."""
+    out: dict[str, Any] = {}
+    for key in ("wall_per_bag_s", "cpu_per_bag_s", "stages_per_bag_s", "wall_per_bag",
+                "cpu_per_bag", "wall_per_1k", "cpu_per_1k"):
+        vals = [r[key] for r in runs if key in r]
+        if vals and min(vals) > 0:
+            out[f"{key}_spread"] = round(max(vals) / min(vals) - 1, 3)
+    by = sorted(runs, key=lambda r: r[size_key])
+    out["peak_rss_ratio_largest_to_smallest"] = round(by[-1]["peak_rss_mb"] /
+                                                      by[0]["peak_rss_mb"], 3)
+    return out
+
+
+def plot(results: dict[str, Any]) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    made = []
+    panels: list[tuple[str, str, list[tuple[str, list[dict[str, Any]]]], str, list[str]]] = []
+    if "extract" in results:
+        ex = results["extract"]["runs"]
+        panels.append(("extract", "bag length (s)", list(ex.items()), "bag_s",
+                       ["stages_per_bag_s", "cpu_per_bag_s", "wall_per_bag_s"]))
+    if "dataset" in results:
+        panels.append(("dataset", "bags (30 s each)", [("build", results["dataset"]["runs"])],
+                       "bags", ["cpu_per_bag", "wall_per_bag"]))
+    if "train" in results:
+        panels.append(("train", "samples per environment",
+                       [("proposed", results["train"]["runs"])], "samples_per_env",
+                       ["cpu_per_1k", "wall_per_1k"]))
+    for name, xlabel, series, xkey, ykeys in panels:
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.4))
+        for label, runs in series:
+            xs = [r[xkey] for r in runs]
+            for yk in ykeys:
+                a1.plot(xs, [r[yk] for r in runs], "o-", label=f"{label}: {yk}")
+            a2.plot(xs, [r["peak_rss_mb"] for r in runs], "o-", label=label)
+        for a in (a1, a2):
+            a.set_xscale("log")
+            a.set_xticks(xs)
+            a.set_xticklabels([f"{x:g}" for x in xs])
+            a.set_xlabel(xlabel)
+            a.legend(fontsize=7)
+            a.set_ylim(bottom=0)
+        a1.set_ylabel("seconds per unit")
+        a2.set_ylabel("peak RSS (MB)")
+        fig.suptitle(f"{name}: cost per unit and peak memory against size")
+        fig.tight_layout()
+        path = ROOT / "bench" / f"scaling_{name}.png"
+        fig.savefig(path, dpi=80)
+        plt.close(fig)
+        made.append(path)
+    return made
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", choices=["bags", "extract", "dataset", "train"], action="append")
+    ap.add_argument("--seconds", type=float, nargs="+", default=[30, 120, 480])
+    ap.add_argument("--bags", type=int, nargs="+", default=[1, 2, 4, 8])
+    ap.add_argument("--samples", type=int, nargs="+", default=[5000, 20000, 80000])
+    ap.add_argument("--epochs", type=int, default=5)
+    ap.add_argument("--camera", default="320x180")
+    ap.add_argument("--visual-rate", type=float, default=2.0)
+    ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "auto"])
+    ap.add_argument("--plot", action="store_true", help="Only redraw the plots.")
+    args = ap.parse_args()
+    cam = tuple(int(v) for v in args.camera.split("x"))
+    assert len(cam) == 2
+    camera = (cam[0], cam[1])
+    path = RESULTS / "scaling.json"
+    results: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
+    if not args.plot:
+        todo = args.only or ["extract", "dataset", "train"]
+        if "bags" in todo:
+            for s in args.seconds:
+                sim_bag(s, 0, camera)
+            for i in range(max(args.bags)):
+                sim_bag(30, i, camera)
+        if "extract" in todo:
+            results["extract"] = bench_extract(args.seconds, camera, args.visual_rate,
+                                               args.precision)
+        if "dataset" in todo:
+            results["dataset"] = bench_dataset(args.bags, camera)
+        if "train" in todo:
+            results["train"] = bench_train(args.samples, args.epochs)
+        results["command"] = "python bench/bench_scaling.py " + " ".join(sys.argv[1:])
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(results, indent=2) + "\n")
+    for p in plot(results):
+        print(f"wrote {p}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
