@@ -179,14 +179,14 @@ def deviation(ims: list[np.ndarray], threads: int) -> dict[str, Any]:
 
 
 def speed(ims: list[np.ndarray], threads: int, rounds: int, names: list[str],
-          compiled: bool) -> dict[str, Any]:
+          compiled: bool, batches: tuple[int, ...] = (1, 4, 8)) -> dict[str, Any]:
     arch = bb.ARCHITECTURES["random-vit"]
     fl = flops_per_frame(arch, (224, 308))
     peak = peak_gflops(threads)
     res: dict[str, Any] = {"gflop_per_frame": round(fl / 1e9, 3), "peak": peak,
                            "threads": threads, "rounds": rounds, "frames": len(ims),
                            "compiled": compiled, "load_avg_before": list(os.getloadavg())}
-    for batch in (1, 4, 8):
+    for batch in batches:
         vs = {n: Variant(n, bb.RANDOM_LAYERSCALE, batch, threads, compiled) for n in names}
         for v in vs.values():
             v.tokens(ims[:batch])  # warm-up (and the compile, where asked)
@@ -299,6 +299,7 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--batch", type=int, nargs="+", default=[1, 4, 8])
     ap.add_argument("--variant", action="append", choices=VARIANTS,
                     help="Variants to time (default all).")
     ap.add_argument("--compile", action="store_true",
@@ -329,7 +330,7 @@ def main() -> int:
         results["extract"] = extract_speed(args.bag, args.encoder, args.before)
     if "speed" in todo:
         results["speed"] = speed(ims, args.threads, args.rounds,
-                                 list(args.variant or VARIANTS), False)
+                                 list(args.variant or VARIANTS), False, tuple(args.batch))
     if args.compile:
         cmd = [sys.executable, __file__, "--compiled-child", "--frames", str(args.frames),
                "--threads", str(args.threads), "--rounds", str(args.rounds)]

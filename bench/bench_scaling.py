@@ -66,6 +66,17 @@ def measure(cmd: list[str], env: dict[str, str] | None = None, cwd: Path = ROOT
             "load_avg_after": [round(x, 2) for x in os.getloadavg()]}
 
 
+def save_part(name: str, value: dict[str, Any]) -> None:
+    """Write one part into scaling.json now (re-read first: other runs may write other parts),
+    so that an interrupted run keeps the points it measured."""
+    path = RESULTS / "scaling.json"
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    now = json.loads(path.read_text()) if path.exists() else {}
+    cmd = "python bench/bench_scaling.py " + " ".join(sys.argv[1:])
+    now[name] = {**value, "bench_command": cmd}
+    path.write_text(json.dumps(now, indent=2) + "\n")
+
+
 def sim_bag(seconds: float, seed: int, camera: tuple[int, int]) -> Path:
     path = DATA / "bags" / f"park_{int(seconds)}s_seed{seed}_{camera[0]}x{camera[1]}.mcap"
     if not path.exists():
@@ -94,15 +105,19 @@ def _stage_seconds(out: Path) -> float:
     return float(sum(json.loads((out / "manifest.json").read_text())["timing_s"].values()))
 
 
-def bench_extract(seconds: list[float], camera: tuple[int, int], rate: float, precision: str
-                  ) -> dict[str, Any]:
+def bench_extract(seconds: list[float], camera: tuple[int, int], rate: float, precision: str,
+                  kinds: list[str]) -> dict[str, Any]:
     bags = {s: sim_bag(s, 0, camera) for s in seconds}
     vis = [f"visual.rate_hz={rate}", f"visual.precision={precision}"]
-    enc = encoder_for(bags[min(seconds)], vis)
-    runs: dict[str, list[dict[str, Any]]] = {"geometry": [], "visual": []}
-    for kind, stages, sets in (
-            ("geometry", "traction,elevation,snapshots", []),
-            ("visual", "traction,elevation,visual,snapshots", [*vis, f"visual.encoder={enc}"])):
+    runs: dict[str, list[dict[str, Any]]] = {k: [] for k in kinds}
+    todo: list[tuple[str, str, list[str]]] = []
+    if "geometry" in kinds:
+        todo.append(("geometry", "traction,elevation,snapshots", []))
+    if "visual" in kinds:
+        enc = encoder_for(bags[min(seconds)], vis)
+        todo.append(("visual", "traction,elevation,visual,snapshots",
+                     [*vis, f"visual.encoder={enc}"]))
+    for kind, stages, sets in todo:
         for s in seconds:
             out = DATA / "extract" / f"{kind}_{int(s)}"
             shutil.rmtree(out, ignore_errors=True)
@@ -115,6 +130,8 @@ def bench_extract(seconds: list[float], camera: tuple[int, int], rate: float, pr
                       "cpu_per_bag_s": round(m["cpu_s"] / s, 4),
                       "stages_per_bag_s": round(st / s, 4)})
             runs[kind].append(m)
+            save_part("extract", {"camera": list(camera), "visual_rate_hz": rate,
+                                  "precision": precision, "runs": runs, "partial": True})
             print(f"extract {kind} {s:g} s: wall {m['wall_s']} s, cpu {m['cpu_s']} s, stages "
                   f"{st:.1f} s, peak RSS {m['peak_rss_mb']} MB", flush=True)
     return {"camera": list(camera), "visual_rate_hz": rate, "precision": precision,
@@ -144,6 +161,8 @@ def bench_dataset(counts: list[int], camera: tuple[int, int]) -> dict[str, Any]:
         m.update({"bags": k, "wall_per_bag": round(m["wall_s"] / k, 3),
                   "cpu_per_bag": round(m["cpu_s"] / k, 3)})
         runs.append(m)
+        save_part("dataset", {"bag_s": 30, "camera": list(camera), "runs": runs,
+                              "partial": True})
         print(f"build-dataset {k} bags: wall {m['wall_s']} s, cpu {m['cpu_s']} s, peak RSS "
               f"{m['peak_rss_mb']} MB", flush=True)
     return {"bag_s": 30, "camera": list(camera), "runs": runs, "checks": _checks(runs, "bags"),
@@ -159,9 +178,9 @@ from ctl_data.train.config import build_train_config
 from ctl_data.train.continual import RunRequest, run_continual
 n, epochs, tmp = int(sys.argv[1]), int(sys.argv[2]), Path(sys.argv[3])
 data = make_synthetic_dataset(tmp / "data", envs=2, n=n, seed=0)
-cfg = build_train_config("quick", {"t_budget": {"max_epochs": epochs, "check_every": epochs,
-    "patience": 1000, "restore_best": False}, "r_budget": {"max_epochs": epochs,
-    "check_every": epochs, "patience": 1000, "restore_best": False}})
+cfg = build_train_config("quick", [f"train.{b}.{k}={v}" for b in ("t_budget", "r_budget")
+    for k, v in (("max_epochs", epochs), ("check_every", epochs), ("patience", 1000),
+                 ("restore_best", "false"))])
 run_continual(RunRequest(data, ["d1", "d2"], ["proposed"], [0], cfg, out=tmp / "runs",
                          run_id="scaling", workers=1))
 """
@@ -178,6 +197,8 @@ def bench_train(samples: list[int], epochs: int) -> dict[str, Any]:
         m.update({"samples_per_env": n, "wall_per_1k": round(m["wall_s"] / n * 1000, 4),
                   "cpu_per_1k": round(m["cpu_s"] / n * 1000, 4)})
         runs.append(m)
+        save_part("train", {"envs": 2, "method": "proposed", "seeds": 1, "runs": runs,
+                            "epochs_t_and_r": epochs, "partial": True})
         print(f"train {n} samples/env: wall {m['wall_s']} s, cpu {m['cpu_s']} s, peak RSS "
               f"{m['peak_rss_mb']} MB", flush=True)
     return {"envs": 2, "method": "proposed", "seeds": 1, "epochs_t_and_r": epochs,
@@ -255,6 +276,8 @@ def main() -> int:
     ap.add_argument("--camera", default="320x180")
     ap.add_argument("--visual-rate", type=float, default=2.0)
     ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "auto"])
+    ap.add_argument("--kinds", nargs="+", default=["geometry", "visual"],
+                    choices=["geometry", "visual"], help="Extract runs to make.")
     ap.add_argument("--plot", action="store_true", help="Only redraw the plots.")
     args = ap.parse_args()
     cam = tuple(int(v) for v in args.camera.split("x"))
@@ -271,13 +294,19 @@ def main() -> int:
                 sim_bag(30, i, camera)
         if "extract" in todo:
             results["extract"] = bench_extract(args.seconds, camera, args.visual_rate,
-                                               args.precision)
+                                               args.precision, args.kinds)
         if "dataset" in todo:
             results["dataset"] = bench_dataset(args.bags, camera)
         if "train" in todo:
             results["train"] = bench_train(args.samples, args.epochs)
-        results["command"] = "python bench/bench_scaling.py " + " ".join(sys.argv[1:])
+        cmd = "python bench/bench_scaling.py " + " ".join(sys.argv[1:])
+        for part in todo:
+            if isinstance(results.get(part), dict):
+                results[part]["bench_command"] = cmd
         RESULTS.mkdir(parents=True, exist_ok=True)
+        # re-read: another run of this script may have written other parts meanwhile
+        now = json.loads(path.read_text()) if path.exists() else {}
+        results = {**now, **{k: v for k, v in results.items() if k in todo}}
         path.write_text(json.dumps(results, indent=2) + "\n")
     for p in plot(results):
         print(f"wrote {p}")

@@ -21,7 +21,8 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results"
 # Order matters: later benchmarks reuse the bags and datasets the earlier ones leave in
 # bench/_data (see bench/common.py).
-ORDER = ["sim", "traction", "elevation", "visual", "dataset", "train", "outputs"]
+ORDER = ["sim", "traction", "elevation", "visual", "precision", "dataset", "train", "outputs",
+         "scaling"]
 
 
 def _run(name: str) -> dict[str, Any]:
