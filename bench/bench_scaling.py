@@ -32,6 +32,7 @@ Writes ``bench/results/scaling.json`` and ``bench/scaling_{extract,dataset,train
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import shutil
@@ -73,6 +74,14 @@ def save_part(name: str, value: dict[str, Any]) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     now = json.loads(path.read_text()) if path.exists() else {}
     cmd = "python bench/bench_scaling.py " + " ".join(sys.argv[1:])
+    old = now.get(name, {})
+    if isinstance(old.get("runs"), dict) and isinstance(value.get("runs"), dict):
+        # extract: geometry and visual may come from separate runs (own settings each)
+        value = {**value, "runs": {**old["runs"], **value["runs"]},
+                 "settings": {**old.get("settings", {}),
+                              **{k: {kk: value.get(kk) for kk in ("camera", "visual_rate_hz",
+                                                                  "precision")} | {
+                                     "bench_command": cmd} for k in value["runs"]}}}
     now[name] = {**value, "bench_command": cmd}
     path.write_text(json.dumps(now, indent=2) + "\n")
 
@@ -216,6 +225,14 @@ def _checks(runs: list[dict[str, Any]], size_key: str) -> dict[str, Any]:
         if vals and min(vals) > 0:
             out[f"{key}_spread"] = round(max(vals) / min(vals) - 1, 3)
     by = sorted(runs, key=lambda r: r[size_key])
+    # cost = fixed (interpreter, imports, first-use setup) + k x size: the marginal cost k
+    # between consecutive sizes is what must stay constant for linear growth
+    for key in ("cpu_s", "wall_s", "stages_s"):
+        if len(by) > 1 and all(key in r for r in by):
+            k = [(b[key] - a[key]) / (b[size_key] - a[size_key]) for a, b in itertools.pairwise(by)]
+            out[f"marginal_{key}_per_unit"] = [round(v, 5) for v in k]
+            if min(k) > 0:
+                out[f"marginal_{key}_spread"] = round(max(k) / min(k) - 1, 3)
     out["peak_rss_ratio_largest_to_smallest"] = round(by[-1]["peak_rss_mb"] /
                                                       by[0]["peak_rss_mb"], 3)
     return out
@@ -227,19 +244,26 @@ def plot(results: dict[str, Any]) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    for part in ("dataset", "train"):
+        if part in results:
+            key = "bags" if part == "dataset" else "samples_per_env"
+            results[part]["checks"] = _checks(results[part]["runs"], key)
+    if "extract" in results:
+        results["extract"]["checks"] = {k: _checks(v, "bag_s")
+                                        for k, v in results["extract"]["runs"].items() if v}
     made = []
     panels: list[tuple[str, str, list[tuple[str, list[dict[str, Any]]]], str, list[str]]] = []
     if "extract" in results:
         ex = results["extract"]["runs"]
         panels.append(("extract", "bag length (s)", list(ex.items()), "bag_s",
-                       ["stages_per_bag_s", "cpu_per_bag_s", "wall_per_bag_s"]))
+                       ["stages_s", "cpu_s", "wall_s"]))
     if "dataset" in results:
         panels.append(("dataset", "bags (30 s each)", [("build", results["dataset"]["runs"])],
-                       "bags", ["cpu_per_bag", "wall_per_bag"]))
+                       "bags", ["cpu_s", "wall_s"]))
     if "train" in results:
         panels.append(("train", "samples per environment",
                        [("proposed", results["train"]["runs"])], "samples_per_env",
-                       ["cpu_per_1k", "wall_per_1k"]))
+                       ["cpu_s", "wall_s"]))
     for name, xlabel, series, xkey, ykeys in panels:
         fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.4))
         for label, runs in series:
@@ -247,16 +271,15 @@ def plot(results: dict[str, Any]) -> list[Path]:
             for yk in ykeys:
                 a1.plot(xs, [r[yk] for r in runs], "o-", label=f"{label}: {yk}")
             a2.plot(xs, [r["peak_rss_mb"] for r in runs], "o-", label=label)
-        for a in (a1, a2):
-            a.set_xscale("log")
-            a.set_xticks(xs)
-            a.set_xticklabels([f"{x:g}" for x in xs])
+        for a in (a1, a2):  # linear axes: linear cost is a straight line (its intercept the
+            a.set_xticks(xs, [f"{x:g}" for x in xs])  # fixed start-up cost)
+            a.set_xlim(left=0)
             a.set_xlabel(xlabel)
             a.legend(fontsize=7)
             a.set_ylim(bottom=0)
-        a1.set_ylabel("seconds per unit")
+        a1.set_ylabel("seconds (wall under load, CPU)")
         a2.set_ylabel("peak RSS (MB)")
-        fig.suptitle(f"{name}: cost per unit and peak memory against size")
+        fig.suptitle(f"{name}: time and peak memory against size")
         fig.tight_layout()
         path = ROOT / "bench" / f"scaling_{name}.png"
         fig.savefig(path, dpi=80)
@@ -299,17 +322,18 @@ def main() -> int:
             results["dataset"] = bench_dataset(args.bags, camera)
         if "train" in todo:
             results["train"] = bench_train(args.samples, args.epochs)
-        cmd = "python bench/bench_scaling.py " + " ".join(sys.argv[1:])
         for part in todo:
             if isinstance(results.get(part), dict):
-                results[part]["bench_command"] = cmd
-        RESULTS.mkdir(parents=True, exist_ok=True)
-        # re-read: another run of this script may have written other parts meanwhile
-        now = json.loads(path.read_text()) if path.exists() else {}
-        results = {**now, **{k: v for k, v in results.items() if k in todo}}
-        path.write_text(json.dumps(results, indent=2) + "\n")
+                save_part(part, results[part])
+        results = json.loads(path.read_text()) if path.exists() else {}
     for p in plot(results):
         print(f"wrote {p}")
+    if results:  # the checks recomputed by plot()
+        for part in ("extract", "dataset", "train"):
+            if part in results:
+                cur = json.loads(path.read_text())
+                cur[part]["checks"] = results[part]["checks"]
+                path.write_text(json.dumps(cur, indent=2) + "\n")
     return 0
 
 
