@@ -18,6 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
+import click
 import typer
 
 from ctl_data import __version__, logs
@@ -111,25 +112,47 @@ SetOpt = Annotated[
 ]
 PipelineOpt = Annotated[
     str,
-    typer.Option("--pipeline", "-p", help="Pipeline YAML, or a name in pipelines/ (sim, jackal)."),
+    typer.Option("--pipeline", "-p", help="Pipeline YAML, or a shipped name (sim, jackal)."),
 ]
 
 
 def domain_errors(fn: F) -> F:
-    """Turn a CtlError (and Ctrl-C) into one line on stderr and a non-zero exit."""
+    """Turn a CtlError (and Ctrl-C) into one line on stderr and a non-zero exit.
+
+    The last guard: any other exception (a bug, or an input no check foresaw) is one line too,
+    naming its type, with a hint to rerun with -v, which prints the traceback after it."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
         except CtlError as err:
-            typer.echo(f"error: {err}", err=True)
+            typer.echo(f"error: {_one_line(err)}", err=True)
             raise typer.Exit(1) from None
         except KeyboardInterrupt:
             typer.echo("interrupted: finished outputs are kept; rerun to complete", err=True)
             raise typer.Exit(130) from None
+        except (typer.Exit, typer.Abort, click.exceptions.Exit, click.exceptions.Abort,
+                click.ClickException):
+            raise  # typer's and click's own exits and usage errors
+        except Exception as err:
+            import traceback
+
+            verbose = logs.current().verbose > 0
+            hint = "traceback below" if verbose else "rerun with -v for the traceback"
+            typer.echo(f"error: unexpected {type(err).__name__}: {_one_line(err)} (a bug in "
+                       f"ctl, please report it; {hint})", err=True)
+            if verbose:
+                typer.echo("".join(traceback.format_exception(err)).rstrip(), err=True)
+            raise typer.Exit(1) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def _one_line(err: BaseException) -> str:
+    """An exception's message on one line (an error line never spans several)."""
+    text = " ".join(line.strip() for line in str(err).splitlines() if line.strip())
+    return text or type(err).__name__
 
 
 def _fmt_stamp(ns: int) -> str:
@@ -214,6 +237,31 @@ def simulate(
             record_all(folder, secs, seed, overwrite, opts, topics, done=done)
 
 
+@data_app.command("init-pipeline")
+@domain_errors
+def init_pipeline_cmd(
+    bag: Annotated[Path, typer.Argument(help="A bag of the robot (.mcap, rosbag2 folder, .bag).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Pipeline YAML to write (never "
+                                      "overwritten), e.g. pipelines/myrobot.yaml.")],
+    name: Annotated[str | None, typer.Option(help="Pipeline name (default: --out's stem).")]
+    = None,
+) -> None:
+    """Write a first pipeline for BAG's robot: topics, frames and limits read off the bag."""
+    from ctl_data.init_pipeline import init_pipeline
+
+    d = init_pipeline(bag, out, name)
+    typer.echo(f"{out}: pipeline {d.name!r} for {bag}")
+    for key in ("odom", "cmd", "cloud", "image", "camera_info"):
+        off = " (commented out: geometry only)" if key in ("image", "camera_info") and \
+            d.topic(key) else ""
+        typer.echo(f"  {key + ':':<13}{d.topic(key) or '(none)'}{off}")
+    typer.echo(f"  {'frames:':<13}{d.odom_frame} -> {d.base_frame}")
+    if d.notes:
+        typer.echo(f"  not decided: {', '.join(n.key for n in d.notes)} (see the file's "
+                   "comments)")
+    typer.echo(f"next: ctl-data extract {bag} --pipeline {out}")
+
+
 @data_app.command()
 @domain_errors
 def extract(
@@ -260,6 +308,8 @@ def extract(
         typer.echo(line)
         for stage, why in r.skipped.items():
             typer.echo(f"  skipped {stage}: {why}")
+        for key, adj in r.manifest.get("adjusted", {}).items():
+            typer.echo(f"  {key} = {adj['value']}: {adj['why']}")
 
 
 @data_app.command("build-dataset")
@@ -388,6 +438,11 @@ def continual(
                      "stage-I-NAME on new data."),
     ] = None,
     workers: Annotated[int, typer.Option("--workers", min=1, help="Parallel processes.")] = 1,
+    seed_mode: Annotated[
+        str,
+        typer.Option("--seed-mode", help="vectorised: a method's seeds train together in one "
+                     "batched model (default); per-seed: one job per seed. Same numbers."),
+    ] = "vectorised",
     set_: TrainSetOpt = None,
 ) -> None:
     """Train T (and R) stage by stage over --seq for each method and seed; write checkpoints,
@@ -400,7 +455,7 @@ def continual(
     req = RunRequest(data_dir=data, seq=parse_seq(seq),
                      methods=parse_methods(method) if method else None,
                      seeds=list(range(seeds)), cfg=cfg, out=out, run_id=run_id, resume=resume,
-                     from_ckpt=from_, workers=workers)
+                     from_ckpt=from_, workers=workers, seed_mode=seed_mode)
     run_continual(req)
 
 

@@ -6,23 +6,15 @@ no temporary file and no file its manifest does not vouch for. The mutations are
 :data:`SEED` (a failure names its case, rerun it alone with ``-k``), and bounded (a few dozen
 cases, a few seconds each at most) so the module stays well under a minute.
 
-Left out for now, because they still traceback on this branch and are fixed by the input half
-of issue 16 (branch ``h-hin``; the lead enables them after merging it):
-
-- bytes that are not UTF-8 in a pipeline YAML (``load_pipeline`` reads it with ``read_text``
-  outside its ``try``), and YAML tags that build non-JSON values (dates, ``!!binary``,
-  ``!!set``): ``_text_mutations`` keeps to printable ASCII and drops cases whose YAML holds a
-  date, a set or bytes;
-- mutated point clouds and camera messages (PointCloud2 / CameraInfo layout checks): the bag
-  cases extract the ``traction`` stage only, from a bag without camera and cloud;
-- one line for a YAML syntax error (:data:`MULTILINE_YAML_ERRORS`);
-- ``--set`` values of inf / nan for numeric settings that are used before being checked
-  (``traction.max_gap=.inf``): ``SET_VALUES`` has no inf or nan.
+The input half of issue 16 added: pipeline texts with bytes that are not UTF-8 and YAML that
+builds non-JSON values (dates, ``!!binary``, ``!!set``, aliases, deep nesting); ``--set``
+values of inf, nan, dates and recursive aliases; one line for a YAML syntax error; and mutated
+PointCloud2 and CameraInfo messages (their layout fields against their data), decoded directly
+and through ``extract``.
 """
 
 from __future__ import annotations
 
-import datetime as dt
 import json
 import random
 import shutil
@@ -53,12 +45,15 @@ VALUES: list[Any] = [None, "", "abc", "d1", -1, 0, 1, 2.5, -1e-9, 1e12, 10**30, 
                      [1, "a"], [[]], {}, {"x": 1}, "1.0", [0.0] * 3]
 #: ``--set`` right-hand sides (parsed as YAML by the CLI).
 SET_VALUES = ["abc", "-1", "0", "1e12", "[1, 2]", "{a: 1}", "null", "''", "true", "[]",
-              "-0.0", "1e-300", "[[1]]", "'1.0'"]
+              "-0.0", "1e-300", "[[1]]", "'1.0'", ".inf", "-.inf", ".nan", "[1, .nan]",
+              "2024-01-01", "!!binary aGk=", "!!set {a}", "&a [*a]", "[" * 80 + "]" * 80]
+#: Pieces spliced into a pipeline text: non-JSON YAML, aliases, nesting, non-UTF-8 bytes.
+YAML_PIECES = ["2024-01-01", "!!binary aGk=", "!!set {a, b}", "&a [1, *a]", "*nope",
+               "[" * 100 + "]" * 100, ".nan", ".inf", "!!python/name:os.system", "\xe9",
+               "\xff\xfe", "&x {a: 1}", "<<: *x"]
 
-
-#: YAML parse errors (PyYAML's message spans lines) print as several lines until the input
-#: half's one-line guard (h-hin) lands; the lead sets this to False after merging it.
-MULTILINE_YAML_ERRORS = True
+#: Every error, a YAML syntax error included, is one line.
+MULTILINE_YAML_ERRORS = False
 
 
 def _ok_or_one_error(res: Result, case: str, multiline_ok: bool = False) -> str | None:
@@ -185,51 +180,188 @@ def test_mutated_bags(odom_bag: Path, tmp_path: Path) -> None:
     assert failed >= 1  # the campaign did reach the error paths
 
 
+# ---------------------------------------------------------------- clouds and cameras
+
+def _mutate_cloud(msg: Any, rng: random.Random) -> tuple[Any, str]:
+    """One PointCloud2 with one or two layout fields changed (the data kept, or cut)."""
+    import dataclasses
+
+    changes = []
+    for _ in range(rng.choice([1, 1, 2])):
+        what = rng.choice(["point_step", "row_step", "width", "height", "is_bigendian",
+                           "offset", "datatype", "data"])
+        if what == "offset":
+            f = rng.randrange(len(msg.fields))
+            fields = list(msg.fields)
+            fields[f] = dataclasses.replace(fields[f], offset=rng.choice(
+                [0, 1, 3, 13, msg.point_step - 1, msg.point_step, 2**31]))
+            msg = dataclasses.replace(msg, fields=fields)
+            changes.append(f"{fields[f].name}.offset={fields[f].offset}")
+        elif what == "datatype":
+            f = rng.randrange(len(msg.fields))
+            fields = list(msg.fields)
+            fields[f] = dataclasses.replace(fields[f], datatype=rng.choice([0, 1, 2, 5, 8, 9]))
+            msg = dataclasses.replace(msg, fields=fields)
+            changes.append(f"{fields[f].name}.datatype={fields[f].datatype}")
+        elif what == "data":
+            cut = rng.randrange(len(msg.data))
+            msg = dataclasses.replace(msg, data=msg.data[:cut])
+            changes.append(f"data cut to {cut}")
+        elif what == "is_bigendian":
+            msg = dataclasses.replace(msg, is_bigendian=not msg.is_bigendian)
+            changes.append(f"is_bigendian={msg.is_bigendian}")
+        else:
+            old = getattr(msg, what)
+            value = rng.choice([0, 1, old - 1, old + 3, old * 2, old // 2, 2**31])
+            msg = dataclasses.replace(msg, **{what: value})
+            changes.append(f"{what}={value}")
+    return msg, ", ".join(changes)
+
+
+def _mutate_camera(msg: Any, rng: random.Random) -> tuple[Any, str]:
+    import dataclasses
+
+    import numpy as np
+
+    what = rng.choice(["width", "height", "k"])
+    if what == "k":
+        k = np.array(msg.k, dtype=np.float64)
+        k[rng.choice([0, 2, 4, 5])] = rng.choice([0.0, -1.0, float("nan"), float("inf"), 1e300])
+        return dataclasses.replace(msg, k=k), f"k={k.tolist()}"
+    value = rng.choice([0, 1, 2**31 - 1])
+    return dataclasses.replace(msg, **{what: value}), f"{what}={value}"
+
+
+@pytest.fixture(scope="module")
+def camera_bag(sim_bags: SimBags) -> Path:
+    return sim_bags.get("park", 4, seed=3)
+
+
+def _first(bag: Path, topic: str, n: int) -> list[tuple[int, Any, str]]:
+    from ctl_data.bags import open_bag
+
+    out = []
+    with open_bag(bag) as b:
+        for _, msgtype, log_ns, msg in b.messages([topic]):
+            out.append((log_ns, msg, msgtype))
+            if len(out) == n:
+                break
+    return out
+
+
+def _decoded(fn: Any, *args: Any) -> tuple[Any, str | None]:
+    """``fn(*args)`` and None, or None and the MessageError's text (any other exception
+    propagates: the fuzz case fails)."""
+    from ctl_data.errors import MessageError
+
+    try:
+        return fn(*args), None
+    except MessageError as err:
+        return None, str(err)
+
+
+def test_mutated_cloud_and_camera_messages(camera_bag: Path) -> None:
+    """Layout fields of real messages changed: a decoded cloud or a MessageError naming the
+    stamp, never another exception; same for CameraInfo."""
+    from ctl_data.bags import decode as dec
+
+    rng = random.Random(SEED + 5)
+    clouds = _first(camera_bag, CAMERA[2], 3)
+    refused = 0
+    for i in range(60):
+        log_ns, msg, _ = clouds[i % len(clouds)]
+        bad, case = _mutate_cloud(msg, rng)
+        cloud, err = _decoded(dec.pointcloud2, bad, log_ns)
+        if err is not None:
+            assert "point cloud at stamp" in err, f"{case}: {err}"
+            assert "\n" not in err
+            refused += 1
+            continue
+        assert cloud.xyz.ndim == 2, case
+        assert cloud.xyz.shape[1] == 3, case
+    assert refused >= 30
+    (_, info, _), = _first(camera_bag, CAMERA[1], 1)
+    for _ in range(12):
+        bad, case = _mutate_camera(info, rng)
+        model, err = _decoded(dec.camera_info, bad)
+        if err is not None:
+            assert "camera_info of frame" in err, f"{case}: {err}"
+            continue
+        assert model.width > 0, case
+        assert model.height > 0, case
+
+
+def test_mutated_clouds_through_extract(camera_bag: Path, tmp_path: Path) -> None:
+    """A bag whose 5th cloud has a broken layout: one error line naming the bag, the topic
+    and the stamp, and nothing written."""
+    from mcap.reader import make_reader
+
+    from ctl_data.bags.writer import McapBagWriter
+
+    rng = random.Random(SEED + 6)
+    refused = 0
+    for i in range(3):
+        bag = tmp_path / f"c{i}" / camera_bag.name
+        bag.parent.mkdir()
+        case = ""
+        with open(camera_bag, "rb") as fh, McapBagWriter(bag, compression="none") as w:
+            seen = 0
+            for schema, channel, m in make_reader(fh).iter_messages(log_time_order=True):
+                assert schema is not None
+                w.add_topic(channel.topic, schema.name,
+                            latched="offered_qos_profiles" in channel.metadata)
+                if channel.topic != CAMERA[2] or seen != 4:
+                    seen += channel.topic == CAMERA[2]
+                    w.write_raw(channel.topic, m.log_time, m.data)
+                    continue
+                seen += 1
+                msg, case = _mutate_cloud(w.typestore.deserialize_cdr(m.data, schema.name), rng)
+                w.write(channel.topic, m.log_time, msg)
+        out = tmp_path / f"out{i}"
+        res = runner.invoke(data_app, ["extract", str(bag), "--out", str(out), "--stages",
+                                       "traction,elevation,snapshots,contacts", "--set",
+                                       "contacts.layers=[geo_trav]", "-q"])
+        line = _ok_or_one_error(res, f"extract, cloud {case}")
+        if line is not None:
+            refused += 1
+            assert f"{bag}: topic {CAMERA[2]}: point cloud at stamp" in line, line
+            assert not list(out.glob("*.parquet")), case
+        _no_temporaries(out, bag.parent)
+    assert refused >= 1
+
+
 # ---------------------------------------------------------------- configs
 
-def _has_non_json(text: str) -> bool:
-    """YAML that builds a date, a set or bytes: the input half's case (see the module doc)."""
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError:
-        return False
-    seen = [data]
-    while seen:
-        v = seen.pop()
-        if isinstance(v, dt.date | bytes | set):
-            return True
-        if isinstance(v, dict):
-            seen += [*v.keys(), *v.values()]
-        elif isinstance(v, list):
-            seen += v
-    return False
-
-
-def _text_mutations(text: str, rng: random.Random, n: int) -> Iterator[tuple[str, str]]:
+def _text_mutations(text: str, rng: random.Random, n: int) -> Iterator[tuple[str, bytes]]:
+    """Printable characters replaced, and (every other case) a YAML piece of
+    :data:`YAML_PIECES` spliced in; bytes, so that some are not UTF-8."""
     printable = [chr(c) for c in range(32, 127)] + ["\n", "\t"]
-    made = 0
-    while made < n:
+    for made in range(1, n + 1):
         chars = list(text)
         for _ in range(rng.choice([1, 3, 10])):
             chars[rng.randrange(len(chars))] = rng.choice(printable)
-        out = "".join(chars)
-        if not _has_non_json(out):
-            made += 1
-            yield f"text mutation #{made}", out
+        out = "".join(chars).encode()
+        case = f"text mutation #{made}"
+        if made % 2:
+            piece = rng.choice(YAML_PIECES).encode().decode("unicode_escape").encode("latin-1")
+            i = rng.randrange(len(out))
+            out = out[:i] + piece + out[i:]
+            case += f" with {piece!r}"
+        yield case, out
 
 
 def test_mutated_pipelines(tmp_path: Path) -> None:
     rng = random.Random(SEED + 1)
     text = (PIPELINES_DIR / "sim.yaml").read_text()
     base = yaml.safe_load(text)
-    cases: list[tuple[str, str]] = list(_text_mutations(text, rng, 12))
+    cases: list[tuple[str, bytes]] = list(_text_mutations(text, rng, 16))
     for _ in range(24):
         tree, case = _mutate_tree(base, rng)
-        cases.append((case, yaml.safe_dump(tree)))
+        cases.append((case, yaml.safe_dump(tree).encode()))
     missing = tmp_path / "no-such-bag.mcap"  # every case stops at the config or at the bag
     for i, (case, yml) in enumerate(cases):
         p = tmp_path / f"p{i}.yaml"
-        p.write_text(yml)
+        p.write_bytes(yml)
         res = runner.invoke(data_app, ["extract", str(missing), "-p", str(p), "--out",
                                        str(tmp_path / "out")])
         multiline = MULTILINE_YAML_ERRORS and case.startswith("text")
