@@ -26,6 +26,8 @@ from ctl_data.errors import CtlError
 
 log = logging.getLogger(__name__)
 
+WORKERS_HELP = ("Jobs at once: local, the processes (default 1); ray, at most this many tasks "
+                "in flight (default: as many as the cluster's CPUs take).")
 VERBOSE_HELP = "More log detail: -v the DEBUG records, -vv other libraries' too."
 QUIET_HELP = "Warnings and errors only, no progress bars."
 VerboseOpt = Annotated[int, typer.Option("--verbose", "-v", count=True, help=VERBOSE_HELP)]
@@ -114,6 +116,22 @@ PipelineOpt = Annotated[
     str,
     typer.Option("--pipeline", "-p", help="Pipeline YAML, or a shipped name (sim, jackal)."),
 ]
+ExecutorOpt = Annotated[
+    str,
+    typer.Option("--executor", help="Where jobs run: local (processes on this machine) or ray "
+                 "(one task per job on a Ray cluster; pip install 'ctl[ray]')."),
+]
+RayAddressOpt = Annotated[
+    str | None,
+    typer.Option("--ray-address", help="Ray cluster to join, HOST:PORT (default: RAY_ADDRESS, "
+                 "else a Ray started on 127.0.0.1 for this run)."),
+]
+
+
+def _executor(kind: str, workers: int | None, address: str | None) -> Any:
+    from ctl_data.executor import ExecutorSpec
+
+    return ExecutorSpec(kind, workers, address)
 
 
 def domain_errors(fn: F) -> F:
@@ -127,6 +145,8 @@ def domain_errors(fn: F) -> F:
         try:
             return fn(*args, **kwargs)
         except CtlError as err:
+            for line in getattr(err, "table", []):  # JobsFailed: the per-job table first
+                typer.echo(line)
             typer.echo(f"error: {_one_line(err)}", err=True)
             raise typer.Exit(1) from None
         except KeyboardInterrupt:
@@ -196,7 +216,12 @@ def simulate(
         Path | None, typer.Option("--all", help="Write all six environments to DIR/<env>.mcap.")
     ] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace existing outputs.")] = False,
-    workers: Annotated[int, typer.Option(min=0, help="Render processes (0: up to 2).")] = 0,
+    workers: Annotated[int, typer.Option(min=0, help="Render processes (0: up to 2; on Ray, "
+                                         "per task, 0: 1).")] = 0,
+    executor: Annotated[str, typer.Option(
+        "--executor", help="With --all: local (one environment after the other) or ray (one "
+        "task per environment; pip install 'ctl[ray]').")] = "local",
+    ray_address: RayAddressOpt = None,
     pipeline: PipelineOpt = "sim",
     set_: SetOpt = None,
 ) -> None:
@@ -213,6 +238,10 @@ def simulate(
     )
 
     secs = parse_duration(duration)
+    spec = _executor(executor, None, ray_address)
+    if all_dir is None and spec.kind != "local":
+        raise ConfigError(f"simulate: --executor {executor} runs --all (one task per "
+                          "environment); one bag is simulated here")
     if all_dir is None:
         check_env(env)
     if all_dir is None and out is None:
@@ -234,7 +263,7 @@ def simulate(
 
         folder = all_dir or Path("bags")
         with output_lock(folder, "simulate --all"):  # one writer of the folder at a time
-            record_all(folder, secs, seed, overwrite, opts, topics, done=done)
+            record_all(folder, secs, seed, overwrite, opts, topics, done=done, executor=spec)
 
 
 @data_app.command("init-pipeline")
@@ -277,7 +306,9 @@ def extract(
         typer.Option(help="Comma-separated: traction, elevation, visual, snapshots, contacts "
                      "(default: every stage the bag has inputs for)."),
     ] = None,
-    workers: Annotated[int, typer.Option(min=1, help="Bags processed in parallel.")] = 1,
+    workers: Annotated[int | None, typer.Option(min=1, help=WORKERS_HELP)] = None,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
     set_: SetOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
     debug_mcap: Annotated[
@@ -291,21 +322,17 @@ def extract(
     """Extract traction labels (states), gridmaps and wheel-contact samples from bags."""
     from ctl_data.config import load_pipeline
     from ctl_data.extract import bag_id, extract_many, parse_stages
+    from ctl_data.extract.run import result_line
 
     quiet = quiet or logs.current().quiet
+    spec = _executor(executor, workers, ray_address)
     cfg = load_pipeline(pipeline, set_ or [])
     chosen = parse_stages(stages)
     dest = out or (Path("extracted") / bag_id(bags[0]) if len(bags) == 1 else Path("extracted"))
-    results = extract_many(bags, cfg, dest, chosen, workers=workers, progress=not quiet,
-                           debug_mcap=debug_mcap, overwrite=overwrite)
+    results = extract_many(bags, cfg, dest, chosen, progress=not quiet, debug_mcap=debug_mcap,
+                           overwrite=overwrite, executor=spec)
     for r in results:
-        what = ", ".join(r.ran) or "nothing"
-        line = f"{r.out_dir}: ran {what}"
-        if r.cached:
-            line += f"; up to date: {', '.join(r.cached)}"
-        if not r.ran:
-            line += " (same inputs and config: nothing to do)"
-        typer.echo(line)
+        typer.echo(f"{r.out_dir}: {result_line(r)}")
         for stage, why in r.skipped.items():
             typer.echo(f"  skipped {stage}: {why}")
         for key, adj in r.manifest.get("adjusted", {}).items():
@@ -330,7 +357,9 @@ def build_dataset_cmd(
         Path | None,
         typer.Option(help="Folder for extracted bags (default: <out parent>/_extracted/<NAME>)."),
     ] = None,
-    workers: Annotated[int, typer.Option(min=1, help="Bags extracted in parallel.")] = 1,
+    workers: Annotated[int | None, typer.Option(min=1, help=WORKERS_HELP)] = None,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing dataset.")] = False,
     set_: SetOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
@@ -340,12 +369,13 @@ def build_dataset_cmd(
     from ctl_data.datasets import build_dataset, load_envs_yaml, merge_envs, parse_env_args
 
     quiet = quiet or logs.current().quiet
+    spec = _executor(executor, workers, ray_address)
     cfg = load_pipeline(pipeline, set_ or [])
     groups = [parse_env_args(envs or [])]
     if envs_file is not None:
         groups.append(load_envs_yaml(envs_file))
-    card = build_dataset(out, merge_envs(*groups), cfg, work=work, workers=workers,
-                         overwrite=overwrite, progress=not quiet)
+    card = build_dataset(out, merge_envs(*groups), cfg, work=work, overwrite=overwrite,
+                         progress=not quiet, executor=spec)
     total = sum(e["samples_total"] for e in card["envs"].values())
     typer.echo(f"{out}: {len(card['envs'])} environment(s), {total} samples "
                f"(split {card['split']['split']}); card: {out / '_card.json'}")
@@ -437,7 +467,9 @@ def continual(
         typer.Option("--from", help="Continue from a stage checkpoint runs/ID/METHOD/seed-S/"
                      "stage-I-NAME on new data."),
     ] = None,
-    workers: Annotated[int, typer.Option("--workers", min=1, help="Parallel processes.")] = 1,
+    workers: Annotated[int | None, typer.Option("--workers", min=1, help=WORKERS_HELP)] = None,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
     seed_mode: Annotated[
         str,
         typer.Option("--seed-mode", help="vectorised: a method's seeds train together in one "
@@ -455,7 +487,8 @@ def continual(
     req = RunRequest(data_dir=data, seq=parse_seq(seq),
                      methods=parse_methods(method) if method else None,
                      seeds=list(range(seeds)), cfg=cfg, out=out, run_id=run_id, resume=resume,
-                     from_ckpt=from_, workers=workers, seed_mode=seed_mode)
+                     from_ckpt=from_, workers=workers or 1, seed_mode=seed_mode,
+                     executor=_executor(executor, workers, ray_address))
     run_continual(req)
 
 
@@ -513,6 +546,45 @@ def compare(
 
     for line in compare_runs(run_a, run_b):
         typer.echo(line)
+
+
+@train_app.command()
+@domain_errors
+def navigate(
+    checkpoints: Annotated[
+        list[Path] | None,
+        typer.Argument(help="Stage checkpoints to drive (runs/ID/METHOD/seed-S/stage-I-NAME).")
+    ] = None,
+    out: Annotated[Path, typer.Option("--out", help="Output folder (nav.json, nav.md, "
+                                      "figures).")] = Path("nav"),
+    env: Annotated[str, typer.Option("--env", help="Simulated environment with a trail.")] = "park",
+    trials: Annotated[int, typer.Option("--trials", min=1, help="Start/goal pairs (the same "
+                                        "for every method).")] = 3,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the pairs and the noise.")] = 0,
+    world_seed: Annotated[int, typer.Option("--world-seed", help="`simulate --seed` of the "
+                                            "training bags: the same world.")] = 0,
+    pipeline: Annotated[str, typer.Option("--pipeline", help="Pipeline of the simulated robot "
+                                          "(file or name).")] = "sim",
+    references: Annotated[bool, typer.Option("--references/--no-references",
+                                             help="Also drive the oracle and constant-traction "
+                                             "references.")] = True,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an earlier nav.json "
+                                            "in --out.")] = False,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Override a navigation key: nav.dotted.key=value "
+                     "(repeatable), e.g. nav.cost.w_slip=5."),
+    ] = None,
+) -> None:
+    """Drive each checkpoint in the simulator (MPPI over its online map, paper IV.F) and the
+    references through the same start/goal pairs; write nav.json, nav.md and the paths."""
+    from ctl_data.nav import NavRequest, build_nav_config
+    from ctl_data.nav import navigate as run_navigation
+
+    cfg = build_nav_config(set_ or [])
+    path = run_navigation(NavRequest(list(checkpoints or []), out, env, trials, seed, world_seed,
+                                     pipeline, references, overwrite, cfg))
+    typer.echo(str(path))
 
 
 def main() -> None:  # pragma: no cover - convenience for `python cli.py`

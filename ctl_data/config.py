@@ -336,6 +336,9 @@ class VisualConfig(_Section):
     batch_size: int = Field(4, ge=1, le=256, description="Images per backbone batch.")
     num_threads: int = Field(2, ge=1, le=1024,
                              description="torch.set_num_threads for the backbone.")
+    device: Literal["cpu", "cuda"] = Field(
+        "cpu", description="Where the backbone runs: cuda on a GPU where the process has one "
+        "(an --executor ray task asks the cluster for one when it has GPUs), else the CPU.")
     precision: Literal["fp32", "bf16", "auto"] = Field(
         "fp32", description="Backbone arithmetic: fp32, bf16 (autocast: matrix products in "
         "bfloat16, norms and softmax in fp32), or auto = bf16 where the CPU has native bfloat16 "

@@ -41,10 +41,19 @@ FORMATS: dict[str, Format] = {
     # encoder.json "format_version"; 1: first version
     "encoder": Format("encoder format", 1, CheckpointError,
                       "retrain the encoder with this version (ctl-train encoder ...)"),
+    # a run's metrics.json "format_version"; 1.0: n and f per seed (written without a version);
+    # 2.0: the version, calibration and R's numbers per stage, statistics over seeds, paired
+    # differences (ctl_data.train.metrics)
+    "metrics": Format("run metrics format", "2.0", DatasetError,
+                      "rewrite it with this version: ctl-train continual with the run's --run-id, "
+                      "--resume and its other options (finished stages are kept)"),
     # stage meta.json "meta_version"; 1: first version; 2: "files" (sha256 of each tensor
     # file, checked on load) and a validated schema. Version 1 is still read, unverified.
     "checkpoint": Format("checkpoint format", 2, CheckpointError,
                          "retrain with this version of ctl (ctl-train continual ...)", reads=(1,)),
+    # nav.json "format_version" (ctl-train navigate); 1.0: first version
+    "nav": Format("navigation results format", "1.0", SchemaError,
+                  "rerun ctl-train navigate with this version"),
 }
 
 #: Fix for a Parquet file of an unknown schema version.

@@ -17,13 +17,16 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError, DatasetError
 from ctl_data.yamlio import JsonLoader, load_yaml, read_text
+
+if TYPE_CHECKING:
+    from ctl_data.executor import ExecutorSpec
 
 ENV_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]*")
 BAG_SUFFIXES = {".mcap", ".bag", ".db3"}
@@ -148,8 +151,10 @@ def extracted_folders(
     work: Path,
     workers: int = 1,
     progress: bool = False,
+    executor: ExecutorSpec | None = None,
 ) -> dict[str, list[Path]]:
-    """One extracted folder per input; bags are extracted (cached) into ``work/<bag id>/``."""
+    """One extracted folder per input; bags are extracted (cached) into ``work/<bag id>/``
+    (one job per bag on ``executor``, default the local pool of ``workers``)."""
     from ctl_data.extract import extract_many
     from ctl_data.extract.run import check_bag_id
 
@@ -166,7 +171,7 @@ def extracted_folders(
         target = work / ids[0] if len(bags) == 1 else work
         # the work folder is build-dataset's cache: another bag's extraction there is replaced
         results = extract_many(bags, cfg, target, stages=None, workers=workers,
-                               progress=progress, overwrite=True)
+                               progress=progress, overwrite=True, executor=executor)
         for b, r in zip(bags, results, strict=True):
             dest[b] = Path(r.out_dir)
     out: dict[str, list[Path]] = {}

@@ -85,7 +85,8 @@ class GridmapsView:
     elevation: ElevationConfig
     snapshots: SnapshotConfig
     visual: VisualConfig | None = field(default=None, metadata={
-        ONLY_WITH: "visual", HASH_EXCLUDE: ("num_threads", "encoder_training")})
+        ONLY_WITH: "visual",
+        HASH_EXCLUDE: ("num_threads", "device", "encoder_training")})
 
     def input_files(self) -> dict[str, str | None]:
         """What the stage reads besides the config, by content hash (for the cache), and the
@@ -96,7 +97,8 @@ class GridmapsView:
         from ctl_data.visual.backbone import resolve_precision
 
         return {"encoder": encoder_hash(self.visual),
-                "precision": resolve_precision(self.visual.precision)[0]}
+                "precision": resolve_precision(self.visual.precision,
+                                               device=self.visual.device)[0]}
 
 
 @dataclass(frozen=True)

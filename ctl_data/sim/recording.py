@@ -26,7 +26,7 @@ import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -39,6 +39,9 @@ from ctl_data.sim.messages import MessageFactory
 from ctl_data.sim.robot import RobotModel, Trajectory, simulate_motion
 from ctl_data.sim.terrain import CLASS_NAMES
 from ctl_data.sim.world import World
+
+if TYPE_CHECKING:
+    from ctl_data.executor import ExecutorSpec
 
 EPOCH_NS = 1_700_000_000_000_000_000
 CAMERA_FRAME = "camera_color_optical_frame"
@@ -195,6 +198,20 @@ def _truth_trajectory(traj: Trajectory) -> dict[str, np.ndarray]:
     return {f"traj_{k}": v for k, v in traj.__dict__.items()}
 
 
+def odometry_reading(pose: tuple[float, float, float, float, float, float], vx: float,
+                     wz: float, opts: SimOptions, e: np.ndarray
+                     ) -> tuple[np.ndarray, tuple[float, ...]]:
+    """What /odom reports of a true pose (x, y, z, roll, pitch, yaw) and body rates: the 4x4
+    pose and the twist with the odometry noise of ``opts``, ``e`` 10 standard normal draws."""
+    x, y, z, roll, pitch, yaw = pose
+    noisy = pose_matrix(x + opts.odom_pos_std * e[0], y + opts.odom_pos_std * e[1],
+                        z + opts.odom_pos_std * e[2], roll + opts.odom_yaw_std * e[3],
+                        pitch + opts.odom_yaw_std * e[4], yaw + opts.odom_yaw_std * e[5])
+    twist = (vx + opts.odom_vel_std * e[6], opts.odom_vel_std * e[7], 0.0, 0.0, 0.0,
+             wz + opts.odom_rate_std * e[8])
+    return noisy, twist
+
+
 def _write_messages(bag: McapBagWriter, world: World, traj: Trajectory, opts: SimOptions,
                     tp: Topics, seed: int, env_id: int) -> None:
     mf = MessageFactory(bag.types)
@@ -218,13 +235,9 @@ def _write_messages(bag: McapBagWriter, world: World, traj: Trajectory, opts: Si
         ns = EPOCH_NS + int(round(traj.t[k] * 1e9))
         true_m = pose_matrix(traj.x[k], traj.y[k], traj.z[k], traj.roll[k], traj.pitch[k],
                              traj.yaw[k])
-        e = rng.standard_normal(10)
-        noisy = pose_matrix(
-            traj.x[k] + opts.odom_pos_std * e[0], traj.y[k] + opts.odom_pos_std * e[1],
-            traj.z[k] + opts.odom_pos_std * e[2], traj.roll[k] + opts.odom_yaw_std * e[3],
-            traj.pitch[k] + opts.odom_yaw_std * e[4], traj.yaw[k] + opts.odom_yaw_std * e[5])
-        twist = (traj.vx[k] + opts.odom_vel_std * e[6], opts.odom_vel_std * e[7], 0.0, 0.0, 0.0,
-                 traj.wz[k] + opts.odom_rate_std * e[8])
+        noisy, twist = odometry_reading(
+            (traj.x[k], traj.y[k], traj.z[k], traj.roll[k], traj.pitch[k], traj.yaw[k]),
+            traj.vx[k], traj.wz[k], opts, rng.standard_normal(10))
         bag.write(tp.odom, ns, mf.odometry(ns, tp.odom_frame, tp.base_frame, noisy, twist, pv, tv))
         if k % opts.cmd_every == 0:
             j = k // opts.cmd_every
@@ -241,12 +254,36 @@ def _write_messages(bag: McapBagWriter, world: World, traj: Trajectory, opts: Si
         bag.write(tp.pose, ns, mf.pose_stamped(ns, tp.odom_frame, true_m))
 
 
+@dataclass(frozen=True)
+class SimJob:
+    """One environment's recording for a worker (picklable; the world is built there)."""
+
+    env: str
+    out: str
+    duration: float
+    seed: int
+    overwrite: bool
+    options: SimOptions | None
+    topics: Topics | None
+
+
+def _record_job(job: SimJob) -> Path:
+    return record(job.env, job.out, job.duration, job.seed, job.overwrite, job.options,
+                  job.topics)
+
+
 def record_all(out_dir: str | Path, duration: float, seed: int = 0, overwrite: bool = False,
                options: SimOptions | None = None, topics: Topics | None = None,
-               done: Callable[[Path], None] | None = None) -> list[Path]:
+               done: Callable[[Path], None] | None = None,
+               executor: ExecutorSpec | None = None) -> list[Path]:
     """Write every environment to ``out_dir/<env>.mcap``; checks all outputs before writing.
 
-    ``done(path)`` is called as each bag is finished (the CLI prints progress with it)."""
+    One job per environment on ``executor`` (default: one after the other in this process;
+    on Ray, one task each with its render processes as its CPUs). ``done(path)`` is called as
+    each bag is finished (the CLI prints progress with it). An environment that fails fails
+    alone: :class:`~ctl_data.executor.JobsFailed` names it once the others are written."""
+    from ctl_data.executor import ExecutorSpec, Resources, iter_jobs, raise_failures
+
     duration = parse_duration(duration)
     d = Path(out_dir)
     outs = [d / f"{e}.mcap" for e in ENVIRONMENTS]
@@ -254,9 +291,20 @@ def record_all(out_dir: str | Path, duration: float, seed: int = 0, overwrite: b
         check_output(p, overwrite)
         if truth_path(p).exists() and not overwrite:
             raise BagError(f"{truth_path(p)}: already exists (use --overwrite to replace it)")
-    paths = []
-    for e, p in zip(ENVIRONMENTS, outs, strict=True):
-        paths.append(record(e, p, duration, seed, overwrite, options, topics))
-        if done is not None:
-            done(paths[-1])
-    return paths
+    spec = executor or ExecutorSpec()
+    opts = options
+    if spec.kind == "ray":  # a task renders with the CPUs it declares (1 unless --workers)
+        opts = SimOptions(**{**(options or SimOptions()).__dict__,
+                             "workers": (options.workers if options else 0) or 1})
+        outs = [p.resolve() for p in outs]  # a worker's folder is not this one
+    cpus = float(opts.workers) if opts is not None and opts.workers else 1.0
+    jobs = [SimJob(e, str(p), duration, seed, overwrite, opts, topics)
+            for e, p in zip(ENVIRONMENTS, outs, strict=True)]
+    outcomes = []
+    for o in iter_jobs(_record_job, jobs, list(ENVIRONMENTS), spec, Resources(cpus=cpus)):
+        outcomes.append(o)
+        if o.ok and done is not None:
+            done(Path(d / f"{o.name}.mcap"))
+    outcomes.sort(key=lambda o: o.index)
+    raise_failures(outcomes, spec, "environments", str, "the others are written")
+    return [d / f"{e}.mcap" for e in ENVIRONMENTS]

@@ -2,29 +2,30 @@
 
 A run is ``runs/ID/``: ``config.json`` (written before any training), one lineage of stage
 checkpoints per (method, seed), then ``metrics.json`` and ``report.md``. Every (method, seed) is
-an independent job; ``workers > 1`` runs jobs in spawned processes (one torch thread each).
+an independent job; ``workers > 1`` runs jobs in spawned processes (one torch thread each), and
+``executor`` Ray (one task per job, :mod:`ctl_data.executor`).
 A stage is finished when its ``meta.json`` exists (written last, atomically), so ``resume`` skips
 finished stages and redoes only the interrupted one.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import re
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, TypedDict
 
 import torch
 
-from ctl_data import __version__, logs
+from ctl_data import __version__
 from ctl_data.datasets import Dataset, open_dataset
 from ctl_data.errors import CheckpointError, ConfigError
+from ctl_data.executor import ExecutorSpec, Resources, raise_failures, run_jobs
 from ctl_data.locks import output_lock
 from ctl_data.train.checkpoints import (
     StageCheckpoint,
@@ -55,9 +56,18 @@ from ctl_data.train.methods import (
     train_traversability,
     update_memory,
 )
-from ctl_data.train.metrics import forgetting, nll_matrix, test_nll
+from ctl_data.train.metrics import (
+    PAIRED_REFERENCE,
+    diagnose_lineage,
+    lineage_folders,
+    paired_comparisons,
+    summarise_method,
+    test_nll,
+)
 from ctl_data.train.recall import RecallCVAE, RecallStack, VelocitySampler, recall_quality
 from ctl_data.train.registry import Method, method_named
+from ctl_data.train.stats import BOOTSTRAP
+from ctl_data.versions import current_version
 
 log = logging.getLogger(__name__)
 
@@ -105,6 +115,8 @@ class RunRequest:
     #: dimension); ``per-seed``: one job per (method, seed). Same numbers either way.
     seed_mode: str = "vectorised"
     extra: dict[str, Any] = field(default_factory=dict)
+    #: where the jobs run; None: the local pool of ``workers`` processes
+    executor: ExecutorSpec | None = None
 
 
 def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
@@ -235,16 +247,16 @@ def _run_locked(req: RunRequest, plan: RunPlan, run_id: str, run_dir: Path) -> P
              f"{req.cfg.budget}")
     log.debug("config: %s", cfg_path)
     t0 = time.perf_counter()
-    if req.workers > 1 and len(jobs) > 1:
-        # spawned workers start with logging unconfigured: hand them this process's levels
-        with ProcessPoolExecutor(max_workers=req.workers, mp_context=get_context("spawn"),
-                                 initializer=logs.init_worker,
-                                 initargs=(logs.worker_verbosity(),)) as ex:
-            for fut in [ex.submit(run_job, j) for j in jobs]:
-                fut.result()
-    else:
-        for j in jobs:
-            run_job(j)
+    spec = req.executor or ExecutorSpec("local", req.workers)
+    if spec.kind == "ray":  # a worker's folder is not this one
+        jobs = [dataclasses.replace(j, run_dir=run_dir.resolve()) for j in jobs]
+    # one job per method (its seeds together) or per (method, seed), its torch threads the
+    # CPUs it declares
+    names = [f"{j.method.name} seed{'s' if len(j.seeds) > 1 else ''} "
+             f"{','.join(map(str, j.seeds))}" for j in jobs]
+    outcomes = run_jobs(run_job, jobs, names, spec, Resources(cpus=float(req.cfg.threads)))
+    raise_failures(outcomes, spec, "jobs", lambda _: "done",
+                   "finished stages are kept, --resume reruns the others")
     write_metrics(run_dir)
     from ctl_data.train.report import write_report
     write_report(run_dir)
@@ -493,17 +505,35 @@ def _last_stages(run_dir: Path, cfg: dict[str, Any]) -> dict[str, dict[str, Path
 
 
 def write_metrics(run_dir: Path) -> dict[str, Any]:
-    """Assemble ``metrics.json`` from the finished stage metas of every lineage."""
+    """Assemble ``metrics.json`` (format :data:`ctl_data.versions.FORMATS` ``metrics``) from the
+    finished stages of every lineage: per seed the n and f matrices, calibration and R's numbers
+    per stage (:func:`ctl_data.train.metrics.diagnose_lineage`, which evaluates every stage's
+    checkpoint on the test splits again), per method their statistics over seeds, and the paired
+    per-seed differences of proposed against every other method."""
     cfg = json.loads((run_dir / "config.json").read_text())
     envs = list(cfg["prior_envs"]) + list(cfg["seq"])
-    out: dict[str, Any] = {"envs": envs, "methods": {}}
+    card = open_dataset(cfg["data"])
+    splits: dict[tuple[str, str, tuple[str, ...], str], tuple[Any, Any]] = {}
+
+    def load(env: str, split: str, v_cols: list[str], timing: str) -> tuple[Any, Any]:
+        key = (env, split, tuple(v_cols), timing)
+        if key not in splits:
+            s = load_split(cfg["data"], env, split, card, v_cols, timing)
+            splits[key] = (s.x, s.y)
+        return splits[key]
+
+    methods: dict[str, Any] = {}
     for m, seeds in _last_stages(run_dir, cfg).items():
-        entry: dict[str, Any] = {"seeds": {}}
-        for s, folder in seeds.items():
-            chain = lineage(folder)[-len(envs):]
-            nll = nll_matrix(envs, chain)
-            entry["seeds"][s] = {"nll": nll, "fm": forgetting(nll)}
-        out["methods"][m] = entry
+        per_seed = {s: diagnose_lineage(envs, lineage_folders(folder)[-len(envs):], load)
+                    for s, folder in seeds.items()}
+        methods[m] = {"seeds": per_seed, "summary": summarise_method(per_seed)}
+    out: dict[str, Any] = {
+        "format_version": current_version("metrics"), "envs": envs,
+        "statistics": {"bootstrap": dict(BOOTSTRAP), "interval": "percentile bootstrap of the "
+                       "mean over seeds", "paired_test": "two-sided Wilcoxon signed-rank on the "
+                       "per-seed differences (zero differences dropped)",
+                       "reference": PAIRED_REFERENCE},
+        "methods": methods, "paired": paired_comparisons(methods),
+    }
     write_run_json(run_dir / "metrics.json", out)
     return out
-

@@ -16,6 +16,7 @@ from ctl_data.train.checkpoints import load_stage, read_run_json
 from ctl_data.train.data import load_samples, load_split
 from ctl_data.train.ensemble import predict
 from ctl_data.train.metrics import mean_std, test_nll
+from ctl_data.versions import check_format
 
 
 def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path, envs: list[str],
@@ -69,10 +70,17 @@ def _load_metrics(run: Path) -> dict:
     path = run / "metrics.json"
     if not path.exists():
         raise DatasetError(f"{run}: no metrics.json (not a finished run)")
+    return read_metrics(path)
+
+
+def read_metrics(path: Path) -> dict:
+    """A run's ``metrics.json``: readable, an object with ``envs`` and ``methods``, and of this
+    ctl's format version (an unversioned file is 1.0)."""
     m = read_run_json(path, "a run's metrics.json", DatasetError)
     if not isinstance(m.get("envs"), list) or not isinstance(m.get("methods"), dict):
         raise DatasetError(f"{path}: not a run's metrics.json (no envs list and methods "
                            "mapping)")
+    check_format("metrics", m.get("format_version", "1.0"), str(path))
     return m
 
 

@@ -367,7 +367,8 @@ def onednn_bf16() -> bool:
     return bool(torch.backends.mkldnn.is_available()) and bool(check is not None and check())
 
 
-def resolve_precision(requested: str, cpuinfo: str | None = None) -> tuple[str, str]:
+def resolve_precision(requested: str, cpuinfo: str | None = None, device: str = "cpu"
+                      ) -> tuple[str, str]:
     """``visual.precision`` -> (``fp32`` | ``bf16``, why). ``auto`` is bf16 only where the CPU
     does bfloat16 natively (oneDNN emulates it elsewhere, slower than fp32) and torch's oneDNN
     build has bf16 kernels; the backbone runs on the CPU, so no GPU is consulted."""
@@ -375,6 +376,10 @@ def resolve_precision(requested: str, cpuinfo: str | None = None) -> tuple[str, 
         return requested, "set in the config"
     if requested != "auto":
         raise ConfigError(f"visual.precision {requested!r}: expected fp32, bf16 or auto")
+    if device == "cuda":
+        ok = torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+        return ("bf16", "auto: the GPU supports bfloat16") if ok else (
+            "fp32", "auto: no GPU with bfloat16")
     flags = cpu_bf16_flags(cpuinfo)
     if flags and onednn_bf16():
         return "bf16", f"auto: CPU has {', '.join(flags)}"
@@ -394,9 +399,11 @@ class Backbone:
         self.image_size = tuple(cfg.image_size)
         self.batch_size = cfg.batch_size
         self.num_threads = cfg.num_threads
-        self.precision, why = resolve_precision(cfg.precision)
+        self.precision, why = resolve_precision(cfg.precision, device=cfg.device)
         self.metadata = {**metadata, "precision": self.precision,
                          "precision_requested": cfg.precision, "precision_why": why}
+        self.device = torch.device(cfg.device)
+        self.model.to(self.device)
         torch.set_num_threads(cfg.num_threads)
 
     @property
@@ -455,9 +462,10 @@ class Backbone:
         if torch.get_num_threads() != self.num_threads:
             torch.set_num_threads(self.num_threads)
         bf16 = self.precision == "bf16"
-        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16,
+                                                    enabled=bf16):
             for s in range(0, len(images), self.batch_size):
                 x = self.preprocess(images[s:s + self.batch_size])
-                seq = self.model(pixel_values=x).last_hidden_state[:, skip:]
-                out[s:s + len(x)] = seq.reshape(len(x), hp, wp, -1).float().numpy()
+                seq = self.model(pixel_values=x.to(self.device)).last_hidden_state[:, skip:]
+                out[s:s + len(x)] = seq.reshape(len(x), hp, wp, -1).float().cpu().numpy()
         return out

@@ -263,10 +263,10 @@ def test_gridmaps_cache_key_follows_the_resolved_precision(monkeypatch: pytest.M
     cfg = PipelineConfig().model_copy(update={"visual": VisualConfig(
         backbone="random-vit", precision="auto", encoder=str(tmp_path / "enc"))})
     view = BY_NAME["gridmaps"].view(cfg, {"elevation", "visual", "snapshots"})
-    monkeypatch.setattr(bb, "resolve_precision", lambda p, c=None: ("bf16", "test"))
+    monkeypatch.setattr(bb, "resolve_precision", lambda p, c=None, device="cpu": ("bf16", "test"))
     with_bf16 = sections_hash(view)
     assert view.input_files()["precision"] == "bf16"
-    monkeypatch.setattr(bb, "resolve_precision", lambda p, c=None: ("fp32", "test"))
+    monkeypatch.setattr(bb, "resolve_precision", lambda p, c=None, device="cpu": ("fp32", "test"))
     assert sections_hash(view) != with_bf16
     geometry = BY_NAME["gridmaps"].view(cfg, {"elevation", "snapshots"})
     assert geometry.input_files() == {}  # geometry only: no backbone, no torch import needed
