@@ -28,6 +28,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.procs import run_two_at_a_time  # noqa: E402
 from ctl_data.datasets import open_dataset  # noqa: E402
 
 BIN = Path(sys.executable).parent
@@ -48,19 +49,9 @@ def _ctl(args: list[str]) -> tuple[float, float]:
 def simulate(duration: float) -> list[Path]:
     bags = [DATA / "bags" / f"{e}_{duration:g}s_seed0.mcap" for e in ENVS]
     todo = [(e, b) for e, b in zip(ENVS, bags, strict=True) if not b.exists()]
-    procs = []
-    for e, b in todo:  # two at a time, one render process each
-        procs.append(subprocess.Popen([str(BIN / "ctl-data"), "simulate", "--env", e,
-                                       "--duration", f"{duration:g}", "--seed", "0",
-                                       "--out", str(b), "--workers", "1"], cwd=ROOT))
-        if len(procs) == 2:
-            for p in procs:
-                if p.wait():
-                    raise SystemExit(f"simulate failed ({p.args})")
-            procs = []
-    for p in procs:
-        if p.wait():
-            raise SystemExit(f"simulate failed ({p.args})")
+    run_two_at_a_time([[str(BIN / "ctl-data"), "simulate", "--env", e, "--duration",
+                        f"{duration:g}", "--seed", "0", "--out", str(b), "--workers", "1"]
+                       for e, b in todo], ROOT)  # one render process per core
     return bags
 
 

@@ -39,6 +39,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.procs import run_two_at_a_time  # noqa: E402
 from ctl_data.datasets import open_dataset  # noqa: E402
 from ctl_data.executor import ExecutorSpec, run_jobs  # noqa: E402
 
@@ -71,20 +72,9 @@ def simulate(n: int, duration: float) -> list[Path]:
     bags = [DATA / "bags" / f"{ENVS[i % len(ENVS)]}_{i:02d}_{duration:g}s.mcap"
             for i in range(n)]
     todo = [(i, b) for i, b in enumerate(bags) if not b.exists()]
-    procs: list[subprocess.Popen[bytes]] = []
-    for i, b in todo:  # two at a time, one render process each
-        procs.append(subprocess.Popen([*CTL, "simulate", "--env",
-                                       ENVS[i % len(ENVS)], "--duration", f"{duration:g}",
-                                       "--seed", str(i), "--out", str(b), "--workers", "1",
-                                       "-q"], cwd=ROOT))
-        if len(procs) == 2:
-            for p in procs:
-                if p.wait():
-                    raise SystemExit(f"simulate failed ({p.args})")
-            procs = []
-    for p in procs:
-        if p.wait():
-            raise SystemExit(f"simulate failed ({p.args})")
+    run_two_at_a_time([[*CTL, "simulate", "--env", ENVS[i % len(ENVS)], "--duration",
+                        f"{duration:g}", "--seed", str(i), "--out", str(b), "--workers", "1",
+                        "-q"] for i, b in todo], ROOT)  # one render process per core
     return bags
 
 
