@@ -19,12 +19,18 @@ from ctl_data.overrides import apply_overrides, validate
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+
+
+#: Bounds of an MLP's hidden layers: far beyond the paper's (<= 48 wide, 4 deep), low enough that
+#: a typo cannot allocate gigabytes of weights per member.
+MAX_WIDTH, MAX_LAYERS = 4096, 16
 
 
 def _positive_widths(v: list[int]) -> list[int]:
-    if not v or min(v) <= 0:
-        raise ValueError(f"hidden widths must be a non-empty list of positive ints, got {v}")
+    if not v or min(v) <= 0 or max(v) > MAX_WIDTH or len(v) > MAX_LAYERS:
+        raise ValueError(f"hidden widths must be a non-empty list of at most {MAX_LAYERS} "
+                         f"positive ints <= {MAX_WIDTH}, got {v}")
     return v
 
 
@@ -45,10 +51,12 @@ VColumns = Annotated[list[Literal["vx", "wz", "v_cmd", "w_cmd"]], AfterValidator
 class EnsembleConfig(_Section):
     """Probabilistic ensemble T (method.md section 4)."""
 
-    members: int = Field(5, ge=1, description="Ensemble size M.")
+    members: int = Field(5, ge=1, le=64, description="Ensemble size M (<= 64: cost grows "
+                         "linearly; the paper uses 5).")
     hidden: HiddenWidths = Field([16, 32, 32, 16], description="Hidden layer widths.")
-    negative_slope: float = Field(0.01, ge=0, description="LeakyReLU slope.")
-    min_variance: float = Field(1e-5, gt=0, description="Added to softplus of the variance head.")
+    negative_slope: float = Field(0.01, ge=0, le=1, description="LeakyReLU slope (<= 1).")
+    min_variance: float = Field(1e-5, gt=0, le=1, description="Added to softplus of the variance "
+                                "head (z-scored units: <= 1).")
 
 
 class RecallConfig(_Section):
@@ -56,8 +64,8 @@ class RecallConfig(_Section):
 
     hidden: HiddenWidths = Field([24, 48, 48, 24],
                                  description="Hidden widths of encoder and decoder.")
-    latent: int = Field(6, ge=1, description="Latent dimension of z.")
-    negative_slope: float = Field(0.01, ge=0, description="LeakyReLU slope.")
+    latent: int = Field(6, ge=1, le=256, description="Latent dimension of z (<= 256).")
+    negative_slope: float = Field(0.01, ge=0, le=1, description="LeakyReLU slope (<= 1).")
     loss: Literal["infovae", "released", "elbo"] = Field(
         "elbo", description="Default elbo: the best held-out reconstruction measured on the "
         "demo's d1 (docs/train.md, Budgets). infovae = squared error summed over phi + KL + MMD "
@@ -67,9 +75,11 @@ class RecallConfig(_Section):
         "kernel means, kernel exp(-mean((a-b)^2) / (2 latent))); elbo = squared error summed "
         "over phi + kl_weight x KL.",
     )
-    kl_weight: float = Field(1.0, ge=0, description="Weight of KL(q(z|phi,v) || N(0, I)).")
+    kl_weight: float = Field(1.0, ge=0, le=1e6, description="Weight of KL(q(z|phi,v) || N(0, I)) "
+                             "(finite, <= 1e6).")
     mmd_weight: float = Field(
-        100.0, ge=0, description="MMD numerator: the MMD sum is weighted mmd_weight / (B (B-1))."
+        100.0, ge=0, le=1e9, description="MMD numerator: the MMD sum is weighted mmd_weight / "
+        "(B (B-1)) (finite, <= 1e9).",
     )
     velocity_sampling: Literal["limits", "batch"] = Field(
         "limits", description="limits = v^r uniform in the robot limits (paper), a measured "
@@ -77,17 +87,19 @@ class RecallConfig(_Section):
         "traction ratio uniform in d1's 1-99% range of measured / command, clipped to the "
         "limits; batch = the current batch's v repeated num_recall times (released code).",
     )
-    num_recall: int = Field(3, ge=1, description="Recalled samples per real sample in a batch.")
-    samples_saved: int = Field(256, ge=0, description="Recalled phi kept per stage for the PCA.")
+    num_recall: int = Field(3, ge=1, le=64, description="Recalled samples per real sample in a "
+                            "batch (<= 64: a recall batch is num_recall x batch_size rows).")
+    samples_saved: int = Field(256, ge=0, le=1_000_000,
+                               description="Recalled phi kept per stage for the PCA (<= 1e6).")
 
 
 class BudgetConfig(_Section):
     """Epochs and early stopping of one model's training."""
 
-    max_epochs: int = Field(2000, ge=1, description="Upper bound on epochs.")
-    check_every: int = Field(20, ge=1, description="Validate every this many epochs.")
-    patience: int = Field(300, ge=1, description="Stop after this many checks without a better "
-                          "validation loss.")
+    max_epochs: int = Field(2000, ge=1, le=1_000_000, description="Upper bound on epochs (<= 1e6).")
+    check_every: int = Field(20, ge=1, le=1_000_000, description="Validate every this many epochs.")
+    patience: int = Field(300, ge=1, le=1_000_000, description="Stop after this many checks "
+                          "without a better validation loss.")
     restore_best: bool = Field(False, description="After training, restore the weights of the "
                                "best validation check (false: keep the last weights, as the "
                                "released code).")
@@ -96,11 +108,13 @@ class BudgetConfig(_Section):
 class MethodConfig(_Section):
     """Weights and thresholds of the continual update (method.md section 6)."""
 
-    lam: float = Field(0.3, ge=0, description="lambda: weight of adaptation/replay/distillation.")
-    tau: float = Field(1.5, gt=0, description="Recall filter: keep max_out(s2_ale + s2_epi) < tau "
-                       "(normalised units); proposed only, ngr has no filter.")
-    imost_threshold: float = Field(5.0, gt=0, description="IMOST: a batch becomes a new cluster "
-                                   "when its symmetrised KL to every stored cluster exceeds this.")
+    lam: float = Field(0.3, ge=0, le=1e6, description="lambda: weight of adaptation/replay/"
+                       "distillation (finite, <= 1e6).")
+    tau: float = Field(1.5, gt=0, le=1e6, description="Recall filter: keep max_out(s2_ale + "
+                       "s2_epi) < tau (normalised units); proposed only, ngr has no filter.")
+    imost_threshold: float = Field(5.0, gt=0, le=1e9, description="IMOST: a batch becomes a "
+                                   "new cluster when its symmetrised KL to every stored cluster "
+                                   "exceeds this.")
     cm_update: Literal["union", "per_env_lambda"] = Field(
         "union", description="cm: union = retrain T^i (from T^{i-1}) on d^1..d^i with plain NLL, "
         "every sample weight 1 (paper); per_env_lambda = NLL(d^i) + lambda x NLL(one batch of "
@@ -120,9 +134,9 @@ class TrainConfig(_Section):
         "same", description="same = v_k paired with xi_k (paper); next = with the next state's "
         "xi_(k+1) of the same bag and segment (released code).",
     )
-    lr: float = Field(1e-3, gt=0, description="Adam learning rate (T and R).")
-    batch_size: int = Field(128, ge=2, description="Real samples per step.")
-    threads: int = Field(1, ge=1, description="torch threads per worker process.")
+    lr: float = Field(1e-3, gt=0, le=10, description="Adam learning rate (T and R; <= 10).")
+    batch_size: int = Field(128, ge=2, le=1_000_000, description="Real samples per step (<= 1e6).")
+    threads: int = Field(1, ge=1, le=1024, description="torch threads per worker process.")
     ensemble: EnsembleConfig = Field(default_factory=EnsembleConfig)
     recall: RecallConfig = Field(default_factory=RecallConfig)
     method: MethodConfig = Field(default_factory=MethodConfig)
