@@ -495,12 +495,14 @@ def continual(
 @train_app.command("methods")
 @domain_errors
 def methods_cmd() -> None:
-    """List the continual methods: extra loss term, memory kept, recall model, reference."""
+    """List the continual methods: extra loss term, memory kept, recall model, reference, and
+    whether ``--method all`` runs it."""
     from ctl_data.train.registry import registered
 
     rows = [(m.name, m.label, m.term_kind, "none" if m.memory_free else "data",
-             "yes" if m.uses_recall else "no", m.reference) for m in registered()]
-    head = ("method", "label", "extra term", "memory", "recall", "reference")
+             "yes" if m.uses_recall else "no", m.reference, "yes" if m.in_all else "no")
+            for m in registered()]
+    head = ("method", "label", "extra term", "memory", "recall", "reference", "in all")
     widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
     for r in [head, *rows]:
         typer.echo("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())

@@ -34,7 +34,7 @@ from ctl_data.train.ensemble import (
     gaussian_nll,
     member_batches,
 )
-from ctl_data.train.registry import method_names
+from ctl_data.train.registry import parse_methods
 
 RESULTS = Path(__file__).resolve().parent / "results" / "train.json"
 
@@ -94,7 +94,7 @@ def bench_quick_run(n: int, workers: int, seeds: int = 3) -> dict[str, float]:
         data = make_synthetic_dataset(Path(tmp) / "data", envs=5, n=n, seed=0)
         cfg = build_train_config("quick")
         t0 = time.perf_counter()
-        run_continual(RunRequest(data, [f"d{i}" for i in range(1, 6)], list(method_names()),
+        run_continual(RunRequest(data, [f"d{i}" for i in range(1, 6)], parse_methods("all"),
                                  list(range(seeds)), cfg, out=Path(tmp) / "runs",
                                  run_id="bench", workers=workers))
         wall = time.perf_counter() - t0

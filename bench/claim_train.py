@@ -24,7 +24,7 @@ from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.train.config import build_train_config
 from ctl_data.train.continual import RunRequest, run_continual
 from ctl_data.train.metrics import mean_std
-from ctl_data.train.registry import method_names, registered
+from ctl_data.train.registry import parse_methods, registered
 
 RESULTS = Path(__file__).resolve().parent / "results" / "train_claim.json"
 FREE = tuple(m.name for m in registered() if m.memory_free)
@@ -61,7 +61,7 @@ def main() -> None:
     run_id = f"claim-{args.budget}-{time.strftime('%Y%m%d-%H%M%S')}"
     t0 = time.perf_counter()
     run_dir = run_continual(RunRequest(data, [f"d{i}" for i in range(1, 6)],
-                                       list(method_names()), list(range(args.seeds)),
+                                       parse_methods("all"), list(range(args.seeds)),
                                        build_train_config(args.budget, args.overrides),
                                        out=args.out, run_id=run_id, workers=args.workers))
     metrics = json.loads((run_dir / "metrics.json").read_text())

@@ -112,6 +112,11 @@ class MethodConfig(_Section):
                        "distillation (finite, <= 1e6).")
     tau: float = Field(1.5, gt=0, le=1e6, description="Recall filter: keep max_out(s2_ale + "
                        "s2_epi) < tau (normalised units); proposed only, ngr has no filter.")
+    epi_ratio: float = Field(1.0, gt=0, le=1e6, description="proposed-epi: a recall weighs "
+                             "1 / (1 + r / epi_ratio), r = max over outputs of s2_epi / s2_ale "
+                             "under T^{i-1}, in T^i's adaptation term and in R^i's training "
+                             "(1: weight 1/2 where the members disagree as much as the noise "
+                             "they predict).")
     imost_threshold: float = Field(5.0, gt=0, le=1e9, description="IMOST: a batch becomes a "
                                    "new cluster when its symmetrised KL to every stored cluster "
                                    "exceeds this.")

@@ -11,6 +11,12 @@ which memory, whether a recall model R is trained) are the entries of
   a fresh recall batch from R^{i-1}. R^i is trained on d^i plus recalls of R^{i-1}; a method's
   recall filter (proposed: ``below_tau``, max over outputs of (s2_ale + s2_epi) under T^{i-1}
   below tau) decides which recalls are kept; without one (ngr) all are.
+- ``weighted_recall_consistency`` with filter ``epistemic_weights`` (proposed-epi, this
+  project's memory-free variant): every recall weighted by w = 1 / (1 + r / epi_ratio), r = max
+  over outputs of s2_epi / s2_ale under T^{i-1}, in both places proposed uses recalls: T^i's
+  symmetrised KL is the w-weighted mean over the recall batch, and R^i trains on d^i plus the
+  recalls with weights w rescaled to mean 1 (instead of tau's 0/1 cut on the total variance):
+  the recalls keep their share of both losses, redistributed towards those T^{i-1} knows.
 - ``union_with_memory`` with memory ``keep_all`` (cm, ``method.cm_update``): ``union`` (paper)
   trains T^i on d^1..d^i (the kept past training sets plus d^i) with plain NLL;
   ``per_env_lambda`` (released code) trains on d^i with ``replay_per_env``: lambda x the member
@@ -261,12 +267,15 @@ def train_recall(model: RecallStack, data: StageTensors, cfg: TrainConfig, metho
                  prev: Previous, sampler: VelocitySampler,
                  generators: Sequence[torch.Generator | None]) -> list[FitResult]:
     """Train R^i of S seeds (a stack, initialised from R^{i-1}) on d^i plus (for i > 1) recalls
-    of R^{i-1}; the method's filter weights the recalls it removes 0."""
-    keep = method_named(method).recall_filter
+    of R^{i-1}; the method's filter weights the recalls it removes 0 (proposed) or gives each
+    recall a weight in (0, 1] (proposed-epi: rescaled to mean 1 over the recall batch, see
+    ``Method.redistribute_recalls``); the kept fraction is the mean weight the filter gave."""
+    spec = method_named(method)
+    keep = spec.recall_filter
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, foreach=True)
     p, bs, seeds = data.phi_dim, cfg.batch_size, len(generators)
     x = data.train_x
-    kept, offered = [0] * seeds, [0] * seeds
+    kept, offered = [0.0] * seeds, [0] * seeds
     use_recall = prev.recall is not None and prev.ensemble is not None
 
     def epoch(active: list[bool]) -> list[float]:
@@ -281,14 +290,16 @@ def train_recall(model: RecallStack, data: StageTensors, cfg: TrainConfig, metho
                 assert prev.ensemble is not None
                 rb = recall(prev.recall, prev.ensemble, sampler,
                             cfg.recall.num_recall * xb.shape[1], xb[..., p:], generators)
-                mask = keep(rb, cfg) if keep is not None else \
-                    torch.ones(rb.x.shape[:2], dtype=torch.bool)
+                mask = keep(rb, cfg).float() if keep is not None else \
+                    torch.ones(rb.x.shape[:2])
                 for k in range(seeds):
                     if active[k]:
-                        kept[k] += int(mask[k].sum())
+                        kept[k] += float(mask[k].sum())
                         offered[k] += mask.shape[1]
+                if spec.redistribute_recalls:  # per seed, as a run of that seed alone
+                    mask = torch.stack([row / row.mean() for row in mask])
                 xb = torch.cat([xb, rb.x], 1)
-                weight = torch.cat([weight, mask.float()], 1)
+                weight = torch.cat([weight, mask], 1)
             losses = recall_loss(model, xb[..., :p], xb[..., p:], weight, cfg.recall, generators)
             opt.zero_grad(set_to_none=True)
             losses.sum().backward()
@@ -388,9 +399,9 @@ def distillation_kl(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor) -> Te
     return kl_per_member(mu, s2, mu_t, s2_t)
 
 
-def recall_consistency(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor
-                       ) -> Tensor | float:
-    """Symmetrised KL between T^i and T^{i-1} on a fresh recall batch of R^{i-1} per seed."""
+def _recall_for_step(ctx: StageContext, xb: Tensor) -> tuple[RecallBatch, Tensor, Tensor]:
+    """A fresh recall batch of R^{i-1} per seed, labelled by T^{i-1}, and T^i's outputs on it
+    (S*M members)."""
     assert ctx.prev.recall is not None
     assert ctx.sampler is not None
     n_recall = ctx.cfg.recall.num_recall * ctx.cfg.batch_size
@@ -399,7 +410,39 @@ def recall_consistency(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor
     rb = recall(ctx.prev.recall, ctx.teacher, ctx.sampler, n_recall, xb[::m, :, ctx.data.phi_dim:],
                 ctx.generators)
     mu_r, s2_r = ctx.model(rb.x.repeat_interleave(m, 0))
+    return rb, mu_r, s2_r
+
+
+def recall_consistency(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor
+                       ) -> Tensor | float:
+    """Symmetrised KL between T^i and T^{i-1} on a fresh recall batch of R^{i-1} per seed."""
+    rb, mu_r, s2_r = _recall_for_step(ctx, xb)
     return symmetrised_kl(mu_r, s2_r, rb.mu_m, rb.s2_m)
+
+
+def epistemic_weights(batch: RecallBatch, cfg: TrainConfig) -> Tensor:
+    """Weight (S, n) in (0, 1] of each recall by how much T^{i-1} knows it (proposed-epi):
+    ``1 / (1 + r / rho)`` with r = max over outputs of s2_epi / s2_ale under T^{i-1} and rho =
+    ``method.epi_ratio``. r compares the members' disagreement with the noise they predict, so
+    it does not depend on an environment's noise level or on the units the targets are scaled
+    in (tau thresholds s2_ale + s2_epi in d1's units); a recall whose members disagree as much
+    as the noise they predict (r = rho) weighs 1/2, one they agree on ~1."""
+    mom = batch.moments
+    ratio = (mom.s2_epi / mom.s2_ale).max(-1).values
+    return 1.0 / (1.0 + ratio / cfg.method.epi_ratio)
+
+
+def weighted_recall_consistency(ctx: StageContext, xb: Tensor, mu: Tensor, s2: Tensor
+                                ) -> Tensor | float:
+    """proposed-epi's term: the symmetrised KL of :func:`recall_consistency` per recall,
+    averaged over the recall batch with the weights of :func:`epistemic_weights` (sum w KL /
+    sum w per member), so the adaptation weight lambda is spent on the recalls T^{i-1} knows
+    rather than spread evenly over recalls it only extrapolates to."""
+    rb, mu_r, s2_r = _recall_for_step(ctx, xb)
+    w = epistemic_weights(rb, ctx.cfg).repeat_interleave(ctx.members, 0)
+    per_recall = 0.5 * (gaussian_kl(mu_r, s2_r, rb.mu_m, rb.s2_m)
+                        + gaussian_kl(rb.mu_m, rb.s2_m, mu_r, s2_r)).sum(-1)
+    return (w * per_recall).sum(-1) / w.sum(-1)
 
 
 def union_with_memory(prev: Previous, data: StageTensors, cfg: TrainConfig

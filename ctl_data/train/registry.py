@@ -31,7 +31,8 @@ MemoryUpdate = Callable[[dict[str, Tensor], m.StageTensors, TrainConfig, Generat
                         dict[str, Tensor]]
 #: ``training_set(prev, d^i, cfg)``: the (x, y) T^i is trained on, when not d^i alone.
 TrainingSet = Callable[[m.Previous, m.StageTensors, TrainConfig], tuple[Tensor, Tensor]]
-#: ``keep(recall_batch, cfg)``: mask (S, n) of the recalls of R^{i-1} that train R^i.
+#: ``keep(recall_batch, cfg)``: mask (S, n) of the recalls of R^{i-1} that train R^i, or their
+#: weights in [0, 1] (a float tensor).
 RecallFilter = Callable[[RecallBatch, TrainConfig], Tensor]
 #: What the extra term does, for listings: none, distillation (T^{i-1} on d^i's inputs),
 #: adaptation (T^{i-1} on recalls of R^{i-1}) or replay (kept data).
@@ -54,8 +55,16 @@ class Method:
     recall_filter: RecallFilter | None = None
     #: Report note on which recalls train R^i (methods that use recall).
     recall_kept: str = ""
+    #: The filter's weights are rescaled to mean 1 over each seed's recall batch before they
+    #: weight R's loss: they change which recalls train R^i, not the recalls' share of its
+    #: batch (False: weight 0 removes a recall, as tau's cut; the kept fraction is the mean
+    #: weight before any rescaling).
+    redistribute_recalls: bool = False
     #: Keeps every past sample: the report checks it has the lowest forgetting.
     upper_bound: bool = False
+    #: Run by ``--method all``; False for a method beyond the paper's six (run when named, so
+    #: ``all``, the demo and the claim check keep the paper's set and its cost).
+    in_all: bool = True
 
     def __post_init__(self) -> None:
         if not self.name or "," in self.name or self.name == "all" or self.name != \
@@ -65,7 +74,8 @@ class Method:
         if (self.extra_loss is None) != (self.term_kind == "none"):
             raise ConfigError(f"method {self.name!r}: term_kind {self.term_kind!r} does not "
                               "match its extra_loss")
-        if not self.uses_recall and (self.recall_filter is not None or self.recall_kept):
+        if not self.uses_recall and (self.recall_filter is not None or self.recall_kept
+                                     or self.redistribute_recalls):
             raise ConfigError(f"method {self.name!r}: a recall filter needs uses_recall")
 
     @property
@@ -91,7 +101,8 @@ def unregister(name: str) -> None:
 
 
 def registered() -> tuple[Method, ...]:
-    """Every method, in registration order (the order of ``--method all`` and the report)."""
+    """Every method, in registration order (the order of ``--method all``, which leaves out
+    those without ``in_all``, and of the report)."""
     return tuple(_REGISTRY.values())
 
 
@@ -115,10 +126,11 @@ def method_named(method: str | Method) -> Method:
 
 
 def parse_methods(text: str) -> list[str]:
-    """``--method``: ``all``, or a comma list of registered names."""
+    """``--method``: ``all`` (every method with ``in_all``), or a comma list of registered
+    names."""
     names = [n.strip() for n in text.split(",") if n.strip()]
     if names == ["all"]:
-        return list(_REGISTRY)
+        return [n for n, m in _REGISTRY.items() if m.in_all]
     bad = [n for n in names if n not in _REGISTRY]
     if bad or not names:
         raise ConfigError(f"--method {text!r}: unknown {', '.join(bad) or 'empty'} "
@@ -139,5 +151,11 @@ for _method in (
            m.keep_novel_clusters),
     Method("cm", "Complete memory", "paper V.C", "replay", m.replay_per_env, m.keep_all,
            training_set=m.union_with_memory, upper_bound=True),
+    Method("proposed-epi", "Epistemic-weighted generative replay",
+           "this project (issue 12, docs/train.md)", "adaptation",
+           m.weighted_recall_consistency, uses_recall=True, recall_filter=m.epistemic_weights,
+           recall_kept="weighted 1 / (1 + (s2_epi / s2_ale) / epi_ratio) under T^{i-1}, "
+           "rescaled to mean 1, also in T^i's adaptation term", redistribute_recalls=True,
+           in_all=False),
 ):
     register(_method)

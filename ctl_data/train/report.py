@@ -203,7 +203,8 @@ def _recall_section(metrics: dict[str, Any]) -> list[str]:
     if not which:
         return []
     envs = metrics["envs"]
-    notes = "; ".join(f"{x.name}: {x.recall_kept}" for x in _recall_methods())
+    notes = "; ".join(f"{x.name}: {x.recall_kept}" for x in _recall_methods()
+                      if x.in_all or x.name in which)
     md = ["## The recall model R and the filter per stage (mean ± std over seeds)", "",
           f"Kept fraction: recalled samples used to train R^i ({notes}). Held-out "
           "reconstruction: squared error of R's reconstruction of the current environment's "
