@@ -33,7 +33,10 @@ from ctl_data.train.continual import RunRequest, parse_seq, run_continual
 from ctl_data.train.metrics import fm_mean_last
 
 RESULTS = Path(__file__).resolve().parent / "results" / "memfree_check.json"
-METHODS = ["proposed", "proposed-epi"]
+#: the variant first: with one worker it trains while the reference lineages (proposed, the
+#: same config and code) may be copied in from another run of the same config; a stage found
+#: finished is kept (``--resume`` semantics), so proposed then trains only what is missing
+METHODS = ["proposed-epi", "proposed"]
 
 
 def _per_seed(metrics: dict[str, Any], method: str) -> dict[str, dict[str, float | None]]:
