@@ -10,6 +10,10 @@ and the share of T^{i-1}'s recall weight per stage (kept fraction). Issue 12's b
 change <= -20% and p < 0.05 over 10 seeds.
 
     .venv/bin/python bench/memfree_check.py --data /work/claim/dataset --seeds 10 --workers 2
+    # proposed's finished stages taken from another run of the same data, seeds and config
+    # (the claim check's), so only the variant trains
+    .venv/bin/python bench/memfree_check.py --data /tmp/stats/ds_random --seeds 10 --workers 1 \
+        --reference-run /work/claim/runs/claim-paper-benchmark-10s-paper
     # a finished run: recompute the comparison only
     .venv/bin/python bench/memfree_check.py --run RUN_DIR
 """
@@ -19,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -68,6 +73,46 @@ def compare(metrics: dict[str, Any], variant: str = "proposed-epi",
     return out
 
 
+def _differences(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Keys whose values differ; a key one side lacks (a field newer than the other run's
+    software, e.g. ``method.epi_ratio``, which proposed does not read) is not a difference."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) & set(b)) for d in _differences(a[k], b[k],
+                                                                         f"{prefix}{k}.")]
+    return [] if a == b else [f"{prefix.rstrip('.')}: {a!r} vs {b!r}"]
+
+
+def copy_reference(src_run: Path, run_dir: Path, plan: dict[str, Any],
+                   method: str = "proposed") -> list[str]:
+    """Copy ``method``'s finished stage folders (``meta.json`` present) of another run into
+    ``run_dir``, each atomically (copied under a temporary name, then renamed), a stage only
+    where the seed's previous stage is there; the runs must have the same data, sequence and
+    train config, and ``src_run`` every seed of ``plan``. Returns the folders copied."""
+    src_cfg = json.loads((src_run / "config.json").read_text())
+    problems = _differences({k: src_cfg[k] for k in ("data", "seq", "train")},
+                            {k: plan[k] for k in ("data", "seq", "train")})
+    missing = sorted(set(plan["seeds"]) - set(src_cfg["seeds"]))
+    if problems or missing or method not in src_cfg["methods"]:
+        raise SystemExit(f"--reference-run {src_run}: not the same run config: "
+                         + "; ".join(problems + [f"seeds lacking {missing}"] * bool(missing)
+                                     + [f"no {method}"] * (method not in src_cfg["methods"])))
+    copied = []
+    for seed in plan["seeds"]:
+        for i, env in enumerate(plan["seq"], 1):
+            src = src_run / method / f"seed-{seed}" / f"stage-{i}-{env}"
+            dst = run_dir / method / f"seed-{seed}" / src.name
+            prev = dst.with_name(f"stage-{i - 1}-{plan['seq'][i - 2]}") if i > 1 else None
+            if dst.exists() or not (src / "meta.json").exists() or \
+                    (prev is not None and not (prev / "meta.json").exists()):
+                continue
+            tmp = dst.with_name(dst.name + ".copying")
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.copytree(src, tmp)
+            tmp.rename(dst)
+            copied.append(str(dst))
+    return copied
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     src = ap.add_mutually_exclusive_group(required=True)
@@ -80,12 +125,21 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--set", dest="overrides", action="append", default=[],
                     help="train.key=value override (repeatable).")
+    ap.add_argument("--reference-run", type=Path, default=None,
+                    help="Another run of the same data, seeds and config whose finished "
+                    "proposed stages are copied in first (proposed then trains only the rest).")
     args = ap.parse_args()
     result: dict[str, Any] = {"command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])}
     if args.run is None:
         cfg = build_train_config(args.budget, [*args.overrides, "train.v_columns="
                                                + json.dumps(INPUTS["paper"])])
         run_id = f"claim-paper-{args.budget}-{args.seeds}s_memfree"
+        if args.reference_run is not None:
+            plan = {"data": str(args.data.resolve()), "seq": parse_seq(args.seq),
+                    "seeds": list(range(args.seeds)), "train": cfg.to_dict()}
+            copied = copy_reference(args.reference_run, args.out / run_id, plan)
+            result["reference_run"] = str(args.reference_run)
+            result["reference_stages_copied"] = len(copied)
         load0, t0, cpu0 = os.getloadavg(), time.perf_counter(), os.times()
         run_dir = run_continual(RunRequest(args.data, parse_seq(args.seq), METHODS,
                                            list(range(args.seeds)), cfg, out=args.out,
