@@ -9,7 +9,7 @@ and imports, so the per-seed side is if anything faster than 10 real runs). The 
 alternate ``--rounds`` times, so load from other processes hits both alike; the load average is
 recorded before and after each timing. Also checked: the two sides' checkpoints are bit-identical.
 Cases (``--cases``, ``method:recall_loss``): proposed with the plain ELBO (the ``benchmark``
-preset's loss), proposed with the InfoVAE loss (the current default: its MMD kernels are
+preset's loss), proposed with the InfoVAE loss (this project's variant: its MMD kernels are
 O(B^2) per seed and step, work that batching seeds does not remove) and wvn (T only).
 Writes ``bench/results/seeds.json``.
 """
