@@ -1,14 +1,18 @@
 """Navigation speed: one MPPI step, and the closed loop as simulated seconds per wall second.
 
     .venv/bin/python bench/bench_nav.py [--checkpoint runs/ID/proposed/seed-0/stage-5-d5]
-                                        [--steps 30] [--seconds 20]
+                                        [--steps 30] [--seconds 20] [--against REV --rounds 3]
 
 MPPI step (the paper's controller at 10 Hz needs <= 100 ms; the target here is <= 50 ms):
 ``Mppi.step`` with 1024 rollouts x 30 steps, an ensemble of 5 members [16, 32, 32, 16] over
 phi = 4 wheels x (geo_trav, feat_0..2) and v = (vx, wz) (random weights: the cost does not depend
 on them), the feature lookup in an 8 m local map at 0.25 m, ``torch.set_num_threads(1)``; median
 and best of ``--steps`` steps (wall and process CPU time), the oracle and the constant model
-beside it.
+beside it, and the same model through the generic rollout (``Mppi.rollout_generic``: one
+``predict`` per step, the path the references take). ``--against REV`` also times the ensemble
+step of the code at git revision REV (its ``ctl_data`` and ``bench`` exported to a temporary
+folder and run in a subprocess), alternating with this code's for ``--rounds`` rounds, so both
+meet the same load.
 
 Closed loop: one scenario of the park (seed 0) driven for ``--seconds`` simulated seconds (or to
 the goal) by the constant model (controller + physics only), the oracle, and, with
@@ -82,9 +86,11 @@ def local_map(x: float, y: float) -> LocalMap:
     return LocalMap(Snapshot(0, x, y, 0.25, n, n, layers), LAYERS)
 
 
-def bench_step(model: TractionModel, steps: int) -> dict[str, Any]:
+def bench_step(model: TractionModel, steps: int, generic: bool = False) -> dict[str, Any]:
     cfg = build_nav_config()
     mppi = Mppi(model, cfg.mppi, cfg.cost, (0.0, 1.0), (-0.5, 0.5), WHEELS, 0)
+    if generic:  # the same controller through the generic rollout
+        mppi.rollout = mppi.rollout_generic  # type: ignore[method-assign]
     state, goal = (0.0, 0.0, 0.3, 0.5, 0.0), (8.0, 3.0)
     mppi.step(state, goal)  # warm-up
     wall, cpu = [], []
@@ -100,6 +106,53 @@ def bench_step(model: TractionModel, steps: int) -> dict[str, Any]:
             "cpu_ms_median": round(1e3 * statistics.median(cpu), 2),
             "load_avg_before": [round(v, 2) for v in load0],
             "load_avg_after": [round(v, 2) for v in os.getloadavg()]}
+
+
+#: Run in a subprocess on an exported older tree: its ensemble step (the API is the same).
+OLD_STEP = """
+import json, sys, torch
+sys.path.insert(0, sys.argv[1])
+from bench.bench_nav import random_checkpoint, local_map, bench_step
+from ctl_data.nav.models import EnsembleTraction
+torch.set_num_threads(1)
+ens = EnsembleTraction(random_checkpoint(), "random")
+ens.set_map(local_map(0.0, 0.0))
+print(json.dumps(bench_step(ens, int(sys.argv[2]))))
+"""
+
+
+def bench_against(rev: str, rounds: int, steps: int) -> dict[str, Any]:
+    """The ensemble step of revision ``rev`` and of this code, alternating (module docstring)."""
+    import subprocess
+    import tempfile
+
+    sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", rev], check=True,
+                         capture_output=True, text=True).stdout.strip()
+    ens = EnsembleTraction(random_checkpoint(), "random")
+    ens.set_map(local_map(0.0, 0.0))
+    old, new = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        tar = subprocess.run(["git", "-C", str(ROOT), "archive", sha, "ctl_data", "bench"],
+                             check=True, capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=tar, check=True)
+        for _ in range(rounds):
+            r = subprocess.run([sys.executable, "-c", OLD_STEP, tmp, str(steps)], check=True,
+                               capture_output=True, text=True, cwd=tmp)
+            old.append(json.loads(r.stdout.strip().splitlines()[-1]))
+            new.append(bench_step(ens, steps))
+            print(json.dumps({"old": old[-1], "new": new[-1]}), flush=True)
+
+    def med(runs: list[dict[str, Any]], key: str) -> float:
+        return round(statistics.median(r[key] for r in runs), 2)
+
+    return {"rev": sha, "rounds": rounds, "steps_per_round": steps,
+            "old_wall_ms_median": med(old, "wall_ms_median"),
+            "old_cpu_ms_median": med(old, "cpu_ms_median"),
+            "old_wall_ms_best": round(min(r["wall_ms_best"] for r in old), 2),
+            "new_wall_ms_median": med(new, "wall_ms_median"),
+            "new_cpu_ms_median": med(new, "cpu_ms_median"),
+            "new_wall_ms_best": round(min(r["wall_ms_best"] for r in new), 2),
+            "old": old, "new": new}
 
 
 def bench_loop(seconds: float, checkpoint: str | None) -> dict[str, Any]:
@@ -140,6 +193,9 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=None, help="a stage checkpoint to drive with its map")
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--against", default=None, help="a git revision to time beside this code")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--no-loop", action="store_true", help="the MPPI step only")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "nav.json"))
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -147,13 +203,18 @@ def main() -> None:
     ens.set_map(local_map(0.0, 0.0))
     world = build_world("park", 0)
     step = {"ensemble": bench_step(ens, args.steps),
+            "ensemble_generic_rollout": bench_step(ens, args.steps, generic=True),
             "oracle": bench_step(OracleTraction(world, 0.3), args.steps),
             "constant": bench_step(ConstantTraction(), args.steps)}
     print(json.dumps(step), flush=True)
     res = {"command": " ".join(["python", "bench/bench_nav.py", *sys.argv[1:]]),
            "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
            "torch_threads": torch.get_num_threads(), "mppi_step": step,
-           "target_ms": 50.0, "closed_loop": bench_loop(args.seconds, args.checkpoint)}
+           "target_ms": 50.0}
+    if args.against:
+        res["against"] = bench_against(args.against, args.rounds, args.steps)
+    if not args.no_loop:
+        res["closed_loop"] = bench_loop(args.seconds, args.checkpoint)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
     print(f"written: {args.out}")

@@ -51,8 +51,9 @@ FORMATS: dict[str, Format] = {
     # file, checked on load) and a validated schema. Version 1 is still read, unverified.
     "checkpoint": Format("checkpoint format", 2, CheckpointError,
                          "retrain with this version of ctl (ctl-train continual ...)", reads=(1,)),
-    # nav.json "format_version" (ctl-train navigate); 1.0: first version
-    "nav": Format("navigation results format", "1.0", SchemaError,
+    # nav.json "format_version" (ctl-train navigate); 1.0: first version; 1.1: mean_r (the
+    # relative variance of the cost) per trial and method
+    "nav": Format("navigation results format", "1.1", SchemaError,
                   "rerun ctl-train navigate with this version"),
 }
 

@@ -31,18 +31,27 @@ class MppiConfig(_Section):
 
 
 class CostConfig(_Section):
-    """Stage cost w1 Goal + w2 s2 + w3 |1 - mu| (+ unseen cells), summed over the horizon."""
+    """Stage cost w1 Goal + w2 max(0, r - 1) + w3 |1 - mu| + c_u f, summed over the horizon
+    (docs/navigation.md: why these units)."""
 
-    w_goal: float = Field(1.0, ge=0, description="w1: per metre of distance to the goal, per "
-                          "step (and once more at the end of the horizon).")
-    w_variance: float = Field(1.0, ge=0, description="w2: per unit of predicted variance s2 "
-                              "(aleatoric + epistemic, in the model's z-scored target units, "
-                              "summed over xi_x and xi_z), per step.")
-    w_slip: float = Field(3.0, ge=0, description="w3: per unit of |1 - mu| (label units, "
-                          "summed over xi_x and xi_z), per step.")
-    unseen: float = Field(2.0, ge=0, description="Per step, times the fraction of the four wheel "
-                          "cells the map has not seen (not valid, or a read layer NaN); such "
-                          "cells take the training mean of each feature (zero in z-units).")
+    w_goal: float = Field(1.0, ge=0, le=1e6, description="w1: per metre of distance to the "
+                          "goal, per step (and once more at the end of the horizon).")
+    w_variance: float = Field(1.0, ge=0, le=1e6, description="w2: per unit of relative "
+                              "variance r above 1, per step. r = (s2_x + s2_z) / s2_ref: the "
+                              "predicted variance over the model's own reference variance "
+                              "(reference_quantile of its predictions on reference_env's "
+                              "training samples), so r <= 1 is as certain as on terrain it was "
+                              "trained on and costs nothing.")
+    w_slip: float = Field(3.0, ge=0, le=1e6, description="w3: per unit of |1 - mu| (traction, "
+                          "label units, summed over xi_x and xi_z), per step.")
+    unseen: float = Field(0.0, ge=0, le=1e6, description="c_u: per step, times the fraction f "
+                          "of the four wheel cells the map has not seen, on top of pricing "
+                          "their variance as the most uncertain seen cell of the map.")
+    reference_env: str = Field("d1", min_length=1, description="Dataset environment whose "
+                               "training split gives s2_ref (d1: the park, where the trail was "
+                               "driven).")
+    reference_quantile: float = Field(0.9, ge=0, le=1, description="Quantile of the model's "
+                                      "predicted s2_x + s2_z over those samples: s2_ref.")
 
 
 class ScenarioConfig(_Section):

@@ -68,6 +68,7 @@ class TrialLog:
     xi_z: list[float] = field(default_factory=list)
     u: list[tuple[float, float]] = field(default_factory=list)
     s2_now: list[float] = field(default_factory=list)
+    r_now: list[float] = field(default_factory=list)  # relative variance of the cost at x_0
     reached_at: float | None = None
     fallbacks: int = 0
     seconds_wall: float = 0.0
@@ -174,6 +175,7 @@ def run_trial(world: World, robot: RobotModel, opts: SimOptions, topics: Topics,
         log.seconds_control += time.perf_counter() - t0
         log.u.append(plan.u)
         log.s2_now.append(plan.s2_now)
+        log.r_now.append(plan.risk_now)
         for _ in range(every):
             st = physics.step(plan.u)
             log.t.append(k * dt)

@@ -17,6 +17,7 @@ reads the traction it already has, not the terrain ahead (SPEC section 3).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -28,6 +29,7 @@ from torch.nn import functional as F
 from ctl_data.errors import CheckpointError
 from ctl_data.layout import WHEELS
 from ctl_data.maps.snapshots import Snapshot
+from ctl_data.nav.rollout import eq1_step, wheel_points
 from ctl_data.sim.terrain import XI_CLIP, traction_law
 from ctl_data.sim.world import World
 from ctl_data.train.checkpoints import StageCheckpoint
@@ -47,8 +49,22 @@ class Prediction:
     unseen: Tensor
 
 
+@dataclass
+class Rollouts:
+    """K rollouts of T steps: positions (T + 1, K, 2) from x_0, and per step t < T the mean
+    traction mu_t (T, K, 2, label units), variance s2_t (T, K, 2, z-units) and unseen fraction
+    f_t (T, K) at the wheels of x_t."""
+
+    pos: Tensor
+    mu: Tensor
+    s2: Tensor
+    unseen: Tensor
+
+
 class TractionModel(Protocol):
-    """What :class:`ctl_data.nav.mppi.Mppi` rolls out with."""
+    """What :class:`ctl_data.nav.mppi.Mppi` rolls out with. A model may also have a fused
+    ``rollout(state, controls, offsets, dt) -> Rollouts`` (:class:`EnsembleTraction`), which
+    must equal the generic rollout over :meth:`predict` (a test keeps them equal)."""
 
     name: str
     needs_map: bool  # read the online map (the loop then renders and maps every step)
@@ -60,11 +76,17 @@ class TractionModel(Protocol):
         """Wheel points (K, 4) x and y, state velocity (K, 2) = (vx, wz), command (K, 2)."""
         ...
 
+    def risk(self, s2: Tensor, unseen: Tensor) -> Tensor:
+        """Relative variance r (...) of predicted variances s2 (..., 2) and unseen fractions f
+        (...): the cost's variance term (:mod:`ctl_data.nav.mppi`)."""
+        ...
+
 
 class LocalMap:
     """A local map as flat tensors for batched lookups (the snapshot layout and its nearest-cell
-    convention, :meth:`ctl_data.maps.snapshots.Snapshot.lookup`). Flat cell ``rows * cols`` is
-    the outside: unseen, value 0."""
+    convention, :meth:`ctl_data.maps.snapshots.Snapshot.lookup`), padded by one unseen cell of
+    value 0 on every side: a point outside the map is clamped onto that border, so it reads
+    unseen, as the snapshot's outside is."""
 
     def __init__(self, snap: Snapshot, layers: list[str]) -> None:
         missing = [n for n in layers if n not in snap.layers]
@@ -73,19 +95,19 @@ class LocalMap:
                                   f"model reads (it has: {', '.join(snap.layers)})")
         self.cx, self.cy, self.res = snap.center_x, snap.center_y, snap.resolution
         self.rows, self.cols = snap.rows, snap.cols
-        vals = np.stack([snap.layers[n].reshape(-1) for n in layers]).astype(np.float32)
-        seen = (snap.layers["is_valid"].reshape(-1) > 0.5) & np.isfinite(vals).all(0)
-        vals = np.concatenate([np.where(seen, vals, 0.0), np.zeros((len(layers), 1))], 1)
-        self.values = torch.from_numpy(vals.astype(np.float32))  # (L, n + 1)
-        self.seen = torch.from_numpy(np.append(seen, False))
+        vals = np.stack([snap.layers[n] for n in layers]).astype(np.float32)
+        seen = (snap.layers["is_valid"] > 0.5) & np.isfinite(vals).all(0)
+        vals = np.pad(np.where(seen, vals, 0.0), ((0, 0), (1, 1), (1, 1)))
+        self.values = torch.from_numpy(vals.reshape(len(layers), -1).astype(np.float32))
+        self.seen = torch.from_numpy(np.pad(seen, 1).reshape(-1))  # ((rows + 2) (cols + 2),)
+        self.n_cells = int(self.seen.numel())
         self.snapshot = snap
 
     def cells(self, wx: Tensor, wy: Tensor) -> Tensor:
-        """Flat cell index of points (any shape); ``rows * cols`` where outside."""
-        c = torch.floor((wx - self.cx) / self.res + self.cols / 2).long()
-        r = torch.floor((wy - self.cy) / self.res + self.rows / 2).long()
-        inside = (c >= 0) & (c < self.cols) & (r >= 0) & (r < self.rows)
-        return torch.where(inside, r * self.cols + c, self.rows * self.cols)
+        """Flat (padded) cell index of points (any shape); a border cell where outside."""
+        c = torch.floor((wx - self.cx) / self.res + self.cols / 2).clamp_(-1, self.cols)
+        r = torch.floor((wy - self.cy) / self.res + self.rows / 2).clamp_(-1, self.rows)
+        return (r.add_(1).mul_(self.cols + 2).add_(c).add_(1)).long()
 
     def lookup(self, wx: Tensor, wy: Tensor) -> tuple[Tensor, Tensor]:
         """Layer values (L, *shape) and seen mask (*shape) at points; outside = unseen."""
@@ -153,21 +175,33 @@ class MemberStack:
             h = torch.bmm(h, w)
             h += b
             F.leaky_relu_(h, self.slope)
-        o = torch.bmm(h, self.wh)
-        o += self.bh
-        return o[..., :self.out], F.softplus(o[..., self.out:]) + self.min_var
+        o = torch.baddbmm(self.bh, h, self.wh)
+        return o[..., :self.out], self.variance(o[..., self.out:])
+
+    def variance(self, raw: Tensor) -> Tensor:
+        """The variance head's output -> s2 (softplus on a contiguous copy: much faster on a
+        CPU than on the strided half of the heads' output)."""
+        return F.softplus(raw.contiguous()) + self.min_var
 
 
 class EnsembleTraction:
-    """A stage checkpoint's ensemble over the online local map (module docstring)."""
+    """A stage checkpoint's ensemble over the online local map (module docstring).
+
+    ``s2_ref`` (z-units, s2_x + s2_z) is the variance the risk is relative to (navigate sets it
+    from the model's own predictions on its training data, :func:`ctl_data.nav.run.reference_s2`).
+    """
 
     needs_map = True
 
-    def __init__(self, ck: StageCheckpoint, name: str, allow_ratio: bool = False) -> None:
+    def __init__(self, ck: StageCheckpoint, name: str, allow_ratio: bool = False,
+                 s2_ref: float = 1.0) -> None:
         cols = ck.columns
         self.name = name
         self.v_columns = list(cols["v_columns"])
         check_inputs(self.v_columns, str(ck.folder), allow_ratio)
+        if not (s2_ref > 0 and np.isfinite(s2_ref)):
+            raise CheckpointError(f"{ck.folder}: reference variance {s2_ref} must be positive")
+        self.s2_ref = float(s2_ref)
         self.layers, li, wi = _phi_layout(list(cols["phi_columns"]))
         self.layer_idx, self.wheel_idx = torch.tensor(li), torch.tensor(wi)
         self.ens = MemberStack(ck.ensemble)
@@ -176,14 +210,60 @@ class EnsembleTraction:
         self.y_mean, self.y_std = torch.from_numpy(n.y_mean), torch.from_numpy(n.y_std)
         self.v_src = [(0 if ROLLOUT_INPUTS[c] == "velocity" else 1, 0 if c in ("vx", "v_cmd")
                        else 1) for c in self.v_columns]
+        # The state inputs' share of the first layer, z-scoring folded in: per source
+        # (velocity, command) a (2, M * H0) matrix, and the constant it adds.
+        p = len(li)
+        w0 = self.ens.w0
+        self.w_src = [torch.zeros(2, w0.shape[1]), torch.zeros(2, w0.shape[1])]
+        bias = self.ens.b0[0].clone()
+        for i, (src, comp) in enumerate(self.v_src):
+            self.w_src[src][comp] += w0[p + i] / self.x_std[p + i]
+            bias -= w0[p + i] * (self.x_mean[p + i] / self.x_std[p + i])
+        self.v_bias = bias
+        self.uses = [any(s == k for s, _ in self.v_src) for k in (0, 1)]
         self.local: LocalMap | None = None
+        self.unseen_r = 0.0
 
     def set_map(self, local: LocalMap) -> None:
-        """Take the map, and z-score it once per phi column (unseen cells: 0, the mean)."""
+        """Take the map: z-score it once per phi column (unseen cells: 0, the mean), build the
+        fused rollout's first-layer tables, and price unseen cells (:meth:`risk`)."""
         self.local = local
         p = len(self.layer_idx)
         z = (local.values[self.layer_idx] - self.x_mean[:p, None]) / self.x_std[:p, None]
-        self.z_map = torch.where(local.seen, z, torch.zeros_like(z))  # (P, n + 1)
+        self.z_map = torch.where(local.seen, z, torch.zeros_like(z))  # (P, n)
+        # Per wheel w, cell c: that wheel's features' share of the first layer; the first
+        # layer's constant in wheel 0's block (every state reads one cell per wheel).
+        n, w0 = local.n_cells, self.ens.w0
+        blocks = []
+        for w in range(4):
+            rows = (self.wheel_idx == w).nonzero().flatten()
+            part = self.z_map[rows].T @ w0[rows] if len(rows) else torch.zeros(n, w0.shape[1])
+            blocks.append(part + self.v_bias if w == 0 else part)
+        self.table = torch.cat(blocks).contiguous()  # (4 n, M * H0)
+        self.unseen_cell = (~local.seen).float().repeat(4) / 4.0  # (4 n,)
+        self.wheel_base = torch.arange(4) * n
+        # Unseen cells are priced as the most uncertain seen cell of this map: the model's
+        # relative variance with all four wheels on it, state inputs at their training mean.
+        seen = local.seen.nonzero().flatten()
+        if len(seen):
+            x = torch.cat([self.z_map[:, seen].T, torch.zeros(len(seen), len(self.v_src))], 1)
+            s2 = self.moments(*self.ens(x))[1]
+            self.unseen_r = float(s2.sum(1).max()) / self.s2_ref
+        else:
+            self.unseen_r = 0.0
+
+    @staticmethod
+    def moments(mu_m: Tensor, s2_m: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-member (M, ...) -> mean and total variance (aleatoric + epistemic), z-units
+        (:func:`ctl_data.train.ensemble.ensemble_moments`)."""
+        mu = mu_m.mean(0)
+        return mu, s2_m.mean(0) + ((mu_m - mu) ** 2).mean(0)
+
+    def risk(self, s2: Tensor, unseen: Tensor) -> Tensor:
+        """r = (s2_x + s2_z) / s2_ref, raised towards the map's unseen price where wheels stand
+        on unseen cells: r + f max(0, r_unseen - r) (docs/navigation.md)."""
+        r = s2.sum(-1) / self.s2_ref
+        return r + unseen * (self.unseen_r - r).clamp_(min=0.0)
 
     @torch.no_grad()
     def predict(self, wx: Tensor, wy: Tensor, velocity: Tensor, command: Tensor) -> Prediction:
@@ -194,13 +274,54 @@ class EnsembleTraction:
         p = len(self.layer_idx)
         z_phi = torch.gather(self.z_map, 1, flat[:, self.wheel_idx].T).T  # (K, P)
         src = (velocity, command)
-        v = torch.stack([src[s][:, i] for s, i in self.v_src], 1)
+        v = (torch.stack([src[s][:, i] for s, i in self.v_src], 1) if self.v_src
+             else torch.zeros(len(flat), 0))
         z_v = (v - self.x_mean[p:]) / self.x_std[p:]
-        mu_m, s2_m = self.ens(torch.cat([z_phi, z_v], 1))
-        mu_z = mu_m.mean(0)
-        s2 = s2_m.mean(0) + ((mu_m - mu_z) ** 2).mean(0)  # ensemble_moments: ale + epi
-        mu = mu_z * self.y_std + self.y_mean
+        mu_z, s2 = self.moments(*self.ens(torch.cat([z_phi, z_v], 1)))
+        mu = torch.addcmul(self.y_mean, mu_z, self.y_std)
         return Prediction(mu, s2, 1.0 - seen.float().mean(1))
+
+    @torch.no_grad()
+    def rollout(self, state: Sequence[float], controls: Tensor, offsets: Tensor,
+                dt: float) -> Rollouts:
+        """The generic rollout (:meth:`ctl_data.nav.mppi.Mppi.rollout`) fused for this model:
+        the first layer read from per-cell tables (one ``embedding_bag`` for the four wheels),
+        the variance head's softplus and the moments once after the loop. Same maths."""
+        if self.local is None:
+            raise RuntimeError("EnsembleTraction.rollout before set_map")
+        k, t_max = controls.shape[:2]
+        ens, out, loc, m_n = self.ens, self.ens.out, self.local, self.ens.members
+        x, y, yaw = (torch.full((k,), float(v)) for v in state[:3])
+        vel = torch.tensor([float(state[3]), float(state[4])]).expand(k, 2)
+        pos = torch.empty(t_max + 1, k, 2)
+        mu = torch.empty(t_max, k, 2)
+        raw = torch.empty(t_max, m_n, k, 2 * out)  # the heads' outputs, per member
+        cells = torch.empty(t_max, k, 4, dtype=torch.long)
+        y_scale = self.y_std / m_n
+        pos[0, :, 0], pos[0, :, 1] = x, y
+        for t in range(t_max):
+            u = controls[:, t]
+            c, s = torch.cos(yaw), torch.sin(yaw)
+            wx, wy = wheel_points(x, y, c, s, offsets)
+            idx = torch.add(loc.cells(wx, wy), self.wheel_base, out=cells[t])
+            h = F.embedding_bag(idx, self.table, mode="sum")  # (K, M * H0)
+            if self.uses[0]:
+                h.addmm_(vel, self.w_src[0])
+            if self.uses[1]:
+                h.addmm_(u, self.w_src[1])
+            h = F.leaky_relu_(h.view(k, m_n, -1).transpose(0, 1).contiguous(), ens.slope)
+            for w, b in zip(ens.w, ens.b, strict=True):
+                h = F.leaky_relu_(torch.baddbmm(b, h, w), ens.slope)
+            o = torch.baddbmm(ens.bh, h, ens.wh, out=raw[t])
+            m = torch.addcmul(self.y_mean, o.sum(0)[:, :out], y_scale, out=mu[t])
+            v = m * u
+            x, y, yaw = eq1_step(x, y, yaw, c, s, v[:, 0], v[:, 1], dt)
+            pos[t + 1, :, 0], pos[t + 1, :, 1] = x, y
+            vel = v
+        s2 = self.moments(raw[..., :out].transpose(0, 1),
+                          ens.variance(raw[..., out:]).transpose(0, 1))[1]
+        unseen = self.unseen_cell[cells].sum(-1)
+        return Rollouts(pos, mu, s2, unseen)
 
 
 class OracleTraction:
@@ -215,6 +336,10 @@ class OracleTraction:
 
     def set_map(self, local: LocalMap) -> None:
         del local  # knows the terrain; reads no map
+
+    def risk(self, s2: Tensor, unseen: Tensor) -> Tensor:
+        del s2
+        return torch.zeros_like(unseen)  # no variance
 
     @torch.no_grad()
     def predict(self, wx: Tensor, wy: Tensor, velocity: Tensor, command: Tensor) -> Prediction:
@@ -242,6 +367,10 @@ class ConstantTraction:
 
     def set_map(self, local: LocalMap) -> None:
         del local
+
+    def risk(self, s2: Tensor, unseen: Tensor) -> Tensor:
+        del s2
+        return torch.zeros_like(unseen)
 
     def predict(self, wx: Tensor, wy: Tensor, velocity: Tensor, command: Tensor) -> Prediction:
         k = wx.shape[0]

@@ -138,25 +138,28 @@ def render_markdown(doc: NavDocument) -> str:
         "",
         "Time to goal over the trials that reached it; slip = 1 - true traction, mean over the "
         "path; s2 = predicted variance at the robot's wheels (xi_x + xi_z, the model's z-scored "
-        "units).",
+        "units); r = the cost's relative variance there (s2 over the model's reference "
+        "variance; 1 = as certain as on terrain it was trained on).",
         "",
-        "| method | time to goal (s) | path (m) | on OoD | slip x | slip z | s2 |",
-        "|---|---|---|---|---|---|---|",
+        "| method | time to goal (s) | path (m) | on OoD | slip x | slip z | s2 | r |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for m in doc.methods:
         s = m.summary
         lines.append(f"| {m.name} | {_f(s.mean_time_to_goal_s, '{:.1f}')} | "
                      f"{s.mean_path_length_m:.1f} | {100 * s.mean_ood_fraction:.0f} % | "
-                     f"{s.mean_slip_x:.3f} | {s.mean_slip_z:.3f} | {_f(s.mean_s2, '{:.3f}')} |")
+                     f"{s.mean_slip_x:.3f} | {s.mean_slip_z:.3f} | {_f(s.mean_s2, '{:.3f}')} | "
+                     f"{_f(s.mean_r, '{:.2f}')} |")
     lines += ["", "## Trials", "",
-              "| method | trial | goal | time (s) | path (m) | on OoD | slip x | slip z | s2 | "
-              "fallbacks |", "|---|---|---|---|---|---|---|---|---|---|"]
+              "| method | trial | goal | time (s) | path (m) | on OoD | slip x | slip z | s2 | r | "
+              "fallbacks |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for m in doc.methods:
         for t in m.trials:
             lines.append(f"| {m.name} | {t.trial} | {'yes' if t.reached else 'no'} | "
                          f"{_f(t.time_to_goal_s, '{:.1f}')} | {t.path_length_m:.1f} | "
                          f"{100 * t.ood_fraction:.0f} % | {t.mean_slip_x:.3f} | "
-                         f"{t.mean_slip_z:.3f} | {_f(t.mean_s2, '{:.3f}')} | {t.fallbacks} |")
+                         f"{t.mean_slip_z:.3f} | {_f(t.mean_s2, '{:.3f}')} | "
+                         f"{_f(t.mean_r, '{:.2f}')} | {t.fallbacks} |")
     lines += ["", "## Scenarios", "", "| trial | start (x, y, yaw) | goal | along the trail (m) "
               "| straight (m) | of it on grass (m) | into the grass (m) | time limit (s) |",
               "|---|---|---|---|---|---|---|---|"]

@@ -11,6 +11,9 @@ Per trial (all from the simulator's truth, which the controller never sees):
 - ``mean_slip_x``, ``mean_slip_z``: mean of 1 - xi (true traction) over the physics steps;
 - ``mean_s2``: mean over control steps of the predicted variance at the robot's own wheels
   (s2_x + s2_z, the model's z-scored target units; 0 for the references, which predict none);
+  ``mean_r``: the same for the cost's relative variance r (s2 over the model's reference
+  variance, unseen cells priced as the map's most uncertain seen cell; 1 = as certain as on
+  the terrain it was trained on);
 - ``final_distance_m``, ``sim_s``, ``fallbacks`` (control steps that used the buffered plan),
   and the path at the control rate.
 
@@ -58,6 +61,7 @@ class TrialResult(_Model):
     mean_slip_x: float
     mean_slip_z: float
     mean_s2: float | None
+    mean_r: float | None
     final_distance_m: float
     sim_s: float
     fallbacks: int
@@ -74,6 +78,7 @@ class Summary(_Model):
     mean_slip_x: float
     mean_slip_z: float
     mean_s2: float | None
+    mean_r: float | None
 
 
 class MethodResult(_Model):
@@ -115,6 +120,7 @@ def trial_result(tl: TrialLog, sc: Scenario, ood: np.ndarray, every: int = 5) ->
     ood_len = float((seg * on[:-1]).sum())
     frac = ood_len / length if length > 0 else float(on[0])
     s2 = [v for v in tl.s2_now if math.isfinite(v)]
+    r = [v for v in tl.r_now if math.isfinite(v)]
     gx, gy = sc.goal
     idx = list(range(0, len(x), every))
     if idx[-1] != len(x) - 1:
@@ -124,7 +130,7 @@ def trial_result(tl: TrialLog, sc: Scenario, ood: np.ndarray, every: int = 5) ->
         time_to_goal_s=_r(tl.reached_at, 2) if tl.reached_at is not None else None,
         path_length_m=_r(length, 3), ood_fraction=_r(frac), entered_ood=bool(on.any()),
         mean_slip_x=_r(1.0 - np.mean(tl.xi_x)), mean_slip_z=_r(1.0 - np.mean(tl.xi_z)),
-        mean_s2=_r(np.mean(s2)) if s2 else None,
+        mean_s2=_r(np.mean(s2)) if s2 else None, mean_r=_r(np.mean(r)) if r else None,
         final_distance_m=_r(math.hypot(x[-1] - gx, y[-1] - gy), 3),
         sim_s=_r(tl.sim_seconds, 2), fallbacks=tl.fallbacks,
         path=[[_r(x[i], 3), _r(y[i], 3)] for i in idx])
@@ -134,6 +140,7 @@ def summarise(trials: list[TrialResult]) -> Summary:
     """Table IV counts and the means over trials."""
     reached = [t.time_to_goal_s for t in trials if t.time_to_goal_s is not None]
     s2 = [t.mean_s2 for t in trials if t.mean_s2 is not None]
+    r = [t.mean_r for t in trials if t.mean_r is not None]
     return Summary(
         trials=len(trials), goal_reached=sum(t.reached for t in trials),
         ood_avoided=sum(not t.entered_ood for t in trials),
@@ -142,7 +149,7 @@ def summarise(trials: list[TrialResult]) -> Summary:
         mean_ood_fraction=_r(np.mean([t.ood_fraction for t in trials])),
         mean_slip_x=_r(np.mean([t.mean_slip_x for t in trials])),
         mean_slip_z=_r(np.mean([t.mean_slip_z for t in trials])),
-        mean_s2=_r(np.mean(s2)) if s2 else None)
+        mean_s2=_r(np.mean(s2)) if s2 else None, mean_r=_r(np.mean(r)) if r else None)
 
 
 def read_nav(path: str | Path) -> NavDocument:

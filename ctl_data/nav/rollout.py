@@ -6,30 +6,32 @@
 
 with ``xi`` the predicted mean traction mu_t of each rollout (paper IV.F: "the robot dynamics are
 propagated using the mean estimates"). The wheel contact points of a state are the contacts
-stage's (:func:`ctl_data.contacts.wheel_positions`), batched.
+stage's (:func:`ctl_data.contacts.wheel_positions`), batched. Both take cos and sin of the yaw
+(computed once per rollout step and shared), and both rollouts of :mod:`ctl_data.nav.mppi` (the
+generic one and a model's fused one) call these same functions, so they agree to the bit on
+where a rollout goes and which cells it reads.
 """
 
 from __future__ import annotations
-
-from collections.abc import Sequence
 
 import torch
 from torch import Tensor
 
 
-def eq1_step(x: Tensor, y: Tensor, yaw: Tensor, v_cmd: Tensor, w_cmd: Tensor, xi_x: Tensor,
-             xi_z: Tensor, dt: float) -> tuple[Tensor, Tensor, Tensor]:
-    """One step of Eq. 1 for every rollout (all arguments broadcast); yaw is not wrapped."""
-    v = xi_x * v_cmd
-    return (x + dt * v * torch.cos(yaw), y + dt * v * torch.sin(yaw), yaw + dt * xi_z * w_cmd)
+def eq1_step(x: Tensor, y: Tensor, yaw: Tensor, c: Tensor, s: Tensor, v: Tensor, w: Tensor,
+             dt: float) -> tuple[Tensor, Tensor, Tensor]:
+    """One step of Eq. 1 for every rollout: ``c, s`` = cos, sin of ``yaw``; ``v = xi_x v_cmd``,
+    ``w = xi_z w_cmd`` (the velocities the traction leaves of the command). Yaw is not wrapped."""
+    return (torch.addcmul(x, v, c, value=dt), torch.addcmul(y, v, s, value=dt),
+            torch.add(yaw, w, alpha=dt))
 
 
-def wheel_points(x: Tensor, y: Tensor, yaw: Tensor, offsets: Sequence[Sequence[float]]
+def wheel_points(x: Tensor, y: Tensor, c: Tensor, s: Tensor, offsets: Tensor
                  ) -> tuple[Tensor, Tensor]:
-    """Wheel contact points (..., 4) x and y of base poses (...) for base-frame ``offsets``
-    (FL, FR, RL, RR; x forward, y left): :func:`ctl_data.contacts.wheel_positions` in torch."""
-    off = torch.as_tensor(offsets, dtype=x.dtype)
-    c, s = torch.cos(yaw)[..., None], torch.sin(yaw)[..., None]
-    wx = x[..., None] + c * off[:, 0] - s * off[:, 1]
-    wy = y[..., None] + s * off[:, 0] + c * off[:, 1]
+    """Wheel contact points (K, W) x and y of base poses (K,) with ``c, s`` = cos, sin of their
+    yaw, for base-frame ``offsets`` (W, 2) (FL, FR, RL, RR; x forward, y left)."""
+    cw, sw = c[:, None], s[:, None]
+    ox, oy = offsets[:, 0], offsets[:, 1]
+    wx = torch.addcmul(x[:, None], cw, ox).sub_(sw * oy)
+    wy = torch.addcmul(y[:, None], sw, ox).addcmul_(cw, oy)
     return wx, wy

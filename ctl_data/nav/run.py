@@ -12,6 +12,7 @@ training bags were made with: the same park).
 from __future__ import annotations
 
 import logging
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -134,6 +135,33 @@ def _names(cks: list[Any]) -> list[str]:
     return out
 
 
+def reference_s2(model: EnsembleTraction, ck: Any, ds: Any, cfg: NavConfig) -> dict[str, Any]:
+    """The model's own variance on terrain it was trained on: the ``cost.reference_quantile``
+    quantile of its predicted s2_x + s2_z (z-units) over the training split of
+    ``cost.reference_env`` (the park, d1, by default), and how it was got."""
+    import torch
+
+    env, q = cfg.cost.reference_env, cfg.cost.reference_quantile
+    if env not in ds.envs:
+        raise CheckpointError(f"{ds.path}: nav.cost.reference_env {env!r} is not an environment "
+                              f"of the dataset (it has: {', '.join(ds.envs)})")
+    cols = [*ck.columns["phi_columns"], *ck.columns["v_columns"]]
+    table = ds.split(env, "train", cols)
+    if table.num_rows == 0:
+        raise CheckpointError(f"{ds.path}: environment {env} has no training samples for "
+                              "the reference variance (nav.cost.reference_env)")
+    x = np.stack([table.column(c).to_numpy().astype(np.float32) for c in cols], 1)
+    with torch.no_grad():
+        _, s2 = model.moments(*model.ens(ck.norm.x(x)))
+    tot = s2.sum(1).double().numpy()
+    ref = float(np.quantile(tot, q))
+    if not (ref > 0 and math.isfinite(ref)):
+        raise CheckpointError(f"{ck.folder}: its reference variance on {env} is {ref}; "
+                              "cannot price variance relative to it")
+    return {"s2_ref": round(ref, 6), "env": env, "split": "train", "quantile": q,
+            "samples": int(table.num_rows), "s2_median": round(float(np.median(tot)), 6)}
+
+
 def load_models(paths: list[Path], cfg: NavConfig) -> list[Driver]:
     """Every checkpoint as a model over its own online map (all checks before any driving)."""
     from ctl_data.datasets.read import open_dataset
@@ -150,6 +178,8 @@ def load_models(paths: list[Path], cfg: NavConfig) -> list[Driver]:
                                   "is not there; the online map needs the dataset's pipeline "
                                   "and encoder")
         card = open_dataset(ds_path)
+        ref = reference_s2(model, ck, card, cfg)
+        model.s2_ref = ref["s2_ref"]
         pipe = load_pipeline(card.pipeline_path)
         feats = (features.get(pipe, ds_path, card.card)
                  if any(layer.startswith("feat_") for layer in model.layers) else None)
@@ -158,7 +188,7 @@ def load_models(paths: list[Path], cfg: NavConfig) -> list[Driver]:
                 "env": ck.meta.get("env"), "dataset": str(ds_path),
                 "v_columns": model.v_columns, "layers": model.layers,
                 "encoder_sha256": card.card.get("encoder", {}).get("sha256")
-                if feats is not None else None}
+                if feats is not None else None, "reference_variance": ref}
         drivers.append(Driver(name, "model", model, info, pipe, feats))
     return drivers
 

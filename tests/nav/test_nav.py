@@ -91,6 +91,9 @@ class Scripted:
         self.t += 1
         return Prediction(mu, torch.zeros_like(mu), torch.zeros(wx.shape[0]))
 
+    def risk(self, s2: torch.Tensor, unseen: torch.Tensor) -> torch.Tensor:
+        return s2.sum(-1)
+
 
 def test_rollout_is_eq1_of_the_simulated_robot() -> None:
     # The simulator's robot without actuator lag at the rollout's dt: its path is Eq. 1 with its
@@ -109,10 +112,9 @@ def test_rollout_is_eq1_of_the_simulated_robot() -> None:
     cfg = build_nav_config(["nav.mppi.rollouts=2", "nav.mppi.horizon=30"])
     mppi = Mppi(Scripted(np.array(xi)), cfg.mppi, cfg.cost, (0, 1), (-0.5, 0.5), WHEELS, 0)
     controls = torch.from_numpy(u.astype(np.float32))[None]
-    _, path, _, _ = mppi.rollout((1.0, -2.0, 0.3, 0.0, 0.0), (5.0, 5.0), controls, True)
-    assert path is not None
+    ro = mppi.rollout((1.0, -2.0, 0.3, 0.0, 0.0), controls)
     want = np.array(poses)
-    np.testing.assert_allclose(path[0].numpy(), want[:, :2], atol=2e-5)
+    np.testing.assert_allclose(ro.pos[:, 0].numpy(), want[:, :2], atol=2e-5)
     assert abs(np.ptp(np.array(xi)[:, 0])) > 0.01  # the traction did vary
 
 
@@ -318,5 +320,106 @@ def test_navigate_writes_nav_json_and_md(tmp_path: Path) -> None:
     raw["format_version"] = "2.0"
     (out / "nav.json").write_text(json.dumps(raw))
     with pytest.raises(SchemaError, match=r"navigation results format v2.0, this ctl reads "
-                       r"v1.0"):
+                       r"v1.1"):
         read_nav(out / "nav.json")
+
+
+# -- the fused rollout, the relative variance and the unseen price ------------------------------
+
+def random_map(n: int = 12, res: float = 0.25) -> LocalMap:
+    rng = np.random.default_rng(4)
+    layers = {k: rng.normal(size=(n, n)).astype(np.float32)
+              for k in ("geo_trav", "feat_0", "feat_1")}
+    layers["is_valid"] = (rng.uniform(size=(n, n)) > 0.2).astype(np.float32)
+    layers["feat_1"][3, 4] = np.nan  # seen by is_valid, but a layer is missing there
+    return LocalMap(Snapshot(0, 0.4, -0.3, res, n, n, layers), ["geo_trav", "feat_0", "feat_1"])
+
+
+def random_ensemble_checkpoint(v_columns: list[str]) -> StageCheckpoint:
+    torch.manual_seed(3)
+    phi = [f"phi_{w}_{layer}" for w in ("fl", "fr", "rl", "rr")
+           for layer in ("geo_trav", "feat_0", "feat_1")]
+    d = len(phi) + len(v_columns)
+    ens = VectorEnsemble(d, 2, [16, 32, 32, 16], 5)
+    rng = np.random.default_rng(5)
+    norm = Normaliser(rng.normal(size=d).astype(np.float32),
+                      rng.uniform(0.5, 2, d).astype(np.float32),
+                      np.array([0.9, 0.8], np.float32), np.array([0.1, 0.2], np.float32))
+    meta = {"columns": {"phi_columns": phi, "v_columns": v_columns,
+                        "label_columns": ["xi_x", "xi_z"]}}
+    return StageCheckpoint(Path("random"), meta, TrainConfig(), norm, ens, None, {})
+
+
+@pytest.mark.parametrize("v_columns", [["vx", "wz"], ["wz", "v_cmd", "vx", "w_cmd"], []])
+def test_fused_rollout_equals_the_generic_one(v_columns: list[str]) -> None:
+    model = EnsembleTraction(random_ensemble_checkpoint(v_columns), "m", allow_ratio=True,
+                             s2_ref=0.7)
+    model.set_map(random_map())  # 3 m square: many rollouts leave it (unseen border)
+    cfg = build_nav_config(["nav.mppi.rollouts=64", "nav.mppi.horizon=20",
+                            "nav.cost.unseen=0.5"])
+    mppi = Mppi(model, cfg.mppi, cfg.cost, (0, 1), (-0.5, 0.5), WHEELS, 0)
+    controls = mppi.sample()
+    state = (0.3, -0.2, 0.4, 0.5, 0.1)
+    fused, generic = mppi.rollout(state, controls), mppi.rollout_generic(state, controls)
+    for name in ("pos", "mu", "s2", "unseen"):
+        torch.testing.assert_close(getattr(fused, name), getattr(generic, name),
+                                   atol=2e-5, rtol=1e-5)
+    assert bool((generic.unseen == 0).any())
+    assert bool((generic.unseen >= 0.5).any())
+    torch.testing.assert_close(mppi.costs(fused, (2.0, 1.0))[0],
+                               mppi.costs(generic, (2.0, 1.0))[0], atol=1e-3, rtol=1e-5)
+
+
+def test_unseen_cells_are_priced_as_the_most_uncertain_seen_cell(tmp_path: Path) -> None:
+    model = EnsembleTraction(unsure_checkpoint(tmp_path / "ck"), "unsure", s2_ref=2.0)
+    n = 8
+    feat = np.zeros((n, n), np.float32)
+    feat[2, 2] = 1.0  # the one uncertain seen cell: s2 = 18 * 4^2 per axis on all four wheels
+    valid = np.ones((n, n), np.float32)
+    valid[5:, 5:] = 0.0
+    model.set_map(LocalMap(Snapshot(0, 0.0, 0.0, 1.0, n, n,
+                                    {"is_valid": valid, "feat_0": feat}), ["feat_0"]))
+    assert model.unseen_r == pytest.approx(2 * 18 * 16 / 2.0, rel=1e-4)
+
+    def at(x: float, y: float) -> tuple[float, float]:
+        wx, wy = torch.full((1, 4), x), torch.full((1, 4), y)
+        p = model.predict(wx, wy, torch.zeros(1, 2), torch.zeros(1, 2))
+        return float(model.risk(p.s2, p.unseen)[0]), float(p.unseen[0])
+
+    r_seen, f_seen = at(-3.5, -3.5)  # a certain seen cell (feat_0 = 0)
+    assert f_seen == 0.0
+    assert r_seen < 1e-3
+    r_unseen, f_unseen = at(1.5, 1.5)  # unseen: at least as uncertain as cell (2, 2)
+    assert f_unseen == 1.0
+    assert r_unseen == pytest.approx(model.unseen_r, rel=1e-4)
+    r_out, _ = at(40.0, 0.0)  # outside the map: unseen too
+    assert r_out == pytest.approx(model.unseen_r, rel=1e-4)
+
+
+def test_reference_variance_is_a_quantile_of_the_models_own_predictions(tmp_path: Path
+                                                                        ) -> None:
+    import pyarrow as pa
+
+    from ctl_data.nav.run import reference_s2
+
+    ck = unsure_checkpoint(tmp_path / "ck")
+    model = EnsembleTraction(ck, "unsure")
+    feat = np.array([0.0, 0.25, 0.5, 1.0], np.float32)  # feat_0 on all four wheels
+
+    class Samples:
+        path, envs = tmp_path, ["d1"]
+
+        def split(self, env: str, split: str, columns: list[str]) -> pa.Table:
+            assert (env, split) == ("d1", "train")
+            cols = {c: feat if c.startswith("phi_") else np.zeros(4, np.float32)
+                    for c in columns}
+            return pa.table(cols)
+
+    cfg = build_nav_config(["nav.cost.reference_quantile=0.5"])
+    ref = reference_s2(model, ck, Samples(), cfg)
+    s2 = 2 * 18 * (4 * feat) ** 2  # epistemic of both axes (aleatoric ~ 6e-6)
+    assert ref["s2_ref"] == pytest.approx(float(np.quantile(s2, 0.5)), rel=1e-3)
+    assert ref["samples"] == 4
+    with pytest.raises(CheckpointError, match=r"nav.cost.reference_env 'd9' is not an "
+                       r"environment of the dataset \(it has: d1\)"):
+        reference_s2(model, ck, Samples(), build_nav_config(["nav.cost.reference_env=d9"]))
