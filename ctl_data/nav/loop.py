@@ -40,7 +40,7 @@ from ctl_data.frames import PoseTrack
 from ctl_data.maps.mapper import GridMapper
 from ctl_data.maps.snapshots import Snapshot, submap_cells
 from ctl_data.nav.config import NavConfig
-from ctl_data.nav.models import LocalMap, TractionModel
+from ctl_data.nav.models import EnsembleTraction, LocalMap, TractionModel
 from ctl_data.nav.mppi import Mppi
 from ctl_data.nav.scenarios import Scenario
 from ctl_data.sim.camera import Renderer, encode_jpeg, pose_matrix
@@ -69,6 +69,8 @@ class TrialLog:
     u: list[tuple[float, float]] = field(default_factory=list)
     s2_now: list[float] = field(default_factory=list)
     r_now: list[float] = field(default_factory=list)  # relative variance of the cost at x_0
+    # per true terrain class of the map's seen cells: [sum of r, cells], over control steps
+    map_r: dict[int, list[float]] = field(default_factory=dict)
     reached_at: float | None = None
     fallbacks: int = 0
     seconds_wall: float = 0.0
@@ -133,6 +135,21 @@ class OnlineMapper:
         return self.mapper.local_map(ns, x, y, cells)
 
 
+def add_map_risk(acc: dict[int, list[float]], world: World, model: EnsembleTraction) -> None:
+    """How the model scores each seen cell of its map (r with the four wheels on it, state
+    inputs at the training mean), summed per true terrain class (scores only: the simulator's
+    classes are never shown to the controller). Odometry and world frames coincide up to the
+    odometry noise."""
+    xy = model.cell_xy
+    classes = world.class_at(xy[:, 0], xy[:, 1])
+    r = model.cell_r.double().numpy()
+    for k in np.unique(classes):
+        on = classes == k
+        a = acc.setdefault(int(k), [0.0, 0.0])
+        a[0] += float(r[on].sum())
+        a[1] += float(on.sum())
+
+
 def run_trial(world: World, robot: RobotModel, opts: SimOptions, topics: Topics,
               scenario: Scenario, model: TractionModel, cfg: NavConfig, seed: int,
               mapper_factory: Callable[[], MapSource] | None = None) -> TrialLog:
@@ -169,6 +186,8 @@ def run_trial(world: World, robot: RobotModel, opts: SimOptions, topics: Topics,
             online.observe(tick, ns, true_pose, track.at(ns))
             snap = online.local(ns, ox, oy, lc.map_size)
             model.set_map(LocalMap(snap, model.layers))
+            if isinstance(model, EnsembleTraction) and len(model.cell_r):
+                add_map_risk(log.map_r, world, model)
             log.seconds_mapping += time.perf_counter() - t0
         t0 = time.perf_counter()
         plan = mppi.step((ox, oy, oyaw, ovx, owz), (gx, gy))

@@ -109,6 +109,13 @@ class LocalMap:
         r = torch.floor((wy - self.cy) / self.res + self.rows / 2).clamp_(-1, self.rows)
         return (r.add_(1).mul_(self.cols + 2).add_(c).add_(1)).long()
 
+    def centres(self, flat: Tensor) -> np.ndarray:
+        """Centres (N, 2) of flat (padded) cells, the snapshot's nearest-cell convention."""
+        f = flat.numpy()
+        r, c = f // (self.cols + 2) - 1, f % (self.cols + 2) - 1
+        return np.stack([self.cx + (c + 0.5 - self.cols / 2) * self.res,
+                         self.cy + (r + 0.5 - self.rows / 2) * self.res], 1)
+
     def lookup(self, wx: Tensor, wy: Tensor) -> tuple[Tensor, Tensor]:
         """Layer values (L, *shape) and seen mask (*shape) at points; outside = unseen."""
         flat = self.cells(wx, wy)
@@ -223,6 +230,8 @@ class EnsembleTraction:
         self.uses = [any(s == k for s, _ in self.v_src) for k in (0, 1)]
         self.local: LocalMap | None = None
         self.unseen_r = 0.0
+        self.cell_r = torch.zeros(0)  # r of each seen cell of the map (four wheels on it)
+        self.cell_xy = np.zeros((0, 2))  # their centres
 
     def set_map(self, local: LocalMap) -> None:
         """Take the map: z-score it once per phi column (unseen cells: 0, the mean), build the
@@ -245,12 +254,10 @@ class EnsembleTraction:
         # Unseen cells are priced as the most uncertain seen cell of this map: the model's
         # relative variance with all four wheels on it, state inputs at their training mean.
         seen = local.seen.nonzero().flatten()
-        if len(seen):
-            x = torch.cat([self.z_map[:, seen].T, torch.zeros(len(seen), len(self.v_src))], 1)
-            s2 = self.moments(*self.ens(x))[1]
-            self.unseen_r = float(s2.sum(1).max()) / self.s2_ref
-        else:
-            self.unseen_r = 0.0
+        x = torch.cat([self.z_map[:, seen].T, torch.zeros(len(seen), len(self.v_src))], 1)
+        self.cell_r = self.moments(*self.ens(x))[1].sum(1) / self.s2_ref  # (seen,)
+        self.cell_xy = local.centres(seen)
+        self.unseen_r = float(self.cell_r.max()) if len(seen) else 0.0
 
     @staticmethod
     def moments(mu_m: Tensor, s2_m: Tensor) -> tuple[Tensor, Tensor]:

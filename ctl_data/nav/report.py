@@ -110,9 +110,12 @@ def render_markdown(doc: NavDocument) -> str:
         "",
         f"{doc.trials} trial(s) per method, seed {doc.seed}, world seed {doc.world_seed}, "
         f"pipeline `{doc.pipeline}`. MPPI with {c['mppi']['rollouts']} rollouts, horizon "
-        f"{c['mppi']['horizon']} x {c['mppi']['dt']} s; cost w1 Goal + w2 s2 + w3 |1 - mu| with "
-        f"w1 = {c['cost']['w_goal']}, w2 = {c['cost']['w_variance']}, w3 = "
-        f"{c['cost']['w_slip']}, unseen cells {c['cost']['unseen']} per step. Each start and "
+        f"{c['mppi']['horizon']} x {c['mppi']['dt']} s; stage cost w1 Goal + w2 max(0, r - 1) + "
+        f"w3 |1 - mu| + c_u f with w1 = {c['cost']['w_goal']}, w2 = {c['cost']['w_variance']}, "
+        f"w3 = {c['cost']['w_slip']}, c_u = {c['cost']['unseen']}; r = predicted variance over "
+        f"the model's own reference variance (the {c['cost']['reference_quantile']} quantile of "
+        f"its predictions on {c['cost']['reference_env']}'s training samples), unseen cells "
+        "priced as the most uncertain seen cell of the map (docs/navigation.md). Each start and "
         f"goal lies on the asphalt, the straight line between them crosses grass "
         f"({', '.join(c['scenario']['ood_classes'])}: never driven while recording, out of "
         f"distribution). Goal reached: within {c['scenario']['goal_radius']} m before the "
@@ -150,6 +153,20 @@ def render_markdown(doc: NavDocument) -> str:
                      f"{s.mean_path_length_m:.1f} | {100 * s.mean_ood_fraction:.0f} % | "
                      f"{s.mean_slip_x:.3f} | {s.mean_slip_z:.3f} | {_f(s.mean_s2, '{:.3f}')} | "
                      f"{_f(s.mean_r, '{:.2f}')} |")
+    scored = [m for m in doc.methods if m.summary.map_r]
+    if scored:
+        names = sorted({k for m in scored for k in m.summary.map_r})
+        lines += ["", "## How each model scores its map, by true terrain class", "",
+                  "Mean relative variance r the model gives the seen cells of its online map "
+                  "(all four wheels on the cell, state inputs at their training mean), over the "
+                  "control steps and trials, by the simulator's class of the cell "
+                  f"({', '.join(doc.config['scenario']['ood_classes'])}: never driven while "
+                  "recording). r = 1: as certain as on the reference training samples.", "",
+                  "| method | " + " | ".join(names) + " |",
+                  "|---|" + "---|" * len(names)]
+        for m in scored:
+            lines.append(f"| {m.name} | " + " | ".join(
+                _f(m.summary.map_r.get(k), "{:.2f}") for k in names) + " |")
     lines += ["", "## Trials", "",
               "| method | trial | goal | time (s) | path (m) | on OoD | slip x | slip z | s2 | r | "
               "fallbacks |", "|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -13,7 +13,9 @@ Per trial (all from the simulator's truth, which the controller never sees):
   (s2_x + s2_z, the model's z-scored target units; 0 for the references, which predict none);
   ``mean_r``: the same for the cost's relative variance r (s2 over the model's reference
   variance, unseen cells priced as the map's most uncertain seen cell; 1 = as certain as on
-  the terrain it was trained on);
+  the terrain it was trained on); ``map_r``: per true terrain class, the mean r the model gave
+  the seen cells of its map on that class (all four wheels on the cell, state inputs at the
+  training mean), over the control steps: how it scores the grass it never drove;
 - ``final_distance_m``, ``sim_s``, ``fallbacks`` (control steps that used the buffered plan),
   and the path at the control rate.
 
@@ -34,6 +36,7 @@ from pydantic import BaseModel, ConfigDict
 
 from ctl_data.atomic import atomic_write_json, atomic_write_text
 from ctl_data.errors import SchemaError
+from ctl_data.sim.terrain import CLASS_NAMES
 from ctl_data.versions import FORMATS, check_format
 
 if TYPE_CHECKING:
@@ -62,6 +65,7 @@ class TrialResult(_Model):
     mean_slip_z: float
     mean_s2: float | None
     mean_r: float | None
+    map_r: dict[str, float]
     final_distance_m: float
     sim_s: float
     fallbacks: int
@@ -79,6 +83,7 @@ class Summary(_Model):
     mean_slip_z: float
     mean_s2: float | None
     mean_r: float | None
+    map_r: dict[str, float]
 
 
 class MethodResult(_Model):
@@ -131,6 +136,7 @@ def trial_result(tl: TrialLog, sc: Scenario, ood: np.ndarray, every: int = 5) ->
         path_length_m=_r(length, 3), ood_fraction=_r(frac), entered_ood=bool(on.any()),
         mean_slip_x=_r(1.0 - np.mean(tl.xi_x)), mean_slip_z=_r(1.0 - np.mean(tl.xi_z)),
         mean_s2=_r(np.mean(s2)) if s2 else None, mean_r=_r(np.mean(r)) if r else None,
+        map_r={CLASS_NAMES[k]: _r(v[0] / v[1]) for k, v in sorted(tl.map_r.items()) if v[1]},
         final_distance_m=_r(math.hypot(x[-1] - gx, y[-1] - gy), 3),
         sim_s=_r(tl.sim_seconds, 2), fallbacks=tl.fallbacks,
         path=[[_r(x[i], 3), _r(y[i], 3)] for i in idx])
@@ -149,7 +155,9 @@ def summarise(trials: list[TrialResult]) -> Summary:
         mean_ood_fraction=_r(np.mean([t.ood_fraction for t in trials])),
         mean_slip_x=_r(np.mean([t.mean_slip_x for t in trials])),
         mean_slip_z=_r(np.mean([t.mean_slip_z for t in trials])),
-        mean_s2=_r(np.mean(s2)) if s2 else None, mean_r=_r(np.mean(r)) if r else None)
+        mean_s2=_r(np.mean(s2)) if s2 else None, mean_r=_r(np.mean(r)) if r else None,
+        map_r={k: _r(np.mean([t.map_r[k] for t in trials if k in t.map_r]))
+               for k in sorted({k for t in trials for k in t.map_r})})
 
 
 def read_nav(path: str | Path) -> NavDocument:

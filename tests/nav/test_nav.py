@@ -380,6 +380,9 @@ def test_unseen_cells_are_priced_as_the_most_uncertain_seen_cell(tmp_path: Path)
     model.set_map(LocalMap(Snapshot(0, 0.0, 0.0, 1.0, n, n,
                                     {"is_valid": valid, "feat_0": feat}), ["feat_0"]))
     assert model.unseen_r == pytest.approx(2 * 18 * 16 / 2.0, rel=1e-4)
+    top = int(model.cell_r.argmax())  # where the map scores it: the centre of cell (2, 2)
+    np.testing.assert_allclose(model.cell_xy[top], [2 + 0.5 - 4, 2 + 0.5 - 4])
+    assert len(model.cell_r) == n * n - 9
 
     def at(x: float, y: float) -> tuple[float, float]:
         wx, wy = torch.full((1, 4), x), torch.full((1, 4), y)
