@@ -50,7 +50,7 @@ class CostConfig(_Section):
     reference_env: str = Field("d1", min_length=1, description="Dataset environment whose "
                                "training split gives s2_ref (d1: the park, where the trail was "
                                "driven).")
-    reference_quantile: float = Field(0.9, ge=0, le=1, description="Quantile of the model's "
+    reference_quantile: float = Field(0.5, ge=0, le=1, description="Quantile of the model's "
                                       "predicted s2_x + s2_z over those samples: s2_ref.")
 
 
