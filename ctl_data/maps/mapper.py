@@ -12,18 +12,31 @@ Visual latents (only with a :class:`~ctl_data.visual.FeatureExtractor`)
     voxel grid, odometry frame) projected into the image through ``base_T_camera`` (base -> the
     camera's optical frame, z forward, the frame of its CameraInfo) and the pinhole
     :class:`~ctl_data.bags.decode.CameraModel`; if the image size differs from the CameraInfo
-    size the pixel coordinates are scaled to the image. The (image, pixels, cells) views are
-    buffered up to ``visual.batch_size`` and the backbone runs once per batch; the buffer is
-    flushed before each snapshot and at :meth:`finish`, so memory holds at most one batch of
-    images. Each projected point takes the latent at its pixel (``FeatureExtractor.sample``,
-    bilinear on the patch grid at original-image pixel coordinates). Per cell and image the
-    latents of its points are averaged, then fused into the cell:
+    size the pixel coordinates are scaled to the image. Each projected point takes the latent at
+    its pixel (``FeatureExtractor.sample``, bilinear on the patch grid at original-image pixel
+    coordinates). Per cell and image the latents of its points are averaged, then fused into the
+    cell:
 
     - ``visual.fusion = exponential``: ``f <- (1 - alpha) f + alpha m`` (first view: ``f = m``);
     - ``visual.fusion = mean``: running mean over every point ever projected into the cell,
       ``f <- (W f + k m) / (W + k)`` with ``k`` this image's points in the cell.
 
     Cells no point of an image falls in keep their value (out of view).
+Batching (the backbone sees ``visual.batch_size`` images at once, across snapshots)
+    A view is *fused* when ``visual.batch_size`` views wait since the last fusion, before each
+    snapshot and at :meth:`finish`; the feature layers roll with the elevation window. At 2 Hz
+    images and 2 Hz snapshots that is one image per fusion, and running the backbone there would
+    give it batches of one. So the backbone runs only when ``visual.batch_size`` images wait (or
+    at :meth:`finish`, or for :meth:`local_map`), and what happened meanwhile is kept as a queue
+    of events and replayed in order once the latents are there: the window's moves, the fusions,
+    and each snapshot's feature crop (the snapshot is stored at once with its geometric layers;
+    its feature layers are filled in the replay). The feature layers live in their own window
+    (:class:`_FeatureWindow`), which follows the elevation window's moves one by one in the
+    replay, so every fusion and crop sees the window it saw when run at once: the result is
+    that of fusing immediately, and the same bits wherever the latents of an image do not depend
+    on the batch around it (fp32, tests/maps/test_mapper.py). Memory holds at most
+    ``visual.batch_size`` images; the queue adds a few integers per cloud and a reference per
+    snapshot (stored anyway) until they are replayed.
 Occlusion
     With a registered depth cloud (the depth camera's own points, as on the paper's robot and in
     the simulator) every point is visible from the camera by construction, so no visibility test
@@ -42,7 +55,7 @@ import pyarrow as pa
 from ctl_data.bags.decode import CameraModel, Cloud
 from ctl_data.config import ElevationConfig, SnapshotConfig, TopicsConfig, VisualConfig
 from ctl_data.errors import MessageError, StageError
-from ctl_data.maps.elevation import STAT_KEYS, ElevationMap, snap_center
+from ctl_data.maps.elevation import STAT_KEYS, ElevationMap, _shifted, snap_center
 from ctl_data.maps.snapshots import (
     BASE_LAYERS,
     Snapshot,
@@ -95,6 +108,62 @@ class _View:
     v: np.ndarray
     ix: np.ndarray  # global map cell of each projected point
     iy: np.ndarray
+    latents: np.ndarray | None = None  # (N, p), once the backbone has run
+
+
+class _FeatureWindow:
+    """The feature layers (``feat`` (n, n, p), weights ``w`` (n, n)) on the elevation map's
+    lattice and window size, with an origin of their own (see the module doc, Batching)."""
+
+    def __init__(self, n: int, p: int, ix0: int, iy0: int) -> None:
+        self.n, self.ix0, self.iy0 = n, ix0, iy0
+        self.feat = np.full((n, n, p), np.nan, dtype=np.float32)
+        self.w = np.zeros((n, n), dtype=np.float64)
+
+    def move(self, ix0: int, iy0: int) -> None:
+        """Shift to window origin (ix0, iy0), as ElevationMap.recenter shifts its layers."""
+        dx, dy = ix0 - self.ix0, iy0 - self.iy0
+        if dx == 0 and dy == 0:
+            return
+        self.feat = _shifted(self.feat, dy, dx, np.nan)
+        self.w = _shifted(self.w, dy, dx, 0.0)
+        self.ix0, self.iy0 = ix0, iy0
+
+    def local_index(self, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
+        """Flat window index of global cells, -1 where outside the window."""
+        c, r = ix - self.ix0, iy - self.iy0
+        inside = (c >= 0) & (c < self.n) & (r >= 0) & (r < self.n)
+        return np.where(inside, r * self.n + c, -1)
+
+    def crop(self, ix_start: int, iy_start: int, rows: int, cols: int) -> np.ndarray:
+        """``feat`` over global cells [iy_start, +rows) x [ix_start, +cols), NaN outside."""
+        out = np.full((rows, cols, self.feat.shape[2]), np.nan, dtype=np.float32)
+        r0, c0 = iy_start - self.iy0, ix_start - self.ix0
+        rs, re = max(r0, 0), min(r0 + rows, self.n)
+        cs, ce = max(c0, 0), min(c0 + cols, self.n)
+        if rs < re and cs < ce:
+            out[rs - r0 : re - r0, cs - c0 : ce - c0] = self.feat[rs:re, cs:ce]
+        return out
+
+
+# The replay queue's events (module doc, Batching): the window moved to (ix0, iy0); fuse the
+# next ``count`` views; fill a stored snapshot's feature layers from the crop at (ix, iy).
+@dataclass
+class _Move:
+    ix0: int
+    iy0: int
+
+
+@dataclass
+class _Fuse:
+    count: int
+
+
+@dataclass
+class _Crop:
+    snap: Snapshot
+    ix_start: int
+    iy_start: int
 
 
 class GridMapper:
@@ -108,13 +177,14 @@ class GridMapper:
         self.visual = cfg.visual
         self.emap = ElevationMap(cfg.elevation)
         self.p = int(features.latent_dim) if features is not None else 0
-        if features is not None:
-            self.emap.add_layer("feat", (self.p,), np.nan, np.float32)
-            self.emap.add_layer("feat_w", (), 0.0, np.float64)
+        self.fwin = _FeatureWindow(self.emap.n, self.p, self.emap.ix0, self.emap.iy0)
         self.cells = submap_cells(cfg.snapshots.size, cfg.elevation.resolution)
         self.layer_names = [*BASE_LAYERS, *feature_layers(self.p)]
         self.store = SnapshotStore(self.layer_names)
-        self._pending: list[_View] = []
+        self._pending: list[_View] = []  # views not fused yet, in order
+        self._unfused = 0  # views added since the last fusion point
+        self._waiting = 0  # views the backbone has not seen (the last ones of _pending)
+        self._events: list[_Move | _Fuse | _Crop] = []
         self.counts = {"clouds": 0, "clouds_empty": 0, "points_nan": 0, "images_used": 0,
                        "images_ignored": 0, "points_projected": 0, "snapshots": 0}
 
@@ -134,6 +204,8 @@ class GridMapper:
         integ = self.emap.integrate(cloud.xyz, odom_T_base, base_T_sensor, cloud.stamp_ns)
         if self.cfg.elevation.footprint_radius > 0:
             self.emap.integrate_ground(odom_T_base, cloud.stamp_ns)
+        if self.p and (self.emap.ix0, self.emap.iy0) != (self.fwin.ix0, self.fwin.iy0):
+            self._event(_Move(self.emap.ix0, self.emap.iy0))
         if image is None:
             return
         if self.features is None:
@@ -156,32 +228,72 @@ class GridMapper:
                                    integ.ix[ok], integ.iy[ok]))
         c["images_used"] += 1
         c["points_projected"] += int(np.count_nonzero(ok))
+        self._unfused += 1
+        self._waiting += 1
         assert self.visual is not None  # checked in __init__: features come with their section
-        if len(self._pending) >= self.visual.batch_size:
-            self._flush()
+        if self._unfused >= self.visual.batch_size:
+            self._fusion_point()
+        if self._waiting >= self.visual.batch_size:
+            self._run()
+
+    def _event(self, ev: _Move | _Fuse | _Crop) -> None:
+        """Queue ``ev`` behind the images that wait for the backbone; at once if none waits."""
+        self._events.append(ev)
+        if not self._waiting:
+            self._replay()
+
+    def _fusion_point(self) -> None:
+        if self._unfused:
+            self._event(_Fuse(self._unfused))
+            self._unfused = 0
+
+    def _run(self) -> None:
+        """Run the backbone on the waiting images (one batch), then replay the queue."""
+        if self._waiting and self.features is not None:
+            views = self._pending[len(self._pending) - self._waiting:]
+            grids = self.features.latent_grids([v.image for v in views])
+            for grid, view in zip(grids, views, strict=True):
+                view.latents = np.asarray(self.features.sample(grid, view.u, view.v,
+                                                               view.image.shape[:2]))
+        self._waiting = 0
+        self._replay()
+
+    def _replay(self) -> None:
+        """Apply the queued events in order (module doc, Batching); needs no waiting image."""
+        assert not self._waiting
+        for ev in self._events:
+            if isinstance(ev, _Move):
+                self.fwin.move(ev.ix0, ev.iy0)
+            elif isinstance(ev, _Fuse):
+                views, self._pending = self._pending[:ev.count], self._pending[ev.count:]
+                for view in views:
+                    assert view.latents is not None
+                    self._fuse_latents(self.fwin.local_index(view.ix, view.iy), view.latents)
+            else:
+                feat = self.fwin.crop(ev.ix_start, ev.iy_start, ev.snap.rows, ev.snap.cols)
+                for j, name in enumerate(feature_layers(self.p)):
+                    ev.snap.layers[name] = feat[..., j]
+        self._events.clear()
 
     def _flush(self) -> None:
-        """Run the backbone on the buffered images and fuse their latents into the cells."""
-        if not self._pending or self.features is None:
+        """Fuse every image now: a fusion point, the backbone on what waits, the replay."""
+        if self.features is None:
             self._pending.clear()
             return
-        grids = self.features.latent_grids([v.image for v in self._pending])
-        for grid, view in zip(grids, self._pending, strict=True):
-            lat = self.features.sample(grid, view.u, view.v, view.image.shape[:2])
-            self._fuse_latents(self.emap.local_index(view.ix, view.iy), np.asarray(lat))
-        self._pending.clear()
+        self._fusion_point()
+        self._run()
 
     def _fuse_latents(self, flat: np.ndarray, lat: np.ndarray) -> None:
         keep = flat >= 0  # the window may have moved since the cloud: drop what left it
         flat, lat = flat[keep], lat[keep].astype(np.float64)
         if flat.size == 0:
             return
-        n2 = self.emap.n * self.emap.n
+        n2 = self.fwin.n * self.fwin.n
         cells, inv, k = np.unique(flat, return_inverse=True, return_counts=True)
         m = np.stack([np.bincount(inv, weights=lat[:, j], minlength=cells.size)
                       for j in range(lat.shape[1])], 1) / k[:, None]
-        feat = self.emap.layers["feat"].reshape(n2, -1)
-        wsum = self.emap.layers["feat_w"].reshape(n2)
+        feat = self.fwin.feat.reshape(n2, -1)
+        wsum = self.fwin.w.reshape(n2)
         f_old, w_old = feat[cells].astype(np.float64), wsum[cells]
         seen = (w_old > 0)[:, None]
         assert self.visual is not None
@@ -198,7 +310,7 @@ class GridMapper:
     def snapshot(self, stamp_ns: int, odom_T_base: np.ndarray) -> None:
         """Store the submap centred on the robot (centre snapped to the lattice, see snapshots)."""
         x, y = float(odom_T_base[0, 3]), float(odom_T_base[1, 3])
-        self.store.add(self.local_map(stamp_ns, x, y, self.cells))
+        self.store.add(self._submap(stamp_ns, x, y, self.cells, deferred=True))
         self.counts["snapshots"] += 1
 
     def local_map(self, stamp_ns: int, x: float, y: float, cells: int) -> Snapshot:
@@ -206,17 +318,24 @@ class GridMapper:
         not stored. What :meth:`snapshot` stores, and what an online reader (closed-loop
         navigation, :mod:`ctl_data.nav`) reads at any size."""
         self._flush()
+        return self._submap(stamp_ns, x, y, cells, deferred=False)
+
+    def _submap(self, stamp_ns: int, x: float, y: float, cells: int, deferred: bool
+                ) -> Snapshot:
+        """The submap; its feature layers NaN and filled by the replay when ``deferred``."""
         res, n = self.emap.res, cells
         cx, cy = snap_center(x, res, n), snap_center(y, res, n)
-        layers = self.emap.submap(cx, cy, n, n)
+        layers = {k: np.asarray(v, dtype=np.float32)
+                  for k, v in self.emap.submap(cx, cy, n, n).items()}
+        snap = Snapshot(int(stamp_ns), cx, cy, res, n, n, layers)
         if self.p:
-            ix_s = int(round(cx / res - n / 2))
-            iy_s = int(round(cy / res - n / 2))
-            feat = self.emap.crop("feat", ix_s, iy_s, n, n)
-            for j, name in enumerate(feature_layers(self.p)):
-                layers[name] = feat[..., j]
-        return Snapshot(int(stamp_ns), cx, cy, res, n, n,
-                        {k: np.asarray(v, dtype=np.float32) for k, v in layers.items()})
+            for name in feature_layers(self.p):
+                layers[name] = np.full((n, n), np.nan, dtype=np.float32)
+            crop = _Crop(snap, int(round(cx / res - n / 2)), int(round(cy / res - n / 2)))
+            if deferred:
+                self._fusion_point()
+            self._event(crop)
+        return snap
 
     @property
     def stats(self) -> dict[str, int]:

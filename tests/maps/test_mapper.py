@@ -99,9 +99,10 @@ def test_latents_project_into_cells_and_batch() -> None:
         m.add_cloud(scene_cloud(rng, robot, i), robot, camera_mount(), left_red, CAMERA,
                     camera_mount())
     assert fx.batches == [2]  # third view waits in the buffer
-    m.snapshot(0, robot)  # flushes it
-    assert fx.batches == [2, 1]
+    m.snapshot(0, robot)  # the snapshot's feature layers wait with it
+    assert fx.batches == [2]
     res = m.finish()
+    assert fx.batches == [2, 1]
     assert res.metadata["features"]["backbone"] == "fake"
     assert res.extra_fields == [("feat_0", "list<float32>"), ("feat_1", "list<float32>"),
                                 ("feat_2", "list<float32>")]
@@ -111,6 +112,47 @@ def test_latents_project_into_cells_and_batch() -> None:
     assert np.isnan(s.lookup("feat_0", -1.2, 0.0))  # behind the camera: never seen
     assert res.stats["images_used"] == 3
     assert res.stats["points_projected"] > 0
+
+
+@pytest.mark.parametrize("fusion", ["exponential", "mean"])
+def test_batching_across_snapshots_gives_the_bits_of_fusing_at_once(fusion: str) -> None:
+    """One image per snapshot, the window moving back and forth (cells leave it and come back)
+    and a batch of 4: the backbone sees 4 images at once, and every snapshot is the same bits
+    as when each image's latents are there at once (the reference runs the backbone after every
+    cloud, as the mapper did before it batched across snapshots)."""
+    cfg = cfg_with(visual__batch_size=4, visual__fusion=fusion, visual__alpha=0.3,
+                   elevation__size=3.0)
+    colours = [(255, 0, 0), (0, 255, 0), (0, 0, 255), (200, 100, 50), (10, 10, 10)]
+    tables = []
+    batches = []
+    for at_once in (True, False):
+        rng = np.random.default_rng(5)
+        fx = FakeExtractor()
+        m = GridMapper(cfg, fx)
+        for i in range(11):
+            img = uniform_image(colours[i % len(colours)])
+            img[:, : W // 3] = colours[(i + 2) % len(colours)]
+            # three clouds a snapshot, the first with an image; the window jumps by cells
+            for k, dx in enumerate((0.0, -1.0, 0.3)):
+                robot = pose(0.45 * np.sin(i / 2.0) + 0.08 * i + dx, 0.3 * np.cos(i) * k,
+                             0.2 * np.sin(i))
+                m.add_cloud(scene_cloud(rng, robot, 3 * i + k), robot, camera_mount(),
+                            img if k == 0 else None, CAMERA, camera_mount())
+                if at_once:
+                    m._run()  # the latents of every image at once: the unbatched behaviour
+            m.snapshot(i * 500_000_000, robot)
+        tables.append(m.finish().table)
+        batches.append(fx.batches)
+    assert batches[0] == [1] * 11
+    assert batches[1] == [4, 4, 3]
+    assert tables[0].column_names == tables[1].column_names
+    for name in tables[0].column_names:  # the bits (NaN != NaN for Table.equals)
+        a, b = (t.column(name).combine_chunks() for t in tables)
+        flat = [x.values if hasattr(x, "values") else x for x in (a, b)]
+        assert flat[0].to_numpy().tobytes() == flat[1].to_numpy().tobytes(), name
+    feats = np.asarray(tables[1].column("feat_0").to_pylist(), dtype=float)
+    assert np.isfinite(feats).any()
+    assert np.isnan(feats).any()  # cells never seen stay NaN
 
 
 @pytest.mark.parametrize("fusion", ["exponential", "mean"])
