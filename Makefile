@@ -1,15 +1,20 @@
-# The few commands a person types. `make test` and `make demo` each run `setup` first, so each
-# works alone on a fresh clone.
-PY      ?= python3
-VENV    ?= .venv
-BIN     := $(VENV)/bin
-STAMP   := $(VENV)/.ctl-installed
+# The few commands a person types. `make test` and `make demo` each run their setup first, so
+# each works alone on a fresh clone. `make demo` installs what the package needs to run
+# (setup-run); `make setup`, `test`, `bench` and `lint` add the dev and ray extras on top
+# (pytest, ruff, mypy, duckdb, pandas, ray, ...). Each part is installed once (a stamp file).
+PY        ?= python3
+VENV      ?= .venv
+BIN       := $(VENV)/bin
+STAMP     := $(VENV)/.ctl-installed
+DEV_STAMP := $(VENV)/.ctl-installed-dev
 # The CPU build of PyTorch that lies on this machine's disk; a plain `torch` pulls a CUDA build.
-TORCH   ?= torch==2.13.0
+TORCH     ?= torch==2.13.0
 
-.PHONY: setup test demo bench lint clean
+.PHONY: setup setup-run test demo bench lint clean
 
-setup: $(STAMP)
+setup: $(DEV_STAMP)
+
+setup-run: $(STAMP)
 
 $(STAMP): pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
@@ -25,8 +30,12 @@ $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q $(TORCH)
-	$(BIN)/pip install -q -e '.[dev,ray]'
+	$(BIN)/pip install -q -e .
 	@touch $(STAMP)
+
+$(DEV_STAMP): $(STAMP)
+	$(BIN)/pip install -q -e '.[dev,ray]'
+	@touch $(DEV_STAMP)
 
 test: setup
 	$(BIN)/python -m pytest -q
@@ -34,7 +43,7 @@ test: setup
 # One pipeline file and one command line: change the settings there.
 DEMO_PIPELINE ?= sim
 DEMO_ARGS     ?= --duration 120 --seeds 3 --budget quick
-demo: setup
+demo: setup-run
 	$(BIN)/python -m ctl_data.demo --pipeline $(DEMO_PIPELINE) --out demo $(DEMO_ARGS)
 
 bench: setup

@@ -210,17 +210,18 @@ def speed(ims: list[np.ndarray], threads: int, rounds: int, names: list[str],
     return res
 
 
-def probe(seconds: float, methods: list[str], splits: int) -> dict[str, Any]:
-    """bench_visual's terrain-class probe, the whole pipeline (encoder + extract) per precision."""
+def probe(seconds: float, methods: list[str], splits: int, extra: list[str]) -> dict[str, Any]:
+    """bench_visual's terrain-class probe, the whole pipeline (encoder + extract) per precision;
+    ``extra``: more pipeline overrides for both (e.g. visual.num_threads=1)."""
     import bench_visual as bv
 
     bv.DATA = DATA
-    out: dict[str, Any] = {"bag_seconds": seconds, "splits": splits,
+    out: dict[str, Any] = {"bag_seconds": seconds, "splits": splits, "overrides": extra,
                            "load_avg_before": list(os.getloadavg())}
     mixed = bv.sim_bag("mixed", seconds, 0)
     bags = {env: bv.sim_bag(env, seconds, 0) for env in bv.ENVS}
     for prec in ("fp32", "bf16"):
-        sets = [f"visual.precision={prec}"]
+        sets = [f"visual.precision={prec}", *extra]
         for method in methods:
             t0 = time.perf_counter()
             enc, _ = bv.bench_encoder(mixed, method, sets)
@@ -296,6 +297,8 @@ def main() -> int:
     ap.add_argument("--probe-seconds", type=float, default=30.0)
     ap.add_argument("--probe-method", action="append", choices=["ae", "pca"])
     ap.add_argument("--splits", type=int, default=3)
+    ap.add_argument("--probe-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="A pipeline override for both precisions of the probe (repeatable).")
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=3)
@@ -323,7 +326,7 @@ def main() -> int:
                                 "load_avg_after": list(os.getloadavg())}
     if "probe" in todo:
         results["probe"] = probe(args.probe_seconds, args.probe_method or ["pca", "ae"],
-                                 args.splits)
+                                 args.splits, args.probe_set)
     if "extract" in todo:
         if args.encoder is None:
             ap.error("--only extract needs --encoder")
