@@ -135,6 +135,10 @@ def main(argv: list[str] | None = None) -> int:
     report = write_report(out, ENVS, bags, work, data, runs / "demo", steps.log,
                           nav if args.nav_trials > 0 else None)
     total = time.perf_counter() - steps.t_start
+    # the steps' wall times, machine-readable (bench/bench_demo.py reads them)
+    atomic_write_text(out / "steps.json", json.dumps(
+        {"steps": steps.log, "report_s": round(time.perf_counter() - t0, 1),
+         "total_s": round(total, 1)}, indent=2) + "\n")
     log.info(f"\n[{len(steps.log) + 1}] Report written in {time.perf_counter() - t0:.0f} s")
     log.info(f"\nDemo finished in {total / 60:.1f} min.")
     log.info(f"Report: {report}")
