@@ -3,6 +3,7 @@
     python bench/bench_precision.py                 # deviation + speed (interleaved rounds)
     python bench/bench_precision.py --only deviation
     python bench/bench_precision.py --compile       # also try torch.compile (slow to build)
+    python bench/bench_precision.py --only batching --frames 8 --encoder ENC  # batch 1 vs 4
 
 Deviation: ``Backbone.patch_tokens`` of random-vit (ViT-S/14, 4 registers, 224x308) on
 ``--frames`` images of the simulator (the ``mixed`` 30 s bag of bench_visual if it is there, else
@@ -243,6 +244,31 @@ def probe(seconds: float, methods: list[str], splits: int, extra: list[str]) -> 
     return out
 
 
+def batching(ims: list[np.ndarray], encoder: Path, threads: int) -> dict[str, Any]:
+    """Latent grids (backbone + ``encoder``) of each image alone, as the mapper's backbone saw
+    them when every 2 Hz snapshot flushed its buffer, against batches of 4, as it sees them now
+    (``visual.batch_size`` across snapshots): bit-identical or not, per precision."""
+    from ctl_data.visual.features import FeatureExtractor
+
+    out: dict[str, Any] = {"encoder": str(encoder), "frames": len(ims), "threads": threads,
+                           "load_avg_before": list(os.getloadavg())}
+    for prec in ("fp32", "bf16"):
+        grids = []
+        for bs in (1, 4):
+            fx = FeatureExtractor.from_config(VisualConfig(
+                backbone="random-vit", precision=prec, batch_size=bs, num_threads=threads,
+                encoder=str(encoder)))
+            grids.append(np.concatenate([fx.latent_grids(ims[i:i + bs])
+                                         for i in range(0, len(ims), bs)]))
+        a, b = grids
+        out[prec] = {"batch1_vs_batch4_bit_identical": bool(a.tobytes() == b.tobytes()),
+                     "max_abs_diff": float(np.max(np.abs(a - b))),
+                     "latent_std": round(float(a.std()), 4)}
+        print(f"batching: {prec}: {out[prec]}", flush=True)
+    out["load_avg_after"] = list(os.getloadavg())
+    return out
+
+
 def extract_speed(bag: Path, encoder: Path, before: Path | None) -> dict[str, Any]:
     """``ctl-data extract`` (every stage but contacts, the visual stage at 2 Hz) of one bag per
     precision, child processes side by side; with ``before`` (another checkout) the same run of
@@ -289,10 +315,11 @@ def extract_speed(bag: Path, encoder: Path, before: Path | None) -> dict[str, An
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", choices=["deviation", "speed", "probe", "extract"],
+    ap.add_argument("--only", choices=["deviation", "speed", "probe", "extract", "batching"],
                     action="append")
     ap.add_argument("--bag", type=Path, default=DATA / "visual_park_30s_seed0.mcap")
-    ap.add_argument("--encoder", type=Path, help="For --only extract (a random-vit encoder).")
+    ap.add_argument("--encoder", type=Path,
+                    help="For --only extract and batching (a random-vit encoder).")
     ap.add_argument("--before", type=Path, help="Another checkout to extract with, too.")
     ap.add_argument("--probe-seconds", type=float, default=30.0)
     ap.add_argument("--probe-method", action="append", choices=["ae", "pca"])
@@ -331,6 +358,10 @@ def main() -> int:
         if args.encoder is None:
             ap.error("--only extract needs --encoder")
         results["extract"] = extract_speed(args.bag, args.encoder, args.before)
+    if "batching" in todo:
+        if args.encoder is None:
+            ap.error("--only batching needs --encoder")
+        results["batching"] = batching(ims[:8], args.encoder, 1)
     if "speed" in todo:
         results["speed"] = speed(ims, args.threads, args.rounds,
                                  list(args.variant or VARIANTS), False, tuple(args.batch))
