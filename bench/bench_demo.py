@@ -62,7 +62,7 @@ def main() -> int:
         res["report_s"] = st["report_s"]
         res["demo_total_s"] = st["total_s"]
         res["setup_s"] = round(wall - st["total_s"], 1)  # make's setup-run before the demo
-    res["within_target"] = rc == 0 and wall <= TARGET_S
+    res["within_target"] = rc == 0 and "steps" in res and wall <= TARGET_S
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "demo.json").write_text(json.dumps(res, indent=2) + "\n")
     print(json.dumps(res, indent=2))
