@@ -3,6 +3,7 @@
     python bench/bench_precision.py                 # deviation + speed (interleaved rounds)
     python bench/bench_precision.py --only deviation
     python bench/bench_precision.py --compile       # also try torch.compile (slow to build)
+    python bench/bench_precision.py --only batching --frames 8 --encoder ENC  # batch 1 vs 4
 
 Deviation: ``Backbone.patch_tokens`` of random-vit (ViT-S/14, 4 registers, 224x308) on
 ``--frames`` images of the simulator (the ``mixed`` 30 s bag of bench_visual if it is there, else
@@ -210,17 +211,18 @@ def speed(ims: list[np.ndarray], threads: int, rounds: int, names: list[str],
     return res
 
 
-def probe(seconds: float, methods: list[str], splits: int) -> dict[str, Any]:
-    """bench_visual's terrain-class probe, the whole pipeline (encoder + extract) per precision."""
+def probe(seconds: float, methods: list[str], splits: int, extra: list[str]) -> dict[str, Any]:
+    """bench_visual's terrain-class probe, the whole pipeline (encoder + extract) per precision;
+    ``extra``: more pipeline overrides for both (e.g. visual.num_threads=1)."""
     import bench_visual as bv
 
     bv.DATA = DATA
-    out: dict[str, Any] = {"bag_seconds": seconds, "splits": splits,
+    out: dict[str, Any] = {"bag_seconds": seconds, "splits": splits, "overrides": extra,
                            "load_avg_before": list(os.getloadavg())}
     mixed = bv.sim_bag("mixed", seconds, 0)
     bags = {env: bv.sim_bag(env, seconds, 0) for env in bv.ENVS}
     for prec in ("fp32", "bf16"):
-        sets = [f"visual.precision={prec}"]
+        sets = [f"visual.precision={prec}", *extra]
         for method in methods:
             t0 = time.perf_counter()
             enc, _ = bv.bench_encoder(mixed, method, sets)
@@ -238,6 +240,31 @@ def probe(seconds: float, methods: list[str], splits: int) -> dict[str, Any]:
                                          a["mean_per_env_accuracy"]), 2),
             "max_abs_per_env": round(max(abs(100 * (b["per_env"][e] - a["per_env"][e]))
                                          for e in a["per_env"]), 2)}
+    out["load_avg_after"] = list(os.getloadavg())
+    return out
+
+
+def batching(ims: list[np.ndarray], encoder: Path, threads: int) -> dict[str, Any]:
+    """Latent grids (backbone + ``encoder``) of each image alone, as the mapper's backbone saw
+    them when every 2 Hz snapshot flushed its buffer, against batches of 4, as it sees them now
+    (``visual.batch_size`` across snapshots): bit-identical or not, per precision."""
+    from ctl_data.visual.features import FeatureExtractor
+
+    out: dict[str, Any] = {"encoder": str(encoder), "frames": len(ims), "threads": threads,
+                           "load_avg_before": list(os.getloadavg())}
+    for prec in ("fp32", "bf16"):
+        grids = []
+        for bs in (1, 4):
+            fx = FeatureExtractor.from_config(VisualConfig(
+                backbone="random-vit", precision=prec, batch_size=bs, num_threads=threads,
+                encoder=str(encoder)))
+            grids.append(np.concatenate([fx.latent_grids(ims[i:i + bs])
+                                         for i in range(0, len(ims), bs)]))
+        a, b = grids
+        out[prec] = {"batch1_vs_batch4_bit_identical": bool(a.tobytes() == b.tobytes()),
+                     "max_abs_diff": float(np.max(np.abs(a - b))),
+                     "latent_std": round(float(a.std()), 4)}
+        print(f"batching: {prec}: {out[prec]}", flush=True)
     out["load_avg_after"] = list(os.getloadavg())
     return out
 
@@ -288,14 +315,17 @@ def extract_speed(bag: Path, encoder: Path, before: Path | None) -> dict[str, An
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", choices=["deviation", "speed", "probe", "extract"],
+    ap.add_argument("--only", choices=["deviation", "speed", "probe", "extract", "batching"],
                     action="append")
     ap.add_argument("--bag", type=Path, default=DATA / "visual_park_30s_seed0.mcap")
-    ap.add_argument("--encoder", type=Path, help="For --only extract (a random-vit encoder).")
+    ap.add_argument("--encoder", type=Path,
+                    help="For --only extract and batching (a random-vit encoder).")
     ap.add_argument("--before", type=Path, help="Another checkout to extract with, too.")
     ap.add_argument("--probe-seconds", type=float, default=30.0)
     ap.add_argument("--probe-method", action="append", choices=["ae", "pca"])
     ap.add_argument("--splits", type=int, default=3)
+    ap.add_argument("--probe-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="A pipeline override for both precisions of the probe (repeatable).")
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=3)
@@ -323,11 +353,15 @@ def main() -> int:
                                 "load_avg_after": list(os.getloadavg())}
     if "probe" in todo:
         results["probe"] = probe(args.probe_seconds, args.probe_method or ["pca", "ae"],
-                                 args.splits)
+                                 args.splits, args.probe_set)
     if "extract" in todo:
         if args.encoder is None:
             ap.error("--only extract needs --encoder")
         results["extract"] = extract_speed(args.bag, args.encoder, args.before)
+    if "batching" in todo:
+        if args.encoder is None:
+            ap.error("--only batching needs --encoder")
+        results["batching"] = batching(ims[:8], args.encoder, 1)
     if "speed" in todo:
         results["speed"] = speed(ims, args.threads, args.rounds,
                                  list(args.variant or VARIANTS), False, tuple(args.batch))
