@@ -7,12 +7,26 @@ simulated once per run.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 HUSKY_BAG = SHARED / "realdata" / "husky_outdoor_2015.bag"
+
+
+@pytest.fixture(scope="module")
+def one_thread() -> Iterator[None]:
+    """One torch thread for a module (``pytestmark = pytest.mark.usefixtures("one_thread")``),
+    as every trainer worker and the navigation controller run: on a 2-core machine more intra-op
+    threads only contend. The number of threads before is restored after the module."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture

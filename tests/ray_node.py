@@ -23,6 +23,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -42,6 +43,28 @@ def cluster_env() -> dict[str, str]:
     return {**os.environ, **LOOPBACK, "PYTHONPATH": os.pathsep.join(path)}
 
 
+#: How long a node may take to come up before the fixture gives up (a loaded 2-core machine
+#: needs about a minute; without a limit a node that never starts would hang the test run).
+STARTUP_TIMEOUT_S = 240.0
+
+
+def _first_line(proc: subprocess.Popen[str], timeout: float) -> str:
+    """The first line ``proc`` prints, waiting at most ``timeout`` seconds (RuntimeError when
+    it printed nothing, exited, or took longer)."""
+    stream = proc.stdout
+    assert stream is not None
+    out: list[str] = []
+    reader = threading.Thread(target=lambda: out.append(stream.readline()), daemon=True)
+    reader.start()
+    reader.join(timeout)
+    line = out[0].strip() if out else ""
+    if not line:
+        state = f"exited with {proc.returncode}" if proc.poll() is not None else \
+            f"printed no node id within {timeout:.0f} s"
+        raise RuntimeError(f"the second Ray node did not start: it {state}")
+    return line
+
+
 def start_cluster(temp: Path, head_cpus: int, second_cpus: int
                   ) -> tuple[str, subprocess.Popen[str], set[str]]:
     """Start the head and the second node; their address, the second node's launcher and
@@ -58,10 +81,7 @@ def start_cluster(temp: Path, head_cpus: int, second_cpus: int
     second = subprocess.Popen([sys.executable, "-m", "tests.ray_node", address, str(temp),
                                str(second_cpus)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                               text=True)
-    assert second.stdout is not None
-    node2 = second.stdout.readline().strip()
-    if not node2:
-        raise RuntimeError("the second Ray node did not start")
+    node2 = _first_line(second, timeout=STARTUP_TIMEOUT_S)
     listing = subprocess.run(
         [sys.executable, "-c", "import json, ray; ray.init(address='" + address +
          "', logging_level='ERROR'); print(json.dumps([n['NodeID'] for n in ray.nodes() "

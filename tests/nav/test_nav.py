@@ -44,13 +44,7 @@ from ctl_data.train.ensemble import Normaliser, VectorEnsemble
 WHEELS = ((0.15, 0.20), (0.15, -0.20), (-0.15, 0.20), (-0.15, -0.20))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():  # type: ignore[no-untyped-def]
-    """The controller runs on one thread (as navigate sets it): no contention between tests."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def flat_world(size: float = 24.0, res: float = 0.1, terrain: str = "asphalt") -> World:

@@ -26,12 +26,7 @@ SHORT = ["train.t_budget.max_epochs=8", "train.t_budget.check_every=1",
          "train.method.tau=0.8", "train.recall.loss=elbo"]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread() -> object:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _tensors(run: Path) -> dict[str, dict[str, torch.Tensor]]:

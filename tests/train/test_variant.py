@@ -41,12 +41,7 @@ PAPER_SHORT = ["train.t_budget.max_epochs=60", "train.t_budget.check_every=20",
                "train.batch_size=64", "train.recall.loss=elbo", "train.recall.samples_saved=16"]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread() -> object:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _batch(mu_members: list[list[float]], s2: list[float]) -> RecallBatch:
