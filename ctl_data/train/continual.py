@@ -119,13 +119,39 @@ class RunRequest:
     executor: ExecutorSpec | None = None
 
 
-def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+#: A key one side of a comparison does not have.
+_MISSING = object()
+
+
+def _differences(old: Any, new: Any, prefix: str = "",
+                 added_default: dict[str, Any] | None = None) -> list[str]:
+    """``key: old -> new`` for every leaf that differs. A key the old config lacks is no
+    difference when its new value is the default ``added_default`` gives for it: a key a later
+    version added, with the behaviour the run had before it existed (the convention for a new
+    config key), e.g. ``train.method.epi_ratio`` of the proposed-epi variant."""
     if isinstance(old, dict) and isinstance(new, dict):
         out = []
         for k in sorted(set(old) | set(new)):
-            out += _differences(old.get(k), new.get(k), f"{prefix}{k}.")
+            out += _differences(old.get(k, _MISSING), new.get(k, _MISSING), f"{prefix}{k}.",
+                                added_default)
         return out
-    return [] if old == new else [f"{prefix.rstrip('.')}: {old!r} -> {new!r}"]
+    key = prefix.rstrip(".")
+    if old is _MISSING and added_default is not None and key in added_default \
+            and added_default[key] == new:
+        return []
+    if old == new:
+        return []
+    shown = ["(absent)" if v is _MISSING else repr(v) for v in (old, new)]
+    return [f"{key}: {shown[0]} -> {shown[1]}"]
+
+
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}."))
+    return {k.rstrip("."): v for k, v in out.items()}
 
 
 def _check_from(parent: StageCheckpoint, card: Dataset, methods: list[str] | None,
@@ -226,8 +252,9 @@ def _run_locked(req: RunRequest, plan: RunPlan, run_id: str, run_dir: Path) -> P
             raise ConfigError(f"{run_dir}: run exists; pass --resume to continue it or choose "
                               "another --run-id")
         old = read_run_json(cfg_path, "the run's config")
+        defaults = _flat(TrainConfig().to_dict(), "train.")
         diffs = [d for d in _differences({k: v for k, v in old.items() if k != "run_id"},
-                                         dict(plan))
+                                         dict(plan), added_default=defaults)
                  if not d.startswith("software_version")]
         if diffs:
             raise ConfigError(f"{cfg_path}: cannot resume, incompatible changes: "

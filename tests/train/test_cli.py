@@ -103,6 +103,19 @@ def test_resume_is_noop_then_redoes_unfinished_stage(run: Path, data: Path) -> N
     res = invoke(*args[:-2], "--set", "train.method.tau=9", "--resume")
     assert res.exit_code == 1
     assert "train.method.tau: 1.5 -> 9" in res.output
+    # a run written before a config key existed resumes when the key keeps its default (the
+    # behaviour the run had), and is refused when it is set to something else
+    cfg_path = run / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    del cfg["train"]["method"]["epi_ratio"]
+    cfg_path.write_text(json.dumps(cfg))
+    res = invoke(*args[:-2], "--set", "train.method.epi_ratio=0.5", "--resume")
+    assert res.exit_code == 1
+    assert "train.method.epi_ratio: (absent) -> 0.5" in res.output
+    res = invoke(*args, "--resume")
+    assert res.exit_code == 0, res.output
+    assert res.output.count("finished earlier") == 18
+    assert "epi_ratio" in json.loads(cfg_path.read_text())["train"]["method"]  # recorded now
 
 
 def test_same_seed_same_metrics(run: Path, data: Path) -> None:
