@@ -340,9 +340,10 @@ class VisualConfig(_Section):
         "cpu", description="Where the backbone runs: cuda on a GPU where the process has one "
         "(an --executor ray task asks the cluster for one when it has GPUs), else the CPU.")
     precision: Literal["fp32", "bf16", "auto"] = Field(
-        "fp32", description="Backbone arithmetic: fp32, bf16 (autocast: matrix products in "
-        "bfloat16, norms and softmax in fp32), or auto = bf16 where the CPU has native bfloat16 "
-        "(AVX512_BF16 or AMX), fp32 elsewhere. The precision used is recorded in the outputs."
+        "auto", description="Backbone arithmetic: fp32, bf16 (autocast: matrix products in "
+        "bfloat16, norms and softmax in fp32), or auto (the default) = bf16 where the CPU has "
+        "native bfloat16 (AVX512_BF16 or AMX), fp32 elsewhere. The precision used is recorded "
+        "in the outputs; fp32 for visual layers that are the same bits on every machine."
     )
     fusion: Literal["exponential", "mean"] = Field("exponential", description="Cell fusion.")
     alpha: float = Field(0.3, gt=0, le=1, description="Weight of a new latent (exponential).")

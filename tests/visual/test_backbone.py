@@ -234,7 +234,7 @@ def test_auto_precision_follows_the_cpu_flags(monkeypatch: pytest.MonkeyPatch) -
 
 
 def test_bf16_tokens_are_close_to_fp32_and_recorded(tiny: None) -> None:
-    cfg = VisualConfig(backbone="random-vit", image_size=SIZE, batch_size=2)
+    cfg = VisualConfig(backbone="random-vit", image_size=SIZE, batch_size=2, precision="fp32")
     imgs = _images(3)
     b32 = bb.Backbone.from_config(cfg)
     b16 = bb.Backbone.from_config(cfg.model_copy(update={"precision": "bf16"}))

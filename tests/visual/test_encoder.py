@@ -141,7 +141,8 @@ def test_cli_train_encoder_on_tiny_bag(tmp_path: Path, monkeypatch: pytest.Monke
     meta = json.loads((out / "encoder.json").read_text())
     assert meta["backbone"]["backbone"] == "random-vit"
     assert meta["backbone"]["random_init"]
-    assert meta["backbone"]["precision"] == "fp32"
+    # the default precision is auto: bf16 on a CPU with native bfloat16, fp32 elsewhere
+    assert meta["backbone"]["precision"] == bb.resolve_precision("auto")[0]
     assert meta["bags"][0]["images_used"] == 5
     assert meta["bags"][0]["images_failed"] == 1
     assert meta["n_tokens"] == 5 * 24
