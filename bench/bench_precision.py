@@ -298,7 +298,8 @@ def extract_speed(bag: Path, encoder: Path, before: Path | None) -> dict[str, An
                stages, "--quiet", *sets]
         m = bs.measure(cmd, env={"PYTHONPATH": str(root)}, cwd=root)
         timing = json.loads((dest / "manifest.json").read_text())["timing_s"]
-        m.update({"timing_s": {k: round(v, 2) for k, v in timing.items()},
+        m.update({"timing_s": {k: round(v, 2) for k, v in timing.items()
+                               if isinstance(v, (int, float))},
                   "rtf_wall_under_load": round(bag_s / m["wall_s"], 2),
                   "rtf_2_idle_cores_bounds_from_cpu": [round(bag_s / m["cpu_s"], 2),
                                                        round(2 * bag_s / m["cpu_s"], 2)],

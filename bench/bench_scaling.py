@@ -19,9 +19,10 @@ time is given too.
   and CPU time and the stages' own time (manifest ``timing_s``, without the interpreter start and
   imports, a fixed cost). Target: time per bag-second constant within 15 % and peak RSS within
   1.2x from the shortest to the longest bag.
-- ``dataset``: ``ctl-data build-dataset`` over 1, 2, 4, 8 already extracted 30 s bags (geometry
-  and contacts on ``geo_trav``, one env per bag): the build's own cost (reading, split, writing),
-  per bag.
+- ``dataset``: ``ctl-data build-dataset`` over 1, 2, 4, 8 simulated 30 s bags (geometry and
+  contacts on ``geo_trav``, one env per bag, one worker), the whole command: each bag extracted
+  into an empty ``--work`` cache, then the dataset written; per bag. (Over folders extracted
+  beforehand the build alone is start-up dominated: about 1.1 s wall for 1 to 8 bags.)
 - ``train``: ``run_continual`` (``proposed``, 1 seed, d1..d2, budget quick with a fixed number of
   epochs: ``--epochs`` for T and R, no early stop, so the work per sample is fixed) on synthetic
   datasets of 5k, 20k, 80k samples per environment; per sample.
@@ -111,7 +112,8 @@ def encoder_for(bag: Path, overrides: list[str]) -> Path:
 
 
 def _stage_seconds(out: Path) -> float:
-    return float(sum(json.loads((out / "manifest.json").read_text())["timing_s"].values()))
+    timing = json.loads((out / "manifest.json").read_text())["timing_s"]
+    return float(sum(v for v in timing.values() if isinstance(v, (int, float))))
 
 
 def bench_extract(seconds: list[float], camera: tuple[int, int], rate: float, precision: str,
@@ -149,23 +151,21 @@ def bench_extract(seconds: list[float], camera: tuple[int, int], rate: float, pr
 
 
 def bench_dataset(counts: list[int], camera: tuple[int, int]) -> dict[str, Any]:
-    n = max(counts)
-    folders = []
-    for i in range(n):
-        bag = sim_bag(30, i, camera)
-        out = DATA / "extracted30" / bag.stem
-        if not (out / "samples.parquet").exists():
-            subprocess.run([PY, "-m", "cli", "extract", str(bag), "--out", str(out), "--quiet",
-                            "--overwrite", "--set", "topics.image=null", "--set",
-                            "contacts.layers=[geo_trav]"], cwd=ROOT, check=True)
-        folders.append(out)
+    """build-dataset over k simulated 30 s bags, the whole command: every bag's (geometry)
+    extraction into an empty ``--work`` cache, then the dataset, one worker; a dataset of
+    already extracted folders is start-up dominated (about 1 s whatever k: measured), which
+    says nothing about growth."""
+    bags = [sim_bag(30, i, camera) for i in range(max(counts))]
     runs = []
     for k in counts:
         out = DATA / "datasets" / f"n{k}"
+        work = DATA / "datasets" / f"work_n{k}"
         shutil.rmtree(out, ignore_errors=True)
+        shutil.rmtree(work, ignore_errors=True)
         cmd = [PY, "-m", "cli", "build-dataset", "--pipeline", "sim", "--set",
                "topics.image=null", "--set", "contacts.layers=[geo_trav]", "--out", str(out),
-               "-q", "--workers", "1", *[f"d{i + 1}={folders[i]}" for i in range(k)]]
+               "--work", str(work), "-q", "--workers", "1",
+               *[f"d{i + 1}={bags[i]}" for i in range(k)]]
         m = measure(cmd)
         m.update({"bags": k, "wall_per_bag": round(m["wall_s"] / k, 3),
                   "cpu_per_bag": round(m["cpu_s"] / k, 3)})
@@ -176,7 +176,8 @@ def bench_dataset(counts: list[int], camera: tuple[int, int]) -> dict[str, Any]:
               f"{m['peak_rss_mb']} MB", flush=True)
     return {"bag_s": 30, "camera": list(camera), "runs": runs, "checks": _checks(runs, "bags"),
             "command": "python -m cli build-dataset --pipeline sim --set topics.image=null --set "
-                       "contacts.layers=[geo_trav] --out OUT -q --workers 1 d1=F1 ..."}
+                       "contacts.layers=[geo_trav] --out OUT --work EMPTY -q --workers 1 "
+                       "d1=BAG1.mcap ..."}
 
 
 TRAIN_CHILD = """

@@ -4,6 +4,11 @@ Each ``bench/bench_<name>.py`` is run as its own process (so its peak memory is 
 measured with ``wait4``) and writes ``bench/results/<name>.json``. This script gathers them into
 ``bench/results.json`` with the command, wall time and peak RSS of each, and prints one table.
 Absolute times vary between machines; the ratios are what count.
+
+    python -m bench.run                    # every benchmark (what `make bench` runs)
+    python -m bench.run nav seeds          # some of them; the others' entries are kept
+    python -m bench.run --collect [NAMES]  # no run: gather the results/<name>.json written by
+                                           # benchmarks run one by one into results.json
 """
 
 from __future__ import annotations
@@ -92,5 +97,31 @@ def main(names: list[str]) -> int:
     return 0
 
 
+def collect(names: list[str]) -> int:
+    """``--collect``: refresh bench/results.json from the results/<name>.json the benchmarks
+    wrote when run one by one (each figure keeps the command and load average its script
+    recorded); the wall time and peak RSS of an entry stay those of its last ``make bench`` run."""
+    out_path = ROOT / "bench" / "results.json"
+    report = json.loads(out_path.read_text()) if out_path.exists() else {
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+                    "python": platform.python_version()}, "benchmarks": {}}
+    for name in names:
+        path = RESULTS / f"{name}.json"
+        if not path.exists():
+            continue
+        entry = report["benchmarks"].setdefault(name, {
+            "command": f"python bench/bench_{name}.py", "exit_code": 0})
+        entry["results"] = json.loads(path.read_text())
+        entry["collected"] = time.strftime("%Y-%m-%d %H:%M:%S %Z",
+                                           time.gmtime(path.stat().st_mtime))
+    report["collected"] = time.strftime("%Y-%m-%d %H:%M:%S %Z")
+    out_path.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"written: {out_path} ({len(report['benchmarks'])} benchmarks)")
+    return 0
+
+
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:] or ORDER))
+    args = sys.argv[1:]
+    if args[:1] == ["--collect"]:
+        sys.exit(collect(args[1:] or ORDER))
+    sys.exit(main(args or ORDER))
