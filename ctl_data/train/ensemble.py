@@ -57,7 +57,7 @@ class VectorEnsemble(nn.Module):
         for w, b in zip(self.weights, self.biases, strict=False):
             h = F.leaky_relu(torch.baddbmm(b, h, w), self.negative_slope)
         mu = torch.baddbmm(self.b_mu, h, self.w_mu)
-        s2 = F.softplus(torch.baddbmm(self.b_var, h, self.w_var)) + self.min_variance
+        s2 = softplus(torch.baddbmm(self.b_var, h, self.w_var)) + self.min_variance
         return mu, s2
 
     def member(self, m: int) -> GaussianMLP:
@@ -87,6 +87,18 @@ class VectorEnsemble(nn.Module):
             for mine, theirs in zip(out.parameters(), self.parameters(), strict=True):
                 mine.copy_(theirs[start:start + count])
         return out
+
+
+def softplus(z: Tensor) -> Tensor:
+    """log(1 + e^z), element by element, with a value that does not depend on where the element
+    sits in its tensor.
+
+    ``F.softplus``'s CPU kernel computes the last ``numel % 32`` elements on a scalar path that
+    rounds differently from its vector loop, so a seed's variances depended on how many seeds
+    were stacked beside it (docs/train.md, "Where equality fails"). relu, abs, exp and log1p
+    give the same bits on every position. Differs from ``F.softplus`` by at most a few ulp; its
+    gradient at exactly z = 0 is 0 (relu's and abs's subgradients) instead of 1/2."""
+    return torch.relu(z) + torch.log1p(torch.exp(-z.abs()))
 
 
 def stack_ensembles(models: Sequence[VectorEnsemble]) -> VectorEnsemble:
@@ -128,7 +140,7 @@ class GaussianMLP(nn.Module):
         h = x
         for lin in self.layers:
             h = F.leaky_relu(lin(h), self.negative_slope)
-        return self.mu(h), F.softplus(self.var(h)) + self.min_variance
+        return self.mu(h), softplus(self.var(h)) + self.min_variance
 
 
 class LoopEnsemble(nn.Module):

@@ -109,3 +109,26 @@ def test_stacks_round_trip() -> None:
         back_r = rs.model(s)
         for p, q in zip(back_r.parameters(), r.parameters(), strict=True):
             assert torch.equal(p, q)
+
+
+@pytest.mark.parametrize("rows", [99, 128, 37])
+def test_a_seed_gives_the_same_bits_whatever_is_stacked_beside_it(rows: int) -> None:
+    """Seed s of a ten-seed stack computes mu, s2 and every gradient bit for bit as the seed's
+    ensemble alone, also where members x rows x outputs is not a multiple of 32 (F.softplus's
+    scalar tail made seed 0 of a ten-seed run differ from a one-seed run: docs/train.md)."""
+    torch.manual_seed(0)
+    alone = [VectorEnsemble(4, 2, [16, 16], members=5) for _ in range(10)]
+    stack = stack_ensembles(alone)
+    x = torch.randn(rows, 4) * 3
+    mu, s2 = stack(x)
+    w = torch.randn(2, 50, rows, 2)
+    (mu * w[0] + s2 * w[1]).sum().backward()
+    for s in (0, 3, 9):
+        e = alone[s]
+        mu_e, s2_e = e(x)
+        (mu_e * w[0, 5 * s:5 * s + 5] + s2_e * w[1, 5 * s:5 * s + 5]).sum().backward()
+        assert torch.equal(mu[5 * s:5 * s + 5], mu_e)
+        assert torch.equal(s2[5 * s:5 * s + 5], s2_e)
+        for p, q in zip(stack.parameters(), e.parameters(), strict=True):
+            assert p.grad is not None and q.grad is not None
+            assert torch.equal(p.grad[5 * s:5 * s + 5], q.grad)
