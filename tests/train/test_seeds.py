@@ -130,5 +130,6 @@ def test_a_seed_gives_the_same_bits_whatever_is_stacked_beside_it(rows: int) -> 
         assert torch.equal(mu[5 * s:5 * s + 5], mu_e)
         assert torch.equal(s2[5 * s:5 * s + 5], s2_e)
         for p, q in zip(stack.parameters(), e.parameters(), strict=True):
-            assert p.grad is not None and q.grad is not None
+            assert p.grad is not None
+            assert q.grad is not None
             assert torch.equal(p.grad[5 * s:5 * s + 5], q.grad)
