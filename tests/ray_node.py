@@ -65,18 +65,36 @@ def _first_line(proc: subprocess.Popen[str], timeout: float) -> str:
     return line
 
 
+def _start_head(temp: Path, cpus: int, env: dict[str, str], tries: int = 2) -> int:
+    """``ray start --head`` on a free port; its port. A start that fails (seen once on a loaded
+    2-core machine, with nothing wrong in the code under test) is cleaned up and tried once more
+    on a new port; the last failure raises with what Ray printed."""
+    ray_bin = str(Path(sys.executable).parent / "ray")
+    for attempt in range(1, tries + 1):
+        port = free_port()
+        res = subprocess.run([ray_bin, "start", "--head", "--node-ip-address", "127.0.0.1",
+                              "--port", str(port), "--temp-dir", str(temp), "--num-cpus",
+                              str(cpus), "--num-gpus", "0", "--include-dashboard", "false",
+                              "--disable-usage-stats"],
+                             env=env, capture_output=True, text=True, timeout=180, check=False)
+        if res.returncode == 0:
+            return port
+        said = " | ".join((res.stderr + res.stdout).strip().splitlines()[-6:])
+        message = f"ray start --head on port {port} exited {res.returncode}: {said}"
+        if attempt == tries:
+            raise RuntimeError(message)
+        print(f"{message}; trying again", file=sys.stderr)
+        stop_cluster(temp, None)
+        temp.mkdir(parents=True, exist_ok=True)
+    raise AssertionError("unreachable")
+
+
 def start_cluster(temp: Path, head_cpus: int, second_cpus: int
                   ) -> tuple[str, subprocess.Popen[str], set[str]]:
     """Start the head and the second node; their address, the second node's launcher and
     the ids of the two (alive) nodes. On failure the caller still calls :func:`stop_cluster`."""
-    port = free_port()
     env = cluster_env()
-    ray_bin = str(Path(sys.executable).parent / "ray")
-    subprocess.run([ray_bin, "start", "--head", "--node-ip-address", "127.0.0.1", "--port",
-                    str(port), "--temp-dir", str(temp), "--num-cpus", str(head_cpus),
-                    "--num-gpus", "0", "--include-dashboard", "false",
-                    "--disable-usage-stats"],
-                   env=env, check=True, capture_output=True, text=True, timeout=180)
+    port = _start_head(temp, head_cpus, env)
     address = f"127.0.0.1:{port}"
     second = subprocess.Popen([sys.executable, "-m", "tests.ray_node", address, str(temp),
                                str(second_cpus)], cwd=ROOT, env=env, stdout=subprocess.PIPE,

@@ -29,6 +29,7 @@ from ctl_data.extract.products import BY_NAME, StageContext, StageOutput
 from ctl_data.maps import MapperSections
 from ctl_data.tables import read_table
 from ctl_data.traction import TractionSections
+from ctl_data.visual.backbone import resolve_precision
 from tests.conftest import SimBags
 
 GEOMETRY = parse_stages("traction,elevation,snapshots,contacts")
@@ -146,8 +147,9 @@ def test_visual_hash_skips_resource_knobs_and_follows_the_encoder(tmp_path: Path
         return product_hashes({"gridmaps": p.view(cfg, stages if with_visual else
                                                   {"elevation", "snapshots"})})["gridmaps"]
 
+    # a set precision: `auto` resolves per device (below), so only then is the device moot
     base = PipelineConfig().model_copy(update={"visual": PipelineConfig().visual.model_copy(
-        update={"encoder": str(enc)})})
+        update={"encoder": str(enc), "precision": "fp32"})})
 
     def vis(**kw: object) -> PipelineConfig:
         return base.model_copy(update={"visual": base.visual.model_copy(update=kw)})
@@ -158,6 +160,11 @@ def test_visual_hash_skips_resource_knobs_and_follows_the_encoder(tmp_path: Path
     assert h(vis(encoder_training=base.visual.encoder_training.model_copy(
         update={"epochs": 3}))) == ref
     assert h(vis(alpha=0.9)) != ref
+    # `auto` hashes with what it resolves to where it runs: an fp32 and a bf16 run never share
+    # a cache entry, the same resolution does
+    same = resolve_precision("auto")[0] == resolve_precision("auto", device="cuda")[0]
+    assert (h(vis(precision="auto")) == h(vis(precision="auto", device="cuda"))) == same
+    assert h(vis(precision="bf16")) != ref
     assert h(vis(alpha=0.9), with_visual=False) == h(base, with_visual=False)
     enc.write_bytes(b"two")
     assert h(base) != ref
