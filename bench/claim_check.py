@@ -34,8 +34,10 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from ctl_data.datasets import open_dataset
 from ctl_data.train.config import build_train_config
 from ctl_data.train.continual import RunRequest, parse_seq, run_continual
+from ctl_data.train.data import env_fingerprint
 from ctl_data.train.registry import parse_methods
 
 RESULTS = Path(__file__).resolve().parent / "results" / "claim_check.json"
@@ -113,7 +115,10 @@ def main() -> None:
     result: dict[str, Any] = {
         "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]), "data": str(data),
         "budget": args.budget, "seeds": args.seeds, "methods": methods,
-        "overrides": args.overrides, "inputs": {}}
+        "overrides": args.overrides, "inputs": {},
+        # sha256 (16 hex) of each environment's Parquet files: which data the numbers are of
+        "data_fingerprints": {e: env_fingerprint(data, e)
+                              for e in open_dataset(data).envs}}
     for name in args.inputs.split(","):
         cols = INPUTS[name]
         cfg = build_train_config(args.budget, [*args.overrides,

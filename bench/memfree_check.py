@@ -16,6 +16,11 @@ change <= -20% and p < 0.05 over 10 seeds.
         --reference-run /work/claim/runs/claim-paper-benchmark-10s-paper
     # a finished run: recompute the comparison only
     .venv/bin/python bench/memfree_check.py --run RUN_DIR
+    # another variant against the per-seed reference numbers of an earlier result on the same
+    # data: only the variant and the check methods train; every number the check methods and the
+    # variant's first stage produce must equal the earlier result's, else nothing is compared
+    .venv/bin/python bench/memfree_check.py --data demo/datasets/demo --variant proposed-seen \
+        --reference-results bench/results/memfree_check.json --check-methods wvn --tag=-seen
 """
 
 from __future__ import annotations
@@ -35,13 +40,13 @@ from bench.claim_check import INPUTS, digest
 from ctl_data.train import stats
 from ctl_data.train.config import build_train_config
 from ctl_data.train.continual import RunRequest, parse_seq, run_continual
+from ctl_data.train.data import env_fingerprint
 from ctl_data.train.metrics import fm_mean_last
 
 RESULTS = Path(__file__).resolve().parent / "results" / "memfree_check.json"
-#: the variant first: with one worker it trains while the reference lineages (proposed, the
-#: same config and code) may be copied in from another run of the same config; a stage found
-#: finished is kept (``--resume`` semantics), so proposed then trains only what is missing
-METHODS = ["proposed-epi", "proposed"]
+#: (the variant trains first: with one worker it trains while the reference lineages, the same
+#: config and code, may be copied in from another run; a stage found finished is kept, as
+#: ``--resume`` does, so proposed then trains only what is missing)
 
 
 def _per_seed(metrics: dict[str, Any], method: str) -> dict[str, dict[str, float | None]]:
@@ -56,10 +61,14 @@ def _per_seed(metrics: dict[str, Any], method: str) -> dict[str, dict[str, float
 
 
 def compare(metrics: dict[str, Any], variant: str = "proposed-epi",
-            reference: str = "proposed") -> dict[str, Any]:
+            reference: str = "proposed",
+            reference_per_seed: dict[str, dict[str, float | None]] | None = None
+            ) -> dict[str, Any]:
     """The variant against the reference, seed by seed (variant - reference: negative = the
-    variant forgets less / adapts better)."""
-    a, b = _per_seed(metrics, variant), _per_seed(metrics, reference)
+    variant forgets less / adapts better); the reference's per-seed numbers from the run's
+    metrics, or ``reference_per_seed`` (an earlier result's, see :func:`verify_reference`)."""
+    a = _per_seed(metrics, variant)
+    b = reference_per_seed if reference_per_seed is not None else _per_seed(metrics, reference)
     out: dict[str, Any] = {}
     for key in a:
         diff = stats.paired(a[key], b[key])
@@ -113,6 +122,40 @@ def copy_reference(src_run: Path, run_dir: Path, plan: dict[str, Any],
     return copied
 
 
+def _same(a: Any, b: Any, where: str, rel: float = 1e-12) -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b))
+                for d in (_same(a.get(k), b.get(k), f"{where}.{k}", rel))]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [d for i, (x, y) in enumerate(zip(a, b, strict=True))
+                for d in _same(x, y, f"{where}[{i}]", rel)]
+    if isinstance(a, float) and isinstance(b, float):
+        return [] if abs(a - b) <= rel * max(abs(a), abs(b), 1.0) else [f"{where}: {a} vs {b}"]
+    return [] if a == b else [f"{where}: {a!r} vs {b!r}"]
+
+
+def verify_reference(metrics: dict[str, Any], ref: dict[str, Any], variant: str,
+                     reference: str, check: list[str]) -> list[str]:
+    """Differences between this run and the earlier result ``ref`` (a memfree_check json) where
+    they must agree if the data, seeds, config and code are the same: every digested number of
+    the ``check`` methods, and the variant's first stage against the reference method's (both
+    train T^1 alike). Empty = the earlier per-seed reference numbers are this run's."""
+    mine, theirs = digest(metrics), ref["digest"]
+    problems = []
+    for m in check:
+        for key in ("table_ii", "table_iii", "fm_d1_after_last", "fm_mean_after_last",
+                    "first_stage"):
+            if m not in theirs[key]:
+                problems.append(f"{key}.{m}: not in the reference result")
+                continue
+            problems += _same(mine[key][m], theirs[key][m], f"{key}.{m}")
+    problems += _same(mine["table_ii"][variant][0], theirs["table_ii"][reference][0],
+                      f"table_ii.{variant}[0] vs {reference}[0]")
+    problems += _same(mine["first_stage"][variant], theirs["first_stage"][reference],
+                      f"first_stage.{variant} vs {reference}")
+    return problems
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     src = ap.add_mutually_exclusive_group(required=True)
@@ -128,12 +171,27 @@ def main() -> None:
     ap.add_argument("--reference-run", type=Path, default=None,
                     help="Another run of the same data, seeds and config whose finished "
                     "proposed stages are copied in first (proposed then trains only the rest).")
+    ap.add_argument("--variant", default="proposed-epi", help="The memory-free variant.")
+    ap.add_argument("--reference-results", type=Path, default=None,
+                    help="An earlier memfree_check json of the same data, seeds and config: its "
+                    "per-seed proposed numbers are the reference (proposed is not trained), "
+                    "once --check-methods reproduce its numbers exactly.")
+    ap.add_argument("--check-methods", default="wvn",
+                    help="With --reference-results: methods retrained to prove the data and "
+                    "code are the earlier run's (comma list).")
+    ap.add_argument("--tag", default="", help="Suffix of the results file.")
     args = ap.parse_args()
-    result: dict[str, Any] = {"command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])}
+    variant = args.variant
+    ref = None if args.reference_results is None else \
+        json.loads(args.reference_results.read_text())
+    check = [c for c in args.check_methods.split(",") if c] if ref is not None else []
+    methods = [variant, *check] if ref is not None else [variant, "proposed"]
+    result: dict[str, Any] = {"command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+                              "variant_method": variant}
     if args.run is None:
         cfg = build_train_config(args.budget, [*args.overrides, "train.v_columns="
                                                + json.dumps(INPUTS["paper"])])
-        run_id = f"claim-paper-{args.budget}-{args.seeds}s_memfree"
+        run_id = f"claim-paper-{args.budget}-{args.seeds}s_memfree{args.tag}"
         if args.reference_run is not None:
             plan = {"data": str(args.data.resolve()), "seq": parse_seq(args.seq),
                     "seeds": list(range(args.seeds)), "train": cfg.to_dict()}
@@ -141,7 +199,7 @@ def main() -> None:
             result["reference_run"] = str(args.reference_run)
             result["reference_stages_copied"] = len(copied)
         load0, t0, cpu0 = os.getloadavg(), time.perf_counter(), os.times()
-        run_dir = run_continual(RunRequest(args.data, parse_seq(args.seq), METHODS,
+        run_dir = run_continual(RunRequest(args.data, parse_seq(args.seq), methods,
                                            list(range(args.seeds)), cfg, out=args.out,
                                            run_id=run_id, workers=args.workers,
                                            resume=(args.out / run_id / "config.json").exists()))
@@ -161,16 +219,31 @@ def main() -> None:
                    "v_columns": cfg_run["train"]["v_columns"],
                    "epi_ratio": cfg_run["train"]["method"]["epi_ratio"],
                    "tau": cfg_run["train"]["method"]["tau"],
-                   "variant": compare(metrics), "digest": digest(metrics)})
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=1) + "\n")
+                   "data_fingerprints": {e: env_fingerprint(cfg_run["data"], e)
+                                         for e in metrics["envs"]}})
+    per_seed = None
+    if ref is not None:
+        problems = verify_reference(metrics, ref, variant, "proposed", check)
+        result.update({"reference_results": str(args.reference_results),
+                       "reference_command": ref.get("command"), "check_methods": check,
+                       "reference_reproduced": not problems})
+        if problems:
+            raise SystemExit(f"{args.reference_results}: this run does not reproduce it "
+                             f"({len(problems)} numbers differ, first: {problems[0]}); "
+                             "train proposed beside the variant instead (no --reference-results)")
+        per_seed = {key: ref["variant"][key]["proposed"] for key in ref["variant"]}
+    result.update({"variant": compare(metrics, variant, reference_per_seed=per_seed),
+                   "digest": digest(metrics)})
+    dest = RESULTS.with_name(f"memfree_check{args.tag}.json")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    dest.write_text(json.dumps(result, indent=1) + "\n")
     fm = result["variant"]["fm_d1_after_last"]
-    d = fm["proposed-epi - proposed"]
+    d = fm[f"{variant} - proposed"]
     rel = fm["relative_change_of_mean"]
-    print(f"FM d1 after last: proposed-epi - proposed {d['mean']:+.3f} (95% {d['ci95']}, "
+    print(f"FM d1 after last: {variant} - proposed {d['mean']:+.3f} (95% {d['ci95']}, "
           f"Wilcoxon p {d['wilcoxon_p']}), relative change of the mean "
           f"{'n/a' if rel is None else f'{100 * rel:+.1f}%'}")
-    print(RESULTS)
+    print(dest)
 
 
 if __name__ == "__main__":

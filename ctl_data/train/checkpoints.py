@@ -74,9 +74,29 @@ class MetaNormalisation(_Part):
     y_std: list[Annotated[float, Field(gt=0, allow_inf_nan=False)]]
 
 
+class MetaSeen(_Part):
+    """The seen-velocity histogram (:func:`ctl_data.train.data.seen_velocities`)."""
+
+    bins: int = Field(ge=1)
+    envs: int = Field(ge=1)
+    cells: list[list[int]]
+    mass: list[Finite]
+
+    @model_validator(mode="after")
+    def _consistent(self) -> MetaSeen:
+        if len(self.cells) != len(self.mass) or not self.cells:
+            raise ValueError(f"seen: {len(self.cells)} cells for {len(self.mass)} masses")
+        if any(not 0 <= i < self.bins for c in self.cells for i in c):
+            raise ValueError(f"seen: a cell index outside 0..{self.bins - 1}")
+        if any(w < 0 for w in self.mass) or abs(sum(self.mass) - 1.0) > 1e-6:
+            raise ValueError("seen: masses must be >= 0 and sum to 1")
+        return self
+
+
 class MetaLimits(_Part):
     low: list[Finite]
     high: list[Finite]
+    seen: MetaSeen | None = None
 
 
 class StageMeta(_Part):
@@ -126,6 +146,9 @@ class StageMeta(_Part):
             got = len(getattr(self.velocity_limits, key))
             if got != nv:
                 raise ValueError(f"velocity_limits.{key} has {got} values for {nv} v columns")
+        seen = self.velocity_limits.seen
+        if seen is not None and any(len(c) != nv for c in seen.cells):
+            raise ValueError(f"velocity_limits.seen: cells must have {nv} indices (v columns)")
         if self.files is not None:
             unknown = sorted(set(self.files) - set(TENSOR_FILES))
             if unknown:

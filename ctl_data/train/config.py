@@ -81,11 +81,14 @@ class RecallConfig(_Section):
         100.0, ge=0, le=1e9, description="MMD numerator: the MMD sum is weighted mmd_weight / "
         "(B (B-1)) (finite, <= 1e9).",
     )
-    velocity_sampling: Literal["limits", "batch"] = Field(
+    velocity_sampling: Literal["limits", "batch", "seen"] = Field(
         "limits", description="limits = v^r uniform in the robot limits (paper), a measured "
         "column beside its command column (vx with v_cmd, wz with w_cmd) as the command times a "
         "traction ratio uniform in d1's 1-99% range of measured / command, clipped to the "
-        "limits; batch = the current batch's v repeated num_recall times (released code).",
+        "limits; batch = the current batch's v repeated num_recall times (released code); "
+        "seen = a cell of the histogram of the velocities driven in the past environments "
+        "(16 bins per column over the limits, an equal share per environment), uniform "
+        "within it (this project's proposed-seen).",
     )
     num_recall: int = Field(3, ge=1, le=64, description="Recalled samples per real sample in a "
                             "batch (<= 64: a recall batch is num_recall x batch_size rows).")

@@ -41,6 +41,7 @@ from ctl_data.train.data import (
     Split,
     env_fingerprint,
     load_split,
+    seen_velocities,
     train_columns,
     velocity_limits,
 )
@@ -382,8 +383,13 @@ def train_stage(folders: dict[int, Path], index: int, env: str, envs: list[str],
             if len(rec_models) == len(seeds) else None
         previous = Previous(teacher.requires_grad_(False), rec_prev,
                             [o.memory for o in old if o is not None])
-    sampler = sampler_for(cfg, limits, cols["v_columns"], torch.from_numpy(norm.x_mean[p:]),
-                          torch.from_numpy(norm.x_std[p:]))
+    v_mean, v_std = torch.from_numpy(norm.x_mean[p:]), torch.from_numpy(norm.x_std[p:])
+    # the sampler recalls the past (the velocities seen before d^i); what this stage's R and
+    # checkpoint hand on (its diagnostics, meta) includes d^i
+    sampler = sampler_for(cfg, limits, cols["v_columns"], v_mean, v_std, spec.velocity_sampling)
+    limits = {**limits, "seen": seen_velocities(train.v, limits)}
+    sampler_next = sampler_for(cfg, limits, cols["v_columns"], v_mean, v_std,
+                               spec.velocity_sampling)
     t_res = train_traversability(ens, data, cfg, spec, previous, sampler,
                                  streams.generators("train_t"))
     rec: RecallStack | None = None
@@ -405,9 +411,10 @@ def train_stage(folders: dict[int, Path], index: int, env: str, envs: list[str],
         rec_k = rec.model(k) if rec is not None else None
         samples = None
         if rec_k is not None:
-            samples = _recall_samples(rec_k, sampler, data, norm, cfg,
+            samples = _recall_samples(rec_k, sampler_next, data, norm, cfg,
                                       streams.generator(seed, "samples"))
-            quality = _recall_quality(rec_k, sampler, norm, p, streams.generator(seed, "quality"),
+            quality = _recall_quality(rec_k, sampler_next, norm, p,
+                                      streams.generator(seed, "quality"),
                                       env, {e: val if e == env else split_of(e, "val")
                                             for e in dict.fromkeys(envs) if e in card.envs})
             res = r_res[k]

@@ -180,6 +180,45 @@ def env_fingerprint(data_dir: str | Path, env: str) -> str:
     return h.hexdigest()[:16]
 
 
+#: Bins per v column of the seen-velocity histogram (``recall.velocity_sampling: seen``).
+SEEN_BINS = 16
+
+
+def seen_velocities(v_train: np.ndarray, limits: dict[str, Any],
+                    bins: int = SEEN_BINS) -> dict[str, Any]:
+    """The histogram of the velocities driven so far, for the ``seen`` recall sampler:
+    ``limits["seen"]`` (the environments before this one, if any) with ``v_train`` (raw units,
+    this environment's training rows) folded in at an equal share per environment.
+
+    Each v column is cut into ``bins`` equal bins over its limits (values outside are clipped
+    into the edge bins); only occupied cells are kept, as ``cells`` (K, n_v) bin indices and
+    ``mass`` (K,) summing to 1. A fixed-size summary of where the robot drove, not its data:
+    at most ``bins ** n_v`` numbers whatever the number of rows."""
+    low, high = np.asarray(limits["low"], np.float64), np.asarray(limits["high"], np.float64)
+    v = np.asarray(v_train, np.float64)
+    if v.ndim != 2 or v.shape[1] != len(low) or not len(v):
+        raise DatasetError(f"seen velocities: expected (n > 0, {len(low)}) rows, got {v.shape}")
+    width = np.where(high > low, high - low, 1.0)
+    idx = np.clip(np.floor((v - low) / width * bins), 0, bins - 1).astype(np.int64)
+    cells, counts = np.unique(idx, axis=0, return_counts=True)
+    mass = counts / counts.sum()
+    prev = limits.get("seen")
+    envs = 1
+    if prev is not None:
+        if int(prev["bins"]) != bins:
+            raise DatasetError(f"seen velocities: {prev['bins']} bins carried, {bins} asked")
+        envs = int(prev["envs"]) + 1
+        keys = {tuple(c): w * (envs - 1) / envs for c, w in zip(prev["cells"], prev["mass"],
+                                                                  strict=True)}
+        for c, w in zip(map(tuple, cells.tolist()), mass.tolist(), strict=True):
+            keys[c] = keys.get(c, 0.0) + w / envs
+        ordered = sorted(keys)
+        cells = np.asarray(ordered, np.int64).reshape(-1, len(low))
+        mass = np.asarray([keys[c] for c in ordered])
+        mass = mass / mass.sum()
+    return {"bins": bins, "envs": envs, "cells": cells.tolist(), "mass": mass.tolist()}
+
+
 #: The command column each measured velocity column follows.
 COMMAND_OF = {"vx": "v_cmd", "wz": "w_cmd"}
 #: Quantiles of measured / command over d1 that bound the recall sampler's traction ratio.

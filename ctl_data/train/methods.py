@@ -192,14 +192,23 @@ def _early_stopping_fit(model: torch.nn.Module, seeds: int, budget: BudgetConfig
 
 
 def sampler_for(cfg: TrainConfig, limits: dict[str, Any], v_columns: list[str], v_mean: Tensor,
-                v_std: Tensor) -> VelocitySampler:
+                v_std: Tensor, mode: str | None = None) -> VelocitySampler:
     """The recall sampler of a stage: ``limits`` as :func:`ctl_data.train.data.velocity_limits`
     gives (a checkpoint's meta keeps them; one without ``ratios`` samples every column
-    uniformly)."""
+    uniformly; ``seen``, the histogram of the velocities driven before, for mode ``seen``).
+    ``mode`` overrides ``recall.velocity_sampling`` (a method's own sampler)."""
     pairs = tuple((v_columns.index(name), v_columns.index(cmd), float(lo), float(hi))
                   for name, (cmd, lo, hi) in limits.get("ratios", {}).items())
+    seen = limits.get("seen")
+    cells = mass = None
+    bins = 16
+    if seen is not None:
+        bins = int(seen["bins"])
+        cells = torch.tensor(seen["cells"], dtype=torch.float32).reshape(-1, len(v_columns))
+        mass = torch.tensor(seen["mass"], dtype=torch.float64)
     return VelocitySampler(torch.tensor(limits["low"]), torch.tensor(limits["high"]), v_mean,
-                           v_std, cfg.recall.velocity_sampling, cfg.recall.num_recall, pairs)
+                           v_std, mode or cfg.recall.velocity_sampling, cfg.recall.num_recall,
+                           pairs, cells, mass, bins)
 
 
 @dataclass

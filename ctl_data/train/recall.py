@@ -249,7 +249,11 @@ class VelocitySampler:
       its command column (``pairs``: measured index, command index, ratio low, ratio high),
       which is the command times a traction ratio uniform in (low, high), clipped to the
       measured column's limits: recalled states are always physically possible;
-    - ``batch``: the current batch's v repeated ``num_recall`` times (released code)."""
+    - ``batch``: the current batch's v repeated ``num_recall`` times (released code);
+    - ``seen``: a cell of the seen-velocity histogram (``cells`` (K, n_v) bin indices over the
+      limits, ``bins`` per column, drawn with probability ``mass``; see
+      :func:`ctl_data.train.data.seen_velocities`), then uniform within the cell: v^r where the
+      robot drove in the past environments, every column at once."""
 
     low: Tensor
     high: Tensor
@@ -258,6 +262,9 @@ class VelocitySampler:
     mode: str = "limits"
     num_recall: int = 3
     pairs: tuple[tuple[int, int, float, float], ...] = ()
+    cells: Tensor | None = None
+    mass: Tensor | None = None
+    bins: int = 16
 
     def sample(self, n: int, v_batch: Tensor | None = None,
                generator: torch.Generator | None = None) -> Tensor:
@@ -266,7 +273,14 @@ class VelocitySampler:
         return (self.sample_raw(n, generator) - self.mean) / self.std
 
     def sample_raw(self, n: int, generator: torch.Generator | None = None) -> Tensor:
-        """``n`` draws in raw units (mode ``limits``)."""
+        """``n`` draws in raw units (mode ``limits``, or ``seen``)."""
+        if self.mode == "seen":
+            if self.cells is None or self.mass is None:
+                raise ValueError("recall.velocity_sampling 'seen' needs the seen-velocity "
+                                 "histogram of a previous stage (velocity_limits.seen)")
+            k = torch.multinomial(self.mass, n, replacement=True, generator=generator)
+            u = torch.rand(n, len(self.low), generator=generator)
+            return self.low + (self.cells[k] + u) * ((self.high - self.low) / self.bins)
         raw = self.low + (self.high - self.low) * torch.rand(n, len(self.low), generator=generator)
         for i, j, lo, hi in self.pairs:
             ratio = lo + (hi - lo) * torch.rand(n, generator=generator)

@@ -62,6 +62,8 @@ class Method:
     redistribute_recalls: bool = False
     #: Keeps every past sample: the report checks it has the lowest forgetting.
     upper_bound: bool = False
+    #: The recall sampler's mode for this method (``recall.velocity_sampling`` when None).
+    velocity_sampling: Literal["limits", "batch", "seen"] | None = None
     #: Run by ``--method all``; False for a method beyond the paper's six (run when named, so
     #: ``all``, the demo and the claim check keep the paper's set and its cost).
     in_all: bool = True
@@ -157,5 +159,10 @@ for _method in (
            recall_kept="weighted 1 / (1 + (s2_epi / s2_ale) / epi_ratio) under T^{i-1}, "
            "rescaled to mean 1, also in T^i's adaptation term", redistribute_recalls=True,
            in_all=False),
+    Method("proposed-seen", "Uncertainty-aware generative replay at seen velocities",
+           "this project (issue 12, docs/train.md)", "adaptation", m.recall_consistency,
+           uses_recall=True, recall_filter=m.below_tau,
+           recall_kept="below tau under T^{i-1}; v^r from the histogram of the velocities "
+           "driven before", velocity_sampling="seen", in_all=False),
 ):
     register(_method)
