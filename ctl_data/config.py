@@ -336,6 +336,10 @@ class VisualConfig(_Section):
     batch_size: int = Field(4, ge=1, le=256, description="Images per backbone batch.")
     num_threads: int = Field(2, ge=1, le=1024,
                              description="torch.set_num_threads for the backbone.")
+    overlap: bool = Field(
+        True, description="Run the backbone on a worker thread while the bag pass goes on "
+        "(decode, elevation, the next images): a resource setting, the outputs are the same "
+        "bits either way.")
     device: Literal["cpu", "cuda"] = Field(
         "cpu", description="Where the backbone runs: cuda on a GPU where the process has one "
         "(an --executor ray task asks the cluster for one when it has GPUs), else the CPU.")

@@ -86,7 +86,7 @@ class GridmapsView:
     snapshots: SnapshotConfig
     visual: VisualConfig | None = field(default=None, metadata={
         ONLY_WITH: "visual",
-        HASH_EXCLUDE: ("num_threads", "device", "encoder_training")})
+        HASH_EXCLUDE: ("num_threads", "overlap", "device", "encoder_training")})
 
     def input_files(self) -> dict[str, str | None]:
         """What the stage reads besides the config, by content hash (for the cache), and the

@@ -90,7 +90,8 @@ def point_variance(r2: np.ndarray, cfg: ElevationConfig) -> np.ndarray:
         s2 = cfg.noise_a + cfg.noise_b * r2
     else:
         s2 = cfg.noise_a + cfg.noise_b * np.sqrt(r2)
-    return np.maximum(s2, 1e-10)
+    out: np.ndarray = np.maximum(s2, 1e-10)
+    return out
 
 
 def voxel_downsample(pts: np.ndarray, voxel_size: float) -> np.ndarray:

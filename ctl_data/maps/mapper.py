@@ -37,6 +37,15 @@ Batching (the backbone sees ``visual.batch_size`` images at once, across snapsho
     on the batch around it (fp32, tests/maps/test_mapper.py). Memory holds at most
     ``visual.batch_size`` images; the queue adds a few integers per cloud and a reference per
     snapshot (stored anyway) until they are replayed.
+Overlap (``visual.overlap``, the default)
+    A full batch goes to one worker thread (the backbone, the encoder and the sampling at the
+    points' pixels) and the pass goes on: decoding, elevation and the next images run beside
+    it, and the queue is replayed as far as the latents that are there allow (up to the first
+    fusion of a view still in flight). The next batch, :meth:`finish` and :meth:`local_map` wait
+    for the batch in flight, so one batch at most is computed beside the pass and memory holds
+    at most 2 x ``visual.batch_size`` images. The worker computes what the pass would have
+    computed, in the same order, and the replay applies the same events in the same order:
+    the same bits as without overlap (tests/maps/test_mapper.py).
 Occlusion
     With a registered depth cloud (the depth camera's own points, as on the paper's robot and in
     the simulator) every point is visible from the camera by construction, so no visibility test
@@ -46,6 +55,7 @@ Occlusion
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -185,6 +195,9 @@ class GridMapper:
         self._unfused = 0  # views added since the last fusion point
         self._waiting = 0  # views the backbone has not seen (the last ones of _pending)
         self._events: list[_Move | _Fuse | _Crop] = []
+        # the batch on the worker thread (visual.overlap): its future and views
+        self._pool: ThreadPoolExecutor | None = None
+        self._inflight: tuple[Future[None], list[_View]] | None = None
         self.counts = {"clouds": 0, "clouds_empty": 0, "points_nan": 0, "images_used": 0,
                        "images_ignored": 0, "points_projected": 0, "snapshots": 0}
 
@@ -247,24 +260,50 @@ class GridMapper:
             self._event(_Fuse(self._unfused))
             self._unfused = 0
 
-    def _run(self) -> None:
-        """Run the backbone on the waiting images (one batch), then replay the queue."""
+    def _latents(self, views: list[_View]) -> None:
+        """The backbone, the encoder and the sampling at the points' pixels for one batch."""
+        assert self.features is not None
+        grids = self.features.latent_grids([v.image for v in views])
+        for grid, view in zip(grids, views, strict=True):
+            view.latents = np.asarray(self.features.sample(grid, view.u, view.v,
+                                                           view.image.shape[:2]))
+
+    def _collect(self) -> None:
+        """Wait for the batch in flight (its error, if it failed, is raised here)."""
+        if self._inflight is not None:
+            future, _ = self._inflight
+            self._inflight = None
+            future.result()
+
+    def _run(self, wait: bool = False) -> None:
+        """Run the backbone on the waiting images (one batch), then replay the queue as far as
+        it can (module doc, Batching and Overlap); ``wait``: the whole queue, now."""
+        self._collect()
         if self._waiting and self.features is not None:
             views = self._pending[len(self._pending) - self._waiting:]
-            grids = self.features.latent_grids([v.image for v in views])
-            for grid, view in zip(grids, views, strict=True):
-                view.latents = np.asarray(self.features.sample(grid, view.u, view.v,
-                                                               view.image.shape[:2]))
+            assert self.visual is not None
+            if self.visual.overlap and not wait:
+                if self._pool is None:
+                    self._pool = ThreadPoolExecutor(1, thread_name_prefix="ctl-backbone")
+                self._inflight = (self._pool.submit(self._latents, views), views)
+            else:
+                self._latents(views)
         self._waiting = 0
         self._replay()
 
     def _replay(self) -> None:
-        """Apply the queued events in order (module doc, Batching); needs no waiting image."""
-        assert not self._waiting
+        """Apply the queued events in order (module doc, Batching) up to the first fusion of a
+        view whose latents are not there yet (in flight, or waiting)."""
+        done = 0
+        ready = self._inflight is None or self._inflight[0].done()
+        if ready:
+            self._collect()
         for ev in self._events:
             if isinstance(ev, _Move):
                 self.fwin.move(ev.ix0, ev.iy0)
             elif isinstance(ev, _Fuse):
+                if any(v.latents is None for v in self._pending[:ev.count]):
+                    break
                 views, self._pending = self._pending[:ev.count], self._pending[ev.count:]
                 for view in views:
                     assert view.latents is not None
@@ -273,7 +312,8 @@ class GridMapper:
                 feat = self.fwin.crop(ev.ix_start, ev.iy_start, ev.snap.rows, ev.snap.cols)
                 for j, name in enumerate(feature_layers(self.p)):
                     ev.snap.layers[name] = feat[..., j]
-        self._events.clear()
+            done += 1
+        del self._events[:done]
 
     def _flush(self) -> None:
         """Fuse every image now: a fusion point, the backbone on what waits, the replay."""
@@ -281,7 +321,15 @@ class GridMapper:
             self._pending.clear()
             return
         self._fusion_point()
-        self._run()
+        self._run(wait=True)
+        assert not self._events, "every event replays once no image waits"
+
+    def close(self) -> None:
+        """Stop the worker thread (after its batch, if one is in flight)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+        self._inflight = None
 
     def _fuse_latents(self, flat: np.ndarray, lat: np.ndarray) -> None:
         keep = flat >= 0  # the window may have moved since the cloud: drop what left it
@@ -343,7 +391,10 @@ class GridMapper:
 
     def finish(self) -> MapResult:
         """Flush the last images and return the snapshots table, counts and metadata."""
-        self._flush()
+        try:
+            self._flush()
+        finally:
+            self.close()
         st = self.stats
         topic = self.cfg.topics.cloud
         where = f"topic {topic}" if topic else "the point-cloud topic"

@@ -67,7 +67,8 @@ def _stones(g: _Grid, rng: np.random.Generator, mask: np.ndarray, spacing: float
     d = dist * g.res
     radius = 0.6 * spacing
     dome = height * np.sqrt(np.clip(1.0 - (d / radius) ** 2, 0.0, 1.0))
-    tone = (0.75 + 0.5 * rng.random(int(labels.max()) + 1)).astype(np.float32)[labels]
+    lab = np.asarray(labels, dtype=np.intp)
+    tone = (0.75 + 0.5 * rng.random(int(lab.max()) + 1)).astype(np.float32)[lab]
     return (dome * mask).astype(np.float32), np.where(mask, tone, 1.0).astype(np.float32)
 
 

@@ -451,8 +451,9 @@ class Backbone:
             res = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink
                              else cv2.INTER_LINEAR)
             batch[i] = res
-        batch = (batch / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
-        return torch.from_numpy(batch).permute(0, 3, 1, 2).contiguous()
+        # float32 throughout (the constants are float32; a Python float does not promote)
+        norm: np.ndarray = (batch / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
+        return torch.from_numpy(norm).permute(0, 3, 1, 2).contiguous()
 
     def patch_tokens(self, images: list[np.ndarray]) -> np.ndarray:
         """Dense patch tokens (B, Hp, Wp, D) float32, CLS and register tokens dropped."""

@@ -156,6 +156,7 @@ def test_visual_hash_skips_resource_knobs_and_follows_the_encoder(tmp_path: Path
 
     ref = h(base)
     assert h(vis(num_threads=7)) == ref
+    assert h(vis(overlap=False)) == ref  # a resource setting: the same bits either way
     assert h(vis(device="cuda")) == ref  # where it runs, like the threads: not the result
     assert h(vis(encoder_training=base.visual.encoder_training.model_copy(
         update={"epochs": 3}))) == ref

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, ClassVar
@@ -28,11 +30,15 @@ class FakeExtractor:
     metadata: ClassVar[dict[str, object]] = {"backbone": "fake", "random_vit": False,
                                              "encoder_hash": "none"}
 
-    def __init__(self) -> None:
+    def __init__(self, delay_s: float = 0.0) -> None:
         self.batches: list[int] = []
+        self.threads: list[str] = []
+        self.delay_s = delay_s  # a slow backbone: the pass goes on while a batch is in flight
 
     def latent_grids(self, images: list[np.ndarray]) -> np.ndarray:
         self.batches.append(len(images))
+        self.threads.append(threading.current_thread().name)
+        time.sleep(self.delay_s)
         return np.stack([im[::4, ::4].astype(np.float32) / 255.0 for im in images])
 
     def sample(self, grid: np.ndarray, u: np.ndarray, v: np.ndarray,
@@ -114,20 +120,24 @@ def test_latents_project_into_cells_and_batch() -> None:
     assert res.stats["points_projected"] > 0
 
 
-@pytest.mark.parametrize("fusion", ["exponential", "mean"])
-def test_batching_across_snapshots_gives_the_bits_of_fusing_at_once(fusion: str) -> None:
+@pytest.mark.parametrize(("fusion", "overlap"), [("exponential", False), ("mean", False),
+                                                  ("exponential", True), ("mean", True)])
+def test_batching_across_snapshots_gives_the_bits_of_fusing_at_once(fusion: str,
+                                                                    overlap: bool) -> None:
     """One image per snapshot, the window moving back and forth (cells leave it and come back)
     and a batch of 4: the backbone sees 4 images at once, and every snapshot is the same bits
     as when each image's latents are there at once (the reference runs the backbone after every
-    cloud, as the mapper did before it batched across snapshots)."""
+    cloud, as the mapper did before it batched across snapshots). With ``visual.overlap`` the
+    batches run on a worker thread, slowly, while the pass goes on: the same bits again."""
     cfg = cfg_with(visual__batch_size=4, visual__fusion=fusion, visual__alpha=0.3,
-                   elevation__size=3.0)
+                   elevation__size=3.0, visual__overlap=overlap)
     colours = [(255, 0, 0), (0, 255, 0), (0, 0, 255), (200, 100, 50), (10, 10, 10)]
     tables = []
     batches = []
+    threads = []
     for at_once in (True, False):
         rng = np.random.default_rng(5)
-        fx = FakeExtractor()
+        fx = FakeExtractor(delay_s=0.05 if overlap and not at_once else 0.0)
         m = GridMapper(cfg, fx)
         for i in range(11):
             img = uniform_image(colours[i % len(colours)])
@@ -138,13 +148,18 @@ def test_batching_across_snapshots_gives_the_bits_of_fusing_at_once(fusion: str)
                              0.2 * np.sin(i))
                 m.add_cloud(scene_cloud(rng, robot, 3 * i + k), robot, camera_mount(),
                             img if k == 0 else None, CAMERA, camera_mount())
-                if at_once:
-                    m._run()  # the latents of every image at once: the unbatched behaviour
+                if at_once:  # the latents of every image at once: the unbatched behaviour
+                    m._run(wait=True)
             m.snapshot(i * 500_000_000, robot)
         tables.append(m.finish().table)
         batches.append(fx.batches)
+        threads.append(fx.threads)
+        assert m._pool is None  # finish stops the worker
     assert batches[0] == [1] * 11
     assert batches[1] == [4, 4, 3]
+    main = threading.current_thread().name
+    # overlap: the full batches on the worker, the last one (at finish) on the pass's thread
+    assert threads[1] == ([*(["ctl-backbone_0"] * 2), main] if overlap else [main] * 3)
     assert tables[0].column_names == tables[1].column_names
     for name in tables[0].column_names:  # the bits (NaN != NaN for Table.equals)
         a, b = (t.column(name).combine_chunks() for t in tables)
@@ -263,3 +278,24 @@ def test_nan_points_dropped_in_decode_and_counted() -> None:
     assert st["points_nan"] == 2
     assert st["points_in"] == 2
     assert st["points_kept"] == 2
+
+
+class BrokenExtractor(FakeExtractor):
+    """A backbone that fails on its second batch."""
+
+    def latent_grids(self, images: list[np.ndarray]) -> np.ndarray:
+        if self.batches:
+            raise StageError("backbone failed on batch 2")
+        return super().latent_grids(images)
+
+
+def test_an_error_on_the_worker_thread_reaches_the_pass_and_stops_the_worker() -> None:
+    rng = np.random.default_rng(2)
+    m = GridMapper(cfg_with(visual__batch_size=1, visual__overlap=True), BrokenExtractor())
+    robot = pose(0.0, 0.0, 0.0)
+    for i in range(2):  # batch 1 done on the worker; batch 2 sent there, fails in flight
+        m.add_cloud(scene_cloud(rng, robot, i), robot, camera_mount(),
+                    uniform_image((9, 9, 9)), CAMERA, camera_mount())
+    with pytest.raises(StageError, match="batch 2"):
+        m.finish()
+    assert m._pool is None
