@@ -283,17 +283,22 @@ def extract_speed(bag: Path, encoder: Path, before: Path | None) -> dict[str, An
     stages = "traction,elevation,visual,snapshots"
     out: dict[str, Any] = {"bag": bag.name, "bag_s": round(bag_s, 2), "stages": stages,
                            "visual_rate_hz": 2.0, "runs": {}}
-    runs: list[tuple[str, Path, str]] = [(p, ROOT, p) for p in ("fp32", "bf16")]
+    # each precision with the backbone on its worker thread (visual.overlap, the default) and
+    # without (the pass waits for each batch), side by side
+    runs: list[tuple[str, Path, str, bool]] = [
+        (f"{p}{'' if ov else '_no_overlap'}", ROOT, p, ov)
+        for p in ("fp32", "bf16") for ov in (True, False)]
     if before is not None:
-        runs.insert(0, ("before_fp32", before, "fp32"))
-    for name, root, prec in runs:
+        runs.insert(0, ("before_fp32", before, "fp32", False))
+    for name, root, prec, overlap in runs:
         dest = DATA / "extract_speed" / name
         import shutil
 
         shutil.rmtree(dest, ignore_errors=True)
         sets = ["--set", f"visual.encoder={encoder}"]
         if root == ROOT:
-            sets += ["--set", f"visual.precision={prec}"]
+            sets += ["--set", f"visual.precision={prec}", "--set",
+                     f"visual.overlap={str(overlap).lower()}"]
         cmd = [sys.executable, "-m", "cli", "extract", str(bag), "--out", str(dest), "--stages",
                stages, "--quiet", *sets]
         m = bs.measure(cmd, env={"PYTHONPATH": str(root)}, cwd=root)
@@ -310,6 +315,19 @@ def extract_speed(bag: Path, encoder: Path, before: Path | None) -> dict[str, An
     r = out["runs"]
     out["bf16_over_fp32_cpu"] = round(r["fp32"]["cpu_s"] / r["bf16"]["cpu_s"], 3)
     out["bf16_over_fp32_wall"] = round(r["fp32"]["wall_s"] / r["bf16"]["wall_s"], 3)
+    import compare_outputs as co
+
+    for p in ("fp32", "bf16"):
+        out[f"{p}_overlap_speedup_wall"] = round(r[f"{p}_no_overlap"]["wall_s"]
+                                                 / r[p]["wall_s"], 3)
+        # the overlap is a resource setting: the outputs must be the same bits; the manifest's
+        # top-level pipeline_hash is the whole run config's (the knob's value included, like
+        # visual.num_threads), the products' hashes are not
+        diffs = [d for d in co.compare_trees(Path(r[f"{p}_no_overlap"]["out"]), Path(r[p]["out"]),
+                                             {*co.DEFAULT_IGNORE, "overlap"})
+                 if not d.startswith("manifest.json: .pipeline_hash:")]
+        out[f"{p}_overlap_differences"] = len(diffs)
+        out[f"{p}_overlap_first_differences"] = diffs[:5]
     return out
 
 
