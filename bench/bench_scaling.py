@@ -43,6 +43,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 DATA = ROOT / "bench" / "_data" / "scaling"
@@ -150,31 +152,45 @@ def bench_extract(seconds: list[float], camera: tuple[int, int], rate: float, pr
             "runs": runs, "checks": {k: _checks(v, "bag_s") for k, v in runs.items()}}
 
 
-def bench_dataset(counts: list[int], camera: tuple[int, int]) -> dict[str, Any]:
+def bench_dataset(counts: list[int], camera: tuple[int, int], repeat: int = 1
+                  ) -> dict[str, Any]:
     """build-dataset over k simulated 30 s bags, the whole command: every bag's (geometry)
     extraction into an empty ``--work`` cache, then the dataset, one worker; a dataset of
     already extracted folders is start-up dominated (about 1 s whatever k: measured), which
-    says nothing about growth."""
+    says nothing about growth. ``repeat`` rounds over every k in turn (so a slow minute of the
+    machine hits every size alike); each size's figures are the medians over its rounds, with
+    every round kept under ``repeats``."""
     bags = [sim_bag(30, i, camera) for i in range(max(counts))]
-    runs = []
-    for k in counts:
-        out = DATA / "datasets" / f"n{k}"
-        work = DATA / "datasets" / f"work_n{k}"
-        shutil.rmtree(out, ignore_errors=True)
-        shutil.rmtree(work, ignore_errors=True)
-        cmd = [PY, "-m", "cli", "build-dataset", "--pipeline", "sim", "--set",
-               "topics.image=null", "--set", "contacts.layers=[geo_trav]", "--out", str(out),
-               "--work", str(work), "-q", "--workers", "1",
-               *[f"d{i + 1}={bags[i]}" for i in range(k)]]
-        m = measure(cmd)
-        m.update({"bags": k, "wall_per_bag": round(m["wall_s"] / k, 3),
-                  "cpu_per_bag": round(m["cpu_s"] / k, 3)})
-        runs.append(m)
+    reps: dict[int, list[dict[str, Any]]] = {k: [] for k in counts}
+    runs: list[dict[str, Any]] = []
+    for rnd in range(repeat):
+        for k in counts:
+            out = DATA / "datasets" / f"n{k}"
+            work = DATA / "datasets" / f"work_n{k}"
+            shutil.rmtree(out, ignore_errors=True)
+            shutil.rmtree(work, ignore_errors=True)
+            cmd = [PY, "-m", "cli", "build-dataset", "--pipeline", "sim", "--set",
+                   "topics.image=null", "--set", "contacts.layers=[geo_trav]", "--out",
+                   str(out), "--work", str(work), "-q", "--workers", "1",
+                   *[f"d{i + 1}={bags[i]}" for i in range(k)]]
+            m = measure(cmd)
+            reps[k].append(m)
+            print(f"build-dataset {k} bags (round {rnd + 1}/{repeat}): wall {m['wall_s']} s, "
+                  f"cpu {m['cpu_s']} s, peak RSS {m['peak_rss_mb']} MB", flush=True)
+        runs = []
+        for k in counts:
+            done = reps[k]
+            med = {key: float(np.median([r[key] for r in done]))
+                   for key in ("wall_s", "cpu_s", "peak_rss_mb")}
+            runs.append({**done[-1], **med, "bags": k,
+                         "wall_per_bag": round(med["wall_s"] / k, 3),
+                         "cpu_per_bag": round(med["cpu_s"] / k, 3),
+                         "repeats": [{key: r[key] for key in ("wall_s", "cpu_s", "peak_rss_mb")}
+                                     for r in done]})
         save_part("dataset", {"bag_s": 30, "camera": list(camera), "runs": runs,
-                              "partial": True})
-        print(f"build-dataset {k} bags: wall {m['wall_s']} s, cpu {m['cpu_s']} s, peak RSS "
-              f"{m['peak_rss_mb']} MB", flush=True)
+                              "rounds_done": rnd + 1, "partial": True})
     return {"bag_s": 30, "camera": list(camera), "runs": runs, "checks": _checks(runs, "bags"),
+            "rounds": repeat, "statistic": "median over rounds",
             "command": "python -m cli build-dataset --pipeline sim --set topics.image=null --set "
                        "contacts.layers=[geo_trav] --out OUT --work EMPTY -q --workers 1 "
                        "d1=BAG1.mcap ..."}
@@ -297,6 +313,8 @@ def main() -> int:
     ap.add_argument("--bags", type=int, nargs="+", default=[1, 2, 4, 8])
     ap.add_argument("--samples", type=int, nargs="+", default=[5000, 20000, 80000])
     ap.add_argument("--epochs", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="Rounds of the dataset case (medians per size).")
     ap.add_argument("--camera", default="320x180")
     ap.add_argument("--visual-rate", type=float, default=2.0)
     ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "auto"])
@@ -320,7 +338,7 @@ def main() -> int:
             results["extract"] = bench_extract(args.seconds, camera, args.visual_rate,
                                                args.precision, args.kinds)
         if "dataset" in todo:
-            results["dataset"] = bench_dataset(args.bags, camera)
+            results["dataset"] = bench_dataset(args.bags, camera, args.repeat)
         if "train" in todo:
             results["train"] = bench_train(args.samples, args.epochs)
         for part in todo:
