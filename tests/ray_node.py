@@ -70,6 +70,11 @@ def _start_head(temp: Path, cpus: int, env: dict[str, str], tries: int = 2) -> i
     2-core machine, with nothing wrong in the code under test) is cleaned up and tried once more
     on a new port; the last failure raises with what Ray printed."""
     ray_bin = str(Path(sys.executable).parent / "ray")
+    # Ray 2.61 starts a cluster only with an authentication token (token mode is its default):
+    # make the user's token where none is, as a bare ray.init() does for its throwaway local
+    # cluster; the in-process drivers of the tests then read the same one
+    subprocess.run([ray_bin, "get-auth-token", "--generate"], env=env, capture_output=True,
+                   text=True, timeout=120, check=True)
     for attempt in range(1, tries + 1):
         port = free_port()
         res = subprocess.run([ray_bin, "start", "--head", "--node-ip-address", "127.0.0.1",
