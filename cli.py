@@ -10,6 +10,7 @@ of :mod:`ctl_data.logs`; results go to stdout, progress records to stderr. Tests
 from __future__ import annotations
 
 import functools
+import gc
 import inspect
 import logging
 import platform
@@ -67,6 +68,16 @@ def _with_log_options(fn: F, path: str) -> Callable[..., Any]:
 
 class _App(typer.Typer):
     """A Typer app whose every command takes -v/-q, without declaring them."""
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        """The console entry: the command, then ``gc.freeze()`` as the process ends. The
+        interpreter's last collection walks every object still tracked (some 270,000 after an
+        extraction: 0.3 s of a 15 s command); frozen, they are freed without the walk. Tests'
+        ``CliRunner`` runs the click command, not this."""
+        try:
+            return super().__call__(*args, **kwargs)
+        finally:
+            gc.freeze()
 
     def command(self, *args: Any, **kwargs: Any) -> Callable[[F], F]:
         register = super().command(*args, **kwargs)

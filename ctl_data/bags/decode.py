@@ -155,18 +155,53 @@ def _cloud_layout(msg: Any, stamp: int) -> tuple[np.dtype, int, int, int]:
     return dtype, width, height, row_step
 
 
-def _check_byte_order(xyz: np.ndarray, pts: np.ndarray, msg: Any, stamp: int) -> None:
-    """Refuse a float cloud whose values say its bytes are in the other order."""
+# float32 bit patterns of the two thresholds: for a float >= 0 the order of its bits as an
+# unsigned integer is the order of its value, so |x| < tiny is one integer comparison
+_TINY_BITS = int(np.float32(_SWAPPED_TINY).view(np.uint32))
+_HUGE_BITS = int(np.float32(_SWAPPED_HUGE).view(np.uint32))
+
+
+def _rows_all(mask: np.ndarray) -> np.ndarray:
+    """``mask.all(axis=1)`` of an (n, 3) mask, per column (numpy's reduction over an axis of 3
+    is several times slower)."""
+    return mask[:, 0] & mask[:, 1] & mask[:, 2]
+
+
+def _check_byte_order(xyz: np.ndarray, pts: np.ndarray, msg: Any, stamp: int,
+                      finite: np.ndarray) -> None:
+    """Refuse a float cloud whose values say its bytes are in the other order: more than half of
+    its finite points have a coordinate below ``_SWAPPED_TINY`` (but not 0) or above
+    ``_SWAPPED_HUGE`` in magnitude."""
     if pts.dtype["x"].kind != "f" or not len(xyz):
         return
-    a = np.abs(xyz[np.isfinite(xyz).all(axis=1)])
-    odd = ((a > 0) & (a < _SWAPPED_TINY)) | (a > _SWAPPED_HUGE)
-    if len(a) == 0 or odd.any(axis=1).mean() > 0.5:
+    bits = xyz.view(np.uint32) & np.uint32(0x7FFFFFFF)  # |x|, as bits (float32, C order)
+    # 0 < b < tiny: b - 1 wraps 0 to the largest uint32; inf and NaN are above huge, and only
+    # finite points count
+    odd = ((bits - np.uint32(1)) < np.uint32(_TINY_BITS - 1)) | (bits > np.uint32(_HUGE_BITS))
+    n_odd = int(np.count_nonzero((odd[:, 0] | odd[:, 1] | odd[:, 2]) & finite))
+    n_finite = int(np.count_nonzero(finite))
+    if n_finite == 0 or 2 * n_odd > n_finite:
         order = "big" if msg.is_bigendian else "little"
         raise MessageError(
             f"point cloud at stamp {stamp} ns (frame {msg.header.frame_id!r}): most points are "
             f"non-finite, below {_SWAPPED_TINY:g} or above {_SWAPPED_HUGE:g}: the data is not "
             f"{order}-endian as is_bigendian={bool(msg.is_bigendian)} says")
+
+
+def _xyz(pts: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 of the points' x, y, z. Where they are three native float32 side by side
+    (the common layout), one strided copy of the record array's columns; otherwise field by
+    field. The same values either way."""
+    dt = pts.dtype
+    fx, fy, fz = (dt.fields[n] for n in ("x", "y", "z"))  # type: ignore[index]
+    f32 = np.dtype(np.float32)
+    off = fx[1]
+    if (fx[0] == f32 and fy[0] == f32 and fz[0] == f32 and fy[1] == off + 4
+            and fz[1] == off + 8 and dt.itemsize % 4 == 0 and off % 4 == 0
+            and pts.flags.c_contiguous):
+        cols = pts.view(np.float32).reshape(len(pts), dt.itemsize // 4)
+        return np.ascontiguousarray(cols[:, off // 4:off // 4 + 3])
+    return np.stack([pts["x"], pts["y"], pts["z"]], axis=1).astype(np.float32, copy=False)
 
 
 def pointcloud2(msg: Any, log_ns: int = 0) -> Cloud:
@@ -188,10 +223,10 @@ def pointcloud2(msg: Any, log_ns: int = 0) -> Cloud:
         rows = [np.frombuffer(data[r * row_step : r * row_step + step * width].tobytes(), dt)
                 for r in range(height)]
         pts = np.concatenate(rows)
-    xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1).astype(np.float32, copy=False)
-    finite = np.isfinite(xyz).all(axis=1)
+    xyz = _xyz(pts)
+    finite = _rows_all(np.isfinite(xyz))
     if finite.any():
-        _check_byte_order(xyz, pts, msg, stamp)
+        _check_byte_order(xyz, pts, msg, stamp, finite)
     rgb = None
     names = dt.names or ()
     color_name = "rgb" if "rgb" in names else ("rgba" if "rgba" in names else None)
@@ -200,7 +235,9 @@ def pointcloud2(msg: Any, log_ns: int = 0) -> Cloud:
         packed = np.ascontiguousarray(col.astype(col.dtype.newbyteorder("="))).view(np.uint32)
         rgb = np.stack([(packed >> 16) & 255, (packed >> 8) & 255, packed & 255], axis=1)
         rgb = rgb.astype(np.uint8)[finite]
-    return Cloud(msg.header.frame_id, stamp, xyz[finite], rgb, int((~finite).sum()))
+    n_bad = n - int(np.count_nonzero(finite))
+    xyz = np.compress(finite, xyz, axis=0) if n_bad else xyz  # compress: rows, 4x faster
+    return Cloud(msg.header.frame_id, stamp, xyz, rgb, n_bad)
 
 
 #: Most pixels an image may have (a 50 MP RGB image is 150 MB decoded); checked on the header

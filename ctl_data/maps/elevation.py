@@ -193,7 +193,7 @@ class ElevationMap:
         n_range = int(len(pts) - np.count_nonzero(in_range))
         st["points_range"] += n_range
         st["points_band"] += int(len(pts) - n_range - np.count_nonzero(keep))
-        pts, r2 = pts[keep], r2[keep]
+        pts, r2 = np.compress(keep, pts, axis=0), r2[keep]  # compress: rows, 4x faster
         # Local frame: odometry coordinates minus the window corner, so float32 stays precise.
         odom_T_sensor = odom_T_base @ base_T_sensor
         corner = np.array([self.ix0 * self.res, self.iy0 * self.res, 0.0])
@@ -211,7 +211,8 @@ class ElevationMap:
         inside = (col >= 0) & (col < self.n) & (row >= 0) & (row < self.n)
         st["points_outside"] += int(len(loc) - np.count_nonzero(inside))
         if not inside.all():
-            loc, r2, col, row = loc[inside], r2[inside], col[inside], row[inside]
+            loc, r2 = np.compress(inside, loc, axis=0), r2[inside]
+            col, row = col[inside], row[inside]
         self.fuse(row * self.n + col, loc[:, 2].astype(np.float64), point_variance(r2, cfg),
                   stamp_ns)
         points = loc.astype(np.float64) + corner

@@ -333,7 +333,7 @@ class GridMapper:
 
     def _fuse_latents(self, flat: np.ndarray, lat: np.ndarray) -> None:
         keep = flat >= 0  # the window may have moved since the cloud: drop what left it
-        flat, lat = flat[keep], lat[keep].astype(np.float64)
+        flat, lat = flat[keep], np.compress(keep, lat, axis=0).astype(np.float64)
         if flat.size == 0:
             return
         n2 = self.fwin.n * self.fwin.n

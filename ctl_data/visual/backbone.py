@@ -6,6 +6,10 @@ official ``.pth`` (``dinov2_vits14_reg4_pretrain.pth``), whose keys are mapped h
 ``transformers`` names. ``visual.backbone: random-vit`` builds the same architecture with a
 seeded random init instead; every output of it is marked ``random_init: true``.
 
+The ViT is our own (:mod:`ctl_data.visual.vit`): ``transformers``' DINOv2 arithmetic, names and
+random init, without importing ``transformers`` (seconds of start-up). A model for loaded
+weights is built on the meta device, so no random init runs before the weights replace it.
+
 The random init is the one DINOv2 training starts from: truncated-normal weights (std 0.02,
 ``transformers``' default) and LayerScale at 1e-5 (``RANDOM_LAYERSCALE``, the default
 ``init_values`` of DINOv2's LayerScale). With ``transformers``' own default, LayerScale 1.0,
@@ -19,22 +23,20 @@ The model config is built in code (never fetched from the hub), and the ``.pth``
 
 Precision (``visual.precision``): ``fp32``, or ``bf16`` under ``torch.autocast`` (the matrix
 products in bfloat16 on the CPU's AVX-512 BF16 / AMX units, LayerNorm, softmax and the output in
-fp32); ``auto`` picks bf16 where the CPU has native bfloat16 (:func:`resolve_precision`). The
-precision used is part of the backbone's metadata, so every output records it.
+fp32; the Linear and Conv2d weights are stored in bfloat16 once, the same bits as autocast's
+cast on every call); ``auto`` picks bf16 where the CPU has native bfloat16
+(:func:`resolve_precision`). The precision used is part of the backbone's metadata, so every
+output records it.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
 import cv2
 import numpy as np
@@ -79,44 +81,31 @@ ARCHITECTURES: dict[str, VitArch] = {
 RANDOM_LAYERSCALE = 1e-5  # LayerScale init of random-vit (DINOv2's training start; module doc)
 
 
-def _hf_config(arch: VitArch, layerscale: float = 1.0) -> Any:
-    common: dict[str, Any] = dict(
-        layerscale_value=layerscale,
-        hidden_size=arch.hidden,
-        num_hidden_layers=arch.layers,
-        num_attention_heads=arch.heads,
-        mlp_ratio=4,
-        patch_size=arch.patch,
-        image_size=arch.patch * arch.pos_grid,
-        layer_norm_eps=1e-6,
-        qkv_bias=True,
-        use_swiglu_ffn=False,
-    )
-    if arch.registers:
-        from transformers import Dinov2WithRegistersConfig
-
-        return Dinov2WithRegistersConfig(num_register_tokens=arch.registers, **common)
-    from transformers import Dinov2Config
-
-    return Dinov2Config(**common)
+def _dims(arch: VitArch, layerscale: float) -> dict[str, Any]:
+    return dict(hidden=arch.hidden, layers=arch.layers, heads=arch.heads, patch=arch.patch,
+                registers=arch.registers, pos_grid=arch.pos_grid, layerscale=layerscale)
 
 
 def build_model(arch: VitArch, seed: int | None = None, layerscale: float = 1.0
                 ) -> torch.nn.Module:
-    """A transformers Dinov2(WithRegisters)Model of ``arch``; random init seeded by ``seed``,
-    LayerScale parameters initialised to ``layerscale``."""
-    cfg = _hf_config(arch, layerscale)
-    with torch.random.fork_rng(devices=[]):  # keep the caller's global RNG untouched
+    """A DINOv2 ViT of ``arch`` (:class:`ctl_data.visual.vit.DinoVit`) in eval mode, with
+    ``transformers``' random init seeded by ``seed`` (0 where None; the same weights, draw for
+    draw) and LayerScale parameters at ``layerscale``. The caller's global RNG is untouched."""
+    from ctl_data.visual.vit import DinoVit, random_init
+
+    with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0 if seed is None else seed)
-        model: torch.nn.Module
-        if arch.registers:
-            from transformers import Dinov2WithRegistersModel
+        model = DinoVit(**_dims(arch, layerscale))
+        random_init(model, layerscale)
+    return model.eval()
 
-            model = Dinov2WithRegistersModel(cfg)
-        else:
-            from transformers import Dinov2Model
 
-            model = Dinov2Model(cfg)
+def empty_model(arch: VitArch) -> torch.nn.Module:
+    """The ViT of ``arch`` on the meta device: shapes only, no init, for :func:`load_weights`."""
+    from ctl_data.visual.vit import DinoVit
+
+    with torch.device("meta"):
+        model = DinoVit(**_dims(arch, 1.0))
     return model.eval()
 
 
@@ -312,6 +301,7 @@ def load_weights(model: torch.nn.Module, path: Path, arch: VitArch, backbone: st
             sd = meta_to_hf(sd, arch.hidden, origin)
     own = model.state_dict()
     sd = _to_model_names(sd, set(own), origin)
+    sd.pop("embeddings.mask_token", None)  # masked-image training only; the ViT has none
     for key, val in sd.items():
         if key in own and tuple(val.shape) != tuple(own[key].shape):
             name = origin.get(key, key)
@@ -319,7 +309,7 @@ def load_weights(model: torch.nn.Module, path: Path, arch: VitArch, backbone: st
             raise ConfigError(f"visual.weights {path}: tensor {name} has shape "
                               f"{tuple(val.shape)}, {backbone} expects {tuple(own[key].shape)}")
     unexpected = sorted(set(sd) - set(own))
-    missing = sorted(set(own) - set(sd) - {"embeddings.mask_token"})  # mask: training only
+    missing = sorted(set(own) - set(sd))
     if unexpected or missing:
         parts = []
         if missing:
@@ -328,7 +318,9 @@ def load_weights(model: torch.nn.Module, path: Path, arch: VitArch, backbone: st
             parts.append(f"unexpected {len(unexpected)} (e.g. {', '.join(unexpected[:3])})")
         raise ConfigError(f"visual.weights {path}: not a {backbone} checkpoint: "
                           f"{'; '.join(parts)}")
-    model.load_state_dict({**own, **{k: v.to(own[k].dtype) for k, v in sd.items()}})
+    # assign: the model may be on the meta device (empty_model), its tensors become these
+    model.load_state_dict({k: v.to(own[k].dtype).contiguous() for k, v in sd.items()},
+                          assign=True)
 
 
 def _load_one(path: Path) -> dict[str, torch.Tensor]:
@@ -387,6 +379,17 @@ def resolve_precision(requested: str, cpuinfo: str | None = None, device: str = 
                     else "auto: torch's oneDNN has no bf16 kernels")
 
 
+def _weights_to_bf16(model: torch.nn.Module) -> None:
+    """Store the weights autocast would cast to bfloat16 (those of Linear and Conv2d) in
+    bfloat16 once. Autocast casts them on every call otherwise, and a tensor already in the
+    target dtype is not cast, so the arithmetic is the same bits, with one cast fewer per
+    layer and call. LayerNorm, LayerScale and the embeddings stay float32, as autocast keeps
+    them."""
+    for mod in model.modules():
+        if isinstance(mod, (torch.nn.Linear, torch.nn.Conv2d)):
+            mod.to(torch.bfloat16)
+
+
 # -- the backbone ------------------------------------------------------------------------------
 
 class Backbone:
@@ -404,6 +407,8 @@ class Backbone:
                          "precision_requested": cfg.precision, "precision_why": why}
         self.device = torch.device(cfg.device)
         self.model.to(self.device)
+        if self.precision == "bf16":
+            _weights_to_bf16(self.model)
         torch.set_num_threads(cfg.num_threads)
 
     @property
@@ -428,7 +433,7 @@ class Backbone:
                 raise ConfigError(f"visual.weights is not set for visual.backbone="
                                   f"{cfg.backbone}; {HOW_TO_GET_WEIGHTS}")
             path = Path(cfg.weights).expanduser()
-            model = build_model(arch)
+            model = empty_model(arch)
             load_weights(model, path, arch, cfg.backbone)
             files = [path] if path.is_file() else sorted(path.glob("*.safetensors"))
             digest = file_sha256(files[0]) if len(files) == 1 else hashlib.sha256(
@@ -467,6 +472,6 @@ class Backbone:
                                                     enabled=bf16):
             for s in range(0, len(images), self.batch_size):
                 x = self.preprocess(images[s:s + self.batch_size])
-                seq = self.model(pixel_values=x.to(self.device)).last_hidden_state[:, skip:]
+                seq = self.model(x.to(self.device))[:, skip:]
                 out[s:s + len(x)] = seq.reshape(len(x), hp, wp, -1).float().cpu().numpy()
         return out

@@ -170,3 +170,76 @@ def test_raw_image_layout_refused(over: dict[str, object], match: str) -> None:
     msg.update(over)
     with pytest.raises(MessageError, match=r"image at stamp 2000000000 ns.*" + match):
         dec.image_rgb(NS(**msg), "sensor_msgs/msg/Image")
+
+
+def _odd_reference(xyz: np.ndarray) -> bool:
+    """The byte-order rule written plainly: more than half of the finite points have a
+    coordinate in (0, 1e-30) or above 1e30 in magnitude (or no point is finite)."""
+    a = np.abs(xyz[np.isfinite(xyz).all(axis=1)])
+    odd = ((a > 0) & (a < np.float32(1e-30))) | (a > np.float32(1e30))
+    return len(a) == 0 or bool(odd.any(axis=1).mean() > 0.5)
+
+
+def test_byte_order_check_on_float_bits_is_the_plain_rule() -> None:
+    """The check compares float bits as integers; on values at and around both thresholds,
+    zeros of either sign, subnormals, inf and NaN it decides as the plain rule does."""
+    f = np.float32
+    vals = np.array([0.0, -0.0, 1e-31, -1e-31, f(1e-30), np.nextafter(f(1e-30), f(0)),
+                     np.nextafter(f(1e-30), f(1)), f(1e30), np.nextafter(f(1e30), f(np.inf)),
+                     np.nextafter(f(1e30), f(0)), np.inf, -np.inf, np.nan, 1.0, -2.5, 1e-45,
+                     3e38], np.float32)
+    rng = np.random.default_rng(0)
+    pts = np.zeros(1, dtype=[("x", "<f4")])
+    msg = NS(is_bigendian=False, header=NS(frame_id="cam"))
+    seen = set()
+    for _ in range(2000):
+        xyz = vals[rng.integers(0, len(vals), (int(rng.integers(1, 12)), 3))]
+        finite = np.isfinite(xyz).all(axis=1)
+        if not finite.any():
+            continue
+        want = _odd_reference(xyz)
+        try:
+            dec._check_byte_order(xyz, pts, msg, STAMP, finite)
+            got = False
+        except MessageError:
+            got = True
+        assert got == want, xyz
+        seen.add(want)
+    assert seen == {True, False}
+
+
+@pytest.mark.parametrize("layout", ["xyz-rgb", "xyz-padded", "float64", "shifted", "big"])
+def test_fast_xyz_path_is_the_field_by_field_copy(layout: str) -> None:
+    """x, y, z as three native float32 side by side are copied as one strided block; any other
+    layout goes field by field. Both give the same values."""
+    rng = np.random.default_rng(1)
+    xyz = rng.normal(size=(50, 3)).astype(np.float32)
+    xyz[3, 1] = np.nan
+    if layout == "xyz-rgb":
+        msg = cloud_msg(xyz)
+    elif layout == "xyz-padded":
+        msg = cloud_msg(xyz, step=32, rgb=False)
+    elif layout == "big":
+        msg = cloud_msg(xyz, big=True)
+    else:
+        n = len(xyz)
+        if layout == "float64":
+            dt = np.dtype({"names": list("xyz"), "formats": ["<f8"] * 3,
+                           "offsets": [0, 8, 16], "itemsize": 24})
+            fields = [NS(name=c, offset=8 * k, datatype=8, count=1) for k, c in enumerate("xyz")]
+        else:  # x, y, z after a 4-byte field
+            dt = np.dtype({"names": list("xyz"), "formats": ["<f4"] * 3,
+                           "offsets": [4, 8, 12], "itemsize": 16})
+            fields = [NS(name=c, offset=4 + 4 * k, datatype=7, count=1)
+                      for k, c in enumerate("xyz")]
+        rec = np.zeros(n, dt)
+        for k, c in enumerate("xyz"):
+            rec[c] = xyz[:, k]
+        msg = cloud_msg(xyz, fields=fields, point_step=dt.itemsize, row_step=dt.itemsize * n,
+                        data=np.frombuffer(rec.tobytes(), np.uint8))
+    cloud = dec.pointcloud2(msg)
+    want = np.delete(xyz, 3, axis=0)
+    np.testing.assert_array_equal(cloud.xyz, want)
+    assert cloud.xyz.dtype == np.float32
+    assert cloud.xyz.flags.c_contiguous
+    assert cloud.n_nonfinite == 1
