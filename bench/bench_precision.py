@@ -269,12 +269,19 @@ def batching(ims: list[np.ndarray], encoder: Path, threads: int) -> dict[str, An
     return out
 
 
-def extract_speed(bag: Path, encoder: Path, before: Path | None) -> dict[str, Any]:
+def extract_speed(bag: Path, encoder: Path, before: Path | None, repeat: int = 1,
+                  no_overlap: bool = True) -> dict[str, Any]:
     """``ctl-data extract`` (every stage but contacts, the visual stage at 2 Hz) of one bag per
-    precision, child processes side by side; with ``before`` (another checkout) the same run of
-    that code too, for the output comparison. Real-time factor bounds on 2 idle cores from CPU
-    time: bag_s / cpu_s if nothing ran in parallel, 2 x that if everything used both cores."""
+    precision, child processes side by side; with ``before`` (another checkout, one that has
+    ``visual.precision``) the same runs of that code too, and their outputs compared with this
+    code's. ``repeat``: that many rounds over every run in turn, medians per run (every round
+    is kept). Real-time factor bounds on 2 idle cores from CPU time: bag_s / cpu_s if nothing
+    ran in parallel, 2 x that if everything used both cores."""
+    import shutil
+    import statistics
+
     import bench_scaling as bs
+    import compare_outputs as co
 
     from ctl_data.bags import open_bag
 
@@ -282,52 +289,64 @@ def extract_speed(bag: Path, encoder: Path, before: Path | None) -> dict[str, An
         bag_s = (b.end_ns - b.start_ns) / 1e9
     stages = "traction,elevation,visual,snapshots"
     out: dict[str, Any] = {"bag": bag.name, "bag_s": round(bag_s, 2), "stages": stages,
-                           "visual_rate_hz": 2.0, "runs": {}}
+                           "visual_rate_hz": 2.0, "rounds": repeat, "runs": {}}
     # each precision with the backbone on its worker thread (visual.overlap, the default) and
     # without (the pass waits for each batch), side by side
     runs: list[tuple[str, Path, str, bool]] = [
         (f"{p}{'' if ov else '_no_overlap'}", ROOT, p, ov)
-        for p in ("fp32", "bf16") for ov in (True, False)]
+        for p in ("fp32", "bf16") for ov in ((True, False) if no_overlap else (True,))]
     if before is not None:
-        runs.insert(0, ("before_fp32", before, "fp32", False))
-    for name, root, prec, overlap in runs:
-        dest = DATA / "extract_speed" / name
-        import shutil
-
-        shutil.rmtree(dest, ignore_errors=True)
-        sets = ["--set", f"visual.encoder={encoder}"]
-        if root == ROOT:
-            sets += ["--set", f"visual.precision={prec}", "--set",
-                     f"visual.overlap={str(overlap).lower()}"]
-        cmd = [sys.executable, "-m", "cli", "extract", str(bag), "--out", str(dest), "--stages",
-               stages, "--quiet", *sets]
-        m = bs.measure(cmd, env={"PYTHONPATH": str(root)}, cwd=root)
-        timing = json.loads((dest / "manifest.json").read_text())["timing_s"]
-        m.update({"timing_s": {k: round(v, 2) for k, v in timing.items()
-                               if isinstance(v, (int, float))},
-                  "rtf_wall_under_load": round(bag_s / m["wall_s"], 2),
-                  "rtf_2_idle_cores_bounds_from_cpu": [round(bag_s / m["cpu_s"], 2),
-                                                       round(2 * bag_s / m["cpu_s"], 2)],
-                  "code": str(root), "out": str(dest)})
-        out["runs"][name] = m
-        print(f"extract {name}: wall {m['wall_s']} s, cpu {m['cpu_s']} s, timing {timing}",
-              flush=True)
+        runs = [(f"before_{p}", before, p, True) for p in ("fp32", "bf16")] + runs
+    rounds: dict[str, list[dict[str, Any]]] = {name: [] for name, *_ in runs}
+    for _ in range(repeat):
+        for name, root, prec, overlap in runs:
+            dest = DATA / "extract_speed" / name
+            shutil.rmtree(dest, ignore_errors=True)
+            sets = ["--set", f"visual.encoder={encoder}", "--set", f"visual.precision={prec}"]
+            if root == ROOT:
+                sets += ["--set", f"visual.overlap={str(overlap).lower()}"]
+            cmd = [sys.executable, "-m", "cli", "extract", str(bag), "--out", str(dest),
+                   "--stages", stages, "--quiet", *sets]
+            m = bs.measure(cmd, env={"PYTHONPATH": str(root)}, cwd=root)
+            timing = json.loads((dest / "manifest.json").read_text())["timing_s"]
+            m.update({"timing_s": {k: round(v, 2) for k, v in timing.items()
+                                   if isinstance(v, (int, float))},
+                      "rtf_wall": round(bag_s / m["wall_s"], 2),
+                      "rtf_2_idle_cores_bounds_from_cpu": [round(bag_s / m["cpu_s"], 2),
+                                                           round(2 * bag_s / m["cpu_s"], 2)],
+                      "code": str(root), "out": str(dest)})
+            rounds[name].append(m)
+            print(f"extract {name}: wall {m['wall_s']} s ({m['rtf_wall']}x), cpu {m['cpu_s']} "
+                  f"s, timing {timing}", flush=True)
+    for name, ms in rounds.items():
+        walls = [m["wall_s"] for m in ms]
+        out["runs"][name] = {**ms[-1], "wall_s": round(statistics.median(walls), 2),
+                             "cpu_s": round(statistics.median(m["cpu_s"] for m in ms), 2),
+                             "rtf_wall": round(bag_s / statistics.median(walls), 2),
+                             "wall_s_rounds": walls}
     r = out["runs"]
     out["bf16_over_fp32_cpu"] = round(r["fp32"]["cpu_s"] / r["bf16"]["cpu_s"], 3)
     out["bf16_over_fp32_wall"] = round(r["fp32"]["wall_s"] / r["bf16"]["wall_s"], 3)
-    import compare_outputs as co
+
+    def differences(a: str, b: str, ignore: set[str]) -> list[str]:
+        # the manifest's top-level pipeline_hash is the whole run config's (resource knobs
+        # included, like visual.num_threads), the products' hashes are not
+        return [d for d in co.compare_trees(Path(r[a]["out"]), Path(r[b]["out"]), ignore)
+                if not d.startswith("manifest.json: .pipeline_hash:")]
 
     for p in ("fp32", "bf16"):
-        out[f"{p}_overlap_speedup_wall"] = round(r[f"{p}_no_overlap"]["wall_s"]
-                                                 / r[p]["wall_s"], 3)
-        # the overlap is a resource setting: the outputs must be the same bits; the manifest's
-        # top-level pipeline_hash is the whole run config's (the knob's value included, like
-        # visual.num_threads), the products' hashes are not
-        diffs = [d for d in co.compare_trees(Path(r[f"{p}_no_overlap"]["out"]), Path(r[p]["out"]),
-                                             {*co.DEFAULT_IGNORE, "overlap"})
-                 if not d.startswith("manifest.json: .pipeline_hash:")]
-        out[f"{p}_overlap_differences"] = len(diffs)
-        out[f"{p}_overlap_first_differences"] = diffs[:5]
+        if no_overlap:
+            out[f"{p}_overlap_speedup_wall"] = round(r[f"{p}_no_overlap"]["wall_s"]
+                                                     / r[p]["wall_s"], 3)
+            diffs = differences(f"{p}_no_overlap", p, {*co.DEFAULT_IGNORE, "overlap"})
+            out[f"{p}_overlap_differences"] = len(diffs)
+            out[f"{p}_overlap_first_differences"] = diffs[:5]
+        if before is not None:
+            out[f"{p}_speedup_over_before_wall"] = round(r[f"before_{p}"]["wall_s"]
+                                                         / r[p]["wall_s"], 3)
+            diffs = differences(f"before_{p}", p, set(co.DEFAULT_IGNORE))
+            out[f"{p}_differences_from_before"] = len(diffs)
+            out[f"{p}_first_differences_from_before"] = diffs[:5]
     return out
 
 
@@ -340,6 +359,10 @@ def main() -> int:
     ap.add_argument("--encoder", type=Path,
                     help="For --only extract and batching (a random-vit encoder).")
     ap.add_argument("--before", type=Path, help="Another checkout to extract with, too.")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="extract: rounds over every run in turn, medians per run")
+    ap.add_argument("--skip-no-overlap", action="store_true",
+                    help="extract: no runs with visual.overlap=false")
     ap.add_argument("--probe-seconds", type=float, default=30.0)
     ap.add_argument("--probe-method", action="append", choices=["ae", "pca"])
     ap.add_argument("--splits", type=int, default=3)
@@ -376,7 +399,8 @@ def main() -> int:
     if "extract" in todo:
         if args.encoder is None:
             ap.error("--only extract needs --encoder")
-        results["extract"] = extract_speed(args.bag, args.encoder, args.before)
+        results["extract"] = extract_speed(args.bag, args.encoder, args.before, args.repeat,
+                                           not args.skip_no_overlap)
     if "batching" in todo:
         if args.encoder is None:
             ap.error("--only batching needs --encoder")
