@@ -270,12 +270,13 @@ def batching(ims: list[np.ndarray], encoder: Path, threads: int) -> dict[str, An
 
 
 def extract_speed(bag: Path, encoder: Path, before: Path | None, repeat: int = 1,
-                  no_overlap: bool = True) -> dict[str, Any]:
+                  no_overlap: bool = True, precisions: tuple[str, ...] = ("fp32", "bf16")
+                  ) -> dict[str, Any]:
     """``ctl-data extract`` (every stage but contacts, the visual stage at 2 Hz) of one bag per
     precision, child processes side by side; with ``before`` (another checkout, one that has
     ``visual.precision``) the same runs of that code too, and their outputs compared with this
-    code's. ``repeat``: that many rounds over every run in turn, medians per run (every round
-    is kept). Real-time factor bounds on 2 idle cores from CPU time: bag_s / cpu_s if nothing
+    code's. ``repeat``: that many rounds over every run in turn; per run the median wall and
+    CPU time, every round's wall time (``wall_s_rounds``), the other fields the last round's. Real-time factor bounds on 2 idle cores from CPU time: bag_s / cpu_s if nothing
     ran in parallel, 2 x that if everything used both cores."""
     import shutil
     import statistics
@@ -294,9 +295,9 @@ def extract_speed(bag: Path, encoder: Path, before: Path | None, repeat: int = 1
     # without (the pass waits for each batch), side by side
     runs: list[tuple[str, Path, str, bool]] = [
         (f"{p}{'' if ov else '_no_overlap'}", ROOT, p, ov)
-        for p in ("fp32", "bf16") for ov in ((True, False) if no_overlap else (True,))]
+        for p in precisions for ov in ((True, False) if no_overlap else (True,))]
     if before is not None:
-        runs = [(f"before_{p}", before, p, True) for p in ("fp32", "bf16")] + runs
+        runs = [(f"before_{p}", before, p, True) for p in precisions] + runs
     rounds: dict[str, list[dict[str, Any]]] = {name: [] for name, *_ in runs}
     for _ in range(repeat):
         for name, root, prec, overlap in runs:
@@ -325,8 +326,9 @@ def extract_speed(bag: Path, encoder: Path, before: Path | None, repeat: int = 1
                              "rtf_wall": round(bag_s / statistics.median(walls), 2),
                              "wall_s_rounds": walls}
     r = out["runs"]
-    out["bf16_over_fp32_cpu"] = round(r["fp32"]["cpu_s"] / r["bf16"]["cpu_s"], 3)
-    out["bf16_over_fp32_wall"] = round(r["fp32"]["wall_s"] / r["bf16"]["wall_s"], 3)
+    if "fp32" in r and "bf16" in r:
+        out["bf16_over_fp32_cpu"] = round(r["fp32"]["cpu_s"] / r["bf16"]["cpu_s"], 3)
+        out["bf16_over_fp32_wall"] = round(r["fp32"]["wall_s"] / r["bf16"]["wall_s"], 3)
 
     def differences(a: str, b: str, ignore: set[str]) -> list[str]:
         # the manifest's top-level pipeline_hash is the whole run config's (resource knobs
@@ -334,7 +336,7 @@ def extract_speed(bag: Path, encoder: Path, before: Path | None, repeat: int = 1
         return [d for d in co.compare_trees(Path(r[a]["out"]), Path(r[b]["out"]), ignore)
                 if not d.startswith("manifest.json: .pipeline_hash:")]
 
-    for p in ("fp32", "bf16"):
+    for p in precisions:
         if no_overlap:
             out[f"{p}_overlap_speedup_wall"] = round(r[f"{p}_no_overlap"]["wall_s"]
                                                      / r[p]["wall_s"], 3)
@@ -361,6 +363,10 @@ def main() -> int:
     ap.add_argument("--before", type=Path, help="Another checkout to extract with, too.")
     ap.add_argument("--repeat", type=int, default=1,
                     help="extract: rounds over every run in turn, medians per run")
+    ap.add_argument("--extract-key", default="extract",
+                    help="extract: the key of precision.json to write (another keeps the first)")
+    ap.add_argument("--precisions", nargs="+", default=["fp32", "bf16"],
+                    choices=["fp32", "bf16"], help="extract: the precisions to run")
     ap.add_argument("--skip-no-overlap", action="store_true",
                     help="extract: no runs with visual.overlap=false")
     ap.add_argument("--probe-seconds", type=float, default=30.0)
@@ -399,8 +405,8 @@ def main() -> int:
     if "extract" in todo:
         if args.encoder is None:
             ap.error("--only extract needs --encoder")
-        results["extract"] = extract_speed(args.bag, args.encoder, args.before, args.repeat,
-                                           not args.skip_no_overlap)
+        results[args.extract_key] = extract_speed(args.bag, args.encoder, args.before, args.repeat,
+                                           not args.skip_no_overlap, tuple(args.precisions))
     if "batching" in todo:
         if args.encoder is None:
             ap.error("--only batching needs --encoder")
