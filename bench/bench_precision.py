@@ -276,8 +276,9 @@ def extract_speed(bag: Path, encoder: Path, before: Path | None, repeat: int = 1
     precision, child processes side by side; with ``before`` (another checkout, one that has
     ``visual.precision``) the same runs of that code too, and their outputs compared with this
     code's. ``repeat``: that many rounds over every run in turn; per run the median wall and
-    CPU time, every round's wall time (``wall_s_rounds``), the other fields the last round's. Real-time factor bounds on 2 idle cores from CPU time: bag_s / cpu_s if nothing
-    ran in parallel, 2 x that if everything used both cores."""
+    CPU time, every round's wall time (``wall_s_rounds``), the other fields the last round's.
+    Real-time factor bounds on 2 idle cores from CPU time: bag_s / cpu_s if nothing ran in
+    parallel, 2 x that if everything used both cores."""
     import shutil
     import statistics
 

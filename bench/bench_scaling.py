@@ -119,16 +119,17 @@ def _stage_seconds(out: Path) -> float:
 
 
 def bench_extract(seconds: list[float], camera: tuple[int, int], rate: float, precision: str,
-                  kinds: list[str]) -> dict[str, Any]:
+                  kinds: list[str], visual_key: str = "visual") -> dict[str, Any]:
     bags = {s: sim_bag(s, 0, camera) for s in seconds}
     vis = [f"visual.rate_hz={rate}", f"visual.precision={precision}"]
+    kinds = [visual_key if k == "visual" else k for k in kinds]
     runs: dict[str, list[dict[str, Any]]] = {k: [] for k in kinds}
     todo: list[tuple[str, str, list[str]]] = []
     if "geometry" in kinds:
         todo.append(("geometry", "traction,elevation,snapshots", []))
-    if "visual" in kinds:
+    if visual_key in kinds:
         enc = encoder_for(bags[min(seconds)], vis)
-        todo.append(("visual", "traction,elevation,visual,snapshots",
+        todo.append((visual_key, "traction,elevation,visual,snapshots",
                      [*vis, f"visual.encoder={enc}"]))
     for kind, stages, sets in todo:
         for s in seconds:
@@ -320,6 +321,9 @@ def main() -> int:
     ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "auto"])
     ap.add_argument("--kinds", nargs="+", default=["geometry", "visual"],
                     choices=["geometry", "visual"], help="Extract runs to make.")
+    ap.add_argument("--visual-key", default="visual",
+                    help="The name of the visual series in scaling.json (another keeps the "
+                         "first: e.g. visual_bf16 beside the fp32 one)")
     ap.add_argument("--plot", action="store_true", help="Only redraw the plots.")
     args = ap.parse_args()
     cam = tuple(int(v) for v in args.camera.split("x"))
@@ -336,7 +340,7 @@ def main() -> int:
                 sim_bag(30, i, camera)
         if "extract" in todo:
             results["extract"] = bench_extract(args.seconds, camera, args.visual_rate,
-                                               args.precision, args.kinds)
+                                               args.precision, args.kinds, args.visual_key)
         if "dataset" in todo:
             results["dataset"] = bench_dataset(args.bags, camera, args.repeat)
         if "train" in todo:
