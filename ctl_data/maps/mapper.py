@@ -46,6 +46,11 @@ Overlap (``visual.overlap``, the default)
     at most 2 x ``visual.batch_size`` images. The worker computes what the pass would have
     computed, in the same order, and the replay applies the same events in the same order:
     the same bits as without overlap (tests/maps/test_mapper.py).
+Memory over a long pass
+    Every ``TRIM_EVERY_BATCHES`` backbone batches the worker gives the C heap's free pages back
+    to the OS (:func:`ctl_data.heap.release_free_heap`): the backbone's per-batch buffers
+    otherwise leave the peak RSS growing with the bag's length (allocator fragmentation, not
+    objects kept: bench/README.md). It changes no value.
 Occlusion
     With a registered depth cloud (the depth camera's own points, as on the paper's robot and in
     the simulator) every point is visible from the camera by construction, so no visibility test
@@ -65,6 +70,7 @@ import pyarrow as pa
 from ctl_data.bags.decode import CameraModel, Cloud
 from ctl_data.config import ElevationConfig, SnapshotConfig, TopicsConfig, VisualConfig
 from ctl_data.errors import MessageError, StageError
+from ctl_data.heap import release_free_heap
 from ctl_data.maps.elevation import STAT_KEYS, ElevationMap, _shifted, snap_center
 from ctl_data.maps.snapshots import (
     BASE_LAYERS,
@@ -76,6 +82,10 @@ from ctl_data.maps.snapshots import (
 
 if TYPE_CHECKING:
     from ctl_data.visual import FeatureExtractor
+
+# Backbone batches between two returns of the heap's free pages to the OS (module doc, Memory
+# over a long pass): 5 ms a call, 0.2 s on a 480 s bag at 2 Hz.
+TRIM_EVERY_BATCHES = 8
 
 NO_FEATURES = ("no FeatureExtractor given: the visual stage did not run (topics.image unset, "
                "or the stage not selected), so feat_* layers are absent")
@@ -198,6 +208,7 @@ class GridMapper:
         # the batch on the worker thread (visual.overlap): its future and views
         self._pool: ThreadPoolExecutor | None = None
         self._inflight: tuple[Future[None], list[_View]] | None = None
+        self._batches = 0  # backbone batches run (for the heap release, module doc)
         self.counts = {"clouds": 0, "clouds_empty": 0, "points_nan": 0, "images_used": 0,
                        "images_ignored": 0, "points_projected": 0, "snapshots": 0}
 
@@ -267,6 +278,10 @@ class GridMapper:
         for grid, view in zip(grids, views, strict=True):
             view.latents = np.asarray(self.features.sample(grid, view.u, view.v,
                                                            view.image.shape[:2]))
+        del grids
+        self._batches += 1
+        if self._batches % TRIM_EVERY_BATCHES == 0:
+            release_free_heap()
 
     def _collect(self) -> None:
         """Wait for the batch in flight (its error, if it failed, is raised here)."""

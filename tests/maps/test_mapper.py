@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import platform
 import threading
 import time
 from pathlib import Path
@@ -15,6 +16,7 @@ from ctl_data.bags.decode import CameraModel, Cloud, pointcloud2
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import MessageError, StageError
 from ctl_data.maps import GridMapper, Snapshot, lookup
+from ctl_data.maps import mapper as mapper_mod
 from ctl_data.tables import read_table, write_table
 from tests.maps.test_elevation import BoxScene, camera_mount, pose
 
@@ -299,3 +301,41 @@ def test_an_error_on_the_worker_thread_reaches_the_pass_and_stops_the_worker() -
     with pytest.raises(StageError, match="batch 2"):
         m.finish()
     assert m._pool is None
+
+
+@pytest.mark.parametrize("overlap", [False, True])
+def test_heap_released_every_few_batches_without_changing_a_value(
+        monkeypatch: pytest.MonkeyPatch, overlap: bool) -> None:
+    """Every TRIM_EVERY_BATCHES backbone batches the free heap goes back to the OS, on whichever
+    thread ran the batch; the snapshots are the same with and without it."""
+    calls: list[str] = []
+    monkeypatch.setattr(mapper_mod, "TRIM_EVERY_BATCHES", 2)
+
+    def run(release: Any) -> list[dict[str, Any]]:
+        monkeypatch.setattr(mapper_mod, "release_free_heap", release)
+        rng = np.random.default_rng(3)
+        m = GridMapper(cfg_with(visual__batch_size=1, visual__overlap=overlap), FakeExtractor())
+        robot = pose(0.0, 0.0, 0.0)
+        for i in range(5):
+            m.add_cloud(scene_cloud(rng, robot, i), robot, camera_mount(),
+                        uniform_image((10 * i, 20, 30)), CAMERA, camera_mount())
+            m.snapshot(i, robot)
+        rows: list[dict[str, Any]] = m.finish().table.to_pylist()
+        return rows
+
+    def counting() -> bool:
+        calls.append(threading.current_thread().name)
+        return True
+
+    with_release = run(counting)
+    assert len(calls) == 2  # batches 2 and 4 of 5
+    without = run(lambda: True)
+    np.testing.assert_equal(with_release, without)  # NaN (unseen cells) equal to NaN
+
+
+def test_release_free_heap_runs_here() -> None:
+    from ctl_data.heap import release_free_heap
+
+    assert release_free_heap() in (True, False)  # True on glibc, False elsewhere
+    if platform.libc_ver()[0] == "glibc":
+        assert release_free_heap() is True
