@@ -407,7 +407,7 @@ class Backbone:
                          "precision_requested": cfg.precision, "precision_why": why}
         self.device = torch.device(cfg.device)
         self.model.to(self.device)
-        if self.precision == "bf16":
+        if self.precision == "bf16":  # in place: the model given is the backbone's from here
             _weights_to_bf16(self.model)
         torch.set_num_threads(cfg.num_threads)
 
