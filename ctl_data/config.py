@@ -20,10 +20,10 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from ctl_data.errors import ConfigError
-from ctl_data.overrides import apply_overrides, validate
+from ctl_data.overrides import ConfigSection, apply_overrides, validate
 from ctl_data.package_data import PIPELINES_DIR, Traversable
 from ctl_data.yamlio import read_yaml
 
@@ -38,17 +38,8 @@ MAX_SNAPSHOT_CELLS = 128
 MAX_SEED = 2**32 - 1
 
 
-class _Section(BaseModel):
-    """Base of every config section: unknown keys are errors, values are validated on assignment.
 
-    Every number is finite (NaN and infinity are refused, inside lists too) and every numeric
-    setting has a range; its description says why where the bound is not obvious."""
-
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False,
-                              allow_inf_nan=False)
-
-
-class RobotConfig(_Section):
+class RobotConfig(ConfigSection):
     """Geometry and limits of the robot."""
 
     wheel_offsets: list[tuple[float, float]] = Field(
@@ -83,7 +74,7 @@ class RobotConfig(_Section):
         return v
 
 
-class FramesConfig(_Section):
+class FramesConfig(ConfigSection):
     """Names of the coordinate frames."""
 
     odom: str = Field("odom", description="Fixed frame the odometry pose is expressed in, where "
@@ -92,7 +83,7 @@ class FramesConfig(_Section):
                       "leave child_frame_id empty; the parent of the extrinsics.")
 
 
-class TopicsConfig(_Section):
+class TopicsConfig(ConfigSection):
     """Where each input lives in the bag. ``null`` means the robot has no such sensor."""
 
     odom: str = Field("/odom", description="nav_msgs/Odometry.")
@@ -108,7 +99,7 @@ class TopicsConfig(_Section):
         "topic beside it without '_static' (/tf, /ns/tf) where the bag has it. null: no tree.")
 
 
-class Transform(_Section):
+class Transform(ConfigSection):
     """A rigid transform parent -> child: translation (m) and quaternion (x, y, z, w)."""
 
     translation: tuple[float, float, float] = Field(
@@ -134,7 +125,7 @@ class Transform(_Section):
         return v
 
 
-class OdometryConfig(_Section):
+class OdometryConfig(ConfigSection):
     """How to read the odometry."""
 
     twist_frame: Literal["body", "parent"] = Field(
@@ -146,7 +137,7 @@ class OdometryConfig(_Section):
     )
 
 
-class TractionConfig(_Section):
+class TractionConfig(ConfigSection):
     """Traction EKF + RTS smoother (method.md section 1)."""
 
     rate_hz: float = Field(
@@ -206,7 +197,7 @@ class TractionConfig(_Section):
         return v
 
 
-class GeoTravConfig(_Section):
+class GeoTravConfig(ConfigSection):
     """Analytic geometric traversability (slope, step, roughness)."""
 
     window: int = Field(3, le=51, description="Side of the square window (cells), odd, 3 to 51 "
@@ -237,7 +228,7 @@ class GeoTravConfig(_Section):
         return v
 
 
-class ElevationConfig(_Section):
+class ElevationConfig(ConfigSection):
     """Elevation grid map (method.md section 2)."""
 
     resolution: float = Field(
@@ -300,7 +291,7 @@ class ElevationConfig(_Section):
         return self
 
 
-class EncoderTrainingConfig(_Section):
+class EncoderTrainingConfig(ConfigSection):
     """How `ctl-train encoder` samples patch tokens from bags and fits the latent encoder."""
 
     every_k: int = Field(5, ge=1, le=10**6, description="Use every k-th image of each bag.")
@@ -318,7 +309,7 @@ class EncoderTrainingConfig(_Section):
                       "training (0 .. 2^32 - 1, as numpy and torch take).")
 
 
-class VisualConfig(_Section):
+class VisualConfig(ConfigSection):
     """DINOv2 features compressed to a few latent dimensions (method.md section 2)."""
 
     backbone: Literal["dinov2_vits14", "dinov2_vits14_reg", "random-vit"] = Field(
@@ -367,7 +358,7 @@ class VisualConfig(_Section):
         return v
 
 
-class SnapshotConfig(_Section):
+class SnapshotConfig(ConfigSection):
     """Local submaps stored for wheel-contact lookup."""
 
     rate_hz: float = Field(
@@ -385,7 +376,7 @@ class SnapshotConfig(_Section):
         "of its stamps.")
 
 
-class ContactConfig(_Section):
+class ContactConfig(ConfigSection):
     """Wheel-contact samples (method.md section 3)."""
 
     layers: list[str] = Field(
@@ -416,7 +407,7 @@ class ContactConfig(_Section):
         return v
 
 
-class DatasetConfig(_Section):
+class DatasetConfig(ConfigSection):
     """Splitting extracted samples into a dataset."""
 
     split: Literal["block", "random"] = Field("block", description="block = time blocks per bag.")
@@ -437,7 +428,7 @@ class DatasetConfig(_Section):
         return v
 
 
-class PipelineConfig(_Section):
+class PipelineConfig(ConfigSection):
     """A whole pipeline: one robot, its bag layout, every stage."""
 
     name: str = Field("pipeline", description="Human name of this pipeline.")
@@ -508,8 +499,9 @@ def resolve_pipeline_path(path: str | Path | None) -> Path | Traversable:
     ``./pipelines/NAME.yaml`` where that file exists (where ``ctl-data init-pipeline --out
     pipelines/NAME.yaml`` writes), else the shipped ``NAME``.
 
-    A relative ``pipelines/NAME.yaml`` where no such file exists is the shipped ``NAME``: the
-    path the shipped pipelines had in the repository before they became package data."""
+    Raises:
+        ConfigError: no such file, local pipeline or shipped pipeline.
+    """
     if path is None:
         return PIPELINES_DIR / "sim.yaml"
     p = Path(path)
@@ -521,9 +513,6 @@ def resolve_pipeline_path(path: str | Path | None) -> Path | Traversable:
         return local
     if str(path) in names:
         return PIPELINES_DIR / f"{path}.yaml"
-    if len(p.parts) == 2 and p.parts[0] == "pipelines" and p.suffix == ".yaml" \
-            and p.stem in names:
-        return PIPELINES_DIR / p.name
     raise ConfigError(f"pipeline {str(path)!r} not found (neither a file, nor "
                       f"pipelines/{p.name}.yaml here, nor a shipped pipeline: "
                       f"{', '.join(names)})")

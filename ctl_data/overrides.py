@@ -1,4 +1,5 @@
-"""The one ``--set dotted.key=value`` engine and the one pydantic error formatter.
+"""The one base of config sections, the one ``--set dotted.key=value`` engine and the one
+pydantic error formatter.
 
 Used by the pipeline config (keys as in the YAML: ``traction.r_xi=5``) and by the train config
 (keys under ``train.``: ``train.method.tau=2.0``). A value is parsed as YAML (``5`` is an int,
@@ -12,13 +13,22 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any, TypeVar
 
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, ConfigDict, ValidationError
 
 from ctl_data.errors import ConfigError
 from ctl_data.yamlio import load_yaml
 
 Model = TypeVar("Model", bound=BaseModel)
 Overrides = Sequence[str] | Mapping[str, Any]
+
+
+class ConfigSection(BaseModel):
+    """Base of every config section (pipeline, train and nav): unknown keys are errors, values
+    are validated on assignment, and every number is finite (NaN and infinity are refused,
+    inside lists too). Each numeric setting has a range; its description says why where the
+    bound is not obvious."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 def parse_overrides(items: Sequence[str]) -> dict[str, Any]:

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli import data_app
+from ctl_data.cli import data_app
 from ctl_data.datasets import load_envs_yaml, parse_env_args
 from ctl_data.datasets.inputs import resolve_sources
 from ctl_data.errors import ConfigError

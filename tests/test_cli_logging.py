@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli import data_app, train_app
 from ctl_data import logs
+from ctl_data.cli import data_app, train_app
 from ctl_data.datasets.synthetic import make_synthetic_dataset
 from tests.conftest import SimBags
 

@@ -10,7 +10,7 @@ import pytest
 from pydantic import BaseModel
 from typer.testing import CliRunner
 
-from cli import data_app
+from ctl_data.cli import data_app
 from ctl_data.config import PipelineConfig, load_pipeline
 from ctl_data.errors import ConfigError
 

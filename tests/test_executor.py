@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli import data_app, train_app
+from ctl_data.cli import data_app, train_app
 from ctl_data.errors import BagError, ConfigError
 from ctl_data.executor import ExecutorSpec, JobsFailed, failure_table, run_jobs, where
 

@@ -26,8 +26,8 @@ import pytest
 import yaml
 from typer.testing import CliRunner, Result
 
-from cli import data_app, train_app
 from ctl_data.atomic import TMP_TAG, file_sha256
+from ctl_data.cli import data_app, train_app
 from ctl_data.config import PIPELINES_DIR
 from ctl_data.datasets.synthetic import make_synthetic_dataset
 from tests.conftest import SimBags

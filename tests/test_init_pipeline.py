@@ -17,8 +17,8 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from typer.testing import CliRunner
 
-from cli import data_app
 from ctl_data.bags import decode as dec
+from ctl_data.cli import data_app
 from ctl_data.config import ElevationConfig, OdometryConfig, PipelineConfig, load_pipeline
 from ctl_data.errors import BagError, ConfigError
 from ctl_data.init_pipeline import (

@@ -25,7 +25,8 @@ from tests.conftest import SimBags
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_shipped_files_are_package_data() -> None:
+def test_shipped_files_are_package_data(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)  # not the repository's root, whose ./pipelines are these files
     assert {"jackal", "sim"} <= set(shipped_pipelines())
     assert {"gridmaps.json", "samples.json", "states.json"} <= \
         {f.name for f in SCHEMAS_DIR.iterdir()}
@@ -33,18 +34,17 @@ def test_shipped_files_are_package_data() -> None:
     assert resolve_pipeline_path(None) == PIPELINES_DIR / "sim.yaml"
 
 
-def test_pipeline_names_paths_and_the_old_repository_path(tmp_path: Path,
-                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+def test_pipeline_names_and_paths(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # in the repository, pipelines/NAME.yaml is the shipped file itself (its one source)
+    assert load_pipeline(REPO / "pipelines" / "jackal.yaml") == load_pipeline("jackal")
     monkeypatch.chdir(tmp_path)
-    # the path the shipped pipelines had in the repository still names them, from anywhere
-    assert load_pipeline("pipelines/jackal.yaml") == load_pipeline("jackal")
-    # ... but a file of that name, where there is one, is read
+    # elsewhere a path is a path: a shipped pipeline is named by its name
+    with pytest.raises(ConfigError, match=r"pipeline 'pipelines/jackal.yaml' not found .*"
+                                          r"shipped pipeline: jackal, .*sim"):
+        load_pipeline("pipelines/jackal.yaml")
     (tmp_path / "pipelines").mkdir()
     (tmp_path / "pipelines" / "jackal.yaml").write_text("name: mine\n")
     assert load_pipeline("pipelines/jackal.yaml").name == "mine"
-    with pytest.raises(ConfigError, match=r"pipeline 'pipelines/nosuch.yaml' not found .*"
-                                          r"shipped pipeline: jackal, .*sim"):
-        load_pipeline("pipelines/nosuch.yaml")
     with pytest.raises(ConfigError, match=r"pipeline 'other/sim.yaml' not found"):
         load_pipeline("other/sim.yaml")
     # a name is ./pipelines/NAME.yaml where there is one (init-pipeline --out writes there)
@@ -75,10 +75,10 @@ def test_wheel_installs_and_runs_outside_the_repository(tmp_path: Path,
     # build from a copy of the sources (the checkout gets no build/ or egg-info)
     src = tmp_path / "src"
     src.mkdir()
-    for name in ("pyproject.toml", "README.md", "cli.py"):
+    for name in ("pyproject.toml", "README.md"):
         shutil.copy(REPO / name, src / name)
-    shutil.copytree(REPO / "ctl_data", src / "ctl_data", symlinks=True,  # cli.py: a symlink
-                    ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("ctl_data", "pipelines", "schemas"):
+        shutil.copytree(REPO / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
     dist = tmp_path / "dist"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
                     "--no-index", "-q", "-w", str(dist), str(src)], check=True)
@@ -93,8 +93,13 @@ def test_wheel_installs_and_runs_outside_the_repository(tmp_path: Path,
         assert f"ctl_data/{f}" in names, f
     with zipfile.ZipFile(wheel) as z:
         entry = z.read(f"ctl-{__version__}.dist-info/entry_points.txt").decode()
-        assert z.read("ctl_data/cli.py") == (REPO / "cli.py").read_bytes()  # the file, no link
+        for f in ("pipelines/sim.yaml", "schemas/samples.json"):  # mapped in at build time
+            assert z.read(f"ctl_data/{f}") == (REPO / f).read_bytes()
+        packages = {n.rsplit("/", 1)[0] for n in names if n.endswith("/__init__.py")}
     assert "ctl-data = ctl_data.cli:data_app" in entry
+    # every package of the checkout is in the wheel (pyproject.toml lists them)
+    assert packages == {str(p.parent.relative_to(REPO)) for p in (REPO / "ctl_data").rglob(
+        "__init__.py") if "__pycache__" not in p.parts}
 
     py = _fresh_venv(tmp_path / "venv")
     subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-index",

@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli import data_app, train_app
+from ctl_data.cli import data_app, train_app
 from tests.conftest import SHARED
 from tests.ray_node import processes_of, start_cluster, stop_cluster
 

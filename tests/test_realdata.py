@@ -16,9 +16,9 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from cli import data_app
 from ctl_data.bags import open_bag
 from ctl_data.bags.decode import pointcloud2
+from ctl_data.cli import data_app
 from ctl_data.config import load_pipeline
 from ctl_data.datasets import build_dataset
 from ctl_data.errors import TopicError

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli import data_app
+from ctl_data.cli import data_app
 from ctl_data.config import load_pipeline
 from ctl_data.datasets import load_envs_yaml
 from ctl_data.errors import ConfigError

@@ -9,16 +9,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from ctl_data.overrides import apply_overrides, validate
-
-
-class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+from ctl_data.overrides import ConfigSection, apply_overrides, validate
 
 
-class MppiConfig(_Section):
+class MppiConfig(ConfigSection):
     """The sampling MPC (MPPI) of paper IV.F."""
 
     rollouts: int = Field(1024, ge=2, description="Sampled control sequences K per step.")
@@ -30,7 +26,7 @@ class MppiConfig(_Section):
     noise_w: float = Field(0.3, gt=0, description="Std of the yaw-rate perturbation, rad/s.")
 
 
-class CostConfig(_Section):
+class CostConfig(ConfigSection):
     """Stage cost w1 Goal + w2 max(0, r - 1) + w3 |1 - mu| + c_u f, summed over the horizon
     (docs/navigation.md: why these units)."""
 
@@ -54,7 +50,7 @@ class CostConfig(_Section):
                                       "predicted s2_x + s2_z over those samples: s2_ref.")
 
 
-class ScenarioConfig(_Section):
+class ScenarioConfig(ConfigSection):
     """Start/goal pairs on the park's asphalt whose straight line crosses grass."""
 
     arc_min: float = Field(12.0, gt=0, description="Shortest route distance start -> goal, m.")
@@ -71,7 +67,7 @@ class ScenarioConfig(_Section):
     time_per_m: float = Field(3.0, ge=0, description="See time_base, s per metre.")
 
 
-class LoopConfig(_Section):
+class LoopConfig(ConfigSection):
     """The simulated closed loop."""
 
     physics_hz: float = Field(50.0, gt=0, description="Robot physics rate (the simulator's).")
@@ -81,7 +77,7 @@ class LoopConfig(_Section):
                                "backbone.")
 
 
-class NavConfig(_Section):
+class NavConfig(ConfigSection):
     """Everything ``ctl-train navigate`` needs besides the checkpoints and the seed."""
 
     mppi: MppiConfig = Field(default_factory=MppiConfig)

@@ -12,15 +12,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, Field
 
 from ctl_data.errors import ConfigError
-from ctl_data.overrides import apply_overrides, validate
-
-
-class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
-
+from ctl_data.overrides import ConfigSection, apply_overrides, validate
 
 #: Bounds of an MLP's hidden layers: far beyond the paper's (<= 48 wide, 4 deep), low enough that
 #: a typo cannot allocate gigabytes of weights per member.
@@ -48,7 +43,7 @@ def _unique(v: list[str]) -> list[str]:
 VColumns = Annotated[list[Literal["vx", "wz", "v_cmd", "w_cmd"]], AfterValidator(_unique)]
 
 
-class EnsembleConfig(_Section):
+class EnsembleConfig(ConfigSection):
     """Probabilistic ensemble T (method.md section 4)."""
 
     members: int = Field(5, ge=1, le=64, description="Ensemble size M (<= 64: cost grows "
@@ -59,7 +54,7 @@ class EnsembleConfig(_Section):
                                 "head (z-scored units: <= 1).")
 
 
-class RecallConfig(_Section):
+class RecallConfig(ConfigSection):
     """Conditional VAE recall model R (method.md section 5)."""
 
     hidden: HiddenWidths = Field([24, 48, 48, 24],
@@ -96,7 +91,7 @@ class RecallConfig(_Section):
                                description="Recalled phi kept per stage for the PCA (<= 1e6).")
 
 
-class BudgetConfig(_Section):
+class BudgetConfig(ConfigSection):
     """Epochs and early stopping of one model's training."""
 
     max_epochs: int = Field(2000, ge=1, le=1_000_000, description="Upper bound on epochs (<= 1e6).")
@@ -108,7 +103,7 @@ class BudgetConfig(_Section):
                                "released code).")
 
 
-class MethodConfig(_Section):
+class MethodConfig(ConfigSection):
     """Weights and thresholds of the continual update (method.md section 6)."""
 
     lam: float = Field(0.3, ge=0, le=1e6, description="lambda: weight of adaptation/replay/"
@@ -130,7 +125,7 @@ class MethodConfig(_Section):
     )
 
 
-class TrainConfig(_Section):
+class TrainConfig(ConfigSection):
     """Everything the continual trainer needs besides the data and the method."""
 
     budget: str = Field("paper", description="Name of the preset the budgets came from.")

@@ -5,9 +5,9 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli import data_app
 from ctl_data.bags import bag_info, open_bag
 from ctl_data.bags import decode as dec
+from ctl_data.cli import data_app
 from ctl_data.errors import BagError, TopicError
 
 runner = CliRunner()

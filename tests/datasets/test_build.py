@@ -14,8 +14,8 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from cli import data_app
 from ctl_data.atomic import atomic_write_json
+from ctl_data.cli import data_app
 from ctl_data.config import PipelineConfig, load_pipeline
 from ctl_data.contacts import wheel_samples
 from ctl_data.datasets import (

@@ -11,8 +11,8 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from cli import data_app
 from ctl_data.bags import open_bag
+from ctl_data.cli import data_app
 from ctl_data.config import load_pipeline
 from ctl_data.errors import ConfigError, StageError
 from ctl_data.extract import extract_bag, parse_stages

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli import data_app
+from ctl_data.cli import data_app
 from ctl_data.config import load_pipeline
 from ctl_data.datasets import build_dataset
 from ctl_data.errors import DatasetError

@@ -15,8 +15,8 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from cli import data_app
 from ctl_data.bags.writer import McapBagWriter
+from ctl_data.cli import data_app
 from tests.conftest import SimBags
 
 NS = 1_000_000_000

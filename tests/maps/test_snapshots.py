@@ -142,7 +142,7 @@ def _extraction_dir(tmp_path: Path, with_states: bool) -> Path:
 def test_show_map_cli(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
-    from cli import data_app
+    from ctl_data.cli import data_app
 
     runner = CliRunner()
     d = _extraction_dir(tmp_path, with_states=True)
@@ -167,7 +167,7 @@ def test_show_map_cli(tmp_path: Path) -> None:
 def test_show_map_errors(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
-    from cli import data_app
+    from ctl_data.cli import data_app
 
     runner = CliRunner()
     res = runner.invoke(data_app, ["show-map", str(tmp_path), "--stamp", "1"])

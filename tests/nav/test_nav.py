@@ -15,7 +15,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from cli import train_app
+from ctl_data.cli import train_app
 from ctl_data.errors import CheckpointError, SchemaError
 from ctl_data.maps.snapshots import Snapshot
 from ctl_data.nav.config import build_nav_config

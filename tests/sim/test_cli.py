@@ -7,7 +7,7 @@ import re
 import pytest
 from typer.testing import CliRunner
 
-from cli import data_app
+from ctl_data.cli import data_app
 
 runner = CliRunner()
 

@@ -44,7 +44,7 @@ def _write_bag(path: Path, on: np.ndarray, o: np.ndarray, cn: np.ndarray, c: np.
 def test_piecewise_constant_traction_bag_through_extract(tmp_path: Path) -> None:
     """The issue's test bag: piecewise-constant true traction, no lag, written as a real MCAP
     and run through `ctl-data extract`; per-segment means of the smoothed label vs truth."""
-    from cli import data_app
+    from ctl_data.cli import data_app
 
     on, o, cn, c, truth = unicycle_run(seed=5)
     bag = tmp_path / "piecewise.mcap"
@@ -65,7 +65,7 @@ def test_piecewise_constant_traction_bag_through_extract(tmp_path: Path) -> None
 
 # -- real files --------------------------------------------------------------------------------
 def test_real_husky_bag_info_and_missing_command_topic(husky_bag: Path, tmp_path: Path) -> None:
-    from cli import data_app
+    from ctl_data.cli import data_app
 
     runner = CliRunner()
     info = runner.invoke(data_app, ["info", str(husky_bag)])

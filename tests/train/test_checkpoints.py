@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 from typer.testing import CliRunner
 
-from cli import train_app
+from ctl_data.cli import train_app
 from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.errors import CheckpointError
 from ctl_data.locks import output_lock

@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from cli import train_app
+from ctl_data.cli import train_app
 from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.errors import CheckpointError, DatasetError
 from ctl_data.train.checkpoints import load_stage

@@ -12,7 +12,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from typer.testing import CliRunner
 
-import cli
+from ctl_data import cli
 from ctl_data.errors import CheckpointError, ConfigError
 from ctl_data.visual import backbone as bb
 from ctl_data.visual.encoder import LatentEncoder, fit_encoder
