@@ -42,10 +42,10 @@ from typing import Any, Protocol
 import numpy as np
 import pyarrow as pa
 
+from ctl_data.arrow_schemas import arrow_schema
 from ctl_data.config import ContactConfig, FramesConfig, RobotConfig
 from ctl_data.errors import StageError
 from ctl_data.layout import LABEL_COLUMNS, WHEELS, phi_columns
-from ctl_data.tables import arrow_schema
 
 __all__ = ["WHEELS", "ContactResult", "ContactSections", "phi_columns", "wheel_positions",
            "wheel_samples"]

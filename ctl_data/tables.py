@@ -1,80 +1,26 @@
-"""Versioned Arrow schemas (``ctl_data/schemas/*.json``, package data) and atomic Parquet writes.
+"""Parquet tables against the versioned Arrow schemas (:mod:`ctl_data.arrow_schemas`): conform,
+atomic writes, checked reads.
 
-A schema file looks like::
-
-    {"name": "states", "version": "1.0", "doc": "...",
-     "fields": [{"name": "stamp", "type": "int64", "unit": "ns", "doc": "..."}, ...]}
-
-Types: ``int64 int32 float64 float32 bool string`` and ``list<float32>`` style lists.
 Writers stamp ``ctl.schema``, ``ctl.schema_version``, ``ctl.version`` and any extra metadata
 (pipeline hash, backbone id, ...) into the Parquet key-value metadata. Readers refuse an unknown
 major version with a message and warn on another minor one (:func:`ctl_data.versions.check_format`).
-The atomic text / JSON writers live in :mod:`ctl_data.atomic` and are re-exported here.
+The atomic text / JSON writers live in :mod:`ctl_data.atomic`.
 """
 
 from __future__ import annotations
 
 import json
-from functools import cache
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ctl_data import __version__, package_data
+from ctl_data import __version__
+from ctl_data.arrow_schemas import arrow_schema, schema_version
 from ctl_data.atomic import atomic_path
 from ctl_data.errors import SchemaError
-from ctl_data.package_data import Traversable
 from ctl_data.versions import check_format
-
-#: Where the schemas are read from (package data; a test points it at a folder of its own).
-SCHEMAS_DIR: Traversable = package_data.SCHEMAS_DIR
-
-_SCALARS = {
-    "int64": pa.int64(),
-    "int32": pa.int32(),
-    "float64": pa.float64(),
-    "float32": pa.float32(),
-    "bool": pa.bool_(),
-    "string": pa.string(),
-}
-
-
-def _arrow_type(name: str, where: str) -> pa.DataType:
-    if name in _SCALARS:
-        return _SCALARS[name]
-    if name.startswith("list<") and name.endswith(">"):
-        return pa.list_(_arrow_type(name[5:-1], where))
-    raise SchemaError(f"{where}: unknown type {name!r}")
-
-
-@cache
-def schema_spec(name: str) -> dict[str, Any]:
-    """The parsed JSON schema ``<name>.json`` of :data:`SCHEMAS_DIR`."""
-    path = SCHEMAS_DIR / f"{name}.json"
-    try:
-        spec: dict[str, Any] = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise SchemaError(f"schema {path}: cannot read: {err}") from err
-    return spec
-
-
-def arrow_schema(name: str, extra_fields: list[tuple[str, str]] | None = None) -> pa.Schema:
-    """Arrow schema of the schema ``<name>``; ``extra_fields`` appends dynamic columns."""
-    spec = schema_spec(name)
-    fields = [
-        pa.field(f["name"], _arrow_type(f["type"], f"schema {name} field {f['name']}"),
-                 nullable=f.get("nullable", False))
-        for f in spec["fields"]
-    ]
-    for fname, ftype in extra_fields or []:
-        fields.append(pa.field(fname, _arrow_type(ftype, f"schema {name} field {fname}"), False))
-    return pa.schema(fields)
-
-
-def schema_version(name: str) -> str:
-    return str(schema_spec(name)["version"])
 
 
 def conform(table: pa.Table, name: str, extra_fields: list[tuple[str, str]] | None = None,

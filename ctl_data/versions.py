@@ -5,7 +5,7 @@ A version is ``MAJOR.MINOR``. Another major version is refused with a message th
 and what to do; another minor version is read with a warning (minor changes only add). A kind
 may still read some older major versions (:attr:`Format.reads`). The current versions are in
 :data:`FORMATS`, except a Parquet schema's, which is the ``version`` of its
-``ctl_data/schemas/<name>.json``.
+``schemas/<name>.json``.
 
 On disk the versions keep the form they were first written in: schemas, manifests and cards write
 strings (``"1.0"``), encoders and checkpoints an integer major (``1``, read as ``1.0``).
@@ -16,6 +16,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 
+from ctl_data.arrow_schemas import schema_version
 from ctl_data.errors import CheckpointError, CtlError, DatasetError, SchemaError
 
 
@@ -73,10 +74,7 @@ def current_version(kind: str) -> str:
     """The version this ``ctl`` writes of ``kind`` (a key of :data:`FORMATS` or a schema)."""
     if kind in FORMATS:
         return str(FORMATS[kind].current)
-    # a schema's version lives in ctl_data/schemas/<name>.json, which tables reads (and tests patch)
-    from ctl_data.tables import schema_version
-
-    return schema_version(kind)
+    return schema_version(kind)  # a schema's: the version of its schemas/<name>.json
 
 
 def check_format(kind: str, found: object, where: str, fix: str | None = None,

@@ -8,10 +8,11 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
+from ctl_data.arrow_schemas import arrow_schema
 from ctl_data.config import PipelineConfig
 from ctl_data.contacts import phi_columns, wheel_positions, wheel_samples
 from ctl_data.errors import StageError
-from ctl_data.tables import arrow_schema, read_table, write_table
+from ctl_data.tables import read_table, write_table
 
 NS = 1_000_000_000
 LAYERS = ["elevation", "variance", "is_valid", "geo_trav", "feat_0", "feat_1", "feat_2"]

@@ -6,7 +6,7 @@ from pathlib import Path
 import pyarrow as pa
 import pytest
 
-from ctl_data import tables
+from ctl_data import arrow_schemas, tables
 from ctl_data.errors import SchemaError
 
 
@@ -16,10 +16,10 @@ def schema_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
             "fields": [{"name": "stamp", "type": "int64"},
                        {"name": "h", "type": "list<float32>"}]}
     (tmp_path / "demo.json").write_text(json.dumps(spec))
-    monkeypatch.setattr(tables, "SCHEMAS_DIR", tmp_path)
-    tables.schema_spec.cache_clear()
+    monkeypatch.setattr(arrow_schemas, "SCHEMAS_DIR", tmp_path)
+    arrow_schemas.schema_spec.cache_clear()
     yield tmp_path
-    tables.schema_spec.cache_clear()
+    arrow_schemas.schema_spec.cache_clear()
 
 
 def _table() -> pa.Table:
@@ -54,12 +54,12 @@ def test_major_version_refused_minor_warns(schema_dir: Path, tmp_path: Path) -> 
     spec = json.loads((schema_dir / "demo.json").read_text())
     spec["version"] = "2.0"
     (schema_dir / "demo.json").write_text(json.dumps(spec))
-    tables.schema_spec.cache_clear()
+    arrow_schemas.schema_spec.cache_clear()
     with pytest.raises(SchemaError, match=r"schema v1\.2, this ctl reads v2\.0"):
         tables.read_table(out, "demo")
     spec["version"] = "1.3"
     (schema_dir / "demo.json").write_text(json.dumps(spec))
-    tables.schema_spec.cache_clear()
+    arrow_schemas.schema_spec.cache_clear()
     with pytest.warns(UserWarning, match="minor"):
         tables.read_table(out, "demo")
 

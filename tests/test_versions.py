@@ -12,9 +12,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from ctl_data.arrow_schemas import schema_version
 from ctl_data.datasets import make_synthetic_dataset, open_dataset
 from ctl_data.errors import CheckpointError, DatasetError, SchemaError
-from ctl_data.tables import read_table, schema_version
+from ctl_data.tables import read_table
 from ctl_data.train.checkpoints import read_meta
 from ctl_data.versions import FORMATS, check_format, current_version
 from ctl_data.visual.encoder import LatentEncoder, fit_encoder

@@ -23,11 +23,12 @@ import pyarrow as pa
 import yaml
 
 from ctl_data import __version__
+from ctl_data.arrow_schemas import schema_version
 from ctl_data.atomic import atomic_folder, atomic_write_json, atomic_write_text
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import DatasetError
 from ctl_data.layout import CARD_FILE, CARD_FORMAT, PART_FILE, PIPELINE_FILE, SPLITS, partition_dir
-from ctl_data.tables import read_table, schema_version, write_table
+from ctl_data.tables import read_table, write_table
 from ctl_data.versions import FORMATS
 
 

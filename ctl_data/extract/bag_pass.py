@@ -40,7 +40,7 @@ from ctl_data.bags import Bag
 from ctl_data.bags import decode as dec
 from ctl_data.config import TopicsConfig
 from ctl_data.errors import MessageError, StageError, TransformError
-from ctl_data.extract.products import GridmapsView
+from ctl_data.extract.views import GridmapsView
 from ctl_data.frames import PoseTrack, transform_matrix
 from ctl_data.tf import TransformBuffer, tf_topics
 

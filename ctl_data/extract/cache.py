@@ -20,7 +20,6 @@ warning.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 from pathlib import Path
@@ -31,9 +30,10 @@ from pydantic import BaseModel
 from ctl_data import __version__
 from ctl_data.atomic import atomic_write_json, file_sha256
 from ctl_data.bags import Bag
-from ctl_data.config import VisualConfig, digest
+from ctl_data.config import digest
 from ctl_data.errors import DatasetError
-from ctl_data.extract.products import BY_NAME, HASH_EXCLUDE
+from ctl_data.extract.products import BY_NAME
+from ctl_data.extract.views import HASH_EXCLUDE
 from ctl_data.versions import FORMATS, check_format
 
 log = logging.getLogger(__name__)
@@ -46,20 +46,6 @@ def bag_fingerprint(bag: Bag) -> str:
     """Cheap content fingerprint: time span, and per-topic type and count."""
     topics = {t: (i.msgtype, i.count) for t, i in bag.topics.items()}
     return digest([bag.start_ns, bag.end_ns, topics], default=str)
-
-
-def encoder_hash(visual: VisualConfig) -> str | None:
-    """Content hash of the encoder file(s) ``visual.encoder`` names (None if none)."""
-    if visual.encoder is None:
-        return None
-    root = Path(visual.encoder)
-    files = sorted(p for p in root.glob("*") if p.is_file()) if root.is_dir() else [root]
-    h = hashlib.sha256()
-    for p in files:
-        if p.exists():
-            h.update(p.name.encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()[:16]
 
 
 def _dump(value: Any, exclude: tuple[str, ...]) -> Any:

@@ -13,29 +13,13 @@ config the products are handed and :attr:`Plan.adjusted` says what changed and w
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from typing import Any
 
 from ctl_data.bags import Bag
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError
-from ctl_data.extract.products import BY_NAME, PRODUCTS, STAGES, TopicNeed
-
-
-@dataclass
-class Plan:
-    """What to compute for one bag: products in table order, the stages they run with (the
-    optional ``visual`` only where its inputs are there) and why others are skipped."""
-
-    products: list[str] = field(default_factory=list)
-    stages: set[str] = field(default_factory=set)
-    skipped: dict[str, str] = field(default_factory=dict)
-    config: PipelineConfig | None = None  # what the products are handed (set by plan_stages)
-    # dotted key -> {"value": what the products are handed instead of the pipeline's, "why"}
-    adjusted: dict[str, dict[str, Any]] = field(default_factory=dict)
-
-    def __contains__(self, name: object) -> bool:
-        return name in self.products
+from ctl_data.extract.products import BY_NAME, PRODUCTS, STAGES
+from ctl_data.extract.views import Plan, TopicNeed
 
 
 def parse_stages(text: str | Sequence[str] | None) -> list[str] | None:

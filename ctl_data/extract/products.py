@@ -1,8 +1,9 @@
 """The products of extraction as one table: what each writes, reads and depends on, and how to run.
 
 Each :class:`Product` names its file and schema, the ``--stages`` values that make it, the
-frozen dataclass of config sections it is handed (:attr:`Product.sections`: its fields *are*
-the sections, so a stage cannot read any other one), the products it depends on, and the
+frozen dataclass of config sections it is handed (:attr:`Product.sections`, a view of
+:mod:`ctl_data.extract.views`: its fields *are* the sections, so a stage cannot read any
+other one), the products it depends on, and the
 function that runs it. Everything else derives from :data:`PRODUCTS`: ``STAGES``, ``FILES``,
 the plan, the cache keys and the ``pipeline_hash`` stamped into each table
 (:mod:`ctl_data.extract.cache` hashes exactly the view the stage was handed).
@@ -26,146 +27,32 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
-import pyarrow as pa
-
+from ctl_data import contacts
 from ctl_data.bags import decode as dec
-from ctl_data.config import (
-    ContactConfig,
-    ElevationConfig,
-    FramesConfig,
-    OdometryConfig,
-    PipelineConfig,
-    RobotConfig,
-    SnapshotConfig,
-    TopicsConfig,
-    TractionConfig,
-    Transform,
-    VisualConfig,
-)
+from ctl_data.config import PipelineConfig
 from ctl_data.errors import StageError
+from ctl_data.extract.bag_pass import odom_arrays
+from ctl_data.extract.views import (
+    ONLY_WITH,
+    ContactsView,
+    GridmapsView,
+    OptionalStage,
+    Plan,
+    ProductContext,
+    StageOutput,
+    TopicNeed,
+    TractionView,
+)
 from ctl_data.tables import read_table
+from ctl_data.traction import estimate_traction
 
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
 
     from ctl_data.bags import Bag
-    from ctl_data.extract.bag_pass import BagPass
-    from ctl_data.extract.plan import Plan
-    from ctl_data.maps.mapper import GridMapper
-
-# Field metadata of a section view: settings left out of the hash (resource knobs that do not
-# change the output), and the stage without which the section is not handed at all (None).
-HASH_EXCLUDE = "hash_exclude"
-ONLY_WITH = "only_with"
-
-
-@dataclass(frozen=True)
-class TractionView:
-    """What the traction stage reads (a :class:`ctl_data.traction.TractionSections`)."""
-
-    topics: TopicsConfig
-    odometry: OdometryConfig
-    traction: TractionConfig
-
-
-@dataclass(frozen=True)
-class GridmapsView:
-    """What the gridmap mapper and the bag pass feeding it read (a
-    :class:`ctl_data.maps.MapperSections`). ``visual`` is None unless the visual stage runs;
-    its thread count is a resource knob and its encoder-training settings are stood for by the
-    encoder file's own hash, so neither is hashed."""
-
-    topics: TopicsConfig
-    frames: FramesConfig
-    extrinsics: dict[str, Transform]
-    elevation: ElevationConfig
-    snapshots: SnapshotConfig
-    visual: VisualConfig | None = field(default=None, metadata={
-        ONLY_WITH: "visual",
-        HASH_EXCLUDE: ("num_threads", "overlap", "device", "encoder_training")})
-
-    def input_files(self) -> dict[str, str | None]:
-        """What the stage reads besides the config, by content hash (for the cache), and the
-        backbone precision ``visual.precision: auto`` resolves to on this machine."""
-        if self.visual is None:
-            return {}
-        from ctl_data.extract.cache import encoder_hash
-        from ctl_data.visual.backbone import resolve_precision
-
-        return {"encoder": encoder_hash(self.visual),
-                "precision": resolve_precision(self.visual.precision,
-                                               device=self.visual.device)[0]}
-
-
-@dataclass(frozen=True)
-class ContactsView:
-    """What the contacts stage reads (a :class:`ctl_data.contacts.ContactSections`)."""
-
-    robot: RobotConfig
-    frames: FramesConfig
-    contacts: ContactConfig
-
-
-@dataclass(frozen=True)
-class StageContext:
-    """What a product's run is given besides its sections."""
-
-    out_dir: Path
-    bag_id: str
-    source: str  # the bag path: error messages name it
-    pipeline_hash: str  # this product's provenance hash (also what the manifest records)
-    bag_pass: BagPass | None = None  # the finished pass over the bag, for products reading it
-    mapper: GridMapper | None = None
-
-
-@dataclass(frozen=True)
-class StageOutput:
-    """A product's table and what goes beside it: Parquet metadata and the manifest entry."""
-
-    table: pa.Table
-    stats: dict[str, Any]
-    summary: str  # for the log line, e.g. "120 states"
-    metadata: dict[str, Any] = field(default_factory=dict)
-    extra_fields: list[tuple[str, str]] = field(default_factory=list)
-    manifest: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class TopicNeed:
-    """A bag topic a product (or an optional stage) reads."""
-
-    key: str  # the config key naming the topic, e.g. "topics.cloud": errors name it for --set
-    types: tuple[str, ...]  # the message types accepted (ctl_data.bags.decode)
-    # None: a missing topic is an error. Otherwise the manifest's reason when a missing topic
-    # skips the product (or stage), "{why}" standing for "topics.x is not set" / "no topic ...";
-    # with --stages given the topic is required all the same (what was selected was asked for).
-    skip: str | None = None
-
-    def topic(self, cfg: PipelineConfig) -> str | None:
-        value: object = cfg
-        for part in self.key.split("."):
-            value = getattr(value, part)
-        return value if isinstance(value, str) else None
-
-    def absent(self, cfg: PipelineConfig, bag: Bag) -> str | None:
-        """Why the topic cannot be read from ``bag`` (None if it is there, of whatever type)."""
-        topic = self.topic(cfg)
-        if topic is None:
-            return f"{self.key} is not set"
-        return None if topic in bag.topics else f"no topic {topic} in the bag"
-
-
-@dataclass(frozen=True)
-class OptionalStage:
-    """A stage of a product made only where its own topics are there (else skipped)."""
-
-    name: str
-    needs: tuple[TopicNeed, ...]
-
 
 #: A product's view type (TractionView, ...): its entry's run and check take that view.
 V = TypeVar("V", bound="DataclassInstance")
@@ -182,7 +69,7 @@ class Product(Generic[V]):
     stages: tuple[str, ...]  # the --stages values that make it together
     sections: type[V]  # a frozen dataclass whose fields are the config sections handed
     depends_on: tuple[str, ...]
-    run: Callable[[V, StageContext], StageOutput]
+    run: Callable[[V, ProductContext], StageOutput]
     needs: tuple[TopicNeed, ...] = ()  # bag topics, checked in this order
     optional: tuple[OptionalStage, ...] = ()  # of ``stages``: made without them when unavailable
     # a rule on the finished plan, given this product's view; raises to refuse the plan
@@ -220,17 +107,14 @@ class Product(Generic[V]):
         return self.sections(**values)
 
 
-def _run_traction(view: TractionView, ctx: StageContext) -> StageOutput:
-    from ctl_data.extract.bag_pass import odom_arrays
-    from ctl_data.traction import estimate_traction
-
+def _run_traction(view: TractionView, ctx: ProductContext) -> StageOutput:
     assert ctx.bag_pass is not None
     odom_ns, odom, cmd_ns, cmd = odom_arrays(ctx.bag_pass)
     res = estimate_traction(odom_ns, odom, cmd_ns, cmd, view, source=ctx.source)
     return StageOutput(res.table, res.stats, f"{res.table.num_rows} states")
 
 
-def _run_gridmaps(view: GridmapsView, ctx: StageContext) -> StageOutput:
+def _run_gridmaps(view: GridmapsView, ctx: ProductContext) -> StageOutput:
     assert ctx.mapper is not None
     assert ctx.bag_pass is not None
     mres = ctx.mapper.finish()
@@ -244,9 +128,7 @@ def _run_gridmaps(view: GridmapsView, ctx: StageContext) -> StageOutput:
     )
 
 
-def _run_contacts(view: ContactsView, ctx: StageContext) -> StageOutput:
-    from ctl_data import contacts
-
+def _run_contacts(view: ContactsView, ctx: ProductContext) -> StageOutput:
     states = read_table(ctx.out_dir / FILES["traction"], "states")
     grids = read_table(ctx.out_dir / FILES["gridmaps"], "gridmaps")
     res = contacts.wheel_samples(states, grids, view, bag_id=ctx.bag_id,

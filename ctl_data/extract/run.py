@@ -56,7 +56,8 @@ from ctl_data.extract.cache import (
     write_manifest,
 )
 from ctl_data.extract.plan import plan_stages
-from ctl_data.extract.products import BY_NAME, GridmapsView, StageContext
+from ctl_data.extract.products import BY_NAME
+from ctl_data.extract.views import GridmapsView, ProductContext
 from ctl_data.locks import output_lock
 from ctl_data.tables import write_table
 
@@ -152,7 +153,7 @@ def _extract_locked(bag_path: str | Path, cfg: PipelineConfig, out: Path, bid: s
             return ExtractResult(out, [], cached, plan.skipped, base)
         out.mkdir(parents=True, exist_ok=True)
         timing: dict[str, float] = {}
-        ctx = StageContext(out, bid, str(bag_path), "")
+        ctx = ProductContext(out, bid, str(bag_path), "")
         if any(BY_NAME[n].reads_bag for n in todo):
             ctx = _bag_pass(bag, views, todo, ctx, progress, position, torch_threads, timing)
     products: dict[str, Any] = base["products"]
@@ -180,9 +181,9 @@ def _extract_locked(bag_path: str | Path, cfg: PipelineConfig, out: Path, bid: s
     return ExtractResult(out, todo, cached, plan.skipped, base)
 
 
-def _bag_pass(bag: Bag, views: dict[str, Any], todo: list[str], ctx: StageContext,
+def _bag_pass(bag: Bag, views: dict[str, Any], todo: list[str], ctx: ProductContext,
               progress: bool, position: int, torch_threads: int | None,
-              timing: dict[str, float]) -> StageContext:
+              timing: dict[str, float]) -> ProductContext:
     """The single pass feeding every product that reads the bag; returns the context with it."""
     maps: GridmapsView | None = views["gridmaps"] if "gridmaps" in todo else None
     mapper = _mapper(maps, torch_threads) if maps is not None else None

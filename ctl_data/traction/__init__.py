@@ -16,9 +16,9 @@ from typing import Any, Protocol
 import numpy as np
 import pyarrow as pa
 
+from ctl_data.arrow_schemas import arrow_schema
 from ctl_data.config import OdometryConfig, TopicsConfig, TractionConfig
 from ctl_data.errors import StageError
-from ctl_data.tables import arrow_schema
 from ctl_data.traction.filter import XI_X, XI_Z, FilterPass, rts_smooth, run_ekf
 from ctl_data.traction.inputs import (
     NS,

@@ -127,7 +127,7 @@ def test_concurrent_extract_then_kill_9_then_rerun_gives_the_same_bytes(
     clean = tmp_path / "clean"
     extract_bag(bag, cfg, clean, stages)
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "cli", "extract", str(bag), "--out", str(out), "--stages",
+    cmd = [sys.executable, "-m", "ctl_data.cli", "extract", str(bag), "--out", str(out), "--stages",
            GEOMETRY, "--set", GEO_ONLY[0], "-q"]
     proc = subprocess.Popen(cmd, env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -25,7 +25,8 @@ from ctl_data.extract import (
     plan_stages,
 )
 from ctl_data.extract.cache import product_hashes
-from ctl_data.extract.products import BY_NAME, StageContext, StageOutput
+from ctl_data.extract.products import BY_NAME
+from ctl_data.extract.views import ProductContext, StageOutput
 from ctl_data.maps import MapperSections
 from ctl_data.tables import read_table
 from ctl_data.traction import TractionSections
@@ -176,7 +177,7 @@ class _FirstHalfView:
     traction: TractionConfig
 
 
-def _first_half(view: _FirstHalfView, ctx: StageContext) -> StageOutput:
+def _first_half(view: _FirstHalfView, ctx: ProductContext) -> StageOutput:
     states = read_table(ctx.out_dir / FILES["traction"], "states")
     half = states.slice(0, states.num_rows // 2)
     return StageOutput(half, {"of": states.num_rows}, f"{half.num_rows} states")
