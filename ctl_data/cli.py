@@ -38,17 +38,15 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 
 def _with_log_options(fn: F, path: str) -> Callable[..., Any]:
-    """``fn`` taking -v/-q as well (added to the signature typer reads); a command's own
-    ``quiet`` (extract, build-dataset: older than the flag) counts as -q. They add to the app's
+    """``fn`` taking -v/-q as well (added to the signature typer reads). They add to the app's
     flags, so ``ctl-data -v extract`` and ``ctl-data extract -v`` are the same."""
     sig = inspect.signature(fn, eval_str=True)
-    own_quiet = "quiet" in sig.parameters
-    extra = {"verbose_": (VerboseOpt, 0)} | ({} if own_quiet else {"quiet_": (QuietOpt, False)})
+    extra = {"verbose_": (VerboseOpt, 0), "quiet_": (QuietOpt, False)}
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         verbose = int(kwargs.pop("verbose_", 0))
-        quiet = bool(kwargs.pop("quiet_", False) or (own_quiet and kwargs.get("quiet")))
+        quiet = bool(kwargs.pop("quiet_", False))
         now = logs.current()
         logs.configure(logs.Verbosity(now.verbose + verbose, now.quiet or quiet))
         log.debug("%s: ctl %s, python %s", path, __version__, platform.python_version())
@@ -321,7 +319,6 @@ def extract(
     executor: ExecutorOpt = "local",
     ray_address: RayAddressOpt = None,
     set_: SetOpt = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
     debug_mcap: Annotated[
         bool, typer.Option("--debug-mcap", help="Also write DIR/gridmaps.mcap (map layers as "
                            "nav_msgs/OccupancyGrid, labels) to open in Foxglove with the bag.")
@@ -335,7 +332,7 @@ def extract(
     from ctl_data.extract import bag_id, extract_many, parse_stages
     from ctl_data.extract.run import result_line
 
-    quiet = quiet or logs.current().quiet
+    quiet = logs.current().quiet
     spec = _executor(executor, workers, ray_address)
     cfg = load_pipeline(pipeline, set_ or [])
     chosen = parse_stages(stages)
@@ -373,13 +370,12 @@ def build_dataset_cmd(
     ray_address: RayAddressOpt = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing dataset.")] = False,
     set_: SetOpt = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
 ) -> None:
     """Extract (cached) and split wheel-contact samples into a Hive-partitioned dataset."""
     from ctl_data.config import load_pipeline
     from ctl_data.datasets import build_dataset, load_envs_yaml, merge_envs, parse_env_args
 
-    quiet = quiet or logs.current().quiet
+    quiet = logs.current().quiet
     spec = _executor(executor, workers, ray_address)
     cfg = load_pipeline(pipeline, set_ or [])
     groups = [parse_env_args(envs or [])]

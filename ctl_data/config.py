@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -478,15 +478,6 @@ def digest(obj: Any, default: Callable[[Any], Any] | None = None) -> str:
     same content hashes the same wherever it is hashed."""
     text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=default)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def section_hash(cfg: PipelineConfig, sections: Iterable[str]) -> str:
-    """Hash of the named top-level sections only, as a product handed exactly those (plain)
-    sections hashes them; not itself a cache key (those come from :mod:`ctl_data.extract.cache`).
-    Kept as the reference the tests hold the products' provenance hashes to, and to compare two
-    configs section by section."""
-    d = cfg.to_dict()
-    return digest({s: d[s] for s in sorted(sections)})
 
 
 def shipped_pipelines() -> list[str]:

@@ -7,10 +7,12 @@ simulated once per run.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import pytest
+
+from ctl_data.config import PipelineConfig, digest
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 HUSKY_BAG = SHARED / "realdata" / "husky_outdoor_2015.bag"
@@ -89,3 +91,10 @@ class SimBags:
 def sim_bags(tmp_path_factory: pytest.TempPathFactory) -> SimBags:
     """The session's simulated-bag factory (see :class:`SimBags`)."""
     return SimBags(tmp_path_factory.mktemp("sim-bags"))
+
+
+def section_hash(cfg: PipelineConfig, sections: Iterable[str]) -> str:
+    """Hash of the named top-level sections only, as a product handed exactly those (plain)
+    sections hashes them: the reference the tests hold the products' provenance hashes to."""
+    d = cfg.to_dict()
+    return digest({s: d[s] for s in sorted(sections)})

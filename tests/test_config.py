@@ -8,10 +8,10 @@ from ctl_data.config import (
     PipelineConfig,
     load_pipeline,
     pipeline_from_dict,
-    section_hash,
 )
 from ctl_data.errors import ConfigError
 from ctl_data.overrides import parse_overrides
+from tests.conftest import section_hash
 
 
 def test_shipped_pipelines_load() -> None:

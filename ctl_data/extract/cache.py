@@ -106,9 +106,9 @@ def load_manifest(out_dir: Path) -> dict[str, Any]:
 def is_cached(manifest: dict[str, Any], name: str, key: str, pipeline_hash: str,
               out_dir: Path) -> bool:
     """The manifest has ``name`` with this key and provenance hash, and its file is there with
-    the content hash recorded when it was written. A file whose bytes differ (changed, damaged,
-    written by another run) or an entry without a hash (written before hashes were recorded) is
-    not cached: the product is recomputed, with a warning for a changed file."""
+    the content hash recorded when it was written. A file whose bytes differ from that hash
+    (changed, damaged, written by another run, or an entry without its hash) is not cached: the
+    product is recomputed, with a warning."""
     entry = manifest.get("products", {}).get(name)
     if not (isinstance(entry, dict) and entry.get("key") == key
             and entry.get("pipeline_hash") == pipeline_hash):
@@ -116,11 +116,7 @@ def is_cached(manifest: dict[str, Any], name: str, key: str, pipeline_hash: str,
     path = out_dir / BY_NAME[name].file
     if not path.is_file():
         return False
-    want = entry.get("sha256")
-    if not isinstance(want, str):
-        log.info("%s: no content hash in the manifest: recomputing it", path)
-        return False
-    if file_sha256(path) != want:
+    if file_sha256(path) != entry.get("sha256"):
         log.warning("%s: its content does not match the sha256 recorded in %s (changed or "
                     "damaged since it was written): recomputing it", path, out_dir / MANIFEST)
         return False

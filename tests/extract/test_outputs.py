@@ -72,7 +72,7 @@ def test_the_cache_checks_content_hashes(bag: Path, tmp_path: Path,
     assert res.cached == ["gridmaps"]
     assert f"{states}: its content does not match the sha256 recorded in" in caplog.text
     assert _digests(out) == first
-    # an entry without a hash (written before hashes were recorded) is recomputed once
+    # an entry without its hash is not trusted: recomputed once
     m = json.loads((out / "manifest.json").read_text())
     del m["products"]["gridmaps"]["sha256"]
     (out / "manifest.json").write_text(json.dumps(m))

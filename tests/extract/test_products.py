@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from ctl_data.bags import open_bag
-from ctl_data.config import PipelineConfig, TractionConfig, load_pipeline, section_hash
+from ctl_data.config import PipelineConfig, TractionConfig, load_pipeline
 from ctl_data.contacts import ContactSections
 from ctl_data.extract import (
     FILES,
@@ -31,7 +31,7 @@ from ctl_data.maps import MapperSections
 from ctl_data.tables import read_table
 from ctl_data.traction import TractionSections
 from ctl_data.visual.backbone import resolve_precision
-from tests.conftest import SimBags
+from tests.conftest import SimBags, section_hash
 
 GEOMETRY = parse_stages("traction,elevation,snapshots,contacts")
 GEO_ONLY = ["contacts.layers=[geo_trav]"]  # no encoder here: geometry layers only

@@ -1,0 +1,222 @@
+"""The traction estimator: odometry + commands -> EKF + RTS smoother -> the states table.
+
+:func:`estimate_traction` is a pure function over the arrays the orchestrator decoded from a bag
+(``ctl_data.extract``); it never opens a bag. Its table conforms to ``schemas/states.json``.
+The label is the smoothed traction ``xi_x, xi_z`` (``traction.smoother``; when it is off the
+smoothed columns repeat the filtered ones and the stats say so).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import pyarrow as pa
+
+from ctl_data.arrow_schemas import arrow_schema
+from ctl_data.config import OdometryConfig, TopicsConfig, TractionConfig
+from ctl_data.errors import StageError
+from ctl_data.traction.filter import XI_X, XI_Z, FilterPass, rts_smooth, run_ekf
+from ctl_data.traction.inputs import (
+    NS,
+    Segment,
+    body_twist,
+    check_shape,
+    finite_rows,
+    ordered,
+    resample_segment,
+    split_at_gaps,
+)
+
+
+@dataclass(frozen=True)
+class TractionResult:
+    """The states table (schema ``states``) and what happened on the way (for the manifest)."""
+
+    table: pa.Table
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+class TractionSections(Protocol):
+    """The config sections the traction stage reads: a whole PipelineConfig has them, and
+    extraction hands it a view of only these (so its cache key covers all it reads)."""
+
+    @property
+    def topics(self) -> TopicsConfig: ...
+    @property
+    def odometry(self) -> OdometryConfig: ...
+    @property
+    def traction(self) -> TractionConfig: ...
+
+
+def _prepare(
+    odom_ns: np.ndarray,
+    odom: np.ndarray,
+    cmd_ns: np.ndarray,
+    cmd: np.ndarray,
+    cfg: TractionSections,
+    source: str,
+) -> tuple[list[Segment], dict[str, Any]]:
+    t = cfg.traction
+    topics = cfg.topics
+    dt_ns = int(round(NS / t.rate_hz))
+    gap_ns = int(round(t.max_gap * NS))
+    odom_ns = np.asarray(odom_ns, dtype=np.int64)
+    cmd_ns = np.asarray(cmd_ns, dtype=np.int64)
+    odom = np.asarray(odom, dtype=np.float64)
+    cmd = np.asarray(cmd, dtype=np.float64)
+    if odom.size == 0 and odom.ndim == 1:
+        odom = odom.reshape(0, 6)
+    if cmd.size == 0 and cmd.ndim == 1:
+        cmd = cmd.reshape(0, 2)
+    check_shape(odom_ns, odom, 6, f"odometry ({topics.odom})", source)
+    check_shape(cmd_ns, cmd, 2, f"commands ({topics.cmd})", source)
+    if len(odom_ns) == 0:
+        raise StageError(f"{source}: no odometry messages on {topics.odom} (topics.odom); "
+                         f"traction needs odometry")
+    if len(cmd_ns) == 0:
+        raise StageError(
+            f"{source}: commands never arrive: no messages on {topics.cmd} (topics.cmd); "
+            f"traction needs the velocity commands (if they are on another topic, use "
+            f"--set topics.cmd=/your/topic)"
+        )
+    n_odom_in, n_cmd_in = len(odom_ns), len(cmd_ns)
+    odom_ns, odom, bad_odom = finite_rows(odom_ns, odom, "topics.odom", topics.odom, source,
+                                          t.max_bad_fraction)
+    cmd_ns, cmd, bad_cmd = finite_rows(cmd_ns, cmd, "topics.cmd", topics.cmd, source,
+                                       t.max_bad_fraction)
+    odom_ns, odom, odom_order = ordered(odom_ns, odom, "topics.odom", topics.odom, source, gap_ns)
+    cmd_ns, cmd, cmd_order = ordered(cmd_ns, cmd, "topics.cmd", topics.cmd, source, gap_ns)
+    span = (odom_ns[-1] - odom_ns[0]) / NS if len(odom_ns) else 0.0
+    if span < dt_ns / NS:
+        raise StageError(
+            f"{source}: odometry on {topics.odom} (topics.odom) spans {span:.3f} s, shorter "
+            f"than one filter step ({dt_ns / NS:g} s at traction.rate_hz={t.rate_hz:g})"
+        )
+    vel = body_twist(odom, cfg.odometry.twist_frame)
+    pieces, splits = split_at_gaps(odom_ns, gap_ns)
+    segments: list[Segment] = []
+    dropped = 0
+    stale_ns = int(round(t.stale_cmd_timeout * NS))
+    for sl in pieces:
+        seg = resample_segment(odom_ns[sl], odom[sl], vel[sl], cmd_ns, cmd, dt_ns, stale_ns,
+                               (t.actuator_tau_v, t.actuator_tau_w))
+        if seg is None:
+            dropped += 1
+        else:
+            segments.append(seg)
+    if not segments:
+        raise StageError(
+            f"{source}: odometry on {topics.odom} (topics.odom) has {len(pieces)} stretches "
+            f"between gaps > traction.max_gap={t.max_gap:g} s and none is longer than one "
+            f"filter step ({dt_ns / NS:g} s)"
+        )
+    if all(seg.cmd_stale.all() for seg in segments):
+        raise StageError(
+            f"{source}: commands never arrive while the robot is recorded: none of the "
+            f"{len(cmd_ns)} messages on {topics.cmd} (topics.cmd) is within "
+            f"traction.stale_cmd_timeout={t.stale_cmd_timeout:g} s before an odometry state "
+            f"(commands {cmd_ns[0]}..{cmd_ns[-1]} ns, odometry {odom_ns[0]}..{odom_ns[-1]} ns)"
+        )
+    stats: dict[str, Any] = {
+        "n_odom": n_odom_in,
+        "n_cmd": n_cmd_in,
+        "nan_skipped": {"topics.odom": bad_odom, "topics.cmd": bad_cmd},
+        "reordered": {"topics.odom": odom_order["reordered"],
+                      "topics.cmd": cmd_order["reordered"]},
+        "duplicates": {"topics.odom": odom_order["duplicates"],
+                       "topics.cmd": cmd_order["duplicates"]},
+        "splits": splits,
+        "segments": len(segments),
+        "segments_dropped_short": dropped,
+    }
+    return segments, stats
+
+
+def _filter_segment(seg: Segment, cfg: TractionSections) -> dict[str, np.ndarray]:
+    t = cfg.traction
+    meas = np.concatenate([seg.pose, seg.body_vel], axis=1)
+    if t.clip_reverse:
+        meas[:, 3] = np.maximum(meas[:, 3], 0.0)
+    # Observability follows what the wheels are asked to do: the lagged command (if modelled).
+    observable = np.abs(seg.actuated) >= t.deadband
+    fp: FilterPass = run_ekf(meas, seg.actuated, observable, t)
+    if t.smoother:
+        xs, ps = rts_smooth(fp)
+    else:
+        xs, ps = fp.x_post, fp.p_post
+    yaw = (seg.pose[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    return {
+        "stamp": seg.stamp,
+        "x": seg.pose[:, 0],
+        "y": seg.pose[:, 1],
+        "yaw": yaw,
+        "vx": seg.body_vel[:, 0],
+        "wz": seg.body_vel[:, 1],
+        "v_cmd": seg.cmd[:, 0],
+        "w_cmd": seg.cmd[:, 1],
+        "xi_x": xs[:, XI_X],
+        "xi_z": xs[:, XI_Z],
+        "xi_x_var": np.maximum(ps[:, XI_X, XI_X], 0.0),
+        "xi_z_var": np.maximum(ps[:, XI_Z, XI_Z], 0.0),
+        "xi_x_filt": fp.x_post[:, XI_X],
+        "xi_z_filt": fp.x_post[:, XI_Z],
+        "xi_x_filt_var": fp.p_post[:, XI_X, XI_X],
+        "xi_z_filt_var": fp.p_post[:, XI_Z, XI_Z],
+        "observable_x": observable[:, 0],
+        "observable_z": observable[:, 1],
+        "cmd_stale": seg.cmd_stale,
+    }
+
+
+def estimate_traction(
+    odom_ns: np.ndarray,
+    odom: np.ndarray,
+    cmd_ns: np.ndarray,
+    cmd: np.ndarray,
+    cfg: TractionSections,
+    source: str,
+) -> TractionResult:
+    """Traction labels of one recording.
+
+    Args:
+        odom_ns: (N,) int64 odometry stamps, ns, in arrival order.
+        odom: (N, 6) rows ``x, y, yaw, twist_linear_x, twist_linear_y, twist_angular_z``
+            (:func:`ctl_data.bags.decode.odometry_row`).
+        cmd_ns: (M,) int64 command stamps, ns, in arrival order.
+        cmd: (M, 2) command rows ``v, w`` (:func:`~ctl_data.bags.decode.twist_row`).
+        cfg: the topics, odometry and traction sections.
+        source: the bag path; it prefixes every error message.
+
+    Returns:
+        The states table and the stats the manifest records.
+
+    Raises:
+        StageError: the arrays have the wrong shape, or too little usable odometry or commands
+            remain (NaN rows, gaps, stale commands) to label any state.
+        MessageError: more messages of a topic than ``traction.max_bad_fraction`` are NaN or
+            infinite, or time goes backwards by more than ``traction.max_gap`` (a clock reset).
+    """
+    segments, stats = _prepare(odom_ns, odom, cmd_ns, cmd, cfg, source)
+    parts = [_filter_segment(seg, cfg) for seg in segments]
+    schema = arrow_schema("states")
+    cols: dict[str, np.ndarray] = {
+        name: np.concatenate([p[name] for p in parts]) for name in parts[0]
+    }
+    cols["segment"] = np.concatenate(
+        [np.full(len(p["stamp"]), i, np.int32) for i, p in enumerate(parts)]
+    )
+    table = pa.Table.from_arrays([pa.array(cols[f.name], f.type) for f in schema], schema=schema)
+    n = len(cols["stamp"])
+    stats.update(
+        n_states=n,
+        smoothed=bool(cfg.traction.smoother),
+        filter="filterpy.kalman.ExtendedKalmanFilter + extended RTS smoother",
+        cmd_stale=int(cols["cmd_stale"].sum()),
+        unobservable_x=int((~cols["observable_x"]).sum()),
+        unobservable_z=int((~cols["observable_z"]).sum()),
+        start_ns=int(cols["stamp"][0]),
+        end_ns=int(cols["stamp"][-1]),
+    )
+    return TractionResult(table, stats)
