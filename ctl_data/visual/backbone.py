@@ -42,6 +42,7 @@ import cv2
 import numpy as np
 import torch
 
+from ctl_data.atomic import file_sha256
 from ctl_data.config import VisualConfig
 from ctl_data.errors import ConfigError
 
@@ -110,14 +111,6 @@ def empty_model(arch: VitArch) -> torch.nn.Module:
 
 
 # -- weight files ------------------------------------------------------------------------------
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
 
 # Legacy transformers (4.x, and the hub snapshots) -> the attention names of transformers 5.x.
 _LEGACY_TO_NEW = [

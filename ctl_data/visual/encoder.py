@@ -23,10 +23,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from ctl_data.atomic import atomic_folder, atomic_write_json
+from ctl_data.atomic import atomic_folder, atomic_write_json, file_sha256
 from ctl_data.errors import CheckpointError, ConfigError
 from ctl_data.versions import FORMATS, check_format
-from ctl_data.visual.backbone import file_sha256
 
 FORMAT_VERSION = FORMATS["encoder"].current
 WEIGHTS_FILE = "encoder.safetensors"
