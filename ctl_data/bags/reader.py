@@ -188,7 +188,15 @@ def _reason(err: BaseException) -> str:
 
 
 def open_bag(path: str | Path) -> Bag:
-    """Open a bag for reading (use the result as a context manager)."""
+    """Open a bag for reading (use the result as a context manager).
+
+    Args:
+        path: an MCAP file, a rosbag2 folder (``metadata.yaml`` and its storage files) or a
+            ROS 1 ``.bag``.
+
+    Raises:
+        BagError: missing, truncated, not a bag, or of an unsupported format.
+    """
     return Bag(path)
 
 

@@ -214,12 +214,31 @@ def build_dataset(
     progress: bool = False,
     executor: ExecutorSpec | None = None,
 ) -> dict[str, Any]:
-    """Build ``out`` from ``envs`` (name -> bags / extracted folders / globs); return the card.
+    """Build the dataset ``out`` and return its card.
 
     Bags are extracted one job per bag on ``executor`` (default: the local pool of
     ``workers``); the splits, parts and card are this process's work, the card last. The
     dataset's lock (:func:`ctl_data.locks.output_lock`) is held for the build: a second build
-    into the same folder is refused."""
+    into the same folder is refused.
+
+    Args:
+        out: the dataset folder.
+        envs: environment name -> bags, extracted folders or globs.
+        cfg: the pipeline (every bag is extracted with it; an extracted folder must match it).
+        work: the folder of the extractions (default: ``<out parent>/_extracted/<out name>``).
+        workers: local processes, where ``executor`` is not given.
+        overwrite: replace an existing dataset.
+        progress: show progress bars.
+        executor: where the extraction jobs run (local pool or Ray).
+
+    Raises:
+        DatasetError: an environment has no bag or no samples after the drops, a split gets
+            none, the extractions disagree (pipelines, schema versions), or ``out`` holds a
+            dataset and ``overwrite`` is not given.
+        ConfigError: an environment name or a path pattern is not valid.
+        OutputError: ``out`` is in use by another build.
+        JobsFailed: some bags could not be extracted (the per-bag table).
+    """
     out = Path(out)
     with output_lock(out, "build-dataset"):
         return _build_locked(out, envs, cfg, work, workers, overwrite, progress, executor)

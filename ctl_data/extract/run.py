@@ -91,9 +91,32 @@ def extract_bag(
     """Run the planned stages over one bag into ``out_dir`` (cached, atomic, manifest last).
 
     The folder's lock (:func:`ctl_data.locks.output_lock`) is held for the run: a second run
-    into it is refused. A folder holding another bag's extraction is refused unless
-    ``overwrite`` (then its products are recomputed). ``debug_mcap`` also writes
-    ``out_dir/gridmaps.mcap`` (:mod:`ctl_data.extract.debug_mcap`)."""
+    into it is refused.
+
+    Args:
+        bag_path: an MCAP file, a rosbag2 folder or a ROS 1 bag.
+        cfg: the pipeline.
+        out_dir: the extraction folder (created).
+        stages: the ``--stages`` values (:func:`~ctl_data.extract.plan.parse_stages`); None:
+            every stage the bag has inputs for.
+        progress: show a progress bar (at row ``position``).
+        position: the bar's row, for several bags at once.
+        debug_mcap: also write ``out_dir/gridmaps.mcap`` (:mod:`ctl_data.extract.debug_mcap`).
+        torch_threads: the backbone's threads (None: ``visual.num_threads``).
+        overwrite: replace another bag's extraction in ``out_dir`` (its products recomputed).
+
+    Returns:
+        What ran, what was cached or skipped, and the manifest.
+
+    Raises:
+        BagError: the bag cannot be read.
+        TopicError: a topic the plan needs is missing or of another type.
+        ConfigError: the selected stages cannot run on this bag with this pipeline.
+        MessageError: the messages are unusable (NaNs, time jumps, empty clouds, ...).
+        StageError: a stage cannot run on these inputs (e.g. a frame transform is missing).
+        OutputError: ``out_dir`` is in use by another run, or holds another bag's extraction
+            and ``overwrite`` is not given.
+    """
     out = Path(out_dir)
     bid = bag_id(bag_path)
     with output_lock(out, f"extract {bid}"):
@@ -307,9 +330,15 @@ def extract_many(
     """Extract several bags: into ``out_dir`` for one bag, ``out_dir/<bag id>/`` for several
     (``overwrite``: replace another bag's extraction there, see :func:`extract_bag`).
 
-    One job per bag on ``executor`` (default: the local pool of ``workers`` processes). A bag
-    that fails fails alone: the others finish, then :class:`~ctl_data.executor.JobsFailed`
-    carries the per-bag table (a lone bag's error is raised as it is)."""
+    One job per bag on ``executor`` (default: the local pool of ``workers`` processes). The
+    other arguments are :func:`extract_bag`'s.
+
+    Raises:
+        ConfigError: no bag is given, or several bags share an id (their outputs would collide).
+        OutputError: a file stands where an output folder goes.
+        JobsFailed: some bags failed: the others finished, and it carries the per-bag table (a
+            lone bag's error is raised as it is, one of :func:`extract_bag`'s).
+    """
     out = Path(out_dir)
     if not bags:
         raise ConfigError("extract: no bag given")
