@@ -4,7 +4,6 @@ through the CLI on a simulated bag."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from pathlib import Path
 from typing import Any
@@ -17,12 +16,10 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from typer.testing import CliRunner
 
-from ctl_data.bags import decode as dec
 from ctl_data.cli import data_app
-from ctl_data.config import ElevationConfig, OdometryConfig, PipelineConfig, load_pipeline
+from ctl_data.config import PipelineConfig, load_pipeline
 from ctl_data.errors import BagError, ConfigError
 from ctl_data.init_pipeline import (
-    _scalar,
     draft_pipeline,
     init_pipeline,
     render,
@@ -30,6 +27,7 @@ from ctl_data.init_pipeline import (
     twist_frame,
     wheel_offsets_from_tf,
 )
+from ctl_data.init_pipeline.rendering import _scalar
 from tests.conftest import SHARED, SimBags
 
 TS = get_typestore(Stores.ROS2_HUMBLE)
@@ -187,11 +185,8 @@ def test_wheel_odometry_is_the_command_without_twist(tmp_path: Path) -> None:
     assert d.cmd_twist.frame == "parent"
     # limits from the speed along the heading, not the parent-frame x velocity
     assert d.v_limits == (0.0, 0.5)
-    if "cmd_twist_frame" in OdometryConfig.model_fields:  # issue 13 part A's key: written
-        s = survey_bag(tmp_path / "b")
-        assert "  cmd_twist_frame: parent\n" in render(draft_pipeline(s, "robot"), s)
-    else:  # said
-        assert any(n.key == "topics.cmd" and "parent" in n.text for n in d.notes)
+    s = survey_bag(tmp_path / "b")
+    assert "  cmd_twist_frame: parent\n" in render(draft_pipeline(s, "robot"), s)
 
 
 def test_no_command_says_so_and_leaves_the_key_out(tmp_path: Path) -> None:
@@ -331,11 +326,6 @@ NEATO = ["drive_square", "finite-state-controller", "obstacle-avoider", "person_
          "test-bag"]
 needs_real = pytest.mark.skipif(not (REAL / "neato").is_dir(),
                                 reason=f"real bags not found at {REAL}")
-# What extract does with these files beyond traction comes from issue 13 part A (helper real):
-# the tf buffer (a world-frame cloud placed through /tf) and commands from an Odometry. Until
-# that is merged those checks skip, saying so; once it is, they run.
-HAS_TF_BUFFER = importlib.util.find_spec("ctl_data.tf") is not None
-HAS_ODOM_CMD = "nav_msgs/msg/Odometry" in getattr(dec, "CMD_TYPES", ())
 
 
 def _init(bag: Path, out: Path) -> Any:
@@ -366,9 +356,8 @@ def test_real_neato_bags(name: str, tmp_path: Path) -> None:
     assert cfg.traction.rate_hz == 5.0
     assert "not decided: robot.height" in r.stderr
     assert "robot.wheel_offsets" not in r.stderr
-    if "footprint_radius" in ElevationConfig.model_fields:  # issue 13 part A's key
-        # a planar laser never sees the floor: the disc the robot stands on is its evidence
-        assert cfg.elevation.footprint_radius == 0.15
+    # a planar laser never sees the floor: the disc the robot stands on is its evidence
+    assert cfg.elevation.footprint_radius == 0.15
 
 
 @needs_real
@@ -380,8 +369,6 @@ def test_real_neato_pipeline_drives_extract_with_no_set(tmp_path: Path) -> None:
                                  str(tmp_path / "traction"), "--stages", "traction", "-q"])
     assert r.exit_code == 0, r.output
     assert "ran traction" in r.stdout
-    if not HAS_TF_BUFFER:
-        pytest.skip("geometry from the world-frame cloud needs the tf buffer of issue 13 part A")
     r = runner.invoke(data_app, ["extract", str(bag), "--pipeline", str(out), "--out",
                                  str(tmp_path / "all"), "-q"])
     assert r.exit_code == 0, r.output
@@ -393,19 +380,13 @@ def test_real_neato_pipeline_drives_extract_with_no_set(tmp_path: Path) -> None:
 def test_real_husky_stereo_wheel_odometry_is_the_command(tmp_path: Path) -> None:
     bag = REAL / "husky_stereo_2013.bag"
     out = tmp_path / "husky.yaml"
-    r = _init(bag, out)
+    _init(bag, out)
     cfg = load_pipeline(out)
     assert (cfg.topics.odom, cfg.topics.cmd) == ("/stereo_odometer/odometry", "/wheel_odometry")
     assert (cfg.frames.odom, cfg.frames.base) == ("utm", "mustang_base")
     assert cfg.odometry.twist_frame == "body"
-    # the wheel odometry's twist is in its parent frame: written where a key says it, else said
-    if "cmd_twist_frame" in OdometryConfig.model_fields:  # issue 13 part A's key
-        assert cfg.odometry.cmd_twist_frame == "parent"
-    else:
-        assert "not decided: topics.cmd: the twist of /wheel_odometry matches its poses' " \
-            "velocity as parent" in r.stderr
-    if not HAS_ODOM_CMD:
-        pytest.skip("commands from an Odometry come with issue 13 part A")
+    # the wheel odometry's twist is in its parent frame: written under its key
+    assert cfg.odometry.cmd_twist_frame == "parent"
     r = runner.invoke(data_app, ["extract", str(bag), "--pipeline", str(out), "--out",
                                  str(tmp_path / "ex"), "-q"])
     assert r.exit_code == 0, r.output
