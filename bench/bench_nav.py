@@ -56,7 +56,7 @@ from ctl_data.nav.mppi import Mppi  # noqa: E402
 from ctl_data.nav.run import load_models  # noqa: E402
 from ctl_data.nav.scenarios import make_scenarios  # noqa: E402
 from ctl_data.sim.environments import build_world  # noqa: E402
-from ctl_data.sim.recording import SimOptions, Topics  # noqa: E402
+from ctl_data.sim.options import SimOptions, Topics  # noqa: E402
 from ctl_data.sim.robot import RobotModel  # noqa: E402
 from ctl_data.train.checkpoints import StageCheckpoint  # noqa: E402
 from ctl_data.train.config import TrainConfig  # noqa: E402

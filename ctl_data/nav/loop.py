@@ -45,7 +45,8 @@ from ctl_data.nav.mppi import Mppi
 from ctl_data.nav.scenarios import Scenario
 from ctl_data.sim.camera import Renderer, encode_jpeg, pose_matrix
 from ctl_data.sim.messages import MessageFactory
-from ctl_data.sim.recording import CAMERA_FRAME, EPOCH_NS, SimOptions, Topics, odometry_reading
+from ctl_data.sim.options import SimOptions, Topics
+from ctl_data.sim.recording import CAMERA_FRAME, EPOCH_NS, odometry_reading
 from ctl_data.sim.robot import RobotModel, RobotPhysics
 from ctl_data.sim.world import World
 from ctl_data.tf import TransformBuffer

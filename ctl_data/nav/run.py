@@ -42,7 +42,7 @@ from ctl_data.nav.results import (
 )
 from ctl_data.nav.scenarios import Scenario, make_scenarios, ood_indices
 from ctl_data.sim.environments import build_world, check_env
-from ctl_data.sim.recording import SimOptions, options_from_pipeline
+from ctl_data.sim.options import SimOptions, options_from_pipeline
 from ctl_data.sim.world import World
 
 log = logging.getLogger(__name__)

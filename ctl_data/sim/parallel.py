@@ -1,11 +1,16 @@
-"""Render camera frames in worker processes.
+"""A recording's camera frames, rendered in this process or in worker processes.
 
-Workers are fresh interpreters (``python -m ctl_data.sim.parallel``) talking pickles over their
-stdin/stdout: no ``fork`` (a forked child of a process whose OpenCV thread pool has run can
+Each frame is rendered at the true pose of its physics step with its own seeded depth noise
+(:func:`render_frame`), so the frames do not depend on where, or in how many processes, they
+are rendered. :func:`encoded_frames` renders them here for a short drive or one worker, else in
+``workers`` processes (:func:`render_frames`).
+
+Workers are fresh interpreters (``python -m ctl_data.sim.render_worker``) talking pickles over
+their stdin/stdout: no ``fork`` (a forked child of a process whose OpenCV thread pool has run can
 deadlock) and no ``multiprocessing`` spawn (which re-imports the caller's main script). Each worker
 gets the world, the trajectory and its share of frame indices (round robin) once, then streams
 back encoded frames; the parent reads them in frame order, so the output does not depend on the
-number of workers (each frame's noise has its own seeded generator).
+number of workers.
 
 The pickles travel only over the pipes between this process and the children it started (as
 multiprocessing itself does); nothing is ever unpickled from a file.
@@ -13,18 +18,61 @@ multiprocessing itself does); nothing is ever unpickled from a file.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import pickle
 import subprocess
 import sys
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, Any, BinaryIO
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ctl_data.sim.camera import Frame, Renderer, encode_jpeg, pose_matrix
 
 if TYPE_CHECKING:
-    from ctl_data.sim.recording import EncodedFrame, SimOptions
+    from ctl_data.sim.options import SimOptions
     from ctl_data.sim.robot import Trajectory
     from ctl_data.sim.world import World
+
+#: the module each worker process runs (``python -m``)
+WORKER_MODULE = "ctl_data.sim.render_worker"
+
+
+@dataclass(frozen=True)
+class EncodedFrame:
+    """A rendered frame ready for its messages."""
+
+    jpeg: bytes
+    points: np.ndarray  # (N, 3) float32, optical frame
+    colors: np.ndarray  # (N, 3) uint8
+
+
+def render_frame(renderer: Renderer, traj: Trajectory, opts: SimOptions, seed: int,
+                 env_id: int, k: int) -> Frame:
+    """Frame of physics step ``k`` (the true pose then; its own seeded depth noise)."""
+    m = pose_matrix(traj.x[k], traj.y[k], traj.z[k], traj.roll[k], traj.pitch[k], traj.yaw[k])
+    rng = np.random.default_rng([int(seed), env_id, 4, int(k)])
+    return renderer.render(m @ opts.camera.base_T_camera, rng)
+
+
+def render_encoded(renderer: Renderer, traj: Trajectory, opts: SimOptions, seed: int,
+                   env_id: int, k: int) -> EncodedFrame:
+    fr = render_frame(renderer, traj, opts, seed, env_id, k)
+    return EncodedFrame(encode_jpeg(fr.rgb, opts.camera.jpeg_quality), fr.points, fr.colors)
+
+
+def encoded_frames(world: World, traj: Trajectory, opts: SimOptions, seed: int,
+           env_id: int) -> Iterator[EncodedFrame]:
+    """Rendered frames in time order (in worker processes when workers > 1)."""
+    idx = list(range(0, len(traj.t), opts.camera_every))
+    workers = opts.workers or min(2, os.cpu_count() or 1)
+    if workers <= 1 or len(idx) < 40:
+        renderer = Renderer(world, opts.camera)
+        for k in idx:
+            yield render_encoded(renderer, traj, opts, seed, env_id, k)
+        return
+    yield from render_frames(world, traj, opts, seed, env_id, idx, workers)
 
 
 def render_frames(world: World, traj: Trajectory, opts: SimOptions, seed: int, env_id: int,
@@ -32,7 +80,7 @@ def render_frames(world: World, traj: Trajectory, opts: SimOptions, seed: int, e
     """Encoded frames for ``idx`` in order, rendered by ``workers`` processes."""
     env = {**os.environ, "OPENCV_FOR_THREADS_NUM": "1", "OMP_NUM_THREADS": "1"}
     procs = [
-        subprocess.Popen([sys.executable, "-m", "ctl_data.sim.parallel"], stdin=subprocess.PIPE,
+        subprocess.Popen([sys.executable, "-m", WORKER_MODULE], stdin=subprocess.PIPE,
                          stdout=subprocess.PIPE, env=env)
         for _ in range(workers)
     ]
@@ -57,28 +105,3 @@ def render_frames(world: World, traj: Trajectory, opts: SimOptions, seed: int, e
             p.wait()
             if p.stdout is not None:
                 p.stdout.close()
-
-
-def _serve(inp: BinaryIO, out: BinaryIO) -> None:
-    import cv2
-
-    from ctl_data.sim.camera import Renderer
-    from ctl_data.sim.recording import render_encoded
-
-    cv2.setNumThreads(1)
-    world, traj, opts, seed, env_id, ks = pickle.load(inp)
-    renderer = Renderer(world, opts.camera)
-    for k in ks:
-        pickle.dump(render_encoded(renderer, traj, opts, seed, env_id, k), out,
-                    protocol=pickle.HIGHEST_PROTOCOL)
-        out.flush()
-
-
-def main(argv: Any = None) -> None:
-    # the parent stopped reading (an error or Ctrl-C): end quietly
-    with contextlib.suppress(BrokenPipeError, KeyboardInterrupt):
-        _serve(sys.stdin.buffer, sys.stdout.buffer)
-
-
-if __name__ == "__main__":
-    main()

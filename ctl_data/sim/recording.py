@@ -21,138 +21,33 @@ Every header stamp is sim time from :data:`EPOCH_NS`; log time = header stamp.
 
 from __future__ import annotations
 
-import math
 import os
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from ctl_data.bags.writer import McapBagWriter, check_output
-from ctl_data.config import PipelineConfig
-from ctl_data.errors import BagError, ConfigError
-from ctl_data.sim.camera import CameraSpec, Frame, Renderer, encode_jpeg, pose_matrix
+from ctl_data.errors import BagError
+from ctl_data.executor import ExecutorSpec, Resources, iter_jobs, raise_failures
+from ctl_data.sim.camera import pose_matrix
 from ctl_data.sim.environments import ENVIRONMENTS, build_world, check_env
 from ctl_data.sim.messages import MessageFactory
-from ctl_data.sim.robot import RobotModel, Trajectory, simulate_motion
+from ctl_data.sim.options import SimOptions, Topics, parse_duration
+from ctl_data.sim.parallel import encoded_frames
+from ctl_data.sim.robot import Trajectory, simulate_motion
 from ctl_data.sim.terrain import CLASS_NAMES
 from ctl_data.sim.world import World
 
-if TYPE_CHECKING:
-    from ctl_data.executor import ExecutorSpec
-
 EPOCH_NS = 1_700_000_000_000_000_000
 CAMERA_FRAME = "camera_color_optical_frame"
-MAX_DURATION_S = 3600.0
-
-
-@dataclass(frozen=True)
-class SimOptions:
-    """Everything a recording depends on besides env, duration and seed."""
-
-    camera: CameraSpec = field(default_factory=CameraSpec)
-    robot: RobotModel = field(default_factory=RobotModel)
-    physics_hz: float = 50.0
-    camera_every: int = 5  # physics steps per camera frame (10 Hz)
-    cmd_every: int = 5  # physics steps per command (10 Hz)
-    odom_pos_std: float = 0.005  # m
-    odom_yaw_std: float = 0.002  # rad
-    odom_vel_std: float = 0.01  # m/s
-    odom_rate_std: float = 0.005  # rad/s
-    world_size_m: float = 64.0
-    workers: int = 0  # render processes; 0: min(2, cores)
-    compression: str = "lz4"  # clouds barely compress; lz4 costs ~nothing to write or read
-
-
-@dataclass(frozen=True)
-class Topics:
-    odom: str = "/odom"
-    cmd: str = "/cmd_vel"
-    image: str = "/camera/color/image_raw/compressed"
-    camera_info: str = "/camera/color/camera_info"
-    cloud: str = "/camera/depth/color/points"
-    tf_static: str = "/tf_static"
-    traction: str = "/sim/traction"
-    pose: str = "/sim/pose"
-    terrain: str = "/sim/terrain"
-    odom_frame: str = "odom"
-    base_frame: str = "base_link"
-
-
-def parse_duration(value: str | float) -> float:
-    """A positive, finite number of seconds (``--duration``), or a ConfigError."""
-    try:
-        d = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"--duration {value!r}: not a number of seconds") from None
-    if not math.isfinite(d) or d <= 0:
-        raise ConfigError(f"--duration {value!r}: must be a positive number of seconds")
-    if d > MAX_DURATION_S:
-        raise ConfigError(f"--duration {value!r}: at most {MAX_DURATION_S:.0f} s per bag")
-    return d
-
-
-def options_from_pipeline(cfg: PipelineConfig, base: SimOptions | None = None) -> tuple[
-        SimOptions, Topics]:
-    """Robot geometry/limits and topic/frame names from a pipeline config."""
-    base = base or SimOptions()
-    r = cfg.robot
-    robot = RobotModel(
-        wheel_offsets=tuple(tuple(w) for w in r.wheel_offsets),  # type: ignore[misc]
-        v_limits=tuple(r.v_limits), w_limits=tuple(r.w_limits),  # type: ignore[arg-type]
-        tau_v=base.robot.tau_v, tau_w=base.robot.tau_w, accel=base.robot.accel,
-        ang_accel=base.robot.ang_accel,
-    )
-    t, d = cfg.topics, Topics()
-    topics = Topics(odom=t.odom, cmd=t.cmd, image=t.image or d.image,
-                    camera_info=t.camera_info or d.camera_info, cloud=t.cloud or d.cloud,
-                    tf_static=t.tf_static or d.tf_static, odom_frame=cfg.frames.odom,
-                    base_frame=cfg.frames.base)
-    return SimOptions(**{**base.__dict__, "robot": robot}), topics
 
 
 def truth_path(bag: Path) -> Path:
+    """The truth sidecar of ``bag``: ``<bag>.truth.npz`` beside it."""
     return bag.with_name(bag.name + ".truth.npz")
-
-
-@dataclass(frozen=True)
-class EncodedFrame:
-    """A rendered frame ready for its messages."""
-
-    jpeg: bytes
-    points: np.ndarray  # (N, 3) float32, optical frame
-    colors: np.ndarray  # (N, 3) uint8
-
-
-def _frames(world: World, traj: Trajectory, opts: SimOptions, seed: int,
-            env_id: int) -> Iterator[EncodedFrame]:
-    """Rendered frames in time order (in worker processes when workers > 1)."""
-    idx = list(range(0, len(traj.t), opts.camera_every))
-    workers = opts.workers or min(2, os.cpu_count() or 1)
-    if workers <= 1 or len(idx) < 40:
-        renderer = Renderer(world, opts.camera)
-        for k in idx:
-            yield render_encoded(renderer, traj, opts, seed, env_id, k)
-        return
-    from ctl_data.sim import parallel
-
-    yield from parallel.render_frames(world, traj, opts, seed, env_id, idx, workers)
-
-
-def render_frame(renderer: Renderer, traj: Trajectory, opts: SimOptions, seed: int,
-                 env_id: int, k: int) -> Frame:
-    """Frame of physics step ``k`` (the true pose then; its own seeded depth noise)."""
-    m = pose_matrix(traj.x[k], traj.y[k], traj.z[k], traj.roll[k], traj.pitch[k], traj.yaw[k])
-    rng = np.random.default_rng([int(seed), env_id, 4, int(k)])
-    return renderer.render(m @ opts.camera.base_T_camera, rng)
-
-
-def render_encoded(renderer: Renderer, traj: Trajectory, opts: SimOptions, seed: int,
-                   env_id: int, k: int) -> EncodedFrame:
-    fr = render_frame(renderer, traj, opts, seed, env_id, k)
-    return EncodedFrame(encode_jpeg(fr.rgb, opts.camera.jpeg_quality), fr.points, fr.colors)
 
 
 def record(
@@ -164,7 +59,25 @@ def record(
     options: SimOptions | None = None,
     topics: Topics | None = None,
 ) -> Path:
-    """Simulate ``env`` for ``duration`` s and write ``out`` (.mcap) and its truth sidecar."""
+    """Simulate ``env`` for ``duration`` s and write ``out`` (.mcap) and its truth sidecar.
+
+    Args:
+        env: one of :data:`~ctl_data.sim.environments.ENVIRONMENTS`.
+        out: the bag to write (``.mcap``); its sidecar is :func:`truth_path` of it.
+        duration: simulated seconds (:func:`~ctl_data.sim.options.parse_duration`).
+        seed: the seed of the world, the drive and every noise (same arguments, same bytes).
+        overwrite: replace an existing bag and sidecar.
+        options: the simulator's options (default :class:`~ctl_data.sim.options.SimOptions`).
+        topics: the topic and frame names (default :class:`~ctl_data.sim.options.Topics`).
+
+    Returns:
+        ``out`` as a path.
+
+    Raises:
+        ConfigError: an unknown ``env`` or a bad ``duration``.
+        BagError: ``out`` does not end in ``.mcap``, is a folder, or it or its sidecar exists
+            and not ``overwrite``.
+    """
     check_env(env)
     duration = parse_duration(duration)
     opts = options or SimOptions()
@@ -228,7 +141,7 @@ def _write_messages(bag: McapBagWriter, world: World, traj: Trajectory, opts: Si
         bag.add_topic(topic, msgtype, latched=topic == tp.tf_static)
     bag.write(tp.tf_static, EPOCH_NS, mf.tf_static(EPOCH_NS, tp.base_frame, CAMERA_FRAME,
                                                    spec.base_T_camera))
-    frames = _frames(world, traj, opts, seed, env_id)
+    frames = encoded_frames(world, traj, opts, seed, env_id)
     pv = (opts.odom_pos_std**2,) * 3 + (opts.odom_yaw_std**2,) * 3
     tv = (opts.odom_vel_std**2,) * 3 + (opts.odom_rate_std**2,) * 3
     for k in range(len(traj.t)):
@@ -281,9 +194,27 @@ def record_all(out_dir: str | Path, duration: float, seed: int = 0, overwrite: b
     One job per environment on ``executor`` (default: one after the other in this process;
     on Ray, one task each with its render processes as its CPUs). ``done(path)`` is called as
     each bag is finished (the CLI prints progress with it). An environment that fails fails
-    alone: :class:`~ctl_data.executor.JobsFailed` names it once the others are written."""
-    from ctl_data.executor import ExecutorSpec, Resources, iter_jobs, raise_failures
+    alone: :class:`~ctl_data.executor.JobsFailed` names it once the others are written.
 
+    Args:
+        out_dir: the folder of the bags.
+        duration: simulated seconds per environment
+            (:func:`~ctl_data.sim.options.parse_duration`).
+        seed: the seed of every environment's world, drive and noise (as :func:`record`).
+        overwrite: replace existing bags and sidecars.
+        options: the simulator's options (default :class:`~ctl_data.sim.options.SimOptions`).
+        topics: the topic and frame names (default :class:`~ctl_data.sim.options.Topics`).
+        done: called with each finished bag's path.
+        executor: where the jobs run (default: locally, one after the other).
+
+    Returns:
+        The bags, in the order of :data:`~ctl_data.sim.environments.ENVIRONMENTS`.
+
+    Raises:
+        ConfigError: a bad ``duration``.
+        BagError: a bag or sidecar exists and not ``overwrite`` (before anything is written).
+        JobsFailed: an environment failed (the others are written).
+    """
     duration = parse_duration(duration)
     d = Path(out_dir)
     outs = [d / f"{e}.mcap" for e in ENVIRONMENTS]

@@ -33,7 +33,7 @@ from ctl_data.nav.mppi import Mppi
 from ctl_data.nav.results import read_nav
 from ctl_data.nav.scenarios import Scenario, line_classes, make_scenarios, ood_indices
 from ctl_data.sim.environments import build_world
-from ctl_data.sim.recording import SimOptions, Topics
+from ctl_data.sim.options import SimOptions, Topics
 from ctl_data.sim.robot import RobotModel, RobotPhysics
 from ctl_data.sim.terrain import CLASS_NAMES, cls
 from ctl_data.sim.world import Lighting, World
