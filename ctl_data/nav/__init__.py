@@ -7,8 +7,10 @@
 - :mod:`~ctl_data.nav.mppi`: the sampling MPC;
 - :mod:`~ctl_data.nav.scenarios`: start/goal pairs on the park's asphalt across its grass;
 - :mod:`~ctl_data.nav.loop`: one trial: physics, sensors, online mapping, control at 10 Hz;
-- :mod:`~ctl_data.nav.run`, :mod:`~ctl_data.nav.results`, :mod:`~ctl_data.nav.report`:
-  ``ctl-train navigate``, its scores, ``nav.json`` and ``nav.md``.
+- :mod:`~ctl_data.nav.run`: ``ctl-train navigate``;
+- :mod:`~ctl_data.nav.results`: its scores and the ``nav.json`` model;
+- :mod:`~ctl_data.nav.report`, :mod:`~ctl_data.nav.writing`: ``nav.md`` and the figures, and
+  the writing of the run's files.
 
 See ``docs/navigation.md``.
 """

@@ -100,7 +100,17 @@ NAV_PREFIX = "nav."
 
 
 def build_nav_config(overrides: Sequence[str] | dict[str, Any] = ()) -> NavConfig:
-    """The defaults with ``nav.key=value`` overrides applied, validated."""
+    """The defaults with ``nav.key=value`` overrides applied, validated.
+
+    Args:
+        overrides: ``nav.dotted.key=value`` strings (``--set``), or a mapping of such
+            ``nav.``-prefixed dotted keys to values.
+
+    Raises:
+        ConfigError: an override that is not ``nav.key=value``, names an unknown key or a
+            section, or gives a value the key refuses (out of range, NaN or infinite, the
+            wrong type).
+    """
     data = NavConfig().to_dict()
     apply_overrides(data, overrides, NavConfig, prefix=NAV_PREFIX)
     return validate(NavConfig, data, "--set", prefix=NAV_PREFIX)

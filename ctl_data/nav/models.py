@@ -12,7 +12,7 @@ control at that step; ``vx``, ``wz`` its propagated mean velocity: the odometry 
 then ``mu_{t-1} * u_{t-1}`` (the velocity with which Eq. 1 moved it into x_t). Any other column
 is refused. A model with both ``vx`` and ``v_cmd`` (or ``wz`` and ``w_cmd``) is refused unless
 ``nav.allow_velocity_ratio``: in a rollout vx / v_cmd is the previous step's mu, so such a model
-reads the traction it already has, not the terrain ahead (SPEC section 3).
+reads the traction it already has, not the terrain ahead (docs/navigation.md, "State inputs").
 """
 
 from __future__ import annotations

@@ -38,8 +38,9 @@ from ctl_data.nav.rollout import eq1_step, wheel_points
 
 
 @dataclass
-class Plan:
-    """What one control step decided, and what it predicted where the robot is."""
+class MppiStep:
+    """What one control step decided, and what it predicted where the robot is (the plan itself,
+    the warm start of the next step, is :attr:`Mppi.plan_u`)."""
 
     u: tuple[float, float]
     fallback: bool  # the step failed and the buffered plan's next control was applied
@@ -116,7 +117,7 @@ class Mppi:
             total += c.unseen * ro.unseen.sum(0)
         return total, r
 
-    def step(self, state: Sequence[float], goal: Sequence[float]) -> Plan:
+    def step(self, state: Sequence[float], goal: Sequence[float]) -> MppiStep:
         """One control step from ``state`` = (x, y, yaw, vx, wz) towards ``goal`` = (x, y)."""
         controls = self.sample()
         ro = self.rollout(state, controls)
@@ -125,12 +126,12 @@ class Mppi:
             self.fallbacks += 1
             u0 = self.plan_u[0].clone()
             self.plan_u = torch.cat([self.plan_u[1:], self.plan_u[-1:]])
-            return Plan((float(u0[0]), float(u0[1])), True, float("nan"), float("nan"),
+            return MppiStep((float(u0[0]), float(u0[1])), True, float("nan"), float("nan"),
                         (float("nan"), float("nan")), float("nan"))
         w = torch.softmax(-(costs - costs.min()) / self.cfg.temperature, 0)
         new = (w[:, None, None] * controls).sum(0)
         self.plan_u = torch.cat([new[1:], new[-1:]])
         mu_now = (w[:, None] * ro.mu[0]).sum(0)
-        return Plan((float(new[0, 0]), float(new[0, 1])), False,
+        return MppiStep((float(new[0, 0]), float(new[0, 1])), False,
                     float((w * ro.s2[0].sum(1)).sum()), float((w * risk[0]).sum()),
                     (float(mu_now[0]), float(mu_now[1])), float(costs.min()))

@@ -13,13 +13,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ctl_data.atomic import atomic_path
+from ctl_data.nav.results import MethodResult, NavDocument, figure_name
 from ctl_data.sim.terrain import CLASS_NAMES, TERRAINS
 
 if TYPE_CHECKING:
     from pathlib import Path
 
     from ctl_data.nav.config import NavConfig
-    from ctl_data.nav.results import MethodResult, NavDocument
     from ctl_data.nav.scenarios import Scenario
     from ctl_data.sim.world import World
 
@@ -102,8 +102,6 @@ def _f(v: float | None, fmt: str = "{:.2f}") -> str:
 
 def render_markdown(doc: NavDocument) -> str:
     """nav.md: what ran, Table IV, the means, the per-trial rows, the figures."""
-    from ctl_data.nav.results import figure_name
-
     c = doc.config
     lines = [
         f"# Closed-loop navigation in `{doc.env}` (ctl {doc.ctl_version})",

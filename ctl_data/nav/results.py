@@ -1,4 +1,4 @@
-"""Scores of a navigation run: per trial, per method (paper Table IV), and the files.
+"""Scores of a navigation run: per trial, per method (paper Table IV), the ``nav.json`` model.
 
 Per trial (all from the simulator's truth, which the controller never sees):
 
@@ -22,6 +22,8 @@ Per trial (all from the simulator's truth, which the controller never sees):
 ``nav.json`` is a :class:`NavDocument` (pydantic: its JSON schema is
 ``NavDocument.model_json_schema()``), versioned as ``FORMATS["nav"]``
 (:mod:`ctl_data.versions`); ``timing`` is the only part that changes between identical runs.
+:mod:`ctl_data.nav.writing` writes it with ``nav.md`` and the figures
+(:mod:`ctl_data.nav.report`).
 """
 
 from __future__ import annotations
@@ -34,16 +36,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from ctl_data.atomic import atomic_write_json, atomic_write_text
 from ctl_data.errors import SchemaError
 from ctl_data.sim.terrain import CLASS_NAMES
 from ctl_data.versions import FORMATS, check_format
 
 if TYPE_CHECKING:
-    from ctl_data.nav.config import NavConfig
     from ctl_data.nav.loop import TrialLog
     from ctl_data.nav.scenarios import Scenario
-    from ctl_data.sim.world import World
 
 NAV_FILE = "nav.json"
 REPORT_FILE = "nav.md"
@@ -178,17 +177,5 @@ def read_nav(path: str | Path) -> NavDocument:
 
 
 def figure_name(method: str) -> str:
+    """The file name of a method's figure (``nav_<method>.png``, unsafe characters as ``-``)."""
     return "nav_" + "".join(c if c.isalnum() or c in "-_" else "-" for c in method) + ".png"
-
-
-def write_outputs(out: Path, doc: NavDocument, world: World, scenarios: list[Scenario],
-                  cfg: NavConfig) -> Path:
-    """Figures first, then nav.md, then nav.json (last: the run is complete)."""
-    from ctl_data.nav.report import render_markdown, render_method
-
-    out.mkdir(parents=True, exist_ok=True)
-    for m in doc.methods:
-        render_method(out / figure_name(m.name), m, world, scenarios, cfg)
-    atomic_write_text(out / REPORT_FILE, render_markdown(doc))
-    atomic_write_json(out / NAV_FILE, doc.model_dump(mode="json"), sort_keys=False)
-    return out / NAV_FILE

@@ -19,9 +19,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from ctl_data import __version__
 from ctl_data.config import PipelineConfig, load_pipeline
+from ctl_data.datasets.read import open_dataset
 from ctl_data.errors import CheckpointError, ConfigError
 from ctl_data.nav.config import NavConfig
 from ctl_data.nav.loop import OnlineMapper, TrialLog, run_trial
@@ -38,12 +40,14 @@ from ctl_data.nav.results import (
     TrialResult,
     summarise,
     trial_result,
-    write_outputs,
 )
 from ctl_data.nav.scenarios import Scenario, make_scenarios, ood_indices
+from ctl_data.nav.writing import write_outputs
 from ctl_data.sim.environments import build_world, check_env
 from ctl_data.sim.options import SimOptions, options_from_pipeline
 from ctl_data.sim.world import World
+from ctl_data.train.checkpoints import load_stage
+from ctl_data.visual import FeatureExtractor
 
 log = logging.getLogger(__name__)
 
@@ -67,8 +71,8 @@ class NavRequest:
 
 
 @dataclass
-class Driver:
-    """One method to drive: its model and how to map for it."""
+class NavMethod:
+    """One method to drive (a checkpoint or a reference): its model and how to map for it."""
 
     name: str
     kind: str  # model | oracle | constant
@@ -99,8 +103,6 @@ class Features:
         self.cache: dict[str, Any] = {}
 
     def get(self, pipe: PipelineConfig, dataset: Path, card: dict[str, Any]) -> Any:
-        from ctl_data.visual import FeatureExtractor
-
         vis = pipe.visual
         if vis.encoder is None:
             raise CheckpointError(f"{dataset}: its pipeline has no visual.encoder, but the model "
@@ -139,8 +141,6 @@ def reference_s2(model: EnsembleTraction, ck: Any, ds: Any, cfg: NavConfig) -> d
     """The model's own variance on terrain it was trained on: the ``cost.reference_quantile``
     quantile of its predicted s2_x + s2_z (z-units) over the training split of
     ``cost.reference_env`` (the park, d1, by default), and how it was got."""
-    import torch
-
     env, q = cfg.cost.reference_env, cfg.cost.reference_quantile
     if env not in ds.envs:
         raise CheckpointError(f"{ds.path}: nav.cost.reference_env {env!r} is not an environment "
@@ -162,14 +162,11 @@ def reference_s2(model: EnsembleTraction, ck: Any, ds: Any, cfg: NavConfig) -> d
             "samples": int(table.num_rows), "s2_median": round(float(np.median(tot)), 6)}
 
 
-def load_models(paths: list[Path], cfg: NavConfig) -> list[Driver]:
+def load_models(paths: list[Path], cfg: NavConfig) -> list[NavMethod]:
     """Every checkpoint as a model over its own online map (all checks before any driving)."""
-    from ctl_data.datasets.read import open_dataset
-    from ctl_data.train.checkpoints import load_stage
-
     cks = [load_stage(p) for p in paths]
     features = Features(cfg.loop.torch_threads)
-    drivers = []
+    methods = []
     for ck, name in zip(cks, _names(cks), strict=True):
         model = EnsembleTraction(ck, name, cfg.allow_velocity_ratio)
         ds_path = Path((ck.meta.get("dataset") or {}).get("path", ""))
@@ -189,17 +186,17 @@ def load_models(paths: list[Path], cfg: NavConfig) -> list[Driver]:
                 "v_columns": model.v_columns, "layers": model.layers,
                 "encoder_sha256": card.card.get("encoder", {}).get("sha256")
                 if feats is not None else None, "reference_variance": ref}
-        drivers.append(Driver(name, "model", model, info, pipe, feats))
-    return drivers
+        methods.append(NavMethod(name, "model", model, info, pipe, feats))
+    return methods
 
 
-def reference_drivers(world: World, opts: SimOptions) -> list[Driver]:
+def reference_methods(world: World, opts: SimOptions) -> list[NavMethod]:
     """The oracle (true traction) and the constant (mu = 1) references."""
     wb = float(opts.robot.wheel_offsets[0][0] - opts.robot.wheel_offsets[2][0])
-    return [Driver("oracle", "oracle", OracleTraction(world, wb),
+    return [NavMethod("oracle", "oracle", OracleTraction(world, wb),
                    {"what": "the simulator's noise-free traction law under the wheels (knows "
                     "the terrain; upper reference)"}),
-            Driver("constant", "constant", ConstantTraction(),
+            NavMethod("constant", "constant", ConstantTraction(),
                    {"what": "mu = 1, s2 = 0 everywhere (lower reference)"})]
 
 
@@ -209,9 +206,29 @@ def trial_seed(seed: int, trial: int) -> int:
 
 
 def navigate(req: NavRequest) -> Path:
-    """Run every method over every trial; write the outputs into ``req.out``; return nav.json."""
-    import torch
+    """Run every method over every trial; write the outputs into ``req.out``; return nav.json.
 
+    Every check (the request, the pipeline, each checkpoint with its dataset and encoder) runs
+    before any driving; the figures, ``nav.md`` and, last, ``nav.json`` are written at the end
+    (:func:`~ctl_data.nav.writing.write_outputs`).
+
+    Args:
+        req: what to drive (the checkpoints, the references), where (``env``, ``world_seed``,
+            ``pipeline``), how often (``trials``, ``seed``), the navigation config (``cfg``,
+            default :class:`~ctl_data.nav.config.NavConfig`) and the output folder.
+
+    Returns:
+        The path of the ``nav.json`` written.
+
+    Raises:
+        ConfigError: an unknown ``env``, ``trials`` < 1, ``nav.json`` already in ``req.out``
+            without ``overwrite``, a bad pipeline, nothing to drive, or one checkpoint given
+            twice.
+        CheckpointError: a checkpoint that cannot be read or driven (its dataset or encoder
+            not found or another than it was trained with, inputs the rollout cannot give,
+            no usable reference variance).
+        DatasetError: a checkpoint's dataset card that cannot be read.
+    """
     cfg = req.cfg or NavConfig()
     check_env(req.env)
     if req.trials < 1:
@@ -226,22 +243,22 @@ def navigate(req: NavRequest) -> Path:
     if not req.checkpoints and not req.references:
         raise ConfigError("navigate: no checkpoint given and --no-references: nothing to drive")
     torch.set_num_threads(cfg.loop.torch_threads)
-    drivers = load_models(req.checkpoints, cfg)
+    methods = load_models(req.checkpoints, cfg)
     log.info("navigate: building the %s world (seed %d)", req.env, req.world_seed)
     world = build_world(req.env, req.world_seed, size_m=opts.world_size_m)
     scenarios = make_scenarios(world, cfg.scenario, req.trials, req.seed)
     if req.references:
-        drivers += reference_drivers(world, opts)
+        methods += reference_methods(world, opts)
     results: list[MethodResult] = []
     timing: dict[str, Any] = {}
-    for d in drivers:
+    for d in methods:
         trials: list[TrialResult] = []
         logs: list[TrialLog] = []
         for sc in scenarios:
             s = trial_seed(req.seed, sc.index)
             factory = None
             if d.pipeline is not None:
-                def factory(s: int = s, d: Driver = d) -> OnlineMapper:
+                def factory(s: int = s, d: NavMethod = d) -> OnlineMapper:
                     assert d.pipeline is not None
                     return OnlineMapper(world, opts, topics, d.pipeline, d.features, s)
             tl = run_trial(world, opts.robot, opts, topics, sc, d.model, cfg, s, factory)
