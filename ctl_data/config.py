@@ -512,7 +512,16 @@ def resolve_pipeline_path(path: str | Path | None) -> Path | Traversable:
 def load_pipeline(
     path: str | Path | None = None, overrides: Sequence[str] | dict[str, Any] = ()
 ) -> PipelineConfig:
-    """Load and validate a pipeline YAML, applying ``--set`` overrides first."""
+    """Load and validate a pipeline YAML, applying ``--set`` overrides first.
+
+    Args:
+        path: a file, or a pipeline's name (see :func:`resolve_pipeline_path`); None: ``sim``.
+        overrides: ``dotted.key=value`` strings, or a dict of them.
+
+    Raises:
+        ConfigError: the file is missing or not YAML, a key is unknown, or a value is out of
+            its range (the message names the key).
+    """
     p = resolve_pipeline_path(path)
     data = read_yaml(p, f"pipeline {p}") or {}
     if not isinstance(data, dict):

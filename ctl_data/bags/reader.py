@@ -201,7 +201,11 @@ def open_bag(path: str | Path) -> Bag:
 
 
 def bag_info(path: str | Path) -> BagInfo:
-    """Summarise a bag: storage, time span and per-topic type, count and rate."""
+    """Summarise a bag: storage, time span and per-topic type, count and rate.
+
+    Raises:
+        BagError: as :func:`open_bag`.
+    """
     with open_bag(path) as bag:
         topics = list(bag.topics.values())
         return BagInfo(

@@ -119,7 +119,21 @@ def show_map(out_dir: Path, stamp: str, png: Path, pipeline: str | None = None,
     The robot geometry comes from ``--pipeline`` when given, else from the pipeline stored in
     ``out_dir/manifest.json``, else the default pipeline. The pose (for the wheels) is the state
     of ``out_dir/states.parquet`` nearest the snapshot; without it only the centre is drawn.
-    Returns the snapshot and whether the wheels were drawn.
+
+    Args:
+        out_dir: an extraction folder with ``gridmaps.parquet``.
+        stamp: seconds (``12.5``), nanoseconds, or ``+S`` seconds from the first snapshot
+            (:func:`parse_stamp`).
+        png: the picture to write.
+        pipeline: the pipeline whose robot geometry is drawn (None: the stored one).
+        overrides: ``--set`` overrides of that pipeline.
+
+    Returns:
+        The snapshot and whether the wheels were drawn.
+
+    Raises:
+        StageError: ``out_dir`` has no gridmaps.
+        ConfigError: the stored pipeline cannot be read, or the stamp is not a stamp.
     """
     from ctl_data.config import load_pipeline, pipeline_from_dict
     from ctl_data.tables import read_table

@@ -124,7 +124,23 @@ def sample_tokens(cfg: PipelineConfig, bags: Sequence[Path], backbone: Backbone
 
 def train_encoder(cfg: PipelineConfig, bags: Sequence[Path], out: Path, method: Method = "ae",
                   overwrite: bool = False) -> EncoderReport:
-    """Sample tokens from ``bags``, fit the encoder, write ``out`` (safetensors + JSON)."""
+    """Sample tokens from ``bags``, fit the encoder, write ``out`` (safetensors + JSON).
+
+    Args:
+        cfg: the pipeline (its ``visual`` section: backbone, latent size, training settings).
+        bags: the bags whose images the encoder is fitted on.
+        out: the encoder folder.
+        method: ``ae`` (an autoencoder) or ``pca``.
+        overwrite: replace an existing encoder.
+
+    Returns:
+        The fit's report: reconstruction error on held-out tokens, timings, what was read.
+
+    Raises:
+        ConfigError: no bag, an unknown method, ``out`` exists and ``overwrite`` is not given,
+            or the backbone's weights cannot be loaded.
+        BagError: a bag cannot be read.
+    """
     out = Path(out)
     if not bags:
         raise ConfigError("ctl-train encoder: give at least one bag")
