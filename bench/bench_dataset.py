@@ -1,6 +1,6 @@
 """Dataset speed: five simulated bags -> `ctl-data build-dataset` (extract + split + write).
 
-    .venv/bin/python bench/bench_dataset.py [--duration 120] [--visual ENCODER_DIR]
+    .venv/bin/python -m bench.bench_dataset [--duration 120] [--visual ENCODER_DIR]
 
 Simulates one bag per environment (park, gravel, sand, bikepath, forest; cached in
 bench/_data/dataset/bags), then times `ctl-data build-dataset` as a user runs it, each time into
@@ -25,11 +25,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from bench.procs import run_two_at_a_time
+from ctl_data.datasets import open_dataset
 
-from bench.procs import run_two_at_a_time  # noqa: E402
-from ctl_data.datasets import open_dataset  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 BIN = Path(sys.executable).parent
 DATA = ROOT / "bench" / "_data" / "dataset"

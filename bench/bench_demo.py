@@ -1,6 +1,6 @@
 """`make demo` on a fresh clone, setup included, against the 15-minute target (issue 17).
 
-    python bench/bench_demo.py [--dest /tmp/ctl-demo-clone] [--make-args 'DEMO_ARGS=...']
+    python -m bench.bench_demo [--dest $TMPDIR/ctl-demo-clone] [--make-args 'DEMO_ARGS=...']
 
 Clones this repository's committed HEAD into ``--dest`` (removed first), runs ``make demo`` there
 (its own ``.venv`` from scratch: ``setup-run``, then the demo) and records the wall time, the CPU
@@ -18,6 +18,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -30,7 +31,7 @@ TARGET_S = 15 * 60
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dest", type=Path, default=Path("/tmp/ctl-demo-clone"))
+    ap.add_argument("--dest", type=Path, default=Path(tempfile.gettempdir()) / "ctl-demo-clone")
     ap.add_argument("--make-args", default="", help="Extra make arguments (e.g. DEMO_ARGS=...).")
     args = ap.parse_args()
     shutil.rmtree(args.dest, ignore_errors=True)
@@ -47,7 +48,7 @@ def main() -> int:
     rc = os.waitstatus_to_exitcode(status)
     res: dict[str, Any] = {
         "command": f"git clone -q {ROOT} {args.dest} && cd {args.dest} && {' '.join(cmd)}",
-        "bench_command": "python bench/bench_demo.py " + " ".join(sys.argv[1:]),
+        "bench_command": "python -m bench.bench_demo " + " ".join(sys.argv[1:]),
         "commit": head, "exit_code": rc, "wall_s": round(wall, 1),
         "wall_min": round(wall / 60, 2), "target_min": TARGET_S / 60,
         "cpu_s": round(ru.ru_utime + ru.ru_stime, 1),

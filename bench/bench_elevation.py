@@ -1,9 +1,9 @@
 """Elevation map: fusion throughput on one core, and accuracy against the simulator's truth.
 
-    python bench/bench_elevation.py                    # both, 30 s bags of the five environments
-    python bench/bench_elevation.py --only speed
-    python bench/bench_elevation.py --seconds 60 --envs park sand
-    python bench/bench_elevation.py --envs park --bag park=/tmp/park.mcap
+    python -m bench.bench_elevation                    # both, 30 s bags of the five environments
+    python -m bench.bench_elevation --only speed
+    python -m bench.bench_elevation --seconds 60 --envs park sand
+    python -m bench.bench_elevation --envs park --bag park=bags/park.mcap
 
 Speed: ``GridMapper.add_cloud`` without features, pinned to one CPU core with one BLAS/OpenMP
 thread, on clouds decoded beforehand (decoding is the orchestrator's, not timed). Two sets:
@@ -48,16 +48,18 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
+from ctl_data.bags import decode as dec
+from ctl_data.bags import open_bag
+from ctl_data.config import PipelineConfig, load_pipeline
+from ctl_data.extract import extract_bag
+from ctl_data.frames import PoseTrack
+from ctl_data.maps import elevation, mapper
+from ctl_data.maps.snapshots import Snapshot
+from ctl_data.tables import read_table
+from ctl_data.tf import TransformBuffer
+from tests.maps.test_elevation import BoxScene, camera_mount, pose
 
-from ctl_data.bags import decode as dec  # noqa: E402
-from ctl_data.bags import open_bag  # noqa: E402
-from ctl_data.config import PipelineConfig, load_pipeline  # noqa: E402
-from ctl_data.maps import elevation, mapper  # noqa: E402
-from ctl_data.maps.snapshots import Snapshot  # noqa: E402
-from ctl_data.tables import read_table  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 DATA = ROOT / "bench" / "_data"
 RESULTS = ROOT / "bench" / "results"
@@ -94,8 +96,6 @@ def _time_clouds(cfg: PipelineConfig, clouds: list[tuple[dec.Cloud, np.ndarray, 
 
 def synthetic_clouds(n_clouds: int = 10, n_points: int = 200_000
                      ) -> list[tuple[dec.Cloud, np.ndarray, np.ndarray]]:
-    from test_elevation import BoxScene, camera_mount, pose
-
     rng = np.random.default_rng(0)
     scene = BoxScene(2.0, 3.0, -0.5, 0.5)
     mount = camera_mount()
@@ -110,9 +110,6 @@ def synthetic_clouds(n_clouds: int = 10, n_points: int = 200_000
 def bag_clouds(bag_path: Path, cfg: PipelineConfig, limit: int = 60
                ) -> list[tuple[dec.Cloud, np.ndarray, np.ndarray]]:
     """Decoded clouds of a bag with their (interpolated) poses and extrinsics."""
-    from ctl_data.frames import PoseTrack
-    from ctl_data.tf import TransformBuffer
-
     track = PoseTrack()
     tf = TransformBuffer(str(bag_path))
     clouds = []
@@ -143,8 +140,8 @@ def sim_bag(env: str, seconds: float, seed: int = 0) -> Path:
             return p
     path = DATA / f"elevation_{env}_{int(seconds)}s_seed{seed}.mcap"
     DATA.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "cli", "simulate", "--env", env, "--duration", str(seconds),
-           "--seed", str(seed), "--out", str(path), "--overwrite", "--workers", "1"]
+    cmd = [sys.executable, "-m", "ctl_data.cli", "simulate", "--env", env, "--duration",
+           str(seconds), "--seed", str(seed), "--out", str(path), "--overwrite", "--workers", "1"]
     subprocess.run(cmd, check=True, cwd=ROOT)
     return path
 
@@ -221,8 +218,6 @@ def _rmse(e: np.ndarray) -> float:
 
 
 def accuracy(env: str, seconds: float, cfg: PipelineConfig) -> dict[str, Any]:
-    from ctl_data.extract import extract_bag
-
     bag = sim_bag(env, seconds)
     truth = _Truth(Path(str(bag) + ".truth.npz"))
     _WindowProbe.truth, _WindowProbe.errors, _WindowProbe.errors_mean = truth, [], []

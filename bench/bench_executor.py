@@ -1,6 +1,6 @@
 """The executors: `--executor ray` against the local pool, and a two-node loopback cluster.
 
-    .venv/bin/python bench/bench_executor.py [--bags 8] [--duration 60]
+    .venv/bin/python -m bench.bench_executor [--bags 8] [--duration 60]
 
 Simulates BAGS bags of DURATION s (cached in bench/_data/executor/bags), then times `ctl-data
 build-dataset` (geometry only: topics.image=null, contacts.layers=[geo_trav]) as a user runs
@@ -36,16 +36,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench.procs import run_two_at_a_time
+from ctl_data.datasets import open_dataset
+from ctl_data.executor import ExecutorSpec, run_jobs
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
-from bench.procs import run_two_at_a_time  # noqa: E402
-from ctl_data.datasets import open_dataset  # noqa: E402
-from ctl_data.executor import ExecutorSpec, run_jobs  # noqa: E402
-
-# this checkout's command line (`python -m cli` from ROOT), not whatever `ctl-data` the
+# this checkout's command line (`python -m ctl_data.cli` from ROOT), not whatever `ctl-data` the
 # environment's script points at
-CTL = [sys.executable, "-m", "cli"]
+CTL = [sys.executable, "-m", "ctl_data.cli"]
 DATA = ROOT / "bench" / "_data" / "executor"
 ENVS = ["park", "gravel", "sand", "bikepath", "forest"]
 GEOMETRY = ["--set", "topics.image=null", "--set", "contacts.layers=[geo_trav]"]
@@ -164,7 +163,7 @@ def main() -> None:
     result = {
         "what": f"{n} simulated bags x {args.duration:g} s -> ctl-data build-dataset, geometry "
                 "only, fresh extraction folder each run",
-        "command": "python bench/bench_executor.py " + " ".join(sys.argv[1:]),
+        "command": "python -m bench.bench_executor " + " ".join(sys.argv[1:]),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
         "simulate_s": round(sim_s, 1),

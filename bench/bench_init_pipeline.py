@@ -1,12 +1,13 @@
 """`ctl-data init-pipeline` speed on every real bag beside the clone and a simulated bag.
 
-    .venv/bin/python bench/bench_init_pipeline.py [--sim-seconds 120] [--repeat 3]
+    .venv/bin/python -m bench.bench_init_pipeline [--sim-seconds 120] [--repeat 3]
 
 Per bag: the library's time (survey + decisions + YAML, median of ``--repeat`` runs after one
-warm-up read, in this process) and the whole command's wall time (a fresh ``python -m cli
-init-pipeline`` process: interpreter start and imports included), with the load average before
-each. The target is well under 2 s per bag. Writes bench/results/init_pipeline.json. The
-simulated bag is written once to bench/_data/init_pipeline/ (seed 0, park).
+warm-up read, in this process) and the whole command's wall time (a fresh ``python -m
+ctl_data.cli init-pipeline`` process: interpreter start and imports included), with the load
+average before each. The target is well under 2 s per bag. Writes
+bench/results/init_pipeline.json. The simulated bag is written once to
+bench/_data/init_pipeline/ (seed 0, park).
 """
 
 from __future__ import annotations
@@ -22,10 +23,9 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from ctl_data.init_pipeline import draft_pipeline, render, survey_bag
 
-from ctl_data.init_pipeline import draft_pipeline, render, survey_bag  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 REAL = ROOT.parent / "shared" / "realdata"
 DATA = ROOT / "bench" / "_data" / "init_pipeline"
@@ -38,8 +38,9 @@ def bags(sim_seconds: float) -> list[Path]:
     sim = DATA / f"park_{sim_seconds:g}s.mcap"
     if not sim.exists():
         DATA.mkdir(parents=True, exist_ok=True)
-        subprocess.run([sys.executable, "-m", "cli", "simulate", "--env", "park", "--duration",
-                        f"{sim_seconds:g}", "--out", str(sim), "-q"], cwd=ROOT, check=True)
+        subprocess.run([sys.executable, "-m", "ctl_data.cli", "simulate", "--env", "park",
+                        "--duration", f"{sim_seconds:g}", "--out", str(sim), "-q"], cwd=ROOT,
+                       check=True)
     return [*found, sim]
 
 
@@ -62,9 +63,9 @@ def main() -> None:
                 render(draft_pipeline(s, "bench"), s)
                 times.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "cli", "init-pipeline", str(bag), "--out",
-                            str(Path(tmp) / f"{i}.yaml"), "-q"], cwd=ROOT, env=env, check=True,
-                           capture_output=True)
+            subprocess.run([sys.executable, "-m", "ctl_data.cli", "init-pipeline", str(bag),
+                            "--out", str(Path(tmp) / f"{i}.yaml"), "-q"], cwd=ROOT, env=env,
+                           check=True, capture_output=True)
             command_s = time.perf_counter() - t0
             row = {"name": str(bag.relative_to(ROOT.parent)) if bag.is_relative_to(ROOT.parent)
                    else str(bag), "storage": s.storage, "duration_s": round(s.duration_s, 1),
@@ -75,7 +76,7 @@ def main() -> None:
             rows.append(row)
     doc = {
         "bench": "init_pipeline",
-        "command": "bench/bench_init_pipeline.py " + " ".join(sys.argv[1:]),
+        "command": "python -m bench.bench_init_pipeline " + " ".join(sys.argv[1:]),
         "cpu_count": os.cpu_count(),
         "machine": platform.machine(),
         "python": platform.python_version(),

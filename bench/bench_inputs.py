@@ -1,6 +1,6 @@
 """Bad inputs answer at once: how long `ctl-data` takes to refuse them, and what a real gap gives.
 
-    .venv/bin/python bench/bench_inputs.py [--duration 40]
+    .venv/bin/python -m bench.bench_inputs [--duration 40]
 
 Simulates one park bag (cached in bench/_data/inputs), then writes three copies of it: the 100th
 odometry header stamp 10 years ahead, the same 1 day ahead, and every message after 20 s moved
@@ -26,12 +26,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pyarrow.parquet as pq
+
+from ctl_data.bags.writer import McapBagWriter
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-import pyarrow.parquet as pq  # noqa: E402
-
-from ctl_data.bags.writer import McapBagWriter  # noqa: E402
 
 BIN = Path(sys.executable).parent
 DATA = ROOT / "bench" / "_data" / "inputs"
@@ -134,7 +133,7 @@ def main() -> None:
     lol.write_text(laughs())
     results["pipeline_billion_laughs"] = {
         **run(["extract", str(bag), "--pipeline", str(lol)]), "bytes": lol.stat().st_size}
-    out = {"bench": "inputs", "command": "bench/bench_inputs.py " + " ".join(sys.argv[1:]),
+    out = {"bench": "inputs", "command": "python -m bench.bench_inputs " + " ".join(sys.argv[1:]),
            "cpu_count": os.cpu_count(), "bag_seconds": a.duration, "results": results}
     path = ROOT / "bench" / "results" / "inputs.json"
     path.write_text(json.dumps(out, indent=1) + "\n")

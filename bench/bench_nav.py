@@ -1,6 +1,6 @@
 """Navigation speed: one MPPI step, and the closed loop as simulated seconds per wall second.
 
-    .venv/bin/python bench/bench_nav.py [--checkpoint runs/ID/proposed/seed-0/stage-5-d5]
+    .venv/bin/python -m bench.bench_nav [--checkpoint runs/ID/proposed/seed-0/stage-5-d5]
                                         [--steps 30] [--seconds 20] [--against REV --rounds 3]
 
 MPPI step (the paper's controller at 10 Hz needs <= 100 ms; the target here is <= 50 ms):
@@ -31,7 +31,9 @@ import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -39,28 +41,27 @@ from typing import Any
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from ctl_data.maps.snapshots import Snapshot  # noqa: E402
-from ctl_data.nav.config import build_nav_config  # noqa: E402
-from ctl_data.nav.loop import OnlineMapper, run_trial  # noqa: E402
-from ctl_data.nav.models import (  # noqa: E402
+from ctl_data.maps.snapshots import Snapshot
+from ctl_data.nav.config import build_nav_config
+from ctl_data.nav.loop import OnlineMapper, run_trial
+from ctl_data.nav.models import (
     ConstantTraction,
     EnsembleTraction,
     LocalMap,
     OracleTraction,
     TractionModel,
 )
-from ctl_data.nav.mppi import Mppi  # noqa: E402
-from ctl_data.nav.run import load_models  # noqa: E402
-from ctl_data.nav.scenarios import make_scenarios  # noqa: E402
-from ctl_data.sim.environments import build_world  # noqa: E402
-from ctl_data.sim.recording import SimOptions, Topics  # noqa: E402
-from ctl_data.sim.robot import RobotModel  # noqa: E402
-from ctl_data.train.checkpoints import StageCheckpoint  # noqa: E402
-from ctl_data.train.config import TrainConfig  # noqa: E402
-from ctl_data.train.ensemble import Normaliser, VectorEnsemble  # noqa: E402
+from ctl_data.nav.mppi import Mppi
+from ctl_data.nav.run import load_models
+from ctl_data.nav.scenarios import make_scenarios
+from ctl_data.sim.environments import build_world
+from ctl_data.sim.recording import SimOptions, Topics
+from ctl_data.sim.robot import RobotModel
+from ctl_data.train.checkpoints import StageCheckpoint
+from ctl_data.train.config import TrainConfig
+from ctl_data.train.ensemble import Normaliser, VectorEnsemble
+
+ROOT = Path(__file__).resolve().parent.parent
 
 WHEELS = [(0.15, 0.20), (0.15, -0.20), (-0.15, 0.20), (-0.15, -0.20)]
 LAYERS = ["geo_trav", "feat_0", "feat_1", "feat_2"]
@@ -111,21 +112,17 @@ def bench_step(model: TractionModel, steps: int, generic: bool = False) -> dict[
 #: Run in a subprocess on an exported older tree: its ensemble step (the API is the same).
 OLD_STEP = """
 import json, sys, torch
-sys.path.insert(0, sys.argv[1])
 from bench.bench_nav import random_checkpoint, local_map, bench_step
 from ctl_data.nav.models import EnsembleTraction
 torch.set_num_threads(1)
 ens = EnsembleTraction(random_checkpoint(), "random")
 ens.set_map(local_map(0.0, 0.0))
-print(json.dumps(bench_step(ens, int(sys.argv[2]))))
+print(json.dumps(bench_step(ens, int(sys.argv[1]))))
 """
 
 
 def bench_against(rev: str, rounds: int, steps: int) -> dict[str, Any]:
     """The ensemble step of revision ``rev`` and of this code, alternating (module docstring)."""
-    import subprocess
-    import tempfile
-
     sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", rev], check=True,
                          capture_output=True, text=True).stdout.strip()
     ens = EnsembleTraction(random_checkpoint(), "random")
@@ -136,7 +133,7 @@ def bench_against(rev: str, rounds: int, steps: int) -> dict[str, Any]:
                              check=True, capture_output=True).stdout
         subprocess.run(["tar", "-x", "-C", tmp], input=tar, check=True)
         for _ in range(rounds):
-            r = subprocess.run([sys.executable, "-c", OLD_STEP, tmp, str(steps)], check=True,
+            r = subprocess.run([sys.executable, "-c", OLD_STEP, str(steps)], check=True,
                                capture_output=True, text=True, cwd=tmp)
             old.append(json.loads(r.stdout.strip().splitlines()[-1]))
             new.append(bench_step(ens, steps))
@@ -207,7 +204,7 @@ def main() -> None:
             "oracle": bench_step(OracleTraction(world, 0.3), args.steps),
             "constant": bench_step(ConstantTraction(), args.steps)}
     print(json.dumps(step), flush=True)
-    res = {"command": " ".join(["python", "bench/bench_nav.py", *sys.argv[1:]]),
+    res = {"command": " ".join(["python", "-m", "bench.bench_nav", *sys.argv[1:]]),
            "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
            "torch_threads": torch.get_num_threads(), "mppi_step": step,
            "target_ms": 50.0}

@@ -1,7 +1,7 @@
 """Cost of the output safety of issue 16: fsync around every rename, the output lock, content
 hashes.
 
-    .venv/bin/python bench/bench_outputs.py [--files 300] [--reps 5]
+    .venv/bin/python -m bench.bench_outputs [--files 300] [--reps 5]
 
 Side by side in one process, alternating (A B A B ...), median of ``--reps``:
 - ``--files`` small JSON files written with :func:`ctl_data.atomic.atomic_write_json`, with the
@@ -30,12 +30,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+import ctl_data.atomic as atomic
+from ctl_data.datasets.synthetic import make_synthetic_dataset
+from ctl_data.locks import output_lock
 
-import ctl_data.atomic as atomic  # noqa: E402
-from ctl_data.datasets.synthetic import make_synthetic_dataset  # noqa: E402
-from ctl_data.locks import output_lock  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def _timed(fn: Callable[[], object]) -> float:
@@ -88,7 +87,8 @@ def main() -> int:
         big.write_bytes(os.urandom(64 << 20))
         secs = statistics.median(_timed(lambda: atomic.file_sha256(big)) for _ in range(3))
         results["sha256"] = {"mb": 64, "mb_per_s": round(64 / secs, 1)}
-    report = {"bench": "outputs", "command": " ".join(["bench/bench_outputs.py", *sys.argv[1:]]),
+    report = {"bench": "outputs", "command": " ".join(["python", "-m", "bench.bench_outputs",
+                                                          *sys.argv[1:]]),
               "cpu_count": os.cpu_count(), "python": platform.python_version(),
               "load_average_at_start": [round(x, 2) for x in load0],
               "load_average_at_end": [round(x, 2) for x in os.getloadavg()], **results}

@@ -1,9 +1,9 @@
 """Backbone arithmetic: deviation of bf16 (and int8) from fp32, and frames/s against the peak.
 
-    python bench/bench_precision.py                 # deviation + speed (interleaved rounds)
-    python bench/bench_precision.py --only deviation
-    python bench/bench_precision.py --compile       # also try torch.compile (slow to build)
-    python bench/bench_precision.py --only batching --frames 8 --encoder ENC  # batch 1 vs 4
+    python -m bench.bench_precision                 # deviation + speed (interleaved rounds)
+    python -m bench.bench_precision --only deviation
+    python -m bench.bench_precision --compile       # also try torch.compile (slow to build)
+    python -m bench.bench_precision --only batching --frames 8 --encoder ENC  # batch 1 vs 4
 
 Deviation: ``Backbone.patch_tokens`` of random-vit (ViT-S/14, 4 registers, 224x308) on
 ``--frames`` images of the simulator (the ``mixed`` 30 s bag of bench_visual if it is there, else
@@ -35,6 +35,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
+import statistics
 import subprocess
 import sys
 import time
@@ -42,16 +44,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+
+from bench import bench_scaling as scaling
+from bench import bench_visual as bv
+from ctl_data.bags import decode as dec
+from ctl_data.bags import open_bag
+from ctl_data.config import VisualConfig, load_pipeline
+from ctl_data.visual import backbone as bb
+from ctl_data.visual.encoder import fit_encoder
+from ctl_data.visual.features import FeatureExtractor
+from tools import compare_outputs as co
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
-
-import torch  # noqa: E402
-
-from ctl_data.config import VisualConfig  # noqa: E402
-from ctl_data.visual import backbone as bb  # noqa: E402
-from ctl_data.visual.encoder import fit_encoder  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
 DATA = ROOT / "bench" / "_data"
@@ -88,10 +93,6 @@ def peak_gflops(threads: int) -> dict[str, Any]:
 def images(n: int) -> tuple[list[np.ndarray], str]:
     bag = DATA / "visual_mixed_30s_seed0.mcap"
     if bag.exists():
-        from ctl_data.bags import decode as dec
-        from ctl_data.bags import open_bag
-        from ctl_data.config import load_pipeline
-
         topic = load_pipeline("sim", []).topics.image
         out = []
         with open_bag(bag) as b:
@@ -214,8 +215,6 @@ def speed(ims: list[np.ndarray], threads: int, rounds: int, names: list[str],
 def probe(seconds: float, methods: list[str], splits: int, extra: list[str]) -> dict[str, Any]:
     """bench_visual's terrain-class probe, the whole pipeline (encoder + extract) per precision;
     ``extra``: more pipeline overrides for both (e.g. visual.num_threads=1)."""
-    import bench_visual as bv
-
     bv.DATA = DATA
     out: dict[str, Any] = {"bag_seconds": seconds, "splits": splits, "overrides": extra,
                            "load_avg_before": list(os.getloadavg())}
@@ -248,8 +247,6 @@ def batching(ims: list[np.ndarray], encoder: Path, threads: int) -> dict[str, An
     """Latent grids (backbone + ``encoder``) of each image alone, as the mapper's backbone saw
     them when every 2 Hz snapshot flushed its buffer, against batches of 4, as it sees them now
     (``visual.batch_size`` across snapshots): bit-identical or not, per precision."""
-    from ctl_data.visual.features import FeatureExtractor
-
     out: dict[str, Any] = {"encoder": str(encoder), "frames": len(ims), "threads": threads,
                            "load_avg_before": list(os.getloadavg())}
     for prec in ("fp32", "bf16"):
@@ -279,14 +276,6 @@ def extract_speed(bag: Path, encoder: Path, before: Path | None, repeat: int = 1
     CPU time, every round's wall time (``wall_s_rounds``), the other fields the last round's.
     Real-time factor bounds on 2 idle cores from CPU time: bag_s / cpu_s if nothing ran in
     parallel, 2 x that if everything used both cores."""
-    import shutil
-    import statistics
-
-    import bench_scaling as bs
-    import compare_outputs as co
-
-    from ctl_data.bags import open_bag
-
     with open_bag(bag) as b:
         bag_s = (b.end_ns - b.start_ns) / 1e9
     stages = "traction,elevation,visual,snapshots"
@@ -307,9 +296,9 @@ def extract_speed(bag: Path, encoder: Path, before: Path | None, repeat: int = 1
             sets = ["--set", f"visual.encoder={encoder}", "--set", f"visual.precision={prec}"]
             if root == ROOT:
                 sets += ["--set", f"visual.overlap={str(overlap).lower()}"]
-            cmd = [sys.executable, "-m", "cli", "extract", str(bag), "--out", str(dest),
+            cmd = [sys.executable, "-m", "ctl_data.cli", "extract", str(bag), "--out", str(dest),
                    "--stages", stages, "--quiet", *sets]
-            m = bs.measure(cmd, env={"PYTHONPATH": str(root)}, cwd=root)
+            m = scaling.measure(cmd, env={"PYTHONPATH": str(root)}, cwd=root)
             timing = json.loads((dest / "manifest.json").read_text())["timing_s"]
             m.update({"timing_s": {k: round(v, 2) for k, v in timing.items()
                                    if isinstance(v, (int, float))},
@@ -427,7 +416,7 @@ def main() -> int:
         except subprocess.TimeoutExpired:
             results["compiled"] = {"error": f"not finished in {args.compile_timeout:.0f} s"}
         results["compiled"]["wall_s_with_compile"] = round(time.perf_counter() - t0, 1)
-    cmd = "python bench/bench_precision.py " + " ".join(sys.argv[1:])
+    cmd = "python -m bench.bench_precision " + " ".join(sys.argv[1:])
     for key in results:
         if isinstance(results[key], dict):
             results[key].setdefault("command", cmd)

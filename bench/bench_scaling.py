@@ -1,10 +1,10 @@
 """Cost that grows linearly: extract, build-dataset and the trainer against the size of the input.
 
-    python bench/bench_scaling.py                       # bags, then every part
-    python bench/bench_scaling.py --only extract --seconds 30 120 480
-    python bench/bench_scaling.py --only dataset --bags 1 2 4 8
-    python bench/bench_scaling.py --only train --samples 5000 20000 80000
-    python bench/bench_scaling.py --plot                # only redraw the plots from the JSON
+    python -m bench.bench_scaling                       # bags, then every part
+    python -m bench.bench_scaling --only extract --seconds 30 120 480
+    python -m bench.bench_scaling --only dataset --bags 1 2 4 8
+    python -m bench.bench_scaling --only train --samples 5000 20000 80000
+    python -m bench.bench_scaling --plot                # only redraw the plots from the JSON
 
 Every point is its own child process, measured with ``os.wait4``: wall time, CPU time (user +
 system, the child and its threads) and peak RSS; the load average before and after is recorded
@@ -46,7 +46,6 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 DATA = ROOT / "bench" / "_data" / "scaling"
 RESULTS = ROOT / "bench" / "results"
 PY = sys.executable
@@ -76,7 +75,7 @@ def save_part(name: str, value: dict[str, Any]) -> None:
     path = RESULTS / "scaling.json"
     RESULTS.mkdir(parents=True, exist_ok=True)
     now = json.loads(path.read_text()) if path.exists() else {}
-    cmd = "python bench/bench_scaling.py " + " ".join(sys.argv[1:])
+    cmd = "python -m bench.bench_scaling " + " ".join(sys.argv[1:])
     old = now.get(name, {})
     if isinstance(old.get("runs"), dict) and isinstance(value.get("runs"), dict):
         # extract: geometry and visual may come from separate runs (own settings each)
@@ -135,7 +134,7 @@ def bench_extract(seconds: list[float], camera: tuple[int, int], rate: float, pr
         for s in seconds:
             out = DATA / "extract" / f"{kind}_{int(s)}"
             shutil.rmtree(out, ignore_errors=True)
-            cmd = [PY, "-m", "cli", "extract", str(bags[s]), "--out", str(out), "--stages",
+            cmd = [PY, "-m", "ctl_data.cli", "extract", str(bags[s]), "--out", str(out), "--stages",
                    stages, "--quiet", *[a for o in sets for a in ("--set", o)]]
             m = measure(cmd)
             st = _stage_seconds(out)
@@ -149,7 +148,8 @@ def bench_extract(seconds: list[float], camera: tuple[int, int], rate: float, pr
             print(f"extract {kind} {s:g} s: wall {m['wall_s']} s, cpu {m['cpu_s']} s, stages "
                   f"{st:.1f} s, peak RSS {m['peak_rss_mb']} MB", flush=True)
     return {"camera": list(camera), "visual_rate_hz": rate, "precision": precision,
-            "command": "python -m cli extract BAG --out OUT --stages S --quiet [--set ...]",
+            "command": "python -m ctl_data.cli extract BAG --out OUT --stages S --quiet "
+                       "[--set ...]",
             "runs": runs, "checks": {k: _checks(v, "bag_s") for k, v in runs.items()}}
 
 
@@ -170,7 +170,7 @@ def bench_dataset(counts: list[int], camera: tuple[int, int], repeat: int = 1
             work = DATA / "datasets" / f"work_n{k}"
             shutil.rmtree(out, ignore_errors=True)
             shutil.rmtree(work, ignore_errors=True)
-            cmd = [PY, "-m", "cli", "build-dataset", "--pipeline", "sim", "--set",
+            cmd = [PY, "-m", "ctl_data.cli", "build-dataset", "--pipeline", "sim", "--set",
                    "topics.image=null", "--set", "contacts.layers=[geo_trav]", "--out",
                    str(out), "--work", str(work), "-q", "--workers", "1",
                    *[f"d{i + 1}={bags[i]}" for i in range(k)]]
@@ -192,9 +192,9 @@ def bench_dataset(counts: list[int], camera: tuple[int, int], repeat: int = 1
                               "rounds_done": rnd + 1, "partial": True})
     return {"bag_s": 30, "camera": list(camera), "runs": runs, "checks": _checks(runs, "bags"),
             "rounds": repeat, "statistic": "median over rounds",
-            "command": "python -m cli build-dataset --pipeline sim --set topics.image=null --set "
-                       "contacts.layers=[geo_trav] --out OUT --work EMPTY -q --workers 1 "
-                       "d1=BAG1.mcap ..."}
+            "command": "python -m ctl_data.cli build-dataset --pipeline sim --set "
+                       "topics.image=null --set contacts.layers=[geo_trav] --out OUT --work EMPTY "
+                       "-q --workers 1 d1=BAG1.mcap ..."}
 
 
 TRAIN_CHILD = """

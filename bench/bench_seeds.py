@@ -101,7 +101,7 @@ def main() -> None:
             cases.append(bench_case(data, Path(tmp), method, loss, seeds, args.epochs,
                                     args.rounds))
     out: dict[str, Any] = {
-        "command": "python bench/bench_seeds.py " + " ".join(
+        "command": "python -m bench.bench_seeds " + " ".join(
             f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "cpus": os.cpu_count(), "threads": 1, "torch": torch.__version__,

@@ -1,6 +1,6 @@
 """Simulator speed: real-time factor of `ctl-data simulate` at default settings.
 
-    .venv/bin/python bench/bench_sim.py [--env park] [--duration 120] [--workers 0]
+    .venv/bin/python -m bench.bench_sim [--env park] [--duration 120] [--workers 0]
 
 Writes bench/results/sim.json: per environment the wall time, the real-time factor
 (simulated seconds / wall seconds; the target is >= 2 on the 2-core dev machine), the CPU seconds
@@ -23,10 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from ctl_data.sim import (  # noqa: E402
+from ctl_data.sim import (
     ENVIRONMENTS,
     CameraSpec,
     Renderer,
@@ -36,7 +33,9 @@ from ctl_data.sim import (  # noqa: E402
     record,
     simulate_motion,
 )
-from ctl_data.sim.camera import pose_matrix  # noqa: E402
+from ctl_data.sim.camera import pose_matrix
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def render_ms(env: str, frames: int = 30) -> float:
@@ -98,7 +97,7 @@ def main() -> None:
             results.append(row)
     doc = {
         "bench": "sim",
-        "command": "bench/bench_sim.py " + " ".join(sys.argv[1:]),
+        "command": "python -m bench.bench_sim " + " ".join(sys.argv[1:]),
         "cpu_count": os.cpu_count(),
         "machine": platform.machine(),
         "python": platform.python_version(),

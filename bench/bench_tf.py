@@ -1,6 +1,6 @@
 """The transform buffer (ctl_data/tf.py): lookups per second, vectorised over stamps.
 
-    python bench/bench_tf.py            # 100k stamps, best of 5, one thread
+    python -m bench.bench_tf            # 100k stamps, best of 5, one thread
 
 Tree (a robot as recorded): ``map -> odom`` dynamic at 1 Hz, ``odom -> base_footprint`` dynamic at
 50 Hz (10 min: 30k samples), ``base_footprint -> base_link -> laser_mount -> laser`` static. Three
@@ -26,11 +26,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from ctl_data.bags import open_bag
+from ctl_data.bags.decode import header_or_log_ns
+from ctl_data.frames import transform_matrix
+from ctl_data.tf import TransformBuffer
 
-from ctl_data.frames import transform_matrix  # noqa: E402
-from ctl_data.tf import TransformBuffer  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 NEATO = ROOT.parent / "shared" / "realdata" / "neato" / "drive_square"
 N = 100_000
@@ -69,7 +70,7 @@ def main() -> int:
     tf = _tree()
     rng = np.random.default_rng(1)
     stamps = np.sort(rng.integers(0, 600 * 1_000_000_000, N))
-    res: dict[str, Any] = {"command": "python bench/bench_tf.py", "stamps": N,
+    res: dict[str, Any] = {"command": "python -m bench.bench_tf", "stamps": N,
                            "load_average_before": load0}
     for name, (target, source) in {"map<-laser (5 links, 2 dynamic)": ("map", "laser"),
                                    "odom<-base_footprint (1 dynamic)": ("odom", "base_footprint"),
@@ -82,9 +83,6 @@ def main() -> int:
     res["map<-laser one stamp per call"] = {"stamps": len(few), "seconds": round(s, 4),
                                             "lookups_per_s": round(len(few) / s)}
     if NEATO.exists():
-        from ctl_data.bags import open_bag
-        from ctl_data.bags.decode import header_or_log_ns
-
         t0 = time.perf_counter()
         real = TransformBuffer(str(NEATO))
         cloud_ns = []

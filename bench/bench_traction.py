@@ -1,7 +1,7 @@
 """Traction stage: accuracy against the simulator's true traction, and EKF + smoother speed.
 
-    python bench/bench_traction.py                 # 120 s bags of the five environments
-    python bench/bench_traction.py --seconds 60 --envs park sand --set traction.q=[...]
+    python -m bench.bench_traction                 # 120 s bags of the five environments
+    python -m bench.bench_traction --seconds 60 --envs park sand --set traction.q=[...]
 
 Accuracy: for each environment a simulated bag (kept in ``bench/_data``; see :func:`sim_bag`), the
 traction stage on its ``/odom`` and ``/cmd_vel`` with the ``sim`` pipeline, scored against
@@ -34,14 +34,14 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from ctl_data.bags import decode as dec
+from ctl_data.bags import open_bag
+from ctl_data.config import PipelineConfig, load_pipeline
+from ctl_data.sim import SimOptions, record
+from ctl_data.traction import _prepare, estimate_traction
+from ctl_data.traction.filter import rts_smooth, run_ekf
 
-from ctl_data.bags import decode as dec  # noqa: E402
-from ctl_data.bags import open_bag  # noqa: E402
-from ctl_data.config import PipelineConfig, load_pipeline  # noqa: E402
-from ctl_data.traction import _prepare, estimate_traction  # noqa: E402
-from ctl_data.traction.filter import rts_smooth, run_ekf  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 DATA = ROOT / "bench" / "_data"
 RESULTS = ROOT / "bench" / "results"
@@ -78,12 +78,10 @@ def sim_bag(env: str, seconds: float, seed: int, full: bool = False) -> Path:
         return path
     DATA.mkdir(parents=True, exist_ok=True)
     if full:
-        cmd = [sys.executable, "-c", "import cli; cli.data_app()", "simulate", "--env", env,
+        cmd = [sys.executable, "-m", "ctl_data.cli", "simulate", "--env", env,
                "--duration", str(seconds), "--seed", str(seed), "--out", str(path)]
         subprocess.run(cmd, cwd=ROOT, check=True)
     else:
-        from ctl_data.sim import SimOptions, record
-
         record(env, path, seconds, seed=seed, options=SimOptions(camera_every=10**9))
     return path
 

@@ -6,7 +6,7 @@
 2. Wall time of ``ctl-train continual --method all --seeds 3 --budget quick`` over d1..d5 of a
    synthetic dataset (5 envs x ``--n`` samples), with ``--workers``.
 
-    .venv/bin/python bench/bench_train.py [--n 4500] [--workers 2] [--skip-run]
+    .venv/bin/python -m bench.bench_train [--n 4500] [--workers 2] [--skip-run]
 """
 
 from __future__ import annotations
@@ -16,14 +16,11 @@ import json
 import os
 import platform
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.train.config import build_train_config

@@ -1,9 +1,9 @@
 """Visual features: backbone speed, encoder reconstruction, and the terrain-class probe.
 
-    python bench/bench_visual.py                      # everything, 120 s bags
-    python bench/bench_visual.py --only speed         # just frames/s
-    python bench/bench_visual.py --seconds 60 --method pca
-    python bench/bench_visual.py --only probe --method ae --method pca
+    python -m bench.bench_visual                      # everything, 120 s bags
+    python -m bench.bench_visual --only speed         # just frames/s
+    python -m bench.bench_visual --seconds 60 --method pca
+    python -m bench.bench_visual --only probe --method ae --method pca
 
 Speed: ``Backbone.patch_tokens`` (resize + ImageNet normalisation + ViT) of random-vit (ViT-S/14
 with 4 registers, the FLOPs of dinov2_vits14_reg) at 224x308 on 640x360 RGB frames, with
@@ -39,13 +39,13 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from bench.probe import cells_from_gridmaps, run_probe, spatial_split, truth_class_at
+from ctl_data import logs
+from ctl_data.config import VisualConfig, load_pipeline
+from ctl_data.tables import read_table
+from ctl_data.visual.backbone import Backbone
 
-from ctl_data import logs  # noqa: E402
-from ctl_data.config import VisualConfig, load_pipeline  # noqa: E402
-from ctl_data.tables import read_table  # noqa: E402
-from ctl_data.visual.backbone import Backbone  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 DATA = ROOT / "bench" / "_data"
 RESULTS = ROOT / "bench" / "results"
@@ -93,8 +93,8 @@ def sim_bag(env: str, seconds: float, seed: int) -> Path:
     path = DATA / f"visual_{env}_{int(seconds)}s_seed{seed}.mcap"
     if not path.exists():
         DATA.mkdir(parents=True, exist_ok=True)
-        cmd = [sys.executable, "-m", "cli", "simulate", "--env", env, "--duration", str(seconds),
-               "--seed", str(seed), "--out", str(path), "--workers", "1"]
+        cmd = [sys.executable, "-m", "ctl_data.cli", "simulate", "--env", env, "--duration",
+               str(seconds), "--seed", str(seed), "--out", str(path), "--workers", "1"]
         subprocess.run(cmd, cwd=ROOT, check=True)
     return path
 
@@ -131,10 +131,8 @@ def bench_encoder(bag: Path, method: str, overrides: list[str]) -> tuple[Path, d
 def extract_cells(bag: Path, encoder: Path, overrides: list[str]
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Run extract on ``bag`` and return cell centres, latents and true classes."""
-    from ctl_data.visual.probe import cells_from_gridmaps, truth_class_at
-
     out = DATA / "extract_visual" / bag.stem
-    cmd = [sys.executable, "-m", "cli", "extract", str(bag), "--out", str(out), "--stages",
+    cmd = [sys.executable, "-m", "ctl_data.cli", "extract", str(bag), "--out", str(out), "--stages",
            "elevation,visual,snapshots", "--quiet", "--set", f"visual.encoder={encoder}"]
     for o in overrides:
         cmd += ["--set", o]
@@ -156,8 +154,6 @@ def _probe_entry(r: Any, names: list[str]) -> dict[str, Any]:
 def bench_probe(bags: dict[str, Path], encoder: Path, overrides: list[str], block: float,
                 seeds: list[int]) -> dict[str, Any]:
     """Per environment and pooled; every number is the mean over the split ``seeds``."""
-    from ctl_data.visual.probe import run_probe, spatial_split
-
     names = [str(n) for n in truth_of(next(iter(bags.values())))["class_names"]]
     per_env: dict[str, Any] = {}
     pooled: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -224,7 +220,7 @@ def main() -> int:
             if "probe" in todo:
                 results.setdefault("probe", {})[method] = bench_probe(
                     bags, encoder, args.overrides, args.block, list(range(args.splits)))
-    results["command"] = "python bench/bench_visual.py " + " ".join(sys.argv[1:])
+    results["command"] = "python -m bench.bench_visual " + " ".join(sys.argv[1:])
     path.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {path}")
     return 0

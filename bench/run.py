@@ -1,7 +1,7 @@
 """`make bench`: run every benchmark in one go on this machine, collect bench/results.json.
 
-Each ``bench/bench_<name>.py`` is run as its own process (so its peak memory is its own,
-measured with ``wait4``) and writes ``bench/results/<name>.json``. This script gathers them into
+Each ``bench/bench_<name>.py`` is run as its own process, ``python -m bench.bench_<name>`` (so its
+peak memory is its own, measured with ``wait4``) and writes ``bench/results/<name>.json``. This script gathers them into
 ``bench/results.json`` with the command, wall time and peak RSS of each, and prints one table.
 Absolute times vary between machines; the ratios are what count.
 
@@ -13,6 +13,7 @@ Absolute times vary between machines; the ratios are what count.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -25,14 +26,13 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results"
 # Order matters: later benchmarks reuse the bags and datasets the earlier ones leave in
-# bench/_data (see bench/common.py).
+# bench/_data (each benchmark's ``DATA`` folder).
 ORDER = ["sim", "init_pipeline", "traction", "elevation", "visual", "precision", "dataset",
          "executor", "train", "outputs", "tf", "inputs", "seeds", "nav", "scaling"]
 
 
 def _run(name: str) -> dict[str, Any]:
-    script = ROOT / "bench" / f"bench_{name}.py"
-    cmd = [sys.executable, str(script.relative_to(ROOT))]
+    cmd = [sys.executable, "-m", f"bench.bench_{name}"]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=ROOT)
     _, status, usage = os.wait4(proc.pid, 0)
@@ -110,7 +110,7 @@ def collect(names: list[str]) -> int:
         if not path.exists():
             continue
         entry = report["benchmarks"].setdefault(name, {
-            "command": f"python bench/bench_{name}.py", "exit_code": 0})
+            "command": f"python -m bench.bench_{name}", "exit_code": 0})
         entry["results"] = json.loads(path.read_text())
         entry["collected"] = time.strftime("%Y-%m-%d %H:%M:%S %Z",
                                            time.gmtime(path.stat().st_mtime))
@@ -121,7 +121,14 @@ def collect(names: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    args = sys.argv[1:]
-    if args[:1] == ["--collect"]:
-        sys.exit(collect(args[1:] or ORDER))
-    sys.exit(main(args or ORDER))
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("names", nargs="*", metavar="NAME",
+                    help=f"Benchmarks to run (default: all, in this order: {' '.join(ORDER)}).")
+    ap.add_argument("--collect", action="store_true",
+                    help="Run nothing: gather the results/NAME.json into results.json.")
+    args = ap.parse_args()
+    unknown = [n for n in args.names if n not in ORDER]
+    if unknown:
+        ap.error(f"unknown benchmark {', '.join(unknown)} (known: {', '.join(ORDER)})")
+    names = args.names or ORDER
+    sys.exit(collect(names) if args.collect else main(names))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
-from ctl_data.visual.probe import cells_from_gridmaps, run_probe, spatial_split, truth_class_at
+from bench.probe import cells_from_gridmaps, run_probe, spatial_split, truth_class_at
 
 
 def test_probe_separable_classes_and_spatial_split() -> None:

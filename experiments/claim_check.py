@@ -1,4 +1,5 @@
-"""The paper's claim on the simulated d1..d5 of ``make demo`` -> bench/results/claim_check.json.
+"""The paper's claim on the simulated d1..d5 of ``make demo``
+-> experiments/results/claim_check.json.
 
 For each input set (the paper's [vx, wz] and the released code's [vx, wz, v_cmd, w_cmd]) it runs
 ``ctl-train continual --seq d1..d5`` with every method (or ``--methods``), ``--seeds`` seeds and
@@ -14,10 +15,10 @@ The dataset: ``--data DIR`` (built once, reused), else it is built from ``--bags
 cannot be the claim's test set).
 
     # the full claim check (10 seeds, every method, both input sets)
-    .venv/bin/python bench/claim_check.py --bags demo/bags --encoder demo/encoders/mixed \\
-        --out /tmp/claim --seeds 10 --workers 2
+    .venv/bin/python -m experiments.claim_check --bags demo/bags --encoder demo/encoders/mixed \\
+        --out $TMPDIR/claim --seeds 10 --workers 2
     # smaller: fewer seeds / methods / one input set
-    .venv/bin/python bench/claim_check.py --data /tmp/claim/dataset --seeds 3 \\
+    .venv/bin/python -m experiments.claim_check --data $TMPDIR/claim/dataset --seeds 3 \\
         --methods proposed,ngr,wvn --inputs paper
 """
 
@@ -28,11 +29,10 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from ctl_data.datasets import open_dataset
 from ctl_data.train.config import build_train_config
@@ -50,7 +50,7 @@ def build(bags: Path, encoder: Path, out: Path, split: str, pipeline: str, work:
     data = out / "dataset"
     if (data / "_card.json").exists():
         return data
-    argv = [sys.executable, "-m", "cli", "build-dataset",
+    argv = [sys.executable, "-m", "ctl_data.cli", "build-dataset",
             *(f"d{i + 1}={bags / e}.mcap" for i, e in enumerate(ENVS)), "--out", str(data),
             "--work", str(work), "--workers", "2", "--pipeline", pipeline,
             "--set", f"visual.encoder={encoder}", "--set", f"dataset.split={split}"]
@@ -98,7 +98,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("demo/extracted"),
                     help="Extraction cache (the demo's: reused where up to date).")
     ap.add_argument("--split", default="random", help="dataset.split of a dataset built here.")
-    ap.add_argument("--out", type=Path, default=Path("/tmp/claim"))
+    ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "claim")
     ap.add_argument("--seq", default="d1..d5")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--methods", default="all")

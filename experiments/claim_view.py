@@ -2,7 +2,7 @@
 or more runs of the same config -> VIEW/metrics.json, VIEW/digest.json and, with ``--result``, a
 results file.
 
-A full claim check (``bench/claim_check.py``) writes its digest only when every method has
+A full claim check (``experiments/claim_check.py``) writes its digest only when every method has
 finished d1..d5. When a run is stopped earlier, or its methods were split over several runs
 (same data, budget, seeds and overrides; only ``methods`` and ``run_id`` may differ), this
 builds a view folder whose lineages are links to the finished ``stage-1..K`` folders of every
@@ -10,8 +10,8 @@ method that has stage K for every seed, writes its ``config.json`` with the sequ
 and runs the trainer's own ``write_metrics`` on it (every checkpoint evaluated again on the test
 splits) and ``claim_check.digest``.
 
-    .venv/bin/python bench/claim_view.py /tmp/claimview/k3 3 RUN_A RUN_B \\
-        --result bench/results/claim_check_paper_k3.json
+    .venv/bin/python -m experiments.claim_view $TMPDIR/claimview/k3 3 RUN_A RUN_B \\
+        --result experiments/results/claim_check_paper_k3.json
 """
 
 from __future__ import annotations
@@ -23,10 +23,8 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from bench.claim_check import digest
 from ctl_data.train.continual import write_metrics
+from experiments.claim_check import digest
 
 IGNORED = {"run_id", "methods"}
 

@@ -1,4 +1,4 @@
-"""The paper's ordering claim on a dataset -> bench/results/train_claim.json.
+"""The paper's ordering claim on a dataset -> experiments/results/train_claim.json.
 
 Runs ``--method all`` over d1..d5 with ``--seeds`` seeds (quick budget unless told) and reports
 forgetting on d1 after d5 (mean +- std over seeds) per method, the mean forgetting over d1..d4
@@ -7,18 +7,15 @@ and (b) proposed forgets least on d1 among the memory-free methods (wvn, lwf, ng
 Without ``--data`` a synthetic dataset (ctl_data.datasets.synthetic.make_synthetic_dataset) is
 used.
 
-    .venv/bin/python bench/claim_train.py --seeds 5 --workers 2 [--data datasets/NAME]
+    .venv/bin/python -m experiments.claim_train --seeds 5 --workers 2 [--data datasets/NAME]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.train.config import build_train_config

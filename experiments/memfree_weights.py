@@ -1,4 +1,5 @@
-"""What each recall rule keeps, from finished checkpoints -> bench/results/memfree_weights.json.
+"""What each recall rule keeps, from finished checkpoints
+-> experiments/results/memfree_weights.json.
 
 For every seed of a run's ``--method`` lineages (default proposed) and each finished stage i
 (``--stages``), on every environment's *validation* split and on 4000 recalls of R^i (sampler
@@ -8,8 +9,8 @@ and proposed-epi's weight w = 1 / (1 + (s2_epi / s2_ale) / epi_ratio) (mean, and
 with w > 1/2); mean, min and max over seeds. No test split and no forgetting number is read:
 this is the validation evidence for the choice of the variant's rule and knob (docs/train.md).
 
-    .venv/bin/python bench/memfree_weights.py \
-        --run /tmp/memfree/claim/claim-paper-benchmark-10s_memfree
+    .venv/bin/python -m experiments.memfree_weights \
+        --run $TMPDIR/memfree/claim/claim-paper-benchmark-10s_memfree
 """
 
 from __future__ import annotations
@@ -24,8 +25,6 @@ from typing import Any
 
 import numpy as np
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from ctl_data.datasets import open_dataset
 from ctl_data.train.checkpoints import load_stage

@@ -1,6 +1,6 @@
 """Compare two output trees of ctl file by file, for before/after checks of a change.
 
-    python bench/compare_outputs.py BEFORE AFTER [--ignore KEY ...]
+    python -m tools.compare_outputs BEFORE AFTER [--ignore KEY ...]
 
 Parquet files: the same columns in the same order, each column equal value by value (floats
 NaN-aware: pyarrow's ``Table.equals`` calls a file with NaN unequal to itself), and the same

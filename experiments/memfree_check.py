@@ -1,26 +1,29 @@
-"""proposed-epi against proposed on the claim-check dataset -> bench/results/memfree_check.json.
+"""proposed-epi against proposed on the claim-check dataset
+-> experiments/results/memfree_check.json.
 
 Trains ``--method proposed,proposed-epi`` over d1..d5 with ``--seeds`` seeds vectorised, the
 ``benchmark`` budget and the paper's inputs [vx, wz] (or reads a finished run with ``--run``),
-and writes the run's claim digest (``bench/claim_check.py``'s ``digest``) plus the variant's own
-comparison: forgetting on d1 after d5 per seed for both methods, the paired per-seed difference
-proposed-epi - proposed (mean, std, 95% bootstrap interval, Wilcoxon p), the relative change of
-the mean, the same for the mean forgetting over d1..d4 after d5 and for adaptation (mean n_jj),
-and the share of T^{i-1}'s recall weight per stage (kept fraction). Issue 12's bar: the relative
-change <= -20% and p < 0.05 over 10 seeds.
+and writes the run's claim digest (``experiments/claim_check.py``'s ``digest``) plus the
+variant's own comparison: forgetting on d1 after d5 per seed for both methods, the paired
+per-seed difference proposed-epi - proposed (mean, std, 95% bootstrap interval, Wilcoxon p), the
+relative change of the mean, the same for the mean forgetting over d1..d4 after d5 and for
+adaptation (mean n_jj), and the share of T^{i-1}'s recall weight per stage (kept fraction).
+Issue 12's bar: the relative change <= -20% and p < 0.05 over 10 seeds.
 
-    .venv/bin/python bench/memfree_check.py --data /work/claim/dataset --seeds 10 --workers 2
+    .venv/bin/python -m experiments.memfree_check --data $TMPDIR/claim/dataset --seeds 10 \
+        --workers 2
     # proposed's finished stages taken from another run of the same data, seeds and config
     # (the claim check's), so only the variant trains
-    .venv/bin/python bench/memfree_check.py --data /tmp/stats/ds_random --seeds 10 --workers 1 \
-        --reference-run /work/claim/runs/claim-paper-benchmark-10s-paper
+    .venv/bin/python -m experiments.memfree_check --data $TMPDIR/claim/dataset --seeds 10 \
+        --workers 1 --reference-run $TMPDIR/claim/claim-paper-benchmark-10s-paper
     # a finished run: recompute the comparison only
-    .venv/bin/python bench/memfree_check.py --run RUN_DIR
+    .venv/bin/python -m experiments.memfree_check --run RUN_DIR
     # another variant against the per-seed reference numbers of an earlier result on the same
     # data: only the variant and the check methods train; every number the check methods and the
     # variant's first stage produce must equal the earlier result's, else nothing is compared
-    .venv/bin/python bench/memfree_check.py --data demo/datasets/demo --variant proposed-seen \
-        --reference-results bench/results/memfree_check.json --check-methods wvn --tag=-seen
+    .venv/bin/python -m experiments.memfree_check --data demo/datasets/demo \
+        --variant proposed-seen --reference-results experiments/results/memfree_check.json \
+        --check-methods wvn --tag=-seen
 """
 
 from __future__ import annotations
@@ -30,18 +33,17 @@ import json
 import os
 import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from bench.claim_check import INPUTS, digest
 from ctl_data.train import stats
 from ctl_data.train.config import build_train_config
 from ctl_data.train.continual import RunRequest, parse_seq, run_continual
 from ctl_data.train.data import env_fingerprint
 from ctl_data.train.metrics import fm_mean_last
+from experiments.claim_check import INPUTS, digest
 
 RESULTS = Path(__file__).resolve().parent / "results" / "memfree_check.json"
 #: (the variant trains first: with one worker it trains while the reference lineages, the same
@@ -161,7 +163,7 @@ def main() -> None:
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", type=Path, help="The claim-check dataset (d1..d5).")
     src.add_argument("--run", type=Path, help="A finished run with both methods.")
-    ap.add_argument("--out", type=Path, default=Path("/tmp/memfree/claim"))
+    ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "memfree" / "claim")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--seq", default="d1..d5")
     ap.add_argument("--budget", default="benchmark")
