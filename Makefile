@@ -50,7 +50,7 @@ bench: setup
 	$(BIN)/python -m bench.run
 
 lint: setup
-	$(BIN)/ruff check ctl_data tests bench
+	$(BIN)/ruff check ctl_data tests bench experiments tools
 	$(BIN)/mypy
 
 clean:

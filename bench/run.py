@@ -1,9 +1,9 @@
 """`make bench`: run every benchmark in one go on this machine, collect bench/results.json.
 
-Each ``bench/bench_<name>.py`` is run as its own process, ``python -m bench.bench_<name>`` (so its
-peak memory is its own, measured with ``wait4``) and writes ``bench/results/<name>.json``. This script gathers them into
-``bench/results.json`` with the command, wall time and peak RSS of each, and prints one table.
-Absolute times vary between machines; the ratios are what count.
+Each ``bench/bench_<name>.py`` is run as its own process, ``python -m bench.bench_<name>`` (so
+its peak memory is its own, measured with ``wait4``) and writes ``bench/results/<name>.json``.
+This script gathers them into ``bench/results.json`` with the command, wall time and peak RSS of
+each, and prints one table. Absolute times vary between machines; the ratios are what count.
 
     python -m bench.run                    # every benchmark (what `make bench` runs)
     python -m bench.run nav seeds          # some of them; the others' entries are kept
@@ -84,7 +84,9 @@ def main(names: list[str]) -> int:
     print(f"{'benchmark / figure':<58} {'value':>14}")
     print("-" * 73)
     for name, res in report["benchmarks"].items():
-        print(f"{name + ': wall s / peak RSS MB':<58} {res['wall_s']:>7} / {res['peak_rss_mb']:<6}")
+        # an entry gathered by --collect has no wall time or peak RSS of its own
+        wall, rss = res.get("wall_s", "-"), res.get("peak_rss_mb", "-")
+        print(f"{name + ': wall s / peak RSS MB':<58} {wall:>7} / {rss:<6}")
         rows: list[tuple[str, Any]] = []
         _flatten("", res.get("results", {}), rows)
         for key, val in rows:
