@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -74,11 +75,22 @@ def compare_parquet(a: Path, b: Path, rel: Path) -> list[str]:
     return out
 
 
+_MISSING = object()
+
+
+def _same_leaf(x: Any, y: Any) -> bool:
+    """Equal, a NaN equal to a NaN (JSON's NaN is a float unequal to itself)."""
+    if isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y):
+        return True
+    return bool(x == y) and type(x) is type(y)
+
+
 def compare_json(a: Path, b: Path, rel: Path, ignore: set[str]) -> list[str]:
     la = dict(_leaves(_strip(json.loads(a.read_text()), ignore)))
     lb = dict(_leaves(_strip(json.loads(b.read_text()), ignore)))
     return [f"{rel}: {k}: {str(la.get(k, '-'))[:60]} -> {str(lb.get(k, '-'))[:60]}"
-            for k in sorted(set(la) | set(lb)) if la.get(k) != lb.get(k)]
+            for k in sorted(set(la) | set(lb))
+            if not _same_leaf(la.get(k, _MISSING), lb.get(k, _MISSING))]
 
 
 def compare_trees(before: Path, after: Path, ignore: set[str]) -> list[str]:
