@@ -29,12 +29,12 @@ from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.train.config import build_train_config
 from ctl_data.train.continual import RunRequest, run_continual
 from ctl_data.train.ensemble import (
-    LoopEnsemble,
     VectorEnsemble,
     gaussian_nll,
     member_batches,
 )
 from ctl_data.train.registry import parse_methods
+from tests.train.reference import LoopEnsemble
 
 RESULTS = Path(__file__).resolve().parent / "results" / "train.json"
 

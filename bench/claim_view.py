@@ -26,7 +26,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.claim_check import digest
-from ctl_data.train.continual import write_metrics
+from ctl_data.train.metrics import write_metrics
 
 IGNORED = {"run_id", "methods"}
 

@@ -29,9 +29,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from ctl_data.datasets import open_dataset
 from ctl_data.train.checkpoints import load_stage
-from ctl_data.train.data import load_split
-from ctl_data.train.methods import below_tau, epistemic_weights, sampler_for
+from ctl_data.train.data import load_training_split as load_split
+from ctl_data.train.fit import sampler_for
 from ctl_data.train.recall import RecallBatch, RecallStack, recall
+from ctl_data.train.terms import below_tau, epistemic_weights
 
 RESULTS = Path(__file__).resolve().parent / "results" / "memfree_weights.json"
 
@@ -74,7 +75,7 @@ def main() -> None:
                                                                 tau, cfg))
                 if ck.recall is not None:
                     p = len(ck.columns["phi_columns"])
-                    smp = sampler_for(cfg, ck.meta["velocity_limits"], v_cols,
+                    smp = sampler_for(cfg.recall, ck.meta["velocity_limits"], v_cols,
                                       torch.from_numpy(ck.norm.x_mean[p:]),
                                       torch.from_numpy(ck.norm.x_std[p:]))
                     rb = recall(RecallStack.from_models([ck.recall]).eval(), ens, smp,

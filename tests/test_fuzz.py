@@ -423,14 +423,6 @@ def test_mutated_checkpoints(trained: tuple[Path, Path], tmp_path: Path) -> None
         m, case = _mutate_tree(meta, rng)
         cases.append((f"meta.json: {case}", {"meta.json": json.dumps(m).encode()}))
     cases.append(("meta.json bytes", {"meta.json": _flip(json.dumps(meta).encode(), rng, 5)}))
-    # without the hashes (format 1) the bytes reach the safetensors parser itself
-    v1 = {k: v for k, v in meta.items() if k != "files"} | {"meta_version": 1}
-    for name in (sorted(meta["files"])[0], "traversability.safetensors"):
-        raw = (stage / name).read_bytes()
-        for k, start in ((8, 0), (8, 8), (20, 0)):
-            cases.append((f"format 1, {k} byte(s) from {start} of {name}",
-                          {"meta.json": json.dumps(v1).encode(),
-                           name: _flip(raw, rng, k, start)}))
     failed = 0
     for i, (case, files) in enumerate(cases):
         ck = tmp_path / f"ck{i}"

@@ -13,13 +13,12 @@ Layout ``runs/ID/METHOD/seed-S/stage-I-NAME/``:
 Reading a stage checks it: ``meta.json`` against :class:`StageMeta` (one error naming the field
 and what is wrong: types, a method this ctl does not know, normalisation vectors as long as the
 columns), each tensor file against its sha256 before it is loaded, and a ``parent`` chain for
-loops (:func:`lineage`). Checkpoint format 1 (no ``files``) is still read, without the hashes.
+loops (:func:`lineage`).
 """
 
 from __future__ import annotations
 
 import json
-import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -42,9 +41,8 @@ from ctl_data.errors import CheckpointError, CtlError
 from ctl_data.train.config import TrainConfig, train_config_from_dict
 from ctl_data.train.ensemble import Normaliser, VectorEnsemble
 from ctl_data.train.recall import RecallCVAE
+from ctl_data.train.registry import method_names
 from ctl_data.versions import FORMATS, check_format
-
-log = logging.getLogger(__name__)
 
 META_VERSION = FORMATS["checkpoint"].current
 T_FILE, R_FILE, MEM_FILE = "traversability.safetensors", "recall.safetensors", "memory.safetensors"
@@ -100,7 +98,7 @@ class MetaLimits(_Part):
 
 
 class StageMeta(_Part):
-    """The schema of a stage's ``meta.json`` (format 2; format 1 is the same less ``files``).
+    """The schema of a stage's ``meta.json`` (format 2).
 
     The keys the trainer reads back are checked; the others (losses, timings, ...) are kept as
     they are."""
@@ -119,13 +117,11 @@ class StageMeta(_Part):
     test_nll: dict[str, float | None]
     has_recall: bool
     has_memory: bool
-    files: dict[str, Sha256] | None = None
+    files: dict[str, Sha256] | None = None  # required: checked by read_meta with its message
 
     @field_validator("method")
     @classmethod
     def _known_method(cls, name: str) -> str:
-        from ctl_data.train.registry import method_names
-
         if name not in method_names():
             raise ValueError(f"unknown method {name!r} (this ctl knows: "
                              f"{', '.join(method_names())})")
@@ -251,14 +247,15 @@ def read_meta(folder: Path) -> dict[str, Any]:
     except ValidationError as err:
         raise CheckpointError(f"{path}: invalid stage checkpoint: {_field_error(err)}"
                               ) from None
-    if meta.get("files") is None and str(version).partition(".")[0] != "1":
+    if meta.get("files") is None:
         raise CheckpointError(f"{path}: files: missing (the sha256 of each tensor file)")
     return meta
 
 
-def _sha(meta: dict[str, Any], name: str) -> str | None:
-    files = meta.get("files")
-    return files.get(name) if isinstance(files, dict) else None
+def _sha(meta: dict[str, Any], name: str) -> str:
+    """The sha256 ``meta.json`` records for tensor file ``name`` (:func:`read_meta` checked the
+    files a stage has are there)."""
+    return str(meta["files"][name])
 
 
 def build_ensemble(cfg: TrainConfig, in_dim: int, out_dim: int) -> VectorEnsemble:
@@ -271,7 +268,7 @@ def build_recall(cfg: TrainConfig, phi_dim: int, v_dim: int) -> RecallCVAE:
     return RecallCVAE(phi_dim, v_dim, r.hidden, r.latent, r.negative_slope)
 
 
-def _load_state(module: torch.nn.Module, path: Path, sha256: str | None) -> None:
+def _load_state(module: torch.nn.Module, path: Path, sha256: str) -> None:
     state = load_tensors(path, sha256)
     try:
         module.load_state_dict(state)
@@ -298,6 +295,18 @@ class StageCheckpoint:
 
 
 def load_stage(folder: str | Path) -> StageCheckpoint:
+    """A finished stage loaded back: its ``meta.json`` checked (:func:`read_meta`), its models
+    built from the config it records and their weights loaded, every tensor file checked
+    against its sha256 first.
+
+    Args:
+        folder: the stage's folder (``runs/ID/METHOD/seed-S/stage-I-NAME``).
+
+    Raises:
+        CheckpointError: not a finished stage (no ``meta.json``), another checkpoint format, an
+            invalid ``meta.json``, or a tensor file that is missing, changed since it was
+            written, unreadable or does not fit the recorded architecture.
+    """
     folder = Path(folder)
     meta = read_meta(folder)
     try:
@@ -308,8 +317,6 @@ def load_stage(folder: str | Path) -> StageCheckpoint:
         out_dim = len(cols["label_columns"])
     except KeyError as err:
         raise CheckpointError(f"{folder / 'meta.json'}: missing key {err}") from err
-    if meta.get("files") is None:
-        log.info("%s: checkpoint format v1: its tensor files have no hashes to check", folder)
     ens = build_ensemble(cfg, phi_dim + v_dim, out_dim)
     _load_state(ens, folder / T_FILE, _sha(meta, T_FILE))
     rec = None

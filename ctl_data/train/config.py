@@ -187,10 +187,6 @@ PRESETS: dict[str, dict[str, Any]] = {
 #: What ``--set`` keys of the train config start with.
 TRAIN_PREFIX = "train."
 
-#: Fields whose change makes an old checkpoint unusable (architecture, not schedule).
-ARCHITECTURE_KEYS = ("ensemble", "recall.hidden", "recall.latent", "recall.negative_slope")
-
-
 def build_train_config(
     budget: str = "paper", overrides: Sequence[str] | dict[str, Any] = ()
 ) -> TrainConfig:

@@ -22,7 +22,7 @@ from ctl_data.config import load_pipeline
 from ctl_data.datasets.read import Dataset, open_dataset
 from ctl_data.datasets.read import load_split as load_split_table
 from ctl_data.errors import ConfigError, DatasetError
-from ctl_data.layout import PIPELINE_FILE, STATE_INPUT_LIMITS, partition_dir
+from ctl_data.layout import PIPELINE_FILE, SPLITS, STATE_INPUT_LIMITS, partition_dir
 
 
 @dataclass
@@ -60,25 +60,33 @@ STATE_KEY = ["bag_id", "segment", "stamp"]
 NEXT_STATE_MAX_GAP = 1.5
 
 
-def load_split(data_dir: str | Path, env: str, split: str, card: Dataset | None = None,
-               v_columns: Sequence[str] | None = None, label_timing: str = "same") -> Split:
+def load_training_split(data_dir: str | Path, env: str, split: str, card: Dataset | None = None,
+                        v_columns: Sequence[str] | None = None, label_timing: str = "same"
+                        ) -> Split:
     """Load ``env``/``split`` as float32 (phi, v, y); refuse unknown envs, empty splits, NaN.
 
     ``v_columns`` picks the velocity inputs (default: all of the card's). ``label_timing``
     ``next`` labels each row with the next state's xi (:func:`next_state_labels`); rows whose
     state has no next state in the environment are dropped."""
     ds = card or open_dataset(data_dir)
-    cols = train_columns(ds, v_columns)
-    phi_c, v_c, y_c = cols["phi_columns"], cols["v_columns"], cols["label_columns"]
+    return read_training_split(data_dir, env, split, ds, train_columns(ds, v_columns),
+                               label_timing)
+
+
+def read_training_split(data_dir: str | Path, env: str, split: str, card: Dataset,
+                        columns: dict[str, list[str]], label_timing: str = "same") -> Split:
+    """:func:`load_training_split` with the columns already picked (:func:`train_columns`):
+    what a stage uses, picking its columns once for all the splits it reads."""
+    phi_c, v_c, y_c = columns["phi_columns"], columns["v_columns"], columns["label_columns"]
     names = phi_c + v_c + y_c
     where = str(partition_dir(data_dir, env, split))
     if label_timing == "same":
-        table = load_split_table(ds, env, split, names)
+        table = load_split_table(card, env, split, names)
         arrays = _float_columns(table, names)
     elif label_timing == "next":
-        table = load_split_table(ds, env, split, names + STATE_KEY)
+        table = load_split_table(card, env, split, names + STATE_KEY)
         arrays = _float_columns(table, phi_c + v_c)
-        nxt = next_state_labels(ds, env, table, y_c)
+        nxt = next_state_labels(card, env, table, y_c)
         keep = np.isfinite(nxt).all(1)
         arrays = {c: a[keep] for c, a in arrays.items()}
         arrays.update({c: nxt[keep, i] for i, c in enumerate(y_c)})
@@ -119,8 +127,6 @@ def next_state_labels(card: Dataset, env: str, table: pa.Table, labels: list[str
     its features). The next state is the following stamp of the same bag and segment, when it
     is at most :data:`NEXT_STATE_MAX_GAP` x the bag's median state period later (a state whose
     every sample was dropped leaves a gap, and then there is no next state)."""
-    from ctl_data.layout import SPLITS
-
     parts = [load_split_table(card, env, s, STATE_KEY + labels) for s in SPLITS]
     every = pa.concat_tables(parts)
     bags = np.unique(np.asarray(every.column("bag_id").to_pylist(), dtype=object).astype(str))

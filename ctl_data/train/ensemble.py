@@ -3,7 +3,8 @@
 Every weight has a leading member axis M and a layer is one ``torch.baddbmm`` over all members, so
 one forward/backward/Adam step trains all M members. Because the loss is the *sum* of the member
 losses and Adam is element-wise, this is exactly M independent models with M independent Adam
-optimisers (same maths as :class:`LoopEnsemble`, the reference used by the benchmark and tests).
+optimisers (same maths as ``LoopEnsemble`` of ``tests/train/reference.py``, the reference the
+benchmark and tests compare with).
 Members differ by their initialisation (independent draws per member) and by their batch order
 (one permutation per member, :func:`member_batches`).
 
@@ -60,21 +61,6 @@ class VectorEnsemble(nn.Module):
         s2 = softplus(torch.baddbmm(self.b_var, h, self.w_var)) + self.min_variance
         return mu, s2
 
-    def member(self, m: int) -> GaussianMLP:
-        """Member ``m`` as a stand-alone module with a copy of its weights."""
-        net = GaussianMLP(self.in_dim, self.out_dim, self.hidden, self.negative_slope,
-                          self.min_variance)
-        with torch.no_grad():
-            for lin, w, b in zip(net.layers, self.weights, self.biases, strict=True):
-                assert isinstance(lin, nn.Linear)
-                lin.weight.copy_(w[m].T)
-                lin.bias.copy_(b[m, 0])
-            net.mu.weight.copy_(self.w_mu[m].T)
-            net.mu.bias.copy_(self.b_mu[m, 0])
-            net.var.weight.copy_(self.w_var[m].T)
-            net.var.bias.copy_(self.b_var[m, 0])
-        return net
-
     def n_bytes(self) -> int:
         return sum(p.numel() * p.element_size() for p in self.parameters())
 
@@ -121,42 +107,6 @@ def _member_init(members: int, fan_in: int, fan_out: int,
     w = torch.empty(members, fan_in, fan_out).uniform_(-bound, bound, generator=generator)
     b = torch.empty(members, 1, fan_out).uniform_(-bound, bound, generator=generator)
     return nn.Parameter(w), nn.Parameter(b)
-
-
-class GaussianMLP(nn.Module):
-    """One member as an ordinary module (the reference implementation)."""
-
-    def __init__(self, in_dim: int, out_dim: int, hidden: list[int],
-                 negative_slope: float = 0.01, min_variance: float = 1e-5) -> None:
-        super().__init__()
-        dims = [in_dim, *hidden]
-        pairs = itertools.pairwise(dims)
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in pairs)
-        self.mu = nn.Linear(dims[-1], out_dim)
-        self.var = nn.Linear(dims[-1], out_dim)
-        self.negative_slope, self.min_variance = negative_slope, min_variance
-
-    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        h = x
-        for lin in self.layers:
-            h = F.leaky_relu(lin(h), self.negative_slope)
-        return self.mu(h), softplus(self.var(h)) + self.min_variance
-
-
-class LoopEnsemble(nn.Module):
-    """Reference: a Python list of M :class:`GaussianMLP` (one optimiser each when trained)."""
-
-    def __init__(self, members: list[GaussianMLP]) -> None:
-        super().__init__()
-        self.nets = nn.ModuleList(members)
-
-    @classmethod
-    def from_vectorised(cls, ens: VectorEnsemble) -> LoopEnsemble:
-        return cls([ens.member(m) for m in range(ens.members)])
-
-    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        outs = [net(x if x.dim() == 2 else x[m]) for m, net in enumerate(self.nets)]
-        return torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs])
 
 
 # ---------------------------------------------------------------- losses and moments

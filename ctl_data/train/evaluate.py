@@ -13,7 +13,7 @@ from ctl_data.atomic import atomic_path
 from ctl_data.datasets import open_dataset
 from ctl_data.errors import CheckpointError, DatasetError, OutputError
 from ctl_data.train.checkpoints import load_stage, read_run_json
-from ctl_data.train.data import load_samples, load_split
+from ctl_data.train.data import load_samples, load_training_split
 from ctl_data.train.ensemble import predict
 from ctl_data.train.metrics import mean_std, test_nll
 from ctl_data.versions import check_format
@@ -21,7 +21,23 @@ from ctl_data.versions import check_format
 
 def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path, envs: list[str],
                         split: str = "test") -> dict[str, float]:
-    """Ensemble NLL (stage-1 z-scored targets) of a checkpoint on each environment's split."""
+    """Ensemble NLL (stage-1 z-scored targets) of a checkpoint on each environment's split.
+
+    Args:
+        checkpoint: a stage checkpoint folder.
+        data_dir: a dataset folder with the columns the checkpoint was trained on.
+        envs: the environments to evaluate on.
+        split: ``train``, ``val`` or ``test``.
+
+    Returns:
+        The NLL by environment.
+
+    Raises:
+        CheckpointError: the checkpoint cannot be read (:func:`load_stage`) or was trained on
+            other columns than the dataset has.
+        DatasetError: the dataset cannot be read, lacks an environment of ``envs``, or a split
+            is empty or has NaN.
+    """
     ck = load_stage(checkpoint)
     card = open_dataset(data_dir)
     card.check_envs(envs)
@@ -34,14 +50,28 @@ def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path, envs: list
     out = {}
     for env in envs:
         # the checkpoint's inputs and label timing, whatever else the dataset holds
-        s = load_split(data_dir, env, split, card, v_cols, ck.config.label_timing)
+        s = load_training_split(data_dir, env, split, card, v_cols, ck.config.label_timing)
         out[env] = test_nll(ck.ensemble, ck.norm, s.x, s.y)
     return out
 
 
 def predict_file(checkpoint: str | Path, samples: str | Path, out: str | Path) -> Path:
     """Append mu_<o>, s2_ale_<o>, s2_epi_<o> (label units, de-normalised) for each label column
-    (xi_x -> x) to the samples table and write it atomically to ``out``."""
+    (xi_x -> x) to the samples table and write it atomically to ``out``.
+
+    Args:
+        checkpoint: a stage checkpoint folder.
+        samples: a Parquet file with the checkpoint's phi and v columns.
+        out: the Parquet file to write (replaced if it exists).
+
+    Returns:
+        ``out``.
+
+    Raises:
+        OutputError: ``out`` is a folder.
+        CheckpointError: the checkpoint cannot be read (:func:`load_stage`).
+        DatasetError: ``samples`` is missing, not Parquet, lacks a column or has NaN in one.
+    """
     if Path(out).is_dir():
         raise OutputError(f"--out {out}: is a folder; give the Parquet file to write")
     ck = load_stage(checkpoint)
@@ -86,7 +116,16 @@ def read_metrics(path: Path) -> dict:
 
 def compare_runs(run_a: str | Path, run_b: str | Path) -> list[str]:
     """Lines of a side-by-side table: per method, mean adaptation n_jj and mean forgetting on
-    each earlier environment after the last stage, for both runs."""
+    each earlier environment after the last stage, for both runs.
+
+    Args:
+        run_a: the first run folder.
+        run_b: the second run folder.
+
+    Raises:
+        DatasetError: a run has no ``metrics.json``, or one that is unreadable, of another
+            format version or not of the shape ctl writes.
+    """
     a, b = _load_metrics(Path(run_a)), _load_metrics(Path(run_b))
 
     def summary(m: dict, method: str) -> tuple[str, str]:

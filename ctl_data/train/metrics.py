@@ -8,10 +8,13 @@ over the stages k <= i < j where n_{k,i} exists; defined for j > k, null otherwi
 :func:`calibration` adds what explains an NLL: the coverage of the ensemble's 95% interval
 (mu +- 1.96 s, s2 = s2_ale + s2_epi) and the median aleatoric and epistemic variances, in the same
 z-scored units.
+
+:func:`write_metrics` assembles a run's ``metrics.json`` from its finished stages.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -20,7 +23,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from ctl_data.datasets import open_dataset
+from ctl_data.train import stats
+from ctl_data.train.checkpoints import load_stage, read_meta, stage_dir, write_run_json
+from ctl_data.train.data import load_training_split
 from ctl_data.train.ensemble import Normaliser, VectorEnsemble, ensemble_nll, predict
+from ctl_data.versions import current_version
 
 Matrix = list[list[float | None]]
 
@@ -104,8 +112,6 @@ RECALL_KEYS = {
 def lineage_folders(folder: Path) -> list[Path]:
     """The stage folders of this stage and its ancestors (oldest first), following ``parent``
     while the parent folders still exist."""
-    from ctl_data.train.checkpoints import read_meta
-
     chain: list[Path] = []
     cur: Path | None = folder
     while cur is not None and (cur / "meta.json").exists():
@@ -132,8 +138,6 @@ def diagnose_lineage(envs: list[str], folders: list[Path], load: SplitLoader) ->
     per stage (:data:`RECALL_KEYS`) and :func:`calibration` of the first stage on its own
     environment's train, val and test splits. ``load(env, split, v_columns, label_timing)``
     gives raw (x, y) of a split as the checkpoint was trained on it."""
-    from ctl_data.train.checkpoints import load_stage
-
     size = len(envs)
     metas: list[dict[str, Any]] = []
     diag: dict[str, Matrix] = {k: [[None] * size for _ in range(size)] for k in DIAGNOSTICS}
@@ -171,8 +175,6 @@ def fm_mean_last(fm: Matrix) -> float | None:
 
 def summarise_method(seeds: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """Statistics over seeds of one method's per-seed entries (:mod:`ctl_data.train.stats`)."""
-    from ctl_data.train import stats
-
     entries = list(seeds.values())
     out: dict[str, Any] = {key: stats.matrix([e[key] for e in entries])
                            for key in ("nll", "fm", *DIAGNOSTICS)}
@@ -195,8 +197,6 @@ def paired_comparisons(methods: dict[str, dict[str, Any]],
                        reference: str = PAIRED_REFERENCE) -> dict[str, Any]:
     """``"<reference>-<other>"``: per-seed differences reference - other of n, f and the mean
     forgetting after the last stage (:func:`ctl_data.train.stats.paired`)."""
-    from ctl_data.train import stats
-
     if reference not in methods:
         return {}
     ref = methods[reference]["seeds"]
@@ -213,4 +213,63 @@ def paired_comparisons(methods: dict[str, dict[str, Any]],
             "fm_mean_last": stats.paired({s: fm_mean_last(e["fm"]) for s, e in ref.items()},
                                          {s: fm_mean_last(e["fm"]) for s, e in other.items()}),
         }
+    return out
+
+
+# ---------------------------------------------------------------- metrics.json of a run
+
+def _last_stages(run_dir: Path, cfg: dict[str, Any]) -> dict[str, dict[str, Path]]:
+    out: dict[str, dict[str, Path]] = {}
+    last = cfg["start_index"] + len(cfg["seq"]) - 1
+    for m in cfg["methods"]:
+        for s in cfg["seeds"]:
+            folder = stage_dir(run_dir, m, s, last, cfg["seq"][-1])
+            if (folder / "meta.json").exists():
+                out.setdefault(m, {})[str(s)] = folder
+    return out
+
+
+def write_metrics(run_dir: Path) -> dict[str, Any]:
+    """Assemble ``metrics.json`` (format :data:`ctl_data.versions.FORMATS` ``metrics``) from the
+    finished stages of every lineage: per seed the n and f matrices, calibration and R's numbers
+    per stage (:func:`diagnose_lineage`, which evaluates every stage's checkpoint on the test
+    splits again), per method their statistics over seeds, and the paired per-seed differences
+    of proposed against every other method.
+
+    Args:
+        run_dir: a run folder with its ``config.json`` and stage checkpoints.
+
+    Returns:
+        What was written to ``run_dir / "metrics.json"``.
+
+    Raises:
+        DatasetError: the run's dataset or one of its splits cannot be read.
+        CheckpointError: a finished stage's checkpoint cannot be read.
+    """
+    cfg = json.loads((run_dir / "config.json").read_text())
+    envs = list(cfg["prior_envs"]) + list(cfg["seq"])
+    card = open_dataset(cfg["data"])
+    splits: dict[tuple[str, str, tuple[str, ...], str], tuple[Any, Any]] = {}
+
+    def load(env: str, split: str, v_cols: list[str], timing: str) -> tuple[Any, Any]:
+        key = (env, split, tuple(v_cols), timing)
+        if key not in splits:
+            s = load_training_split(cfg["data"], env, split, card, v_cols, timing)
+            splits[key] = (s.x, s.y)
+        return splits[key]
+
+    methods: dict[str, Any] = {}
+    for m, seeds in _last_stages(run_dir, cfg).items():
+        per_seed = {s: diagnose_lineage(envs, lineage_folders(folder)[-len(envs):], load)
+                    for s, folder in seeds.items()}
+        methods[m] = {"seeds": per_seed, "summary": summarise_method(per_seed)}
+    out: dict[str, Any] = {
+        "format_version": current_version("metrics"), "envs": envs,
+        "statistics": {"bootstrap": dict(stats.BOOTSTRAP), "interval": "percentile bootstrap "
+                       "of the mean over seeds", "paired_test": "two-sided Wilcoxon signed-rank "
+                       "on the per-seed differences (zero differences dropped)",
+                       "reference": PAIRED_REFERENCE},
+        "methods": methods, "paired": paired_comparisons(methods),
+    }
+    write_run_json(run_dir / "metrics.json", out)
     return out

@@ -5,7 +5,7 @@ Everything that differs between methods is a field of :class:`Method`: the extra
 T^i's update, the memory carried between stages, whether a recall model R is trained and which
 recalls it keeps, and what the report says about the method. The trainer, the config, the
 ``--method`` parsing and the report read this table, so adding a method is adding one entry
-(:func:`register`), with its term in :mod:`ctl_data.train.methods` if it needs a new one.
+(:func:`register`), with its term in :mod:`ctl_data.train.terms` if it needs a new one.
 """
 
 from __future__ import annotations
@@ -17,20 +17,20 @@ from typing import Literal
 from torch import Generator, Tensor
 
 from ctl_data.errors import ConfigError
-from ctl_data.train import methods as m
+from ctl_data.train import terms
 from ctl_data.train.config import TrainConfig
 from ctl_data.train.recall import RecallBatch
 
 #: ``term(ctx, xb, mu, s2)``: the extra loss per member (weight lambda) of one step of T^i in a
 #: stage i > 1, with ``xb`` the members' input batches and ``mu, s2`` T^i's outputs on them
 #: (S*M members of S seeds, seed major; the term is (S*M,)).
-ExtraLoss = Callable[[m.StageContext, Tensor, Tensor, Tensor], Tensor | float]
+ExtraLoss = Callable[[terms.StageContext, Tensor, Tensor, Tensor], Tensor | float]
 #: ``update(memory, d^i, cfg, generator)``: one seed's memory to carry into stage i + 1 (random
 #: draws from the seed's generator).
-MemoryUpdate = Callable[[dict[str, Tensor], m.StageTensors, TrainConfig, Generator | None],
+MemoryUpdate = Callable[[dict[str, Tensor], terms.StageTensors, TrainConfig, Generator | None],
                         dict[str, Tensor]]
 #: ``training_set(prev, d^i, cfg)``: the (x, y) T^i is trained on, when not d^i alone.
-TrainingSet = Callable[[m.Previous, m.StageTensors, TrainConfig], tuple[Tensor, Tensor]]
+TrainingSet = Callable[[terms.Previous, terms.StageTensors, TrainConfig], tuple[Tensor, Tensor]]
 #: ``keep(recall_batch, cfg)``: mask (S, n) of the recalls of R^{i-1} that train R^i, or their
 #: weights in [0, 1] (a float tensor).
 RecallFilter = Callable[[RecallBatch, TrainConfig], Tensor]
@@ -129,7 +129,11 @@ def method_named(method: str | Method) -> Method:
 
 def parse_methods(text: str) -> list[str]:
     """``--method``: ``all`` (every method with ``in_all``), or a comma list of registered
-    names."""
+    names; the names, in order.
+
+    Raises:
+        ConfigError: a name is not registered, or ``text`` names none.
+    """
     names = [n.strip() for n in text.split(",") if n.strip()]
     if names == ["all"]:
         return [n for n, m in _REGISTRY.items() if m.in_all]
@@ -142,26 +146,27 @@ def parse_methods(text: str) -> list[str]:
 
 for _method in (
     Method("proposed", "Uncertainty-aware generative replay", "paper IV.E-F, Algorithm 1",
-           "adaptation", m.recall_consistency, uses_recall=True, recall_filter=m.below_tau,
-           recall_kept="below tau under T^{i-1}"),
+           "adaptation", terms.recall_consistency, uses_recall=True,
+           recall_filter=terms.below_tau, recall_kept="below tau under T^{i-1}"),
     Method("ngr", "Naive generative rehearsal", "paper V.C", "adaptation",
-           m.recall_consistency, uses_recall=True, recall_kept="all"),
+           terms.recall_consistency, uses_recall=True, recall_kept="all"),
     Method("lwf", "Learning without forgetting", "paper V.C", "distillation",
-           m.distillation_kl),
+           terms.distillation_kl),
     Method("wvn", "Fast adaptation", "paper V.C", "none"),
-    Method("imost", "Incremental buffer replay", "paper V.C", "replay", m.replay_cluster,
-           m.keep_novel_clusters),
-    Method("cm", "Complete memory", "paper V.C", "replay", m.replay_per_env, m.keep_all,
-           training_set=m.union_with_memory, upper_bound=True),
+    Method("imost", "Incremental buffer replay", "paper V.C", "replay", terms.replay_cluster,
+           terms.keep_novel_clusters),
+    Method("cm", "Complete memory", "paper V.C", "replay", terms.replay_per_env, terms.keep_all,
+           training_set=terms.union_with_memory, upper_bound=True),
     Method("proposed-epi", "Epistemic-weighted generative replay",
            "this project (issue 12, docs/train.md)", "adaptation",
-           m.weighted_recall_consistency, uses_recall=True, recall_filter=m.epistemic_weights,
+           terms.weighted_recall_consistency, uses_recall=True,
+           recall_filter=terms.epistemic_weights,
            recall_kept="weighted 1 / (1 + (s2_epi / s2_ale) / epi_ratio) under T^{i-1}, "
            "rescaled to mean 1, also in T^i's adaptation term", redistribute_recalls=True,
            in_all=False),
     Method("proposed-seen", "Uncertainty-aware generative replay at seen velocities",
-           "this project (issue 12, docs/train.md)", "adaptation", m.recall_consistency,
-           uses_recall=True, recall_filter=m.below_tau,
+           "this project (issue 12, docs/train.md)", "adaptation", terms.recall_consistency,
+           uses_recall=True, recall_filter=terms.below_tau,
            recall_kept="below tau under T^{i-1}; v^r from the histogram of the velocities "
            "driven before", velocity_sampling="seen", in_all=False),
 ):

@@ -29,7 +29,7 @@ from ctl_data.datasets import open_dataset
 from ctl_data.errors import CtlError
 from ctl_data.train import stats
 from ctl_data.train.checkpoints import SAMPLES_FILE, load_tensors, read_meta, stage_dir
-from ctl_data.train.data import load_split
+from ctl_data.train.data import load_training_split
 from ctl_data.train.evaluate import read_metrics
 from ctl_data.train.metrics import DIAGNOSTICS, mean_std
 from ctl_data.train.registry import Method, lookup, registered
@@ -129,6 +129,20 @@ def summary(metrics: dict[str, Any]) -> list[str]:
 
 
 def write_report(run_dir: str | Path) -> Path:
+    """Write a finished run's ``report.md`` (tables over seeds, the paired comparisons, R's and
+    the calibration numbers, memory kept) with ``nll_heatmap.png`` and ``recall_pca.png``.
+
+    Args:
+        run_dir: a run folder with its ``config.json`` and ``metrics.json``.
+
+    Returns:
+        The path of ``report.md``.
+
+    Raises:
+        DatasetError: ``metrics.json`` is missing, unreadable or of another format version
+            (:func:`ctl_data.train.evaluate.read_metrics`), or a split for the PCA cannot be
+            read.
+    """
     run_dir = Path(run_dir)
     cfg = json.loads((run_dir / "config.json").read_text())
     metrics = read_metrics(run_dir / "metrics.json")
@@ -316,7 +330,7 @@ def _pca_figure(path: Path, run_dir: Path, cfg: dict[str, Any], seeds: list[str]
         return f"(No recall PCA: {_neither([x.name for x in _recall_methods()])}.)"
     try:
         card = open_dataset(cfg["data"])
-        real = {e: load_split(cfg["data"], e, "test", card).phi for e in cfg["seq"]
+        real = {e: load_training_split(cfg["data"], e, "test", card).phi for e in cfg["seq"]
                 if e in card.envs}
     except CtlError as err:
         return f"(No recall PCA: cannot read the data again: {err})"

@@ -146,7 +146,7 @@ def test_build_layout_card_and_readers(tmp_path, folders, caplog):
     train = load_split(out, "d1", "train")
     assert train.num_rows == d1["samples"]["train"]
     # the trainer's reader takes it as it is
-    from ctl_data.train.data import load_split as train_load_split
+    from ctl_data.train.data import load_training_split as train_load_split
 
     sp = train_load_split(out, "d1", "train")
     assert sp.phi.shape == (d1["samples"]["train"], 16)

@@ -13,7 +13,7 @@ from ctl_data.datasets import Dataset, load_split, make_synthetic_dataset, open_
 from ctl_data.errors import DatasetError
 from ctl_data.layout import CARD_FILE, PIPELINE_FILE, SPLITS, partition_dir
 from ctl_data.tables import conform, read_table, schema_version, table_metadata
-from ctl_data.train.data import load_split as train_split
+from ctl_data.train.data import load_training_split as train_split
 from ctl_data.versions import FORMATS
 
 

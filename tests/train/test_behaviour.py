@@ -18,23 +18,25 @@ from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.errors import DatasetError
 from ctl_data.train.checkpoints import StageCheckpoint, load_stage
 from ctl_data.train.config import BudgetConfig, RecallConfig, build_train_config
-from ctl_data.train.continual import train_stage
-from ctl_data.train.data import load_split, velocity_limits
+from ctl_data.train.data import load_training_split, velocity_limits
 from ctl_data.train.ensemble import VectorEnsemble, predict
-from ctl_data.train.methods import (
-    Previous,
-    StageTensors,
-    _early_stopping_fit,
-    keep_all,
-    sampler_for,
-    union_with_memory,
-)
+from ctl_data.train.fit import _early_stopping_fit, sampler_for
 from ctl_data.train.recall import (
     RecallBatch,
     RecallStack,
     recall,
     recall_loss,
     tau_filter,
+)
+from ctl_data.train.registry import method_named
+from ctl_data.train.stage import StageInputs, train_stage
+from ctl_data.train.terms import (
+    Previous,
+    StageContext,
+    StageTensors,
+    keep_all,
+    replay_per_env,
+    union_with_memory,
 )
 
 ALL_V = ["vx", "wz", "v_cmd", "w_cmd"]
@@ -55,8 +57,8 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _stage(folder: Path, index: int, env: str, envs: list[str], data: Path, method: str,
            overrides: list[str], prev: StageCheckpoint | None) -> dict:
     cfg = build_train_config("paper", overrides)
-    return train_stage({0: folder}, index, env, envs, data, open_dataset(data), cfg, method,
-                       {0: prev}, {}, f"[{method}] stage {index}")[0]
+    stage = StageInputs(index, env, envs, data, open_dataset(data), cfg, method_named(method))
+    return train_stage(stage, {0: folder}, {0: prev}, {}, f"[{method}] stage {index}")[0]
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +108,7 @@ def test_t1_is_uncertain_off_the_data_and_the_filter_removes_such_recalls(
     ck = load_stage(stage1)
     assert ck.meta["traversability"]["epochs"] == 60  # never stopped early
     card = open_dataset(data)
-    val = load_split(data, "d1", "val", card, ["vx", "wz"])
+    val = load_training_split(data, "d1", "val", card, ["vx", "wz"])
     real = ck.norm.x(val.x)
     g = torch.Generator().manual_seed(0)
     off = real[torch.randint(len(real), (1000,), generator=g)].clone()
@@ -127,7 +129,7 @@ def test_proposed_and_ngr_differ_after_stage_2_when_the_filter_removed_something
         stage1: Path, data: Path, tmp_path: Path) -> None:
     ck = load_stage(stage1)
     p = 16
-    sampler = sampler_for(ck.config, ck.meta["velocity_limits"], ck.columns["v_columns"],
+    sampler = sampler_for(ck.config.recall, ck.meta["velocity_limits"], ck.columns["v_columns"],
                           torch.from_numpy(ck.norm.x_mean[p:]), torch.from_numpy(ck.norm.x_std[p:]))
     assert ck.recall is not None
     rb = recall(RecallStack.from_models([ck.recall]), ck.ensemble, sampler, 2000, None,
@@ -157,13 +159,13 @@ def test_proposed_and_ngr_differ_after_stage_2_when_the_filter_removed_something
 
 def test_recalled_states_are_physically_possible(data: Path) -> None:
     card = open_dataset(data)
-    d1 = load_split(data, "d1", "train", card, ALL_V)
+    d1 = load_training_split(data, "d1", "train", card, ALL_V)
     lim = velocity_limits(card, d1.v, ALL_V)
     low, high = np.asarray(lim["low"]), np.asarray(lim["high"])
     assert set(lim["ratios"]) == {"vx", "wz"}
     cfg = build_train_config("paper", ["train.v_columns=[vx,wz,v_cmd,w_cmd]"])
     mean, std = torch.zeros(4), torch.ones(4)
-    raw = sampler_for(cfg, lim, ALL_V, mean, std).sample(20000, generator=torch.Generator()
+    raw = sampler_for(cfg.recall, lim, ALL_V, mean, std).sample(20000, generator=torch.Generator()
                                                          .manual_seed(1)).numpy()
     assert (raw >= low - 1e-6).all()
     assert (raw <= high + 1e-6).all()
@@ -179,23 +181,23 @@ def test_recalled_states_are_physically_possible(data: Path) -> None:
     # the paper's two columns: uniform within the robot limits
     two = velocity_limits(card, d1.v[:, :2], ["vx", "wz"])
     assert two["ratios"] == {}
-    raw2 = sampler_for(build_train_config("paper"), two, ["vx", "wz"], mean[:2], std[:2]).sample(
-        5000).numpy()
+    paper = build_train_config("paper").recall
+    raw2 = sampler_for(paper, two, ["vx", "wz"], mean[:2], std[:2]).sample(5000).numpy()
     assert (raw2 >= np.asarray(two["low"])).all()
     assert (raw2 <= np.asarray(two["high"])).all()
 
 
 def test_inputs_and_label_timing(data: Path) -> None:
     card = open_dataset(data)
-    two = load_split(data, "d1", "train", card, ["vx", "wz"])
-    four = load_split(data, "d1", "train", card, ALL_V)
+    two = load_training_split(data, "d1", "train", card, ["vx", "wz"])
+    four = load_training_split(data, "d1", "train", card, ALL_V)
     assert two.v.shape[1] == 2
     assert four.v.shape[1] == 4
     np.testing.assert_array_equal(two.v, four.v[:, :2])
     np.testing.assert_array_equal(two.y, four.y)
     with pytest.raises(DatasetError, match="no velocity column"):
-        load_split(data, "d1", "train", card, ["vx", "speed"])
-    nxt = load_split(data, "d1", "train", card, ["vx", "wz"], "next")
+        load_training_split(data, "d1", "train", card, ["vx", "speed"])
+    nxt = load_training_split(data, "d1", "train", card, ["vx", "wz"], "next")
     # synthetic rows are states 0.1 s apart (stamp = row index): the next state's label is the
     # label of row index + 1 of whatever split holds it; the last state has none
     import pyarrow as pa
@@ -298,7 +300,6 @@ def test_cm_union_and_per_env_lambda() -> None:
     x, _ = union_with_memory(Previous(memory=[mem]), d[2], released)
     assert x is d[2].train_x
     # the released term: one NLL per past environment, summed
-    from ctl_data.train.methods import StageContext, replay_per_env
     ens = VectorEnsemble(3, 2, [4], members=4)  # 2 seeds x 2 members
     gens = [torch.Generator().manual_seed(0), torch.Generator().manual_seed(1)]
     ctx = StageContext(ens, ens, Previous(memory=[mem, mem]), d[2], released, None, gens)

@@ -151,10 +151,15 @@ def test_unreadable_meta_json(run: Path, data: Path, tmp_path: Path, text: str |
         invoke("evaluate", ck, "--data", data, "--env", "d1"))
 
 
-def test_format_1_checkpoints_are_still_read(run: Path, tmp_path: Path) -> None:
+def test_format_1_checkpoints_are_refused(run: Path, data: Path, tmp_path: Path) -> None:
     ck = _copy(run, tmp_path)
     _edit(ck, lambda m: (m.pop("files"), m.__setitem__("meta_version", 1)))
-    assert load_stage(ck).meta["meta_version"] == 1  # no hashes to check: loaded as it is
+    message = (rf"^{ck}/meta\.json: written with checkpoint format v1, this ctl reads v2; "
+               r"retrain")
+    with pytest.raises(CheckpointError, match=message):
+        load_stage(ck)
+    assert "written with checkpoint format v1" in error_line(
+        invoke("evaluate", ck, "--data", data, "--env", "d1"))
 
 
 def test_parent_chains_that_loop_are_refused(run: Path, data: Path, tmp_path: Path) -> None:

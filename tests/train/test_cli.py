@@ -14,9 +14,11 @@ from typer.testing import CliRunner
 
 from ctl_data.cli import train_app
 from ctl_data.datasets.synthetic import make_synthetic_dataset
-from ctl_data.errors import CheckpointError, DatasetError
+from ctl_data.errors import CheckpointError, ConfigError, DatasetError
 from ctl_data.train.checkpoints import load_stage
-from ctl_data.train.data import load_split
+from ctl_data.train.config import build_train_config
+from ctl_data.train.continual import RunRequest, run_continual
+from ctl_data.train.data import load_training_split
 
 TINY = ["--budget", "quick", "--set", "train.t_budget.max_epochs=2", "--set",
         "train.t_budget.check_every=1", "--set", "train.r_budget.max_epochs=2", "--set",
@@ -103,19 +105,42 @@ def test_resume_is_noop_then_redoes_unfinished_stage(run: Path, data: Path) -> N
     res = invoke(*args[:-2], "--set", "train.method.tau=9", "--resume")
     assert res.exit_code == 1
     assert "train.method.tau: 1.5 -> 9" in res.output
-    # a run written before a config key existed resumes when the key keeps its default (the
-    # behaviour the run had), and is refused when it is set to something else
+    # a config that lacks a key this ctl writes is of no version it resumes: refused
     cfg_path = run / "config.json"
-    cfg = json.loads(cfg_path.read_text())
+    text = cfg_path.read_text()
+    cfg = json.loads(text)
     del cfg["train"]["method"]["epi_ratio"]
     cfg_path.write_text(json.dumps(cfg))
-    res = invoke(*args[:-2], "--set", "train.method.epi_ratio=0.5", "--resume")
+    res = invoke(*args, "--resume")
     assert res.exit_code == 1
-    assert "train.method.epi_ratio: (absent) -> 0.5" in res.output
+    assert "train.method.epi_ratio: (absent) -> 1.0" in res.output
+    cfg_path.write_text(text)
     res = invoke(*args, "--resume")
     assert res.exit_code == 0, res.output
     assert res.output.count("finished earlier") == 18
-    assert "epi_ratio" in json.loads(cfg_path.read_text())["train"]["method"]  # recorded now
+
+
+def test_bad_options_are_refused_before_anything_is_written(data: Path, tmp_path: Path
+                                                            ) -> None:
+    out = tmp_path / "runs"
+    base = ("continual", "--data", data, "--seq", "d1..d2", "--method", "wvn", "--seeds", "1",
+            "--out", out, "--run-id", "bad", *TINY)
+    res = invoke(*base, "--seed-mode", "sideways")
+    assert res.exit_code == 1
+    assert "--seed-mode 'sideways': expected one of vectorised, per-seed" in res.output
+    assert not (out / "bad").exists()
+    assert not out.exists()
+    cfg = build_train_config("quick")
+    for req, message in (
+            (RunRequest(data, ["d1"], ["nonesuch"], [0], cfg, out=out), "unknown method"),
+            (RunRequest(data, ["d1"], ["wvn"], [], cfg, out=out), "seeds"),
+            (RunRequest(data, ["d1"], ["wvn"], [0, 0], cfg, out=out), "seeds"),
+            (RunRequest(data, ["d1"], ["wvn"], [-1], cfg, out=out), "seeds"),
+            (RunRequest(data, ["d1"], ["wvn"], [0], cfg, out=out, workers=0), "--workers"),
+            (RunRequest(data, ["d1"], None, [0], cfg, out=out), "--method is required")):
+        with pytest.raises(ConfigError, match=message):
+            run_continual(req)
+        assert not out.exists()
 
 
 def test_same_seed_same_metrics(run: Path, data: Path) -> None:
@@ -188,7 +213,7 @@ def test_bad_input(run: Path, data: Path, tmp_path: Path) -> None:
     for f in (bad / "env=d2" / "split=val").glob("*.parquet"):
         f.unlink()
     with pytest.raises(DatasetError, match="empty split"):
-        load_split(bad, "d2", "val")
+        load_training_split(bad, "d2", "val")
     res = invoke("continual", "--data", bad, "--seq", "d1..d2", "--method", "wvn", "--out",
                  tmp_path, "--run-id", "e", *TINY)
     assert res.exit_code == 1
@@ -200,7 +225,7 @@ def test_bad_input(run: Path, data: Path, tmp_path: Path) -> None:
     pq.write_table(t.set_column(t.column_names.index("phi_fl_feat_0"), "phi_fl_feat_0",
                                 pa.array(col)), f)
     with pytest.raises(DatasetError, match="column 'phi_fl_feat_0' has 1 NaN"):
-        load_split(bad, "d1", "train")
+        load_training_split(bad, "d1", "train")
     ck = tmp_path / "ck"
     shutil.copytree(run / "wvn" / "seed-0" / "stage-1-d1", ck)
     (ck / "traversability.safetensors").write_bytes(b"\x10\x00garbage" * 8)

@@ -12,7 +12,6 @@ from ctl_data.errors import ConfigError
 from ctl_data.train.config import build_train_config
 from ctl_data.train.continual import parse_seq
 from ctl_data.train.ensemble import (
-    LoopEnsemble,
     VectorEnsemble,
     ensemble_moments,
     gaussian_kl,
@@ -20,10 +19,12 @@ from ctl_data.train.ensemble import (
     member_batches,
     symmetrised_kl,
 )
-from ctl_data.train.methods import StageTensors, cluster_distance, update_memory
+from ctl_data.train.fit import update_memory
 from ctl_data.train.metrics import forgetting
 from ctl_data.train.recall import RecallBatch, tau_filter
 from ctl_data.train.registry import parse_methods
+from ctl_data.train.terms import StageTensors, cluster_distance
+from tests.train.reference import LoopEnsemble
 
 
 def test_gaussian_nll_closed_form() -> None:

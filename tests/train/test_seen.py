@@ -18,10 +18,10 @@ from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.errors import DatasetError
 from ctl_data.train.checkpoints import MetaLimits, StageCheckpoint, load_stage
 from ctl_data.train.config import build_train_config
-from ctl_data.train.continual import train_stage
-from ctl_data.train.data import load_split, seen_velocities
-from ctl_data.train.methods import sampler_for
+from ctl_data.train.data import load_training_split, seen_velocities
+from ctl_data.train.fit import sampler_for
 from ctl_data.train.registry import method_named
+from ctl_data.train.stage import StageInputs, train_stage
 
 PAPER_SHORT = ["train.t_budget.max_epochs=40", "train.t_budget.check_every=20",
                "train.r_budget.max_epochs=40", "train.r_budget.check_every=20",
@@ -65,7 +65,7 @@ def test_seen_sampler_draws_only_where_the_robot_drove() -> None:
     limits = {**LIMITS, "seen": seen_velocities(d1, LIMITS)}
     cfg = build_train_config("paper")
     mean, std = torch.tensor([0.5, 0.0]), torch.tensor([0.2, 0.4])
-    seen = sampler_for(cfg, limits, ["vx", "wz"], mean, std, "seen")
+    seen = sampler_for(cfg.recall, limits, ["vx", "wz"], mean, std, "seen")
     raw = seen.sample_raw(4000, torch.Generator().manual_seed(0))
     # within the occupied cells (16 bins: vx bins 0-3 -> [0, 0.25); wz bins 7-8 -> [-0.125,
     # 0.125)), within the limits, the same draws from the same generator
@@ -78,11 +78,11 @@ def test_seen_sampler_draws_only_where_the_robot_drove() -> None:
     torch.testing.assert_close(z * std + mean, seen.sample_raw(10, torch.Generator()
                                                                .manual_seed(0)))
     # the paper's sampler covers the limits; the method's mode overrides the config's
-    uniform = sampler_for(cfg, limits, ["vx", "wz"], mean, std).sample_raw(
+    uniform = sampler_for(cfg.recall, limits, ["vx", "wz"], mean, std).sample_raw(
         4000, torch.Generator().manual_seed(0))
     assert float(uniform[:, 1].abs().max()) > 0.9
     with pytest.raises(ValueError, match="seen"):
-        sampler_for(cfg, LIMITS, ["vx", "wz"], mean, std, "seen").sample_raw(4)
+        sampler_for(cfg.recall, LIMITS, ["vx", "wz"], mean, std, "seen").sample_raw(4)
 
 
 @pytest.fixture(scope="module")
@@ -93,8 +93,8 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _stage(folder: Path, index: int, env: str, envs: list[str], data: Path, method: str,
            prev: StageCheckpoint | None) -> dict:
     cfg = build_train_config("paper", PAPER_SHORT)
-    return train_stage({0: folder}, index, env, envs, data, open_dataset(data), cfg, method,
-                       {0: prev}, {}, f"[{method}] stage {index}")[0]
+    stage = StageInputs(index, env, envs, data, open_dataset(data), cfg, method_named(method))
+    return train_stage(stage, {0: folder}, {0: prev}, {}, f"[{method}] stage {index}")[0]
 
 
 def test_proposed_seen_differs_from_proposed_and_recalls_where_d1_was_driven(
@@ -121,8 +121,8 @@ def test_proposed_seen_differs_from_proposed_and_recalls_where_d1_was_driven(
     assert not (tmp_path / "proposed-seen" / "memory.safetensors").exists()
     # what T^2 was adapted on: recalls of R^1 at d1's velocities (the stage-1 histogram)
     card = open_dataset(data)
-    v1 = load_split(data, "d1", "train", card, ["vx", "wz"]).v
-    sampler = sampler_for(ck1.config, ck1.meta["velocity_limits"], ["vx", "wz"],
+    v1 = load_training_split(data, "d1", "train", card, ["vx", "wz"]).v
+    sampler = sampler_for(ck1.config.recall, ck1.meta["velocity_limits"], ["vx", "wz"],
                           torch.from_numpy(ck1.norm.x_mean[16:]),
                           torch.from_numpy(ck1.norm.x_std[16:]), "seen")
     raw = sampler.sample_raw(2000, torch.Generator().manual_seed(0)).numpy()

@@ -19,21 +19,22 @@ from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.errors import ConfigError
 from ctl_data.train.checkpoints import StageCheckpoint, load_stage
 from ctl_data.train.config import build_train_config
-from ctl_data.train.continual import RunRequest, run_continual, train_stage
-from ctl_data.train.data import load_split
+from ctl_data.train.continual import RunRequest, run_continual
+from ctl_data.train.data import load_training_split
 from ctl_data.train.ensemble import predict
-from ctl_data.train.methods import (
+from ctl_data.train.fit import sampler_for
+from ctl_data.train.recall import RecallBatch, RecallStack
+from ctl_data.train.registry import method_named
+from ctl_data.train.stage import StageInputs, train_stage
+from ctl_data.train.terms import (
     Previous,
     StageContext,
     StageTensors,
     below_tau,
     epistemic_weights,
     recall_consistency,
-    sampler_for,
     weighted_recall_consistency,
 )
-from ctl_data.train.recall import RecallBatch, RecallStack
-from ctl_data.train.registry import method_named
 
 #: The paper's schedule (no early stop, last weights kept), shortened in epochs only.
 PAPER_SHORT = ["train.t_budget.max_epochs=60", "train.t_budget.check_every=20",
@@ -88,8 +89,8 @@ def test_epi_ratio_is_bounded(value: str) -> None:
 def _stage(folder: Path, index: int, env: str, envs: list[str], data: Path, method: str,
            prev: StageCheckpoint | None, extra: tuple[str, ...] = ()) -> dict:
     cfg = build_train_config("paper", [*PAPER_SHORT, *extra])
-    return train_stage({0: folder}, index, env, envs, data, open_dataset(data), cfg, method,
-                       {0: prev}, {}, f"[{method}] stage {index}")[0]
+    stage = StageInputs(index, env, envs, data, open_dataset(data), cfg, method_named(method))
+    return train_stage(stage, {0: folder}, {0: prev}, {}, f"[{method}] stage {index}")[0]
 
 
 @pytest.fixture(scope="module")
@@ -109,8 +110,8 @@ def _context(ck: StageCheckpoint, data: Path, epi_ratio: float) -> StageContext:
     little as T^2 (so the adaptation term is not zero)."""
     card = open_dataset(data)
     cfg = build_train_config("paper", [*PAPER_SHORT, f"train.method.epi_ratio={epi_ratio}"])
-    tr, val = load_split(data, "d2", "train", card, ["vx", "wz"]), \
-        load_split(data, "d2", "val", card, ["vx", "wz"])
+    tr, val = load_training_split(data, "d2", "train", card, ["vx", "wz"]), \
+        load_training_split(data, "d2", "val", card, ["vx", "wz"])
     d = StageTensors(ck.norm.x(tr.x), ck.norm.y(tr.y), ck.norm.x(val.x), ck.norm.y(val.y), 16)
     assert ck.recall is not None
     teacher = ck.ensemble.eval().requires_grad_(False)
@@ -119,7 +120,7 @@ def _context(ck: StageCheckpoint, data: Path, epi_ratio: float) -> StageContext:
         for p in model.parameters():
             p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(7)))
     prev = Previous(teacher, RecallStack.from_models([ck.recall]).eval(), [{}])
-    sampler = sampler_for(cfg, ck.meta["velocity_limits"], ["vx", "wz"],
+    sampler = sampler_for(cfg.recall, ck.meta["velocity_limits"], ["vx", "wz"],
                           torch.from_numpy(ck.norm.x_mean[16:]),
                           torch.from_numpy(ck.norm.x_std[16:]))
     return StageContext(model, teacher, prev, d, cfg, sampler, [torch.Generator().manual_seed(3)])
@@ -167,7 +168,7 @@ def test_noisy_environment_t_knows_keeps_its_weight(stage1: Path, data: Path,
     _stage(tmp_path / "s2", 2, "d2", ["d1", "d2"], data, "proposed-epi", ck1)
     ck = load_stage(tmp_path / "s2")
     card = open_dataset(data)
-    x = ck.norm.x(load_split(data, "d2", "val", card, ["vx", "wz"]).x)
+    x = ck.norm.x(load_training_split(data, "d2", "val", card, ["vx", "wz"]).x)
     g = torch.Generator().manual_seed(0)
     off = x.clone()
     off[:, :16] = 6.0 * torch.randn(len(x), 16, generator=g)
