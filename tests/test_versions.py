@@ -42,7 +42,8 @@ def test_check_format_refuses_major_warns_minor(kind: str, error: type, fix: str
 
 def test_check_format_integer_versions_and_garbage() -> None:
     check_format("checkpoint", 2, "meta.json")  # integers on disk read as MAJOR.0
-    check_format("checkpoint", 1, "meta.json")  # an older major version still read
+    with pytest.raises(CheckpointError, match=r"checkpoint format v1, this ctl reads v2"):
+        check_format("checkpoint", 1, "meta.json")  # an older major version is refused
     check_format("encoder", "1.0", "encoder.json")
     with pytest.raises(CheckpointError, match=r"checkpoint format v0, this ctl reads v2"):
         check_format("checkpoint", 0, "meta.json")

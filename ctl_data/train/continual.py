@@ -41,6 +41,7 @@ from ctl_data.train.config import TrainConfig, architecture_of, train_config_fro
 from ctl_data.train.data import Split, train_columns
 from ctl_data.train.metrics import write_metrics
 from ctl_data.train.registry import Method, method_named
+from ctl_data.train.report import write_report
 from ctl_data.train.stage import StageInputs, train_stage
 
 log = logging.getLogger(__name__)
@@ -286,9 +287,6 @@ def _run_locked(req: RunRequest, plan: RunPlan, run_id: str, run_dir: Path) -> P
     raise_failures(outcomes, spec, "jobs", lambda _: "done",
                    "finished stages are kept, --resume reruns the others")
     write_metrics(run_dir)
-    # matplotlib is imported only when a report is written (not by every job's process)
-    from ctl_data.train.report import write_report
-
     write_report(run_dir)
     log.info(f"done in {time.perf_counter() - t0:.1f} s: {run_dir / 'metrics.json'}, "
              f"{run_dir / 'report.md'}")

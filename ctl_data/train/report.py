@@ -9,6 +9,7 @@ stage's train/val/test NLL); memory kept per method;
 a heat map of n_{k,j} per method; the PCA of real vs recalled phi per stage (paper Fig. 5) for
 the methods that train a recall model (proposed vs ngr). The summary paragraph is computed from
 the numbers; what it says of a method (keeps no data, upper bound) comes from the registry.
+matplotlib is imported only when a figure is drawn.
 """
 
 from __future__ import annotations
@@ -16,12 +17,8 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
 from ctl_data.atomic import atomic_write_text
@@ -33,6 +30,9 @@ from ctl_data.train.data import load_training_split
 from ctl_data.train.evaluate import read_metrics
 from ctl_data.train.metrics import DIAGNOSTICS, mean_std
 from ctl_data.train.registry import Method, lookup, registered
+
+if TYPE_CHECKING:
+    from types import ModuleType
 
 #: The paired comparisons the summary states (issue 12: against ngr and wvn; the table has all).
 SUMMARY_PAIRS = ("ngr", "wvn")
@@ -295,7 +295,18 @@ def _metas(run_dir: Path, cfg: dict[str, Any], method: str, seed: int) -> list[d
     return out
 
 
+def _pyplot() -> ModuleType:
+    """matplotlib's pyplot on the Agg backend, imported only when a figure is drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def _heatmaps(path: Path, metrics: dict[str, Any]) -> None:
+    plt = _pyplot()
     envs, methods = metrics["envs"], list(metrics["methods"])
     n = len(envs)
     fig, axes = plt.subplots(1, max(len(methods), 1), figsize=(3.2 * max(len(methods), 1), 3.2),
@@ -339,6 +350,7 @@ def _pca_figure(path: Path, run_dir: Path, cfg: dict[str, Any], seeds: list[str]
     _, _, vt = np.linalg.svd(allreal - mean, full_matrices=False)
     proj = vt[:2].T
     seq = cfg["seq"]
+    plt = _pyplot()
     fig, axes = plt.subplots(len(which), len(seq), figsize=(2.6 * len(seq), 2.6 * len(which)),
                              squeeze=False)
     seed = int(seeds[0])
