@@ -233,7 +233,12 @@ def load_tensors(path: Path, sha256: str | None = None) -> dict[str, torch.Tenso
 
 
 def read_meta(folder: Path) -> dict[str, Any]:
-    """A stage's ``meta.json``, its format version and schema (:class:`StageMeta`) checked."""
+    """A stage's ``meta.json``, its format version and schema (:class:`StageMeta`) checked.
+
+    Raises:
+        CheckpointError: ``folder`` has no ``meta.json``, or one that is unreadable, of another
+            format version, invalid against :class:`StageMeta` or without ``files``.
+    """
     path = folder / "meta.json"
     if not path.exists():
         raise CheckpointError(f"{folder}: not a finished stage checkpoint (no meta.json)")
