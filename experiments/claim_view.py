@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from ctl_data.train.continual import write_metrics
+from ctl_data.train.metrics import write_metrics
 from experiments.claim_check import digest
 
 IGNORED = {"run_id", "methods"}

@@ -9,6 +9,7 @@ stage's train/val/test NLL); memory kept per method;
 a heat map of n_{k,j} per method; the PCA of real vs recalled phi per stage (paper Fig. 5) for
 the methods that train a recall model (proposed vs ngr). The summary paragraph is computed from
 the numbers; what it says of a method (keeps no data, upper bound) comes from the registry.
+matplotlib is imported only when a figure is drawn.
 """
 
 from __future__ import annotations
@@ -16,12 +17,8 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
 from ctl_data.atomic import atomic_write_text
@@ -29,10 +26,13 @@ from ctl_data.datasets import open_dataset
 from ctl_data.errors import CtlError
 from ctl_data.train import stats
 from ctl_data.train.checkpoints import SAMPLES_FILE, load_tensors, read_meta, stage_dir
-from ctl_data.train.data import load_split
+from ctl_data.train.data import load_training_split
 from ctl_data.train.evaluate import read_metrics
 from ctl_data.train.metrics import DIAGNOSTICS, mean_std
 from ctl_data.train.registry import Method, lookup, registered
+
+if TYPE_CHECKING:
+    from types import ModuleType
 
 #: The paired comparisons the summary states (issue 12: against ngr and wvn; the table has all).
 SUMMARY_PAIRS = ("ngr", "wvn")
@@ -129,6 +129,20 @@ def summary(metrics: dict[str, Any]) -> list[str]:
 
 
 def write_report(run_dir: str | Path) -> Path:
+    """Write a finished run's ``report.md`` (tables over seeds, the paired comparisons, R's and
+    the calibration numbers, memory kept) with ``nll_heatmap.png`` and ``recall_pca.png``.
+
+    Args:
+        run_dir: a run folder with its ``config.json`` and ``metrics.json``.
+
+    Returns:
+        The path of ``report.md``.
+
+    Raises:
+        DatasetError: ``metrics.json`` is missing, unreadable or of another format version
+            (:func:`ctl_data.train.evaluate.read_metrics`), or a split for the PCA cannot be
+            read.
+    """
     run_dir = Path(run_dir)
     cfg = json.loads((run_dir / "config.json").read_text())
     metrics = read_metrics(run_dir / "metrics.json")
@@ -281,7 +295,18 @@ def _metas(run_dir: Path, cfg: dict[str, Any], method: str, seed: int) -> list[d
     return out
 
 
+def _pyplot() -> ModuleType:
+    """matplotlib's pyplot on the Agg backend, imported only when a figure is drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def _heatmaps(path: Path, metrics: dict[str, Any]) -> None:
+    plt = _pyplot()
     envs, methods = metrics["envs"], list(metrics["methods"])
     n = len(envs)
     fig, axes = plt.subplots(1, max(len(methods), 1), figsize=(3.2 * max(len(methods), 1), 3.2),
@@ -316,7 +341,7 @@ def _pca_figure(path: Path, run_dir: Path, cfg: dict[str, Any], seeds: list[str]
         return f"(No recall PCA: {_neither([x.name for x in _recall_methods()])}.)"
     try:
         card = open_dataset(cfg["data"])
-        real = {e: load_split(cfg["data"], e, "test", card).phi for e in cfg["seq"]
+        real = {e: load_training_split(cfg["data"], e, "test", card).phi for e in cfg["seq"]
                 if e in card.envs}
     except CtlError as err:
         return f"(No recall PCA: cannot read the data again: {err})"
@@ -325,6 +350,7 @@ def _pca_figure(path: Path, run_dir: Path, cfg: dict[str, Any], seeds: list[str]
     _, _, vt = np.linalg.svd(allreal - mean, full_matrices=False)
     proj = vt[:2].T
     seq = cfg["seq"]
+    plt = _pyplot()
     fig, axes = plt.subplots(len(which), len(seq), figsize=(2.6 * len(seq), 2.6 * len(which)),
                              squeeze=False)
     seed = int(seeds[0])
