@@ -88,8 +88,8 @@ def test_wheel_installs_and_runs_outside_the_repository(tmp_path: Path,
         names = z.namelist()
     tops = {n.split("/")[0] for n in names}
     assert tops == {"ctl_data", f"ctl-{__version__}.dist-info"}  # no top-level cli module
-    for f in ("cli/__init__.py", "cli/__main__.py", "pipelines/sim.yaml", "pipelines/jackal.yaml", "schemas/states.json",
-              "schemas/gridmaps.json", "schemas/samples.json", "py.typed"):
+    for f in ("cli/__init__.py", "cli/__main__.py", "pipelines/sim.yaml", "pipelines/jackal.yaml",
+              "schemas/states.json", "schemas/gridmaps.json", "schemas/samples.json", "py.typed"):
         assert f"ctl_data/{f}" in names, f
     with zipfile.ZipFile(wheel) as z:
         entry = z.read(f"ctl-{__version__}.dist-info/entry_points.txt").decode()
