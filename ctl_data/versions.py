@@ -2,10 +2,9 @@
 cards, encoders, checkpoints.
 
 A version is ``MAJOR.MINOR``. Another major version is refused with a message that names the file
-and what to do; another minor version is read with a warning (minor changes only add). A kind
-may still read some older major versions (:attr:`Format.reads`). The current versions are in
-:data:`FORMATS`, except a Parquet schema's, which is the ``version`` of its
-``schemas/<name>.json``.
+and what to do; another minor version is read with a warning (minor changes only add). The
+current versions are in :data:`FORMATS`, except a Parquet schema's, which is the ``version`` of
+its ``schemas/<name>.json``.
 
 On disk the versions keep the form they were first written in: schemas, manifests and cards write
 strings (``"1.0"``), encoders and checkpoints an integer major (``1``, read as ``1.0``).
@@ -28,7 +27,6 @@ class Format:
     current: str | int  # as written on disk
     error: type[CtlError]
     fix: str
-    reads: tuple[int, ...] = ()  # older major versions still read (each reader says how)
 
 
 FORMATS: dict[str, Format] = {
@@ -90,8 +88,6 @@ def check_format(kind: str, found: object, where: str, fix: str | None = None,
     err = error or (fmt.error if fmt else SchemaError)
     advice = fix or (fmt.fix if fmt else SCHEMA_FIX)
     have, need = _parse(found), _parse(want)
-    if have is not None and fmt is not None and have[0] in fmt.reads:
-        return  # an older major version this ctl still reads
     if have is None or need is None or have[0] != need[0]:
         raise err(f"{where}: written with {label} v{found}, this ctl reads v{want}; {advice}")
     if have[1] != need[1]:

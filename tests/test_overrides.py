@@ -6,6 +6,7 @@ import pytest
 
 from ctl_data.config import PipelineConfig, load_pipeline, pipeline_from_dict
 from ctl_data.errors import ConfigError
+from ctl_data.nav.config import build_nav_config
 from ctl_data.overrides import apply_overrides, parse_overrides, validate
 from ctl_data.train.config import TrainConfig, build_train_config, train_config_from_dict
 
@@ -64,3 +65,13 @@ def test_one_engine_one_formatter() -> None:
     with pytest.raises(ConfigError, match=r"^x: key 'name': Input should be a valid string "
                                           r"\(got 3\) \(and 1 more\)$"):
         validate(PipelineConfig, {"name": 3, "robot": {"height": -1}}, "x")
+
+
+@pytest.mark.parametrize("key", ["nav.mppi.temperature", "train.method.tau", "traction.r_xi"])
+def test_every_config_refuses_nan_and_infinity(key: str) -> None:
+    # one section base (ConfigSection) for the pipeline, train and nav configs
+    build = {"nav": build_nav_config, "train": lambda o: build_train_config("quick", o)}.get(
+        key.split(".")[0], lambda o: load_pipeline("sim", o))
+    for value in (".nan", ".inf"):
+        with pytest.raises(ConfigError, match=key.removeprefix("train.").split(".")[-1]):
+            build([f"{key}={value}"])

@@ -85,9 +85,9 @@ def continual(
     ],
     seq: Annotated[str, typer.Option("--seq", help="Environments in order: d1..d5 or d1,d3,d5.")],
     method: Annotated[
-        str | None,
+        list[str] | None,
         typer.Option("--method", help="A method (`ctl-train methods` lists them), a comma list, "
-                     "or all (default with --from: the checkpoint's)."),
+                     "or all; repeatable (default with --from: the checkpoint's)."),
     ] = None,
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="Seeds 0..N-1.")] = 10,
     budget: Annotated[str, typer.Option("--budget", help="paper, quick or benchmark.")] = "paper",
@@ -117,7 +117,7 @@ def continual(
 
     cfg = build_train_config(budget, set_ or [])
     req = RunRequest(data_dir=data, seq=parse_seq(seq),
-                     methods=parse_methods(method) if method else None,
+                     methods=parse_methods(",".join(method)) if method else None,
                      seeds=list(range(seeds)), cfg=cfg, out=out, run_id=run_id, resume=resume,
                      from_ckpt=from_, workers=workers or 1, seed_mode=seed_mode,
                      executor=executor_spec(executor, workers, ray_address))

@@ -130,6 +130,10 @@ def test_bad_options_are_refused_before_anything_is_written(data: Path, tmp_path
     assert "--seed-mode 'sideways': expected one of vectorised, per-seed" in res.output
     assert not (out / "bad").exists()
     assert not out.exists()
+    res = invoke(*base, "--method", "nonesuch")  # --method repeats: every one is read
+    assert res.exit_code == 1
+    assert "--method 'wvn,nonesuch': unknown nonesuch" in res.output
+    assert not out.exists()
     cfg = build_train_config("quick")
     for req, message in (
             (RunRequest(data, ["d1"], ["nonesuch"], [0], cfg, out=out), "unknown method"),
