@@ -50,11 +50,12 @@ import numpy as np
 
 from ctl_data.bags import decode as dec
 from ctl_data.bags import open_bag
-from ctl_data.config import PipelineConfig, load_pipeline
+from ctl_data.config import PipelineConfig
 from ctl_data.extract import extract_bag
 from ctl_data.frames import PoseTrack
 from ctl_data.maps import elevation, mapper
 from ctl_data.maps.snapshots import Snapshot
+from ctl_data.pipeline_file import load_pipeline
 from ctl_data.tables import read_table
 from ctl_data.tf import TransformBuffer
 from tests.maps.test_elevation import BoxScene, camera_mount, pose

@@ -50,7 +50,8 @@ from bench import bench_scaling as scaling
 from bench import bench_visual as bv
 from ctl_data.bags import decode as dec
 from ctl_data.bags import open_bag
-from ctl_data.config import VisualConfig, load_pipeline
+from ctl_data.config import VisualConfig
+from ctl_data.pipeline_file import load_pipeline
 from ctl_data.visual import backbone as bb
 from ctl_data.visual.encoder import fit_encoder
 from ctl_data.visual.features import FeatureExtractor

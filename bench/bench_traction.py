@@ -36,7 +36,8 @@ import numpy as np
 
 from ctl_data.bags import decode as dec
 from ctl_data.bags import open_bag
-from ctl_data.config import PipelineConfig, load_pipeline
+from ctl_data.config import PipelineConfig
+from ctl_data.pipeline_file import load_pipeline
 from ctl_data.sim import SimOptions, record
 from ctl_data.traction import estimate_traction
 from ctl_data.traction.estimator import _prepare

@@ -41,7 +41,8 @@ import numpy as np
 
 from bench.probe import cells_from_gridmaps, run_probe, spatial_split, truth_class_at
 from ctl_data import logs
-from ctl_data.config import VisualConfig, load_pipeline
+from ctl_data.config import VisualConfig
+from ctl_data.pipeline_file import load_pipeline
 from ctl_data.tables import read_table
 from ctl_data.visual.backbone import Backbone
 

@@ -1,10 +1,10 @@
 """Typed pipeline config: what a robot is, where its data is in a bag, and every stage parameter.
 
-A pipeline is a YAML file (the shipped ones, ``sim`` and ``jackal``, are package data in
-``ctl_data/pipelines/``). It is validated when loaded: an unknown key or a bad value is a
+A pipeline is a YAML file (the shipped ones are ``pipelines/*.yaml``), found, read and
+validated by :mod:`ctl_data.pipeline_file`: an unknown key or a bad value is a
 :class:`~ctl_data.errors.ConfigError` naming the dotted key. Any key can be overridden from the
-command line with ``--set dotted.key=value`` (the value is parsed as YAML;
-the engine is :mod:`ctl_data.overrides`, shared with the train config).
+command line with ``--set dotted.key=value`` (the value is parsed as YAML; the engine is
+:mod:`ctl_data.overrides`, shared with the train config).
 
 Each product is handed only the sections it reads, and its cache key and provenance hash are
 derived from exactly those (:mod:`ctl_data.extract.products`, :mod:`ctl_data.extract.cache`), so
@@ -16,16 +16,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Callable, Sequence
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from ctl_data.errors import ConfigError
-from ctl_data.overrides import ConfigSection, apply_overrides, validate
-from ctl_data.package_data import PIPELINES_DIR, Traversable
-from ctl_data.yamlio import read_yaml
+from ctl_data.overrides import ConfigSection
 
 #: Most cells a side of the elevation map: its layers take about 200 bytes a cell (height,
 #: variance, counts, stamps, latents, and the geometric-traversability window sums), so 1024 a
@@ -478,66 +474,3 @@ def digest(obj: Any, default: Callable[[Any], Any] | None = None) -> str:
     same content hashes the same wherever it is hashed."""
     text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=default)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def shipped_pipelines() -> list[str]:
-    """Names of the pipelines shipped with ctl (``sim``, ``jackal``)."""
-    return sorted(f.name[:-5] for f in PIPELINES_DIR.iterdir() if f.name.endswith(".yaml"))
-
-
-def resolve_pipeline_path(path: str | Path | None) -> Path | Traversable:
-    """A pipeline file as given, or one by name (default ``sim``): ``NAME`` is
-    ``./pipelines/NAME.yaml`` where that file exists (where ``ctl-data init-pipeline --out
-    pipelines/NAME.yaml`` writes), else the shipped ``NAME``.
-
-    Raises:
-        ConfigError: no such file, local pipeline or shipped pipeline.
-    """
-    if path is None:
-        return PIPELINES_DIR / "sim.yaml"
-    p = Path(path)
-    if p.exists():
-        return p
-    names = shipped_pipelines()
-    local = Path("pipelines") / f"{path}.yaml"
-    if p.name == str(path) and p.suffix != ".yaml" and local.is_file():
-        return local
-    if str(path) in names:
-        return PIPELINES_DIR / f"{path}.yaml"
-    raise ConfigError(f"pipeline {str(path)!r} not found (neither a file, nor "
-                      f"pipelines/{p.name}.yaml here, nor a shipped pipeline: "
-                      f"{', '.join(names)})")
-
-
-def load_pipeline(
-    path: str | Path | None = None, overrides: Sequence[str] | dict[str, Any] = ()
-) -> PipelineConfig:
-    """Load and validate a pipeline YAML, applying ``--set`` overrides first.
-
-    Args:
-        path: a file, or a pipeline's name (see :func:`resolve_pipeline_path`); None: ``sim``.
-        overrides: ``dotted.key=value`` strings, or a dict of them.
-
-    Raises:
-        ConfigError: the file is missing or not YAML, a key is unknown, or a value is out of
-            its range (the message names the key).
-    """
-    p = resolve_pipeline_path(path)
-    data = read_yaml(p, f"pipeline {p}") or {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"pipeline {p}: top level must be a mapping")
-    return pipeline_from_dict(data, overrides, source=str(p))
-
-
-def pipeline_from_dict(
-    data: dict[str, Any],
-    overrides: Sequence[str] | dict[str, Any] = (),
-    source: str = "pipeline",
-) -> PipelineConfig:
-    """Validate a pipeline given as a dict (e.g. the copy stored beside a dataset)."""
-    try:  # deep copy, plain types (a loaded YAML is bounded: ctl_data.yamlio)
-        data = json.loads(json.dumps(data, allow_nan=True))
-    except (TypeError, ValueError, RecursionError) as err:
-        raise ConfigError(f"{source}: not plain JSON data: {err}") from err
-    apply_overrides(data, overrides, PipelineConfig)
-    return validate(PipelineConfig, data, source)

@@ -52,7 +52,7 @@ class SimBags:
         self._made: dict[tuple[str, str, float, int], Path] = {}
 
     def get(self, env: str, seconds: float, seed: int, name: str | None = None) -> Path:
-        from ctl_data.config import load_pipeline
+        from ctl_data.pipeline_file import load_pipeline
         from ctl_data.sim import SimOptions, options_from_pipeline, record
 
         name = name or env

@@ -4,13 +4,10 @@ from pathlib import Path
 
 import pytest
 
-from ctl_data.config import (
-    PipelineConfig,
-    load_pipeline,
-    pipeline_from_dict,
-)
+from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError
 from ctl_data.overrides import parse_overrides
+from ctl_data.pipeline_file import load_pipeline, pipeline_from_dict
 from tests.conftest import section_hash
 
 

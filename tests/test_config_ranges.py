@@ -11,8 +11,9 @@ from pydantic import BaseModel
 from typer.testing import CliRunner
 
 from ctl_data.cli import data_app
-from ctl_data.config import PipelineConfig, load_pipeline
+from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError
+from ctl_data.pipeline_file import load_pipeline
 
 # numeric settings bounded by a field validator rather than Field(le=...): each is tried below
 BY_VALIDATOR = {"robot.wheel_offsets", "robot.v_limits", "robot.w_limits", "traction.p0",

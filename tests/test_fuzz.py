@@ -28,8 +28,8 @@ from typer.testing import CliRunner, Result
 
 from ctl_data.atomic import TMP_TAG, file_sha256
 from ctl_data.cli import data_app, train_app
-from ctl_data.config import PIPELINES_DIR
 from ctl_data.datasets.synthetic import make_synthetic_dataset
+from ctl_data.package_data import PIPELINES_DIR
 from tests.conftest import SimBags
 
 SEED = 16

@@ -17,7 +17,7 @@ from rosbags.typesys import Stores, get_typestore
 from typer.testing import CliRunner
 
 from ctl_data.cli import data_app
-from ctl_data.config import PipelineConfig, load_pipeline
+from ctl_data.config import PipelineConfig
 from ctl_data.errors import BagError, ConfigError
 from ctl_data.init_pipeline import (
     draft_pipeline,
@@ -28,6 +28,7 @@ from ctl_data.init_pipeline import (
     wheel_offsets_from_tf,
 )
 from ctl_data.init_pipeline.rendering import _scalar
+from ctl_data.pipeline_file import load_pipeline
 from tests.conftest import SHARED, SimBags
 
 TS = get_typestore(Stores.ROS2_HUMBLE)

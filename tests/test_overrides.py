@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import pytest
 
-from ctl_data.config import PipelineConfig, load_pipeline, pipeline_from_dict
+from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError
 from ctl_data.nav.config import build_nav_config
 from ctl_data.overrides import apply_overrides, parse_overrides, validate
+from ctl_data.pipeline_file import load_pipeline, pipeline_from_dict
 from ctl_data.train.config import TrainConfig, build_train_config, train_config_from_dict
 
 

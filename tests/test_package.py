@@ -17,9 +17,9 @@ from pathlib import Path
 import pytest
 
 from ctl_data import __version__
-from ctl_data.config import load_pipeline, resolve_pipeline_path, shipped_pipelines
 from ctl_data.errors import ConfigError
 from ctl_data.package_data import PIPELINES_DIR, SCHEMAS_DIR
+from ctl_data.pipeline_file import load_pipeline, resolve_pipeline_path, shipped_pipelines
 from tests.conftest import SimBags
 
 REPO = Path(__file__).resolve().parents[1]

@@ -19,11 +19,11 @@ from typer.testing import CliRunner
 from ctl_data.bags import open_bag
 from ctl_data.bags.decode import pointcloud2
 from ctl_data.cli import data_app
-from ctl_data.config import load_pipeline
 from ctl_data.datasets import build_dataset
 from ctl_data.errors import TopicError
 from ctl_data.extract import extract_bag
 from ctl_data.extract.run import ExtractResult
+from ctl_data.pipeline_file import load_pipeline
 from tests.conftest import SHARED
 
 REAL = SHARED / "realdata"

@@ -9,10 +9,10 @@ import pytest
 from typer.testing import CliRunner
 
 from ctl_data.cli import data_app
-from ctl_data.config import load_pipeline
 from ctl_data.datasets import load_envs_yaml
 from ctl_data.errors import ConfigError
 from ctl_data.overrides import parse_overrides
+from ctl_data.pipeline_file import load_pipeline
 from ctl_data.yamlio import MAX_DEPTH, MAX_NODES, load_yaml, read_yaml
 
 

@@ -87,8 +87,8 @@ def simulate(
     set_: SetOpt = None,
 ) -> None:
     """Simulate a drive and write a bare MCAP bag (+ <bag>.truth.npz ground truth)."""
-    from ctl_data.config import load_pipeline
     from ctl_data.errors import ConfigError
+    from ctl_data.pipeline_file import load_pipeline
     from ctl_data.sim import (
         SimOptions,
         check_env,
@@ -180,9 +180,9 @@ def extract(
     ] = False,
 ) -> None:
     """Extract traction labels (states), gridmaps and wheel-contact samples from bags."""
-    from ctl_data.config import load_pipeline
     from ctl_data.extract import bag_id, extract_many, parse_stages
     from ctl_data.extract.run import result_line
+    from ctl_data.pipeline_file import load_pipeline
 
     quiet = logs.current().quiet
     spec = executor_spec(executor, workers, ray_address)
@@ -224,8 +224,8 @@ def build_dataset_cmd(
     set_: SetOpt = None,
 ) -> None:
     """Extract (cached) and split wheel-contact samples into a Hive-partitioned dataset."""
-    from ctl_data.config import load_pipeline
     from ctl_data.datasets import build_dataset, load_envs_yaml, merge_envs, parse_env_args
+    from ctl_data.pipeline_file import load_pipeline
 
     quiet = logs.current().quiet
     spec = executor_spec(executor, workers, ray_address)

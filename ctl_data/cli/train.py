@@ -48,7 +48,7 @@ def train_encoder_cmd(
     set_: SetOpt = None,
 ) -> None:
     """Train the frozen latent encoder (patch tokens -> p) on the images of BAGs."""
-    from ctl_data.config import load_pipeline
+    from ctl_data.pipeline_file import load_pipeline
     from ctl_data.visual.training import train_encoder
 
     cfg = load_pipeline(pipeline, set_ or [])

@@ -25,7 +25,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from ctl_data.atomic import file_sha256
-from ctl_data.config import PipelineConfig, digest, pipeline_from_dict
+from ctl_data.config import PipelineConfig, digest
 from ctl_data.contacts import DROP_REASONS
 from ctl_data.datasets.inputs import (
     check_unique_bags,
@@ -37,6 +37,7 @@ from ctl_data.datasets.write import card_header, write_dataset
 from ctl_data.errors import ConfigError, DatasetError
 from ctl_data.layout import CARD_FILE, LABEL_COLUMNS, SPLITS, VARIANCE_COLUMNS
 from ctl_data.locks import output_lock
+from ctl_data.pipeline_file import pipeline_from_dict
 from ctl_data.tables import read_table
 from ctl_data.versions import check_format
 

@@ -19,9 +19,10 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from ctl_data.config import PipelineConfig, load_pipeline
+from ctl_data.config import PipelineConfig
 from ctl_data.datasets.write import card_header, write_dataset
 from ctl_data.layout import LABEL_COLUMNS, SPLITS, VARIANCE_COLUMNS, WHEELS, phi_columns
+from ctl_data.pipeline_file import load_pipeline
 
 LAYERS = ["geo_trav", "feat_0", "feat_1", "feat_2"]
 #: The state inputs, named as contacts.state_inputs names them.

@@ -298,7 +298,7 @@ class ExtractJob:
 
 
 def _extract_worker(job: ExtractJob) -> ExtractResult:
-    from ctl_data.config import pipeline_from_dict
+    from ctl_data.pipeline_file import pipeline_from_dict
 
     cfg = pipeline_from_dict(job.pipeline)
     return extract_bag(job.bag, cfg, job.out_dir, job.stages, progress=job.progress,

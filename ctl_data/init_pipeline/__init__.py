@@ -27,13 +27,14 @@ from pathlib import Path
 import yaml
 
 from ctl_data.atomic import atomic_write_text
-from ctl_data.config import PipelineConfig, pipeline_from_dict
+from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError
 from ctl_data.init_pipeline.decide import Draft, Note, Pick, draft_pipeline
 from ctl_data.init_pipeline.rendering import render
 from ctl_data.init_pipeline.survey import Edge, Survey, TopicFacts, read_window_s, survey_bag
 from ctl_data.init_pipeline.tf_tree import wheel_offsets_from_tf
 from ctl_data.init_pipeline.twist import TwistFrame, twist_frame
+from ctl_data.pipeline_file import pipeline_from_dict
 
 __all__ = [
     "Draft",

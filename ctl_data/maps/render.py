@@ -135,7 +135,7 @@ def show_map(out_dir: Path, stamp: str, png: Path, pipeline: str | None = None,
         StageError: ``out_dir`` has no gridmaps.
         ConfigError: the stored pipeline cannot be read, or the stamp is not a stamp.
     """
-    from ctl_data.config import load_pipeline, pipeline_from_dict
+    from ctl_data.pipeline_file import load_pipeline, pipeline_from_dict
     from ctl_data.tables import read_table
 
     out_dir = Path(out_dir)

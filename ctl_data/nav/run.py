@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from ctl_data import __version__
-from ctl_data.config import PipelineConfig, load_pipeline
+from ctl_data.config import PipelineConfig
 from ctl_data.datasets.read import open_dataset
 from ctl_data.errors import CheckpointError, ConfigError
 from ctl_data.nav.config import NavConfig
@@ -43,6 +43,7 @@ from ctl_data.nav.results import (
 )
 from ctl_data.nav.scenarios import Scenario, make_scenarios, ood_indices
 from ctl_data.nav.writing import write_outputs
+from ctl_data.pipeline_file import load_pipeline
 from ctl_data.sim.environments import build_world, check_env
 from ctl_data.sim.options import SimOptions, options_from_pipeline
 from ctl_data.sim.world import World

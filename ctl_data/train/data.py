@@ -18,11 +18,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ctl_data.config import load_pipeline
 from ctl_data.datasets.read import Dataset, open_dataset
 from ctl_data.datasets.read import load_split as load_split_table
 from ctl_data.errors import ConfigError, DatasetError
 from ctl_data.layout import PIPELINE_FILE, SPLITS, STATE_INPUT_LIMITS, partition_dir
+from ctl_data.pipeline_file import load_pipeline
 
 
 @dataclass

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from ctl_data.atomic import atomic_write_json
 from ctl_data.cli import data_app
-from ctl_data.config import PipelineConfig, load_pipeline
+from ctl_data.config import PipelineConfig
 from ctl_data.contacts import wheel_samples
 from ctl_data.datasets import (
     build_dataset,
@@ -28,6 +28,7 @@ from ctl_data.datasets import (
 )
 from ctl_data.datasets.splits import block_split, random_split
 from ctl_data.errors import ConfigError, DatasetError
+from ctl_data.pipeline_file import load_pipeline
 from ctl_data.tables import write_table
 from ctl_data.versions import FORMATS
 from tests.test_contacts import make_grids, make_states

@@ -99,9 +99,9 @@ def test_trainer_reads_only_through_the_checked_reader(data: Path, tmp_path: Pat
 def test_rows_carry_the_provenance_hash_extraction_would_stamp(data: Path) -> None:
     """Like extracted samples, synthetic rows carry the contacts product's hash of the dataset's
     own pipeline, not the whole-config hash."""
-    from ctl_data.config import load_pipeline
     from ctl_data.extract.cache import product_hashes
     from ctl_data.extract.products import PRODUCTS, STAGES
+    from ctl_data.pipeline_file import load_pipeline
 
     cfg = load_pipeline(data / PIPELINE_FILE)
     want = product_hashes({p.name: p.view(cfg, set(STAGES)) for p in PRODUCTS})["contacts"]

@@ -13,9 +13,9 @@ from typer.testing import CliRunner
 
 from ctl_data.bags import open_bag
 from ctl_data.cli import data_app
-from ctl_data.config import load_pipeline
 from ctl_data.errors import ConfigError, StageError
 from ctl_data.extract import extract_bag, parse_stages
+from ctl_data.pipeline_file import load_pipeline
 from tests.conftest import SimBags
 
 runner = CliRunner()

@@ -17,12 +17,13 @@ from rosbags.typesys import Stores, get_typestore
 from ctl_data.bags import open_bag
 from ctl_data.bags.decode import CameraModel, tf_transforms
 from ctl_data.bags.writer import McapBagWriter
-from ctl_data.config import TopicsConfig, load_pipeline
+from ctl_data.config import TopicsConfig
 from ctl_data.errors import TransformError
 from ctl_data.extract import extract_bag
 from ctl_data.extract.bag_pass import BagPass
 from ctl_data.extract.run import ExtractResult
 from ctl_data.frames import transform_matrix
+from ctl_data.pipeline_file import load_pipeline
 from ctl_data.sim.messages import MessageFactory
 from tests.conftest import SimBags
 

@@ -10,9 +10,9 @@ from typing import Any
 
 import pytest
 
-from ctl_data.config import load_pipeline
 from ctl_data.extract import extract_bag, parse_stages
 from ctl_data.extract.cache import load_manifest
+from ctl_data.pipeline_file import load_pipeline
 from ctl_data.versions import FORMATS
 from tests.conftest import SimBags
 

@@ -17,11 +17,11 @@ import pytest
 from typer.testing import CliRunner
 
 from ctl_data.cli import data_app
-from ctl_data.config import load_pipeline
 from ctl_data.datasets import build_dataset
 from ctl_data.errors import DatasetError
 from ctl_data.extract import extract_bag, parse_stages
 from ctl_data.locks import lock_path, output_lock
+from ctl_data.pipeline_file import load_pipeline
 from tests.conftest import SimBags
 
 ROOT = Path(__file__).resolve().parents[2]

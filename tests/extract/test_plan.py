@@ -10,11 +10,11 @@ from pathlib import Path
 import pytest
 
 from ctl_data.bags import open_bag
-from ctl_data.config import load_pipeline
 from ctl_data.errors import StageError, TopicError
 from ctl_data.extract import extract_bag, parse_stages, plan_stages
 from ctl_data.extract.products import PRODUCTS, STAGES
 from ctl_data.extract.views import Plan
+from ctl_data.pipeline_file import load_pipeline
 from tests.conftest import SimBags
 
 IMAGE = "/camera/color/image_raw/compressed"

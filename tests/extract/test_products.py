@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from ctl_data.bags import open_bag
-from ctl_data.config import PipelineConfig, TractionConfig, load_pipeline
+from ctl_data.config import PipelineConfig, TractionConfig
 from ctl_data.contacts import ContactSections
 from ctl_data.extract import (
     FILES,
@@ -28,6 +28,7 @@ from ctl_data.extract.cache import product_hashes
 from ctl_data.extract.products import BY_NAME
 from ctl_data.extract.views import ProductContext, StageOutput
 from ctl_data.maps import MapperSections
+from ctl_data.pipeline_file import load_pipeline
 from ctl_data.tables import read_table
 from ctl_data.traction import TractionSections
 from ctl_data.visual.backbone import resolve_precision

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ctl_data.config import ElevationConfig, GeoTravConfig, PipelineConfig, pipeline_from_dict
+from ctl_data.config import ElevationConfig, GeoTravConfig, PipelineConfig
 from ctl_data.errors import ConfigError
 from ctl_data.maps.elevation import (
     ElevationMap,
@@ -15,6 +15,7 @@ from ctl_data.maps.elevation import (
     terrain_terms,
     voxel_downsample,
 )
+from ctl_data.pipeline_file import pipeline_from_dict
 
 # Optical frame (z forward, x right, y down) -> base (x forward, y left, z up).
 OPTICAL_IN_BASE = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])

@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ctl_data.config import PipelineConfig, load_pipeline
+from ctl_data.config import PipelineConfig
 from ctl_data.errors import MessageError, StageError
+from ctl_data.pipeline_file import load_pipeline
 from ctl_data.tables import read_table, write_table
 from ctl_data.traction import estimate_traction
 from ctl_data.traction.filter import jacobian, motion, rts_smooth, run_ekf

@@ -159,7 +159,7 @@ def test_cli_train_encoder_on_tiny_bag(tmp_path: Path, monkeypatch: pytest.Monke
     assert runner.invoke(cli.train_app, args).exit_code == 0
     assert json.loads((out / "encoder.json").read_text())["weights_sha256"] == sha
     # the extract stage loads it by path
-    from ctl_data.config import load_pipeline
+    from ctl_data.pipeline_file import load_pipeline
     from ctl_data.visual import FeatureExtractor
 
     cfg = load_pipeline("sim", [*SETS, f"visual.encoder={out}"])
