@@ -39,6 +39,7 @@ from ctl_data.train.config import build_train_config
 from ctl_data.train.continual import RunRequest, parse_seq, run_continual
 from ctl_data.train.data import env_fingerprint
 from ctl_data.train.registry import parse_methods
+from experiments.paths import shown
 
 RESULTS = Path(__file__).resolve().parent / "results" / "claim_check.json"
 ENVS = ["park", "gravel", "sand", "bikepath", "forest"]
@@ -113,7 +114,7 @@ def main() -> None:
                                   args.work)
     methods = parse_methods(args.methods)
     result: dict[str, Any] = {
-        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]), "data": str(data),
+        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]), "data": shown(data),
         "budget": args.budget, "seeds": args.seeds, "methods": methods,
         "overrides": args.overrides, "inputs": {},
         # sha256 (16 hex) of each environment's Parquet files: which data the numbers are of
@@ -133,7 +134,7 @@ def main() -> None:
         cpu1 = os.times()
         metrics = json.loads((run_dir / "metrics.json").read_text())
         result["inputs"][name] = {
-            "v_columns": cols, "run_dir": str(run_dir),
+            "v_columns": cols, "run_dir": shown(run_dir),
             "wall_s": round(time.perf_counter() - t0, 1),
             "cpu_s_children": round((cpu1.children_user + cpu1.children_system)
                                     - (cpu0.children_user + cpu0.children_system), 1),

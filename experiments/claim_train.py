@@ -22,6 +22,7 @@ from ctl_data.train.config import build_train_config
 from ctl_data.train.continual import RunRequest, run_continual
 from ctl_data.train.metrics import mean_std
 from ctl_data.train.registry import parse_methods, registered
+from experiments.paths import shown
 
 RESULTS = Path(__file__).resolve().parent / "results" / "train_claim.json"
 FREE = tuple(m.name for m in registered() if m.memory_free)
@@ -66,8 +67,8 @@ def main() -> None:
     d1 = {m: v["fm_d1_after_last"]["mean"] for m, v in table.items()}
     free = {m: d1[m] for m in FREE if m in d1}
     result = {
-        "data": str(data), "synthetic": args.data is None, "budget": args.budget,
-        "seeds": args.seeds, "run_dir": str(run_dir),
+        "data": shown(data), "synthetic": args.data is None, "budget": args.budget,
+        "seeds": args.seeds, "run_dir": shown(run_dir),
         "wall_s": round(time.perf_counter() - t0, 1), "methods": table,
         "cm_lowest_fm_d1": min(d1, key=lambda m: d1[m]) == "cm",
         "proposed_lowest_fm_d1_among_memory_free": min(free, key=lambda m: free[m]) == "proposed",

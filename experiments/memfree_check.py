@@ -44,6 +44,7 @@ from ctl_data.train.continual import RunRequest, parse_seq, run_continual
 from ctl_data.train.data import env_fingerprint
 from ctl_data.train.metrics import fm_mean_last
 from experiments.claim_check import INPUTS, digest
+from experiments.paths import shown
 
 RESULTS = Path(__file__).resolve().parent / "results" / "memfree_check.json"
 #: (the variant trains first: with one worker it trains while the reference lineages, the same
@@ -198,7 +199,7 @@ def main() -> None:
             plan = {"data": str(args.data.resolve()), "seq": parse_seq(args.seq),
                     "seeds": list(range(args.seeds)), "train": cfg.to_dict()}
             copied = copy_reference(args.reference_run, args.out / run_id, plan)
-            result["reference_run"] = str(args.reference_run)
+            result["reference_run"] = shown(args.reference_run)
             result["reference_stages_copied"] = len(copied)
         load0, t0, cpu0 = os.getloadavg(), time.perf_counter(), os.times()
         run_dir = run_continual(RunRequest(args.data, parse_seq(args.seq), methods,
@@ -216,7 +217,8 @@ def main() -> None:
         run_dir = args.run
     metrics = json.loads((run_dir / "metrics.json").read_text())
     cfg_run = json.loads((run_dir / "config.json").read_text())
-    result.update({"run_dir": str(run_dir), "data": cfg_run["data"], "seeds": cfg_run["seeds"],
+    result.update({"run_dir": shown(run_dir), "data": shown(cfg_run["data"]),
+                   "seeds": cfg_run["seeds"],
                    "budget": cfg_run["train"]["budget"],
                    "v_columns": cfg_run["train"]["v_columns"],
                    "epi_ratio": cfg_run["train"]["method"]["epi_ratio"],
@@ -226,7 +228,7 @@ def main() -> None:
     per_seed = None
     if ref is not None:
         problems = verify_reference(metrics, ref, variant, "proposed", check)
-        result.update({"reference_results": str(args.reference_results),
+        result.update({"reference_results": shown(args.reference_results),
                        "reference_command": ref.get("command"), "check_methods": check,
                        "reference_reproduced": not problems})
         if problems:
