@@ -153,3 +153,16 @@ def _one_line(err: BaseException) -> str:
     """An exception's message on one line (an error line never spans several)."""
     text = " ".join(line.strip() for line in str(err).splitlines() if line.strip())
     return text or type(err).__name__
+
+
+def make_app(name: str, summary: str) -> CtlApp:
+    """The app ``name`` (``ctl-data``, ``ctl-train``): its ``-v``/``-q`` before the command set
+    the log handler, and with no command it prints its help."""
+    app = CtlApp(name=name, help=summary, no_args_is_help=True, pretty_exceptions_enable=False,
+                 add_completion=False)
+
+    @app.callback(help=summary)
+    def _main(verbose: VerboseOpt = 0, quiet: QuietOpt = False) -> None:
+        logs.configure(logs.Verbosity(verbose, quiet))
+
+    return app

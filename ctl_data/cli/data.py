@@ -10,30 +10,17 @@ import typer
 from ctl_data import logs
 from ctl_data.cli.app import (
     WORKERS_HELP,
-    CtlApp,
     ExecutorOpt,
     PipelineOpt,
-    QuietOpt,
     RayAddressOpt,
     SetOpt,
-    VerboseOpt,
     domain_errors,
     executor_spec,
+    make_app,
 )
 
-data_app = CtlApp(
-    name="ctl-data",
-    help="Robot bags -> traction labels, gridmaps, wheel-contact samples, datasets.",
-    no_args_is_help=True,
-    pretty_exceptions_enable=False,
-    add_completion=False,
-)
-
-
-@data_app.callback()
-def _data_main(verbose: VerboseOpt = 0, quiet: QuietOpt = False) -> None:
-    """Robot bags -> traction labels, gridmaps, wheel-contact samples, datasets."""
-    logs.configure(logs.Verbosity(verbose, quiet))
+data_app = make_app(
+    "ctl-data", "Robot bags -> traction labels, gridmaps, wheel-contact samples, datasets.")
 
 
 def _fmt_stamp(ns: int) -> str:

@@ -7,33 +7,19 @@ from typing import Annotated
 
 import typer
 
-from ctl_data import logs
 from ctl_data.cli.app import (
     WORKERS_HELP,
-    CtlApp,
     ExecutorOpt,
     PipelineOpt,
-    QuietOpt,
     RayAddressOpt,
     SetOpt,
-    VerboseOpt,
     domain_errors,
     executor_spec,
+    make_app,
 )
 
-train_app = CtlApp(
-    name="ctl-train",
-    help="Feature encoder and continual traversability training, evaluation, reports.",
-    no_args_is_help=True,
-    pretty_exceptions_enable=False,
-    add_completion=False,
-)
-
-
-@train_app.callback()
-def _train_main(verbose: VerboseOpt = 0, quiet: QuietOpt = False) -> None:
-    """Feature encoder and continual traversability training, evaluation, reports."""
-    logs.configure(logs.Verbosity(verbose, quiet))
+train_app = make_app(
+    "ctl-train", "Feature encoder and continual traversability training, evaluation, reports.")
 
 
 @train_app.command("encoder")
