@@ -162,10 +162,10 @@ def measure(repo: Path) -> Structure:
             elif isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
                 for sub in ast.walk(node):
                     kinds[id(sub)] = TYPING
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Import | ast.ImportFrom):
-                kind = kinds.get(id(node), FUNCTION)
-                for target in _targets(mod, node, is_pkg, known):
+        for sub in ast.walk(tree):
+            if isinstance(sub, ast.Import | ast.ImportFrom):
+                kind = kinds.get(id(sub), FUNCTION)
+                for target in _targets(mod, sub, is_pkg, known):
                     old = st.edges.get((mod, target))
                     if old is None or _RANK[kind] > _RANK[old]:
                         st.edges[(mod, target)] = kind

@@ -49,7 +49,11 @@ def _check_name(name: str, where: str) -> str:
 
 
 def parse_env_args(args: Sequence[str]) -> dict[str, list[str]]:
-    """``["d1=a/*.mcap", "d2=b.mcap,c.mcap"]`` -> ``{"d1": [...], "d2": [...]}`` in order."""
+    """``["d1=a/*.mcap", "d2=b.mcap,c.mcap"]`` -> ``{"d1": [...], "d2": [...]}`` in order.
+
+    Raises:
+        ConfigError: an argument is not ``NAME=PATHS``, a name is not valid, or is given twice.
+    """
     envs: dict[str, list[str]] = {}
     for arg in args:
         name, sep, value = arg.partition("=")
@@ -66,7 +70,12 @@ def parse_env_args(args: Sequence[str]) -> dict[str, list[str]]:
 
 
 def load_envs_yaml(path: str | Path) -> dict[str, list[str]]:
-    """Environments from a YAML mapping ``name: path | [paths]``; relative to the file."""
+    """Environments from a YAML mapping ``name: path | [paths]``; relative to the file.
+
+    Raises:
+        ConfigError: the file cannot be read or is not such a mapping, a name is not valid or
+            is given twice, or a value is not a path or a list of paths.
+    """
     p = Path(path)
     where = f"--envs {p}"
     text = read_text(p, where)
@@ -91,7 +100,11 @@ def load_envs_yaml(path: str | Path) -> dict[str, list[str]]:
 
 
 def merge_envs(*groups: dict[str, list[str]]) -> dict[str, list[str]]:
-    """Join environments from several sources, refusing a name given twice."""
+    """Join environments from several sources.
+
+    Raises:
+        ConfigError: a name is given twice.
+    """
     out: dict[str, list[str]] = {}
     for g in groups:
         for name, paths in g.items():

@@ -101,7 +101,13 @@ class Dataset:
 
 
 def open_dataset(path: str | Path) -> Dataset:
-    """Read and check ``_card.json``; refuse an unknown major version."""
+    """Read and check the dataset card ``path/_card.json``.
+
+    Raises:
+        DatasetError: no card (not a dataset, or its build did not finish), a card that cannot
+            be read, is not a ctl card, lacks a key, or has another major format or samples
+            schema version.
+    """
     root = Path(path)
     card_path = root / CARD_FILE
     try:
@@ -128,7 +134,18 @@ def open_dataset(path: str | Path) -> Dataset:
 
 def load_split(dataset: str | Path | Dataset, env: str, split: str,
                columns: list[str] | None = None) -> pa.Table:
-    """The rows of one environment's split (all columns, or ``columns``)."""
+    """The rows of one environment's split (all columns, or ``columns``).
+
+    Args:
+        dataset: a dataset folder, or an opened :class:`Dataset`.
+        env: an environment of the card.
+        split: ``train``, ``val`` or ``test``.
+        columns: the columns to read (None: all).
+
+    Raises:
+        DatasetError: as :func:`open_dataset`; an environment the card does not have, another
+            split, or a part file that cannot be read or was written with another schema.
+    """
     ds = dataset if isinstance(dataset, Dataset) else open_dataset(dataset)
     ds.check_envs([env])
     if split not in SPLITS:
