@@ -63,7 +63,7 @@ def render_encoded(renderer: Renderer, traj: Trajectory, opts: SimOptions, seed:
 
 
 def encoded_frames(world: World, traj: Trajectory, opts: SimOptions, seed: int,
-           env_id: int) -> Iterator[EncodedFrame]:
+                   env_id: int) -> Iterator[EncodedFrame]:
     """Rendered frames in time order (in worker processes when workers > 1)."""
     idx = list(range(0, len(traj.t), opts.camera_every))
     workers = opts.workers or min(2, os.cpu_count() or 1)
