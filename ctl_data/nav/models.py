@@ -27,13 +27,14 @@ from torch import Tensor
 from torch.nn import functional as F
 
 from ctl_data.errors import CheckpointError
-from ctl_data.layout import WHEELS
-from ctl_data.maps.snapshots import Snapshot
 from ctl_data.nav.rollout import eq1_step, wheel_points
 from ctl_data.sim.terrain import XI_CLIP, traction_law
 from ctl_data.sim.world import World
+from ctl_data.traction_map.predictor import LocalMap, MapPredictor, MemberStack
 from ctl_data.train.checkpoints import StageCheckpoint
-from ctl_data.train.ensemble import VectorEnsemble
+
+__all__ = ["ROLLOUT_INPUTS", "ConstantTraction", "EnsembleTraction", "LocalMap", "MemberStack",
+           "OracleTraction", "Prediction", "Rollouts", "TractionModel", "check_inputs"]
 
 #: State-input columns a rollout can give, and where each comes from.
 ROLLOUT_INPUTS = {"vx": "velocity", "wz": "velocity", "v_cmd": "command", "w_cmd": "command"}
@@ -82,62 +83,6 @@ class TractionModel(Protocol):
         ...
 
 
-class LocalMap:
-    """A local map as flat tensors for batched lookups (the snapshot layout and its nearest-cell
-    convention, :meth:`ctl_data.maps.snapshots.Snapshot.lookup`), padded by one unseen cell of
-    value 0 on every side: a point outside the map is clamped onto that border, so it reads
-    unseen, as the snapshot's outside is."""
-
-    def __init__(self, snap: Snapshot, layers: list[str]) -> None:
-        missing = [n for n in layers if n not in snap.layers]
-        if missing:
-            raise CheckpointError(f"the online map has no layer(s) {', '.join(missing)} the "
-                                  f"model reads (it has: {', '.join(snap.layers)})")
-        self.cx, self.cy, self.res = snap.center_x, snap.center_y, snap.resolution
-        self.rows, self.cols = snap.rows, snap.cols
-        vals = np.stack([snap.layers[n] for n in layers]).astype(np.float32)
-        seen = (snap.layers["is_valid"] > 0.5) & np.isfinite(vals).all(0)
-        vals = np.pad(np.where(seen, vals, 0.0), ((0, 0), (1, 1), (1, 1)))
-        self.values = torch.from_numpy(vals.reshape(len(layers), -1).astype(np.float32))
-        self.seen = torch.from_numpy(np.pad(seen, 1).reshape(-1))  # ((rows + 2) (cols + 2),)
-        self.n_cells = int(self.seen.numel())
-        self.snapshot = snap
-
-    def cells(self, wx: Tensor, wy: Tensor) -> Tensor:
-        """Flat (padded) cell index of points (any shape); a border cell where outside."""
-        c = torch.floor((wx - self.cx) / self.res + self.cols / 2).clamp_(-1, self.cols)
-        r = torch.floor((wy - self.cy) / self.res + self.rows / 2).clamp_(-1, self.rows)
-        return (r.add_(1).mul_(self.cols + 2).add_(c).add_(1)).long()
-
-    def centres(self, flat: Tensor) -> np.ndarray:
-        """Centres (N, 2) of flat (padded) cells, the snapshot's nearest-cell convention."""
-        f = flat.numpy()
-        r, c = f // (self.cols + 2) - 1, f % (self.cols + 2) - 1
-        return np.stack([self.cx + (c + 0.5 - self.cols / 2) * self.res,
-                         self.cy + (r + 0.5 - self.rows / 2) * self.res], 1)
-
-    def lookup(self, wx: Tensor, wy: Tensor) -> tuple[Tensor, Tensor]:
-        """Layer values (L, *shape) and seen mask (*shape) at points; outside = unseen."""
-        flat = self.cells(wx, wy)
-        return self.values[:, flat], self.seen[flat]
-
-
-def _phi_layout(phi_columns: list[str]) -> tuple[list[str], list[int], list[int]]:
-    """Layers read, and per phi column its layer index and wheel index."""
-    layers: list[str] = []
-    li, wi = [], []
-    for col in phi_columns:
-        parts = col.split("_", 2)
-        if len(parts) != 3 or parts[0] != "phi" or parts[1] not in WHEELS:
-            raise CheckpointError(f"phi column {col!r} is not phi_<wheel>_<layer> with a wheel "
-                                  f"of {', '.join(WHEELS)}")
-        if parts[2] not in layers:
-            layers.append(parts[2])
-        li.append(layers.index(parts[2]))
-        wi.append(WHEELS.index(parts[1]))
-    return layers, li, wi
-
-
 def check_inputs(v_columns: list[str], where: str, allow_ratio: bool) -> None:
     """Refuse state inputs a rollout cannot give (module docstring)."""
     unknown = [c for c in v_columns if c not in ROLLOUT_INPUTS]
@@ -153,42 +98,6 @@ def check_inputs(v_columns: list[str], where: str, allow_ratio: bool) -> None:
             f"rollout their ratio is the rollout's own last traction, so the model cannot see "
             f"the terrain ahead; train with the paper's inputs (train.v_columns=[vx,wz]) or pass "
             f"--set nav.allow_velocity_ratio=true")
-
-
-class MemberStack:
-    """A :class:`~ctl_data.train.ensemble.VectorEnsemble`'s forward for inference on one shared
-    batch, faster on a CPU: the first layer of all members as one matmul, the two heads as one
-    bmm, activations in place. Same maths (a test keeps the two equal)."""
-
-    def __init__(self, ens: VectorEnsemble) -> None:
-        m = ens.members
-        self.members, self.out = m, ens.out_dim
-        self.slope, self.min_var = ens.negative_slope, ens.min_variance
-        w0, b0 = ens.weights[0].detach(), ens.biases[0].detach()
-        self.w0 = w0.permute(1, 0, 2).reshape(w0.shape[1], -1).contiguous()  # (D, M * H0)
-        self.b0 = b0.permute(1, 0, 2).reshape(1, -1).contiguous()
-        self.w = [w.detach().contiguous() for w in list(ens.weights)[1:]]
-        self.b = [b.detach().contiguous() for b in list(ens.biases)[1:]]
-        self.wh = torch.cat([ens.w_mu, ens.w_var], -1).detach().contiguous()
-        self.bh = torch.cat([ens.b_mu, ens.b_var], -1).detach().contiguous()
-
-    @torch.no_grad()
-    def __call__(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """``x`` (B, D) -> per-member mu, s2 (M, B, out)."""
-        k = x.shape[0]
-        h = torch.addmm(self.b0, x, self.w0).view(k, self.members, -1).transpose(0, 1)
-        h = F.leaky_relu_(h.contiguous(), self.slope)
-        for w, b in zip(self.w, self.b, strict=True):
-            h = torch.bmm(h, w)
-            h += b
-            F.leaky_relu_(h, self.slope)
-        o = torch.baddbmm(self.bh, h, self.wh)
-        return o[..., :self.out], self.variance(o[..., self.out:])
-
-    def variance(self, raw: Tensor) -> Tensor:
-        """The variance head's output -> s2 (softplus on a contiguous copy: much faster on a
-        CPU than on the strided half of the heads' output)."""
-        return F.softplus(raw.contiguous()) + self.min_var
 
 
 class EnsembleTraction:
@@ -209,17 +118,18 @@ class EnsembleTraction:
         if not (s2_ref > 0 and np.isfinite(s2_ref)):
             raise CheckpointError(f"{ck.folder}: reference variance {s2_ref} must be positive")
         self.s2_ref = float(s2_ref)
-        self.layers, li, wi = _phi_layout(list(cols["phi_columns"]))
-        self.layer_idx, self.wheel_idx = torch.tensor(li), torch.tensor(wi)
-        self.ens = MemberStack(ck.ensemble)
-        n = ck.norm
-        self.x_mean, self.x_std = torch.from_numpy(n.x_mean), torch.from_numpy(n.x_std)
-        self.y_mean, self.y_std = torch.from_numpy(n.y_mean), torch.from_numpy(n.y_std)
+        # the per-cell prediction shared with `ctl-train predict-map` (ctl_data.traction_map)
+        self.core = MapPredictor(ck)
+        core = self.core
+        self.layers, self.layer_idx, self.wheel_idx = core.layers, core.layer_idx, core.wheel_idx
+        self.ens = core.ens
+        self.x_mean, self.x_std = core.x_mean, core.x_std
+        self.y_mean, self.y_std = core.y_mean, core.y_std
         self.v_src = [(0 if ROLLOUT_INPUTS[c] == "velocity" else 1, 0 if c in ("vx", "v_cmd")
                        else 1) for c in self.v_columns]
         # The state inputs' share of the first layer, z-scoring folded in: per source
         # (velocity, command) a (2, M * H0) matrix, and the constant it adds.
-        p = len(li)
+        p = len(self.layer_idx)
         w0 = self.ens.w0
         self.w_src = [torch.zeros(2, w0.shape[1]), torch.zeros(2, w0.shape[1])]
         bias = self.ens.b0[0].clone()
@@ -237,9 +147,7 @@ class EnsembleTraction:
         """Take the map: z-score it once per phi column (unseen cells: 0, the mean), build the
         fused rollout's first-layer tables, and price unseen cells (:meth:`risk`)."""
         self.local = local
-        p = len(self.layer_idx)
-        z = (local.values[self.layer_idx] - self.x_mean[:p, None]) / self.x_std[:p, None]
-        self.z_map = torch.where(local.seen, z, torch.zeros_like(z))  # (P, n)
+        self.z_map = self.core.z_map(local)  # (P, n)
         # Per wheel w, cell c: that wheel's features' share of the first layer; the first
         # layer's constant in wheel 0's block (every state reads one cell per wheel).
         n, w0 = local.n_cells, self.ens.w0
@@ -254,8 +162,10 @@ class EnsembleTraction:
         # Unseen cells are priced as the most uncertain seen cell of this map: the model's
         # relative variance with all four wheels on it, state inputs at their training mean.
         seen = local.seen.nonzero().flatten()
-        x = torch.cat([self.z_map[:, seen].T, torch.zeros(len(seen), len(self.v_src))], 1)
-        self.cell_r = self.moments(*self.ens(x))[1].sum(1) / self.s2_ref  # (seen,)
+        p = len(self.layer_idx)
+        v_mean = self.x_mean[p:].expand(len(seen), -1)  # z-scored: 0
+        cell = self.core.predict(self.z_map, seen[:, None].expand(-1, 4), v_mean)
+        self.cell_r = cell.s2.sum(1) / self.s2_ref  # (seen,)
         self.cell_xy = local.centres(seen)
         self.unseen_r = float(self.cell_r.max()) if len(seen) else 0.0
 
@@ -278,15 +188,11 @@ class EnsembleTraction:
             raise RuntimeError("EnsembleTraction.predict before set_map")
         flat = self.local.cells(wx, wy)  # (K, 4)
         seen = self.local.seen[flat]
-        p = len(self.layer_idx)
-        z_phi = torch.gather(self.z_map, 1, flat[:, self.wheel_idx].T).T  # (K, P)
         src = (velocity, command)
         v = (torch.stack([src[s][:, i] for s, i in self.v_src], 1) if self.v_src
              else torch.zeros(len(flat), 0))
-        z_v = (v - self.x_mean[p:]) / self.x_std[p:]
-        mu_z, s2 = self.moments(*self.ens(torch.cat([z_phi, z_v], 1)))
-        mu = torch.addcmul(self.y_mean, mu_z, self.y_std)
-        return Prediction(mu, s2, 1.0 - seen.float().mean(1))
+        m = self.core.predict(self.z_map, flat, v)
+        return Prediction(m.mu, m.s2, 1.0 - seen.float().mean(1))
 
     @torch.no_grad()
     def rollout(self, state: Sequence[float], controls: Tensor, offsets: Tensor,
