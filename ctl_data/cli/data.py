@@ -232,7 +232,8 @@ def build_dataset_cmd(
 def show_map(
     out_dir: Annotated[Path, typer.Argument(help="Extraction folder (has gridmaps.parquet).")],
     stamp: Annotated[str, typer.Option("--stamp", "-t", help="Time: seconds, nanoseconds, or "
-                                       "+seconds after the first snapshot.")],
+                                       "+seconds after the bag's start; within the bag's "
+                                       "snapshots.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="PNG to write.")] = Path("map.png"),
     pipeline: Annotated[
         str | None,
@@ -241,10 +242,13 @@ def show_map(
     ] = None,
     set_: SetOpt = None,
 ) -> None:
-    """Render every layer of the snapshot nearest a stamp, with the robot and its wheels."""
+    """Render every layer of the snapshot nearest a stamp, with the robot and its wheels: units
+    and a colour bar per layer, empty cells hatched."""
     from ctl_data.maps import show_map as render_map
 
-    snap, wheels = render_map(out_dir, stamp, out, pipeline, set_ or [])
-    what = "robot and wheels" if wheels else "centre only (no states.parquet pose near it)"
-    typer.echo(f"{out}: snapshot at {snap.stamp / 1e9:.3f} s, centre ({snap.center_x:.2f}, "
-               f"{snap.center_y:.2f}) m, {len(snap.layers)} layers, {what}")
+    shown = render_map(out_dir, stamp, out, pipeline, set_ or [])
+    snap = shown.snapshot
+    what = "robot and wheels" if shown.wheels else "centre only (no states.parquet pose near it)"
+    typer.echo(f"{out}: snapshot at {snap.stamp / 1e9:.3f} s ({shown.after_start_s:+.1f} s "
+               f"after the bag's start), centre ({snap.center_x:.2f}, {snap.center_y:.2f}) m, "
+               f"{len(snap.layers)} layers, {what}")

@@ -177,6 +177,18 @@ def test_show_map_errors(tmp_path: Path) -> None:
     res = runner.invoke(data_app, ["show-map", str(d), "--stamp", "soon"])
     assert res.exit_code == 1
     assert "--stamp 'soon'" in res.output
+    # a stamp outside the bag's snapshots (100 .. 103 s; interval 1 s) is one error line, no PNG
+    png = tmp_path / "none.png"
+    for stamp, after in (("+999", "+999.0"), ("95", "-5.0"), ("104.5", "+4.5")):
+        res = runner.invoke(data_app, ["show-map", str(d), "--stamp", stamp, "--out", str(png)])
+        assert res.exit_code == 1, res.output
+        errors = [ln for ln in res.output.splitlines() if ln.startswith("error:")]
+        assert errors == [f"error: --stamp '{stamp}': {after} s after the bag's start is outside "
+                          f"its snapshots (+0.0 .. +3.0 s, stamps 100.000 .. 103.000 s)"]
+        assert not png.exists()
+    res = runner.invoke(data_app, ["show-map", str(d), "--stamp", "+3.9", "--out", str(png)])
+    assert res.exit_code == 0, res.output  # within one interval of the last: the last
+    assert "snapshot at 103.000 s (+3.0 s after the bag's start)" in res.output
 
 
 def test_store_refuses_more_than_its_memory_bound() -> None:
