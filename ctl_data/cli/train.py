@@ -205,3 +205,45 @@ def navigate(
     path = run_navigation(NavRequest(list(checkpoints or []), out, env, trials, seed, world_seed,
                                      pipeline, references, overwrite, cfg))
     typer.echo(str(path))
+
+
+@train_app.command("predict-map")
+@domain_errors
+def predict_map_cmd(
+    checkpoint: Annotated[Path, typer.Argument(help="Stage checkpoint folder.")],
+    extraction: Annotated[Path, typer.Argument(help="Extraction folder (gridmaps.parquet; "
+                                               "states.parquet for the robot's own motion).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("tractionmap"),
+    speed: Annotated[float | None, typer.Option("--speed", help="Forward speed, m/s: vx and "
+                                                "v_cmd (default: each snapshot's state's).")]
+    = None,
+    yaw_rate: Annotated[float | None, typer.Option("--yaw-rate", help="Yaw rate, rad/s: wz "
+                                                   "and w_cmd (default: the state's).")] = None,
+    heading: Annotated[float | None, typer.Option("--heading", help="Heading, rad, odometry "
+                                                  "frame (default: the state's yaw).")] = None,
+    tau: Annotated[float | None, typer.Option("--tau", help="Threshold of the unfamiliar layer "
+                                              "(default: the checkpoint's train.method.tau).")]
+    = None,
+    pictures: Annotated[int | None, typer.Option("--pictures", help="Snapshots drawn as PNG "
+                                                 "(default 3).")] = None,
+    pipeline: Annotated[str | None, typer.Option("--pipeline", "-p", help="Pipeline for the "
+                                                 "robot geometry and odometry frame (default: "
+                                                 "the extraction's own).")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace earlier outputs.")]
+    = False,
+) -> None:
+    """Predict traction, aleatoric and epistemic variance and the tau filter's verdict at every
+    cell of every snapshot (the robot's base placed there); write tractionmaps.parquet,
+    tractionmaps.mcap (foxglove.Grid) and pictures."""
+    from ctl_data.traction_map.config import traction_map_config
+    from ctl_data.traction_map.run import predict_map
+
+    cfg = traction_map_config(speed=speed, yaw_rate=yaw_rate, heading=heading, tau=tau,
+                              pictures=pictures)
+    res = predict_map(checkpoint, extraction, out, cfg, overwrite, pipeline)
+    skipped = f", {res.skipped} skipped (no state near)" if res.skipped else ""
+    typer.echo(f"{res.parquet}: {res.snapshots} snapshot(s){skipped}, tau {res.tau:g}, "
+               f"{res.seconds_per_snapshot * 1e3:.1f} ms per snapshot")
+    typer.echo(f"{res.mcap}: foxglove.Grid on {cfg.topic} (open it with the bag)")
+    for p in res.pictures:
+        typer.echo(str(p))

@@ -237,6 +237,37 @@ def robot_pose_at(states_path: Path, stamp_ns: int, max_gap_s: float = 1.0
             float(t.column("yaw")[i].as_py()))
 
 
+def extraction_pipeline(out_dir: Path, pipeline: str | None = None,
+                        overrides: Sequence[str] = ()) -> Any:
+    """The pipeline of an extraction: ``pipeline`` (a file or name) when given, else the one
+    stored in ``out_dir/manifest.json``, else the default (a :class:`PipelineConfig`)."""
+    from ctl_data.pipeline_file import load_pipeline, pipeline_from_dict
+
+    manifest = out_dir / "manifest.json"
+    if pipeline is None and manifest.exists():
+        try:
+            stored = json.loads(manifest.read_text()).get("pipeline")
+        except (OSError, json.JSONDecodeError) as err:
+            raise ConfigError(f"{manifest}: cannot read: {err}") from err
+        return (pipeline_from_dict(stored, overrides, source=f"{manifest} pipeline") if stored
+                else load_pipeline(None, overrides))
+    return load_pipeline(pipeline, overrides)
+
+
+def read_gridmaps(out_dir: Path) -> pa.Table:
+    """An extraction's ``gridmaps.parquet`` (StageError if none, SchemaError if empty)."""
+    from ctl_data.tables import read_table
+
+    grid_path = out_dir / "gridmaps.parquet"
+    if not grid_path.exists():
+        raise StageError(f"{out_dir}: no gridmaps.parquet; run `ctl-data extract BAG --out "
+                         f"{out_dir} --stages elevation,snapshots` first")
+    table = read_table(grid_path, "gridmaps")
+    if table.num_rows == 0:
+        raise SchemaError(f"{grid_path}: has no snapshots")
+    return table
+
+
 @dataclass
 class ShownMap:
     """What ``show-map`` drew: the snapshot, whether with the wheels (a state near it), and its
@@ -272,27 +303,9 @@ def show_map(out_dir: Path, stamp: str, png: Path, pipeline: str | None = None,
         ConfigError: the stored pipeline cannot be read, the stamp is not a stamp, or it is
             outside the bag's snapshots.
     """
-    from ctl_data.pipeline_file import load_pipeline, pipeline_from_dict
-    from ctl_data.tables import read_table
-
     out_dir = Path(out_dir)
-    grid_path = out_dir / "gridmaps.parquet"
-    if not grid_path.exists():
-        raise StageError(f"{out_dir}: no gridmaps.parquet; run `ctl-data extract BAG --out "
-                         f"{out_dir} --stages elevation,snapshots` first")
-    manifest = out_dir / "manifest.json"
-    if pipeline is None and manifest.exists():
-        try:
-            stored = json.loads(manifest.read_text()).get("pipeline")
-        except (OSError, json.JSONDecodeError) as err:
-            raise ConfigError(f"{manifest}: cannot read: {err}") from err
-        cfg = (pipeline_from_dict(stored, overrides, source=f"{manifest} pipeline") if stored
-               else load_pipeline(None, overrides))
-    else:
-        cfg = load_pipeline(pipeline, overrides)
-    table = read_table(grid_path, "gridmaps")
-    if table.num_rows == 0:
-        raise SchemaError(f"{grid_path}: has no snapshots")
+    cfg = extraction_pipeline(out_dir, pipeline, overrides)
+    table = read_gridmaps(out_dir)
     stamps = table.column("stamp").to_numpy().astype(np.int64)
     start, _ = bag_start(out_dir, stamps.tolist())
     want = parse_stamp(stamp, start)
