@@ -77,8 +77,11 @@ def draw_layer(fig: Any, ax: Any, data: np.ndarray, extent: tuple[float, float, 
     vmin, vmax = style.vmin, style.vmax
     if values.count() and (vmin is None or vmax is None):
         lo, hi = float(values.min()), float(values.max())
+        if not hi > lo:  # one value (a flat floor): a range around it, not a 1e-6 sliver
+            pad = max(1e-3, abs(lo) * 1e-3)
+            lo, hi = lo - pad, hi + pad
         vmin = lo if vmin is None else vmin
-        vmax = (hi if hi > lo else lo + 1e-6) if vmax is None else vmax
+        vmax = hi if vmax is None else vmax
     im = ax.imshow(values, origin="lower", extent=extent, cmap=cmap, vmin=vmin, vmax=vmax,
                    interpolation="nearest", zorder=1)
     bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
