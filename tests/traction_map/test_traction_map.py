@@ -105,6 +105,35 @@ def test_every_cell_is_predicted_with_the_robot_there(tmp_path: Path) -> None:
     assert lm.cells(torch.tensor([-40.0]), torch.tensor([0.0])).item() in range(lm.n_cells)
 
 
+def test_the_map_is_what_navigate_predicts_there() -> None:
+    """One code path: at every cell the map's layers are what navigate's model
+    (EnsembleTraction) predicts for the robot standing there."""
+    from ctl_data.nav.models import EnsembleTraction
+    from tests.nav.test_nav import random_map
+
+    ck = random_ensemble_checkpoint(["vx", "wz"])
+    local = random_map()
+    nav = EnsembleTraction(ck, "m")
+    nav.set_map(local)
+    snap = local.snapshot
+    out = predict_snapshot(MapPredictor(ck), snap, 0.4, [0.6, -0.1], OFFSETS)
+    cx, cy = snap.cell_centers()
+    wx, wy = wheel_positions(cx.ravel(), cy.ravel(), np.full(cx.size, 0.4), OFFSETS)
+    k = cx.size
+    pred = nav.predict(torch.from_numpy(wx).float(), torch.from_numpy(wy).float(),
+                       torch.tensor([[0.6, -0.1]]).expand(k, 2), torch.zeros(k, 2))
+    whole = (pred.unseen == 0).numpy().reshape(snap.rows, snap.cols)
+    assert 0 < whole.sum() < k
+    np.testing.assert_array_equal(np.isfinite(out["mu_x"]), whole)
+    mu = pred.mu.numpy().reshape(snap.rows, snap.cols, 2)
+    np.testing.assert_allclose(out["mu_x"][whole], mu[..., 0][whole], rtol=1e-6)
+    np.testing.assert_allclose(out["mu_z"][whole], mu[..., 1][whole], rtol=1e-6)
+    y2 = ck.norm.y_std ** 2
+    total = (out["s2_ale_x"] + out["s2_epi_x"]) / y2[0]
+    np.testing.assert_allclose(total[whole], pred.s2[:, 0].numpy().reshape(total.shape)[whole],
+                               rtol=1e-5)
+
+
 def read_grids(path: Path) -> tuple[list, list]:
     """The MCAP's schemas/channels and its messages decoded with the schema it carries (as
     Foxglove does: from the FileDescriptorSet, not from our classes)."""
