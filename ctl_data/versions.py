@@ -51,8 +51,9 @@ FORMATS: dict[str, Format] = {
     "checkpoint": Format("checkpoint format", 2, CheckpointError,
                          "retrain with this version of ctl (ctl-train continual ...)"),
     # nav.json "format_version" (ctl-train navigate); 1.0: first version; 1.1: mean_r (the
-    # relative variance of the cost) per trial and method
-    "nav": Format("navigation results format", "1.1", SchemaError,
+    # relative variance of the cost) per trial and method; 1.2: Table IV over seeds (table,
+    # comparisons, ranking; a method's group), the cost's variance unit in the config
+    "nav": Format("navigation results format", "1.2", SchemaError,
                   "rerun ctl-train navigate with this version"),
 }
 

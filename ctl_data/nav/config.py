@@ -7,7 +7,7 @@ them can be changed with ``--set nav.dotted.key=value`` (``ctl-train navigate``)
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field
 
@@ -48,6 +48,13 @@ class CostConfig(ConfigSection):
                                "driven).")
     reference_quantile: float = Field(0.5, ge=0, le=1, description="Quantile of the model's "
                                       "predicted s2_x + s2_z over those samples: s2_ref.")
+    variance: Literal["tau", "epistemic", "relative"] = Field(
+        "relative", description="How r is measured: tau = max over outputs of the predicted "
+        "total variance (aleatoric + epistemic, z-units) over tau, the recall filter's "
+        "threshold for 'unfamiliar'; epistemic = the same with the epistemic variance only; "
+        "relative = (s2_x + s2_z) over s2_ref, the model's own reference variance.")
+    tau: float | None = Field(None, gt=0, le=1e6, description="The tau of variance=tau or "
+                              "epistemic; null: the checkpoint's train.method.tau.")
 
 
 class ScenarioConfig(ConfigSection):

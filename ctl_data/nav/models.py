@@ -41,24 +41,27 @@ ROLLOUT_INPUTS = {"vx": "velocity", "wz": "velocity", "v_cmd": "command", "w_cmd
 
 @dataclass
 class Prediction:
-    """Per rollout (K,): mean traction (K, 2) in label units, variance (K, 2) in the model's
-    z-scored target units, and the fraction of the four wheel cells the map has not seen."""
+    """Per rollout (K,): mean traction (K, 2) in label units, total variance (aleatoric +
+    epistemic, K x 2) and its epistemic part (K x 2) in the model's z-scored target units, and
+    the fraction of the four wheel cells the map has not seen."""
 
     mu: Tensor
     s2: Tensor
     unseen: Tensor
+    s2_epi: Tensor
 
 
 @dataclass
 class Rollouts:
     """K rollouts of T steps: positions (T + 1, K, 2) from x_0, and per step t < T the mean
-    traction mu_t (T, K, 2, label units), variance s2_t (T, K, 2, z-units) and unseen fraction
-    f_t (T, K) at the wheels of x_t."""
+    traction mu_t (T, K, 2, label units), total variance s2_t and its epistemic part
+    (T, K, 2, z-units) and unseen fraction f_t (T, K) at the wheels of x_t."""
 
     pos: Tensor
     mu: Tensor
     s2: Tensor
     unseen: Tensor
+    s2_epi: Tensor
 
 
 class TractionModel(Protocol):
@@ -76,9 +79,9 @@ class TractionModel(Protocol):
         """Wheel points (K, 4) x and y, state velocity (K, 2) = (vx, wz), command (K, 2)."""
         ...
 
-    def risk(self, s2: Tensor, unseen: Tensor) -> Tensor:
-        """Relative variance r (...) of predicted variances s2 (..., 2) and unseen fractions f
-        (...): the cost's variance term (:mod:`ctl_data.nav.mppi`)."""
+    def risk(self, s2: Tensor, unseen: Tensor, s2_epi: Tensor) -> Tensor:
+        """Variance ratio r (...) of predicted total and epistemic variances (..., 2) and unseen
+        fractions f (...): the cost's variance term (:mod:`ctl_data.nav.mppi`)."""
         ...
 
 
@@ -191,24 +194,53 @@ class MemberStack:
         return F.softplus(raw.contiguous()) + self.min_var
 
 
+#: How the cost's variance term is measured (``nav.cost.variance``, docs/navigation.md).
+VARIANCE_UNITS = ("tau", "epistemic", "relative")
+
+
+def variance_ratio(s2: Tensor, s2_epi: Tensor, unit: str, scale: float) -> Tensor:
+    """r of the cost from total and epistemic variances (..., 2), z-units:
+
+    - ``tau``: max over outputs of s2_ale + s2_epi over ``scale`` = tau, the recall filter's
+      threshold (r >= 1 where the filter would call the input unfamiliar);
+    - ``epistemic``: max over outputs of s2_epi over tau;
+    - ``relative``: (s2_x + s2_z) over ``scale`` = the model's own reference variance.
+    """
+    if unit == "relative":
+        return s2.sum(-1) / scale
+    v = s2_epi if unit == "epistemic" else s2
+    return v.max(-1).values / scale
+
+
 class EnsembleTraction:
     """A stage checkpoint's ensemble over the online local map (module docstring).
 
-    ``s2_ref`` (z-units, s2_x + s2_z) is the variance the risk is relative to (navigate sets it
-    from the model's own predictions on its training data, :func:`ctl_data.nav.run.reference_s2`).
+    ``unit`` (``nav.cost.variance``) says how the risk is measured; its scale is ``tau`` (the
+    checkpoint's recall-filter threshold unless given) for ``tau`` and ``epistemic``, and
+    ``s2_ref`` (z-units, s2_x + s2_z) for ``relative``: the model's own predictions on its
+    training data (:func:`ctl_data.nav.run.reference_s2`).
     """
 
     needs_map = True
 
     def __init__(self, ck: StageCheckpoint, name: str, allow_ratio: bool = False,
-                 s2_ref: float = 1.0) -> None:
+                 s2_ref: float = 1.0, unit: str = "tau", tau: float | None = None) -> None:
         cols = ck.columns
         self.name = name
         self.v_columns = list(cols["v_columns"])
         check_inputs(self.v_columns, str(ck.folder), allow_ratio)
         if not (s2_ref > 0 and np.isfinite(s2_ref)):
             raise CheckpointError(f"{ck.folder}: reference variance {s2_ref} must be positive")
+        if unit not in VARIANCE_UNITS:
+            raise CheckpointError(f"nav.cost.variance {unit!r}: expected one of "
+                                  f"{', '.join(VARIANCE_UNITS)}")
         self.s2_ref = float(s2_ref)
+        self.unit = unit
+        if tau is None:
+            tau = float(((ck.meta.get("config") or {}).get("method") or {}).get("tau", 1.5))
+        if not (tau > 0 and np.isfinite(tau)):
+            raise CheckpointError(f"{ck.folder}: tau {tau} must be positive and finite")
+        self.tau = float(tau)
         self.layers, li, wi = _phi_layout(list(cols["phi_columns"]))
         self.layer_idx, self.wheel_idx = torch.tensor(li), torch.tensor(wi)
         self.ens = MemberStack(ck.ensemble)
@@ -255,9 +287,16 @@ class EnsembleTraction:
         # relative variance with all four wheels on it, state inputs at their training mean.
         seen = local.seen.nonzero().flatten()
         x = torch.cat([self.z_map[:, seen].T, torch.zeros(len(seen), len(self.v_src))], 1)
-        self.cell_r = self.moments(*self.ens(x))[1].sum(1) / self.s2_ref  # (seen,)
+        mu_z, s2, s2_epi = self.moments3(*self.ens(x))
+        self.cell_mu = torch.addcmul(self.y_mean, mu_z, self.y_std)  # (seen, 2) label units
+        self.cell_r = variance_ratio(s2, s2_epi, self.unit, self.scale)  # (seen,)
         self.cell_xy = local.centres(seen)
         self.unseen_r = float(self.cell_r.max()) if len(seen) else 0.0
+
+    @property
+    def scale(self) -> float:
+        """What r divides by: tau, or the reference variance (``relative``)."""
+        return self.s2_ref if self.unit == "relative" else self.tau
 
     @staticmethod
     def moments(mu_m: Tensor, s2_m: Tensor) -> tuple[Tensor, Tensor]:
@@ -266,10 +305,17 @@ class EnsembleTraction:
         mu = mu_m.mean(0)
         return mu, s2_m.mean(0) + ((mu_m - mu) ** 2).mean(0)
 
-    def risk(self, s2: Tensor, unseen: Tensor) -> Tensor:
-        """r = (s2_x + s2_z) / s2_ref, raised towards the map's unseen price where wheels stand
+    @staticmethod
+    def moments3(mu_m: Tensor, s2_m: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """As :meth:`moments`, with the epistemic part (1/M, the trainer's convention)."""
+        mu = mu_m.mean(0)
+        epi = ((mu_m - mu) ** 2).mean(0)
+        return mu, s2_m.mean(0) + epi, epi
+
+    def risk(self, s2: Tensor, unseen: Tensor, s2_epi: Tensor) -> Tensor:
+        """r (:func:`variance_ratio`), raised towards the map's unseen price where wheels stand
         on unseen cells: r + f max(0, r_unseen - r) (docs/navigation.md)."""
-        r = s2.sum(-1) / self.s2_ref
+        r = variance_ratio(s2, s2_epi, self.unit, self.scale)
         return r + unseen * (self.unseen_r - r).clamp_(min=0.0)
 
     @torch.no_grad()
@@ -284,9 +330,9 @@ class EnsembleTraction:
         v = (torch.stack([src[s][:, i] for s, i in self.v_src], 1) if self.v_src
              else torch.zeros(len(flat), 0))
         z_v = (v - self.x_mean[p:]) / self.x_std[p:]
-        mu_z, s2 = self.moments(*self.ens(torch.cat([z_phi, z_v], 1)))
+        mu_z, s2, s2_epi = self.moments3(*self.ens(torch.cat([z_phi, z_v], 1)))
         mu = torch.addcmul(self.y_mean, mu_z, self.y_std)
-        return Prediction(mu, s2, 1.0 - seen.float().mean(1))
+        return Prediction(mu, s2, 1.0 - seen.float().mean(1), s2_epi)
 
     @torch.no_grad()
     def rollout(self, state: Sequence[float], controls: Tensor, offsets: Tensor,
@@ -325,10 +371,10 @@ class EnsembleTraction:
             x, y, yaw = eq1_step(x, y, yaw, c, s, v[:, 0], v[:, 1], dt)
             pos[t + 1, :, 0], pos[t + 1, :, 1] = x, y
             vel = v
-        s2 = self.moments(raw[..., :out].transpose(0, 1),
-                          ens.variance(raw[..., out:]).transpose(0, 1))[1]
+        _, s2, s2_epi = self.moments3(raw[..., :out].transpose(0, 1),
+                                      ens.variance(raw[..., out:]).transpose(0, 1))
         unseen = self.unseen_cell[cells].sum(-1)
-        return Rollouts(pos, mu, s2, unseen)
+        return Rollouts(pos, mu, s2, unseen, s2_epi)
 
 
 class OracleTraction:
@@ -344,8 +390,8 @@ class OracleTraction:
     def set_map(self, local: LocalMap) -> None:
         del local  # knows the terrain; reads no map
 
-    def risk(self, s2: Tensor, unseen: Tensor) -> Tensor:
-        del s2
+    def risk(self, s2: Tensor, unseen: Tensor, s2_epi: Tensor) -> Tensor:
+        del s2, s2_epi
         return torch.zeros_like(unseen)  # no variance
 
     @torch.no_grad()
@@ -360,7 +406,7 @@ class OracleTraction:
         mu_np = np.clip(np.stack([lx.mean(1), lz.mean(1)], 1), *XI_CLIP)  # as the simulator
         mu = torch.from_numpy(mu_np.astype(np.float32))
         k = len(mu)
-        return Prediction(mu, torch.zeros(k, 2), torch.zeros(k))
+        return Prediction(mu, torch.zeros(k, 2), torch.zeros(k), torch.zeros(k, 2))
 
 
 class ConstantTraction:
@@ -375,10 +421,11 @@ class ConstantTraction:
     def set_map(self, local: LocalMap) -> None:
         del local
 
-    def risk(self, s2: Tensor, unseen: Tensor) -> Tensor:
-        del s2
+    def risk(self, s2: Tensor, unseen: Tensor, s2_epi: Tensor) -> Tensor:
+        del s2, s2_epi
         return torch.zeros_like(unseen)
 
     def predict(self, wx: Tensor, wy: Tensor, velocity: Tensor, command: Tensor) -> Prediction:
         k = wx.shape[0]
-        return Prediction(torch.ones(k, 2), torch.zeros(k, 2), torch.zeros(k))
+        return Prediction(torch.ones(k, 2), torch.zeros(k, 2), torch.zeros(k),
+                          torch.zeros(k, 2))

@@ -91,6 +91,7 @@ class Mppi:
         vel = torch.tensor([float(state[3]), float(state[4])]).expand(k, 2)
         pos = torch.empty(t_max + 1, k, 2)
         mu, s2 = torch.empty(t_max, k, 2), torch.empty(t_max, k, 2)
+        s2_epi = torch.empty(t_max, k, 2)
         unseen = torch.empty(t_max, k)
         pos[0, :, 0], pos[0, :, 1] = x, y
         for t in range(t_max):
@@ -98,18 +99,18 @@ class Mppi:
             c, s = torch.cos(yaw), torch.sin(yaw)
             wx, wy = wheel_points(x, y, c, s, self.offsets)
             pred = self.model.predict(wx, wy, vel, u)
-            mu[t], s2[t], unseen[t] = pred.mu, pred.s2, pred.unseen
+            mu[t], s2[t], unseen[t], s2_epi[t] = pred.mu, pred.s2, pred.unseen, pred.s2_epi
             v = pred.mu * u
             x, y, yaw = eq1_step(x, y, yaw, c, s, v[:, 0], v[:, 1], self.cfg.dt)
             pos[t + 1, :, 0], pos[t + 1, :, 1] = x, y
             vel = v
-        return Rollouts(pos, mu, s2, unseen)
+        return Rollouts(pos, mu, s2, unseen, s2_epi)
 
     def costs(self, ro: Rollouts, goal: Sequence[float]) -> tuple[Tensor, Tensor]:
         """Total cost per rollout (K,) (module docstring), and the relative variance (T, K)."""
         c = self.cost
         d = torch.hypot(ro.pos[..., 0] - float(goal[0]), ro.pos[..., 1] - float(goal[1]))
-        r = self.model.risk(ro.s2, ro.unseen)
+        r = self.model.risk(ro.s2, ro.unseen, ro.s2_epi)
         total = c.w_goal * (d[:-1].sum(0) + d[-1])
         total += c.w_variance * (r - 1.0).clamp(min=0.0).sum(0)
         total += c.w_slip * (1.0 - ro.mu).abs().sum((0, 2))

@@ -91,6 +91,49 @@ class MethodResult(_Model):
     info: dict[str, Any]
     trials: list[TrialResult]
     summary: Summary
+    #: the Table IV row it belongs to: the method (``proposed``), shared by its training seeds;
+    #: a reference's own name
+    group: str = ""
+
+
+class RateRow(_Model):
+    """A rate over seeds x trials with its 95 % intervals (:mod:`ctl_data.nav.stats`)."""
+
+    k: int
+    n: int
+    rate: float
+    bootstrap: list[float]  # two-stage (seeds, then pairs): what the ranking uses
+    wilson: list[float]  # trials taken as independent
+
+
+class GroupRow(_Model):
+    """One Table IV row: a method over its training seeds and the shared trials."""
+
+    group: str
+    kind: str
+    seeds: list[int | None]
+    trials: int  # per seed
+    goal: RateRow
+    ood_avoided: RateRow
+    mean_ood_fraction: float
+    ood_fraction_bootstrap: list[float]
+    mean_time_to_goal_s: float | None
+    mean_path_length_m: float
+
+
+class Comparison(_Model):
+    """A paired test of ``a`` against ``b`` on the same (seed, pair) trials."""
+
+    a: str
+    b: str
+    measure: str  # goal | ood_avoided | ood_fraction
+    pairs: int
+    a_mean: float
+    b_mean: float
+    a_only: int | None  # binary measures: discordant pairs
+    b_only: int | None
+    test: str
+    p: float
 
 
 class NavDocument(_Model):
@@ -105,6 +148,10 @@ class NavDocument(_Model):
     scenarios: list[dict[str, Any]]
     methods: list[MethodResult]
     timing: dict[str, Any]
+    #: Table IV over seeds (1.2): a row per group, proposed's paired comparisons, the ranking
+    table: list[GroupRow] = []
+    comparisons: list[Comparison] = []
+    ranking: list[str] = []
 
     @classmethod
     def build(cls, **kw: Any) -> NavDocument:

@@ -169,7 +169,8 @@ def load_models(paths: list[Path], cfg: NavConfig) -> list[NavMethod]:
     features = Features(cfg.loop.torch_threads)
     methods = []
     for ck, name in zip(cks, _names(cks), strict=True):
-        model = EnsembleTraction(ck, name, cfg.allow_velocity_ratio)
+        model = EnsembleTraction(ck, name, cfg.allow_velocity_ratio, unit=cfg.cost.variance,
+                                 tau=cfg.cost.tau)
         ds_path = Path((ck.meta.get("dataset") or {}).get("path", ""))
         if not (ds_path / "_card.json").exists():
             raise CheckpointError(f"{ck.folder}: its dataset {ds_path} (meta.json dataset.path) "

@@ -83,9 +83,11 @@ class Scripted:
                 command: torch.Tensor) -> Prediction:
         mu = self.xi[self.t].expand(wx.shape[0], 2)
         self.t += 1
-        return Prediction(mu, torch.zeros_like(mu), torch.zeros(wx.shape[0]))
+        return Prediction(mu, torch.zeros_like(mu), torch.zeros(wx.shape[0]),
+                          torch.zeros_like(mu))
 
-    def risk(self, s2: torch.Tensor, unseen: torch.Tensor) -> torch.Tensor:
+    def risk(self, s2: torch.Tensor, unseen: torch.Tensor, s2_epi: torch.Tensor
+             ) -> torch.Tensor:
         return s2.sum(-1)
 
 
@@ -314,7 +316,7 @@ def test_navigate_writes_nav_json_and_md(tmp_path: Path) -> None:
     raw["format_version"] = "2.0"
     (out / "nav.json").write_text(json.dumps(raw))
     with pytest.raises(SchemaError, match=r"navigation results format v2.0, this ctl reads "
-                       r"v1.1"):
+                       r"v1.2"):
         read_nav(out / "nav.json")
 
 
@@ -347,7 +349,7 @@ def random_ensemble_checkpoint(v_columns: list[str]) -> StageCheckpoint:
 @pytest.mark.parametrize("v_columns", [["vx", "wz"], ["wz", "v_cmd", "vx", "w_cmd"], []])
 def test_fused_rollout_equals_the_generic_one(v_columns: list[str]) -> None:
     model = EnsembleTraction(random_ensemble_checkpoint(v_columns), "m", allow_ratio=True,
-                             s2_ref=0.7)
+                             s2_ref=0.7, unit="epistemic")
     model.set_map(random_map())  # 3 m square: many rollouts leave it (unseen border)
     cfg = build_nav_config(["nav.mppi.rollouts=64", "nav.mppi.horizon=20",
                             "nav.cost.unseen=0.5"])
@@ -355,7 +357,7 @@ def test_fused_rollout_equals_the_generic_one(v_columns: list[str]) -> None:
     controls = mppi.sample()
     state = (0.3, -0.2, 0.4, 0.5, 0.1)
     fused, generic = mppi.rollout(state, controls), mppi.rollout_generic(state, controls)
-    for name in ("pos", "mu", "s2", "unseen"):
+    for name in ("pos", "mu", "s2", "unseen", "s2_epi"):
         torch.testing.assert_close(getattr(fused, name), getattr(generic, name),
                                    atol=2e-5, rtol=1e-5)
     assert bool((generic.unseen == 0).any())
@@ -365,7 +367,8 @@ def test_fused_rollout_equals_the_generic_one(v_columns: list[str]) -> None:
 
 
 def test_unseen_cells_are_priced_as_the_most_uncertain_seen_cell(tmp_path: Path) -> None:
-    model = EnsembleTraction(unsure_checkpoint(tmp_path / "ck"), "unsure", s2_ref=2.0)
+    model = EnsembleTraction(unsure_checkpoint(tmp_path / "ck"), "unsure", s2_ref=2.0,
+                             unit="relative")
     n = 8
     feat = np.zeros((n, n), np.float32)
     feat[2, 2] = 1.0  # the one uncertain seen cell: s2 = 18 * 4^2 per axis on all four wheels
@@ -381,7 +384,7 @@ def test_unseen_cells_are_priced_as_the_most_uncertain_seen_cell(tmp_path: Path)
     def at(x: float, y: float) -> tuple[float, float]:
         wx, wy = torch.full((1, 4), x), torch.full((1, 4), y)
         p = model.predict(wx, wy, torch.zeros(1, 2), torch.zeros(1, 2))
-        return float(model.risk(p.s2, p.unseen)[0]), float(p.unseen[0])
+        return float(model.risk(p.s2, p.unseen, p.s2_epi)[0]), float(p.unseen[0])
 
     r_seen, f_seen = at(-3.5, -3.5)  # a certain seen cell (feat_0 = 0)
     assert f_seen == 0.0
@@ -420,3 +423,23 @@ def test_reference_variance_is_a_quantile_of_the_models_own_predictions(tmp_path
     with pytest.raises(CheckpointError, match=r"nav.cost.reference_env 'd9' is not an "
                        r"environment of the dataset \(it has: d1\)"):
         reference_s2(model, ck, Samples(), build_nav_config(["nav.cost.reference_env=d9"]))
+
+
+def test_variance_units_divide_by_tau_or_the_reference(tmp_path: Path) -> None:
+    ck = unsure_checkpoint(tmp_path / "ck")
+    feat = np.zeros((4, 4), np.float32)
+    feat[1, 1] = 1.0
+    snap = Snapshot(0, 0.0, 0.0, 1.0, 4, 4, {"is_valid": np.ones((4, 4), np.float32),
+                                             "feat_0": feat})
+    r = {}
+    for unit in ("tau", "epistemic", "relative"):
+        m = EnsembleTraction(ck, unit, s2_ref=3.0, unit=unit, tau=2.0)
+        m.set_map(LocalMap(snap, ["feat_0"]))
+        r[unit] = float(m.cell_r.max())
+    # four wheels on the cell: s2_epi = 18 * 4^2 = 288 per axis, aleatoric ~ 6e-6
+    assert r["epistemic"] == pytest.approx(288 / 2.0, rel=1e-4)
+    assert r["tau"] == pytest.approx(288 / 2.0, rel=1e-4)
+    assert r["relative"] == pytest.approx(2 * 288 / 3.0, rel=1e-4)
+    assert EnsembleTraction(ck, "default").tau == 1.5  # the checkpoint's train.method.tau
+    with pytest.raises(CheckpointError, match=r"nav.cost.variance 'raw': expected one of"):
+        EnsembleTraction(ck, "bad", unit="raw")
