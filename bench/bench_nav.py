@@ -44,6 +44,7 @@ import torch
 from ctl_data.maps.snapshots import Snapshot
 from ctl_data.nav.config import build_nav_config
 from ctl_data.nav.loop import OnlineMapper, run_trial
+from ctl_data.nav.methods import load_models
 from ctl_data.nav.models import (
     ConstantTraction,
     EnsembleTraction,
@@ -52,7 +53,6 @@ from ctl_data.nav.models import (
     TractionModel,
 )
 from ctl_data.nav.mppi import Mppi
-from ctl_data.nav.run import load_models
 from ctl_data.nav.scenarios import make_scenarios
 from ctl_data.sim.environments import build_world
 from ctl_data.sim.options import SimOptions, Topics

@@ -195,13 +195,19 @@ def navigate(
         typer.Option("--set", help="Override a navigation key: nav.dotted.key=value "
                      "(repeatable), e.g. nav.cost.w_slip=5."),
     ] = None,
+    workers: Annotated[int | None, typer.Option("--workers", min=1, help=WORKERS_HELP)] = None,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
 ) -> None:
     """Drive each checkpoint in the simulator (MPPI over its online map, paper IV.F) and the
-    references through the same start/goal pairs; write nav.json, nav.md and the paths."""
+    references through the same start/goal pairs; write nav.json, nav.md and the paths.
+    Checkpoints of one method at several training seeds make one Table IV row with intervals;
+    the trials run on --workers processes or on Ray, with the same results."""
     from ctl_data.nav import NavRequest, build_nav_config
     from ctl_data.nav import navigate as run_navigation
 
     cfg = build_nav_config(set_ or [])
     path = run_navigation(NavRequest(list(checkpoints or []), out, env, trials, seed, world_seed,
-                                     pipeline, references, overwrite, cfg))
+                                     pipeline, references, overwrite, cfg,
+                                     executor_spec(executor, workers, ray_address)))
     typer.echo(str(path))

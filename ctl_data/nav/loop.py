@@ -153,8 +153,12 @@ def add_map_risk(acc: dict[int, list[float]], world: World, model: EnsembleTract
 
 def run_trial(world: World, robot: RobotModel, opts: SimOptions, topics: Topics,
               scenario: Scenario, model: TractionModel, cfg: NavConfig, seed: int,
-              mapper_factory: Callable[[], MapSource] | None = None) -> TrialLog:
-    """Drive one scenario with one model (module docstring); deterministic in ``seed``."""
+              mapper_factory: Callable[[], MapSource] | None = None,
+              observer: Callable[[int, float, tuple[float, float, float], TractionModel], None]
+              | None = None) -> TrialLog:
+    """Drive one scenario with one model (module docstring); deterministic in ``seed``.
+    ``observer(tick, t, odometry pose, model)`` is called after each map update (it may read
+    the model's map; it must not change it)."""
     t_start, c_start = time.perf_counter(), time.process_time()
     lc, mc = cfg.loop, cfg.mppi
     dt = 1.0 / lc.physics_hz
@@ -190,6 +194,8 @@ def run_trial(world: World, robot: RobotModel, opts: SimOptions, topics: Topics,
             if isinstance(model, EnsembleTraction) and len(model.cell_r):
                 add_map_risk(log.map_r, world, model)
             log.seconds_mapping += time.perf_counter() - t0
+            if observer is not None:
+                observer(tick, k * dt, (ox, oy, oyaw), model)
         t0 = time.perf_counter()
         plan = mppi.step((ox, oy, oyaw, ovx, owz), (gx, gy))
         log.seconds_control += time.perf_counter() - t0

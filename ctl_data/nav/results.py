@@ -152,6 +152,7 @@ class NavDocument(_Model):
     table: list[GroupRow] = []
     comparisons: list[Comparison] = []
     ranking: list[str] = []
+    pictured: list[str] = []  # methods with a map-moments figure (navmap_<method>.png)
 
     @classmethod
     def build(cls, **kw: Any) -> NavDocument:
@@ -223,6 +224,15 @@ def read_nav(path: str | Path) -> NavDocument:
                           f"{str(err).splitlines()[0]}") from err
 
 
+def _safe(method: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "-" for c in method)
+
+
 def figure_name(method: str) -> str:
     """The file name of a method's figure (``nav_<method>.png``, unsafe characters as ``-``)."""
-    return "nav_" + "".join(c if c.isalnum() or c in "-_" else "-" for c in method) + ".png"
+    return f"nav_{_safe(method)}.png"
+
+
+def moments_name(method: str) -> str:
+    """The file name of a method's map-moments figure (``navmap_<method>.png``)."""
+    return f"navmap_{_safe(method)}.png"

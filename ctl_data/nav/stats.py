@@ -5,13 +5,14 @@ A method of the table is driven by several trained models (its training seeds), 
 same ``P`` start/goal pairs, so its outcomes are an ``(S seeds, P pairs)`` matrix. Two sources of
 variation: which model the recipe gave (seed) and which pair it met. Two intervals:
 
-- **two-stage bootstrap** (the one ``nav.md`` ranks by): resample the seeds with replacement and,
+- **two-stage bootstrap**: resample the seeds with replacement and,
   independently, the pairs with replacement (one pair draw shared by every resampled seed, since
   the pairs are shared); the rate of each resampled matrix; the 2.5 and 97.5 percentiles. It
   keeps the trials of one model together, so a recipe that gives one good and one bad model is
   not credited with ``S x P`` independent trials.
-- **Wilson** score interval of ``k`` successes in ``n = S x P`` trials: exact for independent
-  trials, too narrow when seeds differ. Given beside it for comparison with the literature.
+- **Wilson** score interval of ``k`` successes in ``n = S x P`` trials: right for independent
+  trials, too narrow when seeds differ; but never a point, where the bootstrap of a rate of 0
+  or 1 is. ``nav.md`` ranks by the hull of the two (:func:`ctl_data.nav.table.hull`).
 
 Paired comparisons pair, for methods A and B, A's ``s``-th seed with B's ``s``-th seed on pair
 ``p`` (a reference, which has no seeds, meets every seed with its own outcome on ``p``):

@@ -97,10 +97,17 @@ def comparisons(methods: list[MethodResult], focus: str = FOCUS, seed: int = 0
     return out
 
 
+def hull(r: RateRow) -> tuple[float, float]:
+    """The interval the ranking uses: the hull of the two-stage bootstrap interval (which keeps
+    a model's trials together but collapses to a point at a rate of 0 or 1) and the Wilson
+    interval (never a point, but too narrow when the seeds differ)."""
+    return (min(r.bootstrap[0], r.wilson[0]), max(r.bootstrap[1], r.wilson[1]))
+
+
 def _ranked(rows: list[GroupRow], measure: str) -> list[str]:
     get = (lambda r: r.goal) if measure == "goal" else (lambda r: r.ood_avoided)
     order = sorted(rows, key=lambda r: -get(r).rate)
-    groups = stats.overlapping([tuple(get(r).bootstrap) for r in order])  # type: ignore[misc]
+    groups = stats.overlapping([hull(get(r)) for r in order])
     parts = []
     for grp in groups:
         names = [f"{order[i].group} {get(order[i]).rate:.2f}" for i in grp]
@@ -110,13 +117,14 @@ def _ranked(rows: list[GroupRow], measure: str) -> list[str]:
 
 def ranking(rows: list[GroupRow], comps: list[Comparison], alpha: float = 0.05) -> list[str]:
     """Sentences for the top of nav.md: the order each rate's intervals support (``>`` where
-    two neighbours' two-stage bootstrap intervals do not overlap, ``~`` where they do), and the
+    two neighbours' intervals (:func:`hull`) do not overlap, ``~`` where they do), and the
     paired tests of the focus method that reach ``alpha``."""
     lines = []
     for measure, label in (("goal", "Goal reached"), ("ood_avoided", "OoD avoided")):
         parts = _ranked(rows, measure)
-        lines.append(f"{label}, by rate (95 % two-stage bootstrap intervals; `~`: intervals "
-                     f"overlap, `>`: they do not): " + " > ".join(parts) + ".")
+        lines.append(f"{label}, by rate (95 % intervals, the hull of the two-stage bootstrap "
+                     f"and Wilson; `~`: intervals overlap, `>`: they do not): "
+                     + " > ".join(parts) + ".")
     sig = [c for c in comps if c.p < alpha]
     if comps:
         if sig:

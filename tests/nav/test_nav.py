@@ -400,7 +400,7 @@ def test_reference_variance_is_a_quantile_of_the_models_own_predictions(tmp_path
                                                                         ) -> None:
     import pyarrow as pa
 
-    from ctl_data.nav.run import reference_s2
+    from ctl_data.nav.methods import reference_s2
 
     ck = unsure_checkpoint(tmp_path / "ck")
     model = EnsembleTraction(ck, "unsure")
@@ -443,3 +443,46 @@ def test_variance_units_divide_by_tau_or_the_reference(tmp_path: Path) -> None:
     assert EnsembleTraction(ck, "default").tau == 1.5  # the checkpoint's train.method.tau
     with pytest.raises(CheckpointError, match=r"nav.cost.variance 'raw': expected one of"):
         EnsembleTraction(ck, "bad", unit="raw")
+
+
+def test_trials_on_the_pool_equal_trials_in_process(tmp_path: Path) -> None:
+    args = ["navigate", "--trials", "2", "--seed", "1", "--set", "nav.mppi.rollouts=32",
+            "--set", "nav.mppi.horizon=10", "--set", "nav.scenario.arc_min=8",
+            "--set", "nav.scenario.arc_max=12", "--set", "nav.scenario.min_grass=0.5",
+            "--set", "nav.scenario.min_depth=0.2", "--set", "nav.scenario.time_per_m=0.8"]
+    docs = []
+    for name, extra in (("inline", []), ("pool", ["--workers", "2"])):
+        r = CliRunner().invoke(train_app, [*args, *extra, "--out", str(tmp_path / name)])
+        assert r.exit_code == 0, r.output
+        doc = json.loads((tmp_path / name / "nav.json").read_text())
+        docs.append({k: v for k, v in doc.items() if k != "timing"})
+    assert docs[0] == docs[1]
+    assert [row["group"] for row in docs[0]["table"]] == ["oracle", "constant"]
+    assert docs[0]["table"][0]["goal"]["n"] == 2
+
+
+def test_the_map_moments_of_a_trial_are_pictured(tmp_path: Path) -> None:
+    from ctl_data.nav.jobs import MomentRecorder
+    from ctl_data.nav.report import render_moments
+    from ctl_data.nav.results import summarise, trial_result
+
+    world = flat_world()
+    model = EnsembleTraction(unsure_checkpoint(tmp_path / "ck"), "unsure")
+    sc = scenario((-3.5, 0.0, 0.0), (3.5, 0.0))
+    rec = MomentRecorder()
+    cfg = small_cfg("nav.mppi.horizon=20")
+    log = run_trial(world, RobotModel(wheel_offsets=WHEELS), SimOptions(), Topics(), sc, model,
+                    cfg, 0, lambda: FixedMap((0.0, 0.4), 1.0), observer=rec)
+    moments = rec.pick(3)
+    assert len(moments) == 3
+    assert moments[0].t < moments[1].t < moments[2].t
+    assert moments[0].mu.shape == (len(moments[0].r), 2)
+    # the disc of feat_0 = 1 is where the members disagree: its cells carry the largest r
+    dist = np.hypot(moments[0].cell_xy[:, 0], moments[0].cell_xy[:, 1] - 0.4)
+    assert moments[0].r[dist < 0.9].min() > 100 * moments[0].r[dist > 1.1].max()
+    tr = trial_result(log, sc, np.array([], int))
+    from ctl_data.nav.results import MethodResult
+
+    m = MethodResult(name="unsure", kind="model", info={}, trials=[tr], summary=summarise([tr]))
+    render_moments(tmp_path / "m.png", m, moments, [sc], cfg)
+    assert (tmp_path / "m.png").stat().st_size > 5000
