@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import ctl_data.nav.table as table
 from ctl_data import __version__
 from ctl_data.errors import ConfigError
 from ctl_data.executor import ExecutorSpec, Resources, raise_failures, run_jobs
-from ctl_data.nav import table
 from ctl_data.nav.config import NavConfig
 from ctl_data.nav.jobs import TrialJob, TrialOutcome, drive, remember, setting
 from ctl_data.nav.methods import NavMethod, load_models, reference_methods

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ctl_data.nav import stats
+import ctl_data.nav.stats as stats
 from ctl_data.nav.results import Comparison, GroupRow, MethodResult, RateRow
 
 #: The method every other row is compared with (the paper's).

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from ctl_data.nav import stats, table
+import ctl_data.nav.stats as stats
+import ctl_data.nav.table as table
 from ctl_data.nav.results import MethodResult, Summary, TrialResult
 
 
