@@ -39,8 +39,8 @@ from ctl_data.nav.models import VARIANCE_UNITS, EnsembleTraction, variance_ratio
 from ctl_data.sim.environments import build_world
 from ctl_data.sim.terrain import CLASS_NAMES
 from ctl_data.tables import read_table
-from ctl_data.train.checkpoints import load_stage
 from ctl_data.traction_map.predictor import LocalMap
+from ctl_data.train.checkpoints import load_stage
 from experiments.paths import shown
 
 
@@ -63,9 +63,9 @@ def score(ck_path: Path, snaps: list[Any], world: Any) -> dict[str, Any]:
         cls = world.class_at(xy[:, 0], xy[:, 1])
         for u in VARIANCE_UNITS:
             r = variance_ratio(m.s2, m.s2_epi, u, s2_ref if u == "relative" else core.tau)
-            r = r.double().numpy()
+            rn = r.double().numpy()
             for k in np.unique(cls):
-                out[u].setdefault(CLASS_NAMES[int(k)], []).extend(r[cls == k].tolist())
+                out[u].setdefault(CLASS_NAMES[int(k)], []).extend(rn[cls == k].tolist())
     return {"method": ck.meta.get("method"), "seed": ck.meta.get("seed"), "s2_ref": s2_ref,
             "tau": core.tau, "r": out}
 

@@ -208,6 +208,23 @@ def test_continual_and_simulate_on_the_cluster(cluster: Cluster, tmp_path: Path)
         f"{e}.mcap" for e in ENVIRONMENTS)
 
 
+def test_navigate_trials_on_the_cluster(cluster: Cluster, tmp_path: Path) -> None:
+    """ctl-train navigate's trials as Ray tasks (one per method and trial): the nav.json of the
+    in-process run, timing aside."""
+    args = ["navigate", "--trials", "2", "--seed", "1", "--set", "nav.mppi.rollouts=32",
+            "--set", "nav.mppi.horizon=10", "--set", "nav.scenario.arc_min=8",
+            "--set", "nav.scenario.arc_max=12", "--set", "nav.scenario.min_grass=0.5",
+            "--set", "nav.scenario.min_depth=0.2", "--set", "nav.scenario.time_per_m=0.8"]
+    docs = []
+    for name, extra in (("local", []), ("ray", ["--executor", "ray", "--ray-address",
+                                                 cluster.address])):
+        r = CliRunner().invoke(train_app, [*args, *extra, "--out", str(tmp_path / name)])
+        assert r.exit_code == 0, r.output
+        doc = json.loads((tmp_path / name / "nav.json").read_text())
+        docs.append({k: v for k, v in doc.items() if k != "timing"})
+    assert docs[0] == docs[1]
+
+
 def test_local_ray_starts_on_loopback_and_stops(tmp_path: Path) -> None:
     """Without an address, a Ray starts for the run on 127.0.0.1 and is gone after it."""
     from ctl_data.executor import ExecutorSpec, run_jobs

@@ -32,24 +32,21 @@ class CostConfig(ConfigSection):
 
     w_goal: float = Field(1.0, ge=0, le=1e6, description="w1: per metre of distance to the "
                           "goal, per step (and once more at the end of the horizon).")
-    w_variance: float = Field(1.0, ge=0, le=1e6, description="w2: per unit of relative "
-                              "variance r above 1, per step. r = (s2_x + s2_z) / s2_ref: the "
-                              "predicted variance over the model's own reference variance "
-                              "(reference_quantile of its predictions on reference_env's "
-                              "training samples), so r <= 1 is as certain as on terrain it was "
-                              "trained on and costs nothing.")
+    w_variance: float = Field(1.0, ge=0, le=1e6, description="w2: per unit of the variance "
+                              "ratio r above 1, per step (r: see variance; r <= 1 costs "
+                              "nothing).")
     w_slip: float = Field(3.0, ge=0, le=1e6, description="w3: per unit of |1 - mu| (traction, "
                           "label units, summed over xi_x and xi_z), per step.")
     unseen: float = Field(0.0, ge=0, le=1e6, description="c_u: per step, times the fraction f "
                           "of the four wheel cells the map has not seen, on top of pricing "
                           "their variance as the most uncertain seen cell of the map.")
-    reference_env: str = Field("d1", min_length=1, description="Dataset environment whose "
-                               "training split gives s2_ref (d1: the park, where the trail was "
-                               "driven).")
+    reference_env: str = Field("d1", min_length=1, description="variance=relative: the "
+                               "dataset environment whose training split gives s2_ref (d1: the "
+                               "park, where the trail was driven).")
     reference_quantile: float = Field(0.5, ge=0, le=1, description="Quantile of the model's "
                                       "predicted s2_x + s2_z over those samples: s2_ref.")
     variance: Literal["tau", "epistemic", "relative"] = Field(
-        "relative", description="How r is measured: tau = max over outputs of the predicted "
+        "tau", description="How r is measured: tau = max over outputs of the predicted "
         "total variance (aleatoric + epistemic, z-units) over tau, the recall filter's "
         "threshold for 'unfamiliar'; epistemic = the same with the epistemic variance only; "
         "relative = (s2_x + s2_z) over s2_ref, the model's own reference variance.")

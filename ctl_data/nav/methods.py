@@ -151,8 +151,10 @@ def load_models(paths: list[Path], cfg: NavConfig) -> list[NavMethod]:
                                   "is not there; the online map needs the dataset's pipeline "
                                   "and encoder")
         card = open_dataset(ds_path)
-        ref = reference_s2(model, ck, card, cfg)
-        model.s2_ref = ref["s2_ref"]
+        ref = None
+        if cfg.cost.variance == "relative":
+            ref = reference_s2(model, ck, card, cfg)
+            model.s2_ref = ref["s2_ref"]
         pipe = load_pipeline(card.pipeline_path)
         feats = (features.get(pipe, ds_path, card.card)
                  if any(layer.startswith("feat_") for layer in model.layers) else None)
@@ -161,7 +163,8 @@ def load_models(paths: list[Path], cfg: NavConfig) -> list[NavMethod]:
                 "env": ck.meta.get("env"), "dataset": str(ds_path),
                 "v_columns": model.v_columns, "layers": model.layers,
                 "encoder_sha256": card.card.get("encoder", {}).get("sha256")
-                if feats is not None else None, "reference_variance": ref}
+                if feats is not None else None, "variance_unit": model.unit,
+                "tau": model.tau, "reference_variance": ref}
         methods.append(NavMethod(name, "model", model, info, pipe, feats, group))
     return methods
 

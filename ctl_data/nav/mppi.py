@@ -11,9 +11,10 @@ Each control step, from the odometry state x_0 = (x, y, yaw) with velocity (vx, 
        C_t = w1 |p_t - goal| + w2 max(0, r_t - 1) + w3 (|1 - mu_x| + |1 - mu_z|) + c_u f_t
 
    plus ``w1 |p_T - goal|`` at the end (mu_T is not needed for the last state). r_t is the
-   model's relative variance (:meth:`~ctl_data.nav.models.TractionModel.risk`: the predicted
-   s2_x + s2_z over the model's own reference variance, unseen cells priced as the most
-   uncertain seen cell of the map), f_t the fraction of the wheel cells the map has not seen,
+   model's variance ratio (:meth:`~ctl_data.nav.models.TractionModel.risk`: by default the
+   largest predicted variance over the model's tau, ``nav.cost.variance``; unseen cells priced
+   as the most uncertain seen cell of the map), f_t the fraction of the wheel cells the map has
+   not seen,
    c_u = ``cost.unseen`` (docs/navigation.md says why these units).
 3. Weights ``w_k = softmax(-(S_k - min S) / lambda)``; the new plan ``U = sum_k w_k V_k``.
 4. The first control is applied; the rest, shifted by one step (last repeated), is kept: it
