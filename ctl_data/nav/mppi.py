@@ -11,9 +11,10 @@ Each control step, from the odometry state x_0 = (x, y, yaw) with velocity (vx, 
        C_t = w1 |p_t - goal| + w2 max(0, r_t - 1) + w3 (|1 - mu_x| + |1 - mu_z|) + c_u f_t
 
    plus ``w1 |p_T - goal|`` at the end (mu_T is not needed for the last state). r_t is the
-   model's relative variance (:meth:`~ctl_data.nav.models.TractionModel.risk`: the predicted
-   s2_x + s2_z over the model's own reference variance, unseen cells priced as the most
-   uncertain seen cell of the map), f_t the fraction of the wheel cells the map has not seen,
+   model's variance ratio (:meth:`~ctl_data.nav.models.TractionModel.risk`: by default the
+   largest predicted variance over the model's tau, ``nav.cost.variance``; unseen cells priced
+   as the most uncertain seen cell of the map), f_t the fraction of the wheel cells the map has
+   not seen,
    c_u = ``cost.unseen`` (docs/navigation.md says why these units).
 3. Weights ``w_k = softmax(-(S_k - min S) / lambda)``; the new plan ``U = sum_k w_k V_k``.
 4. The first control is applied; the rest, shifted by one step (last repeated), is kept: it
@@ -91,6 +92,7 @@ class Mppi:
         vel = torch.tensor([float(state[3]), float(state[4])]).expand(k, 2)
         pos = torch.empty(t_max + 1, k, 2)
         mu, s2 = torch.empty(t_max, k, 2), torch.empty(t_max, k, 2)
+        s2_epi = torch.empty(t_max, k, 2)
         unseen = torch.empty(t_max, k)
         pos[0, :, 0], pos[0, :, 1] = x, y
         for t in range(t_max):
@@ -98,18 +100,18 @@ class Mppi:
             c, s = torch.cos(yaw), torch.sin(yaw)
             wx, wy = wheel_points(x, y, c, s, self.offsets)
             pred = self.model.predict(wx, wy, vel, u)
-            mu[t], s2[t], unseen[t] = pred.mu, pred.s2, pred.unseen
+            mu[t], s2[t], unseen[t], s2_epi[t] = pred.mu, pred.s2, pred.unseen, pred.s2_epi
             v = pred.mu * u
             x, y, yaw = eq1_step(x, y, yaw, c, s, v[:, 0], v[:, 1], self.cfg.dt)
             pos[t + 1, :, 0], pos[t + 1, :, 1] = x, y
             vel = v
-        return Rollouts(pos, mu, s2, unseen)
+        return Rollouts(pos, mu, s2, unseen, s2_epi)
 
     def costs(self, ro: Rollouts, goal: Sequence[float]) -> tuple[Tensor, Tensor]:
         """Total cost per rollout (K,) (module docstring), and the relative variance (T, K)."""
         c = self.cost
         d = torch.hypot(ro.pos[..., 0] - float(goal[0]), ro.pos[..., 1] - float(goal[1]))
-        r = self.model.risk(ro.s2, ro.unseen)
+        r = self.model.risk(ro.s2, ro.unseen, ro.s2_epi)
         total = c.w_goal * (d[:-1].sum(0) + d[-1])
         total += c.w_variance * (r - 1.0).clamp(min=0.0).sum(0)
         total += c.w_slip * (1.0 - ro.mu).abs().sum((0, 2))
