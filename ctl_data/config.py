@@ -406,7 +406,13 @@ class ContactConfig(ConfigSection):
 class DatasetConfig(ConfigSection):
     """Splitting extracted samples into a dataset."""
 
-    split: Literal["block", "random"] = Field("block", description="block = time blocks per bag.")
+    split: Literal["block", "state", "bag", "random"] = Field(
+        "block", description="block: time blocks per bag dealt to the splits; state: states "
+        "(every row of a state on one side); bag: whole bags (drives), at least one per split; "
+        "random: rows (the paper's; in-sample: rows of one state land in train and test).")
+    dedupe: bool = Field(
+        True, description="Collapse the rows of one state with identical features (phi, v, "
+        "xi), one per snapshot of its window, to one row counting them in column views.")
     fractions: tuple[float, float, float] = Field((0.8, 0.1, 0.1), description="train/val/test.")
     block_seconds: float = Field(
         10.0, ge=0.1, le=86_400, description="Length of a time block, s (0.1 s to a day).")

@@ -267,6 +267,7 @@ def wheel_samples(states: pa.Table, gridmaps: pa.Table, cfg: ContactSections,
         cols[out] = st[src][i].astype(np.float64)
     cols["observable_x"] = st["observable_x"][i].astype(bool)
     cols["observable_z"] = st["observable_z"][i].astype(bool)
+    cols["views"] = np.ones(k.size, np.int32)  # one (state, snapshot) pair each
     cols["pipeline_hash"] = pa.array([pipeline_hash] * k.size, pa.string())
 
     extra = [(c, "float32") for c in phi_cols] + [(c, "float64") for c in inputs]

@@ -34,8 +34,10 @@ FORMATS: dict[str, Format] = {
     "manifest": Format("extraction manifest format", "1.0", DatasetError,
                        "re-extract its bag with this version (give build-dataset the bag, or "
                        "ctl-data extract BAG --out DIR)"),
-    # _card.json "format_version"; 1.0: first version
-    "dataset": Format("dataset format", "1.0", DatasetError,
+    # _card.json "format_version"; 1.0: first version; 1.1: per environment "rows" (before
+    # and after de-duplication), "held_out" (what val/test share with train), "split_bags";
+    # "in_sample" (a random split)
+    "dataset": Format("dataset format", "1.1", DatasetError,
                       "rebuild it with this version (ctl-data build-dataset ... --overwrite)"),
     # encoder.json "format_version"; 1: first version
     "encoder": Format("encoder format", 1, CheckpointError,

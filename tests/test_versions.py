@@ -50,7 +50,7 @@ def test_check_format_integer_versions_and_garbage() -> None:
         check_format("checkpoint", 0, "meta.json")
     with pytest.raises(DatasetError, match=r"dataset format vbanana"):
         check_format("dataset", "banana", "_card.json")
-    with pytest.raises(DatasetError, match=r"v9\.0, this ctl reads v1\.0; rebuild it"):
+    with pytest.raises(DatasetError, match=r"v9\.0, this ctl reads v1\.1; rebuild it"):
         check_format("samples", "9.0", "_card.json", fix="rebuild it", error=DatasetError)
     assert current_version("samples") == schema_version("samples")
     assert set(FORMATS) == {"manifest", "dataset", "encoder", "checkpoint", "metrics", "nav"}

@@ -224,7 +224,9 @@ def build_dataset_cmd(
                          progress=not quiet, executor=spec)
     total = sum(e["samples_total"] for e in card["envs"].values())
     typer.echo(f"{out}: {len(card['envs'])} environment(s), {total} samples "
-               f"(split {card['split']['split']}); card: {out / '_card.json'}")
+               f"(split {card['split']['split']}"
+               + (", IN-SAMPLE: val/test share states with train" if card.get("in_sample")
+                  else "") + f"); card: {out / '_card.json'}")
 
 
 @data_app.command("show-map")

@@ -27,6 +27,14 @@ import pyarrow.compute as pc
 from ctl_data.atomic import file_sha256
 from ctl_data.config import PipelineConfig, digest
 from ctl_data.contacts import DROP_REASONS
+from ctl_data.datasets.dedupe import (
+    check_held_out,
+    dedupe_rows,
+    feature_columns,
+    feature_keys,
+    held_out_stats,
+    state_keys,
+)
 from ctl_data.datasets.inputs import (
     check_unique_bags,
     extracted_folders,
@@ -184,7 +192,7 @@ def _check_splits(env_cards: dict[str, Any], cfg: PipelineConfig) -> None:
                    f"(dataset.guard_seconds={d.guard_seconds:g}) and "
                    f"{drops.get('split_snapshot', 0)} for a snapshot in another split's block")
             fix = ("give longer or more bags, lower dataset.block_seconds, or use "
-                   "dataset.split=random")
+                   "dataset.split=state")
         else:
             why = f"{total} samples are too few for dataset.fractions={list(d.fractions)}"
             fix = "give longer or more bags"
@@ -192,6 +200,58 @@ def _check_splits(env_cards: dict[str, Any], cfg: PipelineConfig) -> None:
             f"environment {env}: split {', '.join(empty)} gets no samples (bags: "
             f"{', '.join(b['bag_id'] for b in c['bags'])}): {why}; {fix}, or set its fraction "
             "to 0 in dataset.fractions")
+
+
+def in_sample_line(held: dict[str, Any]) -> str:
+    """The warning of a ``random`` split: its val/test rows are in-sample."""
+    parts = [f"{s} {100 * (st['identical_in_train_share'] or 0):.1f} % identical to a train "
+             f"row, {100 * (st['state_in_train_share'] or 0):.1f} % of a train state, "
+             f"{100 * (st['near_train_share'] or 0):.1f} % within guard_seconds of one"
+             for s, st in held.items()]
+    return ("dataset.split=random is IN-SAMPLE: rows are dealt one by one, so val/test rows "
+            "lie among the train rows of the same drive (" + "; ".join(parts) + "); their "
+            "numbers are not held out (use split=bag or block)")
+
+
+def _split_rows(table: pa.Table, bag_names: list[str], phi_cols: list[str], v_cols: list[str],
+                cfg: PipelineConfig, env: str) -> tuple[pa.Table, Any, dict[str, Any],
+                                                        dict[str, Any]]:
+    """De-duplicate (``dataset.dedupe``) and split one environment's sorted rows; check that
+    val and test share nothing with train (every split but ``random``)."""
+    n_in = table.num_rows
+    bag_index = np.searchsorted(np.array(bag_names), table.column("bag_id").to_numpy(
+        zero_copy_only=False))
+    stamp = table.column("stamp").to_numpy()
+    state = state_keys(bag_index, stamp)
+    feats = feature_keys(table, feature_columns(phi_cols, v_cols))
+    views = table.column("views").to_numpy().astype(np.int64)
+    if cfg.dataset.dedupe:
+        keep, views = dedupe_rows(state, feats, views)
+        table, bag_index, state, feats = (table.take(pa.array(keep)), bag_index[keep],
+                                          state[keep], feats[keep])
+        stamp = stamp[keep]
+        i = table.column_names.index("views")
+        table = table.set_column(i, "views", pa.array(views.astype(np.int32)))
+    res = assign_splits(bag_index, stamp, table.column("snapshot_stamp").to_numpy(),
+                        cfg.dataset, env, bag_names)
+    held = held_out_stats(res.split, state, feats, bag_index, stamp,
+                          int(round(cfg.dataset.guard_seconds * 1e9)))
+    check_held_out(env, cfg.dataset.split, held)
+    rows_card = {
+        "extracted": int(n_in),
+        "distinct": int(table.num_rows),
+        "before_dedupe": {s: int(views[res.split == i].sum()) for i, s in enumerate(SPLITS)},
+        "after_dedupe": {s: int((res.split == i).sum()) for i, s in enumerate(SPLITS)},
+        "states": {s: int(np.unique(state[res.split == i]).size) for i, s in enumerate(SPLITS)},
+        "states_total": int(np.unique(state).size),
+    }
+    return table, res, held, rows_card
+
+
+def _split_bags(table: pa.Table, split: np.ndarray) -> dict[str, list[str]]:
+    """The bags of each split (``bag`` mode)."""
+    ids = np.asarray(table.column("bag_id").to_numpy(zero_copy_only=False))
+    return {s: sorted({str(b) for b in ids[split == i]}) for i, s in enumerate(SPLITS)}
 
 
 def _prepare_target(out: Path, overwrite: bool) -> None:
@@ -276,6 +336,8 @@ def _build_locked(out: Path, envs: Mapping[str, Sequence[str | Path]], cfg: Pipe
             elif (p, v) != (phi_cols, v_cols):
                 raise DatasetError(f"{f.samples_file}: feature columns differ from "
                                    f"{every[0].samples_file}")
+            if "views" not in t.column_names:  # samples schema 1.0: one view per row
+                t = t.append_column("views", pa.array(np.ones(t.num_rows, np.int32)))
             parts.append(t.replace_schema_metadata(None))
         table = pa.concat_tables(parts)
         drops = _sum_stats([f.stats for f in fs])
@@ -287,16 +349,13 @@ def _build_locked(out: Path, envs: Mapping[str, Sequence[str | Path]], cfg: Pipe
         idx = pc.sort_indices(table, [("bag_id", "ascending"), ("stamp", "ascending"),
                                       ("snapshot_stamp", "ascending")])
         table = table.take(idx)
+        assert phi_cols is not None
+        assert v_cols is not None
         bag_names = sorted({f.bag_id for f in fs})
-        bag_index = np.searchsorted(np.array(bag_names), table.column("bag_id").to_numpy(
-            zero_copy_only=False))
-        res = assign_splits(bag_index, table.column("stamp").to_numpy(),
-                            table.column("snapshot_stamp").to_numpy(), cfg.dataset, env)
+        table, res, held, rows_card = _split_rows(table, bag_names, phi_cols, v_cols, cfg, env)
         rows[env] = {s: table.filter(pa.array(res.split == i)) for i, s in enumerate(SPLITS)}
         counts = {s: int((res.split == i).sum()) for i, s in enumerate(SPLITS)}
         kept = table.filter(pa.array(res.split >= 0))
-        assert phi_cols is not None
-        assert v_cols is not None
         env_cards[env] = {
             "bags": [{"bag_id": f.bag_id, "bag": f.manifest.get("bag"), "extracted": str(f.path),
                       "fingerprint": f.manifest.get("fingerprint"),
@@ -304,17 +363,27 @@ def _build_locked(out: Path, envs: Mapping[str, Sequence[str | Path]], cfg: Pipe
                                      or 0)} for f in fs],
             "samples": counts,
             "samples_total": int(kept.num_rows),
+            "rows": rows_card,
+            "held_out": held,
             "drops": {**drops, **res.drops},
-            "blocks": res.blocks,
+            "blocks": res.blocks if cfg.dataset.split == "block" else {},
+            **({"split_bags": _split_bags(table, res.split)} if cfg.dataset.split == "bag"
+               else {}),
             "features": _feature_stats(kept, phi_cols + v_cols + LABEL_COLUMNS
                                        + VARIANCE_COLUMNS),
         }
         log.info(f"{env}: {kept.num_rows} samples (" + ", ".join(f"{s} {n}" for s, n in
-                                                          counts.items()) + ")")
+                                                          counts.items()) + ")"
+                 + (f"; {rows_card['extracted']} rows before de-duplication"
+                    if cfg.dataset.dedupe else ""))
+        if cfg.dataset.split == "random":
+            log.warning(f"{env}: {in_sample_line(held)}")
     assert phi_cols is not None
     assert v_cols is not None
     _check_splits(env_cards, cfg)
-    warnings: list[str] = []  # kept in the card's format; an empty split is now refused
+    warnings: list[str] = []  # an empty split is refused; a random split is in-sample
+    if cfg.dataset.split == "random":
+        warnings += [f"{env}: {in_sample_line(c['held_out'])}" for env, c in env_cards.items()]
     first_md = every[0].manifest
     contact_md = {k.decode(): v.decode() for k, v in
                   (read_table(every[0].samples_file, "samples").schema.metadata or {}).items()}
@@ -332,6 +401,7 @@ def _build_locked(out: Path, envs: Mapping[str, Sequence[str | Path]], cfg: Pipe
         "label": contact_md.get("ctl.label"),
         "association": json.loads(contact_md.get("ctl.association", "{}")),
         "split": cfg.dataset.model_dump(mode="json"),
+        "in_sample": cfg.dataset.split == "random",
         **_visual(every),
         "envs": env_cards,
         "warnings": warnings,

@@ -15,7 +15,9 @@ unknown major version is refused with what to do; a minor difference warns), kno
 and splits.
 
 Card format versions (current one in :data:`ctl_data.versions.FORMATS`): 1.0 - first version
-(keys phi_columns, v_columns, label_columns, envs, ...).
+(keys phi_columns, v_columns, label_columns, envs, ...); 1.1 - per environment ``rows`` (before
+and after de-duplication, per split), ``held_out`` (the share of val/test rows with an identical
+train row or a train state) and ``split_bags`` (``bag`` split); ``in_sample`` (``random``).
 
 This is the only reader of cards and splits: the trainer's (:mod:`ctl_data.train.data`) is built
 on it.
@@ -167,3 +169,41 @@ def load_split(dataset: str | Path | Dataset, env: str, split: str,
         return table.to_table(columns=columns)
     except (pa.ArrowException, OSError) as err:
         raise DatasetError(f"{folder}: cannot read Parquet: {err}") from err
+
+
+def split_note(dataset: str | Path | Dataset) -> list[str]:
+    """What a report says of a dataset's split: which one, held out or not, and for ``random``
+    a warning line that its val/test numbers are in-sample (with the card's shares)."""
+    try:
+        ds = dataset if isinstance(dataset, Dataset) else open_dataset(dataset)
+    except DatasetError as err:
+        return [f"Split: unknown ({err})."]
+    if ds.card.get("synthetic"):
+        return ["Split: synthetic dataset (independent draws, one row each, dealt at random: "
+                "val/test share no row or state with train)."]
+    split = ds.card.get("split") or {}
+    mode = split.get("split", "?")
+    dedupe = "de-duplicated" if split.get("dedupe") else "not de-duplicated"
+    if mode != "random":
+        what = {"bag": "whole drives held out", "block": "time blocks of the drives held out",
+                "state": "states held out, but neighbouring states a moment apart share their "
+                "places"}.get(mode, mode)
+        return [f"Split: `{mode}` ({what}; rows {dedupe}); val/test share no row or state with "
+                "train."]
+    shares = []
+    for env, c in ds.card["envs"].items():
+        held = c.get("held_out") or {}
+        t = held.get("test") or {}
+        if t.get("state_in_train_share") is not None:
+            shares.append(f"{env} {100 * t['identical_in_train_share']:.0f} % / "
+                          f"{100 * t['state_in_train_share']:.0f} % / "
+                          f"{100 * (t.get('near_train_share') or 0):.0f} %")
+    detail = (" (test rows with an identical train row / of a train state / within "
+              "dataset.guard_seconds of a train state: " + ", ".join(shares) + ")"
+              ) if shares else ""
+    return [f"**Warning: in-sample.** Split `random` (the paper's row split; rows {dedupe}): "
+            f"val and test rows lie among the train rows of the same drives{detail}, so every "
+            "val/test number "
+            "here (NLL, n_kj, FM, coverage, early stopping, R's reconstruction) is in-sample, "
+            "not held out; build the dataset with dataset.split=bag or block for held-out "
+            "numbers."]

@@ -1,12 +1,21 @@
 """Train / val / test assignment of one environment's samples (``dataset.*``).
 
-- ``random`` (the paper's): a seeded permutation of the samples, cut at the fractions.
 - ``block`` (default): each bag's time line is cut into blocks of ``block_seconds`` (from the
   bag's first sample); the blocks of all the environment's bags are shuffled (seeded) and dealt
   to the splits until each holds its fraction of the samples. Near-identical neighbouring samples
   then share a split; at a boundary between blocks of different splits, samples whose state is
   within ``guard_seconds`` of it are dropped (``split_guard``), and so are samples whose snapshot
   was taken in a block of another split (``split_snapshot``: no snapshot feeds two splits).
+- ``state``: the states (bag, stamp) are shuffled and dealt to the splits by their rows; every
+  row of a state is on one side, but neighbouring states (the same place a tenth of a second
+  later) are not: the weakest held-out split.
+- ``bag``: whole bags (drives) are shuffled and dealt to the splits by count (largest remainder
+  of ``fractions`` x bags), every split of a positive fraction getting at least one bag: "does it
+  work on the next drive?". An environment with fewer bags than such splits is refused (a split
+  would be empty or would have to cut a drive, which ``block`` does).
+- ``random`` (the paper's and its released code's): a seeded permutation of the rows, cut at the
+  fractions. Rows of one state (and its neighbours) land in train and in val/test: its val and
+  test numbers are in-sample, and the card, the build log and the training report say so.
 
 The seed is ``(dataset.seed, crc32(environment name))``; with the samples sorted by (bag, stamp,
 snapshot stamp) first, the same inputs give the same splits whatever the environment order.
@@ -20,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ctl_data.config import DatasetConfig
+from ctl_data.errors import DatasetError
 from ctl_data.layout import SPLITS
 
 NS = 1_000_000_000
@@ -101,8 +111,73 @@ def block_split(bag: np.ndarray, stamp: np.ndarray, snapshot_stamp: np.ndarray,
                        blocks)
 
 
+def state_split(bag: np.ndarray, stamp: np.ndarray, cfg: DatasetConfig, env: str
+                ) -> SplitResult:
+    """Deal the states (bag, stamp), shuffled, to the splits by their rows."""
+    if len(stamp) == 0:
+        return SplitResult(np.zeros(0, np.int64), {})
+    keys, inverse, sizes = np.unique(np.stack([bag, stamp], axis=1), axis=0,
+                                     return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    order = env_rng(cfg, env).permutation(len(keys))
+    of_state = np.empty(len(keys), dtype=np.int64)
+    of_state[order] = _cut(sizes[order], cfg.fractions)
+    return SplitResult(of_state[inverse], {})
+
+
+def bag_counts(n: int, fractions: tuple[float, float, float]) -> np.ndarray:
+    """How many of ``n`` bags each split gets: the largest remainder of ``fractions`` x ``n``,
+    then one for every split of a positive fraction that got none, taken from the split holding
+    the most (``n`` must be at least the number of such splits)."""
+    want = np.asarray(fractions, dtype=np.float64) * n
+    counts = np.floor(want).astype(np.int64)
+    rest = n - int(counts.sum())
+    for s in np.argsort(-(want - counts), kind="stable")[:rest]:
+        counts[s] += 1
+    for s in range(3):
+        if fractions[s] > 0 and counts[s] == 0:
+            counts[int(np.argmax(counts))] -= 1
+            counts[s] = 1
+    return counts
+
+
+def bag_split(bag: np.ndarray, bag_names: list[str], cfg: DatasetConfig, env: str
+              ) -> SplitResult:
+    """Deal whole bags, shuffled, to the splits by count (:func:`bag_counts`).
+
+    Raises:
+        DatasetError: ``env`` has fewer bags than splits of a positive fraction.
+    """
+    need = sum(1 for f in cfg.fractions if f > 0)
+    n = len(bag_names)
+    if n < need:
+        named = ", ".join(s for s, f in zip(SPLITS, cfg.fractions, strict=True) if f > 0)
+        raise DatasetError(
+            f"environment {env}: dataset.split=bag deals whole bags to {named} (one at least "
+            f"each), but it has {n} bag(s) ({', '.join(bag_names)}); give {need} or more drives "
+            "of it, use dataset.split=block (time blocks within the drives), or set a fraction "
+            "to 0 in dataset.fractions")
+    order = env_rng(cfg, env).permutation(n)
+    of_bag = np.empty(n, dtype=np.int64)
+    of_bag[order] = np.repeat(np.arange(3), bag_counts(n, cfg.fractions))
+    blocks = {SPLITS[s]: int((of_bag == s).sum()) for s in range(3)}
+    return SplitResult(of_bag[bag], {}, blocks)
+
+
 def assign_splits(bag: np.ndarray, stamp: np.ndarray, snapshot_stamp: np.ndarray,
-                  cfg: DatasetConfig, env: str) -> SplitResult:
+                  cfg: DatasetConfig, env: str, bag_names: list[str] | None = None
+                  ) -> SplitResult:
+    """The split of each sample by ``cfg.split``; ``bag`` indexes ``bag_names`` (sorted).
+
+    Raises:
+        DatasetError: ``bag`` mode with too few bags (:func:`bag_split`).
+    """
     if cfg.split == "random":
         return random_split(len(stamp), cfg, env)
+    if cfg.split == "state":
+        return state_split(bag, stamp, cfg, env)
+    if cfg.split == "bag":
+        names = bag_names if bag_names is not None else \
+            [str(b) for b in range(int(bag.max()) + 1 if len(bag) else 0)]
+        return bag_split(bag, names, cfg, env)
     return block_split(bag, stamp, snapshot_stamp, cfg, env)

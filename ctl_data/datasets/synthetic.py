@@ -85,6 +85,7 @@ def _rows(cols: dict[str, np.ndarray], idx: np.ndarray, bag_id: str, noise: floa
     drawn = {c: cols[c][idx] for c in phi_cols + V_COLUMNS + LABEL_COLUMNS}
     variances = {c: np.full(k, noise ** 2) for c in VARIANCE_COLUMNS}
     flags = {"observable_x": np.ones(k, bool), "observable_z": np.ones(k, bool),
+             "views": np.ones(k, np.int32),
              "pipeline_hash": pa.array([_samples_hash(cfg)] * k, pa.string())}
     return pa.table({**fixed, **drawn, **variances, **flags})
 

@@ -23,6 +23,7 @@ import numpy as np
 
 from ctl_data.atomic import atomic_write_text
 from ctl_data.datasets import open_dataset
+from ctl_data.datasets.read import split_note
 from ctl_data.errors import CtlError
 from ctl_data.train import stats
 from ctl_data.train.checkpoints import SAMPLES_FILE, load_tensors, read_meta, stage_dir
@@ -155,6 +156,7 @@ def write_report(run_dir: str | Path) -> Path:
           "NLL is the ensemble Gaussian NLL (s2 = aleatoric + epistemic) on each environment's "
           "test split, in the target units z-scored with the first stage's constants; lower is "
           "better. Forgetting f_kj = max(0, n_kj - min_{i<j} n_ki).", "",
+          *split_note(cfg["data"]), "",  # held out or in-sample (ctl_data.datasets.read)
           "## What this shows", "", *summary(metrics), ""]
     md += ["## Table II: adaptation n_jj (mean ± std [95% bootstrap interval] over seeds)", ""]
     md += _table(["method", *envs], [[m, *(stats.fmt(_stat(metrics, m, "nll", j, j))

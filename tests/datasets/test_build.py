@@ -41,8 +41,14 @@ FEATURES = {"backbone": "random-vit", "random_init": True, "seed": 0, "weights":
 
 
 def make_folder(root: Path, bag_id: str, seconds: float = 30.0, cfg: PipelineConfig | None = None,
-                speed: float = 0.5, t0: float = 100.0, valid: bool = True) -> Path:
-    """An extracted folder (manifest + samples.parquet) of a straight drive at ``speed``."""
+                speed: float = 0.5, t0: float = 100.0, valid: bool = True,
+                static_map: bool = False) -> Path:
+    """An extracted folder (manifest + samples.parquet) of a straight drive at ``speed``.
+
+    ``static_map``: the layers are a function of the world cell (the robot-centred grid moves
+    one cell per snapshot at the default speed), so a state reads the same values in every
+    snapshot that covers its wheels (until one layer is updated, every 4th snapshot): the
+    duplicates ``dataset.dedupe`` collapses."""
     cfg = cfg or PipelineConfig()
     t = t0 + np.arange(int(seconds * 10)) * 0.1
     x = speed * (t - t0)
@@ -53,6 +59,11 @@ def make_folder(root: Path, bag_id: str, seconds: float = 30.0, cfg: PipelineCon
     def invalid(k, layers):
         if not valid:
             layers["is_valid"][:] = 0.0
+        if static_map:  # world column = grid column + k (centre 0.25 m = 1 cell further each)
+            code = layers["geo_trav"] + k
+            # feat_2 is updated every 4th snapshot: a state's rows of differing maps stay
+            layers.update(geo_trav=code, feat_0=code + 10000, feat_1=-code,
+                          feat_2=code * 0 + k // 4)
 
     grids = make_grids(snaps, [(speed * (s - t0), 0.0) for s in snaps], layer_fn=invalid)
     res = wheel_samples(states, grids, cfg, bag_id, cfg.hash())
@@ -101,8 +112,8 @@ def test_build_layout_card_and_readers(tmp_path, folders, caplog):
     assert len(on_disk["phi_columns"]) == 16
     assert on_disk["v_columns"] == ["vx", "wz", "v_cmd", "w_cmd"]
     assert on_disk["label_columns"] == ["xi_x", "xi_z"]
-    assert on_disk["schema_version"] == "1.0"
-    assert on_disk["format_version"] == "1.0"
+    assert on_disk["schema_version"] == "1.1"
+    assert on_disk["format_version"] == "1.1"
     assert on_disk["random_vit"] is True
     assert on_disk["backbone"]["id"] == "random-vit"
     assert on_disk["backbone"]["precision"] == "bf16"
@@ -216,7 +227,7 @@ def test_empty_split_refused_at_build_time_saying_which_and_why(tmp_path, folder
     with pytest.raises(DatasetError, match=r"environment d3: split \w+ gets no samples \(bags: "
                        r"short_01\): the \d+ samples kept fall in 2 time blocks of "
                        r"dataset.block_seconds=10 s \(train \d, val \d, test \d\); .*lower "
-                       r"dataset.block_seconds, or use dataset.split=random"):
+                       r"dataset.block_seconds, or use dataset.split=state"):
         build_dataset(tmp_path / "ds", {**folders, "d3": [short]}, PipelineConfig())
     assert not (tmp_path / "ds").exists()
     # a split given no fraction may be empty; a random split names the count
@@ -325,13 +336,13 @@ def test_readers_refuse_unknown_major_version(tmp_path, folders):
     build_dataset(out, folders, PipelineConfig())
     card = json.loads((out / "_card.json").read_text())
     (out / "_card.json").write_text(json.dumps({**card, "format_version": "2.0"}))
-    with pytest.raises(DatasetError, match=r"dataset format v2.0, this ctl reads v1.0; rebuild"):
+    with pytest.raises(DatasetError, match=r"dataset format v2.0, this ctl reads v1.1; rebuild"):
         open_dataset(out)
     (out / "_card.json").write_text(json.dumps({**card, "format_version": "1.7"}))
-    with pytest.warns(UserWarning, match=r"dataset format v1.7 differs from v1.0 \(minor\)"):
+    with pytest.warns(UserWarning, match=r"dataset format v1.7 differs from v1.1 \(minor\)"):
         open_dataset(out)
     (out / "_card.json").write_text(json.dumps({**card, "schema_version": "3.1"}))
-    with pytest.raises(DatasetError, match=r"samples schema v3.1, this ctl reads v1.0.*rebuild"):
+    with pytest.raises(DatasetError, match=r"samples schema v3.1, this ctl reads v1.1.*rebuild"):
         open_dataset(out)
     (out / "_card.json").write_text(json.dumps(card))
     part = out / "env=d1" / "split=val" / "part-0.parquet"

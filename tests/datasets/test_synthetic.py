@@ -91,7 +91,7 @@ def test_trainer_reads_only_through_the_checked_reader(data: Path, tmp_path: Pat
     with pytest.raises(DatasetError, match=r"_card\.json: not a ctl dataset card"):
         train_split(old, "d1", "train")
     (old / CARD_FILE).write_text(json.dumps({**card, "schema_version": "2.0"}))
-    with pytest.raises(DatasetError, match=r"samples schema v2\.0, this ctl reads v1\.0; "
+    with pytest.raises(DatasetError, match=r"samples schema v2\.0, this ctl reads v1\.1; "
                                            "rebuild the dataset"):
         train_split(old, "d1", "train")
 
