@@ -59,6 +59,11 @@ def simulate(
     env: Annotated[str, typer.Option(help="park, gravel, sand, bikepath, forest, mixed.")] = "park",
     duration: Annotated[str, typer.Option(help="Seconds of driving.")] = "120",
     seed: Annotated[int, typer.Option(help="Seed of the world, driver and noise.")] = 0,
+    route: Annotated[int, typer.Option(help="Which drive of the world: 0 its own (as before), "
+                                       "1, 2, ... other drives of the same world (another start, "
+                                       "driver and noise).")] = 0,
+    routes: Annotated[int, typer.Option(min=1, help="With --all: drives 0 .. N-1 of each world, "
+                                        "to DIR/<env>-r<k>.mcap (1: DIR/<env>.mcap).")] = 1,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Output .mcap file.")] = None,
     all_dir: Annotated[
         Path | None, typer.Option("--all", help="Write all six environments to DIR/<env>.mcap.")
@@ -94,6 +99,12 @@ def simulate(
         check_env(env)
     if all_dir is None and out is None:
         raise ConfigError("simulate: give --out FILE.mcap (or --all DIR for every environment)")
+    if routes > 1 and all_dir is None:
+        raise ConfigError(f"simulate: --routes {routes} records several drives with --all DIR; "
+                          "for one bag give --route K")
+    if route and all_dir is not None:
+        raise ConfigError(f"simulate: --route {route} is for one bag (--out); with --all give "
+                          "--routes N")
     opts, topics = options_from_pipeline(load_pipeline(pipeline, set_ or []),
                                          SimOptions(workers=workers))
     import time
@@ -105,13 +116,14 @@ def simulate(
                    f"(truth: {p.name}.truth.npz)")
 
     if out is not None and all_dir is None:
-        done(record(env, out, secs, seed, overwrite, opts, topics))
+        done(record(env, out, secs, seed, overwrite, opts, topics, route))
     else:
         from ctl_data.locks import output_lock
 
         folder = all_dir or Path("bags")
         with output_lock(folder, "simulate --all"):  # one writer of the folder at a time
-            record_all(folder, secs, seed, overwrite, opts, topics, done=done, executor=spec)
+            record_all(folder, secs, seed, overwrite, opts, topics, done=done, executor=spec,
+                       routes=routes)
 
 
 @data_app.command("init-pipeline")

@@ -30,19 +30,22 @@ from typing import Any
 import numpy as np
 
 from ctl_data.bags.writer import McapBagWriter, check_output
-from ctl_data.errors import BagError
+from ctl_data.errors import BagError, ConfigError
 from ctl_data.executor import ExecutorSpec, Resources, iter_jobs, raise_failures
 from ctl_data.sim.camera import pose_matrix
 from ctl_data.sim.environments import ENVIRONMENTS, build_world, check_env
 from ctl_data.sim.messages import MessageFactory
 from ctl_data.sim.options import SimOptions, Topics, parse_duration
 from ctl_data.sim.parallel import encoded_frames
-from ctl_data.sim.robot import Trajectory, simulate_motion
+from ctl_data.sim.robot import Trajectory, drive_start, simulate_motion
 from ctl_data.sim.terrain import CLASS_NAMES
 from ctl_data.sim.world import World
 
 EPOCH_NS = 1_700_000_000_000_000_000
 CAMERA_FRAME = "camera_color_optical_frame"
+#: Drive ``route`` of an environment draws its noise as environment ``env_id + ROUTE_STRIDE *
+#: route`` (above the number of environments: no two (environment, route) pairs share a draw).
+ROUTE_STRIDE = 100
 
 
 def truth_path(bag: Path) -> Path:
@@ -58,6 +61,7 @@ def record(
     overwrite: bool = False,
     options: SimOptions | None = None,
     topics: Topics | None = None,
+    route: int = 0,
 ) -> Path:
     """Simulate ``env`` for ``duration`` s and write ``out`` (.mcap) and its truth sidecar.
 
@@ -66,6 +70,10 @@ def record(
         out: the bag to write (``.mcap``); its sidecar is :func:`truth_path` of it.
         duration: simulated seconds (:func:`~ctl_data.sim.options.parse_duration`).
         seed: the seed of the world, the drive and every noise (same arguments, same bytes).
+        route: which drive of the world ``seed`` builds: 0 the world's own (from its start
+            pose; the bytes of before), 1, 2, ... other drives of the same world, each from
+            another start pose (:func:`~ctl_data.sim.robot.drive_start`) with its own driver
+            and noise draws.
         overwrite: replace an existing bag and sidecar.
         options: the simulator's options (default :class:`~ctl_data.sim.options.SimOptions`).
         topics: the topic and frame names (default :class:`~ctl_data.sim.options.Topics`).
@@ -74,11 +82,12 @@ def record(
         ``out`` as a path.
 
     Raises:
-        ConfigError: an unknown ``env`` or a bad ``duration``.
+        ConfigError: an unknown ``env``, a bad ``duration`` or a negative ``route``.
         BagError: ``out`` does not end in ``.mcap``, is a folder, or it or its sidecar exists
             and not ``overwrite``.
     """
     check_env(env)
+    check_route(route)
     duration = parse_duration(duration)
     opts = options or SimOptions()
     tp = topics or Topics()
@@ -88,8 +97,13 @@ def record(
         raise BagError(f"{sidecar}: already exists (use --overwrite to replace it)")
     env_id = ENVIRONMENTS.index(env)
     world = build_world(env, seed, size_m=opts.world_size_m)
-    traj = simulate_motion(world, opts.robot, duration, seed * 1000 + env_id,
-                           physics_hz=opts.physics_hz, cmd_every=opts.cmd_every)
+    drive: int | tuple[int, int] = seed * 1000 + env_id if route == 0 else \
+        (seed * 1000 + env_id, route)
+    start = None if route == 0 else drive_start(
+        world, np.random.default_rng([int(seed), env_id, 5, route]))
+    traj = simulate_motion(world, opts.robot, duration, drive, physics_hz=opts.physics_hz,
+                           cmd_every=opts.cmd_every, start=start)
+    noise_id = env_id + ROUTE_STRIDE * route
     spec = opts.camera
     tmp_truth = sidecar.with_name(f".{sidecar.name}.partial")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -97,14 +111,32 @@ def record(
         with open(tmp_truth, "wb") as fh:
             arrays: dict[str, Any] = {
                 **world.truth_arrays(), **_truth_trajectory(traj), "k": spec.k,
-                "base_T_camera": spec.base_T_camera, "epoch_ns": np.array(EPOCH_NS, np.int64)}
+                "base_T_camera": spec.base_T_camera, "epoch_ns": np.array(EPOCH_NS, np.int64),
+                "route": np.array(route, np.int64)}
             np.savez(fh, **arrays)
         with McapBagWriter(out, overwrite=overwrite, compression=opts.compression) as bag:
-            _write_messages(bag, world, traj, opts, tp, seed, env_id)
+            _write_messages(bag, world, traj, opts, tp, seed, noise_id)
             os.replace(tmp_truth, sidecar)
     finally:
         tmp_truth.unlink(missing_ok=True)
     return out
+
+
+def check_route(route: int) -> int:
+    """A drive number: 0 (the world's own drive) or more.
+
+    Raises:
+        ConfigError: ``route`` is negative.
+    """
+    if route < 0:
+        raise ConfigError(f"--route {route}: a drive number is 0 (the world's own drive) or more")
+    return route
+
+
+def route_name(env: str, route: int, routes: int) -> str:
+    """The bag name of drive ``route`` of ``env`` when ``routes`` drives are recorded:
+    ``<env>`` for one drive (as before), ``<env>-r<route>`` for several."""
+    return env if routes == 1 else f"{env}-r{route}"
 
 
 def _truth_trajectory(traj: Trajectory) -> dict[str, np.ndarray]:
@@ -178,18 +210,21 @@ class SimJob:
     overwrite: bool
     options: SimOptions | None
     topics: Topics | None
+    route: int = 0
 
 
 def _record_job(job: SimJob) -> Path:
     return record(job.env, job.out, job.duration, job.seed, job.overwrite, job.options,
-                  job.topics)
+                  job.topics, job.route)
 
 
 def record_all(out_dir: str | Path, duration: float, seed: int = 0, overwrite: bool = False,
                options: SimOptions | None = None, topics: Topics | None = None,
                done: Callable[[Path], None] | None = None,
-               executor: ExecutorSpec | None = None) -> list[Path]:
-    """Write every environment to ``out_dir/<env>.mcap``; checks all outputs before writing.
+               executor: ExecutorSpec | None = None, routes: int = 1) -> list[Path]:
+    """Write every environment to ``out_dir/<env>.mcap`` (``routes`` > 1: drives 0 ..
+    routes - 1 of each world to ``out_dir/<env>-r<k>.mcap``, :func:`route_name`); checks all
+    outputs before writing.
 
     One job per environment on ``executor`` (default: one after the other in this process;
     on Ray, one task each with its render processes as its CPUs). ``done(path)`` is called as
@@ -206,18 +241,23 @@ def record_all(out_dir: str | Path, duration: float, seed: int = 0, overwrite: b
         topics: the topic and frame names (default :class:`~ctl_data.sim.options.Topics`).
         done: called with each finished bag's path.
         executor: where the jobs run (default: locally, one after the other).
+        routes: drives per environment (:func:`record`'s ``route`` 0 .. routes - 1).
 
     Returns:
-        The bags, in the order of :data:`~ctl_data.sim.environments.ENVIRONMENTS`.
+        The bags, in the order of :data:`~ctl_data.sim.environments.ENVIRONMENTS`, the drives
+        of each in order.
 
     Raises:
-        ConfigError: a bad ``duration``.
+        ConfigError: a bad ``duration`` or ``routes`` < 1.
         BagError: a bag or sidecar exists and not ``overwrite`` (before anything is written).
         JobsFailed: an environment failed (the others are written).
     """
     duration = parse_duration(duration)
+    if routes < 1:
+        raise ConfigError(f"--routes {routes}: at least 1 drive per environment")
     d = Path(out_dir)
-    outs = [d / f"{e}.mcap" for e in ENVIRONMENTS]
+    names = [(e, k, route_name(e, k, routes)) for e in ENVIRONMENTS for k in range(routes)]
+    outs = [d / f"{n}.mcap" for _, _, n in names]
     for p in outs:
         check_output(p, overwrite)
         if truth_path(p).exists() and not overwrite:
@@ -229,13 +269,13 @@ def record_all(out_dir: str | Path, duration: float, seed: int = 0, overwrite: b
                              "workers": (options.workers if options else 0) or 1})
         outs = [p.resolve() for p in outs]  # a worker's folder is not this one
     cpus = float(opts.workers) if opts is not None and opts.workers else 1.0
-    jobs = [SimJob(e, str(p), duration, seed, overwrite, opts, topics)
-            for e, p in zip(ENVIRONMENTS, outs, strict=True)]
+    jobs = [SimJob(e, str(p), duration, seed, overwrite, opts, topics, k)
+            for (e, k, _), p in zip(names, outs, strict=True)]
     outcomes = []
-    for o in iter_jobs(_record_job, jobs, list(ENVIRONMENTS), spec, Resources(cpus=cpus)):
+    for o in iter_jobs(_record_job, jobs, [n for _, _, n in names], spec, Resources(cpus=cpus)):
         outcomes.append(o)
         if o.ok and done is not None:
             done(Path(d / f"{o.name}.mcap"))
     outcomes.sort(key=lambda o: o.index)
     raise_failures(outcomes, spec, "environments", str, "the others are written")
-    return [d / f"{e}.mcap" for e in ENVIRONMENTS]
+    return [d / f"{n}.mcap" for _, _, n in names]

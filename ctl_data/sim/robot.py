@@ -71,8 +71,10 @@ class Driver:
     (with a lateral offset that changes now and then) or to random goals, with feelers that keep
     it inside the world and off water, trunks and bushes."""
 
-    def __init__(self, world: World, robot: RobotModel, rng: np.random.Generator) -> None:
+    def __init__(self, world: World, robot: RobotModel, rng: np.random.Generator,
+                 start: tuple[float, float, float] | None = None) -> None:
         self.world, self.robot, self.rng = world, robot, rng
+        start = start or world.start
         self.v_cmd = 0.0
         self.w_cmd = 0.0
         self.v_target = 0.5
@@ -92,7 +94,7 @@ class Driver:
                 self._focus.append((world.origin[0] + 4 * cc * world.resolution,
                                     world.origin[1] + 4 * rr * world.resolution))
         if world.route is not None:
-            d = np.hypot(world.route[:, 0] - world.start[0], world.route[:, 1] - world.start[1])
+            d = np.hypot(world.route[:, 0] - start[0], world.route[:, 1] - start[1])
             self.route_i = int(np.argmin(d))
 
     def _new_goal(self, x: float, y: float, yaw: float) -> tuple[float, float]:
@@ -267,20 +269,24 @@ def simulate_motion(
     world: World,
     robot: RobotModel,
     duration: float,
-    seed: int,
+    seed: int | tuple[int, ...],
     physics_hz: float = 50.0,
     cmd_every: int = 5,
+    start: tuple[float, float, float] | None = None,
 ) -> Trajectory:
-    """Drive the robot through ``world`` for ``duration`` s; deterministic in ``seed``."""
+    """Drive the robot through ``world`` for ``duration`` s from ``start`` (default the world's
+    start pose); deterministic in ``seed`` (an int, or a tuple of ints for another drive)."""
     dt = 1.0 / physics_hz
     n = int(round(duration * physics_hz)) + 1
-    drv_rng = np.random.default_rng([int(seed), 1])
-    noise_rng = np.random.default_rng([int(seed), 2])
-    driver = Driver(world, robot, drv_rng)
+    seeds = [int(s) for s in (seed if isinstance(seed, tuple) else (seed,))]
+    drv_rng = np.random.default_rng([*seeds, 1])
+    noise_rng = np.random.default_rng([*seeds, 2])
+    start = start or world.start
+    driver = Driver(world, robot, drv_rng, start)
     out = {k: np.zeros(n) for k in STEP_FIELDS}
     terrain = np.zeros(n, np.uint8)
     t_cmd, v_cmds, w_cmds = [], [], []
-    physics = RobotPhysics(world, robot, world.start, noise_rng, dt)
+    physics = RobotPhysics(world, robot, start, noise_rng, dt)
     u = (0.0, 0.0)
     for k in range(n):
         t = k * dt
@@ -297,3 +303,21 @@ def simulate_motion(
         t=np.arange(n) * dt, terrain=terrain, t_cmd=np.asarray(t_cmd), v_cmd=np.asarray(v_cmds),
         w_cmd=np.asarray(w_cmds), **out,
     )
+
+
+def drive_start(world: World, rng: np.random.Generator) -> tuple[float, float, float]:
+    """Another start pose in ``world`` for another drive of it: a point of the world's route,
+    heading along it, where it has one (the park, bike path and forest loops); else an allowed
+    cell at least 8 m inside the edge, heading at random (gravel, sand)."""
+    route = world.route
+    if route is not None:
+        i = int(rng.integers(len(route)))
+        d = route[(i + 1) % len(route)] - route[i]
+        return float(route[i, 0]), float(route[i, 1]), float(np.arctan2(d[1], d[0]))
+    x_lo, x_hi, y_lo, y_hi = world.extent
+    m = world.margin + 8.0
+    for _ in range(1000):
+        x, y = float(rng.uniform(x_lo + m, x_hi - m)), float(rng.uniform(y_lo + m, y_hi - m))
+        if world.allowed_at(x, y):
+            return x, y, float(rng.uniform(-np.pi, np.pi))
+    return world.start

@@ -40,6 +40,8 @@ def test_writes_a_bag_and_its_truth(tmp_path):
         (["--duration", "-3"], r"^error: --duration '-3': must be a positive number"),
         (["--duration", "soon"], r"^error: --duration 'soon': not a number of seconds$"),
         (["--duration", "nan"], r"^error: --duration 'nan': must be a positive number"),
+        (["--route", "-1"], r"^error: --route -1: a drive number is 0 .* or more$"),
+        (["--routes", "3"], r"^error: simulate: --routes 3 records several drives with --all"),
     ],
 )
 def test_bad_arguments(tmp_path, args, pattern):
@@ -88,3 +90,11 @@ def test_existing_truth_sidecar_needs_overwrite(tmp_path):
     assert r.exit_code == 1
     assert re.search(r"gravel\.mcap\.truth\.npz: already exists \(use --overwrite", _error_line(r))
     assert not out.exists()
+
+
+def test_route_is_for_one_bag(tmp_path):
+    r = _run("--all", str(tmp_path), "--route", "2", "--duration", "1")
+    assert r.exit_code == 1
+    assert re.search(r"^error: simulate: --route 2 is for one bag \(--out\); with --all give "
+                     r"--routes N$", _error_line(r))
+    assert not any(tmp_path.iterdir())
