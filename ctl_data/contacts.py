@@ -22,7 +22,8 @@ In practice the snapshot side (3 m) bounds the useful pairs: a state more than ~
 the snapshot centre has wheels outside it; such pairs are counted as ``wheel_outside``.
 
 Drops are counted per (state, snapshot) pair, first failing reason wins, in this order:
-``nan_label`` (label, its variance or a state input not finite), ``wheel_outside``,
+``nan_label`` (label, its variance or a state input not finite), ``excluded`` (the states
+table leaves the state out: ``traction.saturation=drop``), ``wheel_outside``,
 ``invalid_cell`` (``is_valid`` false or a read layer NaN), ``no_next_state`` (last state of its
 segment, when ``require_next_valid``), ``next_state_invalid`` (the next state's wheels outside
 or invalid in the same snapshot). ``no_snapshot`` counts *states* that have no snapshot in
@@ -226,6 +227,10 @@ def wheel_samples(states: pa.Table, gridmaps: pa.Table, cfg: ContactSections,
         finite &= np.isfinite(st[c].astype(np.float64))
     keep = finite[si]
     stats["nan_label"] = int((~keep).sum())
+    if "excluded" in states.column_names:  # traction.saturation=drop: not a label
+        excluded = states.column("excluded").to_numpy(zero_copy_only=False)[order].astype(bool)
+        stats["excluded"] = int((keep & excluded[si]).sum())
+        keep &= ~excluded[si]
     inside, valid, _, vals = _valid(grids, layers, sj, wx_all[si], wy_all[si])
     stats["wheel_outside"] = int((keep & ~inside).sum())
     keep &= inside

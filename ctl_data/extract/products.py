@@ -26,6 +26,7 @@ in :mod:`ctl_data.extract.run` builds that pass from the planned products' views
 from __future__ import annotations
 
 import dataclasses
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Generic, TypeVar
@@ -53,6 +54,8 @@ if TYPE_CHECKING:
     from _typeshed import DataclassInstance
 
     from ctl_data.bags import Bag
+
+log = logging.getLogger(__name__)
 
 #: A product's view type (TractionView, ...): its entry's run and check take that view.
 V = TypeVar("V", bound="DataclassInstance")
@@ -111,7 +114,13 @@ def _run_traction(view: TractionView, ctx: ProductContext) -> StageOutput:
     assert ctx.bag_pass is not None
     odom_ns, odom, cmd_ns, cmd = odom_arrays(ctx.bag_pass)
     res = estimate_traction(odom_ns, odom, cmd_ns, cmd, view, source=ctx.source)
-    return StageOutput(res.table, res.stats, f"{res.table.num_rows} states")
+    for line in res.stats.get("warnings", []):  # label quality: ctl_data/traction/quality.py
+        log.warning("%s: traction: %s", ctx.bag_id, line)
+    flags = res.stats["flags"]
+    summary = f"{res.table.num_rows} states"
+    if flags["moving_states"]:
+        summary += f", {flags['flagged_share']:.0%} of the moving ones flagged"
+    return StageOutput(res.table, res.stats, summary)
 
 
 def _run_gridmaps(view: GridmapsView, ctx: ProductContext) -> StageOutput:

@@ -17,6 +17,7 @@ import pyarrow as pa
 from ctl_data.arrow_schemas import arrow_schema
 from ctl_data.config import OdometryConfig, TopicsConfig, TractionConfig
 from ctl_data.errors import StageError
+from ctl_data.traction.command import DriveModel
 from ctl_data.traction.filter import XI_X, XI_Z, FilterPass, rts_smooth, run_ekf
 from ctl_data.traction.inputs import (
     NS,
@@ -28,6 +29,7 @@ from ctl_data.traction.inputs import (
     resample_segment,
     split_at_gaps,
 )
+from ctl_data.traction.quality import drive_warnings, measure_drive
 
 
 @dataclass(frozen=True)
@@ -98,10 +100,9 @@ def _prepare(
     pieces, splits = split_at_gaps(odom_ns, gap_ns)
     segments: list[Segment] = []
     dropped = 0
-    stale_ns = int(round(t.stale_cmd_timeout * NS))
+    drive = DriveModel.from_config(t)
     for sl in pieces:
-        seg = resample_segment(odom_ns[sl], odom[sl], vel[sl], cmd_ns, cmd, dt_ns, stale_ns,
-                               (t.actuator_tau_v, t.actuator_tau_w))
+        seg = resample_segment(odom_ns[sl], odom[sl], vel[sl], cmd_ns, cmd, dt_ns, drive)
         if seg is None:
             dropped += 1
         else:
@@ -139,8 +140,12 @@ def _filter_segment(seg: Segment, cfg: TractionSections) -> dict[str, np.ndarray
     meas = np.concatenate([seg.pose, seg.body_vel], axis=1)
     if t.clip_reverse:
         meas[:, 3] = np.maximum(meas[:, 3], 0.0)
-    # Observability follows what the wheels are asked to do: the lagged command (if modelled).
+    # Observability follows what the wheels are asked to do: the reached, delayed, lagged
+    # command; a saturated axis left out (saturation=drop) is not observed either.
     observable = np.abs(seg.actuated) >= t.deadband
+    drop = t.saturation == "drop"
+    if drop:
+        observable &= ~seg.saturated
     fp: FilterPass = run_ekf(meas, seg.actuated, observable, t)
     if t.smoother:
         xs, ps = rts_smooth(fp)
@@ -167,6 +172,10 @@ def _filter_segment(seg: Segment, cfg: TractionSections) -> dict[str, np.ndarray
         "observable_x": observable[:, 0],
         "observable_z": observable[:, 1],
         "cmd_stale": seg.cmd_stale,
+        "cmd_held": seg.cmd_held,
+        "saturated_x": seg.saturated[:, 0],
+        "saturated_z": seg.saturated[:, 1],
+        "excluded": seg.saturated.any(axis=1) if drop else np.zeros(len(seg.stamp), bool),
     }
 
 
@@ -199,6 +208,9 @@ def estimate_traction(
             infinite, or time goes backwards by more than ``traction.max_gap`` (a clock reset).
     """
     segments, stats = _prepare(odom_ns, odom, cmd_ns, cmd, cfg, source)
+    evidence = measure_drive(odom_ns, body_twist(np.asarray(odom, np.float64).reshape(-1, 6),
+                                                 cfg.odometry.twist_frame),
+                             cmd_ns, cmd, cfg.traction)
     parts = [_filter_segment(seg, cfg) for seg in segments]
     schema = arrow_schema("states")
     cols: dict[str, np.ndarray] = {
@@ -218,5 +230,52 @@ def estimate_traction(
         unobservable_z=int((~cols["observable_z"]).sum()),
         start_ns=int(cols["stamp"][0]),
         end_ns=int(cols["stamp"][-1]),
+        flags=flag_shares(cols, cfg.traction),
+        drive=evidence.to_dict() if evidence is not None else None,
     )
+    stats["warnings"] = (drive_warnings(evidence, cfg.traction) if evidence is not None else []) \
+        + stats["flags"]["warnings"]
     return TractionResult(table, stats)
+
+
+#: A bag whose moving states are flagged more than this share gets a warning: its labels are
+#: dominated by states where the bag cannot say, or only indirectly says, what the traction was.
+FLAGGED_WARN_SHARE = 0.5
+FLAGS = ("saturated_x", "saturated_z", "cmd_held", "stale_zero", "excluded")
+
+
+def flag_shares(cols: dict[str, np.ndarray], t: TractionConfig) -> dict[str, Any]:
+    """Per flag, the share of the moving states it marks (moving: measured or commanded speed
+    or yaw rate beyond ``traction.deadband``), which flags removed states from the samples, and
+    the warning when the flagged share passes :data:`FLAGGED_WARN_SHARE`.
+
+    ``stale_zero``: a stale command taken as zero while the robot moved (its label is pulled
+    to 1, not observed); ``excluded``: left out of samples (``traction.saturation=drop``)."""
+    db = t.deadband
+    moving = ((np.abs(cols["vx"]) >= db) | (np.abs(cols["wz"]) >= db)
+              | (np.abs(cols["v_cmd"]) >= db) | (np.abs(cols["w_cmd"]) >= db))
+    marks = {
+        "saturated_x": cols["saturated_x"], "saturated_z": cols["saturated_z"],
+        "cmd_held": cols["cmd_held"], "stale_zero": cols["cmd_stale"] & ~cols["cmd_held"],
+        "excluded": cols["excluded"],
+    }
+    n = int(moving.sum())
+    share = {k: round(float((m & moving).sum()) / n, 4) if n else 0.0 for k, m in marks.items()}
+    flagged = np.zeros(len(moving), bool)
+    for k in FLAGS[:-1]:
+        flagged |= marks[k]
+    any_share = round(float((flagged & moving).sum()) / n, 4) if n else 0.0
+    out: dict[str, Any] = {
+        "moving_states": n, "share_of_moving": share, "flagged_share": any_share,
+        "removed_by": {"excluded": share["excluded"]}, "warn_share": FLAGGED_WARN_SHARE,
+        "warnings": [],
+    }
+    if any_share > FLAGGED_WARN_SHARE:
+        top = sorted(FLAGS[:-1], key=lambda k: -share[k])[:2]
+        out["warnings"].append(
+            f"{any_share:.0%} of the {n} moving states are flagged (more than "
+            f"{FLAGGED_WARN_SHARE:.0%}: "
+            + ", ".join(f"{k} {share[k]:.0%}" for k in top)
+            + "): the labels of this bag are dominated by states where the commands do not say "
+            "directly what the drive did")
+    return out

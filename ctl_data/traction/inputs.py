@@ -13,11 +13,10 @@ Pure numpy over the rows the orchestrator decoded; no bag access. What happens t
   filtered and smoothed on its own (``segment`` column), the splits are listed in the stats.
   Segments shorter than one filter step are dropped and counted.
 - **Commands** are held (zero-order hold) on the filter clock; one older than
-  ``traction.stale_cmd_timeout`` (or none yet) counts as zero and the state is ``cmd_stale``.
-- **Actuator lag**: with ``traction.actuator_tau_v / _w`` > 0 the filter is driven by the
-  command passed through a first-order lag (the motor controller's response; evaluated exactly
-  on the piecewise-constant held command), so slow acceleration is not mistaken for slip. The
-  table keeps the held command itself (``v_cmd, w_cmd``).
+  ``traction.stale_cmd_timeout`` (or none yet) is ``cmd_stale`` and counts as zero unless the
+  robot keeps moving on it (``stale_cmd_hold``); saturation, dead time and lag: the drive model
+  of :mod:`ctl_data.traction.command`, so slow acceleration is not mistaken for slip. The table
+  keeps the command in effect itself (``v_cmd, w_cmd``).
 """
 
 from __future__ import annotations
@@ -29,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from ctl_data.errors import MessageError, StageError
+from ctl_data.traction.command import DriveModel, drive_commands
 
 NS = 1_000_000_000
 
@@ -40,9 +40,11 @@ class Segment:
     stamp: np.ndarray  # (n,) int64 ns
     pose: np.ndarray  # (n, 3) x, y, yaw unwrapped
     body_vel: np.ndarray  # (n, 2) body vx, wz
-    cmd: np.ndarray  # (n, 2) held v, w (zero when stale)
+    cmd: np.ndarray  # (n, 2) the command in effect (zero when stale and not held)
     cmd_stale: np.ndarray  # (n,) bool
-    actuated: np.ndarray  # (n, 2) the held command through the actuator lag (= cmd if none)
+    actuated: np.ndarray  # (n, 2) what the wheels follow: reached, delayed, lagged
+    cmd_held: np.ndarray  # (n,) bool: stale, the last command kept (motion continued)
+    saturated: np.ndarray  # (n, 2) bool: the command was cut to the reachable set
 
 
 def check_shape(ns: np.ndarray, rows: np.ndarray, cols: int, what: str, source: str) -> None:
@@ -128,10 +130,10 @@ def resample_segment(
     cmd_ns: np.ndarray,
     cmd: np.ndarray,
     dt_ns: int,
-    stale_ns: int,
-    tau: tuple[float, float] = (0.0, 0.0),
+    drive: DriveModel,
 ) -> Segment | None:
-    """Interpolate one stretch of odometry onto ``t0 + k dt``; hold commands. None if < 1 step."""
+    """Interpolate one stretch of odometry onto ``t0 + k dt``; the commands through the drive
+    model (:func:`~ctl_data.traction.command.drive_commands`). None if < 1 step."""
     n = int((ns[-1] - ns[0]) // dt_ns) + 1
     if n < 2:
         return None
@@ -142,9 +144,8 @@ def resample_segment(
     pose = np.stack([np.interp(tk, t, odom[:, 0]), np.interp(tk, t, odom[:, 1]),
                      np.interp(tk, t, yaw)], axis=1)
     body = np.stack([np.interp(tk, t, vel[:, 0]), np.interp(tk, t, vel[:, 1])], axis=1)
-    held, stale = hold_commands(stamp, cmd_ns, cmd, stale_ns)
-    actuated = actuator_response(stamp, cmd_ns, cmd, stale_ns, tau) if any(tau) else held
-    return Segment(stamp, pose, body, held, stale, actuated)
+    d = drive_commands(stamp, cmd_ns, cmd, body, drive)
+    return Segment(stamp, pose, body, d.held, d.stale, d.actuated, d.held_on, d.saturated)
 
 
 def hold_commands(

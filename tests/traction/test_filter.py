@@ -214,7 +214,7 @@ def test_deadband_marks_unobservable_and_pulls_towards_one() -> None:
 def test_stale_commands_count_as_zero() -> None:
     on, o, cn, c = _straight(n_odom=1000)  # 20 s
     keep = cn < 10 * NS  # the command stream stops after 10 s
-    res = estimate_traction(on, o, cn[keep], c[keep], _cfg(), "generated")
+    res = estimate_traction(on, o, cn[keep], c[keep], _cfg(stale_cmd_hold=False), "generated")
     d = res.table.to_pandas()
     last_cmd = cn[keep][-1]
     fresh = d.stamp <= last_cmd + 0.5 * NS
