@@ -21,6 +21,7 @@ from ctl_data.config import PipelineConfig
 from ctl_data.errors import BagError, ConfigError
 from ctl_data.init_pipeline import (
     draft_pipeline,
+    draft_text,
     init_pipeline,
     render,
     survey_bag,
@@ -246,7 +247,7 @@ def test_file_valid_commented_deterministic_never_overwritten(tmp_path: Path) ->
     assert "#   odom -> base_link  (dynamic, /tf)" in text
     assert "#     base_link -> lidar  (static, /tf_static)" in text
     s = survey_bag(bag)
-    assert render(draft_pipeline(s, "myrobot"), s) == text  # same bag, same bytes
+    assert draft_text(bag, "myrobot", str(out))[1] == text  # same bag, same bytes
     with pytest.raises(ConfigError, match=r"myrobot.yaml: already exists; init-pipeline never "
                                           r"overwrites"):
         init_pipeline(bag, out)

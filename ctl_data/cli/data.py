@@ -133,6 +133,10 @@ def init_pipeline_cmd(
             d.topic(key) else ""
         typer.echo(f"  {key + ':':<13}{d.topic(key) or '(none)'}{off}")
     typer.echo(f"  {'frames:':<13}{d.odom_frame} -> {d.base_frame}")
+    if d.drive is not None:
+        from ctl_data.init_pipeline.drive import summary
+
+        typer.echo(f"  {'drive:':<13}{summary(d.drive)} (see the file's traction section)")
     if d.notes:
         typer.echo(f"  not decided: {', '.join(n.key for n in d.notes)} (see the file's "
                    "comments)")

@@ -30,6 +30,7 @@ from ctl_data.atomic import atomic_write_text
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError
 from ctl_data.init_pipeline.decide import Draft, Note, Pick, draft_pipeline
+from ctl_data.init_pipeline.drive import measure_bag_drive
 from ctl_data.init_pipeline.rendering import render
 from ctl_data.init_pipeline.survey import Edge, Survey, TopicFacts, read_window_s, survey_bag
 from ctl_data.init_pipeline.tf_tree import wheel_offsets_from_tf
@@ -45,6 +46,7 @@ __all__ = [
     "TopicFacts",
     "TwistFrame",
     "draft_pipeline",
+    "draft_text",
     "init_pipeline",
     "read_window_s",
     "render",
@@ -61,6 +63,22 @@ def _check(text: str, where: str) -> PipelineConfig:
     if not isinstance(data, dict):  # pragma: no cover - render writes a mapping
         raise ConfigError(f"{where}: init-pipeline wrote no mapping")
     return pipeline_from_dict(data, source=where)
+
+
+def draft_text(bag: str | Path, name: str, where: str) -> tuple[Draft, str]:
+    """The draft of ``bag``'s pipeline and its YAML text, checked by the loader (``where``
+    names it in errors): topics and frames from the survey, then the drive measured on the
+    bag's odometry and commands with those topics (:mod:`~ctl_data.init_pipeline.drive`)."""
+    s = survey_bag(bag)
+    d = draft_pipeline(s, name)
+    text = render(d, s)
+    cfg = _check(text, where)
+    if d.topic("cmd") is not None and d.topic("odom") is not None:
+        d.drive = measure_bag_drive(bag, cfg)
+        if d.drive is not None:
+            text = render(d, s)
+            _check(text, where)
+    return d, text
 
 
 def init_pipeline(bag: str | Path, out: str | Path, name: str | None = None) -> Draft:
@@ -87,10 +105,7 @@ def init_pipeline(bag: str | Path, out: str | Path, name: str | None = None) -> 
     if out.exists():
         raise ConfigError(f"{out}: already exists; init-pipeline never overwrites a file: give "
                           "another --out, or remove it first")
-    s = survey_bag(bag)
-    d = draft_pipeline(s, name or out.stem)
-    text = render(d, s)
-    _check(text, str(out))
+    d, text = draft_text(bag, name or out.stem, str(out))
     try:
         atomic_write_text(out, text)
     except OSError as err:

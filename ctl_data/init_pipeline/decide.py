@@ -27,6 +27,7 @@ from ctl_data.config import PipelineConfig
 from ctl_data.init_pipeline.survey import Survey, TopicFacts, frame_name
 from ctl_data.init_pipeline.tf_tree import XY, connected, contacts_in, wheel_offsets_from_tf
 from ctl_data.init_pipeline.twist import TwistFrame, twist_frame
+from ctl_data.traction.quality import DriveEvidence
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +88,7 @@ class Draft:
     footprint_radius: float | None = None  # a planar cloud: the disc the robot stands on, m
     footprint_why: str = ""
     rate_hz: float | None = None  # traction.rate_hz, where the odometry is slower than default
+    drive: DriveEvidence | None = None  # measured on the bag (init_pipeline/drive.py)
 
     def topic(self, key: str) -> str | None:
         return self.picks[key].topic

@@ -16,6 +16,7 @@ import yaml
 from ctl_data import __version__
 from ctl_data.config import PipelineConfig, TopicsConfig
 from ctl_data.init_pipeline.decide import Draft
+from ctl_data.init_pipeline.drive import traction_lines
 from ctl_data.init_pipeline.survey import Edge, Survey, TopicFacts
 
 #: The robot section's values a bag cannot give (the defaults of :class:`RobotConfig`).
@@ -125,12 +126,17 @@ def render(d: Draft, s: Survey) -> str:
         out += ["", "odometry:"] if d.odom_twist is None else []
         out += _comment(f"Of topics.cmd: {d.cmd_twist.text(d.topic('cmd') or '')}.", "  ")
         out.append(f"  cmd_twist_frame: {d.cmd_twist.frame}")
+    drive = traction_lines(d.drive, PipelineConfig().traction) if d.drive is not None else []
+    if d.rate_hz is not None or any(not line.lstrip().startswith("#") for line in drive):
+        out += ["", "traction:"]
+    elif drive:  # only comments: no section (an empty one reads as null)
+        out += ["", "# traction: (nothing set from the bag; the defaults)"]
     if d.rate_hz is not None:
         odom_t = s.topics[d.topic("odom") or ""]
-        out += ["", "traction:"]
         out += _comment(f"The filter clock at the odometry's rate ({odom_t.info.rate_hz:.1f} Hz; "
                         "the default is faster).", "  ")
         out.append(f"  rate_hz: {_scalar(d.rate_hz)}")
+    out += drive  # the drive measured on the bag (init_pipeline/drive.py)
     if d.footprint_radius is not None:
         out += ["", "elevation:"]
         out += _comment(_cap(d.footprint_why) + ".", "  ")

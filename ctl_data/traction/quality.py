@@ -70,7 +70,7 @@ class AxisLag:
 
     @property
     def found(self) -> bool:
-        return self.samples > 0 and self.rms <= LAG_GAIN * self.rms_no_lag
+        return self.samples > 0 and self.rms < LAG_GAIN * self.rms_no_lag
 
 
 @dataclass(frozen=True)
