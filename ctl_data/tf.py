@@ -291,12 +291,15 @@ class TransformBuffer:
             del self._edges[child]
             self._static_cache.clear()
 
-    def add_message(self, msg: Any, topic: str, static: bool, log_ns: int = 0) -> None:
+    def add_message(self, msg: Any, topic: str, static: bool, log_ns: int = 0,
+                    shift_ns: int | None = 0) -> None:
         """One tf2_msgs/TFMessage from ``topic`` (static: tf_static). A transform's stamp is its
-        header stamp, or ``log_ns`` where that is zero."""
+        header stamp less ``shift_ns`` (its clock's offset, :mod:`ctl_data.bags.clocks`), or
+        ``log_ns`` where that is zero or ``shift_ns`` is None (the topic on receive times)."""
         for tr in msg.transforms:
             parent, child = _clean(tr.header.frame_id), _clean(tr.child_frame_id)
-            ns = stamp_ns(tr.header.stamp) or log_ns
+            header = stamp_ns(tr.header.stamp)
+            ns = header - shift_ns if header and shift_ns is not None else log_ns
             r, p = tr.transform.rotation, tr.transform.translation
             q = np.array([r.x, r.y, r.z, r.w], dtype=np.float64)
             if not parent or not child:

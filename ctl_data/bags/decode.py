@@ -15,7 +15,12 @@ from ctl_data.errors import MessageError
 
 ODOM_TYPES = ("nav_msgs/msg/Odometry",)
 TWIST_TYPES = ("geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped")
-CLOUD_TYPES = ("sensor_msgs/msg/PointCloud2",)
+POINTCLOUD_TYPES = ("sensor_msgs/msg/PointCloud2",)
+SCAN_TYPES = ("sensor_msgs/msg/LaserScan",)
+#: topics.cloud: a point cloud, or a planar laser scan (its ranges as points, :func:`laserscan`)
+CLOUD_TYPES = (*POINTCLOUD_TYPES, *SCAN_TYPES)
+IMU_TYPES = ("sensor_msgs/msg/Imu",)
+GPS_TYPES = ("sensor_msgs/msg/NavSatFix",)
 IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
 CAMERA_INFO_TYPES = ("sensor_msgs/msg/CameraInfo",)
 TF_TYPES = ("tf2_msgs/msg/TFMessage",)
@@ -367,3 +372,60 @@ def odometry_pose(msg: Any) -> tuple[float, float, float, float, float, float, f
     p = msg.pose.pose.position
     q = msg.pose.pose.orientation
     return (float(p.x), float(p.y), float(p.z), float(q.x), float(q.y), float(q.z), float(q.w))
+
+
+def laserscan(msg: Any, log_ns: int = 0) -> Cloud:
+    """sensor_msgs/LaserScan -> its points in the scan's frame at its stamp.
+
+    Beam i at ``angle_min + i * angle_increment`` with range r gives ``(r cos a, r sin a, 0)``;
+    a range that is NaN, infinite, below ``range_min`` or above ``range_max`` (no return, or
+    the sensor's own out-of-range codes) is dropped and counted in ``n_nonfinite``. The points
+    are all at the stamp of the scan's start (``time_increment``, the beam-to-beam delay, is
+    not applied: a few milliseconds over a scan of a slow indoor robot)."""
+    stamp = header_or_log_ns(msg, log_ns)
+    where = f"laser scan at stamp {stamp} ns (frame {msg.header.frame_id!r})"
+    r = np.asarray(msg.ranges, dtype=np.float64)
+    a0, da = float(msg.angle_min), float(msg.angle_increment)
+    lo, hi = float(msg.range_min), float(msg.range_max)
+    if not (np.isfinite(a0) and np.isfinite(da)):
+        raise MessageError(f"{where}: angle_min={a0:g}, angle_increment={da:g} are not finite")
+    if len(r) > 1 and da == 0:
+        raise MessageError(f"{where}: angle_increment is 0 with {len(r)} ranges")
+    angles = a0 + da * np.arange(len(r))
+    ok = np.isfinite(r) & (r > 0)
+    if np.isfinite(lo):
+        ok &= r >= lo
+    if np.isfinite(hi) and hi > 0:
+        ok &= r <= hi
+    rr, aa = r[ok], angles[ok]
+    xyz = np.stack([rr * np.cos(aa), rr * np.sin(aa), np.zeros_like(rr)], axis=1)
+    return Cloud(msg.header.frame_id, stamp, xyz.astype(np.float32), None,
+                 int(len(r) - ok.sum()))
+
+
+def cloud(msg: Any, msgtype: str, log_ns: int = 0) -> Cloud:
+    """A ``topics.cloud`` message (:data:`CLOUD_TYPES`) -> its points in its frame."""
+    if msgtype in SCAN_TYPES:
+        return laserscan(msg, log_ns)
+    return pointcloud2(msg, log_ns)
+
+
+_AXES = {"x": 0, "y": 1, "z": 2}
+
+
+def imu_yaw_rate(msg: Any, axis: str = "z") -> float:
+    """sensor_msgs/Imu -> the gyro's rate about ``axis`` (``x``, ``y``, ``z``, or with a
+    leading ``-``: the negative), rad/s."""
+    av = msg.angular_velocity
+    value = float((av.x, av.y, av.z)[_AXES[axis.lstrip("-")]])
+    return -value if axis.startswith("-") else value
+
+
+def navsat_row(msg: Any) -> tuple[float, float, float, float]:
+    """sensor_msgs/NavSatFix -> (latitude deg, longitude deg, horizontal position variance m^2,
+    status): the variance is the mean of the covariance's east and north terms (NaN where the
+    covariance is unknown), the status -1 where there is no fix."""
+    cov = msg.position_covariance
+    known = int(msg.position_covariance_type) > 0
+    var = 0.5 * (float(cov[0]) + float(cov[4])) if known else float("nan")
+    return float(msg.latitude), float(msg.longitude), var, float(msg.status.status)

@@ -37,12 +37,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ctl_data.bags import Bag
+from ctl_data.bags import clocks as clk
 from ctl_data.bags import decode as dec
 from ctl_data.config import TopicsConfig
 from ctl_data.errors import MessageError, StageError, TransformError
 from ctl_data.extract.views import GridmapsView
 from ctl_data.frames import PoseTrack, transform_matrix
 from ctl_data.tf import TransformBuffer, tf_topics
+from ctl_data.traction.measured import MotionSensors
 
 if TYPE_CHECKING:
     from tqdm import tqdm
@@ -101,7 +103,8 @@ class BagPass:
 
     def __init__(self, bag: Bag, topics: TopicsConfig, commands: bool,
                  maps: GridmapsView | None = None, mapper: GridMapper | None = None,
-                 cmd_twist_frame: str = "body") -> None:
+                 cmd_twist_frame: str = "body", measured: bool = False,
+                 imu_axis: str = "z") -> None:
         if (maps is None) != (mapper is None):
             # a caller's mistake, not bad input: no one-line `error:` for it
             raise ValueError("BagPass: the pass feeds a mapper with the gridmaps sections: give "
@@ -114,6 +117,13 @@ class BagPass:
         self.odom: list[tuple[float, ...]] = []
         self.cmd_ns: list[int] = []
         self.cmd: list[tuple[float, float]] = []
+        # traction.measured_motion=imu: the IMU's yaw rates and the GPS fixes
+        self.measured, self.imu_axis = measured, imu_axis
+        self.imu_ns: list[int] = []
+        self.imu_wz: list[float] = []
+        self.gps_ns: list[int] = []
+        self.gps: list[tuple[float, float, float, float]] = []
+        self.clocks: dict[str, clk.TopicClock] = {}  # where each topic's messages go in time
         self.track = PoseTrack()
         self.pending: list[tuple[int, int, dec.Cloud]] = []  # heap by stamp
         self.images: deque[tuple[int, str, Any]] = deque(maxlen=IMAGE_BUFFER)
@@ -188,13 +198,31 @@ class BagPass:
                 "clouds_in_world_frame": self.counts_world_clouds,
                 "first_miss": self.first_miss}
 
+    def read_clocks(self, topics: list[str]) -> None:
+        """Each topic's header clock against the receive times (:mod:`ctl_data.bags.clocks`);
+        one line where some are moved onto the receive clock."""
+        self.clocks = clk.place(clk.survey_clocks(self.bag, topics), self.topics.clock)
+        line = clk.summary(self.clocks)
+        if line is not None:
+            log.info("%s: %s", self.bag.path, line)
+
+    def clocks_used(self) -> dict[str, Any]:
+        """For the manifest: per topic, its header offset and where its messages were placed."""
+        return {"mode": self.topics.clock, "line": clk.summary(self.clocks),
+                "topics": {n: c.describe() for n, c in self.clocks.items()}}
+
+    def _ns(self, topic: str, msg: Any, log_ns: int) -> int:
+        return clk.placed_ns(self.clocks.get(topic), clk.message_header_ns(msg), log_ns)
+
     # -- the main pass ----------------------------------------------------------------------
     def run(self, progress: BagProgress) -> None:
         t = self.topics
         maps = self.maps is not None
         topics = [t.odom]
-        if self.commands:
+        if self.commands and t.cmd != t.odom:
             topics.append(t.cmd)
+        if self.commands and self.measured:
+            topics += [n for n in (t.imu, t.gps) if n is not None and n not in topics]
         if maps:
             assert t.cloud is not None  # planning required it
             topics.append(t.cloud)
@@ -203,31 +231,46 @@ class BagPass:
             topics.append(t.image)
         if maps and self.tf_topic is not None:
             topics.append(self.tf_topic)
+        self.read_clocks(topics)
+        both = self.commands and t.cmd == t.odom  # one topic, two roles (pose and command)
         for topic, msgtype, log_ns, msg in self.bag.messages(topics):
             progress.update(log_ns)
             if topic == t.odom:
-                ns = dec.header_or_log_ns(msg, log_ns)
+                ns = self._ns(topic, msg, log_ns)
                 self.odom_ns.append(ns)
                 self.odom.append(dec.odometry_row(msg))
+                if both:
+                    self.cmd_ns.append(ns)
+                    self.cmd.append(dec.command_row(msg, msgtype, self.cmd_twist_frame))
                 if maps:
                     pose = dec.odometry_pose(msg)
                     if np.all(np.isfinite(pose)):
                         self._pose(ns, pose)
             elif topic == self.tf_topic:
-                self.tf.add_message(msg, topic, static=False, log_ns=log_ns)
+                c = self.clocks.get(topic)
+                self.tf.add_message(msg, topic, static=False, log_ns=log_ns,
+                                    shift_ns=None if c is not None and c.placed == "receive"
+                                    else (c.shift_ns if c is not None else 0))
             elif topic == t.cmd:
-                self.cmd_ns.append(dec.header_or_log_ns(msg, log_ns))
+                self.cmd_ns.append(self._ns(topic, msg, log_ns))
                 self.cmd.append(dec.command_row(msg, msgtype, self.cmd_twist_frame))
+            elif self.measured and topic == t.imu:
+                self.imu_ns.append(self._ns(topic, msg, log_ns))
+                self.imu_wz.append(dec.imu_yaw_rate(msg, self.imu_axis))
+            elif self.measured and topic == t.gps:
+                self.gps_ns.append(self._ns(topic, msg, log_ns))
+                self.gps.append(dec.navsat_row(msg))
             elif topic == t.cloud:
                 try:
-                    cloud = dec.pointcloud2(msg, log_ns)
+                    cloud = dec.cloud(msg, msgtype, log_ns)
                 except MessageError as err:
                     raise MessageError(f"{self.bag.path}: topic {topic}: {err}") from err
+                cloud = dataclasses.replace(cloud, stamp_ns=self._ns(topic, msg, log_ns))
                 self.counts["clouds"] += 1
                 heapq.heappush(self.pending, (cloud.stamp_ns, self._seq, cloud))
                 self._seq += 1
             elif topic == t.image:
-                self.images.append((dec.header_or_log_ns(msg, log_ns), msgtype, msg))
+                self.images.append((self._ns(topic, msg, log_ns), msgtype, msg))
         if maps and len(self.track):
             self._drain(self.track.last_ns + SNAPSHOT_LATENCY_NS, final=True)
             self.counts["clouds_after_odom"] += len(self.pending)
@@ -398,3 +441,13 @@ def odom_arrays(p: BagPass) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
     cmd_ns = np.asarray(p.cmd_ns, dtype=np.int64)
     cmd = np.asarray(p.cmd, dtype=np.float64).reshape(-1, 2)
     return odom_ns, odom, cmd_ns, cmd
+
+
+def sensor_arrays(p: BagPass) -> MotionSensors | None:
+    """The IMU's yaw rates and the GPS fixes of the pass (None unless it read them)."""
+    if not p.measured:
+        return None
+    return MotionSensors(np.asarray(p.imu_ns, dtype=np.int64),
+                         np.asarray(p.imu_wz, dtype=np.float64),
+                         np.asarray(p.gps_ns, dtype=np.int64),
+                         np.asarray(p.gps, dtype=np.float64).reshape(-1, 4))

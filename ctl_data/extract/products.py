@@ -33,8 +33,8 @@ from typing import TYPE_CHECKING, Any, Generic, TypeVar
 from ctl_data import contacts
 from ctl_data.bags import decode as dec
 from ctl_data.config import PipelineConfig
-from ctl_data.errors import StageError
-from ctl_data.extract.bag_pass import odom_arrays
+from ctl_data.errors import ConfigError, StageError
+from ctl_data.extract.bag_pass import odom_arrays, sensor_arrays
 from ctl_data.extract.views import (
     ONLY_WITH,
     ContactsView,
@@ -110,8 +110,31 @@ class Product(Generic[V]):
 def _run_traction(view: TractionView, ctx: ProductContext) -> StageOutput:
     assert ctx.bag_pass is not None
     odom_ns, odom, cmd_ns, cmd = odom_arrays(ctx.bag_pass)
-    res = estimate_traction(odom_ns, odom, cmd_ns, cmd, view, source=ctx.source)
-    return StageOutput(res.table, res.stats, f"{res.table.num_rows} states")
+    res = estimate_traction(odom_ns, odom, cmd_ns, cmd, view, source=ctx.source,
+                            sensors=sensor_arrays(ctx.bag_pass))
+    return StageOutput(res.table, res.stats, f"{res.table.num_rows} states",
+                       manifest={"clocks": ctx.bag_pass.clocks_used()})
+
+
+def _check_traction(view: TractionView, plan: Plan, bag: Bag) -> None:
+    """What measures the motion: the IMU (and GPS) topics where traction.measured_motion=imu;
+    with the odometry, one topic cannot be both the command and the measured motion."""
+    t = view.topics
+    if view.traction.measured_motion == "imu":
+        if t.imu is None:
+            raise ConfigError(f"{bag.path}: traction.measured_motion=imu needs topics.imu (a "
+                              "sensor_msgs/Imu whose yaw rate measures the turns); set it with "
+                              "--set topics.imu=/your/imu")
+        bag.require(t.imu, "topics.imu", dec.IMU_TYPES)
+        if t.gps is not None:
+            bag.require(t.gps, "topics.gps", dec.GPS_TYPES)
+    elif t.cmd == t.odom:
+        raise ConfigError(
+            f"{bag.path}: topics.cmd and topics.odom are both {t.odom}: the command and the "
+            "measured motion would be one series (traction 1 by construction). A bag without a "
+            "command can take its wheel odometry as the command against other sensors: "
+            "--set traction.measured_motion=imu --set topics.imu=/your/imu (and topics.gps where "
+            "it has a NavSatFix), or give the velocity command: --set topics.cmd=/your/cmd")
 
 
 def _run_gridmaps(view: GridmapsView, ctx: ProductContext) -> StageOutput:
@@ -124,7 +147,7 @@ def _run_gridmaps(view: GridmapsView, ctx: ProductContext) -> StageOutput:
         metadata={f"map.{k}": v for k, v in (mres.metadata or {}).items()},
         extra_fields=[(n, "list<float32>") for n in feats],
         manifest={"metadata": mres.metadata, "visual": view.visual is not None,
-                  "frames": ctx.bag_pass.frames_used()},
+                  "frames": ctx.bag_pass.frames_used(), "clocks": ctx.bag_pass.clocks_used()},
     )
 
 
@@ -164,7 +187,8 @@ NO_FEATURES = "{why}: feature layers are absent"
 
 PRODUCTS = (  # no annotation: mypy infers each entry's view type and checks its run and check
     Product("traction", "states.parquet", "states", ("traction",), TractionView, (),
-            _run_traction, needs=(ODOM, TopicNeed("topics.cmd", dec.CMD_TYPES))),
+            _run_traction, needs=(ODOM, TopicNeed("topics.cmd", dec.CMD_TYPES)),
+            check=_check_traction),
     Product("gridmaps", "gridmaps.parquet", "gridmaps", ("elevation", "visual", "snapshots"),
             GridmapsView, (), _run_gridmaps,
             needs=(ODOM, TopicNeed("topics.cloud", dec.CLOUD_TYPES,

@@ -213,7 +213,9 @@ def _bag_pass(bag: Bag, views: dict[str, Any], todo: list[str], ctx: ProductCont
     topics = (maps or views["traction"]).topics
     traction = views["traction"] if "traction" in todo else None
     p = BagPass(bag, topics, commands=traction is not None, maps=maps, mapper=mapper,
-                cmd_twist_frame=traction.odometry.cmd_twist_frame if traction else "body")
+                cmd_twist_frame=traction.odometry.cmd_twist_frame if traction else "body",
+                measured=traction is not None and traction.traction.measured_motion == "imu",
+                imu_axis=traction.traction.imu_yaw_axis if traction else "z")
     t0 = time.perf_counter()
     p.read_static()
     bar = BagProgress(progress, (bag.end_ns - bag.start_ns) / 1e9, ctx.bag_id, position)

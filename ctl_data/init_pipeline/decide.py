@@ -37,6 +37,7 @@ MEASURED_NAMES = re.compile(r"stereo|visual|(^|/)vio?(/|$)|lidar|(^|/)d?lio|slam
                             r"odometer|ekf|filtered|fus|locali")
 #: Topic names of point clouds, images and commands, best first.
 CLOUD_NAMES = (re.compile(r"registered|points|cloud"),)
+SCAN_NAMES = (re.compile(r"(^|/)scan$"), re.compile(r"scan"))
 IMAGE_NAMES = (re.compile(r"color|rgb"), re.compile(r"rect"), re.compile(r"compressed"))
 IMAGE_AVOID = re.compile(r"depth|disparity|mono|ir(/|$)|infra")
 CMD_NAMES = (re.compile(r"(^|/)cmd_vel$"), re.compile(r"cmd"))
@@ -207,6 +208,17 @@ def _limits(cmd: TopicFacts | None, parent_twist: bool) -> tuple[
     return v_lim, (-w_abs, w_abs), why
 
 
+def _cloud_why(cloud: TopicFacts | None, n: int) -> str:
+    if cloud is None:
+        return "no PointCloud2 or LaserScan in the bag: no gridmaps, traction labels only"
+    if cloud.msgtype in dec.SCAN_TYPES:
+        return ("no PointCloud2 in the bag: the laser scan ranked first by name, its ranges as "
+                "points in the scan's plane" if n > 1 else
+                "no PointCloud2 in the bag: the only LaserScan, its ranges as points in the "
+                "scan's plane")
+    return "the only PointCloud2" if n == 1 else "the PointCloud2 ranked first by name"
+
+
 def draft_pipeline(s: Survey, name: str) -> Draft:
     """Decide the pipeline of the robot that recorded ``s``: topics, frames, limits, notes."""
     notes: list[Note] = []
@@ -233,13 +245,13 @@ def draft_pipeline(s: Survey, name: str) -> Draft:
     if s.edges and base not in s.edges and base not in {e.parent for e in s.edges.values()}:
         log.debug("%s: base frame %s is not in the tf tree", s.path, base)
 
-    clouds = _ranked(s.of_types(dec.CLOUD_TYPES), CLOUD_NAMES)
+    # a point cloud before a laser scan (a scan is a cloud of one plane: the map's last resort)
+    clouds = (_ranked(s.of_types(dec.POINTCLOUD_TYPES), CLOUD_NAMES)
+              + _ranked(s.of_types(dec.SCAN_TYPES), SCAN_NAMES))
     cloud = clouds[0] if clouds else None
     picks["cloud"] = Pick("topics.cloud", cloud.name if cloud else None,
                           [t.name for t in clouds[1:]],
-                          ("the only PointCloud2" if len(clouds) == 1 else
-                           "the PointCloud2 ranked first by name") if cloud else
-                          "no PointCloud2 in the bag: no gridmaps, traction labels only")
+                          _cloud_why(cloud, len(clouds)))
     _placed(s, (odom_frame, base), "topics.cloud", cloud, notes)
 
     images = _ranked(s.of_types(dec.IMAGE_TYPES), IMAGE_NAMES, IMAGE_AVOID)

@@ -131,7 +131,7 @@ def survey_bag(path: str | Path) -> Survey:
                     facts.child = frame_name(msg.child_frame_id)
                 if msgtype in dec.CLOUD_TYPES:
                     try:
-                        z = dec.pointcloud2(msg).xyz[:, 2]
+                        z = dec.cloud(msg, msgtype).xyz[:, 2]
                     except MessageError as err:
                         raise MessageError(f"{bag.path}: topic {name}: {err}") from err
                     facts.z_span = float(z.max() - z.min()) if z.size >= PLANAR_MIN_POINTS \

@@ -28,6 +28,7 @@ from ctl_data.traction.inputs import (
     resample_segment,
     split_at_gaps,
 )
+from ctl_data.traction.measured import MotionSensors, describe, measured_motion
 
 
 @dataclass(frozen=True)
@@ -134,14 +135,23 @@ def _prepare(
     return segments, stats
 
 
-def _filter_segment(seg: Segment, cfg: TractionSections) -> dict[str, np.ndarray]:
+def _filter_segment(seg: Segment, cfg: TractionSections, sensors: MotionSensors | None = None,
+                    counts: dict[str, int] | None = None) -> dict[str, np.ndarray]:
     t = cfg.traction
     meas = np.concatenate([seg.pose, seg.body_vel], axis=1)
-    if t.clip_reverse:
-        meas[:, 3] = np.maximum(meas[:, 3], 0.0)
     # Observability follows what the wheels are asked to do: the lagged command (if modelled).
     observable = np.abs(seg.actuated) >= t.deadband
-    fp: FilterPass = run_ekf(meas, seg.actuated, observable, t)
+    measured = r_motion = None
+    if sensors is not None:  # the IMU (and GPS) measure the motion (ctl_data.traction.measured)
+        meas, measured, observable, r_motion, seen = measured_motion(seg, meas, observable,
+                                                                     sensors, t)
+        for k, v in seen.items():
+            if counts is not None:
+                counts[k] = counts.get(k, 0) + v
+    if t.clip_reverse:
+        meas[:, 3] = np.maximum(meas[:, 3], 0.0)
+    fp: FilterPass = run_ekf(meas, seg.actuated, observable, t, measured=measured,
+                             r_motion=r_motion)
     if t.smoother:
         xs, ps = rts_smooth(fp)
     else:
@@ -152,8 +162,8 @@ def _filter_segment(seg: Segment, cfg: TractionSections) -> dict[str, np.ndarray
         "x": seg.pose[:, 0],
         "y": seg.pose[:, 1],
         "yaw": yaw,
-        "vx": seg.body_vel[:, 0],
-        "wz": seg.body_vel[:, 1],
+        "vx": seg.body_vel[:, 0] if sensors is None else meas[:, 3],
+        "wz": seg.body_vel[:, 1] if sensors is None else meas[:, 4],
         "v_cmd": seg.cmd[:, 0],
         "w_cmd": seg.cmd[:, 1],
         "xi_x": xs[:, XI_X],
@@ -177,6 +187,7 @@ def estimate_traction(
     cmd: np.ndarray,
     cfg: TractionSections,
     source: str,
+    sensors: MotionSensors | None = None,
 ) -> TractionResult:
     """Traction labels of one recording.
 
@@ -188,6 +199,9 @@ def estimate_traction(
         cmd: (M, 2) command rows ``v, w`` (:func:`~ctl_data.bags.decode.twist_row`).
         cfg: the topics, odometry and traction sections.
         source: the bag path; it prefixes every error message.
+        sensors: with ``traction.measured_motion=imu``, the IMU's yaw rates and GPS fixes that
+            measure the motion (the odometry then gives the pose only; :mod:`~ctl_data.
+            traction.measured`).
 
     Returns:
         The states table and the stats the manifest records.
@@ -199,7 +213,8 @@ def estimate_traction(
             infinite, or time goes backwards by more than ``traction.max_gap`` (a clock reset).
     """
     segments, stats = _prepare(odom_ns, odom, cmd_ns, cmd, cfg, source)
-    parts = [_filter_segment(seg, cfg) for seg in segments]
+    counts: dict[str, int] = {}
+    parts = [_filter_segment(seg, cfg, sensors, counts) for seg in segments]
     schema = arrow_schema("states")
     cols: dict[str, np.ndarray] = {
         name: np.concatenate([p[name] for p in parts]) for name in parts[0]
@@ -216,6 +231,8 @@ def estimate_traction(
         cmd_stale=int(cols["cmd_stale"].sum()),
         unobservable_x=int((~cols["observable_x"]).sum()),
         unobservable_z=int((~cols["observable_z"]).sum()),
+        **({"measured": describe(sensors, counts, cfg.traction, cfg.topics.imu,
+                                 cfg.topics.gps)} if sensors is not None else {}),
         start_ns=int(cols["stamp"][0]),
         end_ns=int(cols["stamp"][-1]),
     )

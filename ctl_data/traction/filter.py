@@ -121,7 +121,8 @@ class TractionEKF(ExtendedKalmanFilter):
             kt = np.linalg.solve(s, hp)
         self.K = k = kt.T
         y = z - self.x[idx]
-        y[2, 0] = _wrap(y[2, 0])
+        if rows.yaw is not None:
+            y[rows.yaw, 0] = _wrap(y[rows.yaw, 0])
         self.y = y
         self.x = self.x + k @ y
         p = p - k @ hp
@@ -157,18 +158,24 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def _residual(z: np.ndarray, hx: np.ndarray) -> np.ndarray:
-    y = z - hx
-    y[2, 0] = _wrap(y[2, 0])
-    return y
+ALL_MEASURED = (True,) * 5
 
 
 class _Rows:
-    """Measurement matrices for one combination of (observable_x, observable_z)."""
+    """Measurement matrices for one combination of (observable_x, observable_z) and of the
+    motion rows ``x, y, psi, vx, wz`` measured (all of them: the odometry; some: an IMU's yaw
+    rate, a GPS speed), with their variances ``r`` (default ``cfg.r``)."""
 
-    def __init__(self, cfg: TractionConfig, obs_x: bool, obs_z: bool) -> None:
-        rows = [0, 1, 2, 3, 4]
-        r = list(cfg.r)
+    def __init__(self, cfg: TractionConfig, obs_x: bool, obs_z: bool,
+                 measured: tuple[bool, ...] = ALL_MEASURED,
+                 r_motion: tuple[float, ...] | None = None) -> None:
+        rows = [i for i in range(5) if measured[i]]
+        self.motion: slice | np.ndarray = (slice(0, len(rows)) if rows == list(range(len(rows)))
+                                           else np.array(rows, dtype=np.intp))
+        self.n_motion = len(rows)
+        self.yaw: int | None = rows.index(2) if 2 in rows else None
+        r_all = list(r_motion if r_motion is not None else cfg.r)
+        r = [r_all[i] for i in rows]
         self.pseudo: list[tuple[int, int, bool]] = []  # (row in z, state, pull to 1?)
         for state, obs in ((XI_X, obs_x), (XI_Z, obs_z)):
             pull = not obs and cfg.deadband_pull
@@ -191,6 +198,12 @@ class _Rows:
     def hx(self, x: np.ndarray) -> np.ndarray:
         return x[self.rows]
 
+    def residual(self, z: np.ndarray, hx: np.ndarray) -> np.ndarray:
+        y = z - hx
+        if self.yaw is not None:
+            y[self.yaw, 0] = _wrap(y[self.yaw, 0])
+        return y
+
 
 def run_ekf(
     meas: np.ndarray,
@@ -198,9 +211,16 @@ def run_ekf(
     observable: np.ndarray,
     cfg: TractionConfig,
     reference: bool = False,
+    measured: np.ndarray | None = None,
+    r_motion: tuple[float, ...] | None = None,
 ) -> FilterPass:
     """Filter one segment: ``meas`` (n, 5) odometry x, y, psi, vx, wz; ``cmd`` (n, 2) held
     commands (``cmd[k]`` drives the step k-1 -> k); ``observable`` (n, 2) bool per axis.
+
+    ``measured`` (n, 5) bool: which of the five motion rows are measured at each state (None:
+    all, the odometry); a row not measured is not in that step's update (an IMU measures the
+    yaw rate only, a GPS the speed). ``r_motion``: their variances (None: ``cfg.r``). The
+    first state starts from ``meas[0]`` whatever is measured (its pose, its velocities).
 
     ``reference=True`` calls filterpy's own generic ``update`` (slower; same numbers)."""
     n = len(meas)
@@ -215,7 +235,8 @@ def run_ekf(
     ekf.P = np.diag(cfg.p0)
     ekf.x = np.array([*meas[0], 1.0, 1.0]).reshape(N_STATE, 1)
     base = _base_jacobian()
-    cases = {(a, b): _Rows(cfg, a, b) for a in (False, True) for b in (False, True)}
+    cases: dict[tuple[bool, ...], _Rows] = {}
+    mask = (np.ones((n, 5), bool) if measured is None else np.asarray(measured, bool)).tolist()
 
     x_prior = np.empty((n, N_STATE))
     x_post = np.empty((n, N_STATE))
@@ -238,13 +259,19 @@ def run_ekf(
         ekf.predict(u=u)
         x_prior[k] = ekf.x[:, 0]
         p_prior[k] = ekf.P
-        rows = cases[obs_list[k][0], obs_list[k][1]]
+        key = (obs_list[k][0], obs_list[k][1], *mask[k])
+        rows = cases.get(key)
+        if rows is None:
+            rows = cases[key] = _Rows(cfg, key[0], key[1], tuple(mask[k]), r_motion)
         z = rows.z
-        z[:5, 0] = meas[k]
+        z[:rows.n_motion, 0] = meas[k, rows.motion]
         for i, state, pull in rows.pseudo:
             z[i, 0] = 1.0 if pull else ekf.x[state, 0]
-        if reference:
-            ExtendedKalmanFilter.update(ekf, z, rows.jac, rows.hx, R=rows.r, residual=_residual)
+        if not len(rows.r_diag):  # nothing measured at this state: the prior stands
+            pass
+        elif reference:
+            ExtendedKalmanFilter.update(ekf, z, rows.jac, rows.hx, R=rows.r,
+                                        residual=rows.residual)
         else:
             ekf.update_rows(z, rows)
         x_post[k] = ekf.x[:, 0]

@@ -135,7 +135,8 @@ def test_odometry_always_commands_with_traction(sim_bags: SimBags, bag: Path) ->
 
 def test_a_present_topic_of_the_wrong_type_is_an_error_not_a_skip(bag: Path) -> None:
     with pytest.raises(TopicError, match=r"topic /odom \(topics\.cloud\) has type "
-                       r"nav_msgs/msg/Odometry, expected one of sensor_msgs/msg/PointCloud2$"):
+                       r"nav_msgs/msg/Odometry, expected one of sensor_msgs/msg/LaserScan, "
+                       r"sensor_msgs/msg/PointCloud2$"):
         _plan(bag, sets=["topics.cloud=/odom"])
     with pytest.raises(TopicError, match=r"topic /odom \(topics\.image\) has type "
                        r"nav_msgs/msg/Odometry, expected one of "
