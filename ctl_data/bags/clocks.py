@@ -54,8 +54,10 @@ class TopicClock:
     shift_ns: int = 0
 
     def describe(self) -> dict[str, Any]:
+        """For the manifest (a topic without header stamps is placed at its receive times)."""
         return {"samples": self.samples, "offset_s": round(self.offset_ns / NS, 6),
-                "spread_s": round(self.spread_ns / NS, 6), "placed": self.placed,
+                "spread_s": round(self.spread_ns / NS, 6),
+                "placed": self.placed if self.samples else "receive (no header)",
                 "shift_s": round(self.shift_ns / NS, 6)}
 
 
@@ -149,9 +151,19 @@ def summary(clocks: dict[str, TopicClock]) -> str | None:
     moved = [c for c in clocks.values() if c.placed != "header"]
     if not moved:
         return None
-    parts = [f"{c.topic} ({c.offset_ns / NS:+.3f} s, "
-             + (f"header - {c.shift_ns / NS:.3f} s)" if c.placed == "shifted"
-                else "receive times)") for c in moved]
+    parts = []
+    for shift in sorted({c.shift_ns for c in moved if c.placed == "shifted"}):
+        group = [c for c in moved if c.placed == "shifted" and c.shift_ns == shift]
+        spread = max(c.spread_ns for c in group) / NS
+        parts.append(f"{', '.join(c.topic for c in group)}: header stamps {abs(shift) / NS:.3f} "
+                     f"s {'behind' if shift < 0 else 'ahead of'} the receive times (steady "
+                     f"within {spread:.3f} s), shifted onto them")
+    unsteady = [c for c in moved if c.placed == "receive" and c.samples]
+    if unsteady:
+        parts.append(f"{', '.join(c.topic for c in unsteady)}: header stamps on another clock "
+                     "and not steady, placed at the receive times")
+    forced = [c for c in moved if c.placed == "receive" and not c.samples]
+    if forced and not parts:
+        return None  # topics.clock=receive on header-less topics only: nothing moved
     kept = [c.topic for c in clocks.values() if c.placed == "header" and c.samples]
-    return ("header stamps on another clock than the bag's receive times, put on the receive "
-            "clock: " + ", ".join(parts) + (f"; headers kept: {', '.join(kept)}" if kept else ""))
+    return ("; ".join(parts) + (f" (headers kept: {', '.join(kept)})" if kept else ""))
