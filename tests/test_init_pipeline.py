@@ -395,18 +395,22 @@ def test_real_husky_stereo_wheel_odometry_is_the_command(tmp_path: Path) -> None
 
 
 @needs_real
-@pytest.mark.parametrize(("bag", "odom"), [("jackal_2015.bag", "/jackal_velocity_controller/odom"),
-                                           ("husky_outdoor_2015.bag",
-                                            "/husky_velocity_controller/odom")])
-def test_real_bags_without_commands_say_so(bag: str, odom: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize(("bag", "odom", "axis", "gps"), [
+    ("jackal_2015.bag", "/jackal_velocity_controller/odom", "z", None),
+    ("husky_outdoor_2015.bag", "/husky_velocity_controller/odom", "y", "/fix")])
+def test_real_bags_without_commands_take_the_imu(bag: str, odom: str, axis: str,
+                                                 gps: str | None, tmp_path: Path) -> None:
+    """No command: the wheel odometry is the command, the IMU's yaw rate (on the axis that
+    follows the wheels' turns: the Husky's IMU is mounted rotated) and the GPS measure."""
     out = tmp_path / "p.yaml"
     r = _init(REAL / bag, out)
-    assert "not decided: topics.cmd: the bag has no command" in r.stderr
-    assert "  cmd:         (none)" in r.stdout
-    assert load_pipeline(out).topics.odom == odom
+    assert "topics.cmd" not in r.stderr
+    cfg = load_pipeline(out)
+    assert cfg.topics.odom == cfg.topics.cmd == odom
+    assert (cfg.topics.imu, cfg.topics.gps) == ("/imu/data", gps)
+    assert (cfg.traction.measured_motion, cfg.traction.imu_yaw_axis) == ("imu", axis)
     r = runner.invoke(data_app, ["extract", str(REAL / bag), "--pipeline", str(out), "--out",
-                                 str(tmp_path / "ex")])
-    assert r.exit_code == 1
-    assert r.stderr.count("\n") == 1
-    assert "topics.cmd '/cmd_vel' is not in the bag" in r.stderr
-    assert not (tmp_path / "ex" / "states.parquet").exists()
+                                 str(tmp_path / "ex"), "-q"])
+    assert r.exit_code == 0, r.output
+    assert "ran traction" in r.stdout
+    assert (tmp_path / "ex" / "states.parquet").exists()

@@ -24,8 +24,20 @@ import numpy as np
 
 from ctl_data.bags import decode as dec
 from ctl_data.config import PipelineConfig
+from ctl_data.init_pipeline.sensors import (
+    MeasuredMotion,
+    RangeSensor,
+    measured_motion,
+    range_sensor,
+)
 from ctl_data.init_pipeline.survey import Survey, TopicFacts, frame_name
-from ctl_data.init_pipeline.tf_tree import XY, connected, contacts_in, wheel_offsets_from_tf
+from ctl_data.init_pipeline.tf_tree import (
+    XY,
+    connected,
+    contacts_in,
+    pose_in,
+    wheel_offsets_from_tf,
+)
 from ctl_data.init_pipeline.twist import TwistFrame, twist_frame
 
 log = logging.getLogger(__name__)
@@ -88,6 +100,8 @@ class Draft:
     footprint_radius: float | None = None  # a planar cloud: the disc the robot stands on, m
     footprint_why: str = ""
     rate_hz: float | None = None  # traction.rate_hz, where the odometry is slower than default
+    measured: MeasuredMotion | None = None  # no command: the IMU (and GPS) measure the motion
+    range_sensor: RangeSensor | None = None  # an indoor robot's laser: the map's settings
 
     def topic(self, key: str) -> str | None:
         return self.picks[key].topic
@@ -208,6 +222,15 @@ def _limits(cmd: TopicFacts | None, parent_twist: bool) -> tuple[
     return v_lim, (-w_abs, w_abs), why
 
 
+def _sensor_z(s: Survey, cloud: TopicFacts | None, world: str, base: str) -> float | None:
+    """The height of a cloud's frame in the robot frame, from the tf tree (None: a world-frame
+    cloud, or a frame the tree does not place)."""
+    if cloud is None or not cloud.frame or cloud.frame in (world, base):
+        return None
+    pose = pose_in(s, cloud.frame, base)
+    return None if pose is None else float(pose[2, 3])
+
+
 def _cloud_why(cloud: TopicFacts | None, n: int) -> str:
     if cloud is None:
         return "no PointCloud2 or LaserScan in the bag: no gridmaps, traction labels only"
@@ -223,6 +246,19 @@ def draft_pipeline(s: Survey, name: str) -> Draft:
     """Decide the pipeline of the robot that recorded ``s``: topics, frames, limits, notes."""
     notes: list[Note] = []
     odom, cmd = _odom_and_cmd(s, notes)
+    measured = None
+    if cmd.topic is None and odom.topic is not None:
+        measured, why_not = measured_motion(s, odom.topic)
+        if measured is not None:  # the wheel odometry is the command, the IMU the measurement
+            notes[:] = [n for n in notes if n.key != "topics.cmd"]
+            cmd = Pick("topics.cmd", odom.topic, cmd.candidates,
+                       f"no velocity command in the bag: the odometry {odom.topic} (the "
+                       "drive's own account of its wheels) is the command, and the IMU"
+                       f"{' and the GPS' if measured.gps else ''} measure the motion "
+                       "(traction.measured_motion=imu)")
+        elif why_not:
+            notes.append(Note("topics.imu", f"{why_not}: without a command or an IMU there "
+                              "is no traction label"))
     picks = {"odom": odom, "cmd": cmd}
 
     odom_t = s.topics.get(odom.topic) if odom.topic else None
@@ -339,5 +375,8 @@ def draft_pipeline(s: Survey, name: str) -> Draft:
                  v_limits=v_lim, w_limits=w_lim, limits_why=limits_why, notes=notes,
                  camera=image is not None and info is not None, odom_twist=odom_twist,
                  cmd_twist=cmd_twist, wheel_offsets=offsets, wheels_why=wheels_why,
-                 footprint_radius=footprint, footprint_why=footprint_why, rate_hz=rate_hz)
+                 footprint_radius=footprint, footprint_why=footprint_why, rate_hz=rate_hz,
+                 measured=measured,
+                 range_sensor=range_sensor(cloud, _sensor_z(s, cloud, odom_frame, base),
+                                           world=bool(cloud and cloud.frame == odom_frame)))
 

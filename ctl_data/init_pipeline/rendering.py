@@ -79,6 +79,20 @@ def _describe(t: TopicFacts) -> str:
     return f"{text}, frame {t.frame}" if t.frame else text
 
 
+def _range_lines(d: Draft) -> list[str]:
+    """The elevation settings of a laser (:mod:`ctl_data.init_pipeline.sensors`)."""
+    r = d.range_sensor
+    assert r is not None
+    out = _comment(_cap(r.why) + ".", "  ")
+    out.append(f"  resolution: {_scalar(r.resolution)}")
+    for key, value in r.settings.items():
+        why = r.reasons.get(key)
+        if why:
+            out += _comment(_cap(why) + ".", "  ")
+        out.append(f"  {key}: {_scalar(value)}")
+    return out
+
+
 def render(d: Draft, s: Survey) -> str:
     """The draft as a commented YAML pipeline (same survey and name -> same bytes)."""
     undecided = d.notes
@@ -125,16 +139,26 @@ def render(d: Draft, s: Survey) -> str:
         out += ["", "odometry:"] if d.odom_twist is None else []
         out += _comment(f"Of topics.cmd: {d.cmd_twist.text(d.topic('cmd') or '')}.", "  ")
         out.append(f"  cmd_twist_frame: {d.cmd_twist.frame}")
+    if d.rate_hz is not None or d.measured is not None:
+        out += ["", "traction:"]
     if d.rate_hz is not None:
         odom_t = s.topics[d.topic("odom") or ""]
-        out += ["", "traction:"]
         out += _comment(f"The filter clock at the odometry's rate ({odom_t.info.rate_hz:.1f} Hz; "
                         "the default is faster).", "  ")
         out.append(f"  rate_hz: {_scalar(d.rate_hz)}")
-    if d.footprint_radius is not None:
+    if d.measured is not None:
+        out += _comment("No velocity command: the odometry is the command and the IMU's yaw "
+                        "rate measures the turns (xi_z); " + d.measured.gps_why + ".", "  ")
+        out.append("  measured_motion: imu")
+        out += _comment(_cap(d.measured.why) + ".", "  ")
+        out.append(f"  imu_yaw_axis: {_scalar(d.measured.axis)}")
+    if d.footprint_radius is not None or d.range_sensor is not None:
         out += ["", "elevation:"]
+    if d.footprint_radius is not None:
         out += _comment(_cap(d.footprint_why) + ".", "  ")
         out.append(f"  footprint_radius: {_scalar(d.footprint_radius)}")
+    if d.range_sensor is not None:
+        out += _range_lines(d)
     out += ["", "topics:"]
     for key in ("odom", "cmd", "cloud", "image", "camera_info", "tf_static"):
         p = d.picks[key]
@@ -154,6 +178,13 @@ def render(d: Draft, s: Survey) -> str:
             out.append(f"  # {key}: (none found; default {TopicsConfig.model_fields[key].default})")
         else:
             out.append(f"  {key}: {_scalar(p.topic)}")
+    if d.measured is not None:
+        imu = s.topics[d.measured.imu]
+        out += _comment(f"The IMU whose yaw rate measures the turns: {_describe(imu)}.", "  ")
+        out.append(f"  imu: {_scalar(d.measured.imu)}")
+        if d.measured.gps is not None:
+            out += _comment(f"The GPS: {_describe(s.topics[d.measured.gps])}.", "  ")
+        out.append(f"  gps: {_scalar(d.measured.gps)}")
     if s.edges:
         read = "" if s.read_all else f"; its first {s.read_s:.0f} s"
         out += ["", f"# The bag's tf tree (parent -> child; first transform of each edge{read}):"]

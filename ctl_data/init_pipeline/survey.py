@@ -27,6 +27,9 @@ from ctl_data.errors import MessageError
 READ_BYTES, READ_MIN_S = 64_000_000, 20.0
 #: The fewest points of a cloud's first message for its height span (:attr:`TopicFacts.z_span`).
 PLANAR_MIN_POINTS = 10
+#: The most points of a cloud's first message whose spacing is measured (evenly subsampled; the
+#: spacing is then that of the subsample, an upper bound of the cloud's own).
+SPACING_POINTS = 4000
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,12 @@ class TopicFacts:
     w: list[float] = field(default_factory=list)
     poses: list[tuple[float, ...]] = field(default_factory=list)  # Odometry: t, x, y, yaw, vx, vy
     z_span: float | None = None  # PointCloud2: max - min z of the first message's points
+    gyro: list[tuple[float, float, float, float]] = field(default_factory=list)  # Imu: t, x, y, z
+    ranges: tuple[float, float, float] | None = None  # LaserScan: range_min, range_max, step rad
+    fixes: int = 0  # NavSatFix: messages with a fix (status >= 0) read
+    spacing: float | None = None  # a cloud's first message: median nearest-neighbour distance, m
+    range_p95: float | None = None  # ... and the 95th percentile of its points' range, m
+    z_level: float | None = None  # ... and their median height in its frame, m
 
     @property
     def name(self) -> str:
@@ -95,6 +104,30 @@ def _velocity(msg: Any, msgtype: str) -> tuple[float, float]:
     return float(t.linear.x), float(t.angular.z)
 
 
+def _cloud_geometry(facts: TopicFacts, xyz: np.ndarray) -> None:
+    """Point spacing, range and height of a cloud's first message (at least
+    :data:`PLANAR_MIN_POINTS` points; at most :data:`SPACING_POINTS` of them, evenly taken)."""
+    if len(xyz) < PLANAR_MIN_POINTS:
+        return
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(xyz[:: max(1, len(xyz) // SPACING_POINTS)], dtype=np.float64)
+    dist, _ = cKDTree(pts).query(pts, k=2)
+    facts.spacing = float(np.median(dist[:, 1]))
+    facts.range_p95 = float(np.percentile(np.linalg.norm(pts, axis=1), 95))
+    facts.z_level = float(np.median(pts[:, 2]))
+
+
+def _motion_sample(facts: TopicFacts, msgtype: str, msg: Any, log_ns: int) -> None:
+    """An IMU's gyro rates (at the message's stamp), or a GPS fix counted."""
+    if msgtype in dec.IMU_TYPES:
+        av = msg.angular_velocity
+        facts.gyro.append((dec.header_or_log_ns(msg, log_ns) / 1e9, float(av.x), float(av.y),
+                           float(av.z)))
+    elif int(msg.status.status) >= 0:
+        facts.fixes += 1
+
+
 def _bytes(path: Path) -> int:
     if path.is_dir():
         return sum(f.stat().st_size for f in path.iterdir() if f.is_file())
@@ -131,11 +164,16 @@ def survey_bag(path: str | Path) -> Survey:
                     facts.child = frame_name(msg.child_frame_id)
                 if msgtype in dec.CLOUD_TYPES:
                     try:
-                        z = dec.cloud(msg, msgtype).xyz[:, 2]
+                        xyz = dec.cloud(msg, msgtype).xyz
                     except MessageError as err:
                         raise MessageError(f"{bag.path}: topic {name}: {err}") from err
+                    z = xyz[:, 2]
+                    _cloud_geometry(facts, xyz)
                     facts.z_span = float(z.max() - z.min()) if z.size >= PLANAR_MIN_POINTS \
                         else None
+                if msgtype in dec.SCAN_TYPES:
+                    facts.ranges = (float(msg.range_min), float(msg.range_max),
+                                    abs(float(msg.angle_increment)))
                 first.discard(name)
                 if not first:
                     break
@@ -145,10 +183,14 @@ def survey_bag(path: str | Path) -> Survey:
         tf_topics = {n for n, t in topics.items() if t.msgtype in dec.TF_TYPES}
         velocity = {n for n, t in topics.items()
                     if t.msgtype in dec.TWIST_TYPES + dec.ODOM_TYPES}
+        motion = {n for n, t in topics.items() if t.msgtype in dec.IMU_TYPES + dec.GPS_TYPES}
         edges: dict[str, Edge] = {}
-        for name, msgtype, log_ns, msg in bag.messages(tf_topics | velocity):
+        for name, msgtype, log_ns, msg in bag.messages(tf_topics | velocity | motion):
             if log_ns > stop_ns:
                 break
+            if name in motion:
+                _motion_sample(topics[name], msgtype, msg, log_ns)
+                continue
             if name in tf_topics:
                 try:
                     pairs = dec.tf_transforms(msg)
