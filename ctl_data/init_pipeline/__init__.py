@@ -73,7 +73,8 @@ def draft_text(bag: str | Path, name: str, where: str) -> tuple[Draft, str]:
     d = draft_pipeline(s, name)
     text = render(d, s)
     cfg = _check(text, where)
-    if d.topic("cmd") is not None and d.topic("odom") is not None:
+    if d.topic("cmd") is not None and d.topic("odom") is not None \
+            and cfg.traction.measured_motion == "odom":
         d.drive = measure_bag_drive(bag, cfg)
         if d.drive is not None:
             text = render(d, s)
