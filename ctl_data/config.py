@@ -93,6 +93,17 @@ class TopicsConfig(ConfigSection):
     tf_static: str | None = Field(
         "/tf_static", description="tf2_msgs/TFMessage, static; the dynamic tree is read from the "
         "topic beside it without '_static' (/tf, /ns/tf) where the bag has it. null: no tree.")
+    imu: str | None = Field(
+        None, description="sensor_msgs/Imu: its gyro's yaw rate is the measured turn rate where "
+        "traction.measured_motion=imu (the axis: traction.imu_yaw_axis).")
+    gps: str | None = Field(
+        None, description="sensor_msgs/NavSatFix: the ground speed of its fixes is the measured "
+        "forward speed where traction.measured_motion=imu (null: xi_x is not observed there).")
+    clock: Literal["auto", "header", "receive"] = Field(
+        "auto", description="Which time each message is placed at: header (its header stamp), "
+        "receive (the bag's receive time) or auto: the header stamp, corrected by the measured "
+        "offset on a topic whose header clock is far from the receive clock (a robot's boot "
+        "clock against the recorder's wall clock; ctl_data/bags/clocks.py).")
 
 
 class Transform(ConfigSection):
@@ -168,7 +179,10 @@ class TractionConfig(ConfigSection):
         True, description="Traction random-walk step before the motion step (vx_k = xi_k v_k, as "
         "the label means); false: after it, as filterpy's plain Q (vx_k = xi_(k-1) v_k)."
     )
-    clip_reverse: bool = Field(True, description="Clip measured vx >= 0 (released code).")
+    clip_reverse: bool = Field(
+        False, description="Clip measured vx >= 0 for the filter (the released code: a robot "
+        "backing up on a reverse command then reads as xi_x ~ 0). Off: reversing is labelled as "
+        "the traction of the reverse motion, |vx| / |v_cmd| with the signs agreeing.")
     smoother: bool = Field(True, description="Run the RTS smoother over the EKF pass.")
     max_gap: float = Field(
         1.0, gt=0, le=60, description="Odometry gap (s) that splits the recording, and the "
@@ -177,6 +191,53 @@ class TractionConfig(ConfigSection):
     max_bad_fraction: float = Field(
         0.05, ge=0, le=1, description="Fraction of NaN/inf messages tolerated (skipped) per topic."
     )
+    measured_motion: Literal["odom", "imu"] = Field(
+        "odom", description="What measures the true motion: odom (topics.odom's pose and twist, "
+        "against topics.cmd as the command) or imu (the yaw rate of topics.imu, and the ground "
+        "speed of topics.gps where set, against topics.cmd, e.g. the wheel odometry, which may "
+        "be topics.odom itself). See docs/traction.md.")
+    imu_yaw_axis: Literal["x", "y", "z", "-x", "-y", "-z"] = Field(
+        "z", description="The IMU gyro axis (sign first) that is the robot's yaw rate (a rotated "
+        "mount puts it on another axis).")
+    r_imu_wz: float = Field(
+        0.0025, gt=0, le=1e6, description="Variance of the IMU yaw rate averaged over one filter "
+        "step, (rad/s)^2 (at most 1e6).")
+    r_gps_speed: float = Field(
+        0.06, gt=0, le=1e6, description="Variance of one GPS ground-speed estimate (a line fit "
+        "over traction.gps_window), (m/s)^2; applied at every state in the window, so each "
+        "state's measurement gets this times gps_window x rate_hz (its samples are not "
+        "independent).")
+    gps_window: float = Field(
+        2.0, gt=0, le=60, description="Seconds of GPS fixes one ground-speed estimate is fitted "
+        "over (at least 3 fixes), at most 60.")
+    gps_max_var: float = Field(
+        25.0, gt=0, le=1e6, description="Fixes whose horizontal position variance (m^2) is above "
+        "this, or with no fix (status < 0), are not used.")
+    # Label quality measured from the bag (ctl_data/traction/command.py; init-pipeline sets
+    # them with the evidence, extract checks them: ctl_data/traction/quality.py).
+    actuator_delay_v: float = Field(
+        0.0, ge=0, le=5, description="Dead time of the forward speed behind the command, s (at "
+        "most 5): the wheels follow the command this late (then actuator_tau_v).")
+    actuator_delay_w: float = Field(0.0, ge=0, le=5, description="Same for the yaw rate, s.")
+    reachable_v: float | None = Field(
+        None, gt=0, le=100, description="Fastest forward speed the drive reaches, m/s (null: "
+        "commands are taken as reachable). Commands beyond the reachable set are scaled into it "
+        "(reachable_shape) and the state flagged saturated_x/_z.")
+    reachable_w: float | None = Field(
+        None, gt=0, le=100, description="Fastest yaw rate the drive reaches turning on the spot, "
+        "rad/s (null: unlimited).")
+    reachable_shape: Literal["wheels", "axes"] = Field(
+        "wheels", description="wheels: |v|/reachable_v + |w|/reachable_w <= 1 (a differential "
+        "drive with capped wheel speeds; the command scaled as a whole, curvature kept); axes: "
+        "each axis clipped on its own.")
+    saturation: Literal["limit", "drop"] = Field(
+        "limit", description="Saturated states: limit (default): the filter follows the "
+        "reachable command, the state keeps its label and its flag; drop: the saturated axis is "
+        "unobservable and the state is left out of samples (excluded).")
+    stale_cmd_hold: bool = Field(
+        True, description="A stale command stays in effect, per axis, while the measured motion "
+        "of that axis goes on in its direction (the driver executes its last command); such "
+        "states are cmd_held. False: a stale command is zero.")
 
     @field_validator("p0", "q")
     @classmethod

@@ -24,9 +24,22 @@ import numpy as np
 
 from ctl_data.bags import decode as dec
 from ctl_data.config import PipelineConfig
+from ctl_data.init_pipeline.sensors import (
+    MeasuredMotion,
+    RangeSensor,
+    measured_motion,
+    range_sensor,
+)
 from ctl_data.init_pipeline.survey import Survey, TopicFacts, frame_name
-from ctl_data.init_pipeline.tf_tree import XY, connected, contacts_in, wheel_offsets_from_tf
+from ctl_data.init_pipeline.tf_tree import (
+    XY,
+    connected,
+    contacts_in,
+    pose_in,
+    wheel_offsets_from_tf,
+)
 from ctl_data.init_pipeline.twist import TwistFrame, twist_frame
+from ctl_data.traction.quality import DriveEvidence
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +50,7 @@ MEASURED_NAMES = re.compile(r"stereo|visual|(^|/)vio?(/|$)|lidar|(^|/)d?lio|slam
                             r"odometer|ekf|filtered|fus|locali")
 #: Topic names of point clouds, images and commands, best first.
 CLOUD_NAMES = (re.compile(r"registered|points|cloud"),)
+SCAN_NAMES = (re.compile(r"(^|/)scan$"), re.compile(r"scan"))
 IMAGE_NAMES = (re.compile(r"color|rgb"), re.compile(r"rect"), re.compile(r"compressed"))
 IMAGE_AVOID = re.compile(r"depth|disparity|mono|ir(/|$)|infra")
 CMD_NAMES = (re.compile(r"(^|/)cmd_vel$"), re.compile(r"cmd"))
@@ -87,6 +101,9 @@ class Draft:
     footprint_radius: float | None = None  # a planar cloud: the disc the robot stands on, m
     footprint_why: str = ""
     rate_hz: float | None = None  # traction.rate_hz, where the odometry is slower than default
+    drive: DriveEvidence | None = None  # measured on the bag (init_pipeline/drive.py)
+    measured: MeasuredMotion | None = None  # no command: the IMU (and GPS) measure the motion
+    range_sensor: RangeSensor | None = None  # an indoor robot's laser: the map's settings
 
     def topic(self, key: str) -> str | None:
         return self.picks[key].topic
@@ -207,10 +224,43 @@ def _limits(cmd: TopicFacts | None, parent_twist: bool) -> tuple[
     return v_lim, (-w_abs, w_abs), why
 
 
+def _sensor_z(s: Survey, cloud: TopicFacts | None, world: str, base: str) -> float | None:
+    """The height of a cloud's frame in the robot frame, from the tf tree (None: a world-frame
+    cloud, or a frame the tree does not place)."""
+    if cloud is None or not cloud.frame or cloud.frame in (world, base):
+        return None
+    pose = pose_in(s, cloud.frame, base)
+    return None if pose is None else float(pose[2, 3])
+
+
+def _cloud_why(cloud: TopicFacts | None, n: int) -> str:
+    if cloud is None:
+        return "no PointCloud2 or LaserScan in the bag: no gridmaps, traction labels only"
+    if cloud.msgtype in dec.SCAN_TYPES:
+        return ("no PointCloud2 in the bag: the laser scan ranked first by name, its ranges as "
+                "points in the scan's plane" if n > 1 else
+                "no PointCloud2 in the bag: the only LaserScan, its ranges as points in the "
+                "scan's plane")
+    return "the only PointCloud2" if n == 1 else "the PointCloud2 ranked first by name"
+
+
 def draft_pipeline(s: Survey, name: str) -> Draft:
     """Decide the pipeline of the robot that recorded ``s``: topics, frames, limits, notes."""
     notes: list[Note] = []
     odom, cmd = _odom_and_cmd(s, notes)
+    measured = None
+    if cmd.topic is None and odom.topic is not None:
+        measured, why_not = measured_motion(s, odom.topic)
+        if measured is not None:  # the wheel odometry is the command, the IMU the measurement
+            notes[:] = [n for n in notes if n.key != "topics.cmd"]
+            cmd = Pick("topics.cmd", odom.topic, cmd.candidates,
+                       f"no velocity command in the bag: the odometry {odom.topic} (the "
+                       "drive's own account of its wheels) is the command, and the IMU"
+                       f"{' and the GPS' if measured.gps else ''} measure the motion "
+                       "(traction.measured_motion=imu)")
+        elif why_not:
+            notes.append(Note("topics.imu", f"{why_not}: without a command or an IMU there "
+                              "is no traction label"))
     picks = {"odom": odom, "cmd": cmd}
 
     odom_t = s.topics.get(odom.topic) if odom.topic else None
@@ -233,13 +283,13 @@ def draft_pipeline(s: Survey, name: str) -> Draft:
     if s.edges and base not in s.edges and base not in {e.parent for e in s.edges.values()}:
         log.debug("%s: base frame %s is not in the tf tree", s.path, base)
 
-    clouds = _ranked(s.of_types(dec.CLOUD_TYPES), CLOUD_NAMES)
+    # a point cloud before a laser scan (a scan is a cloud of one plane: the map's last resort)
+    clouds = (_ranked(s.of_types(dec.POINTCLOUD_TYPES), CLOUD_NAMES)
+              + _ranked(s.of_types(dec.SCAN_TYPES), SCAN_NAMES))
     cloud = clouds[0] if clouds else None
     picks["cloud"] = Pick("topics.cloud", cloud.name if cloud else None,
                           [t.name for t in clouds[1:]],
-                          ("the only PointCloud2" if len(clouds) == 1 else
-                           "the PointCloud2 ranked first by name") if cloud else
-                          "no PointCloud2 in the bag: no gridmaps, traction labels only")
+                          _cloud_why(cloud, len(clouds)))
     _placed(s, (odom_frame, base), "topics.cloud", cloud, notes)
 
     images = _ranked(s.of_types(dec.IMAGE_TYPES), IMAGE_NAMES, IMAGE_AVOID)
@@ -327,5 +377,8 @@ def draft_pipeline(s: Survey, name: str) -> Draft:
                  v_limits=v_lim, w_limits=w_lim, limits_why=limits_why, notes=notes,
                  camera=image is not None and info is not None, odom_twist=odom_twist,
                  cmd_twist=cmd_twist, wheel_offsets=offsets, wheels_why=wheels_why,
-                 footprint_radius=footprint, footprint_why=footprint_why, rate_hz=rate_hz)
+                 footprint_radius=footprint, footprint_why=footprint_why, rate_hz=rate_hz,
+                 measured=measured,
+                 range_sensor=range_sensor(cloud, _sensor_z(s, cloud, odom_frame, base),
+                                           world=bool(cloud and cloud.frame == odom_frame)))
 
