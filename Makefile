@@ -1,6 +1,6 @@
 # The few commands a person types. `make test` and `make demo` each run their setup first, so
 # each works alone on a fresh clone. `make demo` installs what the package needs to run
-# (setup-run); `make setup`, `test`, `bench` and `lint` add the dev and ray extras on top
+# (setup-run); `make setup`, `test`, `bench` and `lint` add the dev, ray and export extras on top
 # (pytest, ruff, mypy, duckdb, pandas, ray, ...). Each part is installed once (a stamp file).
 PY        ?= python3
 VENV      ?= .venv
@@ -34,7 +34,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 $(DEV_STAMP): $(STAMP)
-	$(BIN)/pip install -q -e '.[dev,ray]'
+	$(BIN)/pip install -q -e '.[dev,ray,export]'
 	@touch $(DEV_STAMP)
 
 test: setup

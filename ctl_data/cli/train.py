@@ -157,6 +157,23 @@ def predict(
 
 @train_app.command()
 @domain_errors
+def export(
+    checkpoint: Annotated[Path, typer.Argument(help="Stage checkpoint folder.")],
+    out: Annotated[Path, typer.Option("--out", help="File to write, e.g. model.onnx.")],
+    fmt: Annotated[str, typer.Option("--format", help="Format: onnx (pip install "
+                                     "'ctl[export]').")] = "onnx",
+) -> None:
+    """Write the checkpoint's ensemble as one ONNX graph: inputs phi and v (float32, N rows, the
+    checkpoint's column order), outputs mean, var_ale and var_epi in label units (as predict),
+    the z-scoring inside, the columns, units, tau and velocity limits in its metadata."""
+    from ctl_data.train.export import export_checkpoint, exported_sha256
+
+    path = export_checkpoint(checkpoint, out, fmt)
+    typer.echo(f"{path} (sha256 {exported_sha256(path)})")
+
+
+@train_app.command()
+@domain_errors
 def compare(
     run_a: Annotated[Path, typer.Argument(help="First run folder.")],
     run_b: Annotated[Path, typer.Argument(help="Second run folder.")],
