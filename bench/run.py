@@ -28,7 +28,7 @@ RESULTS = ROOT / "bench" / "results"
 # Order matters: later benchmarks reuse the bags and datasets the earlier ones leave in
 # bench/_data (each benchmark's ``DATA`` folder).
 ORDER = ["sim", "init_pipeline", "traction", "elevation", "visual", "precision", "dataset",
-         "executor", "train", "outputs", "tf", "inputs", "seeds", "nav", "scaling"]
+         "executor", "train", "outputs", "tf", "inputs", "seeds", "nav", "export", "scaling"]
 
 
 def _run(name: str) -> dict[str, Any]:
