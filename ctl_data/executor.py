@@ -41,6 +41,7 @@ from typing import Any, Generic, TypeVar
 
 from ctl_data import logs
 from ctl_data.errors import ConfigError, CtlError
+from ctl_data.workers import die_with_parent, end_workers, terminate_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -214,23 +215,44 @@ def _pool_jobs(fn: Callable[[J], R], jobs: Sequence[J], names: Sequence[str],
     info = {"executor": "local", "node": host}
     # spawned workers start with logging unconfigured: hand them the parent's levels
     verbosity = logs.worker_verbosity()
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-        t0 = time.perf_counter()
-        futs: dict[Future[tuple[R, dict[str, Any], float]], int] = {
-            ex.submit(_call, fn, job, name, info, verbosity): i
-            for i, (job, name) in enumerate(zip(jobs, names, strict=True))}
-        pending = set(futs)
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in sorted(done, key=futs.__getitem__):
-                i = futs[fut]
-                err = fut.exception()
-                if err is not None:
-                    yield Outcome(i, names[i], None, _why(err), {**info, "host": host},
-                                  time.perf_counter() - t0, err)
-                else:
-                    result, ran_on, secs = fut.result()
-                    yield Outcome(i, names[i], result, None, ran_on, secs)
+    # each worker dies with this process (kill -9 included); SIGTERM/SIGHUP unwind to `finally`
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                             initializer=die_with_parent, initargs=(os.getpid(),))
+    finished = False
+    try:
+        with terminate_on_signals():
+            yield from _pool_outcomes(ex, fn, jobs, names, info, verbosity)
+        finished = True
+    finally:
+        if finished:
+            ex.shutdown(wait=True)
+        else:  # an error, Ctrl-C, a signal or a caller that stopped early: do not wait for jobs
+            live = dict(getattr(ex, "_processes", None) or {})  # pid -> Process
+            ex.shutdown(wait=False, cancel_futures=True)
+            end_workers(live.values())
+            log.debug("ended the pool's %d workers", len(live))
+
+
+def _pool_outcomes(ex: ProcessPoolExecutor, fn: Callable[[J], R], jobs: Sequence[J],
+                   names: Sequence[str], info: dict[str, Any],
+                   verbosity: logs.Verbosity | None) -> Iterator[Outcome[R]]:
+    host = info["node"]
+    t0 = time.perf_counter()
+    futs: dict[Future[tuple[R, dict[str, Any], float]], int] = {
+        ex.submit(_call, fn, job, name, info, verbosity): i
+        for i, (job, name) in enumerate(zip(jobs, names, strict=True))}
+    pending = set(futs)
+    while pending:
+        done, pending = wait(pending, return_when=FIRST_COMPLETED)
+        for fut in sorted(done, key=futs.__getitem__):
+            i = futs[fut]
+            err = fut.exception()
+            if err is not None:
+                yield Outcome(i, names[i], None, _why(err), {**info, "host": host},
+                              time.perf_counter() - t0, err)
+            else:
+                result, ran_on, secs = fut.result()
+                yield Outcome(i, names[i], result, None, ran_on, secs)
 
 
 def _loopback(address: str | None) -> bool:

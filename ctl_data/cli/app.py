@@ -22,6 +22,7 @@ import typer
 
 from ctl_data import __version__, logs
 from ctl_data.errors import CtlError
+from ctl_data.workers import Terminated, terminate_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -123,7 +124,8 @@ def domain_errors(fn: F) -> F:
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
-            return fn(*args, **kwargs)
+            with terminate_on_signals():  # SIGTERM/SIGHUP unwind: workers ended, temps removed
+                return fn(*args, **kwargs)
         except CtlError as err:
             for line in getattr(err, "table", []):  # JobsFailed: the per-job table first
                 typer.echo(line)
@@ -132,6 +134,9 @@ def domain_errors(fn: F) -> F:
         except KeyboardInterrupt:
             typer.echo("interrupted: finished outputs are kept; rerun to complete", err=True)
             raise typer.Exit(130) from None
+        except Terminated as err:
+            typer.echo(f"{err}: finished outputs are kept; rerun to complete", err=True)
+            raise typer.Exit(128 + err.signum) from None
         except (typer.Exit, typer.Abort, click.exceptions.Exit, click.exceptions.Abort,
                 click.ClickException):
             raise  # typer's and click's own exits and usage errors

@@ -10,7 +10,7 @@ their stdin/stdout: no ``fork`` (a forked child of a process whose OpenCV thread
 deadlock) and no ``multiprocessing`` spawn (which re-imports the caller's main script). Each worker
 gets the world, the trajectory and its share of frame indices (round robin) once, then streams
 back encoded frames; the parent reads them in frame order, so the output does not depend on the
-number of workers.
+number of workers. A worker dies with its parent (:func:`ctl_data.workers.die_with_parent`).
 
 The pickles travel only over the pipes between this process and the children it started (as
 multiprocessing itself does); nothing is ever unpickled from a file.
@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ctl_data.sim.camera import Frame, Renderer, encode_jpeg, pose_matrix
+from ctl_data.workers import worker_env
 
 if TYPE_CHECKING:
     from ctl_data.sim.options import SimOptions
@@ -78,7 +79,7 @@ def encoded_frames(world: World, traj: Trajectory, opts: SimOptions, seed: int,
 def render_frames(world: World, traj: Trajectory, opts: SimOptions, seed: int, env_id: int,
                   idx: list[int], workers: int) -> Iterator[EncodedFrame]:
     """Encoded frames for ``idx`` in order, rendered by ``workers`` processes."""
-    env = {**os.environ, "OPENCV_FOR_THREADS_NUM": "1", "OMP_NUM_THREADS": "1"}
+    env = worker_env({**os.environ, "OPENCV_FOR_THREADS_NUM": "1", "OMP_NUM_THREADS": "1"})
     procs = [
         subprocess.Popen([sys.executable, "-m", WORKER_MODULE], stdin=subprocess.PIPE,
                          stdout=subprocess.PIPE, env=env)

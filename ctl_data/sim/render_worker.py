@@ -17,6 +17,7 @@ import cv2
 
 from ctl_data.sim.camera import Renderer
 from ctl_data.sim.parallel import render_encoded
+from ctl_data.workers import die_with_parent
 
 
 def _serve(inp: BinaryIO, out: BinaryIO) -> None:
@@ -30,6 +31,7 @@ def _serve(inp: BinaryIO, out: BinaryIO) -> None:
 
 
 def main(argv: Any = None) -> None:
+    die_with_parent()  # the parent's pid comes in the environment (workers.worker_env)
     # the parent stopped reading (an error or Ctrl-C): end quietly
     with contextlib.suppress(BrokenPipeError, KeyboardInterrupt):
         _serve(sys.stdin.buffer, sys.stdout.buffer)
