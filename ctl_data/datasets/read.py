@@ -24,6 +24,7 @@ on it.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,7 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
+from ctl_data import checked
 from ctl_data.errors import DatasetError
 from ctl_data.layout import (
     CARD_FILE,
@@ -52,6 +54,8 @@ class Dataset:
 
     path: Path
     card: dict[str, Any]
+    #: the sha256 by file name the dataset's manifest records (None: an older dataset, none)
+    manifest: dict[str, str] | None = None
 
     @property
     def card_path(self) -> Path:
@@ -110,12 +114,15 @@ def open_dataset(path: str | Path) -> Dataset:
     """
     root = Path(path)
     card_path = root / CARD_FILE
-    try:
-        card = json.loads(card_path.read_text())
-    except FileNotFoundError as err:
+    if not os.path.lexists(card_path):
         raise DatasetError(f"{card_path}: no dataset card (is {root} a dataset built by "
-                           "ctl-data build-dataset, and did the build finish?)") from err
-    except (OSError, json.JSONDecodeError) as err:
+                           "ctl-data build-dataset, and did the build finish?)")
+    manifest = checked.read_manifest(root, DatasetError, fix=REBUILD)
+    raw = checked.read_bytes(card_path, "the dataset card", DatasetError, root=root,
+                             limit=checked.MAX_TEXT_BYTES)
+    try:
+        card = json.loads(raw)
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
         raise DatasetError(f"{card_path}: cannot read the dataset card: {err}") from err
     if not isinstance(card, dict) or card.get("format") != CARD_FORMAT:
         raise DatasetError(f"{card_path}: not a ctl dataset card (format "
@@ -129,7 +136,10 @@ def open_dataset(path: str | Path) -> Dataset:
     if not isinstance(card["envs"], dict):
         raise DatasetError(f"{card_path}: card key 'envs' must be a dict keyed by environment "
                            "name")
-    return Dataset(root, card)
+    checked.check_sha256(card_path, raw, checked.recorded(manifest, root, CARD_FILE,
+                                                          DatasetError), "the dataset card",
+                         DatasetError, REBUILD)
+    return Dataset(root, card, manifest)
 
 
 def load_split(dataset: str | Path | Dataset, env: str, split: str,
@@ -150,13 +160,17 @@ def load_split(dataset: str | Path | Dataset, env: str, split: str,
     ds.check_envs([env])
     if split not in SPLITS:
         raise DatasetError(f"split {split!r}: expected one of {', '.join(SPLITS)}")
-    folder = partition_dir(ds.path, env, split)
+    folder = checked.inside(partition_dir(ds.path, env, split), ds.path, "the partition",
+                            DatasetError)
     files = sorted(folder.glob("*.parquet"))
     if not files:
         raise DatasetError(f"{folder}: empty split (no Parquet files) of environment {env}; "
                            "incomplete dataset?")
     try:
         for f in files:
+            checked.verify(f, checked.recorded(ds.manifest, ds.path, f.relative_to(
+                ds.path).as_posix(), DatasetError), "a Parquet part", DatasetError,
+                root=ds.path, fix=REBUILD)
             md = pq.read_schema(f).metadata or {}
             check_format("samples", md.get(b"ctl.schema_version", b"0.0").decode(), str(f),
                          fix=REBUILD, error=DatasetError)

@@ -5,6 +5,7 @@ Layout (names in :mod:`ctl_data.layout`)::
     env=<name>/split=<train|val|test>/part-0.parquet   rows of schema ``samples``
     _pipeline.yaml                                    the resolved pipeline (robot limits, ...)
     _card.json                                        written last: the dataset is complete
+    _manifest.json                                    the sha256 of each file above
 
 The folder is written in a temporary sibling and renamed into place
 (:func:`ctl_data.atomic.atomic_folder`), so a reader never sees half a dataset. The card is
@@ -25,6 +26,7 @@ import yaml
 from ctl_data import __version__
 from ctl_data.arrow_schemas import schema_version
 from ctl_data.atomic import atomic_folder, atomic_write_json, atomic_write_text
+from ctl_data.checked import write_manifest
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import DatasetError
 from ctl_data.layout import CARD_FILE, CARD_FORMAT, PART_FILE, PIPELINE_FILE, SPLITS, partition_dir
@@ -87,4 +89,5 @@ def write_dataset(out: str | Path, parts: Mapping[str, Mapping[str, pa.Table]],
                               f"{card['pipeline_hash']}).\n"
                               + yaml.safe_dump(pipeline.to_dict(), sort_keys=False))
         atomic_write_json(tmp / CARD_FILE, card)  # last: marks the dataset complete
+        write_manifest(tmp)  # the sha256 of the card, the pipeline and every part
     return out

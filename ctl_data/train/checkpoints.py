@@ -18,7 +18,9 @@ loops (:func:`lineage`).
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -35,7 +37,7 @@ from pydantic import (
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from ctl_data import atomic
+from ctl_data import atomic, checked
 from ctl_data.atomic import file_sha256
 from ctl_data.errors import CheckpointError, CtlError
 from ctl_data.train.config import TrainConfig, train_config_from_dict
@@ -48,6 +50,9 @@ META_VERSION = FORMATS["checkpoint"].current
 T_FILE, R_FILE, MEM_FILE = "traversability.safetensors", "recall.safetensors", "memory.safetensors"
 SAMPLES_FILE = "recall_samples.safetensors"
 TENSOR_FILES = (T_FILE, R_FILE, MEM_FILE, SAMPLES_FILE)
+#: What to do for a stage written before its folder had a manifest (meta.json not covered).
+RETRAIN = "retrain it to have meta.json checked (ctl-train continual ...)"
+RETRAIN_EDITED = "restore the file, or retrain the stage (ctl-train continual ...)"
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Sha256 = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
@@ -169,25 +174,13 @@ def _field_error(err: ValidationError) -> str:
     return f"{loc + ': ' if loc else ''}{msg}{shown}{more}"
 
 
-def read_run_json(path: Path, what: str, error: type[CtlError] = CheckpointError
-                  ) -> dict[str, Any]:
-    """A run's JSON file (config.json, metrics.json, meta.json) as a dict; missing, unreadable,
-    not JSON, not UTF-8 or not an object is ``error`` naming the file and ``what`` it is."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise error(f"{path}: missing ({what})") from None
-    except UnicodeDecodeError as err:
-        raise error(f"{path}: cannot read {what}: not UTF-8 text (byte {err.start})") from None
-    except OSError as err:
-        raise error(f"{path}: cannot read {what}: {err.strerror or err}") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise error(f"{path}: cannot read {what}: not valid JSON ({err.msg}, line "
-                    f"{err.lineno} column {err.colno})") from None
-    except RecursionError:
-        raise error(f"{path}: cannot read {what}: nested too deeply") from None
+def read_run_json(path: Path, what: str, error: type[CtlError] = CheckpointError,
+                  sha256: str | None = None) -> dict[str, Any]:
+    """A run's JSON file (config.json, metrics.json, meta.json) as a dict, through the checked
+    reader (:mod:`ctl_data.checked`: a regular file in its folder, size-limited, of the
+    recorded ``sha256`` where given); missing, unreadable, not JSON, not UTF-8 or not an object
+    is ``error`` naming the file and ``what`` it is."""
+    data = checked.read_json(path, what, error, root=path.parent, sha256=sha256)
     if not isinstance(data, dict):
         raise error(f"{path}: not {what}: expected a JSON object, found "
                     f"{type(data).__name__}")
@@ -215,17 +208,10 @@ def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> str:
 def load_tensors(path: Path, sha256: str | None = None) -> dict[str, torch.Tensor]:
     """Load a safetensors file, first checking its bytes against ``sha256`` (where given);
     any failure is a CheckpointError naming the file."""
-    if not path.exists():
+    if not os.path.lexists(path):
         raise CheckpointError(f"{path}: missing checkpoint file")
-    if sha256 is not None:
-        try:
-            found = file_sha256(path)
-        except OSError as err:
-            raise CheckpointError(f"{path}: cannot read: {err.strerror or err}") from err
-        if found != sha256:
-            raise CheckpointError(f"{path}: corrupt: its sha256 is {found[:16]}..., meta.json "
-                                  f"records {sha256[:16]}... (changed or damaged since it was "
-                                  "written); retrain the stage or restore the file")
+    checked.verify(path, sha256, "a checkpoint file", CheckpointError, root=path.parent,
+                   fix="retrain the stage or restore the file", record="meta.json")
     try:
         return load_file(str(path))
     except (SafetensorError, OSError, ValueError, RuntimeError) as err:
@@ -254,6 +240,12 @@ def read_meta(folder: Path) -> dict[str, Any]:
                               ) from None
     if meta.get("files") is None:
         raise CheckpointError(f"{path}: files: missing (the sha256 of each tensor file)")
+    # valid, and as written: the sha256 the stage's manifest records (an edit by hand of a
+    # number, normalisation.y_mean say, is refused)
+    manifest = checked.read_manifest(folder, CheckpointError, fix=RETRAIN)
+    checked.verify(path, checked.recorded(manifest, folder, "meta.json", CheckpointError),
+                   "meta.json", CheckpointError, root=folder, fix=RETRAIN_EDITED,
+                   record=f"the stage's {checked.MANIFEST_FILE}")
     return meta
 
 
@@ -347,7 +339,10 @@ def save_stage(folder: Path, meta: dict[str, Any], ensemble: VectorEnsemble,
         files[SAMPLES_FILE] = save_tensors(folder / SAMPLES_FILE, {"phi": recall_samples})
     meta = {"meta_version": META_VERSION, **meta, "has_recall": recall is not None,
             "has_memory": bool(memory), "files": files}
-    write_run_json(folder / "meta.json", meta)
+    text = json.dumps(meta, indent=2, sort_keys=False)  # as write_run_json writes it
+    # the manifest first (meta.json's sha256): meta.json, last, marks the stage finished
+    checked.write_manifest(folder, {"meta.json": hashlib.sha256(text.encode()).hexdigest()})
+    atomic.atomic_write_text(folder / "meta.json", text)
 
 
 def lineage(folder: Path) -> list[dict[str, Any]]:

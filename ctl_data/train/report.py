@@ -364,7 +364,8 @@ def _pca_figure(path: Path, run_dir: Path, cfg: dict[str, Any], seeds: list[str]
                     ax.scatter(pts[:, 0], pts[:, 1], s=3, alpha=0.4, label=f"real {e}")
             f = stage_dir(run_dir, m, seed, cfg["start_index"] + c, env) / SAMPLES_FILE
             if f.exists():
-                phi_r = load_tensors(f)["phi"].numpy()
+                sha = read_meta(f.parent)["files"].get(SAMPLES_FILE)  # its recorded sha256
+                phi_r = load_tensors(f, sha)["phi"].numpy()
                 seen = np.concatenate([real[e] for e in seq[: c + 1] if e in real])
                 spread[m].append(f"{np.trace(np.cov(phi_r.T)) / np.trace(np.cov(seen.T)):.2f}")
                 rec = (phi_r - mean) @ proj

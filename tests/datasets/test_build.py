@@ -15,6 +15,7 @@ import yaml
 from typer.testing import CliRunner
 
 from ctl_data.atomic import atomic_write_json
+from ctl_data.checked import write_manifest
 from ctl_data.cli import data_app
 from ctl_data.config import PipelineConfig
 from ctl_data.contacts import wheel_samples
@@ -328,6 +329,7 @@ def test_readers_refuse_unknown_major_version(tmp_path, folders):
     with pytest.raises(DatasetError, match=r"dataset format v2.0, this ctl reads v1.0; rebuild"):
         open_dataset(out)
     (out / "_card.json").write_text(json.dumps({**card, "format_version": "1.7"}))
+    write_manifest(out)  # an edit the manifest vouches for: the minor version is what differs
     with pytest.warns(UserWarning, match=r"dataset format v1.7 differs from v1.0 \(minor\)"):
         open_dataset(out)
     (out / "_card.json").write_text(json.dumps({**card, "schema_version": "3.1"}))
@@ -338,6 +340,7 @@ def test_readers_refuse_unknown_major_version(tmp_path, folders):
     t = pq.read_table(part)
     pq.write_table(t.replace_schema_metadata({**t.schema.metadata,
                                               b"ctl.schema_version": b"2.0"}), part)
+    write_manifest(out)  # edits the manifest vouches for: the versions are what differ
     with pytest.raises(DatasetError, match=r"part-0.parquet: written with samples schema v2.0"):
         load_split(out, "d1", "val")
     with pytest.raises(DatasetError, match=r"d7 not in the card \(it has: d1, d2\)"):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from ctl_data.arrow_schemas import schema_version
+from ctl_data.checked import MANIFEST_FILE
 from ctl_data.datasets import Dataset, load_split, make_synthetic_dataset, open_dataset
 from ctl_data.errors import DatasetError
 from ctl_data.layout import CARD_FILE, PIPELINE_FILE, SPLITS, partition_dir
@@ -37,8 +38,8 @@ def test_opens_with_the_real_reader(data: Path) -> None:
     assert ds.v_columns == ["vx", "wz", "v_cmd", "w_cmd"]  # contacts.state_inputs' names
     assert ds.label_columns == ["xi_x", "xi_z"]
     assert len(ds.phi_columns) == 16
-    assert sorted(p.name for p in data.iterdir()) == [CARD_FILE, PIPELINE_FILE, "env=d1",
-                                                      "env=d2"]
+    assert sorted(p.name for p in data.iterdir()) == [CARD_FILE, MANIFEST_FILE, PIPELINE_FILE,
+                                                      "env=d1", "env=d2"]
     extra = [(c, "float32") for c in ds.phi_columns] + [(c, "float64") for c in ds.v_columns]
     for env in ds.envs:
         for split in SPLITS:

@@ -12,6 +12,7 @@ from typing import Any
 import pytest
 from typer.testing import CliRunner
 
+from ctl_data.checked import write_manifest
 from ctl_data.cli import train_app
 from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.errors import CheckpointError
@@ -65,6 +66,7 @@ def _edit(ck: Path, change: Callable[[dict[str, Any]], object]) -> None:
     meta = json.loads((ck / "meta.json").read_text())
     change(meta)
     (ck / "meta.json").write_text(json.dumps(meta))
+    write_manifest(ck, ["meta.json"])  # an edit the manifest vouches for: meta.json's checks
 
 
 def test_meta_records_a_sha256_per_tensor_file(run: Path) -> None:

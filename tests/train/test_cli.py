@@ -12,6 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
+from ctl_data.checked import write_manifest
 from ctl_data.cli import train_app
 from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.errors import CheckpointError, ConfigError, DatasetError
@@ -179,6 +180,7 @@ def test_from_checkpoint_and_its_refusals(run: Path, data: Path, tmp_path: Path)
     card = json.loads((other / "_card.json").read_text())
     card["phi_columns"] = card["phi_columns"][:-1]
     (other / "_card.json").write_text(json.dumps(card))
+    write_manifest(other)  # a dataset rebuilt with a column less, as far as its manifest says
     res = invoke("continual", "--data", other, "--seq", "d3", "--from", ck, "--out", tmp_path,
                  *TINY)
     assert res.exit_code == 1
@@ -228,6 +230,7 @@ def test_bad_input(run: Path, data: Path, tmp_path: Path) -> None:
     col[3] = np.nan
     pq.write_table(t.set_column(t.column_names.index("phi_fl_feat_0"), "phi_fl_feat_0",
                                 pa.array(col)), f)
+    write_manifest(bad)  # as if built so: the NaN check, not the manifest, is under test
     with pytest.raises(DatasetError, match="column 'phi_fl_feat_0' has 1 NaN"):
         load_training_split(bad, "d1", "train")
     ck = tmp_path / "ck"
