@@ -83,8 +83,9 @@ def _load_seed_rows(model: torch.nn.Module, s: int, seeds: int, rows: list[Tenso
 
 
 def _per_seed_sum(per_member: Tensor, seeds: int) -> Tensor:
-    """(S*M,) -> (S,): each seed's members summed by a reduction of its own."""
-    return torch.stack([row.sum() for row in per_member.reshape(seeds, -1)])
+    """(S*M,) -> (S,): each seed's members summed, one reduction over the member axis (the
+    same sums, bit for bit, as a reduction per row: tests/train/test_step.py)."""
+    return per_member.reshape(seeds, -1).sum(1)
 
 
 def _early_stopping_fit(model: torch.nn.Module, seeds: int, budget: BudgetConfig,
@@ -210,7 +211,9 @@ def train_recall(model: RecallStack, data: StageTensors, cfg: TrainConfig, metho
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, foreach=True)
     p, bs, seeds = data.phi_dim, cfg.batch_size, len(generators)
     x = data.train_x
-    kept, offered = [0.0] * seeds, [0] * seeds
+    # counts as tensors, read once at the end (no per-seed float() in the step)
+    kept = torch.zeros(seeds, dtype=torch.float64)
+    offered = torch.zeros(seeds, dtype=torch.int64)
     use_recall = prev.recall is not None and prev.ensemble is not None
 
     def epoch(active: list[bool]) -> list[float]:
@@ -227,12 +230,11 @@ def train_recall(model: RecallStack, data: StageTensors, cfg: TrainConfig, metho
                             cfg.recall.num_recall * xb.shape[1], xb[..., p:], generators)
                 mask = keep(rb, cfg).float() if keep is not None else \
                     torch.ones(rb.x.shape[:2])
-                for k in range(seeds):
-                    if active[k]:
-                        kept[k] += float(mask[k].sum())
-                        offered[k] += mask.shape[1]
+                on = torch.tensor(active)
+                kept.add_(torch.where(on, mask.sum(1).double(), 0.0))
+                offered.add_(on * mask.shape[1])
                 if spec.redistribute_recalls:  # per seed, as a run of that seed alone
-                    mask = torch.stack([row / row.mean() for row in mask])
+                    mask = mask / mask.mean(1, keepdim=True)
                 xb = torch.cat([xb, rb.x], 1)
                 weight = torch.cat([weight, mask], 1)
             losses = recall_loss(model, xb[..., :p], xb[..., p:], weight, cfg.recall, generators)
@@ -248,8 +250,9 @@ def train_recall(model: RecallStack, data: StageTensors, cfg: TrainConfig, metho
 
     results = _early_stopping_fit(model, seeds, cfg.r_budget, epoch, val)
     if use_recall:
+        kept_l, offered_l = kept.tolist(), offered.tolist()
         for k, res in enumerate(results):
-            res.extra["recall_kept_fraction"] = kept[k] / max(offered[k], 1)
+            res.extra["recall_kept_fraction"] = kept_l[k] / max(offered_l[k], 1)
     return results
 
 

@@ -179,10 +179,12 @@ def recall_loss(model: RecallStack, phi: Tensor, v: Tensor, weight: Tensor, cfg:
     z = mu + _randn(generators, n, lat) * torch.exp(0.5 * logvar)
     rec = model.decode(v, z)
     w = weight
-    count = torch.stack([row.sum() for row in w])
+    count = w.sum(1)
 
     def per_seed_sum(per_sample: Tensor) -> Tensor:
-        return torch.stack([row.sum() for row in w * per_sample])
+        # one reduction over the sample axis: the same sums, bit for bit, as one per seed row
+        # (tests/train/test_step.py)
+        return (w * per_sample).sum(1)
 
     se = per_seed_sum(((rec - phi) ** 2).sum(-1))
     kl = per_seed_sum((0.5 * (mu**2 + logvar.exp() - 1.0 - logvar)).sum(-1)) / count
@@ -216,7 +218,7 @@ def recall_reconstruction(model: RecallStack | RecallCVAE, phi: Tensor, v: Tenso
         v_s = v.unsqueeze(0).expand(model.seeds, -1, -1)
         mu, _ = model.encode(phi_s, v_s)
         se = ((model.decode(v_s, mu) - phi_s) ** 2).sum(-1)
-        return torch.stack([row.mean() for row in se])  # per seed: see recall_loss
+        return se.mean(1)  # per seed: see recall_loss
     mu, _ = model.encode(phi, v)
     return ((model.decode(v, mu) - phi) ** 2).sum(-1).mean(-1)
 
@@ -287,6 +289,30 @@ class VelocitySampler:
             raw[:, i] = (raw[:, j] * ratio).clamp(float(self.low[i]), float(self.high[i]))
         return raw
 
+    def sample_seeds(self, n: int, v_batch: Tensor | None,
+                     generators: Sequence[torch.Generator | None]) -> Tensor:
+        """(S, n, n_v): :meth:`sample` for each seed (``v_batch`` (S, b, n_v) in mode
+        ``batch``), seed s's draws from generator s in the order :meth:`sample` draws them;
+        the arithmetic on the draws runs once for all seeds (element-wise: the same values)."""
+        if self.mode == "batch" and v_batch is not None:
+            return v_batch.repeat(1, self.num_recall, 1)
+        if self.mode == "seen":
+            if self.cells is None or self.mass is None:
+                return torch.stack([self.sample(n, None, g) for g in generators])
+            drawn = [(torch.multinomial(self.mass, n, replacement=True, generator=g),
+                      torch.rand(n, len(self.low), generator=g)) for g in generators]
+            k = torch.stack([d[0] for d in drawn])
+            u = torch.stack([d[1] for d in drawn])
+            raw = self.low + (self.cells[k] + u) * ((self.high - self.low) / self.bins)
+            return (raw - self.mean) / self.std
+        draws = [(torch.rand(n, len(self.low), generator=g),
+                  [torch.rand(n, generator=g) for _ in self.pairs]) for g in generators]
+        raw = self.low + (self.high - self.low) * torch.stack([d[0] for d in draws])
+        for p, (i, j, lo, hi) in enumerate(self.pairs):
+            ratio = lo + (hi - lo) * torch.stack([d[1][p] for d in draws])
+            raw[..., i] = (raw[..., j] * ratio).clamp(float(self.low[i]), float(self.high[i]))
+        return (raw - self.mean) / self.std
+
 
 @dataclass
 class RecallBatch:
@@ -317,8 +343,7 @@ def recall(model: RecallStack, teacher: VectorEnsemble, sampler: VelocitySampler
     """A recall batch per seed with R^{i-1} (a stack of S), labelled with T^{i-1} (a stack of
     S*M members): v^r from the sampler (``v_batch`` (S, b, .) in mode ``batch``), z ~ N(0, I),
     both from each seed's generator."""
-    v = torch.stack([sampler.sample(n, None if v_batch is None else v_batch[s], g)
-                     for s, g in enumerate(generators)])
+    v = sampler.sample_seeds(n, v_batch, generators)
     z = _randn(generators, v.shape[1], model.latent)
     x = torch.cat([model.decode(v, z), v], -1)
     members = teacher.members // len(generators)
