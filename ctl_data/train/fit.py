@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ctl_data.train.adam import FlatAdam
 from ctl_data.train.config import BudgetConfig, RecallConfig, TrainConfig
 from ctl_data.train.ensemble import VectorEnsemble, gaussian_nll, member_batches, predict_seeds
 from ctl_data.train.recall import (
@@ -164,7 +165,7 @@ def train_traversability(model: VectorEnsemble, data: StageTensors, cfg: TrainCo
     """Train T^i of S = len(generators) seeds (``model``: S*M members, already initialised from
     T^{i-1}) with the method's loss; one result per seed."""
     spec = method_named(method)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, foreach=True)
+    opt = FlatAdam(model.parameters(), lr=cfg.lr)
     lam, bs, seeds = cfg.method.lam, cfg.batch_size, len(generators)
     m = model.members // seeds
     x, y = (data.train_x, data.train_y) if spec.training_set is None else \
@@ -208,7 +209,7 @@ def train_recall(model: RecallStack, data: StageTensors, cfg: TrainConfig, metho
     ``Method.redistribute_recalls``); the kept fraction is the mean weight the filter gave."""
     spec = method_named(method)
     keep = spec.recall_filter
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, foreach=True)
+    opt = FlatAdam(model.parameters(), lr=cfg.lr)
     p, bs, seeds = data.phi_dim, cfg.batch_size, len(generators)
     x = data.train_x
     # counts as tensors, read once at the end (no per-seed float() in the step)

@@ -41,3 +41,34 @@ def test_sampler_for_all_seeds_equals_each_seed_alone(mode: str) -> None:
     alone = torch.stack([sampler.sample(21, v_batch[s], g) for s, g in enumerate(gens())])
     assert together.shape == (4, 21, 4)
     assert torch.equal(together, alone)
+
+
+def test_flat_adam_is_torch_adam_bit_for_bit() -> None:
+    from ctl_data.train.adam import FlatAdam
+    from ctl_data.train.config import RecallConfig
+    from ctl_data.train.ensemble import VectorEnsemble, gaussian_nll
+    from ctl_data.train.recall import RecallStack, recall_loss
+
+    def run(flat: bool) -> list[torch.Tensor]:
+        ens = VectorEnsemble(6, 2, [8, 8], 6, generator=torch.Generator().manual_seed(0))
+        rec = RecallStack(2, 4, 2, [8], 3, generators=[torch.Generator().manual_seed(s)
+                                                        for s in range(2)])
+        opts = [FlatAdam(m.parameters(), lr=1e-2) if flat else
+                torch.optim.Adam(m.parameters(), lr=1e-2, foreach=True) for m in (ens, rec)]
+        g = torch.Generator().manual_seed(1)
+        for _ in range(25):
+            x, y = torch.randn(6, 17, 6, generator=g), torch.randn(6, 17, 2, generator=g)
+            mu, s2 = ens(x)
+            xr = torch.randn(2, 9, 6, generator=g)
+            gens = [torch.Generator().manual_seed(7 + s) for s in range(2)]
+            loss = gaussian_nll(mu, s2, y).sum() + recall_loss(
+                rec, xr[..., :4], xr[..., 4:], torch.ones(2, 9), RecallConfig(), gens).sum()
+            for o in opts:
+                o.zero_grad(set_to_none=True)
+            loss.backward()
+            for o in opts:
+                o.step()
+        return [p.detach().clone() for m in (ens, rec) for p in m.parameters()]
+
+    for a, b in zip(run(False), run(True), strict=True):
+        assert torch.equal(a, b)
