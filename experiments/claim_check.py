@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from ctl_data.datasets import open_dataset
+from ctl_data.executor import ExecutorSpec
 from ctl_data.train.config import build_train_config
 from ctl_data.train.continual import RunRequest, parse_seq, run_continual
 from ctl_data.train.data import env_fingerprint
@@ -106,6 +107,11 @@ def main() -> None:
     ap.add_argument("--inputs", default="paper,code", help="paper, code or both (comma list).")
     ap.add_argument("--budget", default="benchmark")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--executor", default="local", choices=["local", "ray"],
+                    help="Where the jobs run (ray: one task per job, as ctl-train continual).")
+    ap.add_argument("--ray-address", default=None, help="Ray cluster to join, HOST:PORT.")
+    ap.add_argument("--seed-block", type=int, default=None,
+                    help="At most this many seeds per job (default: all of a method's).")
     ap.add_argument("--set", dest="overrides", action="append", default=[],
                     help="train.key=value override (repeatable).")
     ap.add_argument("--tag", default="", help="Suffix of the results file.")
@@ -130,7 +136,10 @@ def main() -> None:
         run_dir = run_continual(RunRequest(Path(data), parse_seq(args.seq), methods,
                                            list(range(args.seeds)), cfg, out=args.out,
                                            run_id=run_id, workers=args.workers,
-                                           resume=(args.out / run_id / "config.json").exists()))
+                                           resume=(args.out / run_id / "config.json").exists(),
+                                           seed_block=args.seed_block,
+                                           executor=ExecutorSpec(args.executor, args.workers,
+                                                                  args.ray_address)))
         cpu1 = os.times()
         metrics = json.loads((run_dir / "metrics.json").read_text())
         result["inputs"][name] = {

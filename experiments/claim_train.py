@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from ctl_data.datasets.synthetic import make_synthetic_dataset
+from ctl_data.executor import ExecutorSpec
 from ctl_data.train.config import build_train_config
 from ctl_data.train.continual import RunRequest, run_continual
 from ctl_data.train.metrics import mean_std
@@ -48,6 +49,11 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--budget", default="quick")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--executor", default="local", choices=["local", "ray"],
+                    help="Where the jobs run (ray: one task per job, as ctl-train continual).")
+    ap.add_argument("--ray-address", default=None, help="Ray cluster to join, HOST:PORT.")
+    ap.add_argument("--seed-block", type=int, default=None,
+                    help="At most this many seeds per job (default: all of a method's).")
     ap.add_argument("--out", type=Path, default=Path("runs"))
     ap.add_argument("--n", type=int, default=4500, help="Samples per synthetic environment.")
     ap.add_argument("--set", dest="overrides", action="append", default=[],
@@ -61,7 +67,10 @@ def main() -> None:
     run_dir = run_continual(RunRequest(data, [f"d{i}" for i in range(1, 6)],
                                        parse_methods("all"), list(range(args.seeds)),
                                        build_train_config(args.budget, args.overrides),
-                                       out=args.out, run_id=run_id, workers=args.workers))
+                                       out=args.out, run_id=run_id, workers=args.workers,
+                                       seed_block=args.seed_block,
+                                       executor=ExecutorSpec(args.executor, args.workers,
+                                                              args.ray_address)))
     metrics = json.loads((run_dir / "metrics.json").read_text())
     table = summarise(metrics)
     d1 = {m: v["fm_d1_after_last"]["mean"] for m, v in table.items()}

@@ -93,6 +93,12 @@ def continual(
         typer.Option("--seed-mode", help="vectorised: a method's seeds train together in one "
                      "batched model (default); per-seed: one job per seed. Same numbers."),
     ] = "vectorised",
+    seed_block: Annotated[
+        int | None,
+        typer.Option("--seed-block", min=1, help="vectorised: at most this many seeds per job "
+                     "(one task each with --executor ray); default all of a method's seeds. "
+                     "Same numbers."),
+    ] = None,
     set_: TrainSetOpt = None,
 ) -> None:
     """Train T (and R) stage by stage over --seq for each method and seed; write checkpoints,
@@ -106,6 +112,7 @@ def continual(
                      methods=parse_methods(",".join(method)) if method else None,
                      seeds=list(range(seeds)), cfg=cfg, out=out, run_id=run_id, resume=resume,
                      from_ckpt=from_, workers=workers or 1, seed_mode=seed_mode,
+                     seed_block=seed_block,
                      executor=executor_spec(executor, workers, ray_address))
     run_continual(req)
 

@@ -98,6 +98,9 @@ class RunRequest:
     #: ``vectorised``: one job per method trains all its seeds together (seeds as a batch
     #: dimension); ``per-seed``: one job per (method, seed). Same numbers either way.
     seed_mode: str = "vectorised"
+    #: with ``vectorised``: at most this many seeds per job (None: all of a method's seeds in
+    #: one job), so a cluster can spread one method's seeds over several tasks; same numbers
+    seed_block: int | None = None
     #: where the jobs run; None: the local pool of ``workers`` processes
     executor: ExecutorSpec | None = None
 
@@ -235,6 +238,8 @@ def _check_request(req: RunRequest) -> None:
         raise ConfigError("--method is required (unless continuing with --from)")
     if req.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {req.workers}")
+    if req.seed_block is not None and req.seed_block < 1:
+        raise ConfigError(f"--seed-block must be >= 1, got {req.seed_block}")
     if req.seed_mode not in SEED_MODES:
         raise ConfigError(f"--seed-mode {req.seed_mode!r}: expected one of "
                           f"{', '.join(SEED_MODES)}")
@@ -268,8 +273,8 @@ def _run_locked(req: RunRequest, plan: RunPlan, run_id: str, run_dir: Path) -> P
     _check_resume(req, run_dir, plan)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_run_json(cfg_path, {"run_id": run_id, **plan})
-    groups = [tuple(plan["seeds"])] if req.seed_mode == "vectorised" else \
-        [(s,) for s in plan["seeds"]]
+    block = 1 if req.seed_mode == "per-seed" else req.seed_block or len(plan["seeds"])
+    groups = [tuple(plan["seeds"][i:i + block]) for i in range(0, len(plan["seeds"]), block)]
     jobs = [Job(run_dir, method_named(m), g, plan) for m in plan["methods"] for g in groups]
     log.info(f"run {run_dir}: {len(jobs)} job(s) ({', '.join(plan['methods'])} x seeds "
              f"{plan['seeds']}, {req.seed_mode}) over {', '.join(req.seq)}, budget "

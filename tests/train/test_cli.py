@@ -141,6 +141,8 @@ def test_bad_options_are_refused_before_anything_is_written(data: Path, tmp_path
             (RunRequest(data, ["d1"], ["wvn"], [0, 0], cfg, out=out), "seeds"),
             (RunRequest(data, ["d1"], ["wvn"], [-1], cfg, out=out), "seeds"),
             (RunRequest(data, ["d1"], ["wvn"], [0], cfg, out=out, workers=0), "--workers"),
+            (RunRequest(data, ["d1"], ["wvn"], [0], cfg, out=out, seed_block=0),
+             "--seed-block must be >= 1, got 0"),
             (RunRequest(data, ["d1"], None, [0], cfg, out=out), "--method is required")):
         with pytest.raises(ConfigError, match=message):
             run_continual(req)

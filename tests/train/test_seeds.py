@@ -47,10 +47,17 @@ def test_vectorised_seeds_equal_per_seed_runs(tmp_path: Path) -> None:
     data = make_synthetic_dataset(tmp_path / "data", envs=2, n=300, seed=3)
     cfg = build_train_config("quick", SHORT)
     runs = {}
-    for mode in ("vectorised", "per-seed"):
-        runs[mode] = run_continual(RunRequest(data, ["d1", "d2"], ["proposed", "imost"],
+    # blocks of 2 seeds (jobs (0, 1) and (2,)): what --seed-block spreads over a cluster
+    for name, mode, block in (("vectorised", "vectorised", None), ("per-seed", "per-seed", None),
+                              ("blocks", "vectorised", 2)):
+        runs[name] = run_continual(RunRequest(data, ["d1", "d2"], ["proposed", "imost"],
                                               [0, 1, 2], cfg, out=tmp_path / "runs",
-                                              run_id=mode, seed_mode=mode))
+                                              run_id=name, seed_mode=mode, seed_block=block))
+    assert _tensors(runs["blocks"]).keys() == _tensors(runs["vectorised"]).keys()
+    for name, tensors in _tensors(runs["blocks"]).items():
+        for k, t in tensors.items():
+            assert torch.equal(t, _tensors(runs["vectorised"])[name][k]), f"blocks {name} {k}"
+    assert _metas(runs["blocks"]) == _metas(runs["vectorised"])
     vec, per = _tensors(runs["vectorised"]), _tensors(runs["per-seed"])
     assert vec.keys() == per.keys()
     assert len(vec) > 10
