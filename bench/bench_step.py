@@ -1,4 +1,5 @@
-"""Each change to the training step, side by side in one run: stage 2 of proposed (10 seeds, the
+"""Each change to the training step, side by side in one run: stage 2 of a method (``--method``,
+default proposed; 10 seeds, the
 ``benchmark`` budget cut to a few epochs, one torch thread) trained by several revisions of the
 code, alternating, from the same stage-1 checkpoints; their wall times and whether their
 checkpoints are bit-identical to the first revision's (else the largest difference of a weight
@@ -58,7 +59,8 @@ def run_child(src: Path, stage1: Path, out: Path, args: argparse.Namespace,
     code = ("import sys, runpy, torch\n"
             f"sys.path.insert(0, {str(src)!r})\n"
             f"sys.argv = ['stage2', '--child', '--stage1', {str(stage1)!r}, '--out', "
-            f"{str(out)!r}, '--seeds', '{args.seeds}', '--epochs-t', '{args.epochs_t}', "
+            f"{str(out)!r}, '--seeds', '{args.seeds}', '--method', '{args.method}', "
+            f"'--epochs-t', '{args.epochs_t}', "
             f"'--epochs-r', '{args.epochs_r}']\n"
             + ("with torch.autocast('cpu', dtype=torch.bfloat16):\n    " if autocast else "")
             + "runpy.run_module('bench.stage2', run_name='__main__')\n")
@@ -87,7 +89,7 @@ def compare(a: Path, b: Path) -> dict[str, Any]:
         mb = json.loads((b / m.relative_to(a)).read_text())
         nll_a.append(ma["test_nll"]["d2"])
         nll_b.append(mb["test_nll"]["d2"])
-        for part in ("traversability", "recall"):
+        for part in ("traversability", "recall")[:2 if ma["recall"] else 1]:
             for x, y in zip(ma[part]["train_losses"], mb[part]["train_losses"], strict=True):
                 worst_loss = max(worst_loss, abs(x - y))
     return {"bit_identical": identical and bool(files), "max_abs_weight_diff": worst_w,
@@ -102,6 +104,7 @@ def main() -> None:
     ap.add_argument("--revs", required=True, help="Comma list: commits or 'worktree'.")
     ap.add_argument("--variants", default="", help="bf16: the last revision under autocast.")
     ap.add_argument("--n", type=int, default=DEMO_D2_SAMPLES)
+    ap.add_argument("--method", default="proposed")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--epochs-t", type=int, default=2)
     ap.add_argument("--epochs-r", type=int, default=2)
@@ -116,7 +119,7 @@ def main() -> None:
     times: dict[str, list[dict[str, Any]]] = {n: [] for n in names}
     with tempfile.TemporaryDirectory() as tmp:
         root = args.work or Path(tmp)
-        stage1 = prepare(root, args.n, "proposed", args.seeds)
+        stage1 = prepare(root, args.n, args.method, args.seeds)
         srcs = {r: export(r, Path(tmp) / "src") for r in revs}
         for k in range(args.rounds):
             order = list(zip(names, runs, strict=True))
@@ -127,25 +130,31 @@ def main() -> None:
                 res = run_child(srcs[rev], stage1, out, args, ac)
                 times[name].append(res)
                 print(f"round {k} {name}: {res['wall_s']:.1f} s (T {res['t_fit_s']:.1f}, "
-                      f"R {res['r_fit_s']:.1f}), load {res['loadavg_before_after']}", flush=True)
+                      f"R {res['r_fit_s']:.1f}; CPU {res['t_fit_cpu_s']:.1f} + "
+                      f"{res['r_fit_cpu_s']:.1f}), load {res['loadavg_before_after']}",
+                      flush=True)
         base = Path(tmp) / "out" / f"{names[0]}-0"
         same = {n: compare(base, Path(tmp) / "out" / f"{n}-0") for n in names[1:]}
     b0 = statistics.median(r["t_fit_s"] + r["r_fit_s"] for r in times[names[0]])
+    c0 = statistics.median(r["t_fit_cpu_s"] + r["r_fit_cpu_s"] for r in times[names[0]])
     cases = []
     for n in names:
         fit = [r["t_fit_s"] + r["r_fit_s"] for r in times[n]]
+        cpu = [r["t_fit_cpu_s"] + r["r_fit_cpu_s"] for r in times[n]]
         cases.append({"rev": n, "stage_s": [round(r["wall_s"], 2) for r in times[n]],
                       "t_fit_s": [round(r["t_fit_s"], 2) for r in times[n]],
                       "r_fit_s": [round(r["r_fit_s"], 2) for r in times[n]],
                       "loadavg_before_after": [r["loadavg_before_after"] for r in times[n]],
+                      "fit_cpu_s": [round(x, 2) for x in cpu],
                       "fit_speedup_vs_first_median": round(b0 / statistics.median(fit), 3),
+                      "fit_cpu_speedup_vs_first_median": round(c0 / statistics.median(cpu), 3),
                       "against_first": same.get(n)})
     out = {"command": "python -m bench.bench_step " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
         if k not in ("work", "out") and v not in (None, "")),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "cpus": os.cpu_count(), "threads": 1, "torch": torch.__version__, "machine_shared": True,
-        "method": "proposed", "stage": 2, "seeds": args.seeds, "samples_per_env": args.n,
+        "method": args.method, "stage": 2, "seeds": args.seeds, "samples_per_env": args.n,
         "epochs_t": args.epochs_t, "epochs_r": args.epochs_r, "cases": cases}
     print(json.dumps(out, indent=1), flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)

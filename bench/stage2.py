@@ -39,14 +39,17 @@ def prepare(root: Path, n: int, method: str, seeds: int) -> Path:
     from ctl_data.train.config import build_train_config
     from ctl_data.train.continual import RunRequest, run_continual
 
-    run = root / "runs" / "stage1"
+    run_id = "stage1" if method == "proposed" else f"stage1-{method}"
+    run = root / "runs" / run_id
     if (run / "metrics.json").exists():
         return run
-    data = make_synthetic_dataset(root / "data", envs=2, n=n, seed=0)
+    data = root / "data"
+    if not (data / "_card.json").exists():
+        make_synthetic_dataset(data, envs=2, n=n, seed=0)
     cfg = build_train_config("benchmark", stage_overrides(2, 2))
     torch.set_num_threads(1)
     run_continual(RunRequest(data, ["d1"], [method], list(range(seeds)), cfg,
-                             out=root / "runs", run_id="stage1"))
+                             out=root / "runs", run_id=run_id))
     return run
 
 
@@ -76,11 +79,13 @@ def run_stage2(stage1: Path, out: Path, method: str, seeds: int, overrides: list
         originals[name] = fn
 
         def timed(*a: Any, _fn: Any = fn, _name: str = name, **k: Any) -> Any:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             try:
                 return _fn(*a, **k)
             finally:
                 times[_name] = times.get(_name, 0.0) + time.perf_counter() - t0
+                times[_name + "_cpu"] = times.get(_name + "_cpu", 0.0) + \
+                    time.process_time() - c0
         setattr(stage_mod, name, wrap(name, timed) if wrap else timed)
     try:
         inputs = StageInputs(2, "d2", ["d1", "d2"], data_dir, card, cfg, spec)
@@ -94,6 +99,9 @@ def run_stage2(stage1: Path, out: Path, method: str, seeds: int, overrides: list
     rows = meta["dataset"]["samples"]["train"]
     return {"wall_s": wall, "t_fit_s": times.get("train_traversability", 0.0),
             "r_fit_s": times.get("train_recall", 0.0), "train_rows": rows,
+            # CPU time of this process (one torch thread): less sensitive to a shared machine
+            "t_fit_cpu_s": times.get("train_traversability_cpu", 0.0),
+            "r_fit_cpu_s": times.get("train_recall_cpu", 0.0),
             "steps_t": cfg.t_budget.max_epochs * -(-rows // cfg.batch_size),
             "steps_r": cfg.r_budget.max_epochs * -(-rows // cfg.batch_size)
             if spec.uses_recall else 0}
