@@ -41,7 +41,7 @@ def snapshot(i: int) -> Snapshot:
     return Snapshot(STAMPS[i], 0.5 * i, -0.25, RES, N, N, layers)
 
 
-def extraction(folder: Path, with_states: bool = True) -> Path:
+def extraction(folder: Path, with_states: bool = True, states_at: float = 100.0) -> Path:
     store = SnapshotStore([*BASE_LAYERS, "feat_0"])
     for i in range(len(STAMPS)):
         store.add(snapshot(i))
@@ -53,7 +53,7 @@ def extraction(folder: Path, with_states: bool = True) -> Path:
         schema = arrow_schema("states")
         cols = {f.name: pa.array(np.zeros(n), f.type) if not pa.types.is_boolean(f.type)
                 else pa.array(np.zeros(n, bool)) for f in schema}
-        cols["stamp"] = pa.array((np.arange(n) * 0.1e9 + 100e9).astype(np.int64))
+        cols["stamp"] = pa.array((np.arange(n) * 0.1e9 + states_at * 1e9).astype(np.int64))
         cols["yaw"] = pa.array(np.full(n, 0.4))
         cols["vx"], cols["v_cmd"] = pa.array(np.full(n, 0.6)), pa.array(np.full(n, 0.7))
         cols["wz"], cols["w_cmd"] = pa.array(np.full(n, 0.1)), pa.array(np.full(n, 0.2))
@@ -249,6 +249,11 @@ def test_predict_map_errors(tmp_path: Path) -> None:
                                          str(out), "--speed", "1", "--yaw-rate", "0",
                                          "--heading", "0"]),
                f"{geo / 'gridmaps.parquet'}: has no layer(s) feat_0 that {ck.folder} reads")
+    assert not out.exists()
+    far = extraction(tmp_path / "far", states_at=200.0)  # no state within 1 s of a snapshot
+    _one_error(runner.invoke(train_app, ["predict-map", str(ck.folder), str(far), "--out",
+                                         str(out)]),
+               f"{far}: no snapshot has a state within 1 s of it")
     assert not out.exists()
     opts = ["--speed", "1", "--yaw-rate", "0", "--heading", "0", "--pictures", "0"]
     assert runner.invoke(train_app, [*args, *opts]).exit_code == 0
