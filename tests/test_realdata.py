@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -20,7 +21,7 @@ from ctl_data.bags import open_bag
 from ctl_data.bags.decode import pointcloud2
 from ctl_data.cli import data_app
 from ctl_data.datasets import build_dataset
-from ctl_data.errors import TopicError
+from ctl_data.errors import DatasetError, TopicError
 from ctl_data.extract import extract_bag
 from ctl_data.extract.run import ExtractResult
 from ctl_data.pipeline_file import load_pipeline
@@ -224,3 +225,74 @@ def test_bags_without_commands_name_the_missing_topic(name: str, odom: str,
     # and the cloud: --stages elevation asks for it
     with pytest.raises(TopicError, match=rf"{name}: topics\.cloud '/zed2i/.*' is not in the bag"):
         extract_bag(bag, cfg, tmp_path / "ex", ["elevation"])
+
+
+# -- measured motion, clocks and labels-only bags (issue 27) ---------------------------------
+
+def _imu_states(tmp_path: Path, name: str, odom: str, axis: str,
+                gps: str | None) -> tuple[Any, dict[str, Any]]:
+    bag = _need(REAL / name)
+    cfg = load_pipeline("jackal", [f"topics.odom={odom}", f"topics.cmd={odom}",
+                                   "traction.measured_motion=imu", "topics.imu=/imu/data",
+                                   f"traction.imu_yaw_axis={axis}",
+                                   f"topics.gps={gps if gps else 'null'}"])
+    res = extract_bag(bag, cfg, tmp_path / name, ["traction"])
+    return (pq.read_table(res.out_dir / "states.parquet").to_pandas(),
+            res.manifest["products"]["traction"]["stats"]["measured"])
+
+
+def test_husky_outdoor_imu_and_gps_labels(tmp_path: Path) -> None:
+    """The wheel odometry as the command, the IMU's yaw rate (its y axis: a rotated mount) and
+    the GPS's ground speed as the measured motion (docs/traction.md: 0.99 and 1.03 measured)."""
+    s, measured = _imu_states(tmp_path, "husky_outdoor_2015.bag",
+                              "/husky_velocity_controller/odom", "y", "/fix")
+    assert len(s) > 3900
+    assert (measured["imu_samples"], measured["gps_fixes"]) == (11865, 989)
+    assert s.observable_x.mean() > 0.9  # the GPS covers the drive
+    assert 0.9 <= s.xi_x[s.observable_x].median() <= 1.1
+    turning = s.observable_z & (s.w_cmd.abs() > 0.3)
+    assert turning.sum() > 50
+    assert 0.85 <= s.xi_z[turning].median() <= 1.2
+
+
+def test_jackal_imu_labels_say_the_wheels_overstate_the_turns(tmp_path: Path) -> None:
+    """The Jackal's wheel odometry turns 35.6 rad in 61 s, its gyro 4.8 rad (the IMU's own
+    orientation agrees): xi_z about 0.08 (docs/traction.md); no GPS, so no xi_x label."""
+    s, _ = _imu_states(tmp_path, "jackal_2015.bag", "/jackal_velocity_controller/odom", "z",
+                       None)
+    assert len(s) > 600
+    assert not s.observable_x.any()
+    turning = s.observable_z & (s.w_cmd.abs() > 0.3)
+    assert turning.sum() > 300
+    assert 0.03 <= s.xi_z[turning].median() <= 0.2
+
+
+def test_neato2022_boot_clock_odometry_meets_its_commands(tmp_path: Path) -> None:
+    """The odometry's headers run on the robot's boot clock, the Twist commands on the
+    recorder's: the measured offset puts them on one clock (it used to be refused)."""
+    bag = _need(REAL / "neato2022" / "person_follower_demo")
+    res = extract_bag(bag, load_pipeline("neato"), tmp_path / "pf", ["traction"])
+    clocks = res.manifest["products"]["traction"]["clocks"]
+    odom = clocks["topics"]["/odom"]
+    assert odom["placed"] == "shifted"
+    assert abs(odom["shift_s"] + 1663553667.75) < 0.05
+    assert odom["spread_s"] < 0.1
+    assert clocks["line"].startswith("/odom: header stamps 1663553667.7")
+    s = pq.read_table(res.out_dir / "states.parquet").to_pandas()
+    assert len(s) > 150
+    assert s.cmd_stale.mean() < 0.3
+    assert 0.9 <= s.xi_x[s.observable_x].median() <= 1.05  # a flat floor
+
+
+def test_husky_stereo_in_a_dataset_says_what_is_missing(tmp_path: Path) -> None:
+    bag = _need(REAL / "husky_stereo_2013.bag")
+    cfg = load_pipeline("jackal", ["topics.odom=/stereo_odometer/odometry",
+                                   "topics.cmd=/wheel_odometry",
+                                   "odometry.cmd_twist_frame=parent", "topics.cloud=null"])
+    res = extract_bag(bag, cfg, tmp_path / "husky")
+    with pytest.raises(DatasetError, match=r"husky: no wheel-contact samples: .*"
+                       r"husky_stereo_2013\.bag has traction labels only \(skipped contacts, "
+                       r"elevation, snapshots, visual: topics\.cloud is not set .*leave this bag "
+                       r"out of the dataset, or, if it has a cloud on another topic, extract it "
+                       r"again with --set topics\.cloud=/your/cloud$"):
+        build_dataset(tmp_path / "ds", {"d1": [str(res.out_dir)]}, cfg)

@@ -70,10 +70,7 @@ class _Folder:
         self.bag_id = str(m.get("bag_id") or path.name)
         contacts = m.get("products", {}).get("contacts")
         if not m.get("complete") or not contacts or not (path / contacts["file"]).exists():
-            why = "; ".join(f"{k}: {v}" for k, v in (m.get("skipped") or {}).items())
-            raise DatasetError(f"{path}: no wheel-contact samples (extraction "
-                               f"{'incomplete' if not m.get('complete') else 'has no contacts'}"
-                               f"{': ' + why if why else ''}); run ctl-data extract on its bag")
+            raise DatasetError(_no_samples(path, m, contacts))
         self.samples_file = path / contacts["file"]
         want = contacts.get("sha256")
         if isinstance(want, str) and file_sha256(self.samples_file) != want:
@@ -87,6 +84,31 @@ class _Folder:
 
     def table(self) -> pa.Table:
         return read_table(self.samples_file, "samples")
+
+
+def _no_samples(path: Path, m: dict[str, Any], contacts: dict[str, Any] | None) -> str:
+    """Why an extraction folder has no samples for a dataset, and what to do about it."""
+    bag = m.get("bag") or "its bag"
+    if not m.get("complete"):
+        return (f"{path}: no wheel-contact samples: its extraction is incomplete (interrupted or "
+                f"failed); rerun ctl-data extract {bag} --out {path} (a rerun finishes the job)")
+    if contacts:
+        return (f"{path}: no wheel-contact samples: {contacts.get('file')} is missing; "
+                f"re-extract: ctl-data extract {bag} --out {path}")
+    skipped = m.get("skipped") or {}
+    reasons: dict[str, list[str]] = {}
+    for stage, reason in skipped.items():
+        reasons.setdefault(str(reason), []).append(stage)
+    why = "; ".join(f"{', '.join(stages)}: {r}" for r, stages in reasons.items())
+    if "elevation" in skipped or "contacts" in skipped:  # no maps: a labels-only bag
+        return (f"{path}: no wheel-contact samples: {bag} has traction labels only (skipped "
+                f"{why}). A dataset pairs each label with the map cells under the wheels, so "
+                "its bags need a point cloud or laser scan (topics.cloud): leave this bag out "
+                "of the dataset, or, if it has a cloud on another topic, extract it again with "
+                "--set topics.cloud=/your/cloud")
+    return (f"{path}: no wheel-contact samples: the extraction ran "
+            f"{', '.join(m.get('products', {})) or 'nothing'} without the contacts stage; "
+            f"extract it with every stage: ctl-data extract {bag} --out {path}")
 
 
 def _differing(a: dict[str, Any], b: dict[str, Any]) -> str:
