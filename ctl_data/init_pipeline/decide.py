@@ -27,6 +27,7 @@ from ctl_data.config import PipelineConfig
 from ctl_data.init_pipeline.sensors import (
     MeasuredMotion,
     RangeSensor,
+    limits_source,
     measured_motion,
     range_sensor,
 )
@@ -344,6 +345,8 @@ def draft_pipeline(s: Survey, name: str) -> Draft:
                                        and cmd_twist.frame == "parent")
     if limits_why and not s.read_all:
         limits_why += f" in the first {s.read_s:.0f} s of the bag"
+    if limits_why:
+        limits_why += limits_source(cmd_t, odom_t)
     contacts, listed = contacts_in(s, base)
     offsets = wheel_offsets_from_tf(contacts)
     if offsets is None:

@@ -205,3 +205,21 @@ def range_sensor(cloud: TopicFacts | None, sensor_z: float | None = None,
         reasons["noise_model"] = ("a stereo or depth camera's depth noise grows with the square "
                                   "of the range: the stereo model s2 = a + b r^2 (its defaults)")
     return RangeSensor(kind, res, why, settings, reasons)
+
+
+def limits_source(cmd: TopicFacts | None, odom: TopicFacts | None) -> str:
+    """Where the robot's limits came from, for their comment: a bag does not say the robot's
+    own (no message type carries them), so they come from the commands (or from a wheel
+    odometry taken as the command), and the odometry's fastest motion is given beside them."""
+    if cmd is None:
+        return ""
+    if odom is None or odom.name == cmd.name or not odom.v:
+        return ("; from the drive's own odometry only (no commands in the bag, and a bag does "
+                "not say the robot's limits)")
+    v = np.abs(np.asarray(odom.v, dtype=np.float64))
+    w = np.abs(np.asarray(odom.w, dtype=np.float64))
+    v, w = v[np.isfinite(v)], w[np.isfinite(w)]
+    if not v.size or not w.size:
+        return "; from the commands only (a bag does not say the robot's limits)"
+    return (f"; from the commands only (a bag does not say the robot's limits): the odometry "
+            f"{odom.name} reached at most {v.max():.2f} m/s and {w.max():.2f} rad/s")
