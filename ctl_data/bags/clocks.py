@@ -6,7 +6,8 @@ bags mix clocks: a robot stamps its odometry with seconds since it booted (or si
 while the recorder stamps a header-less Twist command with its wall clock. The receive (log)
 times of the bag are on one clock for every topic, so they measure each topic's offset:
 
-- per topic, ``offset = median(header - receive)`` over its first messages with a header, and
+- per topic, ``offset = median(header - receive)`` over its first messages with a header
+  (:func:`survey_clocks`), and
   the spread (5th to 95th percentile) of ``header - receive``;
 - a topic whose |offset| is above :data:`OTHER_CLOCK_S` is on another clock. Where the spread is
   small (below :data:`STEADY_S`: a steady offset, the clocks tick together) its header stamps are
@@ -36,8 +37,11 @@ OTHER_CLOCK_S = 1.0
 STEADY_S = 0.5
 #: Offsets (s) this close together are one clock (shared offset).
 SAME_CLOCK_S = 1.0
-#: Messages per topic read to measure its offset.
-CLOCK_SAMPLES = 100
+#: Messages per topic read to measure its offset (fewer of the heavy clouds and images), and
+#: the most seconds of the bag read for them (a rare topic does not make the whole bag read).
+CLOCK_SAMPLES, HEAVY_SAMPLES, CLOCK_WINDOW_S = 100, 20, 30.0
+HEAVY_TYPES = ("sensor_msgs/msg/PointCloud2", "sensor_msgs/msg/Image",
+               "sensor_msgs/msg/CompressedImage")
 NS = 1_000_000_000
 
 
@@ -114,16 +118,23 @@ def _with(c: TopicClock, placed: str, shift: int) -> TopicClock:
 
 def survey_clocks(bag: Any, topics: Iterable[str], samples: int = CLOCK_SAMPLES
                   ) -> list[TopicClock]:
-    """Read the first ``samples`` messages of each topic and measure its header clock."""
+    """Read the first ``samples`` messages of each topic (:data:`HEAVY_SAMPLES` of a cloud or
+    image topic; all of a topic with fewer), within the bag's first :data:`CLOCK_WINDOW_S`
+    seconds, and measure each topic's header clock."""
     wanted = [t for t in dict.fromkeys(topics) if t in bag.topics]
     seen: dict[str, list[tuple[int, int]]] = {t: [] for t in wanted}
+    need = {t: min(HEAVY_SAMPLES if bag.topics[t].msgtype in HEAVY_TYPES else samples,
+                   max(1, int(bag.topics[t].count or samples))) for t in wanted}
     left = set(wanted)
+    stop = bag.start_ns + int(CLOCK_WINDOW_S * NS)
     if left:
         for topic, _, log_ns, msg in bag.messages(wanted):
+            if log_ns > stop:
+                break
             rows = seen[topic]
-            if len(rows) < samples:
+            if len(rows) < need[topic]:
                 rows.append((message_header_ns(msg), log_ns))
-                if len(rows) == samples:
+                if len(rows) == need[topic]:
                     left.discard(topic)
                     if not left:
                         break
