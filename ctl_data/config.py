@@ -93,14 +93,17 @@ class TopicsConfig(ConfigSection):
     tf_static: str | None = Field(
         "/tf_static", description="tf2_msgs/TFMessage, static; the dynamic tree is read from the "
         "topic beside it without '_static' (/tf, /ns/tf) where the bag has it. null: no tree.")
-    imu: str | None = Field(None, description="sensor_msgs/Imu: its yaw rate measures the turns "
-                            "(traction.measured_motion=imu, axis traction.imu_yaw_axis).")
-    gps: str | None = Field(None, description="sensor_msgs/NavSatFix: its ground speed measures "
-                            "the forward speed (traction.measured_motion=imu).")
+    imu: str | None = Field(
+        None, description="sensor_msgs/Imu: its gyro's yaw rate is the measured turn rate where "
+        "traction.measured_motion=imu (the axis: traction.imu_yaw_axis).")
+    gps: str | None = Field(
+        None, description="sensor_msgs/NavSatFix: the ground speed of its fixes is the measured "
+        "forward speed where traction.measured_motion=imu (null: xi_x is not observed there).")
     clock: Literal["auto", "header", "receive"] = Field(
-        "auto", description="Message times: header stamps, receive times, or auto: header "
-        "stamps, shifted onto the receive clock where a topic's headers are far from it (a boot "
-        "clock; ctl_data/bags/clocks.py).")
+        "auto", description="Which time each message is placed at: header (its header stamp), "
+        "receive (the bag's receive time) or auto: the header stamp, corrected by the measured "
+        "offset on a topic whose header clock is far from the receive clock (a robot's boot "
+        "clock against the recorder's wall clock; ctl_data/bags/clocks.py).")
 
 
 class Transform(ConfigSection):
@@ -186,19 +189,27 @@ class TractionConfig(ConfigSection):
         0.05, ge=0, le=1, description="Fraction of NaN/inf messages tolerated (skipped) per topic."
     )
     measured_motion: Literal["odom", "imu"] = Field(
-        "odom", description="What measures the motion against topics.cmd: odom (topics.odom), "
-        "or imu (topics.imu's yaw rate, topics.gps's ground speed; topics.cmd may then be "
-        "topics.odom, the wheel odometry). docs/traction.md.")
+        "odom", description="What measures the true motion: odom (topics.odom's pose and twist, "
+        "against topics.cmd as the command) or imu (the yaw rate of topics.imu, and the ground "
+        "speed of topics.gps where set, against topics.cmd, e.g. the wheel odometry, which may "
+        "be topics.odom itself). See docs/traction.md.")
     imu_yaw_axis: Literal["x", "y", "z", "-x", "-y", "-z"] = Field(
-        "z", description="The IMU gyro axis (sign first) that is the robot's yaw rate.")
-    r_imu_wz: float = Field(0.0025, gt=0, le=1e6, description="Variance of the IMU yaw rate "
-                            "over one filter step, (rad/s)^2.")
-    r_gps_speed: float = Field(0.06, gt=0, le=1e6, description="Variance of one GPS speed fit, "
-                               "(m/s)^2; x gps_window x rate_hz per state.")
-    gps_window: float = Field(2.0, gt=0, le=60, description="Seconds of fixes (3 or more) one "
-                              "GPS speed is fitted over, at most 60.")
-    gps_max_var: float = Field(25.0, gt=0, le=1e6, description="Fixes above this horizontal "
-                               "variance (m^2), or without a fix, are left out.")
+        "z", description="The IMU gyro axis (sign first) that is the robot's yaw rate (a rotated "
+        "mount puts it on another axis).")
+    r_imu_wz: float = Field(
+        0.0025, gt=0, le=1e6, description="Variance of the IMU yaw rate averaged over one filter "
+        "step, (rad/s)^2 (at most 1e6).")
+    r_gps_speed: float = Field(
+        0.06, gt=0, le=1e6, description="Variance of one GPS ground-speed estimate (a line fit "
+        "over traction.gps_window), (m/s)^2; applied at every state in the window, so each "
+        "state's measurement gets this times gps_window x rate_hz (its samples are not "
+        "independent).")
+    gps_window: float = Field(
+        2.0, gt=0, le=60, description="Seconds of GPS fixes one ground-speed estimate is fitted "
+        "over (at least 3 fixes), at most 60.")
+    gps_max_var: float = Field(
+        25.0, gt=0, le=1e6, description="Fixes whose horizontal position variance (m^2) is above "
+        "this, or with no fix (status < 0), are not used.")
 
     @field_validator("p0", "q")
     @classmethod
