@@ -30,6 +30,9 @@ PLANAR_MIN_POINTS = 10
 #: The most points of a cloud's first message whose spacing is measured (evenly subsampled; the
 #: spacing is then that of the subsample, an upper bound of the cloud's own).
 SPACING_POINTS = 4000
+#: The most IMU messages per topic read for the measured motion (its yaw axis), and the GPS
+#: fixes that show a GPS is there.
+MOTION_SAMPLES, GPS_SAMPLES = 1500, 20
 
 
 @dataclass(frozen=True)
@@ -118,6 +121,23 @@ def _cloud_geometry(facts: TopicFacts, xyz: np.ndarray) -> None:
     facts.z_level = float(np.median(pts[:, 2]))
 
 
+def _motion_pass(bag: Any, topics: dict[str, TopicFacts], motion: set[str], stop_ns: int) -> None:
+    """The IMU topics' first :data:`MOTION_SAMPLES` messages, the GPS topics' first
+    :data:`GPS_SAMPLES` fixes (within the read window): enough to tell an IMU's yaw axis and
+    that a GPS has fixes, without decoding a 400 Hz IMU's whole stream."""
+    left = set(motion)
+    for name, msgtype, log_ns, msg in bag.messages(motion):
+        if log_ns > stop_ns:
+            break
+        facts = topics[name]
+        if name in left:
+            _motion_sample(facts, msgtype, msg, log_ns)
+            if len(facts.gyro) >= MOTION_SAMPLES or facts.fixes >= GPS_SAMPLES:
+                left.discard(name)
+                if not left:
+                    break
+
+
 def _motion_sample(facts: TopicFacts, msgtype: str, msg: Any, log_ns: int) -> None:
     """An IMU's gyro rates (at the message's stamp), or a GPS fix counted."""
     if msgtype in dec.IMU_TYPES:
@@ -185,12 +205,9 @@ def survey_bag(path: str | Path) -> Survey:
                     if t.msgtype in dec.TWIST_TYPES + dec.ODOM_TYPES}
         motion = {n for n, t in topics.items() if t.msgtype in dec.IMU_TYPES + dec.GPS_TYPES}
         edges: dict[str, Edge] = {}
-        for name, msgtype, log_ns, msg in bag.messages(tf_topics | velocity | motion):
+        for name, msgtype, log_ns, msg in bag.messages(tf_topics | velocity):
             if log_ns > stop_ns:
                 break
-            if name in motion:
-                _motion_sample(topics[name], msgtype, msg, log_ns)
-                continue
             if name in tf_topics:
                 try:
                     pairs = dec.tf_transforms(msg)
@@ -208,5 +225,7 @@ def survey_bag(path: str | Path) -> Survey:
             if msgtype in dec.ODOM_TYPES:
                 x, y, yaw, vx, vy, _ = dec.odometry_row(msg)
                 facts.poses.append((dec.header_or_log_ns(msg, log_ns) / 1e9, x, y, yaw, vx, vy))
+        if motion:
+            _motion_pass(bag, topics, motion, stop_ns)
         return Survey(str(path), bag.storage, duration, topics, edges, window)
 
