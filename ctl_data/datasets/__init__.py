@@ -1,7 +1,10 @@
 """Datasets: wheel-contact samples of several environments -> Hive-partitioned Parquet with a card.
 
 - :mod:`~ctl_data.datasets.inputs`: ``NAME=PATHS`` arguments / YAML, globs, extraction of bags.
-- :mod:`~ctl_data.datasets.splits`: train/val/test, ``block`` (default) or ``random``.
+- :mod:`~ctl_data.datasets.dedupe`: a state's identical rows collapsed (``views``), and what
+  val/test share with train (checked at build time).
+- :mod:`~ctl_data.datasets.splits`: train/val/test, ``block`` (default), ``bag``, ``state`` or
+  ``random`` (the paper's, in-sample).
 - :mod:`~ctl_data.datasets.build`: :func:`build_dataset` (refuses to overwrite unless asked).
 - :mod:`~ctl_data.datasets.write`: :func:`write_dataset`, the one writer (atomic, card last).
 - :mod:`~ctl_data.datasets.read`: :func:`open_dataset`, :func:`load_split` (version checks), the
