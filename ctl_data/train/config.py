@@ -52,6 +52,13 @@ class EnsembleConfig(ConfigSection):
     negative_slope: float = Field(0.01, ge=0, le=1, description="LeakyReLU slope (<= 1).")
     min_variance: float = Field(1e-5, gt=0, le=1, description="Added to softplus of the variance "
                                 "head (z-scored units: <= 1).")
+    weight_decay: float = Field(0.0, ge=0, le=10, description="Decoupled weight decay of T's "
+                                "optimiser (AdamW; 0 = plain Adam, the paper's).")
+    bootstrap: bool = Field(False, description="Each member trains on its own bootstrap "
+                            "resample of d^i's training rows (drawn once per stage from the "
+                            "seed's training stream); false = every member sees every row.")
+    input_noise: float = Field(0.0, ge=0, le=10, description="Std of Gaussian noise added to "
+                               "the z-scored phi inputs of T's training batches (0 = none).")
 
 
 class RecallConfig(ConfigSection):

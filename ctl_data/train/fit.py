@@ -157,17 +157,33 @@ def sampler_for(cfg: RecallConfig, limits: dict[str, Any], v_columns: list[str],
                            pairs, cells, mass, bins)
 
 
+def _phi_noise(xb: Tensor, p: int, std: float, generators: Sequence[torch.Generator | None]
+               ) -> Tensor:
+    """``xb`` (S*M, b, D) with N(0, std^2) added to its first ``p`` columns (phi), each seed's
+    rows from its own generator."""
+    rows = xb.shape[0] // len(generators)
+    noise = torch.cat([torch.randn(rows, xb.shape[1], p, generator=g) for g in generators])
+    return torch.cat([xb[..., :p] + std * noise, xb[..., p:]], -1)
+
+
 def train_traversability(model: VectorEnsemble, data: StageTensors, cfg: TrainConfig,
                          method: str | Method, prev: Previous, sampler: VelocitySampler | None,
                          generators: Sequence[torch.Generator | None]) -> list[FitResult]:
     """Train T^i of S = len(generators) seeds (``model``: S*M members, already initialised from
     T^{i-1}) with the method's loss; one result per seed."""
     spec = method_named(method)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, foreach=True)
+    ens_cfg = cfg.ensemble
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, foreach=True) \
+        if ens_cfg.weight_decay == 0 else \
+        torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=ens_cfg.weight_decay,
+                          foreach=True)
     lam, bs, seeds = cfg.method.lam, cfg.batch_size, len(generators)
     m = model.members // seeds
     x, y = (data.train_x, data.train_y) if spec.training_set is None else \
         spec.training_set(prev, data, cfg)
+    # bootstrap: member k's row j is row boot[k, j] (one resample per member and stage)
+    boot = None if not ens_cfg.bootstrap else torch.cat(
+        [torch.randint(len(x), (m, len(x)), generator=g) for g in generators])
     # stage 1 has no T^{i-1}: every method is plain NLL there, so stage 1 is method-independent
     ctx = None if prev.ensemble is None else StageContext(model, prev.ensemble, prev, data, cfg,
                                                           sampler, generators)
@@ -181,7 +197,11 @@ def train_traversability(model: VectorEnsemble, data: StageTensors, cfg: TrainCo
         model.train()
         total, steps = torch.zeros(seeds), 0
         for idx in member_batches(len(x), m, bs, generators):
+            if boot is not None:
+                idx = torch.gather(boot, 1, idx)
             xb, yb = x[idx], y[idx]
+            if ens_cfg.input_noise > 0:
+                xb = _phi_noise(xb, data.phi_dim, ens_cfg.input_noise, generators)
             mu, s2 = model(xb)
             per_member = gaussian_nll(mu, s2, yb) + lam * extra_term(xb, mu, s2)
             opt.zero_grad(set_to_none=True)

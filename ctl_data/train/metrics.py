@@ -106,6 +106,10 @@ RECALL_KEYS = {
     "recall_mean_reference": ("heldout", "mean_reference"),
     "recall_spread": ("heldout", "spread"),
     "recall_spread_sampler": ("spread_sampler",),
+    # R's two-sample test on the current environment's val phi (ctl_data/train/twosample.py)
+    "recall_mmd2": ("heldout", "mmd2"),
+    "recall_mmd2_threshold": ("heldout", "mmd2_threshold"),
+    "recall_mmd_p": ("heldout", "mmd_p"),
 }
 
 

@@ -36,6 +36,10 @@ from torch import Tensor, nn
 
 from ctl_data.train.config import RecallConfig
 from ctl_data.train.ensemble import Moments, VectorEnsemble, _member_init, seed_moments
+from ctl_data.train.twosample import mmd_permutation_test
+
+#: The recall spread (recalled phi std / real phi std) counted as "as varied as the data".
+SPREAD_RANGE = (0.7, 1.5)
 
 
 def _mlp(dims: list[int], slope: float) -> nn.Sequential:
@@ -223,7 +227,7 @@ def recall_reconstruction(model: RecallStack | RecallCVAE, phi: Tensor, v: Tenso
 
 @torch.no_grad()
 def recall_quality(model: RecallCVAE, phi: Tensor, v: Tensor,
-                   generator: torch.Generator | None = None) -> dict[str, float]:
+                   generator: torch.Generator | None = None) -> dict[str, float | bool]:
     """How well R knows held-out (phi, v), in z-scored units:
 
     - ``reconstruction``: squared error of the posterior-mean reconstruction, summed over phi's
@@ -231,14 +235,24 @@ def recall_quality(model: RecallCVAE, phi: Tensor, v: Tensor,
     - ``mean_reference``: the same error when predicting the rows' mean phi (the sum of the
       features' variances; 16 for d1's 16 features in d1's units): R knows nothing at this value;
     - ``spread``: std of recalled phi (decoded from these rows' v and z ~ N(0, I)) over the real
-      phi's std, per feature, mean over features (1 = recalls as varied as the data)."""
+      phi's std, per feature, mean over features (1 = recalls as varied as the data);
+      ``spread_ok``: spread within :data:`SPREAD_RANGE`;
+    - ``mmd2``, ``mmd2_threshold``, ``mmd_p``, ``indistinguishable``: the two-sample test of
+      those recalled phi against the real phi (the same rows, so the same v)
+      (:func:`ctl_data.train.twosample.mmd_permutation_test`, level 0.05)."""
     model.eval()
     mean_ref = float(((phi - phi.mean(0)) ** 2).sum(-1).mean())
     z = torch.randn(len(v), model.latent, generator=generator)
     fake = model.decode(v, z)
     real_std = phi.std(0).clamp_min(1e-8)
-    return {"reconstruction": float(recall_reconstruction(model, phi, v)),
-            "mean_reference": mean_ref, "spread": float((fake.std(0) / real_std).mean())}
+    spread = float((fake.std(0) / real_std).mean())
+    out: dict[str, float | bool] = {
+        "reconstruction": float(recall_reconstruction(model, phi, v)),
+        "mean_reference": mean_ref, "spread": spread,
+        "spread_ok": SPREAD_RANGE[0] <= spread <= SPREAD_RANGE[1]}
+    if len(phi) >= 2:
+        out.update(mmd_permutation_test(fake, phi, generator))
+    return out
 
 
 @dataclass

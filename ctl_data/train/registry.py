@@ -169,5 +169,11 @@ for _method in (
            uses_recall=True, recall_filter=terms.below_tau,
            recall_kept="below tau under T^{i-1}; v^r from the histogram of the velocities "
            "driven before", velocity_sampling="seen", in_all=False),
+    # the other corner of the 2 x 2 of sampler x filter (issue 26): ngr's unfiltered recall
+    # with proposed-seen's sampler, so the seen sampler's gain and tau's can be told apart
+    Method("ngr-seen", "Naive generative rehearsal at seen velocities",
+           "this project (issue 26, docs/train.md)", "adaptation", terms.recall_consistency,
+           uses_recall=True, recall_kept="all; v^r from the histogram of the velocities driven "
+           "before", velocity_sampling="seen", in_all=False),
 ):
     register(_method)

@@ -170,12 +170,16 @@ def write_report(run_dir: str | Path) -> Path:
     md += _recall_section(metrics)
     md += _calibration_section(metrics)
     md += ["## Memory kept between stages (KiB, seed " + (seeds[0] if seeds else "-") + ")", "",
-           "Model parameters plus data/buffers the method carries into the next stage.", ""]
+           "Model parameters plus data/buffers the method carries into the next stage, and the "
+           "seen-velocity histogram of a method that samples v^r from it.", ""]
     mem_rows = []
     for m in methods:
         metas = _metas(run_dir, cfg, m, int(seeds[0])) if seeds else []
         mem_rows.append([m, *(f"{x['memory_bytes']['total'] / 1024:.1f}"
-                              f" (data {x['memory_bytes']['data'] / 1024:.1f})" for x in metas)])
+                              f" (data {x['memory_bytes']['data'] / 1024:.1f}"
+                              + (f", histogram {x['memory_bytes']['histogram'] / 1024:.1f}"
+                                 if x["memory_bytes"].get("histogram") else "") + ")"
+                              for x in metas)])
     md += _table(["method", *cfg["seq"]], mem_rows)
     md += ["", "## Figures", "", "![NLL heat maps](nll_heatmap.png)", ""]
     _heatmaps(run_dir / "nll_heatmap.png", metrics)
@@ -237,8 +241,39 @@ def _recall_section(metrics: dict[str, Any]) -> list[str]:
         ratio = [_ratio(a, b) for a, b in zip(s["recall_reconstruction"],
                                               s["recall_mean_reference"], strict=False)]
         rows.append([m, "reconstruction / mean", *ratio, *["–"] * (len(envs) - len(ratio))])
+        rows += _two_sample_rows(m, s, len(envs))
     md += _table(["method", "quantity", *envs], rows)
+    md += [TWO_SAMPLE_NOTE, ""]
     return [*md, ""]
+
+
+#: What the two-sample rows of the recall table mean (issue 26).
+TWO_SAMPLE_NOTE = (
+    "Two-sample test (ctl_data/train/twosample.py): recalled phi decoded at the real v of the "
+    "current environment's val rows against those rows' real phi; unbiased MMD² with a "
+    "Gaussian kernel (median-heuristic bandwidth), threshold the 95% quantile of 200 label "
+    "permutations (at most 300 rows per sample). MMD² above its threshold (p < 0.05): the "
+    "recalls can be told from the data. Criteria: spread within [0.7, 1.5] and MMD² <= "
+    "threshold.")
+
+
+def _two_sample_rows(m: str, s: dict[str, Any], n_envs: int) -> list[list[str]]:
+    """Rows of the recall table for R's two-sample test per stage: MMD² and its threshold,
+    and the p value (means over seeds)."""
+    mmd, thr, p = (s.get(k) or [] for k in ("recall_mmd2", "recall_mmd2_threshold",
+                                             "recall_mmd_p"))
+
+    def mean(v: stats.Stat | None) -> float | None:
+        return None if not v else v.get("mean")
+
+    cells = []
+    for a, b in zip(mmd, thr, strict=False):
+        ma, mb = mean(a), mean(b)
+        cells.append("–" if ma is None or mb is None else f"{ma:.3f} / {mb:.3f}")
+    p_cells = [stats.fmt(v, interval=False) for v in p]
+    pad = ["–"] * n_envs
+    return [[m, "MMD² / threshold", *cells, *pad[len(cells):]],
+            [m, "two-sample p", *p_cells, *pad[len(p_cells):]]]
 
 
 def _ratio(a: stats.Stat | None, b: stats.Stat | None) -> str:

@@ -234,7 +234,9 @@ def _finish_stage(stage: _Stage, result: _SeedResult, folder: Path) -> dict[str,
         "recall": None if r_res is None else {
             "train_losses": r_res.train_losses, "val_losses": r_res.val_losses,
             "epochs": r_res.epochs, "best_val_reconstruction": r_res.best_val, **r_res.extra},
-        "memory_bytes": memory_bytes(result.ensemble, result.recall, result.memory),
+        "memory_bytes": memory_bytes(result.ensemble, result.recall, result.memory,
+                                     stage.limits.get("seen") if _uses_seen(s.method, s.cfg)
+                                     else None),
         "test_nll": nll, "seconds": round(result.seconds, 3),
     }
     save_stage(folder, meta, result.ensemble, result.recall, result.memory, result.samples)
@@ -259,11 +261,21 @@ def _curve(values: list[float]) -> str:
 
 
 def memory_bytes(ensemble: VectorEnsemble, recall_model: RecallCVAE | None,
-                 memory: dict[str, torch.Tensor]) -> dict[str, int]:
-    """Bytes kept between stages: model parameters and data/buffers."""
+                 memory: dict[str, torch.Tensor], seen: dict[str, Any] | None = None
+                 ) -> dict[str, int]:
+    """Bytes kept between stages: model parameters, data/buffers and, for a method whose
+    recall samples the seen velocities, their histogram ``seen`` (``velocity_limits.seen``) as
+    its sampler holds it (cells float32, mass float64)."""
     models = ensemble.n_bytes() + (recall_model.n_bytes() if recall_model is not None else 0)
     data = sum(t.numel() * t.element_size() for t in memory.values())
-    return {"models": models, "data": data, "total": models + data}
+    hist = 0 if seen is None else 4 * sum(len(c) for c in seen["cells"]) + 8 * len(seen["mass"])
+    return {"models": models, "data": data, "histogram": hist, "total": models + data + hist}
+
+
+def _uses_seen(method: Method, cfg: TrainConfig) -> bool:
+    """The method's recall samples v^r from the seen-velocity histogram (it carries it on)."""
+    return method.uses_recall and (method.velocity_sampling or
+                                   cfg.recall.velocity_sampling) == "seen"
 
 
 @torch.no_grad()

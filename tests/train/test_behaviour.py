@@ -153,7 +153,9 @@ def test_proposed_and_ngr_differ_after_stage_2_when_the_filter_removed_something
     assert any(not torch.equal(r_a, r_b) for r_a, r_b in
                zip(a.recall.state_dict().values(), b.recall.state_dict().values(), strict=True))
     held = metas["proposed"]["recall"]["heldout"]
-    assert set(held) == {"reconstruction", "mean_reference", "spread"}
+    assert set(held) == {"reconstruction", "mean_reference", "spread", "spread_ok", "mmd2",
+                         "mmd2_threshold", "mmd_p", "mmd_rows", "indistinguishable"}
+    assert 0.0 < held["mmd_p"] <= 1.0
     assert set(metas["proposed"]["recall"]["heldout_per_env"]) == {"d1", "d2"}
 
 

@@ -118,6 +118,13 @@ def test_proposed_seen_differs_from_proposed_and_recalls_where_d1_was_driven(
     t = {m: load_stage(tmp_path / m).ensemble.state_dict() for m in metas}
     assert any(not torch.equal(t["proposed"][k], t["proposed-seen"][k]) for k in t["proposed"])
     assert metas["proposed-seen"]["memory_bytes"]["data"] == 0
+    # the histogram is memory beyond the parameters: counted for the seen sampler only
+    seen2 = metas["proposed-seen"]["velocity_limits"]["seen"]
+    hist = metas["proposed-seen"]["memory_bytes"]["histogram"]
+    assert hist == 4 * len(seen2["cells"]) * 2 + 8 * len(seen2["mass"]) > 0
+    assert metas["proposed"]["memory_bytes"]["histogram"] == 0
+    mb = metas["proposed-seen"]["memory_bytes"]
+    assert mb["total"] == mb["models"] + mb["data"] + hist
     assert not (tmp_path / "proposed-seen" / "memory.safetensors").exists()
     # what T^2 was adapted on: recalls of R^1 at d1's velocities (the stage-1 histogram)
     card = open_dataset(data)
