@@ -78,6 +78,9 @@ class SimBags:
         if not out.exists():
             dropped = set(topics)
             with open(bag, "rb") as fh, McapBagWriter(out, compression="lz4") as w:
+                for record in make_reader(fh).iter_metadata():  # e.g. what wrote the bag
+                    w.add_metadata(record.name, dict(record.metadata))
+                fh.seek(0)
                 for schema, channel, msg in make_reader(fh).iter_messages(log_time_order=True):
                     if channel.topic in dropped or schema is None:
                         continue

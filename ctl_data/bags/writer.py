@@ -145,6 +145,20 @@ class McapBagWriter:
         self._channels[topic] = (cid, msgtype)
         self._seq[topic] = 0
 
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """An MCAP metadata record (e.g. what wrote the bag: ``ctl-data simulate``)."""
+        self._require_open().add_metadata(name, data)
+
+    def register_type(self, msgtype: str, definition: str) -> None:
+        """Add a message type of this project (``.msg`` text, e.g. the debug bag's labels) to
+        the typestore; its full definition goes into the bag's schema like any other, so
+        rosbags and Foxglove decode it by its field names."""
+        from rosbags.typesys import get_types_from_msg
+
+        if msgtype not in self.types:
+            self.typestore.register(get_types_from_msg(definition, msgtype))
+            self.types = self.typestore.types
+
     def write(self, topic: str, stamp_ns: int, msg: Any) -> None:
         """Serialise ``msg`` (a typestore object) and write it with log = publish time."""
         cid, msgtype = self._channel(topic)

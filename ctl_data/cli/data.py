@@ -147,7 +147,12 @@ def init_pipeline_cmd(
 @domain_errors
 def extract(
     bags: Annotated[list[Path], typer.Argument(help="Bags (.mcap, rosbag2 folder, ROS 1 .bag).")],
-    pipeline: PipelineOpt = "sim",
+    pipeline: Annotated[
+        str | None,
+        typer.Option("--pipeline", "-p", help="Pipeline YAML, or a shipped name (sim, jackal, "
+                     "neato). Default: sim for a bag ctl-data simulate wrote; for any other bag "
+                     "the pipeline init-pipeline writes for it (saved as DIR/pipeline.yaml)."),
+    ] = None,
     out: Annotated[
         Path | None,
         typer.Option("--out", "-o",
@@ -177,12 +182,21 @@ def extract(
 
     quiet = logs.current().quiet
     spec = executor_spec(executor, workers, ray_address)
-    cfg = load_pipeline(pipeline, set_ or [])
     chosen = parse_stages(stages)
     dest = out or (Path("extracted") / bag_id(bags[0]) if len(bags) == 1 else Path("extracted"))
+    pipeline_for = None
+    if pipeline is None:  # each bag's own: sim for a simulated bag, else init-pipeline's
+        from ctl_data.init_pipeline import pipeline_for_bag
+
+        pipeline_for = pipeline_for_bag
+    cfg = load_pipeline(pipeline, set_ or [])  # None: sim, which only sizes the jobs then
     results = extract_many(bags, cfg, dest, chosen, progress=not quiet, debug_mcap=debug_mcap,
-                           overwrite=overwrite, executor=spec)
+                           overwrite=overwrite, executor=spec, pipeline_for=pipeline_for,
+                           overrides=set_ or [])
     for r in results:
+        if r.pipeline_line is not None and not quiet:  # -q: the manifest says it
+            typer.echo(f"{r.out_dir}: no --pipeline: {r.pipeline_line}"
+                       + (f"; saved as {r.pipeline_file}" if r.pipeline_file else ""))
         typer.echo(f"{r.out_dir}: {result_line(r)}")
         for stage, why in r.skipped.items():
             typer.echo(f"  skipped {stage}: {why}")
@@ -229,6 +243,22 @@ def build_dataset_cmd(
     total = sum(e["samples_total"] for e in card["envs"].values())
     typer.echo(f"{out}: {len(card['envs'])} environment(s), {total} samples "
                f"(split {card['split']['split']}); card: {out / '_card.json'}")
+
+
+@data_app.command("show-labels")
+@domain_errors
+def show_labels_cmd(
+    out_dir: Annotated[Path, typer.Argument(help="Extraction folder (has states.parquet).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="PNG to write.")] = Path("labels.png"),
+) -> None:
+    """Draw the traction labels over time: command, followed command, measured velocity and xi
+    per axis, with the flagged states shaded."""
+    from ctl_data.traction.picture import show_labels
+
+    drawn = show_labels(out_dir, out)
+    flags = ", ".join(f"{k} {v:.0%}" for k, v in drawn["xi_x"].items() if v)
+    typer.echo(f"{out}: {drawn['states']} states over {drawn['seconds']:.1f} s"
+               + (f"; flagged (x): {flags}" if flags else "; no flags"))
 
 
 @data_app.command("show-map")

@@ -8,6 +8,9 @@ Written next to the other outputs as ``DIR/gridmaps.mcap``; open it together wit
   own min..max; ``variance`` and ``feat_*``: 0..100 over the whole bag's range); invalid cells
   are -1 (unknown). Cell (r, c) of a snapshot is OccupancyGrid's data[r * width + c]: the grid
   layouts agree (x along columns, y along rows).
+- ``/ctl/labels`` ctl_msgs/msg/TractionLabel (its definition is in the file): every column of
+  the states table by name: the labels ``xi_x, xi_z`` and their variances, the filtered ones,
+  the measured and commanded velocities, the command the filter followed, and the flags.
 - ``/ctl/traction`` geometry_msgs/Vector3Stamped: the smoothed label (x = xi_x, y = xi_z).
 - ``/ctl/traction_filtered`` geometry_msgs/Vector3Stamped: the EKF's online estimate.
 """
@@ -78,6 +81,7 @@ def write_debug_mcap(out_dir: Path, odom_frame: str, overwrite: bool = True) -> 
         states_path = out_dir / FILES["traction"]
         if states_path.exists():
             st = read_table(states_path, "states").to_pydict()
+            _labels(bag, st, odom_frame)
             for topic, sx, sz in (("/ctl/traction", "xi_x", "xi_z"),
                                   ("/ctl/traction_filtered", "xi_x_filt", "xi_z_filt")):
                 bag.add_topic(topic, "geometry_msgs/msg/Vector3Stamped")
@@ -86,6 +90,28 @@ def write_debug_mcap(out_dir: Path, odom_frame: str, overwrite: bool = True) -> 
                         header=_header(T, t, odom_frame),
                         vector=T["geometry_msgs/msg/Vector3"](x=float(x), y=float(z), z=0.0)))
     return path
+
+
+#: The labels' message: every states column by name (floats, then the flags).
+LABEL_TYPE = "ctl_msgs/msg/TractionLabel"
+LABEL_FLOATS = ("xi_x", "xi_z", "xi_x_var", "xi_z_var", "xi_x_filt", "xi_z_filt", "xi_x_filt_var",
+                "xi_z_filt_var", "vx", "wz", "v_cmd", "w_cmd", "v_drive", "w_drive")
+LABEL_FLAGS = ("observable_x", "observable_z", "saturated_x", "saturated_z", "cmd_stale",
+               "cmd_held", "excluded")
+
+
+def _labels(bag: McapBagWriter, st: dict[str, list[Any]], odom_frame: str) -> None:
+    """``/ctl/labels``: one :data:`LABEL_TYPE` per state, the fields named as in the table."""
+    floats = [c for c in LABEL_FLOATS if c in st]
+    flags = [c for c in LABEL_FLAGS if c in st]
+    bag.register_type(LABEL_TYPE, "std_msgs/Header header\n" + "".join(
+        f"float64 {c}\n" for c in floats) + "".join(f"bool {c}\n" for c in flags))
+    bag.add_topic("/ctl/labels", LABEL_TYPE)
+    T = bag.types
+    for i, t in enumerate(st["stamp"]):
+        fields = {c: float(st[c][i]) for c in floats} | {c: bool(st[c][i]) for c in flags}
+        bag.write("/ctl/labels", int(t), T[LABEL_TYPE](header=_header(T, t, odom_frame),
+                                                        **fields))
 
 
 def _header(T: Any, stamp_ns: int, frame: str) -> Any:

@@ -27,13 +27,13 @@ import dataclasses
 import logging
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ctl_data import __version__
-from ctl_data.atomic import atomic_write_json, file_sha256
+from ctl_data.atomic import atomic_write_json, atomic_write_text, file_sha256
 from ctl_data.bags import open_bag
 from ctl_data.config import PipelineConfig
 from ctl_data.errors import ConfigError, OutputError
@@ -75,6 +75,14 @@ class ExtractResult:
     cached: list[str]
     skipped: dict[str, str]
     manifest: dict[str, Any]
+    # extract with no --pipeline: which pipeline the bag got, in a line, and where it is saved
+    pipeline_line: str | None = None
+    pipeline_file: Path | None = None
+
+
+#: ``extract`` with no ``--pipeline``: bag, ``--set`` overrides -> the bag's pipeline, its YAML
+#: text (None: a shipped one) and a line saying which (``init_pipeline.pipeline_for_bag``).
+PipelineFor = Callable[[str, Sequence[str]], tuple[PipelineConfig, str | None, str]]
 
 
 def extract_bag(
@@ -289,7 +297,7 @@ class ExtractJob:
     """One bag for a worker (picklable: paths and the config as its dict, never arrays)."""
 
     bag: str
-    pipeline: dict[str, Any]
+    pipeline: dict[str, Any] | None
     out_dir: str
     stages: list[str] | None
     progress: bool
@@ -297,15 +305,28 @@ class ExtractJob:
     debug_mcap: bool
     torch_threads: int | None
     overwrite: bool = False
+    pipeline_for: PipelineFor | None = None  # pipeline None: the bag's own, from this
+    overrides: tuple[str, ...] = ()  # --set, for pipeline_for
 
 
 def _extract_worker(job: ExtractJob) -> ExtractResult:
     from ctl_data.pipeline_file import pipeline_from_dict
 
-    cfg = pipeline_from_dict(job.pipeline)
-    return extract_bag(job.bag, cfg, job.out_dir, job.stages, progress=job.progress,
-                       position=job.position, debug_mcap=job.debug_mcap,
-                       torch_threads=job.torch_threads, overwrite=job.overwrite)
+    text = line = None
+    if job.pipeline is None:
+        assert job.pipeline_for is not None
+        cfg, text, line = job.pipeline_for(job.bag, job.overrides)
+    else:
+        cfg = pipeline_from_dict(job.pipeline)
+    res = extract_bag(job.bag, cfg, job.out_dir, job.stages, progress=job.progress,
+                      position=job.position, debug_mcap=job.debug_mcap,
+                      torch_threads=job.torch_threads, overwrite=job.overwrite)
+    res.pipeline_line = line
+    if text is not None:  # beside the outputs, as init-pipeline would have written it
+        extra = "".join(f"# with --set {o}\n" for o in job.overrides)
+        res.pipeline_file = Path(job.out_dir) / "pipeline.yaml"
+        atomic_write_text(res.pipeline_file, text + extra)
+    return res
 
 
 def result_line(r: ExtractResult) -> str:
@@ -328,12 +349,17 @@ def extract_many(
     debug_mcap: bool = False,
     overwrite: bool = False,
     executor: ExecutorSpec | None = None,
+    pipeline_for: PipelineFor | None = None,
+    overrides: Sequence[str] = (),
 ) -> list[ExtractResult]:
     """Extract several bags: into ``out_dir`` for one bag, ``out_dir/<bag id>/`` for several
     (``overwrite``: replace another bag's extraction there, see :func:`extract_bag`).
 
-    One job per bag on ``executor`` (default: the local pool of ``workers`` processes). The
-    other arguments are :func:`extract_bag`'s.
+    One job per bag on ``executor`` (default: the local pool of ``workers`` processes).
+    ``pipeline_for``: each bag's own pipeline instead of ``cfg`` (``extract`` with no
+    ``--pipeline``), chosen in its job with ``overrides`` and saved as ``pipeline.yaml`` beside
+    its outputs where it is not a shipped one; ``cfg`` still sizes the jobs. The other
+    arguments are :func:`extract_bag`'s.
 
     Raises:
         ConfigError: no bag is given, or several bags share an id (their outputs would collide).
@@ -367,11 +393,12 @@ def extract_many(
         threads = min(cfg.visual.num_threads, max(1, (os.cpu_count() or 1) // spec.parallel))
     else:
         threads = None  # this process: the config's own
-    pipeline = cfg.to_dict()
+    pipeline = None if pipeline_for is not None else cfg.to_dict()
     # a Ray worker's folder is not this one: it is sent absolute paths
     place = (lambda p: str(Path(p).resolve())) if spec.kind == "ray" else str
     jobs = [ExtractJob(place(b), pipeline, place(d), stages, progress, i, debug_mcap, threads,
-                       overwrite) for i, (b, d) in enumerate(zip(bags, dests, strict=True))]
+                       overwrite, pipeline_for, tuple(overrides))
+            for i, (b, d) in enumerate(zip(bags, dests, strict=True))]
     outcomes = run_jobs(_extract_worker, jobs, [str(b) for b in bags], spec, res)
     for o, d in zip(outcomes, dests, strict=True):
         if o.result is not None:

@@ -22,7 +22,9 @@ the pipeline loader and writes it, never over an existing file.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import yaml
 
@@ -48,6 +50,7 @@ __all__ = [
     "draft_pipeline",
     "draft_text",
     "init_pipeline",
+    "pipeline_for_bag",
     "read_window_s",
     "render",
     "survey_bag",
@@ -80,6 +83,35 @@ def draft_text(bag: str | Path, name: str, where: str) -> tuple[Draft, str]:
             text = render(d, s)
             _check(text, where)
     return d, text
+
+
+def pipeline_for_bag(bag: str | Path, overrides: Sequence[str] | dict[str, Any] = ()
+                     ) -> tuple[PipelineConfig, str | None, str]:
+    """The pipeline ``ctl-data extract BAG`` uses with no ``--pipeline``: ``sim`` for a bag
+    ``ctl-data simulate`` wrote (its MCAP metadata, :func:`ctl_data.bags.origin.simulated`),
+    else the one ``init-pipeline`` would write for it (in memory). Returns the config (with
+    ``overrides``), the YAML text (None for ``sim``) and what was chosen, in one line."""
+    from ctl_data.bags.origin import simulated
+    from ctl_data.pipeline_file import load_pipeline
+
+    sim = simulated(bag)
+    if sim is not None:
+        what = ", ".join(f"{k} {v}" for k, v in sim.items())
+        return (load_pipeline(None, overrides), None,  # the shipped sim (not a local folder)
+                f"a bag written by ctl-data simulate ({what}): pipeline sim")
+    d, text = draft_text(bag, Path(bag).stem or "pipeline",
+                         f"{bag}: the pipeline init-pipeline writes")
+    cfg = pipeline_from_dict(yaml.safe_load(text), overrides, source=f"{bag}: init-pipeline")
+    picks = ", ".join(f"{k} {d.topic(k)}" for k in ("odom", "cmd", "cloud") if d.topic(k))
+    line = f"the pipeline init-pipeline writes for it: {picks}, frames {d.odom_frame} -> " \
+        f"{d.base_frame}"
+    if d.drive is not None:
+        from ctl_data.init_pipeline.drive import summary
+
+        line += f"; drive: {summary(d.drive)}"
+    if d.notes:
+        line += f"; not decided: {', '.join(n.key for n in d.notes)}"
+    return cfg, text, line
 
 
 def init_pipeline(bag: str | Path, out: str | Path, name: str | None = None) -> Draft:

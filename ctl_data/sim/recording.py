@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from ctl_data.bags.origin import SIMULATE_METADATA
 from ctl_data.bags.writer import McapBagWriter, check_output
 from ctl_data.errors import BagError
 from ctl_data.executor import ExecutorSpec, Resources, iter_jobs, raise_failures
@@ -100,6 +101,9 @@ def record(
                 "base_T_camera": spec.base_T_camera, "epoch_ns": np.array(EPOCH_NS, np.int64)}
             np.savez(fh, **arrays)
         with McapBagWriter(out, overwrite=overwrite, compression=opts.compression) as bag:
+            # what wrote the bag: `ctl-data extract BAG` with no --pipeline reads it (bags/origin)
+            bag.add_metadata(SIMULATE_METADATA, {"env": env, "seed": str(seed),
+                                                 "duration_s": f"{duration:g}"})
             _write_messages(bag, world, traj, opts, tp, seed, env_id)
             os.replace(tmp_truth, sidecar)
     finally:

@@ -186,6 +186,8 @@ def _filter_segment(seg: Segment, cfg: TractionSections, sensors: MotionSensors 
         "saturated_x": seg.saturated[:, 0],
         "saturated_z": seg.saturated[:, 1],
         "excluded": seg.saturated.any(axis=1) if drop else np.zeros(len(seg.stamp), bool),
+        "v_drive": seg.actuated[:, 0],
+        "w_drive": seg.actuated[:, 1],
     }
 
 

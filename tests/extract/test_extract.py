@@ -48,6 +48,12 @@ def test_extract_writes_every_product_then_caches(bag: Path, tmp_path: Path) -> 
     with open_bag(out / "gridmaps.mcap") as dbg:
         assert "/ctl/map/geo_trav" in dbg.topics
         assert "/ctl/traction" in dbg.topics
+        labels = [m for _, _, _, m in dbg.messages(["/ctl/labels"])]
+    states = pq.read_table(out / "states.parquet")
+    assert len(labels) == states.num_rows
+    assert labels[5].xi_x == states.column("xi_x")[5].as_py()  # by name, with the variances
+    assert labels[5].xi_z_var == states.column("xi_z_var")[5].as_py()
+    assert labels[5].saturated_x is states.column("saturated_x")[5].as_py()
 
     first = _digests(out)
     r = runner.invoke(data_app, ["extract", str(bag), "--out", str(out), "--stages", GEOMETRY,
