@@ -195,18 +195,24 @@ def _fit_reach(cmd: np.ndarray, meas: np.ndarray, deadband: float) -> Reach:
     if len(c) < 10 or not any(cmd_max):
         return none
     best = none
-    factors = np.geomspace(0.3, 3.0, 25)
-    for shape in ("wheels", "axes"):
-        for fv in factors:
-            for fw in factors:
-                lim = (max(scale[0] * fv, 1e-3), max(scale[1] * fw, 1e-3))
-                pred = reached(c, lim, shape)
-                e = err(pred)
-                if e < best.err - 1e-12:
-                    cut = float((np.abs(pred - c) > 0.05 * np.abs(c) + 1e-12).any(axis=1).mean())
-                    best = Reach(round(float(lim[0]), 3), round(float(lim[1]), 3), shape,
-                                 round(cut, 4),
-                                 round(e, 5), round(none.err, 5), len(c), cmd_max, top)
+    coarse = [(shape, scale[0] * fv, scale[1] * fw) for shape in ("wheels", "axes")
+              for fv in np.geomspace(0.3, 3.0, 25) for fw in np.geomspace(0.3, 3.0, 25)]
+    for stage in (0, 1):  # a coarse grid, then a fine one around the best of it
+        if stage == 1:
+            if best.v is None or best.w is None:
+                break
+            fine = np.linspace(0.9, 1.1, 11)
+            grid = [(best.shape, best.v * fv, best.w * fw) for fv in fine for fw in fine]
+        else:
+            grid = coarse
+        for shape, lv, lw in grid:
+            lim = (max(float(lv), 1e-3), max(float(lw), 1e-3))
+            pred = reached(c, lim, shape)
+            e = err(pred)
+            if e < best.err - 1e-12:
+                cut = float((np.abs(pred - c) > 0.05 * np.abs(c) + 1e-12).any(axis=1).mean())
+                best = Reach(round(lim[0], 3), round(lim[1], 3), shape, round(cut, 4),
+                             round(e, 5), round(none.err, 5), len(c), cmd_max, top)
     spread = math.nan
     if best.v is not None:
         pred = reached(c, (best.v, best.w), best.shape)
@@ -230,7 +236,8 @@ def _fit_reach(cmd: np.ndarray, meas: np.ndarray, deadband: float) -> Reach:
 def _holding(t: np.ndarray, vel: np.ndarray, cmd_ns: np.ndarray, cmd: np.ndarray,
              m: DriveModel) -> Holding:
     gaps = kept = stopped = 0
-    late = np.flatnonzero(np.diff(cmd_ns) > m.stale_ns)
+    nxt = np.append(cmd_ns[1:], max(int(t[-1]), int(cmd_ns[-1])) + 1)  # the last: odometry's end
+    late = np.flatnonzero(nxt - cmd_ns > m.stale_ns)
     for i in late.tolist():
         axes = [a for a in (0, 1) if abs(cmd[i, a]) >= m.deadband]
         if not axes:
@@ -238,7 +245,7 @@ def _holding(t: np.ndarray, vel: np.ndarray, cmd_ns: np.ndarray, cmd: np.ndarray
         gaps += 1
         a = max(axes, key=lambda k: abs(cmd[i, k]) / (m.deadband or 1.0))
         check = int(cmd_ns[i]) + m.stale_ns + int(round(m.delay[a] * NS))
-        if check >= cmd_ns[i + 1] or check > t[-1] or check < t[0]:
+        if check >= nxt[i] or check > t[-1] or check < t[0]:
             continue
         v = float(np.interp(check, t, vel[:, a])) * math.copysign(1.0, cmd[i, a])
         if v >= m.deadband:
