@@ -87,12 +87,12 @@ def test_reversing_and_held_commands_of_the_teleop_drive(neato: dict[str, Any]) 
 
 
 def test_init_pipeline_measures_the_neato_drive() -> None:
-    d, text = draft_text(_need(REAL / "neato" / "drive_square"), "n", "n")
+    _, text = draft_text(_need(REAL / "neato" / "drive_square"), "n", "n")
     t = yaml.safe_load(text)["traction"]
     assert 0.4 <= t["actuator_delay_v"] <= 0.52
     assert 0.4 <= t["actuator_delay_w"] <= 0.52
     assert "reachable_v" not in t  # drive_square never asks more than the drive does
-    d, text = draft_text(_need(REAL / "neato" / "obstacle-avoider"), "n", "n")
+    _, text = draft_text(_need(REAL / "neato" / "obstacle-avoider"), "n", "n")
     t = yaml.safe_load(text)["traction"]
     assert t["reachable_shape"] == "wheels"
     assert 0.24 <= t["reachable_v"] <= 0.32
