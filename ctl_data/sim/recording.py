@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from ctl_data.bags.origin import SIMULATE_METADATA
 from ctl_data.bags.writer import McapBagWriter, check_output
 from ctl_data.errors import BagError, ConfigError
 from ctl_data.executor import ExecutorSpec, Resources, iter_jobs, raise_failures
@@ -115,6 +116,10 @@ def record(
                 "route": np.array(route, np.int64)}
             np.savez(fh, **arrays)
         with McapBagWriter(out, overwrite=overwrite, compression=opts.compression) as bag:
+            # what wrote the bag: `ctl-data extract BAG` with no --pipeline reads it (bags/origin)
+            bag.add_metadata(SIMULATE_METADATA, {"env": env, "seed": str(seed),
+                                                 "duration_s": f"{duration:g}",
+                                                 "route": str(route)})
             _write_messages(bag, world, traj, opts, tp, seed, noise_id)
             os.replace(tmp_truth, sidecar)
     finally:
