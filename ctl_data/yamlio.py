@@ -20,11 +20,13 @@ key``) and, where there is one, the line.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any, NoReturn
 
 import yaml
 
+from ctl_data.checked import read_bytes
 from ctl_data.errors import ConfigError
 from ctl_data.package_data import Traversable
 
@@ -133,7 +135,9 @@ def read_text(path: str | Path | Traversable, source: str | None = None) -> str:
     p = Path(path) if isinstance(path, str) else path
     where = source or str(p)
     try:
-        raw = p.read_bytes()
+        # a path: the checked reader's (a regular file, size-limited); a shipped file: its bytes
+        raw = (read_bytes(p, "the file", ConfigError, limit=-1)
+               if isinstance(p, Path) and os.path.lexists(p) else p.read_bytes())
     except OSError as err:
         raise ConfigError(f"{where}: cannot read: {err.strerror or err}") from err
     try:
@@ -158,3 +162,19 @@ def _one_line(err: yaml.YAMLError) -> str:
         what = err.problem or err.context or type(err).__name__
         return f"{where}{what}"
     return " ".join(str(err).split())
+
+
+def one_line(text: object) -> str:
+    """``text`` safe for one line of a YAML comment or a report: every character that is not
+    printable (a newline, a carriage return, a tab, U+2028, other control characters) written
+    as its escape (``\\n``, ``\\x85``, ``\\u2028``), so a name cannot end the comment and add
+    keys, whatever its characters; printable ones (``é``, ``#``) are kept."""
+    out = []
+    for c in str(text):
+        if c.isprintable():
+            out.append(c)
+        elif c in "\n\r\t":
+            out.append({"\n": "\\n", "\r": "\\r", "\t": "\\t"}[c])
+        else:
+            out.append(f"\\x{ord(c):02x}" if ord(c) < 0x100 else f"\\u{ord(c):04x}")
+    return "".join(out)

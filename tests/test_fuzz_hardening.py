@@ -5,6 +5,10 @@ module size limit); the orphaned-workers case is in ``tests/test_workers.py``.
 - files a command trusts: a FIFO card, a card linked to an endless device, a card over the size
   limit, a partition linked to another dataset's, flipped bytes in ``recall_samples``, an edited
   ``meta.json``;
+- values: card counts of 1e308, 10**30, a string or -1, a std of -1, a negative variance, a
+  NaN statistic, a label column that is not a name; Parquet labels stored as strings, negative
+  label variances, an infinite label, a phi column of strings;
+- names: a dataset folder named with a newline (or CR, U+2028, NEL, a tab) in _pipeline.yaml.
 """
 
 from __future__ import annotations
@@ -14,8 +18,13 @@ import os
 import random
 import shutil
 from pathlib import Path
+from typing import Any
 
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
+import yaml
 from typer.testing import CliRunner
 
 from ctl_data import checked
@@ -26,6 +35,7 @@ from ctl_data.errors import CheckpointError, DatasetError
 from ctl_data.layout import CARD_FILE
 from ctl_data.train.checkpoints import SAMPLES_FILE, load_stage
 from ctl_data.train.report import write_report
+from ctl_data.yamlio import one_line
 from tests.test_fuzz import TINY, _flip, _ok_or_one_error
 
 SEED = 30
@@ -48,6 +58,11 @@ def run(data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out / "r"
 
 
+def _continual(ds: Path, tmp_path: Path) -> Any:
+    return runner.invoke(train_app, ["continual", "--data", str(ds), "--seq", "d1", "--method",
+                                     "wvn", "--out", str(tmp_path / f"runs-{ds.name}"), *TINY])
+
+
 def _copy(src: Path, dst: Path) -> Path:
     shutil.copytree(src, dst, symlinks=True)
     return dst
@@ -61,8 +76,7 @@ def test_a_fifo_card_is_refused_not_waited_on(data: Path, tmp_path: Path) -> Non
     os.mkfifo(ds / CARD_FILE)
     with pytest.raises(DatasetError, match=r"_card\.json: cannot read the dataset card: a FIFO"):
         open_dataset(ds)
-    res = runner.invoke(train_app, ["continual", "--data", str(ds), "--seq", "d1", "--out",
-                                    str(tmp_path / "runs"), *TINY])
+    res = _continual(ds, tmp_path)
     assert "a FIFO (named pipe), not a regular file" in str(_ok_or_one_error(res, "fifo card"))
 
 
@@ -134,3 +148,104 @@ def test_flipped_recall_samples_are_refused_by_the_report(run: Path, tmp_path: P
     with pytest.raises(CheckpointError, match=rf"{SAMPLES_FILE}: corrupt: its sha256 is .*"
                                               r"meta\.json records"):
         write_report(r)
+
+
+# ---------------------------------------------------------------- values a dataset holds
+
+CARD_CASES = [
+    (("envs", "d1", "samples_total"), 1e308, r"envs\.d1\.samples_total: a count must be a "
+                                             r"non-negative integer .*got 1e\+308"),
+    (("envs", "d1", "samples", "train"), 10**30, r"envs\.d1\.samples\.train: a count .*got 10+"),
+    (("envs", "d1", "samples", "val"), "4", r"envs\.d1\.samples\.val: a count .*got '4'"),
+    (("envs", "d1", "samples", "test"), -1, r"envs\.d1\.samples\.test: a count .*got -1"),
+    (("envs", "d1", "features", "vx"), {"mean": 0.1, "std": -1.0, "min": -1.0, "max": 1.0},
+     r"envs\.d1\.features\.vx\.std: a standard deviation must be positive .*got -1\.0"),
+    (("envs", "d1", "features", "xi_x_var"), {"mean": 0.1, "std": 0.2, "min": -0.5, "max": 1.0},
+     r"envs\.d1\.features\.xi_x_var\.min: a variance cannot be negative, got -0\.5"),
+    (("envs", "d1", "features", "wz"), {"mean": float("nan"), "std": 1.0, "min": 0, "max": 1},
+     r"envs\.d1\.features\.wz\.mean: a statistic must be a finite number or null, got nan"),
+    (("label_columns",), ["xi_x", 3], r"label_columns: expected a list of column names"),
+]
+
+
+@pytest.mark.parametrize(("key", "value", "message"), CARD_CASES,
+                         ids=[".".join(c[0]) for c in CARD_CASES])
+def test_card_values_are_validated(data: Path, tmp_path: Path, key: tuple[str, ...],
+                                   value: object, message: str) -> None:
+    ds = _copy(data, tmp_path / "ds")
+    card = json.loads((ds / CARD_FILE).read_text())
+    node = card
+    for k in key[:-1]:
+        node = node.setdefault(k, {})
+    node[key[-1]] = value
+    (ds / CARD_FILE).write_text(json.dumps(card))
+    checked.write_manifest(ds)  # vouched for: the values, not the sha256, are under test
+    with pytest.raises(DatasetError, match=rf"_card\.json: {message}"):
+        open_dataset(ds)
+    res = _continual(ds, tmp_path)
+    assert "_card.json: " in str(_ok_or_one_error(res, f"card {key}"))
+
+
+def _rewrite_part(ds: Path, change: Any) -> Path:
+    part = ds / "env=d1" / "split=train" / "part-0.parquet"
+    t = pq.read_table(part)
+    pq.write_table(change(t), part)
+    checked.write_manifest(ds)
+    return part
+
+
+def _set(t: pa.Table, name: str, col: pa.Array) -> pa.Table:
+    return t.set_column(t.column_names.index(name), name, col)
+
+
+def test_part_values_are_validated(data: Path, tmp_path: Path) -> None:
+    rng = np.random.default_rng(SEED)
+    cases = [
+        ("labels as strings", lambda t: _set(t, "xi_x", pa.array(
+            [str(v) for v in t.column("xi_x").to_pylist()])),
+         r"column 'xi_x': the schema declares a number, the file has string \(first value '"),
+        ("negative variance", lambda t: _set(t, "xi_z_var", pa.array(
+            -np.abs(rng.normal(size=t.num_rows)))),
+         r"column 'xi_z_var': a variance cannot be negative \(\d+ value\(s\); row 0: -"),
+        ("inf label", lambda t: _set(t, "xi_z", pa.array(
+            np.where(np.arange(t.num_rows) == 5, np.inf, t.column("xi_z").to_numpy()))),
+         r"column 'xi_z' has 1 NaN/inf value\(s\) \(row 5: inf\)"),
+        ("phi as strings", lambda t: _set(t, "phi_fl_feat_1", pa.array(
+            ["x"] * t.num_rows)), r"column 'phi_fl_feat_1': the schema declares a number"),
+    ]
+    for i, (case, change, message) in enumerate(cases):
+        ds = _copy(data, tmp_path / f"ds{i}")
+        _rewrite_part(ds, change)
+        with pytest.raises(DatasetError, match=rf"split=train/part-0\.parquet: {message}"):
+            load_split(ds, "d1", "train")
+        res = _continual(ds, tmp_path)
+        assert "part-0.parquet: column" in str(_ok_or_one_error(res, case)), case
+
+
+# ---------------------------------------------------------------- names in YAML and reports
+
+NAMES = ["d\nname: evil", "d\r\nrobot: {}", "d\u2028x: 1", "d\x85y: 2", "d # c\ttab", "dé"]
+
+
+@pytest.mark.parametrize("name", NAMES, ids=[ascii(n) for n in NAMES])
+def test_a_dataset_name_cannot_break_its_pipeline_yaml(tmp_path: Path, name: str) -> None:
+    """A newline in the dataset folder's name went unescaped into _pipeline.yaml's comment."""
+    ds = make_synthetic_dataset(tmp_path / name, envs=1, n=40, seed=3)
+    text = (ds / "_pipeline.yaml").read_text()
+    plain = (make_synthetic_dataset(tmp_path / "plain", envs=1, n=40, seed=3)
+             / "_pipeline.yaml").read_text()
+    assert text.splitlines()[0].startswith(f"# Resolved pipeline of dataset {one_line(name)} (")
+    assert len(text.splitlines()) == len(plain.splitlines())  # the name added no line
+    assert yaml.safe_load(text) == yaml.safe_load(plain)
+    res = _continual(ds, tmp_path)
+    assert _ok_or_one_error(res, f"continual on {name!r}") is None, res.output
+
+
+def test_one_line_escapes_every_line_break() -> None:
+    rng = random.Random(SEED + 2)
+    for _ in range(200):
+        text = "".join(chr(rng.choice([rng.randrange(0, 0x250), 0x2028, 0x2029, 0x85, 0x0b]))
+                       for _ in range(12))
+        out = one_line(text)
+        assert len(out.splitlines()) <= 1, ascii(text)
+        assert len(yaml.safe_load(f"a: 1 # {out}\n")) == 1

@@ -24,6 +24,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from ctl_data import checked
 from ctl_data.atomic import file_sha256
 from ctl_data.config import PipelineConfig, digest
 from ctl_data.contacts import DROP_REASONS
@@ -62,7 +63,8 @@ class _Folder:
         self.path = path
         mpath = path / "manifest.json"
         try:
-            self.manifest: dict[str, Any] = json.loads(mpath.read_text())
+            self.manifest: dict[str, Any] = checked.read_json(
+                mpath, "the extraction manifest", DatasetError, root=path)
         except (OSError, json.JSONDecodeError) as err:
             raise DatasetError(f"{mpath}: cannot read the extraction manifest: {err}") from err
         m = self.manifest

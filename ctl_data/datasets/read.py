@@ -33,7 +33,7 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
-from ctl_data import checked
+from ctl_data import checked, values
 from ctl_data.errors import DatasetError
 from ctl_data.layout import (
     CARD_FILE,
@@ -136,6 +136,7 @@ def open_dataset(path: str | Path) -> Dataset:
     if not isinstance(card["envs"], dict):
         raise DatasetError(f"{card_path}: card key 'envs' must be a dict keyed by environment "
                            "name")
+    values.check_card(card, card_path)  # counts, statistics, column lists: by their kind
     checked.check_sha256(card_path, raw, checked.recorded(manifest, root, CARD_FILE,
                                                           DatasetError), "the dataset card",
                          DatasetError, REBUILD)
@@ -178,6 +179,13 @@ def load_split(dataset: str | Path | Dataset, env: str, split: str,
         missing = [c for c in columns or [] if c not in table.schema.names]
         if missing:
             raise DatasetError(f"{folder}: missing column(s) {', '.join(missing)}")
-        return table.to_table(columns=columns)
+        out = table.to_table(columns=columns)
     except (pa.ArrowException, OSError) as err:
         raise DatasetError(f"{folder}: cannot read Parquet: {err}") from err
+    where, var = files[0] if len(files) == 1 else folder, ds.card.get("variance_columns") or []
+    kinds = values.declared_kinds(ds.phi_columns, ds.v_columns)
+    values.check_part(out, where, kinds, var)
+    unread = [c for c in var if c in table.schema.names and c not in out.column_names]
+    if unread:  # the label variances are checked even where the caller does not read them
+        values.check_part(table.to_table(columns=unread), where, kinds, var)
+    return out

@@ -32,6 +32,7 @@ from ctl_data.errors import DatasetError
 from ctl_data.layout import CARD_FILE, CARD_FORMAT, PART_FILE, PIPELINE_FILE, SPLITS, partition_dir
 from ctl_data.tables import read_table, write_table
 from ctl_data.versions import FORMATS
+from ctl_data.yamlio import one_line
 
 
 def _validate_parts(root: Path, parts: Mapping[str, Mapping[str, pa.Table]]) -> None:
@@ -85,7 +86,7 @@ def write_dataset(out: str | Path, parts: Mapping[str, Mapping[str, pa.Table]],
         _validate_parts(tmp, parts)
         if pipeline_file:
             atomic_write_text(tmp / PIPELINE_FILE,
-                              f"# Resolved pipeline of dataset {out.name} (hash "
+                              f"# Resolved pipeline of dataset {one_line(out.name)} (hash "
                               f"{card['pipeline_hash']}).\n"
                               + yaml.safe_dump(pipeline.to_dict(), sort_keys=False))
         atomic_write_json(tmp / CARD_FILE, card)  # last: marks the dataset complete

@@ -17,6 +17,7 @@ from ctl_data import __version__
 from ctl_data.config import PipelineConfig, TopicsConfig
 from ctl_data.init_pipeline.decide import Draft
 from ctl_data.init_pipeline.survey import Edge, Survey, TopicFacts
+from ctl_data.yamlio import one_line
 
 #: The robot section's values a bag cannot give (the defaults of :class:`RobotConfig`).
 ROBOT_DEFAULTS = PipelineConfig().robot
@@ -48,7 +49,7 @@ def _comment(text: str, indent: str = "", width: int = 96) -> list[str]:
     """``text`` as ``#`` lines wrapped to ``width``."""
     hang = "  " if text.startswith("- ") else ""
     return [f"{indent}# {line}" for line in
-            textwrap.wrap(text, width - len(indent) - 2, break_on_hyphens=False,
+            textwrap.wrap(one_line(text), width - len(indent) - 2, break_on_hyphens=False,
                           subsequent_indent=hang)] or [f"{indent}#"]
 
 
@@ -62,7 +63,8 @@ def _tree_lines(s: Survey) -> list[str]:
     def walk(frame: str, depth: int) -> None:
         for e in sorted(children.get(frame, []), key=lambda e: e.child):
             kind = "static" if e.static else "dynamic"
-            lines.append(f"#   {'  ' * depth}{e.parent} -> {e.child}  ({kind}, {e.topic})")
+            lines.append(one_line(f"#   {'  ' * depth}{e.parent} -> {e.child}  ({kind}, "
+                                  f"{e.topic})"))
             walk(e.child, depth + 1)
 
     for root in roots:
@@ -82,8 +84,9 @@ def _describe(t: TopicFacts) -> str:
 def render(d: Draft, s: Survey) -> str:
     """The draft as a commented YAML pipeline (same survey and name -> same bytes)."""
     undecided = d.notes
-    out = [f"# Pipeline `{d.name}`, written by `ctl-data init-pipeline` (ctl {__version__}) from",
-           f"# {s.path} ({s.storage}, {s.duration_s:.1f} s, {len(s.topics)} topics).",
+    out = [one_line(f"# Pipeline `{d.name}`, written by `ctl-data init-pipeline` (ctl "
+                    f"{__version__}) from"),
+           one_line(f"# {s.path} ({s.storage}, {s.duration_s:.1f} s, {len(s.topics)} topics)."),
            "# Every key is documented in ctl_data/config.py; a key not written here takes its",
            "# default there. Check the choices below, then: ctl-data extract BAG --pipeline "
            "THIS_FILE"]

@@ -18,6 +18,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ctl_data import checked
 from ctl_data.datasets.read import Dataset, open_dataset
 from ctl_data.datasets.read import load_split as load_split_table
 from ctl_data.errors import ConfigError, DatasetError
@@ -182,7 +183,7 @@ def env_fingerprint(data_dir: str | Path, env: str) -> str:
     root = Path(data_dir) / f"env={env}"
     for f in sorted(root.rglob("*.parquet")):
         h.update(str(f.relative_to(root)).encode())
-        h.update(f.read_bytes())
+        h.update(checked.read_bytes(f, "a Parquet part", DatasetError, root=data_dir))
     return h.hexdigest()[:16]
 
 

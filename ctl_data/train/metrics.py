@@ -14,7 +14,6 @@ z-scored units.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -24,8 +23,15 @@ import numpy as np
 import torch
 
 from ctl_data.datasets import open_dataset
+from ctl_data.errors import DatasetError
 from ctl_data.train import stats
-from ctl_data.train.checkpoints import load_stage, read_meta, stage_dir, write_run_json
+from ctl_data.train.checkpoints import (
+    load_stage,
+    read_meta,
+    read_run_json,
+    stage_dir,
+    write_run_json,
+)
 from ctl_data.train.data import load_training_split
 from ctl_data.train.ensemble import Normaliser, VectorEnsemble, ensemble_nll, predict
 from ctl_data.versions import current_version
@@ -246,7 +252,7 @@ def write_metrics(run_dir: Path) -> dict[str, Any]:
         DatasetError: the run's dataset or one of its splits cannot be read.
         CheckpointError: a finished stage's checkpoint cannot be read.
     """
-    cfg = json.loads((run_dir / "config.json").read_text())
+    cfg = read_run_json(run_dir / "config.json", "the run's config", DatasetError)
     envs = list(cfg["prior_envs"]) + list(cfg["seq"])
     card = open_dataset(cfg["data"])
     splits: dict[tuple[str, str, tuple[str, ...], str], tuple[Any, Any]] = {}

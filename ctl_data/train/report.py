@@ -14,7 +14,6 @@ matplotlib is imported only when a figure is drawn.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -23,13 +22,20 @@ import numpy as np
 
 from ctl_data.atomic import atomic_write_text
 from ctl_data.datasets import open_dataset
-from ctl_data.errors import CtlError
+from ctl_data.errors import CtlError, DatasetError
 from ctl_data.train import stats
-from ctl_data.train.checkpoints import SAMPLES_FILE, load_tensors, read_meta, stage_dir
+from ctl_data.train.checkpoints import (
+    SAMPLES_FILE,
+    load_tensors,
+    read_meta,
+    read_run_json,
+    stage_dir,
+)
 from ctl_data.train.data import load_training_split
 from ctl_data.train.evaluate import read_metrics
 from ctl_data.train.metrics import DIAGNOSTICS, mean_std
 from ctl_data.train.registry import Method, lookup, registered
+from ctl_data.yamlio import one_line
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -144,12 +150,13 @@ def write_report(run_dir: str | Path) -> Path:
             read.
     """
     run_dir = Path(run_dir)
-    cfg = json.loads((run_dir / "config.json").read_text())
+    cfg = read_run_json(run_dir / "config.json", "the run's config", DatasetError)
     metrics = read_metrics(run_dir / "metrics.json")
     envs, methods = metrics["envs"], list(metrics["methods"])
     seeds = sorted({s for m in methods for s in metrics["methods"][m]["seeds"]}, key=int)
-    md = [f"# Continual traversability run `{run_dir.name}`", "",
-          f"Data `{cfg['data']}`, sequence {', '.join(envs)}, methods {', '.join(methods)}, "
+    md = [f"# Continual traversability run `{one_line(run_dir.name)}`", "",
+          f"Data `{one_line(cfg['data'])}`, sequence {', '.join(envs)}, methods "
+          f"{', '.join(methods)}, "
           f"{len(seeds)} seed(s), budget `{cfg['train']['budget']}`"
           + (f", continued from `{cfg['from']}`" if cfg.get("from") else "") + ".", "",
           "NLL is the ensemble Gaussian NLL (s2 = aleatoric + epistemic) on each environment's "
