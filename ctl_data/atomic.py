@@ -52,6 +52,14 @@ _TEMP_RE = re.compile(r"^\.(?P<name>.+)(?P<tag>\.ctl-(?:tmp|old)-)(?P<pid>\d+)-[
 STALE_AFTER_S = 24 * 3600.0
 
 
+def no_space(err: BaseException) -> bool:
+    """Whether ``err`` says the disk (or the quota) is full: ENOSPC or EDQUOT, or pyarrow's
+    message for them (its I/O errors carry no errno)."""
+    return isinstance(err, OSError) and (err.errno in (errno.ENOSPC, errno.EDQUOT)
+                                         or "No space left on device" in str(err)
+                                         or "Disk quota exceeded" in str(err))
+
+
 def file_sha256(path: str | Path) -> str:
     """sha256 (hex) of a file's bytes, read in blocks (the content hashes of manifests and
     checkpoints)."""
@@ -131,6 +139,11 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         _fsync(tmp)
         _publish(tmp, path)
         _fsync(path.parent, directory=True)
+    except OSError as err:
+        if no_space(err):  # one line naming the file; the old file is kept
+            raise OutputError(f"{path}: cannot write: no space left on the device (free some, "
+                              "or write elsewhere; the file there before is kept)") from err
+        raise
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -191,7 +204,14 @@ def atomic_folder(folder: str | Path) -> Iterator[Path]:
     tmp = temp_sibling(folder)
     tmp.mkdir()  # mkdir, not mkdtemp: the published folder gets the usual (umask) permissions
     try:
-        yield tmp
+        try:
+            yield tmp
+        except OSError as err:
+            if no_space(err):
+                raise OutputError(f"{folder}: cannot write: no space left on the device (free "
+                                  "some, or write elsewhere; the folder there before is kept)"
+                                  ) from err
+            raise
         _fsync_tree(tmp)
         if not folder.exists():
             _publish(tmp, folder)

@@ -286,7 +286,11 @@ def _ray_session(spec: ExecutorSpec, cpus: int | None = None) -> Iterator[Any]:
     if local:  # a process that imported ray earlier read the switch then
         ray_constants.ENABLE_RAY_CLUSTER = False
     temp = None
-    kwargs: dict[str, Any] = {"log_to_driver": True, "logging_level": logging.WARNING}
+    quiet = logs.current().quiet  # -q: none of Ray's own lines (its workers', its loggers')
+    kwargs: dict[str, Any] = {"log_to_driver": not quiet,
+                              "logging_level": logging.ERROR if quiet else logging.WARNING}
+    if quiet:  # the usage-stats notice is printed, not logged; Ray reads this at init
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     if os.environ.get(CRASH_ONCE_ENV):  # the test hook reaches the workers through the job
         kwargs["runtime_env"] = {"env_vars": {CRASH_ONCE_ENV: os.environ[CRASH_ONCE_ENV]}}
     try:

@@ -34,6 +34,8 @@ from ctl_data.errors import OutputError
 log = logging.getLogger(__name__)
 
 LOCK_SUFFIX = ".ctl-lock"
+#: Seconds between a waiting run's tries of a lock.
+WAIT_POLL_S = 0.5
 
 
 def lock_path(folder: str | Path) -> Path:
@@ -61,10 +63,12 @@ def _holder(fd: int) -> str:
 
 
 @contextmanager
-def output_lock(folder: str | Path, what: str) -> Iterator[Path]:
+def output_lock(folder: str | Path, what: str, wait_s: float = 0.0) -> Iterator[Path]:
     """Hold the lock of output folder ``folder`` for the ``with`` block; a folder locked by
-    another run is an :class:`~ctl_data.errors.OutputError` naming who holds it. ``what`` names
-    this use in messages (``extract``, ``build-dataset``, ...). Yields the lock file."""
+    another run is an :class:`~ctl_data.errors.OutputError` naming who holds it, or, with
+    ``wait_s``, is waited for (a warning names who holds it) that long before the error.
+    ``what`` names this use in messages (``extract``, ``build-dataset``, ...). Yields the lock
+    file."""
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise OutputError(f"{what}: output {folder} exists and is not a folder")
@@ -73,6 +77,8 @@ def output_lock(folder: str | Path, what: str) -> Iterator[Path]:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise OutputError(f"{what}: cannot create {path.parent}: {err.strerror or err}") from err
+    deadline = time.monotonic() + wait_s
+    told = False
     while True:
         try:
             fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
@@ -84,6 +90,13 @@ def output_lock(folder: str | Path, what: str) -> Iterator[Path]:
         except BlockingIOError:
             holder = _holder(fd)
             os.close(fd)
+            if time.monotonic() < deadline:
+                if not told:
+                    log.warning("%s: %s is in use by another run (%s): waiting for it (at most "
+                                "%.0f s)", what, folder, holder, wait_s)
+                    told = True
+                time.sleep(WAIT_POLL_S)
+                continue
             raise OutputError(f"{what}: {folder} is in use by another run ({holder}; lock "
                               f"{path}); wait for it to finish or choose another output"
                               ) from None

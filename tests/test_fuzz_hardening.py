@@ -8,15 +8,22 @@ module size limit); the orphaned-workers case is in ``tests/test_workers.py``.
 - values: card counts of 1e308, 10**30, a string or -1, a std of -1, a negative variance, a
   NaN statistic, a label column that is not a name; Parquet labels stored as strings, negative
   label variances, an infinite label, a phi column of strings;
-- names: a dataset folder named with a newline (or CR, U+2028, NEL, a tab) in _pipeline.yaml.
+- names: a dataset folder named with a newline (or CR, U+2028, NEL, a tab) in _pipeline.yaml;
+- a full disk (a mocked write), a shared ``--work``, a NaN transform, Ray's lines under ``-q``
+  (slow: it starts Ray).
 """
 
 from __future__ import annotations
 
+import errno
 import json
+import logging
 import os
 import random
 import shutil
+import subprocess
+import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -24,15 +31,23 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+import typer
 import yaml
 from typer.testing import CliRunner
 
 from ctl_data import checked
+from ctl_data.atomic import atomic_write_text
+from ctl_data.bags.decode import Cloud
 from ctl_data.cli import train_app
+from ctl_data.cli.app import domain_errors
+from ctl_data.config import PipelineConfig
+from ctl_data.datasets import build as build_module
 from ctl_data.datasets import load_split, open_dataset
 from ctl_data.datasets.synthetic import make_synthetic_dataset
-from ctl_data.errors import CheckpointError, DatasetError
+from ctl_data.errors import CheckpointError, ConfigError, DatasetError, MessageError, OutputError
 from ctl_data.layout import CARD_FILE
+from ctl_data.locks import output_lock
+from ctl_data.maps.mapper import _matrix
 from ctl_data.train.checkpoints import SAMPLES_FILE, load_stage
 from ctl_data.train.report import write_report
 from ctl_data.yamlio import one_line
@@ -249,3 +264,85 @@ def test_one_line_escapes_every_line_break() -> None:
         out = one_line(text)
         assert len(out.splitlines()) <= 1, ascii(text)
         assert len(yaml.safe_load(f"a: 1 # {out}\n")) == 1
+
+
+# ---------------------------------------------------------------- disk, --work, transforms, -q
+
+@pytest.mark.parametrize("err", [OSError(errno.ENOSPC, "No space left on device"),
+                                 OSError("IOError: No space left on device. Detail: [errno 28]")],
+                         ids=["errno", "arrow"])
+def test_a_full_disk_is_one_line_naming_the_file(tmp_path: Path, err: OSError,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    target = tmp_path / "card.json"
+    target.write_text("old")
+
+    def full(self: Path, *args: object, **kwargs: object) -> int:
+        raise err
+
+    monkeypatch.setattr(Path, "write_text", full)
+    with pytest.raises(OutputError, match=rf"^{target}: cannot write: no space left on the "
+                                          r"device \(free some, or write elsewhere; the file "
+                                          r"there before is kept\)$"):
+        atomic_write_text(target, "new")
+    monkeypatch.undo()
+    assert target.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["card.json"]  # no temporary left
+
+
+def test_a_full_disk_elsewhere_is_one_line_too(capsys: pytest.CaptureFixture[str]) -> None:
+    @domain_errors
+    def command() -> None:
+        raise OSError(errno.ENOSPC, "No space left on device", "runs/r/metrics.json")
+
+    with pytest.raises(typer.Exit) as exit_:
+        command()
+    assert exit_.value.exit_code == 1
+    assert capsys.readouterr().err == ("error: runs/r/metrics.json: no space left on the device "
+                                       "(free some, or write elsewhere)\n")
+
+
+def test_a_shared_work_folder_is_waited_for_then_named(tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch,
+                                                       caplog: pytest.LogCaptureFixture) -> None:
+    """Two builds with different --out and one --work failed on each other's bag locks."""
+    work = tmp_path / "work"
+    monkeypatch.setattr(build_module, "WORK_WAIT_S", 0.6)
+    with output_lock(work, "build-dataset --work"), caplog.at_level(logging.WARNING), \
+            pytest.raises(OutputError, match=rf"build-dataset --work: {work} is in use by another "
+                                             rf"run \(pid {os.getpid()} on "):
+        build_module.build_dataset(tmp_path / "b", {"d1": [tmp_path / "none.mcap"]},
+                                   PipelineConfig(), work=work)
+    assert f"{work} is in use by another run (pid {os.getpid()}" in caplog.text
+    assert "waiting for it (at most 1 s)" in caplog.text
+    monkeypatch.setattr(build_module, "WORK_WAIT_S", 30.0)
+    held = output_lock(work, "build-dataset --work")
+    held.__enter__()
+    threading.Timer(0.5, held.__exit__, (None, None, None)).start()
+    with pytest.raises(ConfigError, match=r"none\.mcap does not exist"):  # got the lock: on
+        build_module.build_dataset(tmp_path / "b", {"d1": [tmp_path / "none.mcap"]},
+                                   PipelineConfig(), work=work)
+
+
+def test_the_transform_message_says_what_is_not_finite() -> None:
+    cloud = Cloud("lidar", 77, np.zeros((1, 3), np.float32), None, 0)
+    m = np.eye(4)
+    m[1, 3] = np.nan
+    with pytest.raises(MessageError, match=r"stamp 77 ns \(frame 'lidar'\): odom_T_base must be "
+                                           r"a finite 4x4 transform: 1 of its 16 entries are not "
+                                           r"finite \(row 1, column 3: nan\)"):
+        _matrix(m, "odom_T_base", cloud)
+
+
+@pytest.mark.slow
+def test_quiet_silences_rays_own_lines() -> None:
+    """Under -q, Ray printed 2-8 lines of its own (its workers' output among them)."""
+    pytest.importorskip("ray")
+    script = ("from ctl_data import logs\nfrom ctl_data.executor import ExecutorSpec, run_jobs\n"
+              "logs.configure(logs.Verbosity(0, True))\n"
+              "out = run_jobs(print, ['job a', 'job b'], ['a', 'b'], ExecutorSpec('ray', 2))\n"
+              "assert all(o.ok for o in out)\n")
+    root = str(Path(__file__).resolve().parents[1])
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": root}, timeout=300, check=False)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout + res.stderr == ""

@@ -15,12 +15,13 @@ import logging
 import platform
 import typing
 from collections.abc import Callable
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, NoReturn, TypeVar
 
 import click
 import typer
 
 from ctl_data import __version__, logs
+from ctl_data.atomic import no_space
 from ctl_data.errors import CtlError
 from ctl_data.workers import Terminated, terminate_on_signals
 
@@ -140,18 +141,30 @@ def domain_errors(fn: F) -> F:
         except (typer.Exit, typer.Abort, click.exceptions.Exit, click.exceptions.Abort,
                 click.ClickException):
             raise  # typer's and click's own exits and usage errors
-        except Exception as err:
-            import traceback
-
-            verbose = logs.current().verbose > 0
-            hint = "traceback below" if verbose else "rerun with -v for the traceback"
-            typer.echo(f"error: unexpected {type(err).__name__}: {_one_line(err)} (a bug in "
-                       f"ctl, please report it; {hint})", err=True)
-            if verbose:
-                typer.echo("".join(traceback.format_exception(err)).rstrip(), err=True)
+        except OSError as err:
+            if not no_space(err):
+                _unexpected(err)
+            where = f"{err.filename}: " if getattr(err, "filename", None) else ""
+            typer.echo(f"error: {where}no space left on the device (free some, or write "
+                       "elsewhere)", err=True)
             raise typer.Exit(1) from None
+        except Exception as err:
+            _unexpected(err)
 
     return wrapper  # type: ignore[return-value]
+
+
+def _unexpected(err: BaseException) -> NoReturn:
+    """The last guard's line: the error's type and message, a hint to rerun with -v."""
+    import traceback
+
+    verbose = logs.current().verbose > 0
+    hint = "traceback below" if verbose else "rerun with -v for the traceback"
+    typer.echo(f"error: unexpected {type(err).__name__}: {_one_line(err)} (a bug in "
+               f"ctl, please report it; {hint})", err=True)
+    if verbose:
+        typer.echo("".join(traceback.format_exception(err)).rstrip(), err=True)
+    raise typer.Exit(1) from None
 
 
 def _one_line(err: BaseException) -> str:

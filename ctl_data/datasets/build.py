@@ -48,6 +48,10 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
+#: How long a build waits for another build that uses the same ``--work`` folder.
+WORK_WAIT_S = 6 * 3600.0
+
+
 def extraction_hash(pipeline: dict[str, Any]) -> str:
     """Hash of a pipeline without ``dataset`` and ``name``: what the samples depend on."""
     with contextlib.suppress(ConfigError):  # fill defaults of keys added since it was written
@@ -243,8 +247,11 @@ def build_dataset(
         JobsFailed: some bags could not be extracted (the per-bag table).
     """
     out = Path(out)
-    with output_lock(out, "build-dataset"):
-        return _build_locked(out, envs, cfg, work, workers, overwrite, progress, executor)
+    work_dir = Path(work) if work is not None else out.parent / "_extracted" / out.name
+    # a --work shared with another build is waited for (its bags' locks would refuse ours)
+    with output_lock(out, "build-dataset"), \
+            output_lock(work_dir, "build-dataset --work", wait_s=WORK_WAIT_S):
+        return _build_locked(out, envs, cfg, work_dir, workers, overwrite, progress, executor)
 
 
 def _build_locked(out: Path, envs: Mapping[str, Sequence[str | Path]], cfg: PipelineConfig,

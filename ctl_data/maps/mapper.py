@@ -444,7 +444,12 @@ class GridMapper:
 
 def _matrix(m: np.ndarray, name: str, cloud: Cloud) -> np.ndarray:
     a = np.asarray(m, dtype=np.float64)
-    if a.shape != (4, 4) or not np.all(np.isfinite(a)):
-        raise MessageError(f"cloud at stamp {cloud.stamp_ns} ns (frame {cloud.frame_id!r}): "
-                           f"{name} must be a finite 4x4 transform, got shape {a.shape}")
+    where = f"cloud at stamp {cloud.stamp_ns} ns (frame {cloud.frame_id!r}): {name}"
+    if a.shape != (4, 4):
+        raise MessageError(f"{where} must be a finite 4x4 transform, got shape {a.shape}")
+    bad = np.argwhere(~np.isfinite(a))
+    if len(bad):
+        (r, c), = bad[:1]
+        raise MessageError(f"{where} must be a finite 4x4 transform: {len(bad)} of its 16 "
+                           f"entries are not finite (row {r}, column {c}: {a[r, c]})")
     return a
