@@ -10,7 +10,8 @@ module size limit); the orphaned-workers case is in ``tests/test_workers.py``.
   label variances, an infinite label, a phi column of strings;
 - names: a dataset folder named with a newline (or CR, U+2028, NEL, a tab) in _pipeline.yaml;
 - a full disk (a mocked write), a shared ``--work``, a NaN transform, Ray's lines under ``-q``
-  (slow: it starts Ray).
+  (slow: it starts Ray);
+- scale: a dataset too large for the memory available is refused before training.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import json
 import logging
 import os
 import random
+import re
 import shutil
 import subprocess
 import sys
@@ -48,6 +50,7 @@ from ctl_data.errors import CheckpointError, ConfigError, DatasetError, MessageE
 from ctl_data.layout import CARD_FILE
 from ctl_data.locks import output_lock
 from ctl_data.maps.mapper import _matrix
+from ctl_data.train import footprint
 from ctl_data.train.checkpoints import SAMPLES_FILE, load_stage
 from ctl_data.train.report import write_report
 from ctl_data.yamlio import one_line
@@ -346,3 +349,21 @@ def test_quiet_silences_rays_own_lines() -> None:
                          env={**os.environ, "PYTHONPATH": root}, timeout=300, check=False)
     assert res.returncode == 0, res.stderr
     assert res.stdout + res.stderr == ""
+
+
+# ---------------------------------------------------------------- scale
+
+def test_a_dataset_too_large_for_memory_is_refused_before_training(
+        data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    card = open_dataset(data)
+    need, rows = footprint.need_bytes(card, ["d1", "d2"])
+    assert rows == 240
+    assert footprint.need_bytes(card, ["d1", "d2"], workers=2)[0] == 2 * need
+    monkeypatch.setattr(footprint, "available_bytes", lambda: need / 3)
+    res = _continual(data, tmp_path)
+    line = str(_ok_or_one_error(res, "too large"))
+    assert re.search(r"data: training on 120 rows \(1 environment\(s\)\) would need about "
+                     r"[\d.]+ GiB of memory, and [\d.]+ GiB is available; use fewer", line), line
+    assert not (tmp_path / "runs-data").exists()  # refused before anything was written
+    monkeypatch.setattr(footprint, "available_bytes", lambda: None)  # unknown: not checked
+    footprint.check_fits(card, ["d1", "d2"])

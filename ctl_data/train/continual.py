@@ -39,6 +39,7 @@ from ctl_data.train.checkpoints import (
 )
 from ctl_data.train.config import TrainConfig, architecture_of, train_config_from_dict
 from ctl_data.train.data import Split, train_columns
+from ctl_data.train.footprint import check_fits
 from ctl_data.train.metrics import write_metrics
 from ctl_data.train.registry import Method, method_named
 from ctl_data.train.report import write_report
@@ -223,6 +224,7 @@ def run_continual(req: RunRequest) -> Path:
     card.check_envs(req.seq)
     _check_request(req)
     plan = _run_plan(req, card)
+    check_fits(card, [*plan["prior_envs"], *req.seq], req.workers)  # before anything is written
     run_id = req.run_id or _latest_or_new(req.out, req.resume)
     run_dir = req.out / run_id
     with output_lock(run_dir, "continual"):  # one run at a time in a run folder
