@@ -14,6 +14,8 @@ This module does not import torch (ctl_data.visual does): that is the point.
 
 from __future__ import annotations
 
+import logging
+import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
@@ -25,10 +27,14 @@ if TYPE_CHECKING:
     from ctl_data.visual import FeatureExtractor
 
 
-def _build(cfg: VisualConfig) -> FeatureExtractor:
+log = logging.getLogger(__name__)
+
+
+def _build(cfg: VisualConfig) -> tuple[FeatureExtractor, float]:
+    t0 = time.perf_counter()
     from ctl_data.visual import FeatureExtractor
 
-    return FeatureExtractor.from_config(cfg)
+    return FeatureExtractor.from_config(cfg), time.perf_counter() - t0
 
 
 class PendingFeatures:
@@ -37,12 +43,22 @@ class PendingFeatures:
     def __init__(self, cfg: VisualConfig) -> None:
         self.latent_dim = cfg.latent_dim
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="ctl-backbone-build")
-        self._future: Future[FeatureExtractor] = self._pool.submit(_build, cfg)
+        self._future: Future[tuple[FeatureExtractor, float]] = self._pool.submit(_build, cfg)
         self._pool.shutdown(wait=False)  # the thread ends with the build
+        self._started = time.perf_counter()
+        self._waited: float | None = None
 
     def ready(self) -> FeatureExtractor:
         """The extractor, once built (the build's error, if it failed)."""
-        return self._future.result()
+        if self._waited is None:  # the first use: how much of the build was still ahead
+            t0 = time.perf_counter()
+            built, seconds = self._future.result()
+            self._waited = time.perf_counter() - t0
+            log.debug("feature extractor built in %.2f s on a thread; its first use came "
+                      "%.2f s after the start and waited %.2f s", seconds,
+                      t0 - self._started, self._waited)
+            return built
+        return self._future.result()[0]
 
     @property
     def metadata(self) -> dict[str, Any]:
