@@ -9,6 +9,10 @@ starts the build on a thread of its own and every use of the extractor (``latent
 encoder that does not fit) is raised there, at the first use, as the build raised it. The
 latent size is the config's (``visual.latent_dim``: the build refuses an encoder of another).
 
+The build seeds torch's global generator (random-vit's init, in ``fork_rng``): nothing else may
+draw from it while the build runs; in an extraction nothing does (the pass uses numpy; the
+mapper's first torch call waits for the build).
+
 This module does not import torch (ctl_data.visual does): that is the point.
 """
 

@@ -28,9 +28,11 @@ def test_pending_features_are_the_extractor(monkeypatch: pytest.MonkeyPatch,
     enc, _ = fit_encoder(backbone.patch_tokens(images).reshape(-1, 24), 3, "pca")
     enc.save(tmp_path / "enc", {"backbone": dict(backbone.metadata)})
     cfg = cfg.model_copy(update={"encoder": str(tmp_path / "enc")})
-    pending, built = PendingFeatures(cfg), FeatureExtractor.from_config(cfg)
+    pending = PendingFeatures(cfg)
     assert pending.latent_dim == 3
     grids = pending.latent_grids(images)
+    # after the thread's build: random-vit seeds torch's global generator while it builds
+    built = FeatureExtractor.from_config(cfg)
     np.testing.assert_array_equal(grids, built.latent_grids(images))
     u, v = np.array([1.0, 40.5]), np.array([2.0, 30.0])
     np.testing.assert_array_equal(pending.sample(grids[0], u, v, (60, 90)),
