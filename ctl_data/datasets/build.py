@@ -193,6 +193,13 @@ def _check_splits(env_cards: dict[str, Any], cfg: PipelineConfig) -> None:
                    f"{drops.get('split_snapshot', 0)} for a snapshot in another split's block")
             fix = ("give longer or more bags, lower dataset.block_seconds, or use "
                    "dataset.split=state")
+        elif d.split == "bag":
+            per_bag = {b["bag_id"]: b["samples"] for b in c["bags"]}
+            dealt = "; ".join(f"{s}: " + ", ".join(f"{b} ({per_bag.get(b, 0)} samples)"
+                                                  for b in c.get("split_bags", {}).get(s, []))
+                              for s in empty)
+            why = f"its drives dealt there have no samples after the drops ({dealt})"
+            fix = "give longer drives or more of them"
         else:
             why = f"{total} samples are too few for dataset.fractions={list(d.fractions)}"
             fix = "give longer or more bags"
@@ -246,12 +253,6 @@ def _split_rows(table: pa.Table, bag_names: list[str], phi_cols: list[str], v_co
         "states_total": int(np.unique(state).size),
     }
     return table, res, held, rows_card
-
-
-def _split_bags(table: pa.Table, split: np.ndarray) -> dict[str, list[str]]:
-    """The bags of each split (``bag`` mode)."""
-    ids = np.asarray(table.column("bag_id").to_numpy(zero_copy_only=False))
-    return {s: sorted({str(b) for b in ids[split == i]}) for i, s in enumerate(SPLITS)}
 
 
 def _prepare_target(out: Path, overwrite: bool) -> None:
@@ -367,8 +368,7 @@ def _build_locked(out: Path, envs: Mapping[str, Sequence[str | Path]], cfg: Pipe
             "held_out": held,
             "drops": {**drops, **res.drops},
             "blocks": res.blocks if cfg.dataset.split == "block" else {},
-            **({"split_bags": _split_bags(table, res.split)} if cfg.dataset.split == "bag"
-               else {}),
+            **({"split_bags": res.bags} if cfg.dataset.split == "bag" else {}),
             "features": _feature_stats(kept, phi_cols + v_cols + LABEL_COLUMNS
                                        + VARIANCE_COLUMNS),
         }

@@ -42,6 +42,7 @@ class SplitResult:
     split: np.ndarray
     drops: dict[str, int] = field(default_factory=dict)
     blocks: dict[str, int] = field(default_factory=dict)
+    bags: dict[str, list[str]] = field(default_factory=dict)  # bag mode: the bags of each split
 
 
 def env_rng(cfg: DatasetConfig, env: str) -> np.random.Generator:
@@ -161,7 +162,8 @@ def bag_split(bag: np.ndarray, bag_names: list[str], cfg: DatasetConfig, env: st
     of_bag = np.empty(n, dtype=np.int64)
     of_bag[order] = np.repeat(np.arange(3), bag_counts(n, cfg.fractions))
     blocks = {SPLITS[s]: int((of_bag == s).sum()) for s in range(3)}
-    return SplitResult(of_bag[bag], {}, blocks)
+    dealt = {SPLITS[s]: [bag_names[i] for i in np.flatnonzero(of_bag == s)] for s in range(3)}
+    return SplitResult(of_bag[bag], {}, blocks, dealt)
 
 
 def assign_splits(bag: np.ndarray, stamp: np.ndarray, snapshot_stamp: np.ndarray,

@@ -160,3 +160,11 @@ def test_bag_split_with_too_few_drives_is_refused_at_build_time(tmp_path, drives
                                            r"to train, val, test .* it has 2 bag"):
         build_dataset(tmp_path / "ds", {"d1": drives["d1"][:2]}, _cfg(split="bag"))
     assert not (tmp_path / "ds").exists()
+
+
+def test_bag_split_with_an_empty_drive_names_it(tmp_path, drives):
+    empty = make_folder(tmp_path / "extracted", "park_09", seconds=20.0, t0=2000.0, valid=False)
+    with pytest.raises(DatasetError, match=r"environment d1: split \w+ gets no samples .*its "
+                                           r"drives dealt there have no samples after the drops "
+                                           r"\(\w+: park_09 \(0 samples\)\)"):
+        build_dataset(tmp_path / "ds", {"d1": [*drives["d1"][:2], empty]}, _cfg(split="bag"))
