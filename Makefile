@@ -42,7 +42,7 @@ test: setup
 
 # One pipeline file and one command line: change the settings there.
 DEMO_PIPELINE ?= sim
-DEMO_ARGS     ?= --duration 120 --seeds 3 --budget quick
+DEMO_ARGS     ?= --duration 45 --routes 4 --split bag --seeds 3 --budget quick
 demo: setup-run
 	$(BIN)/python -m ctl_data.demo --pipeline $(DEMO_PIPELINE) --out demo $(DEMO_ARGS)
 

@@ -9,10 +9,13 @@ per-seed differences proposed - other (bootstrap interval, Wilcoxon p), the firs
 train/val/test NLL and 95% coverage on d1, the kept fraction and R's held-out quality per stage,
 and the wall time with the load average. The runs' own report.md have the full tables.
 
-The dataset: ``--data DIR`` (built once, reused), else it is built from ``--bags`` (the demo's
-``demo/bags``; ``--encoder`` the demo's encoder) into ``--out``/dataset with the paper's random
-80/10/10 split (``--split``; see docs/train.md "Calibration" for why the block split of 120 s bags
-cannot be the claim's test set).
+The dataset: ``--data DIR`` (built once, reused), else it is built from ``--bags`` (a folder of
+drives ``<env>-r<k>.mcap``, e.g. ``demo/bags``, or one ``<env>.mcap`` each; ``--encoder`` the
+demo's encoder) into ``--out``/dataset with whole drives held out (``--split``, default bag). The
+recipe with 6 minutes of driving per environment from 6 drives of one world is
+``python -m experiments.claim_data --out claim/world-S --world-seed S`` (then ``--data
+claim/world-S/dataset``). Results of the paper's random split (``--split random``, and those of
+before 2026-12-24) are in-sample: docs/datasets.md.
 
     # the full claim check (10 seeds, every method, both input sets)
     .venv/bin/python -m experiments.claim_check --bags demo/bags --encoder demo/encoders/mixed \\
@@ -46,13 +49,20 @@ ENVS = ["park", "gravel", "sand", "bikepath", "forest"]
 INPUTS = {"paper": ["vx", "wz"], "code": ["vx", "wz", "v_cmd", "w_cmd"]}
 
 
+def env_bags(bags: Path, env: str) -> str:
+    """The drives of ``env`` in ``bags``: ``<env>-r<k>.mcap`` (``simulate --all --routes``,
+    ``experiments.claim_data``) where there are some, else the one ``<env>.mcap``."""
+    drives = sorted(bags.glob(f"{env}-r*.mcap"), key=lambda p: int(p.stem.rsplit("-r", 1)[1]))
+    return ",".join(map(str, drives)) if drives else str(bags / f"{env}.mcap")
+
+
 def build(bags: Path, encoder: Path, out: Path, split: str, pipeline: str, work: Path) -> Path:
-    """ctl-data build-dataset d1..d5 from the demo's bags (extraction cached in ``work``)."""
+    """ctl-data build-dataset d1..d5 from a bags folder (extraction cached in ``work``)."""
     data = out / "dataset"
     if (data / "_card.json").exists():
         return data
     argv = [sys.executable, "-m", "ctl_data.cli", "build-dataset",
-            *(f"d{i + 1}={bags / e}.mcap" for i, e in enumerate(ENVS)), "--out", str(data),
+            *(f"d{i + 1}={env_bags(bags, e)}" for i, e in enumerate(ENVS)), "--out", str(data),
             "--work", str(work), "--workers", "2", "--pipeline", pipeline,
             "--set", f"visual.encoder={encoder}", "--set", f"dataset.split={split}"]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
@@ -98,7 +108,9 @@ def main() -> None:
     ap.add_argument("--pipeline", default="sim", help="Pipeline YAML or a shipped name.")
     ap.add_argument("--work", type=Path, default=Path("demo/extracted"),
                     help="Extraction cache (the demo's: reused where up to date).")
-    ap.add_argument("--split", default="random", help="dataset.split of a dataset built here.")
+    ap.add_argument("--split", default="bag", help="dataset.split of a dataset built here "
+                    "(bag: whole drives held out, needs 3+ drives per environment; random: the "
+                    "paper's, in-sample).")
     ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "claim")
     ap.add_argument("--seq", default="d1..d5")
     ap.add_argument("--seeds", type=int, default=10)

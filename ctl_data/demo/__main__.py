@@ -1,4 +1,10 @@
-"""Run the demo: ``python -m ctl_data.demo --out demo [--duration 120 --seeds 3 ...]``."""
+"""Run the demo: ``python -m ctl_data.demo --out demo [--duration 45 --routes 4 --seeds 3 ...]``.
+
+Each environment is several drives of one simulated world (``ctl-data simulate --all --routes
+N``: another start, driver and noise each), and the dataset deals whole drives to train, val and
+test (``dataset.split=bag``, 4 drives: 2 / 1 / 1), so every val/test number is on drives the
+models never saw.
+"""
 
 from __future__ import annotations
 
@@ -64,7 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pipeline", default="sim",
                     help="pipeline YAML, or a shipped name (sim, jackal)")
     ap.add_argument("--out", type=Path, default=Path("demo"))
-    ap.add_argument("--duration", type=float, default=120.0, help="seconds per simulated bag")
+    ap.add_argument("--duration", type=float, default=45.0, help="seconds per simulated drive")
+    ap.add_argument("--routes", type=int, default=4,
+                    help="drives per environment (simulate --routes; split=bag needs 3+)")
     ap.add_argument("--seed", type=int, default=0, help="simulation seed")
     ap.add_argument("--seeds", type=int, default=3, help="training seeds")
     ap.add_argument("--budget", default="quick", help="training budget: quick or paper")
@@ -72,9 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     # 0 by default: on the shared 2-core machine one model trial (66 s simulated, mapping every
     # step) took 976 s wall at load 25, far over the demo's time (docs/navigation.md)
-    ap.add_argument("--split", default="random", choices=["random", "block"],
-                    help="dataset.split: random (the paper's and the released code's) or block "
-                    "(held-out places; over-confident on 120 s bags, see docs/train.md)")
+    ap.add_argument("--split", default="bag", choices=["bag", "block", "state", "random"],
+                    help="dataset.split: bag (whole drives held out), block (time blocks), state, "
+                    "or random (the paper's row split: IN-SAMPLE, docs/datasets.md)")
     ap.add_argument("--nav-trials", type=int, default=0,
                     help="closed-loop navigation trials of proposed, wvn and the references in "
                     "the park, added to the report (default 0: none; e.g. 2)")
@@ -94,19 +102,28 @@ def main(argv: list[str] | None = None) -> int:
     # stay as they were)
     loud = ["-q"] if args.quiet else ["-v"] * args.verbose
     pipe = ["--pipeline", args.pipeline, *loud]
-    sim_stamp = {"duration": args.duration, "seed": args.seed, "pipeline": args.pipeline}
+    sim_stamp = {"duration": args.duration, "seed": args.seed, "pipeline": args.pipeline,
+                 "routes": args.routes}
+    from ctl_data.sim.recording import route_name
+
+    def drives(env: str) -> list[Path]:
+        return [bags / f"{route_name(env, k, args.routes)}.mcap" for k in range(args.routes)]
 
     bags.mkdir(parents=True, exist_ok=True)
-    steps.run("Simulate five environments and the mixed bag (ROS 2 MCAP + ground truth)",
+    steps.run(f"Simulate {args.routes} drive(s) of each of the five worlds and of the mixed one "
+              "(ROS 2 MCAP + ground truth)",
               [ctl_data, "simulate", "--all", str(bags), "--duration", f"{args.duration:g}",
-               "--seed", str(args.seed), "--overwrite", "--workers", str(args.workers), *pipe],
-              done=bags / "mixed.mcap", stamp=sim_stamp)
+               "--seed", str(args.seed), "--routes", str(args.routes), "--overwrite",
+               "--workers", str(args.workers), *pipe],
+              done=drives("mixed")[-1], stamp=sim_stamp)
     enc.parent.mkdir(parents=True, exist_ok=True)
-    steps.run("Train the frozen feature encoder (DINOv2 tokens -> 3 latents) on the mixed bag",
-              [ctl_train, "encoder", str(bags / "mixed.mcap"), "--out", str(enc), "--overwrite",
-               *pipe], done=enc / "encoder.json", stamp={**sim_stamp, "step": "encoder"})
-    env_args = [f"d{i + 1}={bags / e}.mcap" for i, e in enumerate(ENVS)]
-    steps.run("Extract the five bags and build the dataset d1..d5 (cached per bag and stage)",
+    steps.run("Train the frozen feature encoder (DINOv2 tokens -> 3 latents) on the mixed drives",
+              [ctl_train, "encoder", *map(str, drives("mixed")), "--out", str(enc),
+               "--overwrite", *pipe], done=enc / "encoder.json",
+              stamp={**sim_stamp, "step": "encoder"})
+    env_args = [f"d{i + 1}=" + ",".join(map(str, drives(e))) for i, e in enumerate(ENVS)]
+    steps.run(f"Extract the {len(ENVS) * args.routes} drives and build the dataset d1..d5 "
+              f"(split {args.split}; cached per bag and stage)",
               [ctl_data, "build-dataset", *env_args, "--out", str(data), "--work", str(work),
                "--workers", str(args.workers), "--overwrite", *pipe,
                "--set", f"visual.encoder={enc}", "--set", f"dataset.split={args.split}"])
@@ -133,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     report = write_report(out, ENVS, bags, work, data, runs / "demo", steps.log,
-                          nav if args.nav_trials > 0 else None)
+                          nav if args.nav_trials > 0 else None,
+                          names=[drives(e)[0].stem for e in ENVS], map_at=args.duration / 2)
     total = time.perf_counter() - steps.t_start
     # the steps' wall times, machine-readable (bench/bench_demo.py reads them)
     atomic_write_text(out / "steps.json", json.dumps(

@@ -79,6 +79,22 @@ def _card_section(card: dict[str, Any]) -> list[str]:
           f"`{card['pipeline_hash']}`), split `{card['split']['split']}` "
           f"{'/'.join(str(f) for f in card['split']['fractions'])}, schema "
           f"v{card['schema_version']}.", ""]
+    if any("rows" in e for e in card["envs"].values()):
+        md += ["Rows per environment: extracted (state, snapshot) pairs, distinct rows after "
+               "de-duplication (`dataset.dedupe`), the drives of each split (`bag`), and the "
+               "share of test rows with an identical train row / a train state / a train state "
+               "within 1 s:", "", "| env | extracted | distinct | train / val / test drives | "
+               "test shared with train |", "|---|---|---|---|---|"]
+        for env, e in card["envs"].items():
+            r, held = e.get("rows") or {}, (e.get("held_out") or {}).get("test") or {}
+            sb = e.get("split_bags")
+            drives = " / ".join(", ".join(sb[s]) for s in ("train", "val", "test")) if sb \
+                else "–"
+            shares = " / ".join(f"{100 * (held.get(k) or 0):.0f} %" for k in (
+                "identical_in_train_share", "state_in_train_share", "near_train_share"))
+            md.append(f"| {env} | {r.get('extracted', '–')} | {r.get('distinct', '–')} | "
+                      f"{drives} | {shares} |")
+        md.append("")
     vis = {k: v for k, v in card.items() if k in ("backbone", "encoder", "random_init",
                                                   "features", "visual")}
     if vis:
@@ -125,7 +141,10 @@ def _nav_section(nav: Path, out: Path) -> list[str]:
 
 
 def write_report(out: Path, envs: list[str], bags: Path, work: Path, data: Path, run_dir: Path,
-                 steps: list[dict[str, Any]], nav: Path | None = None) -> Path:
+                 steps: list[dict[str, Any]], nav: Path | None = None,
+                 names: list[str] | None = None, map_at: float = 60.0) -> Path:
+    """``out/report.md``; ``names``: the bag shown per environment (default the environment's
+    name: ``bags/<name>.mcap``, extracted in ``work/<name>``), its map ``map_at`` s in."""
     from ctl_data.maps import show_map
 
     figures = out / "figures"
@@ -149,20 +168,21 @@ def write_report(out: Path, envs: list[str], bags: Path, work: Path, data: Path,
         md += ["", "## Closed-loop navigation (paper Table IV)", "", *_nav_section(nav, out)]
     md += ["", "## Dataset", "", *_card_section(card)]
     md += ["", "## Gridmaps", "",
-           "One 2 Hz local snapshot per environment, halfway through the drive: elevation, "
-           "variance, validity, geometric traversability and the three visual latents, with the "
+           "One 2 Hz local snapshot per environment (of its first drive), halfway through it: "
+           "elevation, variance, validity, geometric traversability and the three visual "
+           "latents, with the "
            "robot and its four wheel contact points.", ""]
     rmse_rows = []
-    for i, env in enumerate(envs):
-        ext = work / env
+    for i, (env, name) in enumerate(zip(envs, names or envs, strict=True)):
+        ext = work / name
         png = figures / f"map_{env}.png"
         try:
-            show_map(ext, "+60", png)
+            show_map(ext, f"+{map_at:g}", png)
             md += [f"### d{i + 1}: {env}", "", f"![map {env}](figures/{png.name})", ""]
         except Exception as err:  # a missing map must not hide the rest of the report
             md += [f"### d{i + 1}: {env}", "", f"(no map: {err})", ""]
         tpng = figures / f"traction_{env}.png"
-        r = traction_vs_truth(bags / f"{env}.mcap", ext, tpng, f"d{i + 1} {env}: traction")
+        r = traction_vs_truth(bags / f"{name}.mcap", ext, tpng, f"d{i + 1} {env}: traction")
         if r:
             rmse_rows.append((env, r))
     md += ["## Traction labels against the simulator's truth", "",
