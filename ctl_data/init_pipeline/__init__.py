@@ -105,6 +105,9 @@ def pipeline_for_bag(bag: str | Path, overrides: Sequence[str] | dict[str, Any] 
     picks = ", ".join(f"{k} {d.topic(k)}" for k in ("odom", "cmd", "cloud") if d.topic(k))
     line = f"the pipeline init-pipeline writes for it: {picks}, frames {d.odom_frame} -> " \
         f"{d.base_frame}"
+    if cfg.traction.measured_motion != "odom":
+        line += f"; motion measured by {cfg.topics.imu}" + (f" and {cfg.topics.gps}"
+                                                            if cfg.topics.gps else "")
     if d.drive is not None:
         from ctl_data.init_pipeline.drive import summary
 
