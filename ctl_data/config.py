@@ -179,10 +179,8 @@ class TractionConfig(ConfigSection):
         True, description="Traction random-walk step before the motion step (vx_k = xi_k v_k, as "
         "the label means); false: after it, as filterpy's plain Q (vx_k = xi_(k-1) v_k)."
     )
-    clip_reverse: bool = Field(
-        False, description="Clip measured vx >= 0 for the filter (the released code: a robot "
-        "backing up on a reverse command then reads as xi_x ~ 0). Off: reversing is labelled as "
-        "the traction of the reverse motion, |vx| / |v_cmd| with the signs agreeing.")
+    clip_reverse: bool = Field(False, description="Clip measured vx >= 0 for the filter "
+                               "(released code); off: reversing is labelled |vx| / |v_cmd|.")
     smoother: bool = Field(True, description="Run the RTS smoother over the EKF pass.")
     max_gap: float = Field(
         1.0, gt=0, le=60, description="Odometry gap (s) that splits the recording, and the "
@@ -213,31 +211,20 @@ class TractionConfig(ConfigSection):
     gps_max_var: float = Field(
         25.0, gt=0, le=1e6, description="Fixes whose horizontal position variance (m^2) is above "
         "this, or with no fix (status < 0), are not used.")
-    # Label quality measured from the bag (ctl_data/traction/command.py; init-pipeline sets
-    # them with the evidence, extract checks them: ctl_data/traction/quality.py).
-    actuator_delay_v: float = Field(
-        0.0, ge=0, le=5, description="Dead time of the forward speed behind the command, s (at "
-        "most 5): the wheels follow the command this late (then actuator_tau_v).")
+    # The drive, measured per bag by init-pipeline (docs/traction.md "The drive")
+    actuator_delay_v: float = Field(0.0, ge=0, le=5, description="Dead time of the forward "
+                                    "speed behind the command, s (then actuator_tau_v).")
     actuator_delay_w: float = Field(0.0, ge=0, le=5, description="Same for the yaw rate, s.")
-    reachable_v: float | None = Field(
-        None, gt=0, le=100, description="Fastest forward speed the drive reaches, m/s (null: "
-        "commands are taken as reachable). Commands beyond the reachable set are scaled into it "
-        "(reachable_shape) and the state flagged saturated_x/_z.")
-    reachable_w: float | None = Field(
-        None, gt=0, le=100, description="Fastest yaw rate the drive reaches turning on the spot, "
-        "rad/s (null: unlimited).")
-    reachable_shape: Literal["wheels", "axes"] = Field(
-        "wheels", description="wheels: |v|/reachable_v + |w|/reachable_w <= 1 (a differential "
-        "drive with capped wheel speeds; the command scaled as a whole, curvature kept); axes: "
-        "each axis clipped on its own.")
-    saturation: Literal["limit", "drop"] = Field(
-        "limit", description="Saturated states: limit (default): the filter follows the "
-        "reachable command, the state keeps its label and its flag; drop: the saturated axis is "
-        "unobservable and the state is left out of samples (excluded).")
-    stale_cmd_hold: bool = Field(
-        True, description="A stale command stays in effect, per axis, while the measured motion "
-        "of that axis goes on in its direction (the driver executes its last command); such "
-        "states are cmd_held. False: a stale command is zero.")
+    reachable_v: float | None = Field(None, gt=0, le=100, description="Fastest forward speed "
+                                      "reached, m/s (null: no limit); beyond: saturated_x.")
+    reachable_w: float | None = Field(None, gt=0, le=100, description="Fastest yaw rate "
+                                      "reached turning on the spot, rad/s (null: no limit).")
+    reachable_shape: Literal["wheels", "axes"] = Field("wheels", description="wheels: |v|/"
+                                                       "reachable_v + |w|/reachable_w <= 1; axes.")
+    saturation: Literal["limit", "drop"] = Field("limit", description="limit: label against the "
+                                                 "reachable command; drop: leave out (excluded).")
+    stale_cmd_hold: bool = Field(True, description="Keep a stale command while the robot keeps "
+                                 "moving on it (cmd_held); false: zero.")
 
     @field_validator("p0", "q")
     @classmethod
