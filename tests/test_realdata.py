@@ -271,7 +271,11 @@ def test_neato2022_boot_clock_odometry_meets_its_commands(tmp_path: Path) -> Non
     """The odometry's headers run on the robot's boot clock, the Twist commands on the
     recorder's: the measured offset puts them on one clock (it used to be refused)."""
     bag = _need(REAL / "neato2022" / "person_follower_demo")
-    res = extract_bag(bag, load_pipeline("neato"), tmp_path / "pf", ["traction"])
+    # neato.yaml's drive is the 2024 robot's (0.5 s dead time, wheel cap): not this one's
+    cfg = load_pipeline("neato", {"traction.actuator_delay_v": 0, "traction.actuator_delay_w": 0,
+                                  "traction.actuator_tau_v": 0, "traction.actuator_tau_w": 0,
+                                  "traction.reachable_v": None, "traction.reachable_w": None})
+    res = extract_bag(bag, cfg, tmp_path / "pf", ["traction"])
     clocks = res.manifest["products"]["traction"]["clocks"]
     odom = clocks["topics"]["/odom"]
     assert odom["placed"] == "shifted"
