@@ -47,7 +47,8 @@ FORMATS: dict[str, Format] = {
                       "rewrite it with this version: ctl-train continual with the run's --run-id, "
                       "--resume and its other options (finished stages are kept)"),
     # stage meta.json "meta_version"; 1: first version; 2: "files" (sha256 of each tensor
-    # file, checked on load) and a validated schema
+    # file, checked on load) and a validated schema (issue 28, same version: "parent" relative
+    # to the run folder, absolute ones still read, and "envs_seen")
     "checkpoint": Format("checkpoint format", 2, CheckpointError,
                          "retrain with this version of ctl (ctl-train continual ...)"),
     # nav.json "format_version" (ctl-train navigate); 1.0: first version; 1.1: mean_r (the

@@ -72,8 +72,9 @@ def continual(
     seq: Annotated[str, typer.Option("--seq", help="Environments in order: d1..d5 or d1,d3,d5.")],
     method: Annotated[
         list[str] | None,
-        typer.Option("--method", help="A method (`ctl-train methods` lists them), a comma list, "
-                     "or all; repeatable (default with --from: the checkpoint's)."),
+        typer.Option("--method", help="Required (except with --from, where the checkpoint's is "
+                     "the default): a method (`ctl-train methods` lists them), a comma list, "
+                     "or all; repeatable.", show_default=False),
     ] = None,
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="Seeds 0..N-1.")] = 10,
     budget: Annotated[str, typer.Option("--budget", help="paper, quick or benchmark.")] = "paper",
@@ -93,10 +94,16 @@ def continual(
         typer.Option("--seed-mode", help="vectorised: a method's seeds train together in one "
                      "batched model (default); per-seed: one job per seed. Same numbers."),
     ] = "vectorised",
+    progress: Annotated[
+        bool | None,
+        typer.Option("--progress/--no-progress", help="A bar with the ETA over stages, seeds and "
+                     "epochs on stderr (default: where stderr is a terminal and not -q); -v "
+                     "logs every epoch's losses.", show_default=False),
+    ] = None,
     set_: TrainSetOpt = None,
 ) -> None:
     """Train T (and R) stage by stage over --seq for each method and seed; write checkpoints,
-    metrics.json and report.md."""
+    metrics.json and report.md. --method is required unless continuing with --from."""
     from ctl_data.train.config import build_train_config
     from ctl_data.train.continual import RunRequest, parse_seq, run_continual
     from ctl_data.train.registry import parse_methods
@@ -106,7 +113,8 @@ def continual(
                      methods=parse_methods(",".join(method)) if method else None,
                      seeds=list(range(seeds)), cfg=cfg, out=out, run_id=run_id, resume=resume,
                      from_ckpt=from_, workers=workers or 1, seed_mode=seed_mode,
-                     executor=executor_spec(executor, workers, ray_address))
+                     executor=executor_spec(executor, workers, ray_address),
+                     progress=progress)
     run_continual(req)
 
 

@@ -6,9 +6,15 @@ Layout ``runs/ID/METHOD/seed-S/stage-I-NAME/``:
 - ``memory.safetensors``: data a method keeps between stages (cm: past training data; imost:
   its cluster buffer), counted in ``memory_bytes``;
 - ``recall_samples.safetensors``: a few recalled phi for the report's PCA (not memory);
-- ``meta.json``: config, normalisation, columns, dataset fingerprints, parent, losses, epochs,
-  memory bytes, test NLLs, and ``files``: the sha256 of each tensor file above. Written last and
-  atomically: a stage is finished iff it exists.
+- ``meta.json``: config, normalisation, columns, dataset fingerprints, parent, the environments
+  seen (``envs_seen``), losses, epochs, memory bytes, test NLLs, and ``files``: the sha256 of
+  each tensor file above. Written last and atomically: a stage is finished iff it exists.
+
+``parent`` names the stage before as a path relative to the stage's run folder
+(``proposed/seed-0/stage-1-d1``; ``../ID/...`` for the stage a ``--from`` run continued), so a
+runs folder moved or copied to another machine still chains (:func:`parent_folder`). Stages
+written before named it by its absolute path; those are still read, and where that path is
+gone, the same run/method/seed/stage beside this stage's run is taken.
 
 Reading a stage checks it: ``meta.json`` against :class:`StageMeta` (one error naming the field
 and what is wrong: types, a method this ctl does not know, normalisation vectors as long as the
@@ -19,6 +25,7 @@ loops (:func:`lineage`).
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -350,6 +357,35 @@ def save_stage(folder: Path, meta: dict[str, Any], ensemble: VectorEnsemble,
     write_run_json(folder / "meta.json", meta)
 
 
+def run_of(stage_folder: Path) -> Path:
+    """The run folder of a stage folder ``runs/ID/METHOD/seed-S/stage-I-NAME``."""
+    return Path(stage_folder).parent.parent.parent
+
+
+def parent_ref(folder: Path, parent: Path) -> str:
+    """How the meta.json of the stage in ``folder`` names its ``parent`` stage: the parent's
+    path relative to the stage's run folder, with ``/`` separators."""
+    rel = os.path.relpath(Path(parent).resolve(), run_of(folder).resolve())
+    return Path(rel).as_posix()
+
+
+def parent_folder(folder: Path, ref: str | None) -> Path | None:
+    """The parent stage folder that ``ref`` (a meta.json's ``parent``) of the stage in
+    ``folder`` names; None for a first stage. A relative ``ref`` is taken from the stage's run
+    folder; an absolute one (written before parents were relative) as it is where it exists,
+    else the same ``ID/METHOD/seed-S/stage-I-NAME`` beside this stage's run (a runs folder
+    moved or copied whole)."""
+    if not ref:
+        return None
+    path = Path(ref)
+    if not path.is_absolute():
+        return Path(os.path.normpath(run_of(folder) / path))
+    if path.exists() or len(path.parts) < 5:
+        return path
+    moved = run_of(folder).parent.joinpath(*path.parts[-4:])
+    return moved if (moved / "meta.json").exists() else path
+
+
 def lineage(folder: Path) -> list[dict[str, Any]]:
     """Metas of this stage and its ancestors (oldest first), following ``parent`` while the
     parent folders still exist; a chain that comes back to a stage it passed is refused."""
@@ -365,5 +401,5 @@ def lineage(folder: Path) -> list[dict[str, Any]]:
         meta = read_meta(cur)
         seen.add(key)
         chain.append(meta)
-        child, cur = cur, (Path(meta["parent"]) if meta.get("parent") else None)
+        child, cur = cur, parent_folder(cur, meta.get("parent"))
     return chain[::-1]

@@ -29,10 +29,12 @@ from ctl_data.datasets import Dataset, open_dataset
 from ctl_data.errors import CheckpointError, ConfigError
 from ctl_data.executor import ExecutorSpec, Resources, raise_failures, run_jobs
 from ctl_data.locks import output_lock
+from ctl_data.train import progress
 from ctl_data.train.checkpoints import (
     StageCheckpoint,
     lineage,
     load_stage,
+    parent_folder,
     read_run_json,
     stage_dir,
     write_run_json,
@@ -100,6 +102,9 @@ class RunRequest:
     seed_mode: str = "vectorised"
     #: where the jobs run; None: the local pool of ``workers`` processes
     executor: ExecutorSpec | None = None
+    #: progress bars on stderr: True / False as asked, None: where stderr is a terminal and
+    #: not -q (:func:`ctl_data.train.progress.wanted`)
+    progress: bool | None = None
 
 
 #: A key one side of a comparison does not have.
@@ -168,6 +173,10 @@ class Job:
     method: Method
     seeds: tuple[int, ...]
     plan: RunPlan
+    #: show a bar of this job's epochs (where no bar of the run is open in its process), at
+    #: row ``position``
+    progress: bool = False
+    position: int = 0
 
 
 def _run_plan(req: RunRequest, card: Dataset) -> RunPlan:
@@ -188,12 +197,27 @@ def _run_plan(req: RunRequest, card: Dataset) -> RunPlan:
         "prior_envs": [],
     }
     if parent is not None:
-        chain = lineage(parent.folder)
         plan.update({"from": str(parent.folder.resolve()), "methods": [parent.meta["method"]],
                      "seeds": [int(parent.meta["seed"])],
                      "start_index": int(parent.meta["stage"]) + 1,
-                     "prior_envs": [m["env"] for m in chain]})
+                     "prior_envs": _envs_before(parent, req.from_ckpt)})
     return plan
+
+
+def _envs_before(parent: StageCheckpoint, asked: Path | None) -> list[str]:
+    """The environments of stages 1..I of the continued stage I: its ``envs_seen``, or (a stage
+    written before it recorded them) its lineage's, which must then reach stage 1."""
+    stage, seen = int(parent.meta["stage"]), parent.meta.get("envs_seen")
+    if isinstance(seen, list) and len(seen) == stage and all(isinstance(e, str) for e in seen):
+        return list(seen)
+    chain = lineage(parent.folder)
+    if int(chain[0]["stage"]) != 1:
+        missing = parent_folder(parent.folder, chain[0].get("parent"))
+        raise CheckpointError(f"--from {asked}: stage {chain[0]['stage']}'s parent {missing} "
+                              "is not there, so the environments of the stages before are "
+                              "unknown: copy the runs it continues beside it (the same runs "
+                              "folder), or continue from a stage written by this ctl")
+    return [m["env"] for m in chain]
 
 
 def run_continual(req: RunRequest) -> Path:
@@ -270,20 +294,26 @@ def _run_locked(req: RunRequest, plan: RunPlan, run_id: str, run_dir: Path) -> P
     write_run_json(cfg_path, {"run_id": run_id, **plan})
     groups = [tuple(plan["seeds"])] if req.seed_mode == "vectorised" else \
         [(s,) for s in plan["seeds"]]
-    jobs = [Job(run_dir, method_named(m), g, plan) for m in plan["methods"] for g in groups]
+    spec = req.executor or ExecutorSpec("local", req.workers)
+    bars = progress.wanted(req.progress) and spec.kind != "ray"  # Ray: no terminal there
+    jobs = [Job(run_dir, method_named(m), g, plan, bars, i % max(1, spec.workers or 1))
+            for i, (m, g) in enumerate((m, g) for m in plan["methods"] for g in groups)]
     log.info(f"run {run_dir}: {len(jobs)} job(s) ({', '.join(plan['methods'])} x seeds "
              f"{plan['seeds']}, {req.seed_mode}) over {', '.join(req.seq)}, budget "
              f"{req.cfg.budget}")
     log.debug("config: %s", cfg_path)
     t0 = time.perf_counter()
-    spec = req.executor or ExecutorSpec("local", req.workers)
     if spec.kind == "ray":  # a worker's folder is not this one
         jobs = [dataclasses.replace(j, run_dir=run_dir.resolve()) for j in jobs]
     # one job per method (its seeds together) or per (method, seed), its torch threads the
     # CPUs it declares
     names = [f"{j.method.name} seed{'s' if len(j.seeds) > 1 else ''} "
              f"{','.join(map(str, j.seeds))}" for j in jobs]
-    outcomes = run_jobs(run_job, jobs, names, spec, Resources(cpus=float(req.cfg.threads)))
+    # jobs run in this process (one worker, or one job): one bar over all of them
+    inline = spec.kind != "ray" and ((spec.workers or 1) <= 1 or len(jobs) <= 1)
+    with progress.run_bar(bars and inline, sum(job_epochs(j) for j in jobs) if inline else 0,
+                          f"{run_id}: {len(jobs)} job(s)"):
+        outcomes = run_jobs(run_job, jobs, names, spec, Resources(cpus=float(req.cfg.threads)))
     raise_failures(outcomes, spec, "jobs", lambda _: "done",
                    "finished stages are kept, --resume reruns the others")
     write_metrics(run_dir)
@@ -304,33 +334,64 @@ def _latest_or_new(out: Path, resume: bool) -> str:
 
 # ---------------------------------------------------------------- the lineages of one job
 
+def _stage_folders(job: Job) -> list[tuple[int, str, dict[int, Path]]]:
+    """(stage index, environment, each seed's folder) of every stage of the job."""
+    plan = job.plan
+    return [(plan["start_index"] + off, env,
+             {s: stage_dir(job.run_dir, job.method.name, s, plan["start_index"] + off, env)
+              for s in job.seeds}) for off, env in enumerate(plan["seq"])]
+
+
+def _phases(job: Job, cfg: TrainConfig) -> list[tuple[str, int]]:
+    """The fit loops of one of the job's stages, in order, and their most epochs."""
+    return [("T", cfg.t_budget.max_epochs),
+            *([("R", cfg.r_budget.max_epochs)] if job.method.uses_recall else [])]
+
+
+def job_epochs(job: Job) -> int:
+    """The most epochs the job's unfinished stages train (the progress bar's total)."""
+    cfg = train_config_from_dict(job.plan["train"])
+    todo = [i for i, _, folders in _stage_folders(job)
+            if any(not (f / "meta.json").exists() for f in folders.values())]
+    return len(todo) * sum(n for _, n in _phases(job, cfg))
+
+
 def run_job(job: Job) -> None:
     """Train the job's (method, seed) lineages stage by stage, all its seeds together (seeds as
     a batch dimension); a stage finished earlier for a seed is kept and only the others train."""
+    cfg = train_config_from_dict(job.plan["train"])
+    with progress.job_bar(job.progress, job_epochs(job), _job_name(job), job.position) as bar:
+        _run_stages(job, cfg, bar)
+
+
+def _job_name(job: Job) -> str:
+    return f"{job.method.name} seed{'s' if len(job.seeds) > 1 else ''} " \
+           f"{_seed_list(list(job.seeds))}"
+
+
+def _run_stages(job: Job, cfg: TrainConfig, bar: progress.EpochBar) -> None:
     plan = job.plan
-    cfg = train_config_from_dict(plan["train"])
     torch.set_num_threads(cfg.threads)
-    data_dir, run_dir = Path(plan["data"]), job.run_dir
+    data_dir = Path(plan["data"])
     card = open_dataset(data_dir)
     method = job.method
     start = load_stage(plan["from"]) if plan["from"] else None
     prevs: dict[int, StageCheckpoint | None] = {s: start for s in job.seeds}
     envs = list(plan["prior_envs"])
     cache: dict[str, Split] = {}
-    for offset, env in enumerate(plan["seq"]):
-        index = plan["start_index"] + offset
+    for index, env, folders in _stage_folders(job):
         envs.append(env)
-        folders = {s: stage_dir(run_dir, method.name, s, index, env) for s in job.seeds}
-        tag = f"[{method.name} seed{'s' if len(job.seeds) > 1 else ''} " \
-              f"{_seed_list(list(job.seeds))}] stage {index} {env}"
+        where = f"{_job_name(job)} stage {index} {env}"
+        tag = f"[{_job_name(job)}] stage {index} {env}"
         todo = [s for s in job.seeds if not (folders[s] / "meta.json").exists()]
         if len(todo) < len(job.seeds):
             done = [s for s in job.seeds if s not in todo]
             log.info(f"{tag}: seed(s) {_seed_list(done)} finished earlier, kept")
         if todo:
             stage = StageInputs(index, env, list(envs), data_dir, card, cfg, method)
-            train_stage(stage, {s: folders[s] for s in todo}, {s: prevs[s] for s in todo},
-                        cache, tag)
+            with progress.stage(where, _phases(job, cfg), bar):
+                train_stage(stage, {s: folders[s] for s in todo}, {s: prevs[s] for s in todo},
+                            cache, tag)
         prevs = {s: load_stage(folders[s]) for s in job.seeds}
 
 

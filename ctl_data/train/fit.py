@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ctl_data.train import progress
 from ctl_data.train.config import BudgetConfig, RecallConfig, TrainConfig
 from ctl_data.train.ensemble import VectorEnsemble, gaussian_nll, member_batches, predict_seeds
 from ctl_data.train.recall import (
@@ -104,12 +105,15 @@ def _early_stopping_fit(model: torch.nn.Module, seeds: int, budget: BudgetConfig
     train_losses: list[list[float]] = [[] for _ in range(seeds)]
     val_losses: list[list[float]] = [[] for _ in range(seeds)]
     epochs = [0] * seeds
+    ran = 0
     for epoch in range(1, budget.max_epochs + 1):
         losses = epoch_fn(list(active))
+        ran, was_active = epoch, list(active)
         for s in range(seeds):
             if active[s]:
                 train_losses[s].append(losses[s])
                 epochs[s] = epoch
+        vals = None
         if epoch % budget.check_every == 0 or epoch == budget.max_epochs:
             vals = val_fn()
             for s in range(seeds):
@@ -124,8 +128,10 @@ def _early_stopping_fit(model: torch.nn.Module, seeds: int, budget: BudgetConfig
                         active[s] = False
                         final[s] = best_rows[s] if budget.restore_best else \
                             _seed_rows(model, s, seeds)
+        progress.epoch_end(epoch, budget.max_epochs, losses, vals, was_active)
         if not any(active):
             break
+    progress.phase_end(ran, budget.max_epochs)
     for s in range(seeds):
         rows = final[s]
         if rows is None and budget.restore_best:

@@ -24,8 +24,14 @@ import numpy as np
 import torch
 
 from ctl_data.datasets import open_dataset
-from ctl_data.train import stats
-from ctl_data.train.checkpoints import load_stage, read_meta, stage_dir, write_run_json
+from ctl_data.train import continued, stats
+from ctl_data.train.checkpoints import (
+    load_stage,
+    parent_folder,
+    read_meta,
+    stage_dir,
+    write_run_json,
+)
 from ctl_data.train.data import load_training_split
 from ctl_data.train.ensemble import Normaliser, VectorEnsemble, ensemble_nll, predict
 from ctl_data.versions import current_version
@@ -116,8 +122,7 @@ def lineage_folders(folder: Path) -> list[Path]:
     cur: Path | None = folder
     while cur is not None and (cur / "meta.json").exists():
         chain.append(cur)
-        parent = read_meta(cur).get("parent")
-        cur = Path(parent) if parent else None
+        cur = parent_folder(cur, read_meta(cur).get("parent"))
     return chain[::-1]
 
 
@@ -132,27 +137,38 @@ def _dig(d: Any, path: tuple[str, ...]) -> float | None:
 SplitLoader = Callable[[str, str, list[str], str], tuple[np.ndarray, np.ndarray]]
 
 
-def diagnose_lineage(envs: list[str], folders: list[Path], load: SplitLoader) -> dict[str, Any]:
-    """Per-seed numbers of one lineage (stage folders oldest first, one per env of ``envs``):
-    the n and f matrices, :data:`DIAGNOSTICS` per (test env k, stage j) as matrices, R's numbers
-    per stage (:data:`RECALL_KEYS`) and :func:`calibration` of the first stage on its own
-    environment's train, val and test splits. ``load(env, split, v_columns, label_timing)``
-    gives raw (x, y) of a split as the checkpoint was trained on it."""
+def diagnose_lineage(envs: list[str], folders: list[Path | None], load: SplitLoader,
+                     scored: Callable[[int, str], bool] | None = None) -> dict[str, Any]:
+    """Per-seed numbers of one lineage (stage folders oldest first, one per env of ``envs``;
+    None for a stage whose folder is not there): the n and f matrices, :data:`DIAGNOSTICS` per
+    (test env k, stage j) as matrices, R's numbers per stage (:data:`RECALL_KEYS`) and
+    :func:`calibration` of the first stage on its own environment's train, val and test
+    splits. ``load(env, split, v_columns, label_timing)`` gives raw (x, y) of a split as the
+    checkpoint was trained on it; ``scored(j, env)``, whether stage j is scored on ``env``'s
+    splits here (default: every environment its meta has a test NLL of)."""
     size = len(envs)
     metas: list[dict[str, Any]] = []
     diag: dict[str, Matrix] = {k: [[None] * size for _ in range(size)] for k in DIAGNOSTICS}
     first: dict[str, Any] = {}
+
+    def here(j: int, env: str, meta: dict[str, Any]) -> bool:
+        return meta.get("test_nll", {}).get(env) is not None and (scored is None
+                                                                   or scored(j, env))
+
     for j, folder in enumerate(folders):
+        if folder is None:
+            metas.append({})
+            continue
         ck = load_stage(folder)
         metas.append(ck.meta)
         v_cols, timing = list(ck.columns["v_columns"]), ck.config.label_timing
         for k, env in enumerate(envs[: j + 1]):
-            if ck.meta.get("test_nll", {}).get(env) is None:
+            if not here(j, env, ck.meta):
                 continue  # not in the dataset (a --from run's earlier environment)
             cal = calibration(ck.ensemble, ck.norm, *load(env, "test", v_cols, timing))
             for key in DIAGNOSTICS:
                 diag[key][k][j] = cal[key]
-        if j == 0 and ck.meta.get("test_nll", {}).get(ck.meta["env"]) is not None:
+        if j == 0 and here(0, ck.meta["env"], ck.meta):
             # (a --from run's first stage may lie on an environment this dataset lacks)
             first = {"env": ck.meta["env"],
                      **{split: calibration(ck.ensemble, ck.norm,
@@ -258,10 +274,24 @@ def write_metrics(run_dir: Path) -> dict[str, Any]:
             splits[key] = (s.x, s.y)
         return splits[key]
 
+    prior = len(cfg["prior_envs"])  # a --from run's earlier stages: from the run it continues
+    earlier, source = continued.earlier_metrics(cfg) if prior else (None, "")
+
+    def scored(j: int, env: str) -> bool:
+        return j >= prior and env in card.envs
+
     methods: dict[str, Any] = {}
     for m, seeds in _last_stages(run_dir, cfg).items():
-        per_seed = {s: diagnose_lineage(envs, lineage_folders(folder)[-len(envs):], load)
-                    for s, folder in seeds.items()}
+        per_seed = {}
+        for s, folder in seeds.items():
+            chain: list[Path | None] = list(lineage_folders(folder)[-len(envs):])
+            entry = diagnose_lineage(envs, [None] * (len(envs) - len(chain)) + chain, load,
+                                     scored)
+            if prior:
+                continued.merge_earlier(entry, continued.earlier_seed(earlier, m, s), prior,
+                                        tuple(RECALL_KEYS))
+                entry["fm"] = forgetting(entry["nll"])
+            per_seed[s] = entry
         methods[m] = {"seeds": per_seed, "summary": summarise_method(per_seed)}
     out: dict[str, Any] = {
         "format_version": current_version("metrics"), "envs": envs,
@@ -271,5 +301,7 @@ def write_metrics(run_dir: Path) -> dict[str, Any]:
                        "reference": PAIRED_REFERENCE},
         "methods": methods, "paired": paired_comparisons(methods),
     }
+    if prior:
+        out["continued"] = continued.continued_info(cfg, envs, set(card.envs), source)
     write_run_json(run_dir / "metrics.json", out)
     return out

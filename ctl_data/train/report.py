@@ -15,6 +15,7 @@ matplotlib is imported only when a figure is drawn.
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -24,7 +25,7 @@ import numpy as np
 from ctl_data.atomic import atomic_write_text
 from ctl_data.datasets import open_dataset
 from ctl_data.errors import CtlError
-from ctl_data.train import stats
+from ctl_data.train import caveats, continued, stats
 from ctl_data.train.checkpoints import SAMPLES_FILE, load_tensors, read_meta, stage_dir
 from ctl_data.train.data import load_training_split
 from ctl_data.train.evaluate import read_metrics
@@ -33,6 +34,11 @@ from ctl_data.train.registry import Method, lookup, registered
 
 if TYPE_CHECKING:
     from types import ModuleType
+
+log = logging.getLogger(__name__)
+
+#: What a table shows instead of a number that is no measurement (the warnings say why).
+DEGENERATE = "degenerate (see warnings)"
 
 #: The paired comparisons the summary states (issue 12: against ngr and wvn; the table has all).
 SUMMARY_PAIRS = ("ngr", "wvn")
@@ -148,6 +154,12 @@ def write_report(run_dir: str | Path) -> Path:
     metrics = read_metrics(run_dir / "metrics.json")
     envs, methods = metrics["envs"], list(metrics["methods"])
     seeds = sorted({s for m in methods for s in metrics["methods"][m]["seeds"]}, key=int)
+    found, small = _caveats(run_dir, cfg, metrics, seeds)
+
+    def col(j: int, text: str) -> str:  # a column of stage j: marked if not new, or tiny
+        env = envs[j]
+        return continued.stage_label(metrics, j, text) + \
+            (f" ({small[env]} test rows)" if env in small else "")
     md = [f"# Continual traversability run `{run_dir.name}`", "",
           f"Data `{cfg['data']}`, sequence {', '.join(envs)}, methods {', '.join(methods)}, "
           f"{len(seeds)} seed(s), budget `{cfg['train']['budget']}`"
@@ -155,14 +167,22 @@ def write_report(run_dir: str | Path) -> Path:
           "NLL is the ensemble Gaussian NLL (s2 = aleatoric + epistemic) on each environment's "
           "test split, in the target units z-scored with the first stage's constants; lower is "
           "better. Forgetting f_kj = max(0, n_kj - min_{i<j} n_ki).", "",
-          "## What this shows", "", *summary(metrics), ""]
+          *_warnings_section(found),
+          *continued.report_lines(metrics),
+          "## What this shows", "",
+          *(["Read with the warnings above: they say which of these numbers mean little.",
+             ""] if found else []),
+          *summary(metrics), ""]
     md += ["## Table II: adaptation n_jj (mean ± std [95% bootstrap interval] over seeds)", ""]
-    md += _table(["method", *envs], [[m, *(stats.fmt(_stat(metrics, m, "nll", j, j))
-                                          for j in range(len(envs)))] for m in methods])
+    md += _table(["method", *(col(j, e) for j, e in enumerate(envs))],
+                 [[m, *(stats.fmt(_stat(metrics, m, "nll", j, j)) for j in range(len(envs)))]
+                  for m in methods])
     md += ["", "## Table III: forgetting f_kj on test environment k after stage j", ""]
     for k in range(len(envs) - 1):
-        md += [f"Test environment {envs[k]}:", ""]
-        md += _table(["method", *(f"after {envs[j]}" for j in range(k + 1, len(envs)))],
+        md += [f"Test environment {envs[k]}"
+               + (f" ({small[envs[k]]} test rows)" if envs[k] in small else "") + ":", ""]
+        md += _table(["method", *(continued.stage_label(metrics, j, f"after {envs[j]}")
+                                  for j in range(k + 1, len(envs)))],
                      [[m, *(stats.fmt(_stat(metrics, m, "fm", k, j))
                             for j in range(k + 1, len(envs)))] for m in methods])
         md.append("")
@@ -184,6 +204,30 @@ def write_report(run_dir: str | Path) -> Path:
     out = run_dir / "report.md"
     atomic_write_text(out, "\n".join(md) + "\n")
     return out
+
+
+def _caveats(run_dir: Path, cfg: dict[str, Any], metrics: dict[str, Any],
+             seeds: list[str]) -> tuple[list[caveats.Caveat], dict[str, int]]:
+    """The run's caveats (:mod:`ctl_data.train.caveats`), each also logged as a warning, and
+    the environments of too small a test split, by their rows."""
+    try:
+        card = open_dataset(cfg["data"])
+    except CtlError:
+        card = None  # the dataset moved: its split checks are left out
+    metas = {m: _metas(run_dir, cfg, m, int(seeds[0])) for m in metrics["methods"]} \
+        if seeds else {}
+    found = caveats.run_caveats(card, metrics["envs"], metrics, metas)
+    for c in found:
+        log.warning(f"report {run_dir.name}: {c.line()}")
+    rows = {e: caveats.rows_in_test(card, e) for e in metrics["envs"]}
+    return found, {e: n for e, n in rows.items() if n is not None and n < caveats.MIN_SPLIT_ROWS}
+
+
+def _warnings_section(found: list[caveats.Caveat]) -> list[str]:
+    if not found:
+        return []
+    return ["## Warnings: read these first", "",
+            *(f"- **{c.what}** {c.todo}" for c in found), ""]
 
 
 def _paired_section(metrics: dict[str, Any]) -> list[str]:
@@ -232,10 +276,13 @@ def _recall_section(metrics: dict[str, Any]) -> list[str]:
                            ("reconstruction", "recall_reconstruction"),
                            ("predict-the-mean", "recall_mean_reference"),
                            ("spread", "recall_spread")):
-            cells = [stats.fmt(v, interval=False) for v in s[key]]
+            cells = [DEGENERATE if key == "recall_spread" and v
+                     and caveats.degenerate_spread(v.get("mean"))
+                     else stats.fmt(v, interval=False) for v in s[key]]
             rows.append([m, label, *cells, *["–"] * (len(envs) - len(cells))])
-        ratio = [_ratio(a, b) for a, b in zip(s["recall_reconstruction"],
-                                              s["recall_mean_reference"], strict=False)]
+        ratio = [DEGENERATE if b and caveats.degenerate_ratio(b.get("mean")) else _ratio(a, b)
+                 for a, b in zip(s["recall_reconstruction"], s["recall_mean_reference"],
+                                 strict=False)]
         rows.append([m, "reconstruction / mean", *ratio, *["–"] * (len(envs) - len(ratio))])
     md += _table(["method", "quantity", *envs], rows)
     return [*md, ""]
@@ -281,7 +328,8 @@ def _calibration_section(metrics: dict[str, Any]) -> list[str]:
                 cells.append("–" if any(v is None for v in means) else
                              f"{means[0]:.2f} / {means[1]:.3f} / {means[2]:.3f}")
             body.append([env, *cells])
-        md += _table(["test env", *(f"after {e}" for e in envs)], body)
+        md += _table(["test env", *(continued.stage_label(metrics, j, f"after {e}")
+                                    for j, e in enumerate(envs))], body)
         md.append("")
     return md
 
@@ -366,7 +414,9 @@ def _pca_figure(path: Path, run_dir: Path, cfg: dict[str, Any], seeds: list[str]
             if f.exists():
                 phi_r = load_tensors(f)["phi"].numpy()
                 seen = np.concatenate([real[e] for e in seq[: c + 1] if e in real])
-                spread[m].append(f"{np.trace(np.cov(phi_r.T)) / np.trace(np.cov(seen.T)):.2f}")
+                real_trace = float(np.trace(np.cov(seen.T)))
+                spread[m].append(DEGENERATE if real_trace < caveats.MIN_MEAN_REFERENCE else
+                                 f"{np.trace(np.cov(phi_r.T)) / real_trace:.2f}")
                 rec = (phi_r - mean) @ proj
                 ax.scatter(rec[:, 0], rec[:, 1], s=3, c="k", marker="x", label="recalled")
             else:

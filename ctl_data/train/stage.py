@@ -19,7 +19,7 @@ import torch
 
 from ctl_data.datasets import Dataset
 from ctl_data.errors import ConfigError
-from ctl_data.train.checkpoints import StageCheckpoint, save_stage
+from ctl_data.train.checkpoints import StageCheckpoint, parent_ref, save_stage
 from ctl_data.train.config import TrainConfig
 from ctl_data.train.data import (
     Split,
@@ -221,7 +221,8 @@ def _finish_stage(stage: _Stage, result: _SeedResult, folder: Path) -> dict[str,
         nll[k_env] = test_nll(result.ensemble, stage.norm, test.x, test.y)
     meta = {
         "method": s.method.name, "seed": result.seed, "stage": s.index, "env": env,
-        "parent": str(prev.folder.resolve()) if prev is not None else None,
+        "parent": parent_ref(folder, prev.folder) if prev is not None else None,
+        "envs_seen": list(s.envs),
         "config": s.cfg.to_dict(), "columns": stage.columns,
         "normalisation": stage.norm.to_dict(),
         "normalised_at": prev.meta["normalised_at"] if prev is not None else env,
@@ -246,12 +247,22 @@ def _finish_stage(stage: _Stage, result: _SeedResult, folder: Path) -> dict[str,
                                       + (f" kept {r_res.extra['recall_kept_fraction']:.2f}"
                                          if "recall_kept_fraction" in r_res.extra else ""))
     nll_txt = " ".join(f"{k}={v:.3f}" for k, v in nll.items() if v is not None)
-    log.info(f"{tag}: T {t_res.epochs} ep train {t_res.train_losses[-1]:.3f} val "
-             f"{t_res.best_val:.3f}{r_txt} | test nll {nll_txt} ({meta['seconds']:.1f} s)")
+    log.info(f"{tag}: T {t_res.epochs} ep, train loss {t_res.train_losses[-1]:.3f}, "
+             f"{_val_text(t_res, s.cfg.t_budget.restore_best)}{r_txt} | test NLL on the test "
+             f"split {nll_txt} ({meta['seconds']:.1f} s)")
     log.debug(f"{tag}: T validation NLL per check {_curve(t_res.val_losses)}"
               + ("" if r_res is None else
                  f"; R validation reconstruction per check {_curve(r_res.val_losses)}"))
     return meta
+
+
+def _val_text(res: FitResult, restore_best: bool) -> str:
+    """The val NLL of the weights the stage keeps (the report's first-stage val number): the
+    best check's where the budget restores it, else the last check's, with the best beside."""
+    if restore_best or not res.val_losses:
+        return f"val NLL {res.best_val:.3f} (best check, kept)"
+    last = res.val_losses[-1]
+    return f"val NLL {last:.3f} (last check, kept; best {res.best_val:.3f})"
 
 
 def _curve(values: list[float]) -> str:

@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from ctl_data.cli import train_app
 from ctl_data.datasets.synthetic import make_synthetic_dataset
 from ctl_data.errors import CheckpointError, ConfigError, DatasetError
-from ctl_data.train.checkpoints import load_stage
+from ctl_data.train.checkpoints import load_stage, parent_folder
 from ctl_data.train.config import build_train_config
 from ctl_data.train.continual import RunRequest, run_continual
 from ctl_data.train.data import load_training_split
@@ -164,7 +164,9 @@ def test_from_checkpoint_and_its_refusals(run: Path, data: Path, tmp_path: Path)
     assert res.exit_code == 0, res.output
     meta = json.loads((tmp_path / "f" / "proposed" / "seed-0" / "stage-3-d3" / "meta.json")
                       .read_text())
-    assert meta["parent"] == str(ck.resolve())
+    stage = tmp_path / "f" / "proposed" / "seed-0" / "stage-3-d3"
+    assert not Path(meta["parent"]).is_absolute()  # relative to the run: a moved run chains
+    assert parent_folder(stage, meta["parent"]).resolve() == ck.resolve()  # type: ignore[union-attr]
     m = json.loads((tmp_path / "f" / "metrics.json").read_text())
     assert m["envs"] == ["d1", "d2", "d3"]
     nll = m["methods"]["proposed"]["seeds"]["0"]["nll"]
