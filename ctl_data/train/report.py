@@ -14,6 +14,7 @@ matplotlib is imported only when a figure is drawn.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -24,7 +25,7 @@ from ctl_data.atomic import atomic_write_text
 from ctl_data.datasets import open_dataset
 from ctl_data.datasets.read import split_note
 from ctl_data.errors import CtlError, DatasetError
-from ctl_data.train import stats
+from ctl_data.train import caveats, continued, stats
 from ctl_data.train.checkpoints import (
     SAMPLES_FILE,
     load_tensors,
@@ -40,6 +41,11 @@ from ctl_data.yamlio import one_line
 
 if TYPE_CHECKING:
     from types import ModuleType
+
+log = logging.getLogger(__name__)
+
+#: What a table shows instead of a number that is no measurement (the warnings say why).
+DEGENERATE = "degenerate (see warnings)"
 
 #: The paired comparisons the summary states (issue 12: against ngr and wvn; the table has all).
 SUMMARY_PAIRS = ("ngr", "wvn")
@@ -155,6 +161,12 @@ def write_report(run_dir: str | Path) -> Path:
     metrics = read_metrics(run_dir / "metrics.json")
     envs, methods = metrics["envs"], list(metrics["methods"])
     seeds = sorted({s for m in methods for s in metrics["methods"][m]["seeds"]}, key=int)
+    found, small = _caveats(run_dir, cfg, metrics, seeds)
+
+    def col(j: int, text: str) -> str:  # a column of stage j: marked if not new, or tiny
+        env = envs[j]
+        return continued.stage_label(metrics, j, text) + \
+            (f" ({small[env]} test rows)" if env in small else "")
     md = [f"# Continual traversability run `{one_line(run_dir.name)}`", "",
           f"Data `{one_line(cfg['data'])}`, sequence {', '.join(envs)}, methods "
           f"{', '.join(methods)}, "
@@ -164,14 +176,22 @@ def write_report(run_dir: str | Path) -> Path:
           "test split, in the target units z-scored with the first stage's constants; lower is "
           "better. Forgetting f_kj = max(0, n_kj - min_{i<j} n_ki).", "",
           *split_note(cfg["data"]), "",  # held out or in-sample (ctl_data.datasets.read)
-          "## What this shows", "", *summary(metrics), ""]
+          *_warnings_section(found),
+          *continued.report_lines(metrics),
+          "## What this shows", "",
+          *(["Read with the warnings above: they say which of these numbers mean little.",
+             ""] if found else []),
+          *summary(metrics), ""]
     md += ["## Table II: adaptation n_jj (mean ± std [95% bootstrap interval] over seeds)", ""]
-    md += _table(["method", *envs], [[m, *(stats.fmt(_stat(metrics, m, "nll", j, j))
-                                          for j in range(len(envs)))] for m in methods])
+    md += _table(["method", *(col(j, e) for j, e in enumerate(envs))],
+                 [[m, *(stats.fmt(_stat(metrics, m, "nll", j, j)) for j in range(len(envs)))]
+                  for m in methods])
     md += ["", "## Table III: forgetting f_kj on test environment k after stage j", ""]
     for k in range(len(envs) - 1):
-        md += [f"Test environment {envs[k]}:", ""]
-        md += _table(["method", *(f"after {envs[j]}" for j in range(k + 1, len(envs)))],
+        md += [f"Test environment {envs[k]}"
+               + (f" ({small[envs[k]]} test rows)" if envs[k] in small else "") + ":", ""]
+        md += _table(["method", *(continued.stage_label(metrics, j, f"after {envs[j]}")
+                                  for j in range(k + 1, len(envs)))],
                      [[m, *(stats.fmt(_stat(metrics, m, "fm", k, j))
                             for j in range(k + 1, len(envs)))] for m in methods])
         md.append("")
@@ -197,6 +217,30 @@ def write_report(run_dir: str | Path) -> Path:
     out = run_dir / "report.md"
     atomic_write_text(out, "\n".join(md) + "\n")
     return out
+
+
+def _caveats(run_dir: Path, cfg: dict[str, Any], metrics: dict[str, Any],
+             seeds: list[str]) -> tuple[list[caveats.Caveat], dict[str, int]]:
+    """The run's caveats (:mod:`ctl_data.train.caveats`), each also logged as a warning, and
+    the environments of too small a test split, by their rows."""
+    try:
+        card = open_dataset(cfg["data"])
+    except CtlError:
+        card = None  # the dataset moved: its split checks are left out
+    metas = {m: _metas(run_dir, cfg, m, int(seeds[0])) for m in metrics["methods"]} \
+        if seeds else {}
+    found = caveats.run_caveats(card, metrics["envs"], metrics, metas)
+    for c in found:
+        log.warning(f"report {run_dir.name}: {c.line()}")
+    rows = {e: caveats.rows_in_test(card, e) for e in metrics["envs"]}
+    return found, {e: n for e, n in rows.items() if n is not None and n < caveats.MIN_SPLIT_ROWS}
+
+
+def _warnings_section(found: list[caveats.Caveat]) -> list[str]:
+    if not found:
+        return []
+    return ["## Warnings: read these first", "",
+            *(f"- **{c.what}** {c.todo}" for c in found), ""]
 
 
 def _paired_section(metrics: dict[str, Any]) -> list[str]:
@@ -245,10 +289,13 @@ def _recall_section(metrics: dict[str, Any]) -> list[str]:
                            ("reconstruction", "recall_reconstruction"),
                            ("predict-the-mean", "recall_mean_reference"),
                            ("spread", "recall_spread")):
-            cells = [stats.fmt(v, interval=False) for v in s[key]]
+            cells = [DEGENERATE if key == "recall_spread" and v
+                     and caveats.degenerate_spread(v.get("mean"))
+                     else stats.fmt(v, interval=False) for v in s[key]]
             rows.append([m, label, *cells, *["–"] * (len(envs) - len(cells))])
-        ratio = [_ratio(a, b) for a, b in zip(s["recall_reconstruction"],
-                                              s["recall_mean_reference"], strict=False)]
+        ratio = [DEGENERATE if b and caveats.degenerate_ratio(b.get("mean")) else _ratio(a, b)
+                 for a, b in zip(s["recall_reconstruction"], s["recall_mean_reference"],
+                                 strict=False)]
         rows.append([m, "reconstruction / mean", *ratio, *["–"] * (len(envs) - len(ratio))])
         rows += _two_sample_rows(m, s, len(envs))
     md += _table(["method", "quantity", *envs], rows)
@@ -325,7 +372,8 @@ def _calibration_section(metrics: dict[str, Any]) -> list[str]:
                 cells.append("–" if any(v is None for v in means) else
                              f"{means[0]:.2f} / {means[1]:.3f} / {means[2]:.3f}")
             body.append([env, *cells])
-        md += _table(["test env", *(f"after {e}" for e in envs)], body)
+        md += _table(["test env", *(continued.stage_label(metrics, j, f"after {e}")
+                                    for j, e in enumerate(envs))], body)
         md.append("")
     return md
 
@@ -411,7 +459,9 @@ def _pca_figure(path: Path, run_dir: Path, cfg: dict[str, Any], seeds: list[str]
                 sha = read_meta(f.parent)["files"].get(SAMPLES_FILE)  # its recorded sha256
                 phi_r = load_tensors(f, sha)["phi"].numpy()
                 seen = np.concatenate([real[e] for e in seq[: c + 1] if e in real])
-                spread[m].append(f"{np.trace(np.cov(phi_r.T)) / np.trace(np.cov(seen.T)):.2f}")
+                real_trace = float(np.trace(np.cov(seen.T)))
+                spread[m].append(DEGENERATE if real_trace < caveats.MIN_MEAN_REFERENCE else
+                                 f"{np.trace(np.cov(phi_r.T)) / real_trace:.2f}")
                 rec = (phi_r - mean) @ proj
                 ax.scatter(rec[:, 0], rec[:, 1], s=3, c="k", marker="x", label="recalled")
             else:
