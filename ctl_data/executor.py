@@ -11,7 +11,10 @@ writes only its own files, from its own inputs.
 Engines:
 
 - ``local`` (the default): this process for one worker or one job; otherwise a pool of
-  ``workers`` spawned processes on this machine.
+  ``workers`` spawned processes on this machine. Each worker dies with this process (a
+  parent-death signal and a watchdog, :func:`ctl_data.workers.die_with_parent`; ``kill -9``
+  included), and an error, Ctrl-C, SIGTERM or SIGHUP ends the pool's workers rather than
+  waiting for their jobs.
 - ``ray``: one Ray task per job. With an address (``--ray-address`` or ``RAY_ADDRESS``) the run
   joins that cluster; without, a Ray instance starts on 127.0.0.1 only (no dashboard, nothing
   listening on other interfaces, its own session folder) and stops when the run ends. Each task
