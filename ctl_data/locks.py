@@ -73,6 +73,7 @@ def output_lock(folder: str | Path, what: str, wait_s: float = 0.0) -> Iterator[
     if folder.exists() and not folder.is_dir():
         raise OutputError(f"{what}: output {folder} exists and is not a folder")
     path = lock_path(folder)
+    made = [p for p in [path.parent, *path.parent.parents] if not p.exists()]
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -130,3 +131,8 @@ def output_lock(folder: str | Path, what: str, wait_s: float = 0.0) -> Iterator[
     finally:
         path.unlink(missing_ok=True)  # before the unlock: see the check above
         os.close(fd)
+        for p in made:  # folders made for the lock file alone, if still empty: no trace left
+            try:
+                p.rmdir()
+            except OSError:
+                break
