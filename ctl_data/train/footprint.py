@@ -24,10 +24,13 @@ from ctl_data.errors import DatasetError
 
 log = logging.getLogger(__name__)
 
-#: Bytes of peak memory per value (row x column) of the run's data (measured: see module doc).
-BYTES_PER_VALUE = 40.0
-#: Bytes of peak memory of a run without data: the interpreter, torch, the models (measured).
-BASE_BYTES = 600e6
+#: Bytes of peak memory per value (row x column) of the run's data: the fit of peak RSS against
+#: values over 20k / 200k / 1M rows is 25.3 (``wvn``, 1 seed, 2 environments, 22 values a row);
+#: taken 1.25x for the methods and seeds that hold more.
+BYTES_PER_VALUE = 32.0
+#: Bytes of peak memory of a run without data (the interpreter, torch, the models): the fit's
+#: intercept is 502 MB (478.5 MiB); taken 1.1x.
+BASE_BYTES = 550e6
 _GIB = 1024**3
 
 
