@@ -30,7 +30,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any
 
 from ctl_data import __version__
 from ctl_data.atomic import atomic_write_json, file_sha256
@@ -64,7 +64,6 @@ from ctl_data.tables import write_table
 if TYPE_CHECKING:
     from ctl_data.bags import Bag
     from ctl_data.maps.mapper import GridMapper
-    from ctl_data.visual import FeatureExtractor
 
 log = logging.getLogger(__name__)
 
@@ -231,7 +230,7 @@ def _bag_pass(bag: Bag, views: dict[str, Any], todo: list[str], ctx: ProductCont
 def _mapper(view: GridmapsView, torch_threads: int | None) -> GridMapper:
     features = None
     if view.visual is not None:
-        from ctl_data.extract.pending import PendingFeatures
+        from ctl_data.visual import FeatureExtractor
 
         vis = view.visual
         if torch_threads is not None:  # a resource setting: not part of the config
@@ -240,9 +239,7 @@ def _mapper(view: GridmapsView, torch_threads: int | None) -> GridMapper:
             log.info("visual.device=cuda but this process has no GPU: the backbone runs on the "
                      "CPU")
             vis = vis.model_copy(update={"device": "cpu"})
-        # built on a thread while the pass starts (torch and the backbone: start-up off the
-        # critical path); the mapper waits for it at its first batch of images
-        features = cast("FeatureExtractor", PendingFeatures(vis))
+        features = FeatureExtractor.from_config(vis)
     from ctl_data.maps import mapper  # looked up at run time: benchmarks put a probe there
 
     return mapper.GridMapper(view, features)
