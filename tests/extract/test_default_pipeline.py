@@ -27,7 +27,7 @@ def bag(sim_bags: SimBags) -> Path:
 
 
 def test_a_simulated_bag_says_so_and_gets_sim(bag: Path, tmp_path: Path) -> None:
-    assert simulated(bag) == {"env": "park", "seed": "1", "duration_s": "8"}
+    assert simulated(bag) == {"env": "park", "seed": "1", "duration_s": "8", "route": "0"}
     out = tmp_path / "ex"
     r = runner.invoke(data_app, ["extract", str(bag), "--out", str(out), "--stages", "traction"])
     assert r.exit_code == 0, r.output
