@@ -131,15 +131,21 @@ def test_render_worker_dies_with_its_parent(tmp_path: Path) -> None:
 
 
 def test_terminate_on_signals_raises_and_restores() -> None:
-    before = signal.getsignal(signal.SIGTERM)
+    # The default handler first: an earlier test may have left another one (Ray's driver
+    # installs its own), and this test signals the test process itself.
+    before = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
     def signalled() -> None:
         with terminate_on_signals():
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(1.0)
 
-    with pytest.raises(Terminated, match="terminated by signal SIGTERM"):
-        signalled()
-    assert signal.getsignal(signal.SIGTERM) == before
+    try:
+        with pytest.raises(Terminated, match="terminated by signal SIGTERM"):
+            signalled()
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    finally:
+        signal.signal(signal.SIGTERM, before)
 
 
 def test_end_workers_kills_what_ignores_sigterm() -> None:
