@@ -144,6 +144,7 @@ def _fit_lag(t: np.ndarray, y: np.ndarray, grid: np.ndarray, u: np.ndarray) -> A
     """Best (delay, tau) on the grid: ``y(t) ~ g * lag(u)(t - delay)``."""
     best: tuple[float, float, float, float] | None = None
     no_lag = math.nan
+    pos = (t - grid[0]) / GRID_S  # the uniform grid: interpolation by index
     for tau in TAUS:
         if tau > 0:
             e = math.exp(-GRID_S / tau)
@@ -151,7 +152,10 @@ def _fit_lag(t: np.ndarray, y: np.ndarray, grid: np.ndarray, u: np.ndarray) -> A
         else:
             a = u
         for d in DELAYS:
-            p = np.interp(t - d, grid, a, left=0.0)
+            x = pos - d / GRID_S
+            i = np.clip(np.floor(x).astype(np.int64), 0, len(a) - 2)
+            f = np.clip(x - i, 0.0, 1.0)
+            p = np.where(x < 0, 0.0, a[i] * (1 - f) + a[i + 1] * f)
             den = float(p @ p)
             g = float(p @ y) / den if den > 0 else 0.0
             rms = float(np.sqrt(np.mean((y - g * p) ** 2)))
@@ -187,8 +191,9 @@ def _fit_reach(cmd: np.ndarray, meas: np.ndarray, deadband: float) -> Reach:
     scale = np.array([max(top[0], deadband), max(top[1], deadband)])
 
     def err(pred: np.ndarray) -> float:
-        r = np.sort((((m - pred) / scale) ** 2).sum(axis=1))
-        return float(np.mean(r[: max(1, int(0.9 * len(r)))]))  # the worst 10 % left out
+        r = (((m - pred) / scale) ** 2).sum(axis=1)
+        k = max(1, int(0.9 * len(r)))
+        return float(np.mean(np.partition(r, k - 1)[:k]))  # the worst 10 % left out
 
     none = Reach(None, None, "wheels", 0.0, err(c) if len(c) else 0.0, err(c) if len(c) else 0.0,
                  len(c), cmd_max, top)
