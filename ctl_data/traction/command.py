@@ -113,8 +113,8 @@ def first_order(t: np.ndarray, ev_ns: np.ndarray, ev_val: np.ndarray, tau: float
     return np.asarray(out, dtype=np.float64)
 
 
-def _events(stamp: np.ndarray, cmd_ns: np.ndarray, cmd: np.ndarray, vel: np.ndarray,
-            m: DriveModel) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def input_events(stamp: np.ndarray, cmd_ns: np.ndarray, cmd: np.ndarray, vel: np.ndarray,
+                 m: DriveModel) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Per axis, the raw input events: each command, and a drop to zero in each gap longer
     than the timeout (at the timeout, or where the motion stops when ``hold``)."""
     late = np.flatnonzero(np.diff(cmd_ns, append=np.iinfo(np.int64).max) > m.stale_ns)
@@ -155,7 +155,7 @@ def drive_commands(stamp: np.ndarray, cmd_ns: np.ndarray, cmd: np.ndarray, vel: 
         return Drive(z, np.ones(n, bool), np.zeros(n, bool), z, np.zeros((n, 2), bool))
     idx = np.searchsorted(cmd_ns, stamp, side="right") - 1
     fresh = (idx >= 0) & (stamp - cmd_ns[np.maximum(idx, 0)] <= m.stale_ns)
-    times, values = _events(stamp, cmd_ns, cmd, vel, m)
+    times, values = input_events(stamp, cmd_ns, cmd, vel, m)
     held = np.stack([zoh(stamp, times[a], values[a]) for a in (0, 1)], axis=1)
     held_on = ~fresh & (np.abs(held) > 0).any(axis=1)
     # the reach acts on both axes at once: on the merged time line of both axes' events

@@ -33,7 +33,7 @@ import numpy as np
 from scipy.signal import lfilter
 
 from ctl_data.config import TractionConfig
-from ctl_data.traction.command import NS, DriveModel, reached, zoh
+from ctl_data.traction.command import NS, DriveModel, input_events, reached, zoh
 
 #: Grid of the dead times and time constants tried, s.
 DELAYS = tuple(round(0.02 * i, 2) for i in range(51))
@@ -280,9 +280,7 @@ def measure_drive(odom_ns: np.ndarray, vel: np.ndarray, cmd_ns: np.ndarray, cmd:
         ts, ys = ts[pick], ys[pick]
     base = DriveModel.from_config(t)
     model = DriveModel(base.stale_ns, base.hold, base.deadband, (0.0, 0.0), (0.0, 0.0))
-    from ctl_data.traction.command import _events  # the drive's own event list
-
-    ev_ns, ev_val = _events(ts, cmd_ns, cmd, ys, model)
+    ev_ns, ev_val = input_events(ts, cmd_ns, cmd, ys, model)
     grid_ns = np.arange(start, stop + 1, int(GRID_S * NS), dtype=np.int64)
     tt, grid = (ts - start) / NS, (grid_ns - start) / NS
 
