@@ -386,10 +386,11 @@ def parent_folder(folder: Path, ref: str | None) -> Path | None:
     return moved if (moved / "meta.json").exists() else path
 
 
-def lineage(folder: Path) -> list[dict[str, Any]]:
-    """Metas of this stage and its ancestors (oldest first), following ``parent`` while the
-    parent folders still exist; a chain that comes back to a stage it passed is refused."""
-    chain: list[dict[str, Any]] = []
+def lineage_stages(folder: Path) -> list[tuple[Path, dict[str, Any]]]:
+    """(folder, meta) of this stage and its ancestors (oldest first), following ``parent``
+    (:func:`parent_folder`) while the parent folders still exist; a chain that comes back to
+    a stage it passed is refused (a CheckpointError naming the stage)."""
+    chain: list[tuple[Path, dict[str, Any]]] = []
     seen: set[Path] = set()
     cur: Path | None = folder
     child = folder
@@ -400,6 +401,11 @@ def lineage(folder: Path) -> list[dict[str, Any]]:
                                   f"stage of the chain (after {len(chain)} stage(s))")
         meta = read_meta(cur)
         seen.add(key)
-        chain.append(meta)
+        chain.append((cur, meta))
         child, cur = cur, parent_folder(cur, meta.get("parent"))
     return chain[::-1]
+
+
+def lineage(folder: Path) -> list[dict[str, Any]]:
+    """Metas of this stage and its ancestors (oldest first): :func:`lineage_stages`."""
+    return [meta for _, meta in lineage_stages(folder)]

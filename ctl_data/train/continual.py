@@ -208,9 +208,9 @@ def _envs_before(parent: StageCheckpoint, asked: Path | None) -> list[str]:
     """The environments of stages 1..I of the continued stage I: its ``envs_seen``, or (a stage
     written before it recorded them) its lineage's, which must then reach stage 1."""
     stage, seen = int(parent.meta["stage"]), parent.meta.get("envs_seen")
+    chain = lineage(parent.folder)  # refuses a chain that loops, which metrics would follow
     if isinstance(seen, list) and len(seen) == stage and all(isinstance(e, str) for e in seen):
         return list(seen)
-    chain = lineage(parent.folder)
     if int(chain[0]["stage"]) != 1:
         missing = parent_folder(parent.folder, chain[0].get("parent"))
         raise CheckpointError(f"--from {asked}: stage {chain[0]['stage']}'s parent {missing} "

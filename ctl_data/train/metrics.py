@@ -25,13 +25,7 @@ import torch
 
 from ctl_data.datasets import open_dataset
 from ctl_data.train import continued, stats
-from ctl_data.train.checkpoints import (
-    load_stage,
-    parent_folder,
-    read_meta,
-    stage_dir,
-    write_run_json,
-)
+from ctl_data.train.checkpoints import lineage_stages, load_stage, stage_dir, write_run_json
 from ctl_data.train.data import load_training_split
 from ctl_data.train.ensemble import Normaliser, VectorEnsemble, ensemble_nll, predict
 from ctl_data.versions import current_version
@@ -117,13 +111,8 @@ RECALL_KEYS = {
 
 def lineage_folders(folder: Path) -> list[Path]:
     """The stage folders of this stage and its ancestors (oldest first), following ``parent``
-    while the parent folders still exist."""
-    chain: list[Path] = []
-    cur: Path | None = folder
-    while cur is not None and (cur / "meta.json").exists():
-        chain.append(cur)
-        cur = parent_folder(cur, read_meta(cur).get("parent"))
-    return chain[::-1]
+    while the parent folders still exist; a chain that loops is refused."""
+    return [f for f, _ in lineage_stages(folder)]
 
 
 def _dig(d: Any, path: tuple[str, ...]) -> float | None:

@@ -240,8 +240,9 @@ def _finish_stage(stage: _Stage, result: _SeedResult, folder: Path) -> dict[str,
     }
     save_stage(folder, meta, result.ensemble, result.recall, result.memory, result.samples)
     tag = f"[{s.method.name} seed {result.seed}] stage {s.index} {env}"
-    r_txt = "" if r_res is None else (f" | R {r_res.epochs} ep val {r_res.best_val:.3f} "
-                                      f"held-out {r_res.extra['heldout']['reconstruction']:.2f}"
+    r_txt = "" if r_res is None else (f" | R {r_res.epochs} ep, best val reconstruction "
+                                      f"{r_res.best_val:.3f}, kept weights' on val "
+                                      f"{r_res.extra['heldout']['reconstruction']:.2f}"
                                       f"/{r_res.extra['heldout']['mean_reference']:.2f} spread "
                                       f"{r_res.extra['heldout']['spread']:.2f}"
                                       + (f" kept {r_res.extra['recall_kept_fraction']:.2f}"
