@@ -263,7 +263,8 @@ def _val_text(res: FitResult, restore_best: bool) -> str:
     if restore_best or not res.val_losses:
         return f"val NLL {res.best_val:.3f} (best check, kept)"
     last = res.val_losses[-1]
-    return f"val NLL {last:.3f} (last check, kept; best {res.best_val:.3f})"
+    best = "" if f"{last:.3f}" == f"{res.best_val:.3f}" else f"; best {res.best_val:.3f}"
+    return f"val NLL {last:.3f} (last check, kept{best})"
 
 
 def _curve(values: list[float]) -> str:

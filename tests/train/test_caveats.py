@@ -96,3 +96,12 @@ def test_degenerate_numbers_are_warnings_not_results() -> None:
         {"stage": 2, "env": "d2", "seed": 0, "traversability": {"train_losses": [3e9]}}]})
     assert len(ran_away) == 1
     assert "(stage 2 d2: 3e+09; seed 0" in ran_away[0].what
+
+
+def test_the_log_names_the_val_nll_of_the_weights_kept() -> None:
+    from ctl_data.train.fit import FitResult
+    from ctl_data.train.stage import _val_text
+
+    res = FitResult([2.0, 1.5, 1.4], [1.3, 1.2, 1.25], 3, 1.2)
+    assert _val_text(res, restore_best=False) == "val NLL 1.250 (last check, kept; best 1.200)"
+    assert _val_text(res, restore_best=True) == "val NLL 1.200 (best check, kept)"
