@@ -18,7 +18,8 @@ the memory figures are the point.
   ``park`` bags of ``--seconds`` (camera 160x90): peak RSS of the longest against the shortest
   (target 1.2x).
 - ``dataset``: ``ctl-data build-dataset`` (geometry, ``contacts.layers=[geo_trav]``, one
-  worker) over ``--bags`` simulated 30 s bags into an empty ``--work``: peak RSS against bags.
+  worker) over ``--bags`` simulated 30 s bags (seeds 0, 1, ...; dealt over up to five
+  environments) into an empty ``--work``: peak RSS against bags.
 
 Writes ``bench/results/scale_<part>.json``.
 """
@@ -29,6 +30,7 @@ import argparse
 import json
 import shutil
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -37,6 +39,7 @@ from bench.bench_scaling import DATA, PY, RESULTS, ROOT, measure, sim_bag
 
 CONTINUAL_CHILD = """
 import sys
+from pathlib import Path
 from pathlib import Path
 from ctl_data.datasets import open_dataset
 from ctl_data.train.config import build_train_config
@@ -50,6 +53,7 @@ run_continual(RunRequest(data, ["d1", "d2"], ["wvn"], [0], cfg, out=out, run_id=
 
 MAKE_DATA = """
 import sys
+from pathlib import Path
 from ctl_data.datasets.synthetic import make_synthetic_dataset
 make_synthetic_dataset(sys.argv[1], envs=2, n=int(sys.argv[2]) // 2, seed=0)
 """
@@ -134,6 +138,12 @@ def bench_extract(seconds: list[float]) -> dict[str, Any]:
     return out
 
 
+def _envs(bags: list[Path], envs: int = 5) -> list[str]:
+    """``dE=BAG,BAG,...``: the bags dealt round robin over at most ``envs`` environments."""
+    return [f"d{e + 1}=" + ",".join(str(b) for b in bags[e::envs])
+            for e in range(min(envs, len(bags)))]
+
+
 def bench_dataset(counts: list[int]) -> dict[str, Any]:
     bags = [sim_bag(30, i, (160, 90)) for i in range(max(counts))]
     runs = []
@@ -144,7 +154,7 @@ def bench_dataset(counts: list[int]) -> dict[str, Any]:
         m = measure(_nice([PY, "-m", "ctl_data.cli", "build-dataset", "--pipeline", "sim",
                            "--set", "topics.image=null", "--set", "contacts.layers=[geo_trav]",
                            "--out", str(out), "--work", str(work), "-q", "--workers", "1",
-                           *[f"d{i % 5 + 1}={bags[i]}" for i in range(k)]]))
+                           *_envs(bags[:k])]))
         m["bags"] = k
         runs.append(m)
         print(f"build-dataset {k} bags: wall {m['wall_s']} s, peak RSS {m['peak_rss_mb']} MB",
