@@ -173,9 +173,9 @@ def test_bad_bag_fails_alone_killed_worker_is_retried(cluster: Cluster, sim_bags
 
 
 def test_continual_and_simulate_on_the_cluster(cluster: Cluster, tmp_path: Path) -> None:
-    """ctl-train continual (one task per method and seed: two seeds, so two tasks) and
-    simulate --all (one task per environment) on the cluster: the checkpoints, metrics and
-    bags of the local runs."""
+    """ctl-train continual (``--seed-block 1``: one task per seed, so two tasks) and simulate
+    --all (one task per environment) on the cluster: the checkpoints, metrics and bags of the
+    local runs (continual's local run: both seeds in one job)."""
     from ctl_data.datasets.synthetic import make_synthetic_dataset
     from ctl_data.executor import ExecutorSpec
     from ctl_data.sim import ENVIRONMENTS, CameraSpec, SimOptions, record, record_all
@@ -191,7 +191,8 @@ def test_continual_and_simulate_on_the_cluster(cluster: Cluster, tmp_path: Path)
                                        "--workers", "1"])
     assert r.exit_code == 0, r.output
     r = CliRunner().invoke(train_app, [*args, "--out", str(tmp_path / "ray"), "--executor",
-                                       "ray", "--ray-address", cluster.address])
+                                       "ray", "--ray-address", cluster.address,
+                                       "--seed-block", "1"])
     assert r.exit_code == 0, r.output
     local, ray = _tree(tmp_path / "local"), _tree(tmp_path / "ray")
     assert local.keys() == ray.keys()
