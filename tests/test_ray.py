@@ -56,7 +56,8 @@ def cluster() -> Iterator[Cluster]:
 
 def _tree(root: Path) -> dict[str, object]:
     """Every file under ``root``: Parquet and YAML as bytes, JSON without its timing section
-    and with ``root`` written as ROOT (the paths are the one thing two runs may differ in)."""
+    and with ``root`` written as ROOT (the paths are the one thing two runs may differ in); a
+    ``_manifest.json`` without the sha256 of JSON files (those hash the paths)."""
     out: dict[str, object] = {}
     for p in sorted(root.rglob("*")):
         if not p.is_file() or p.name.endswith((".lock", ".ctl-lock")):
@@ -67,6 +68,10 @@ def _tree(root: Path) -> dict[str, object]:
             if isinstance(d, dict):
                 d.pop("timing_s", None)
                 d.pop("seconds", None)
+                if isinstance(d.get("files"), dict) and p.name == "_manifest.json":
+                    # a JSON file's sha256 covers the paths in it: its content is compared
+                    # above, path-normalised
+                    d["files"] = {k: v for k, v in d["files"].items() if not k.endswith(".json")}
             out[rel] = d
         else:
             out[rel] = p.read_bytes()
