@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from ctl_data.checked import write_manifest
 from ctl_data.cli import train_app
 from ctl_data.config import PipelineConfig
 from ctl_data.datasets import build_dataset
@@ -94,6 +95,7 @@ def test_without_the_earlier_metrics_and_with_old_absolute_parents(site: dict[st
     meta["parent"] = "/elsewhere/runs/r1/proposed/seed-0/stage-1-d1"
     del meta["envs_seen"]
     (ck / "meta.json").write_text(json.dumps(meta))
+    write_manifest(ck, ["meta.json"])  # as an older ctl wrote it: the parent is under test
     assert [m["stage"] for m in lineage(ck)] == [1, 2]  # found beside it
     res = invoke("continual", "--data", site["new"], "--seq", "d6", "--from", ck, "--out", runs,
                  "--run-id", "r3", *TINY)
