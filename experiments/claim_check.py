@@ -39,6 +39,7 @@ from ctl_data.train.config import build_train_config
 from ctl_data.train.continual import RunRequest, parse_seq, run_continual
 from ctl_data.train.data import env_fingerprint
 from ctl_data.train.registry import parse_methods
+from experiments import claim_pooled
 from experiments.paths import shown
 
 RESULTS = Path(__file__).resolve().parent / "results" / "claim_check.json"
@@ -89,20 +90,55 @@ def digest(metrics: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _run_input(data: Path, world: str, name: str, args: argparse.Namespace,
+               methods: list[str]) -> tuple[dict[str, Any], claim_pooled.PerSeed]:
+    """One world's run of one input set: its digest, 2 x 2, memory and per-seed values."""
+    cols = INPUTS[name]
+    cfg = build_train_config(args.budget, [*args.overrides,
+                                           f"train.v_columns={json.dumps(cols)}"])
+    run_id = f"claim-{world}-{name}-{args.budget}-{args.seeds}s{args.tag}"
+    load0, t0 = os.getloadavg(), time.perf_counter()
+    cpu0 = os.times()
+    run_dir = run_continual(RunRequest(Path(data), parse_seq(args.seq), methods,
+                                       list(range(args.seeds)), cfg, out=args.out,
+                                       run_id=run_id, workers=args.workers,
+                                       resume=(args.out / run_id / "config.json").exists()))
+    cpu1 = os.times()
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    run_cfg = json.loads((run_dir / "config.json").read_text())
+    values = claim_pooled.per_seed(metrics, prefix=f"{world}/")
+    return {"v_columns": cols, "run_dir": shown(run_dir),
+            "wall_s": round(time.perf_counter() - t0, 1),
+            "cpu_s_children": round((cpu1.children_user + cpu1.children_system)
+                                    - (cpu0.children_user + cpu0.children_system), 1),
+            "cpu_s_self": round((cpu1.user + cpu1.system) - (cpu0.user + cpu0.system), 1),
+            "loadavg_start": [round(x, 2) for x in load0],
+            "loadavg_end": [round(x, 2) for x in os.getloadavg()],
+            **digest(metrics),
+            "sampler_filter": claim_pooled.sampler_filter(values),
+            "memory_bytes_last_stage": claim_pooled.memory(run_dir, run_cfg)}, values
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     src = ap.add_mutually_exclusive_group(required=True)
-    src.add_argument("--data", type=Path, help="A built d1..d5 dataset.")
+    src.add_argument("--data", type=Path, help="A built d1..d5 dataset (one world).")
+    src.add_argument("--world", action="append", metavar="NAME=DIR",
+                     help="A world's built d1..d5 dataset (repeatable: the paired statistics "
+                     "are also pooled over world x seed pairs).")
     src.add_argument("--bags", type=Path, help="The demo's bags folder (park.mcap, ...).")
     ap.add_argument("--encoder", type=Path, default=Path("demo/encoders/mixed"))
     ap.add_argument("--pipeline", default="sim", help="Pipeline YAML or a shipped name.")
     ap.add_argument("--work", type=Path, default=Path("demo/extracted"),
                     help="Extraction cache (the demo's: reused where up to date).")
-    ap.add_argument("--split", default="random", help="dataset.split of a dataset built here.")
+    ap.add_argument("--split", default="random", help="dataset.split of a dataset built here "
+                    "(random: the paper's, in-sample; bag: held-out drives).")
     ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "claim")
     ap.add_argument("--seq", default="d1..d5")
     ap.add_argument("--seeds", type=int, default=10)
-    ap.add_argument("--methods", default="all")
+    ap.add_argument("--methods", default="all,proposed-seen,ngr-seen",
+                    help="Comma list; 'all' = the paper's six (default: also the 2 x 2's "
+                    "proposed-seen and ngr-seen).")
     ap.add_argument("--inputs", default="paper,code", help="paper, code or both (comma list).")
     ap.add_argument("--budget", default="benchmark")
     ap.add_argument("--workers", type=int, default=2)
@@ -110,46 +146,46 @@ def main() -> None:
                     help="train.key=value override (repeatable).")
     ap.add_argument("--tag", default="", help="Suffix of the results file.")
     args = ap.parse_args()
-    data = args.data or build(args.bags, args.encoder, args.out, args.split, args.pipeline,
-                                  args.work)
-    methods = parse_methods(args.methods)
+    if args.world:
+        worlds = {w.split("=", 1)[0]: Path(w.split("=", 1)[1]) for w in args.world}
+    else:
+        worlds = {"w0": args.data or build(args.bags, args.encoder, args.out, args.split,
+                                           args.pipeline, args.work)}
+    methods = [m for part in args.methods.split(",") for m in parse_methods(part)]
+    methods = list(dict.fromkeys(methods))
+    command = " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
+    for data in worlds.values():
+        command = command.replace(str(data), shown(data))
     result: dict[str, Any] = {
-        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]), "data": shown(data),
+        "command": command.replace(str(args.out), shown(args.out)),
         "budget": args.budget, "seeds": args.seeds, "methods": methods,
-        "overrides": args.overrides, "inputs": {},
-        # sha256 (16 hex) of each environment's Parquet files: which data the numbers are of
-        "data_fingerprints": {e: env_fingerprint(data, e)
-                              for e in open_dataset(data).envs}}
-    for name in args.inputs.split(","):
-        cols = INPUTS[name]
-        cfg = build_train_config(args.budget, [*args.overrides,
-                                               f"train.v_columns={json.dumps(cols)}"])
-        run_id = f"claim-{name}-{args.budget}-{args.seeds}s{args.tag}"
-        load0, t0 = os.getloadavg(), time.perf_counter()
-        cpu0 = os.times()
-        run_dir = run_continual(RunRequest(Path(data), parse_seq(args.seq), methods,
-                                           list(range(args.seeds)), cfg, out=args.out,
-                                           run_id=run_id, workers=args.workers,
-                                           resume=(args.out / run_id / "config.json").exists()))
-        cpu1 = os.times()
-        metrics = json.loads((run_dir / "metrics.json").read_text())
-        result["inputs"][name] = {
-            "v_columns": cols, "run_dir": shown(run_dir),
-            "wall_s": round(time.perf_counter() - t0, 1),
-            "cpu_s_children": round((cpu1.children_user + cpu1.children_system)
-                                    - (cpu0.children_user + cpu0.children_system), 1),
-            "cpu_s_self": round((cpu1.user + cpu1.system) - (cpu0.user + cpu0.system), 1),
-            "loadavg_start": [round(x, 2) for x in load0],
-            "loadavg_end": [round(x, 2) for x in os.getloadavg()],
-            **digest(metrics)}
+        "overrides": args.overrides, "worlds": {}, "pooled": {}}
+    pooled: dict[str, list[claim_pooled.PerSeed]] = {}
+    for world, data in worlds.items():
+        card = open_dataset(data)
+        entry: dict[str, Any] = {
+            "data": shown(data), "split": card.card.get("split"),
+            # sha256 (16 hex) of each environment's Parquet files: which data the numbers are of
+            "data_fingerprints": {e: env_fingerprint(data, e) for e in card.envs}, "inputs": {}}
+        for name in args.inputs.split(","):
+            entry["inputs"][name], values = _run_input(data, world, name, args, methods)
+            pooled.setdefault(name, []).append(values)
+        result["worlds"][world] = entry
+    for name, parts in pooled.items():
+        values = claim_pooled.merge(parts)
+        result["pooled"][name] = {"pairs": "world/seed", "worlds": list(worlds),
+                                  "paired": claim_pooled.paired_to_reference(values),
+                                  "sampler_filter": claim_pooled.sampler_filter(values),
+                                  "per_seed": values}
     dest = RESULTS.with_name(f"claim_check{args.tag}.json")
     dest.parent.mkdir(parents=True, exist_ok=True)
     dest.write_text(json.dumps(result, indent=1) + "\n")
-    for name, r in result["inputs"].items():
-        fm = ", ".join(f"{m} {_mean(r['fm_d1_after_last'][m]) or 0:.2f}"
-                       for m in r["order_fm_d1"])
-        print(f"{name} inputs: FM {r['envs'][0]} after {r['envs'][-1]} (lowest first): {fm}; "
-              f"{r['wall_s']} s")
+    for world, entry in result["worlds"].items():
+        for name, r in entry["inputs"].items():
+            fm = ", ".join(f"{m} {_mean(r['fm_d1_after_last'][m]) or 0:.2f}"
+                           for m in r["order_fm_d1"])
+            print(f"{world} {name} inputs: FM {r['envs'][0]} after {r['envs'][-1]} (lowest "
+                  f"first): {fm}; {r['wall_s']} s")
     print(dest)
 
 

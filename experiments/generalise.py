@@ -150,7 +150,9 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     dest = RESULTS.with_name(f"generalise{args.tag}.json")
-    out: dict[str, Any] = {"command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+    command = " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]).replace(
+        str(args.data), shown(args.data))
+    out: dict[str, Any] = {"command": command,
                            "data": shown(args.data), "budget": args.budget,
                            "seeds": args.seeds, "variants": {}}
     for text in args.variant or ["base="]:

@@ -179,12 +179,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         "r_budget": {"max_epochs": 60, "check_every": 5, "patience": 12, "restore_best": True},
     },
     "benchmark": {
-        "description": "Claim check on 2 cores: the paper's schedule shortened, T 300 epochs "
-        "and R 200 epochs without early stop, last weights kept, R trained with the plain ELBO "
-        "(measured on the demo's d1: T^1 uncertain on 97-100% of unseen environments, R^1 "
-        "held-out reconstruction 13% of predicting the mean, spread 0.89; docs/train.md).",
-        "t_budget": {"max_epochs": 300, "check_every": 20, "patience": 1000,
-                     "restore_best": False},
+        "description": "Claim check on 2 cores: T up to 300 epochs, validated every 5 with "
+        "patience 6 checks and the best check restored (early stopping on the validation "
+        "split: on held-out drives, dataset.split=bag, T^1's test coverage 0.91 and test NLL "
+        "0.05 above val; 300 epochs with the last weights kept memorise the training drives, "
+        "coverage 0.74: docs/train.md, 'Generalising to drives not trained on'); R 200 epochs "
+        "without early stop, last weights kept, trained with the plain ELBO.",
+        "t_budget": {"max_epochs": 300, "check_every": 5, "patience": 6,
+                     "restore_best": True},
         "r_budget": {"max_epochs": 200, "check_every": 10, "patience": 1000,
                      "restore_best": False},
         "recall": {"loss": "elbo"},
