@@ -82,6 +82,7 @@ def test_run_layout_and_metrics(run: Path) -> None:
     assert "Table II" in report
     assert "Table III" in report
     assert "What this shows" in report
+    assert "MMD² / threshold" in report  # R's two-sample test per stage (issue 26)
     assert "Split: synthetic dataset" in report  # held out or in-sample, said up front
     assert (run / "nll_heatmap.png").exists()
     assert (run / "recall_pca.png").exists()
