@@ -116,3 +116,80 @@ def memory(run_dir: Path, cfg: dict[str, Any]) -> dict[str, dict[str, int]]:
             out[m] = {"models": mb["models"], "data": mb["data"],
                       "histogram": mb.get("histogram", 0), "total": mb["total"]}
     return out
+
+
+def _fmt(stat: dict[str, Any] | None, digits: int = 3) -> str:
+    if not stat or stat.get("mean") is None:
+        return "–"
+    ci = stat.get("ci95")
+    p = stat.get("wilcoxon_p")
+    text = f"{stat['mean']:+.{digits}f}"
+    if ci:
+        text += f" [{ci[0]:+.{digits}f}, {ci[1]:+.{digits}f}]"
+    if p is not None:
+        text += f", p = {p:.3g}"
+    return text
+
+
+def markdown(result: dict[str, Any], name: str = "paper") -> list[str]:
+    """The claim check's result as markdown tables: per world Table II, FM, first stage,
+    recall quality and memory; pooled the paired statistics and the 2 x 2."""
+    md: list[str] = []
+    for world, entry in result["worlds"].items():
+        r = entry["inputs"][name]
+        envs = r["envs"]
+        md += [f"**World {world}** (`{entry['data']}`, split {entry.get('split')}):", "",
+               "| method | " + " | ".join(f"n {e}" for e in envs) + " | FM d1 after "
+               f"{envs[-1]} | mean FM | memory kB (histogram) |",
+               "|---" * (len(envs) + 4) + "|"]
+        mem = r.get("memory_bytes_last_stage", {})
+        for m in r["order_fm_d1"]:
+            row = [f"{v['mean']:.3f}" if v and v.get("mean") is not None else "–"
+                   for v in r["table_ii"][m]]
+            fm1, fmm = r["fm_d1_after_last"][m], r["fm_mean_after_last"][m]
+            b = mem.get(m, {})
+            md.append(f"| {m} | " + " | ".join(row) + f" | {fm1['mean']:.3f} ± {fm1['std']:.3f}"
+                      f" | {fmm['mean']:.3f} ± {fmm['std']:.3f} | "
+                      f"{b.get('total', 0) / 1000:.1f} ({b.get('histogram', 0) / 1000:.2f}) |")
+        first = next(iter(r["first_stage"].values()))
+        md += ["", "T^1 on d1 (mean over seeds; NLL / coverage95): " + ", ".join(
+            f"{split} {first[split]['nll']['mean']:.3f} / {first[split]['coverage95']['mean']:.3f}"
+            for split in ("train", "val", "test")), ""]
+        for m, q in r.get("recall", {}).items():
+            md.append(f"R of {m}: kept " + ", ".join(
+                "–" if v is None or v.get("mean") is None else f"{v['mean']:.2f}"
+                for v in q["kept_fraction"]) + "; reconstruction / mean " + ", ".join(
+                "–" if a is None or b is None or not b.get("mean") else
+                f"{a['mean'] / b['mean']:.2f}" for a, b in zip(
+                    q["recall_reconstruction"], q["recall_mean_reference"], strict=False))
+                + "; spread " + ", ".join(
+                "–" if v is None or v.get("mean") is None else f"{v['mean']:.2f}"
+                for v in q["recall_spread"]))
+        md.append("")
+    pooled = result["pooled"][name]
+    md += [f"**Pooled over {' x '.join(pooled['worlds'])} x seeds** (paired per world/seed):", "",
+           "| contrast | FM d1 after last: mean [95%], Wilcoxon p | mean FM |", "|---|---|---|"]
+    for pair, q in pooled["paired"].items():
+        md.append(f"| {pair} | {_fmt(q['fm_d1_after_last'])} | {_fmt(q['fm_mean_after_last'])} |")
+    sf = pooled.get("sampler_filter") or {}
+    for key in ("sampler_effect", "filter_effect", "interaction", "proposed-seen - proposed",
+                "ngr-seen - ngr", "proposed-seen - ngr-seen", "proposed - ngr"):
+        if key in sf.get("fm_d1_after_last", {}):
+            md.append(f"| {key} | {_fmt(sf['fm_d1_after_last'][key])} | "
+                      f"{_fmt(sf['fm_mean_after_last'][key])} |")
+    return md
+
+
+def main() -> None:
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(description="A claim check result as markdown tables.")
+    ap.add_argument("result", type=Path)
+    ap.add_argument("--inputs", default="paper")
+    args = ap.parse_args()
+    print("\n".join(markdown(json.loads(args.result.read_text()), args.inputs)))
+
+
+if __name__ == "__main__":
+    main()
