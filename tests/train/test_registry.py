@@ -39,14 +39,14 @@ def toys() -> Iterator[tuple[Method, Method]]:
 
 
 def test_six_methods_and_their_fields() -> None:
-    assert list(registry.method_names()) == [*SIX, "proposed-epi", "proposed-seen"]
+    assert list(registry.method_names()) == [*SIX, "proposed-epi", "proposed-seen", "ngr-seen"]
     # the variant beyond the paper runs when named: ``all`` is the paper's six
     assert parse_methods("all") == SIX
     assert parse_methods("proposed,proposed-epi") == ["proposed", "proposed-epi"]
     assert [m.name for m in registry.registered() if m.uses_recall] == \
-        ["proposed", "ngr", "proposed-epi", "proposed-seen"]
+        ["proposed", "ngr", "proposed-epi", "proposed-seen", "ngr-seen"]
     assert [m.name for m in registry.registered() if m.memory_free] == \
-        ["proposed", "ngr", "lwf", "wvn", "proposed-epi", "proposed-seen"]
+        ["proposed", "ngr", "lwf", "wvn", "proposed-epi", "proposed-seen", "ngr-seen"]
     assert [m.name for m in registry.registered() if m.upper_bound] == ["cm"]
     assert method_named("proposed").recall_filter is not None
     assert method_named("ngr").recall_filter is None
@@ -110,7 +110,7 @@ def test_methods_command_lists_the_registry(toys: tuple[Method, Method]) -> None
     res = CliRunner().invoke(train_app, ["methods"])
     assert res.exit_code == 0, res.output
     names = [line.split()[0] for line in res.output.splitlines()[1:]]
-    assert names == [*SIX, "proposed-epi", "proposed-seen", "toyrecall", "toymem"]
+    assert names == [*SIX, "proposed-epi", "proposed-seen", "ngr-seen", "toyrecall", "toymem"]
     epi = next(line for line in res.output.splitlines() if line.startswith("proposed-epi "))
     assert "Epistemic-weighted generative replay" in epi
     assert epi.split()[-1] == "no"  # not run by --method all
