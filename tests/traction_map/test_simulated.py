@@ -25,8 +25,9 @@ from ctl_data.tables import read_table
 from ctl_data.traction_map.run import map_snapshot
 from tests.conftest import SimBags
 
-# ~15 s of CPU (the 18 s drive is most of it): slow
-pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.slow]
+# ~15 s of CPU (the 18 s drive is most of it): in the normal suite, it is the check that
+# the map ranks the simulator's terrains as the truth does
+pytestmark = pytest.mark.usefixtures("one_thread")
 runner = CliRunner()
 
 
