@@ -371,7 +371,10 @@ def _build_locked(out: Path, envs: Mapping[str, Sequence[str | Path]], cfg: Pipe
             if "views" not in t.column_names:  # samples schema 1.0: one view per row
                 t = t.append_column("views", pa.array(np.ones(t.num_rows, np.int32)))
             parts.append(t.replace_schema_metadata(None))
-        table = pa.concat_tables(parts)
+        # one column order and type for every part: an older extraction's (samples 1.0) views
+        # column was appended last and is nullable
+        first = parts[0].schema
+        table = pa.concat_tables([pt.select(first.names).cast(first) for pt in parts])
         drops = _sum_stats([f.stats for f in fs])
         if table.num_rows == 0:
             reasons = ", ".join(f"{k}={v}" for k, v in drops.items() if k not in

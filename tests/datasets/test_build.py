@@ -480,3 +480,19 @@ def test_card_is_written_only_after_every_part_reads_back(tmp_path, monkeypatch)
     with pytest.raises(DatasetError, match="not published"):
         synthetic.make_synthetic_dataset(out, envs=1, n=50, seed=1)
     assert (out / "_card.json").read_bytes() == card
+
+
+def test_an_older_extraction_without_views_joins_a_new_one(folders, tmp_path):
+    """A samples.parquet of schema 1.0 (no ``views``: an extraction cache of an older ctl)
+    beside a 1.1 one: one view per row, and the environment builds."""
+    import pyarrow.parquet as pq
+
+    old = folders["d1"][1] / "samples.parquet"
+    t = pq.read_table(old)
+    meta = dict(t.schema.metadata or {})
+    meta[b"ctl.schema_version"] = b"1.0"
+    t = t.drop_columns(["views"]).replace_schema_metadata(meta)
+    pq.write_table(t, old)
+    with pytest.warns(UserWarning, match="samples schema v1.0 differs"):
+        build_dataset(tmp_path / "ds", folders, PipelineConfig())
+    assert read_all(tmp_path / "ds").column("views").null_count == 0
