@@ -77,8 +77,9 @@ def split_caveats(card: Dataset, envs: list[str]) -> list[Caveat]:
                 f"{env} has splits of a handful of rows ({', '.join(small)}; at least "
                 f"{MIN_SPLIT_ROWS} are needed for an NLL or a coverage to compare), so its "
                 "numbers below are noise.",
-                "Record more driving there, or rebuild the dataset with shorter split blocks "
-                "(dataset.block_seconds) so each split gets more of them."))
+                "Record more driving there (more drives for a bag split), or rebuild the "
+                "dataset with shorter split blocks (dataset.block_seconds) so each split gets "
+                "more of them."))
         total = sum(int(counts.get(s, 0)) for s in SPLITS)
         if not isinstance(fractions, list) or len(fractions) != len(SPLITS) or total == 0:
             continue
@@ -87,12 +88,19 @@ def split_caveats(card: Dataset, envs: list[str]) -> list[Caveat]:
                if abs(counts.get(s, 0) / total - f) > max(FRACTION_TOLERANCE * f,
                                                            MIN_FRACTION_GAP)]
         if off:
+            mode = split_cfg.get("split", "the")
+            if mode == "bag":  # whole drives dealt by count: a drive of many rows tips it
+                why, fix = ("whole drives are dealt by count, and they differ in rows",
+                            "Record more drives, or drives of more similar length, so the "
+                            "test split holds what its fraction says.")
+            else:
+                why, fix = ("few blocks fall unevenly",
+                            "Rebuild the dataset with shorter split blocks "
+                            "(dataset.block_seconds) or more driving, so the test split "
+                            "holds what its fraction says.")
             out.append(Caveat(
                 f"{env}'s splits are far from their fractions: {', '.join(off)} of "
-                f"{total} rows ({split_cfg.get('split', 'the')} split; few blocks fall "
-                "unevenly).",
-                "Rebuild the dataset with shorter split blocks (dataset.block_seconds) "
-                "or more driving, so the test split holds what its fraction says."))
+                f"{total} rows ({mode} split; {why}).", fix))
     return out
 
 

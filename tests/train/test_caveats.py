@@ -105,3 +105,16 @@ def test_the_log_names_the_val_nll_of_the_weights_kept() -> None:
     res = FitResult([2.0, 1.5, 1.4], [1.3, 1.2, 1.25], 3, 1.2)
     assert _val_text(res, restore_best=False) == "val NLL 1.250 (last check, kept; best 1.200)"
     assert _val_text(res, restore_best=True) == "val NLL 1.200 (best check, kept)"
+
+
+def test_a_bag_split_far_from_its_fractions_names_the_drives() -> None:
+    from types import SimpleNamespace
+
+    card = SimpleNamespace(card={"split": {"split": "bag", "fractions": [0.8, 0.1, 0.1]},
+                                 "envs": {"d5": {"samples": {"train": 451, "val": 288,
+                                                             "test": 4446}}}})
+    (c,) = caveats.split_caveats(card, ["d5"])  # type: ignore[arg-type]
+    assert "train 0.09 (asked 0.80)" in c.what
+    assert "bag split; whole drives are dealt by count" in c.what
+    assert "drives of more similar length" in c.todo
+    assert "block_seconds" not in c.todo
