@@ -31,6 +31,7 @@ from ctl_data.pipeline_file import load_pipeline
 from ctl_data.sim.options import SimOptions
 from ctl_data.sim.world import World
 from ctl_data.train.checkpoints import load_stage
+from ctl_data.train.moved import run_dataset
 from ctl_data.visual import FeatureExtractor
 
 
@@ -145,11 +146,15 @@ def load_models(paths: list[Path], cfg: NavConfig) -> list[NavMethod]:
     for ck, name, group in zip(cks, _names(cks), _groups(cks), strict=True):
         model = EnsembleTraction(ck, name, cfg.allow_velocity_ratio, unit=cfg.cost.variance,
                                  tau=cfg.cost.tau)
-        ds_path = Path((ck.meta.get("dataset") or {}).get("path", ""))
+        ds_meta = ck.meta.get("dataset") or {}
+        ds_path = Path(ds_meta.get("path", ""))
+        ds_path = run_dataset(ck.folder, str(ds_path), str(ds_meta.get("env")),
+                              ds_meta.get("fingerprint")) or ds_path
         if not (ds_path / "_card.json").exists():
             raise CheckpointError(f"{ck.folder}: its dataset {ds_path} (meta.json dataset.path) "
                                   "is not there; the online map needs the dataset's pipeline "
-                                  "and encoder")
+                                  "and encoder (a moved dataset: `ctl-train continual --resume "
+                                  "--data NEW` records where it is now)")
         card = open_dataset(ds_path)
         ref = None
         if cfg.cost.variance == "relative":

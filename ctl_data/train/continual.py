@@ -43,6 +43,7 @@ from ctl_data.train.config import TrainConfig, architecture_of, train_config_fro
 from ctl_data.train.data import Split, train_columns
 from ctl_data.train.footprint import check_fits
 from ctl_data.train.metrics import write_metrics
+from ctl_data.train.moved import same_data_moved
 from ctl_data.train.registry import Method, method_named
 from ctl_data.train.report import write_report
 from ctl_data.train.stage import StageInputs, train_stage
@@ -287,6 +288,11 @@ def _check_resume(req: RunRequest, run_dir: Path, plan: RunPlan) -> None:
         diffs = [d for d in _differences({k: v for k, v in old.items() if k != "run_id"},
                                          dict(plan))
                  if not d.startswith("software_version")]
+        moved = same_data_moved(str(old.get("data")), plan["data"], run_dir) \
+            if any(d.startswith("data:") for d in diffs) else None
+        if moved:
+            log.warning(moved)
+            diffs = [d for d in diffs if not d.startswith("data:")]
         if diffs:
             raise ConfigError(f"{cfg_path}: cannot resume, incompatible changes: "
                               + "; ".join(diffs))
