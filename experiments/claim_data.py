@@ -40,17 +40,33 @@ def drives(bags: Path, env: str, routes: int) -> list[Path]:
     return [bags / f"{route_name(env, k, routes)}.mcap" for k in range(routes)]
 
 
-def claim_dataset(out: Path, world_seed: int, routes: int = 6, duration: float = 60.0,
-                  encoder: Path | None = None, pipeline: str = "sim", split: str = "bag",
-                  workers: int = 2) -> Path:
-    """Simulate (cached), train the encoder (unless given) and build ``out/dataset``."""
-    bags = out / "bags"
-    missing = [b for e in ENVIRONMENTS for b in drives(bags, e, routes) if not b.exists()]
-    if missing:
+def simulate_drives(bags: Path, world_seed: int, envs: list[str], routes: int = 6,
+                    duration: float = 60.0, pipeline: str = "sim", workers: int = 2) -> None:
+    """The drives of ``envs`` not in ``bags`` yet (all six at once where none is there)."""
+    missing = [(e, k) for e in envs for k, b in enumerate(drives(bags, e, routes))
+               if not b.exists()]
+    if len(missing) == len(ENVIRONMENTS) * routes:
         _run(["from ctl_data.cli import data_app; data_app()", "simulate", "--all", str(bags),
               "--routes", str(routes), "--duration", f"{duration:g}", "--seed",
               str(world_seed), "--workers", str(workers), "--pipeline", pipeline,
               "--overwrite"])
+        return
+    for env, k in missing:  # one at a time: the same bytes as --all writes
+        _run(["from ctl_data.cli import data_app; data_app()", "simulate", "--env", env,
+              "--route", str(k), "--out", str(drives(bags, env, routes)[k]),
+              "--duration", f"{duration:g}", "--seed", str(world_seed), "--workers",
+              str(workers), "--pipeline", pipeline, "--overwrite", "-q"])
+
+
+def claim_dataset(out: Path, world_seed: int, routes: int = 6, duration: float = 60.0,
+                  encoder: Path | None = None, pipeline: str = "sim", split: str = "bag",
+                  workers: int = 2) -> Path:
+    """Simulate (cached; with ``encoder`` given, only the five environments: the mixed
+    drives only train the encoder), train the encoder (unless given) and build
+    ``out/dataset``."""
+    bags = out / "bags"
+    simulate_drives(bags, world_seed, ENVIRONMENTS if encoder is None else ENVS, routes,
+                    duration, pipeline, workers)
     if encoder is None:
         encoder = out / "encoder"
         if not (encoder / "encoder.json").exists():
