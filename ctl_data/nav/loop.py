@@ -7,10 +7,12 @@ Per control step (every ``mppi.dt``; physics at ``loop.physics_hz``, the simulat
    decoded by :mod:`ctl_data.bags.decode` into a :class:`~ctl_data.frames.PoseTrack` (extract's
    path).
 2. Sensors and map, for a model that reads the map: the RGB-D camera rendered at the true pose
-   (:class:`~ctl_data.sim.camera.Renderer`), its cloud, JPEG image and CameraInfo built as the
-   bag's messages (:class:`~ctl_data.sim.messages.MessageFactory`) and decoded back, then fed to
-   a :class:`~ctl_data.maps.mapper.GridMapper` with the run's own pipeline and encoder exactly as
-   :class:`~ctl_data.extract.bag_pass.BagPass` feeds it (images through the backbone at
+   (:class:`~ctl_data.sim.camera.Renderer`; between two images of ``visual.rate_hz`` only its
+   cloud, :meth:`~ctl_data.sim.camera.Renderer.cloud`: the same points and colours, no image
+   nobody reads), its cloud, JPEG image and CameraInfo built as the bag's messages
+   (:class:`~ctl_data.sim.messages.MessageFactory`) and decoded back, then fed to a
+   :class:`~ctl_data.maps.mapper.GridMapper` with the run's own pipeline and encoder exactly
+   as :class:`~ctl_data.extract.bag_pass.BagPass` feeds it (images through the backbone at
    ``visual.rate_hz``, the rest elevation only). The controller gets the ``loop.map_size`` local
    map around the odometry pose (:meth:`GridMapper.local_map`).
 3. Control: one :class:`~ctl_data.nav.mppi.Mppi` step from the odometry state (x, y, yaw, vx, wz).
@@ -118,14 +120,18 @@ class OnlineMapper:
         """Render the camera at the true pose and fuse its cloud (and image when due)."""
         spec = self.opts.camera
         rng = np.random.default_rng([int(self.seed), 4, int(tick)])
-        frame = self.renderer.render(pose_matrix(*true_pose) @ spec.base_T_camera, rng)
-        cloud = dec.pointcloud2(self.mf.pointcloud2(ns, CAMERA_FRAME, frame.points, frame.colors))
+        world_T_cam = pose_matrix(*true_pose) @ spec.base_T_camera
         image = None
         if self.features is not None and ns - self.last_image_ns >= self.image_period_ns:
+            frame = self.renderer.render(world_T_cam, rng)
+            points, colors = frame.points, frame.colors
             msg = self.mf.compressed_image(ns, CAMERA_FRAME, encode_jpeg(frame.rgb,
                                                                          spec.jpeg_quality))
             image = dec.image_rgb(msg, IMAGE_TYPE)
             self.last_image_ns = ns
+        else:  # no image read at this frame: the same cloud without rendering the image
+            points, colors = self.renderer.cloud(world_T_cam, rng)
+        cloud = dec.pointcloud2(self.mf.pointcloud2(ns, CAMERA_FRAME, points, colors))
         self.mapper.add_cloud(cloud, odom_T_base, self.base_T_camera, image=image,
                               camera=self.camera if image is not None else None,
                               base_T_camera=self.base_T_camera if image is not None else None)

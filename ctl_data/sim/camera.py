@@ -148,6 +148,9 @@ class Renderer:
         self.sky_horizon = np.asarray(lt.sky_horizon, np.float32) / 255.0
         self.haze = lt.haze_m
         self._inv_res = 1.0 / world.resolution
+        ii, jj = np.indices(self.shape)
+        # the rays a cloud point may come from (every cloud_stride-th, flat image order)
+        self.cloud_rays = ((ii + jj) % spec.cloud_stride == 0).reshape(-1)
 
     # -- marching -------------------------------------------------------------------------------
     def _f(self, o: np.ndarray, d: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -170,7 +173,12 @@ class Renderer:
 
     def _march(self, o: np.ndarray, d: np.ndarray, t0: np.ndarray, ratio: float,
                max_steps: int) -> np.ndarray:
-        """First crossing of each ray beyond t0 (geometric steps, false-position refine)."""
+        """First crossing of each ray beyond t0 (geometric steps, false-position refine).
+
+        Every ray is marched on its own (elementwise arithmetic and a per-point lookup), so a
+        ray's result does not depend on which other rays are marched with it. Rays that have
+        crossed (or passed ``far``) are dropped from the working arrays only once a quarter of
+        them is done: fewer copies than compacting at every step, the same values."""
         far = np.float32(self.spec.far)
         n = len(t0)
         hit = np.full(n, np.inf, np.float32)
@@ -178,32 +186,38 @@ class Renderer:
         fp = self._f(o, d, tp)
         under = fp <= 0  # already below the surface at t0: take t0 (rare)
         hit[under] = tp[under]
-        act = np.nonzero(~under)[0]
+        act = np.flatnonzero(~under)  # the ray of each working entry
         tp, fp, da = tp[act], fp[act], d[:, act]
-        lo_t, lo_f, hi_t, hi_f, idx = [], [], [], [], []
+        bracket = np.empty((4, n), np.float32)  # per ray: t, f before and after its crossing
+        got = np.zeros(n, bool)
+        live = np.ones(len(act), bool)  # working entries still marching
+        n_live = len(act)
         r32, step0 = np.float32(ratio), np.float32(0.01)
         for _ in range(max_steps):
-            if act.size == 0:
+            if n_live == 0:
                 break
             tn = tp * r32 + step0
             fn = self._f(o, da, tn)
             crossed = fn <= 0
-            out = crossed | (tn >= far)
-            if out.any():
-                if crossed.any():
-                    lo_t.append(tp[crossed])
-                    lo_f.append(fp[crossed])
-                    hi_t.append(tn[crossed])
-                    hi_f.append(fn[crossed])
-                    idx.append(act[crossed])
-                keep = ~out
-                act, tp, fp, da = act[keep], tn[keep], fn[keep], da[:, keep]
-            else:
-                tp, fp = tn, fn
-        if idx:
-            ii = np.concatenate(idx)
-            a, fa = np.concatenate(lo_t), np.concatenate(lo_f)
-            b, fb = np.concatenate(hi_t), np.concatenate(hi_f)
+            out = (crossed | (tn >= far)) & live
+            k = np.flatnonzero(crossed & live)
+            if k.size:
+                ray = act[k]
+                bracket[0, ray], bracket[1, ray] = tp[k], fp[k]
+                bracket[2, ray], bracket[3, ray] = tn[k], fn[k]
+                got[ray] = True
+            tp, fp = tn, fn
+            n_out = int(np.count_nonzero(out))
+            if n_out:
+                live &= ~out
+                n_live -= n_out
+                if len(live) - n_live > len(live) // 4:
+                    keep = np.flatnonzero(live)
+                    act, tp, fp, da = act[keep], tp[keep], fp[keep], da[:, keep]
+                    live = np.ones(len(keep), bool)
+        ii = np.flatnonzero(got)
+        if ii.size:
+            a, fa, b, fb = bracket[0, ii], bracket[1, ii], bracket[2, ii], bracket[3, ii]
             dd = d[:, ii]
             for _ in range(3):  # false position; the bracket [a, b] stays valid
                 m = b - fb * (b - a) / np.minimum(fb - fa, np.float32(-1e-9))
@@ -217,8 +231,14 @@ class Renderer:
             hit[ii] = b - fb * (b - a) / np.minimum(fb - fa, np.float32(-1e-9))
         return hit
 
-    def depth(self, world_T_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Optical-z depth of every internal ray (inf: no hit) and the world ray directions."""
+    def depth(self, world_T_cam: np.ndarray, cloud_only: bool = False
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Optical-z depth of every internal ray (inf: no hit) and the world ray directions.
+
+        ``cloud_only``: march only the rays the cloud can take (:meth:`cloud`): those of the
+        cloud's stride whose fine pass starts within ``cloud_max_range`` (a ray's depth is never
+        below its start); every other ray is left at inf. The rays marched get the values the
+        full pass gives them (each ray is marched on its own)."""
         sp = self.spec
         rot = world_T_cam[:3, :3].astype(np.float32)
         o = world_T_cam[:3, 3].astype(np.float64)
@@ -237,12 +257,33 @@ class Renderer:
         start = np.maximum(start, np.float32(sp.near))
         s0 = start.reshape(-1)
         out = np.full(h * w, np.inf, np.float32)
-        live = np.nonzero(np.isfinite(s0))[0]
+        if cloud_only:  # a margin above the range: the refined depth may fall an ulp below start
+            live = np.flatnonzero(self.cloud_rays & (s0 <= np.float32(sp.cloud_max_range * 1.001)))
+        else:
+            live = np.flatnonzero(np.isfinite(s0))
         _, dfc = self._to_cells(o, d.reshape(-1, 3)[live])
         out[live] = self._march(oc, dfc, s0[live], sp.fine_ratio, 80)
         return out.reshape(h, w), d
 
     # -- colour ---------------------------------------------------------------------------------
+    def _shade_hits(self, o: np.ndarray, d: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Colour (n, 3) float32 of rays (directions (n, 3)) that hit the surface at depth t
+        (n,): lit texture, grain, haze; each ray on its own."""
+        x = o[0] + t * d[:, 0]
+        y = o[1] + t * d[:, 1]
+        c = ((x - self.world.origin[0]) * self._inv_res).astype(np.float32)
+        r = ((y - self.world.origin[1]) * self._inv_res).astype(np.float32)
+        tex = sample_cells(self.lit, c, r)
+        dist = t * np.linalg.norm(d, axis=1)
+        n = self.grain.shape[0]
+        gu = np.mod(x / DETAIL_RES, n).astype(np.float32)
+        gv = np.mod(y / DETAIL_RES, n).astype(np.float32)
+        grain = sample_cells(self.grain, gu, gv, cv2.BORDER_WRAP)
+        amp = tex[:, 3] * np.clip(1.5 - dist / 8.0, 0.0, 1.0)
+        fog = (1.0 - np.exp(-dist / self.haze))[:, None]
+        out = tex[:, :3] * (1.0 + amp * grain)[:, None] * (1 - fog) + self.sky_horizon * fog
+        return out.astype(np.float32, copy=False)
+
     def shade(self, o: np.ndarray, d: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """Colour (h, w, 3) float32 of every internal ray: lit texture, haze, sky."""
         h, w = depth.shape
@@ -250,46 +291,26 @@ class Renderer:
         dep = depth.reshape(-1)
         hit = np.isfinite(dep)
         col = np.empty((h * w, 3), np.float32)
-        t = dep[hit]
-        x = o[0] + t * flat_d[hit, 0]
-        y = o[1] + t * flat_d[hit, 1]
-        c = ((x - self.world.origin[0]) * self._inv_res).astype(np.float32)
-        r = ((y - self.world.origin[1]) * self._inv_res).astype(np.float32)
-        tex = sample_cells(self.lit, c, r)
-        dist = t * np.linalg.norm(flat_d[hit], axis=1)
-        n = self.grain.shape[0]
-        gu = np.mod(x / DETAIL_RES, n).astype(np.float32)
-        gv = np.mod(y / DETAIL_RES, n).astype(np.float32)
-        grain = sample_cells(self.grain, gu, gv, cv2.BORDER_WRAP)
-        amp = tex[:, 3] * np.clip(1.5 - dist / 8.0, 0.0, 1.0)
-        fog = (1.0 - np.exp(-dist / self.haze))[:, None]
-        col[hit] = tex[:, :3] * (1.0 + amp * grain)[:, None] * (1 - fog) + self.sky_horizon * fog
+        col[hit] = self._shade_hits(o, flat_d[hit], dep[hit])
         dn = flat_d[~hit]
         elev = np.clip(dn[:, 2] / np.linalg.norm(dn, axis=1), 0.0, 1.0)[:, None] ** 0.6
         col[~hit] = self.sky_horizon * (1 - elev) + self.sky_zenith * elev
         return col.reshape(h, w, 3)
 
-    def render(self, world_T_cam: np.ndarray, rng: np.random.Generator | None = None,
-               noise: bool = True) -> Frame:
-        """Image, depth and the registered noisy cloud seen from ``world_T_cam``."""
+    @staticmethod
+    def _to_uint8(col: np.ndarray) -> np.ndarray:
+        out: np.ndarray = np.clip(col * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        return out
+
+    def _cloud(self, depth: np.ndarray, rng: np.random.Generator | None, noise: bool
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """The cloud's rays (flat indices, image order) and their noisy points (N, 3)."""
         sp = self.spec
-        depth, d = self.depth(world_T_cam)
-        col = self.shade(world_T_cam[:3, 3], d, depth)
-        small = np.clip(col * 255.0 + 0.5, 0, 255).astype(np.uint8)
-        if sp.render_scale > 1:
-            rgb = cv2.resize(small, (sp.width, sp.height), interpolation=cv2.INTER_LINEAR)
-        else:
-            rgb = small
-        ii, jj = np.indices(depth.shape)
-        sel = ((ii + jj) % sp.cloud_stride == 0) & (depth <= sp.cloud_max_range)
-        n_sel = int(sel.sum())
-        if n_sel > sp.cloud_max_points:
-            flat = np.flatnonzero(sel)
-            keep = flat[np.linspace(0, n_sel - 1, sp.cloud_max_points).astype(np.int64)]
-            sel = np.zeros(sel.size, bool)
-            sel[keep] = True
-            sel = sel.reshape(depth.shape)
-        z = depth[sel]
+        flat_depth = depth.reshape(-1)
+        sel = np.flatnonzero(self.cloud_rays & (flat_depth <= sp.cloud_max_range))
+        if len(sel) > sp.cloud_max_points:  # thinned evenly in image order
+            sel = sel[np.linspace(0, len(sel) - 1, sp.cloud_max_points).astype(np.int64)]
+        z = flat_depth[sel]
         if noise:
             rng = rng if rng is not None else np.random.default_rng(0)
             sigma = sp.depth_noise_0 + sp.depth_noise_c * z * z
@@ -297,8 +318,33 @@ class Renderer:
             zn = np.maximum(zn, 0.05)
         else:
             zn = z
-        pts = self.rays_cam[sel] * zn[:, None]
-        return Frame(rgb=rgb, depth=depth, points=pts.astype(np.float32), colors=small[sel])
+        pts = self.rays_cam.reshape(-1, 3)[sel] * zn[:, None]
+        return sel, pts.astype(np.float32)
+
+    def render(self, world_T_cam: np.ndarray, rng: np.random.Generator | None = None,
+               noise: bool = True) -> Frame:
+        """Image, depth and the registered noisy cloud seen from ``world_T_cam``."""
+        sp = self.spec
+        depth, d = self.depth(world_T_cam)
+        col = self.shade(world_T_cam[:3, 3], d, depth)
+        small = self._to_uint8(col)
+        if sp.render_scale > 1:
+            rgb = cv2.resize(small, (sp.width, sp.height), interpolation=cv2.INTER_LINEAR)
+        else:
+            rgb = small
+        sel, pts = self._cloud(depth, rng, noise)
+        return Frame(rgb=rgb, depth=depth, points=pts, colors=small.reshape(-1, 3)[sel])
+
+    def cloud(self, world_T_cam: np.ndarray, rng: np.random.Generator | None = None,
+              noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """The cloud of :meth:`render` alone: its points (N, 3) and colours (N, 3), the same
+        values, drawing the same noise from ``rng``, without the image. Only the rays the cloud
+        can take are marched, and only its points are shaded (a frame whose image nobody reads:
+        closed-loop navigation between two images of ``visual.rate_hz``)."""
+        depth, d = self.depth(world_T_cam, cloud_only=True)
+        sel, pts = self._cloud(depth, rng, noise)
+        col = self._shade_hits(world_T_cam[:3, 3], d.reshape(-1, 3)[sel], depth.reshape(-1)[sel])
+        return pts, self._to_uint8(col)
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:

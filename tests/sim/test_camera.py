@@ -117,3 +117,23 @@ def test_docs_carry_the_traction_law_table():
 
     doc = (REPO / "docs" / "simulator.md").read_text()
     assert law_table_markdown() in doc
+
+
+def test_cloud_alone_is_the_cloud_of_the_rendered_frame():
+    """Renderer.cloud marches and shades only the cloud's rays: the same points and colours as
+    render(), bit for bit, with the same noise drawn (thinned and not thinned)."""
+    spec = CameraSpec(width=320, height=180, cloud_max_points=6000)
+    world = _world((2.0, 0.5), slope=(0.05, -0.03), marker_h=0.3, radius=0.4)
+    r = Renderer(world, spec)
+    counts = []
+    for k, (yaw, pitch) in enumerate([(0.3, 0.0), (-1.1, 0.04), (2.5, -0.35), (0.0, -0.5)]):
+        w_T_cam = pose_matrix(0.5, -0.2, 0.02, 0.03, pitch, yaw) @ spec.base_T_camera
+        frame = r.render(w_T_cam, np.random.default_rng(k))
+        pts, cols = r.cloud(w_T_cam, np.random.default_rng(k))
+        assert pts.dtype == frame.points.dtype
+        assert cols.dtype == frame.colors.dtype
+        np.testing.assert_array_equal(pts.view(np.uint32), frame.points.view(np.uint32))
+        np.testing.assert_array_equal(cols, frame.colors)
+        counts.append(len(pts))
+    assert max(counts) == spec.cloud_max_points
+    assert min(counts) < spec.cloud_max_points
