@@ -170,6 +170,7 @@ class EnsembleTraction:
         self.v_bias = bias
         self.uses = [any(s == k for s, _ in self.v_src) for k in (0, 1)]
         self.local: LocalMap | None = None
+        self._head_bias: Tensor | None = None
         self.unseen_r = 0.0
         self.cell_r = torch.zeros(0)  # r of each seen cell of the map (four wheels on it)
         self.cell_xy = np.zeros((0, 2))  # their centres
@@ -238,6 +239,15 @@ class EnsembleTraction:
         m = self.core.predict(self.z_map, flat, v)
         return Prediction(m.mu, m.s2, 1.0 - seen.float().mean(1), m.s2_epi)
 
+    def head_bias(self, k: int) -> Tensor:
+        """The heads' bias broadcast to K rollouts (M, K, 2 out), contiguous, kept: ``baddbmm``
+        copies its bias into the output first, and the copy of a broadcast (M, 1, 2 out) is most
+        of the heads' call. The same values, so the same sums."""
+        if self._head_bias is None or self._head_bias.shape[1] != k:
+            bh = self.ens.bh
+            self._head_bias = bh.expand(bh.shape[0], k, bh.shape[2]).contiguous()
+        return self._head_bias
+
     @torch.no_grad()
     def rollout(self, state: Sequence[float], controls: Tensor, offsets: Tensor,
                 dt: float) -> Rollouts:
@@ -254,6 +264,7 @@ class EnsembleTraction:
         mu = torch.empty(t_max, k, 2)
         raw = torch.empty(t_max, m_n, k, 2 * out)  # the heads' outputs, per member
         cells = torch.empty(t_max, k, 4, dtype=torch.long)
+        head_bias = self.head_bias(k)
         y_scale = self.y_std / m_n
         pos[0, :, 0], pos[0, :, 1] = x, y
         for t in range(t_max):
@@ -266,10 +277,11 @@ class EnsembleTraction:
                 h.addmm_(vel, self.w_src[0])
             if self.uses[1]:
                 h.addmm_(u, self.w_src[1])
-            h = F.leaky_relu_(h.view(k, m_n, -1).transpose(0, 1).contiguous(), ens.slope)
+            # (M, K, H0) as a strided view: the first hidden layer's bmm reads it in place
+            h = F.leaky_relu_(h, ens.slope).view(k, m_n, -1).transpose(0, 1)
             for w, b in zip(ens.w, ens.b, strict=True):
                 h = F.leaky_relu_(torch.baddbmm(b, h, w), ens.slope)
-            o = torch.baddbmm(ens.bh, h, ens.wh, out=raw[t])
+            o = torch.baddbmm(head_bias, h, ens.wh, out=raw[t])
             m = torch.addcmul(self.y_mean, o.sum(0)[:, :out], y_scale, out=mu[t])
             v = m * u
             x, y, yaw = eq1_step(x, y, yaw, c, s, v[:, 0], v[:, 1], dt)
