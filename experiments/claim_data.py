@@ -20,6 +20,7 @@ import argparse
 import os
 import subprocess
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from ctl_data.datasets import open_dataset
@@ -40,7 +41,7 @@ def drives(bags: Path, env: str, routes: int) -> list[Path]:
     return [bags / f"{route_name(env, k, routes)}.mcap" for k in range(routes)]
 
 
-def simulate_drives(bags: Path, world_seed: int, envs: list[str], routes: int = 6,
+def simulate_drives(bags: Path, world_seed: int, envs: Sequence[str], routes: int = 6,
                     duration: float = 60.0, pipeline: str = "sim", workers: int = 2) -> None:
     """The drives of ``envs`` not in ``bags`` yet (all six at once where none is there)."""
     missing = [(e, k) for e in envs for k, b in enumerate(drives(bags, e, routes))
