@@ -10,8 +10,10 @@ The atomic text / JSON writers live in :mod:`ctl_data.atomic`.
 from __future__ import annotations
 
 import json
+import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -40,16 +42,16 @@ def conform(table: pa.Table, name: str, extra_fields: list[tuple[str, str]] | No
 
 
 def write_table(
-    table: pa.Table,
+    table: pa.Table | SpilledTable,
     path: str | Path,
     name: str,
     metadata: dict[str, Any] | None = None,
     extra_fields: list[tuple[str, str]] | None = None,
 ) -> Path:
-    """Validate ``table`` against schema ``name`` and write it atomically as Parquet."""
+    """Validate ``table`` against schema ``name`` and write it atomically as Parquet (a
+    :class:`SpilledTable` row group by row group, then closed: it is written once)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    table = conform(table, name, extra_fields, where=str(path))
     meta = {
         "ctl.schema": name,
         "ctl.schema_version": schema_version(name),
@@ -57,10 +59,94 @@ def write_table(
     }
     for k, v in (metadata or {}).items():
         meta[k if k.startswith("ctl.") else f"ctl.{k}"] = v if isinstance(v, str) else json.dumps(v)
+    if isinstance(table, SpilledTable):  # row group by row group: never whole in memory
+        try:
+            _write_groups(table, path, name, meta, extra_fields)
+        finally:
+            table.close()  # written (or failed): its temporary file is let go
+        return path
+    table = conform(table, name, extra_fields, where=str(path))
     table = table.replace_schema_metadata({**(table.schema.metadata or {}), **meta})
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
     return path
+
+
+def _write_groups(table: SpilledTable, path: Path, name: str, meta: dict[str, str],
+                  extra_fields: list[tuple[str, str]] | None) -> None:
+    """The groups conformed and stamped as :func:`write_table` does a whole table."""
+    with atomic_path(path) as tmp:
+        writer: pq.ParquetWriter | None = None
+        try:
+            for group in table.groups():
+                group = conform(group, name, extra_fields, where=str(path))
+                group = group.replace_schema_metadata({**(group.schema.metadata or {}), **meta})
+                if writer is None:
+                    writer = pq.ParquetWriter(tmp, group.schema, compression="zstd")
+                writer.write_table(group, row_group_size=max(1, group.num_rows))
+        finally:
+            if writer is not None:
+                writer.close()
+        if writer is None:
+            raise SchemaError(f"{path}: a spilled table without rows (a bug: one is made only "
+                              "once a row group is full)")
+
+
+class SpilledTable:
+    """A table made in row groups and kept on disk until it is written: a long bag's snapshots
+    (:class:`ctl_data.maps.snapshots.SnapshotStore`), so that memory holds one row group, not
+    the whole table. :func:`write_table` writes it with the same row groups; read back, it is
+    the table that one ``pa.concat_tables`` of the groups would have given (the file's bytes
+    differ from a one-group file's: more row groups).
+
+    The groups go, as Arrow IPC record batches (no Parquet reader is loaded for them), to an
+    anonymous temporary file (``tempfile.TemporaryFile``: the system's temporary folder, gone
+    when closed or when the process ends, ``kill -9`` included)."""
+
+    def __init__(self) -> None:
+        self._file: IO[bytes] | None = None
+        self._writer: pa.ipc.RecordBatchStreamWriter | None = None
+        self.schema: pa.Schema | None = None
+        self.num_rows = 0
+        self.num_groups = 0
+
+    @property
+    def column_names(self) -> list[str]:
+        return list(self.schema.names) if self.schema is not None else []
+
+    def append(self, group: pa.Table) -> None:
+        """One more row group (every group of one schema)."""
+        if self._writer is None:
+            # closed by close(), which write_table calls once the groups are written
+            self._file = tempfile.TemporaryFile(prefix="ctl-rows-")  # noqa: SIM115
+            self.schema = group.schema
+            self._writer = pa.ipc.new_stream(self._file, group.schema)
+        batches = group.combine_chunks().to_batches()
+        if len(batches) != 1:  # a caller's mistake (an empty group), not bad input
+            raise ValueError(f"SpilledTable: a row group is one record batch, got {len(batches)}")
+        self._writer.write_batch(batches[0])
+        self.num_rows += group.num_rows
+        self.num_groups += 1
+
+    def groups(self) -> Iterator[pa.Table]:
+        """The row groups in order (the first call ends the appending)."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        if self._file is None:
+            return
+        self._file.seek(0)
+        for batch in pa.ipc.open_stream(self._file):
+            yield pa.Table.from_batches([batch])
+
+    def close(self) -> None:
+        """Let the temporary file go."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        if self._file is not None:
+            self._file.close()
+            self._file = None
 
 
 def table_metadata(path: str | Path) -> dict[str, str]:

@@ -25,7 +25,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from ctl_data import checked
-from ctl_data.atomic import file_sha256
+from ctl_data.atomic import atomic_folder, file_sha256
 from ctl_data.config import PipelineConfig, digest
 from ctl_data.contacts import DROP_REASONS
 from ctl_data.datasets.dedupe import (
@@ -42,7 +42,7 @@ from ctl_data.datasets.inputs import (
     resolve_sources,
 )
 from ctl_data.datasets.splits import assign_splits
-from ctl_data.datasets.write import card_header, write_dataset
+from ctl_data.datasets.write import card_header, finish_dataset, write_parts
 from ctl_data.errors import ConfigError, DatasetError
 from ctl_data.layout import CARD_FILE, LABEL_COLUMNS, SPLITS, VARIANCE_COLUMNS
 from ctl_data.locks import output_lock
@@ -354,67 +354,28 @@ def _build_locked(out: Path, envs: Mapping[str, Sequence[str | Path]], cfg: Pipe
                       {f.path: f.bag_id for f in every})
     ext_hash = _check_pipelines(every, cfg)
     resolved = cfg  # same extraction sections as every folder (checked), and its dataset split
-    rows: dict[str, dict[str, pa.Table]] = {}  # environment -> split -> samples
     phi_cols: list[str] | None = None
     v_cols: list[str] | None = None
     env_cards: dict[str, Any] = {}
-    for env, fs in folders.items():
-        parts = []
-        for f in fs:
-            t = f.table()
-            p, v = _columns(t, f.samples_file)
-            if phi_cols is None:
-                phi_cols, v_cols = p, v
-            elif (p, v) != (phi_cols, v_cols):
-                raise DatasetError(f"{f.samples_file}: feature columns differ from "
-                                   f"{every[0].samples_file}")
-            if "views" not in t.column_names:  # samples schema 1.0: one view per row
-                t = t.append_column("views", pa.array(np.ones(t.num_rows, np.int32)))
-            parts.append(t.replace_schema_metadata(None))
-        # one column order and type for every part: an older extraction's (samples 1.0) views
-        # column was appended last and is nullable
-        first = parts[0].schema
-        table = pa.concat_tables([pt.select(first.names).cast(first) for pt in parts])
-        drops = _sum_stats([f.stats for f in fs])
-        if table.num_rows == 0:
-            reasons = ", ".join(f"{k}={v}" for k, v in drops.items() if k not in
-                                ("samples", "states_with_samples"))
-            raise DatasetError(f"environment {env}: 0 samples after drops (bags: "
-                               f"{', '.join(f.bag_id for f in fs)}; {reasons})")
-        idx = pc.sort_indices(table, [("bag_id", "ascending"), ("stamp", "ascending"),
-                                      ("snapshot_stamp", "ascending")])
-        table = table.take(idx)
+    header = card_header(out.name, resolved)
+    # one environment at a time: split, checked, written into the dataset's temporary folder
+    # and let go, so that memory holds one environment's rows, not the dataset's
+    with atomic_folder(out) as tmp:
+        for env, fs in folders.items():
+            splits, env_cards[env], phi_cols, v_cols = _environment(env, fs, every, phi_cols,
+                                                                   v_cols, cfg)
+            _check_splits({env: env_cards[env]}, cfg)
+            write_parts(tmp, out.name, env, splits, header["pipeline_hash"], phi_cols, v_cols)
+            del splits
         assert phi_cols is not None
         assert v_cols is not None
-        bag_names = sorted({f.bag_id for f in fs})
-        table, res, held, rows_card = _split_rows(table, bag_names, phi_cols, v_cols, cfg, env)
-        rows[env] = {s: table.filter(pa.array(res.split == i)) for i, s in enumerate(SPLITS)}
-        counts = {s: int((res.split == i).sum()) for i, s in enumerate(SPLITS)}
-        kept = table.filter(pa.array(res.split >= 0))
-        env_cards[env] = {
-            "bags": [{"bag_id": f.bag_id, "bag": f.manifest.get("bag"), "extracted": str(f.path),
-                      "fingerprint": f.manifest.get("fingerprint"),
-                      "samples": int(pc.sum(pc.equal(table.column("bag_id"), f.bag_id)).as_py()
-                                     or 0)} for f in fs],
-            "samples": counts,
-            "samples_total": int(kept.num_rows),
-            "rows": rows_card,
-            "held_out": held,
-            "drops": {**drops, **res.drops},
-            "blocks": res.blocks if cfg.dataset.split == "block" else {},
-            **({"split_bags": res.bags} if cfg.dataset.split == "bag" else {}),
-            "features": _feature_stats(kept, phi_cols + v_cols + LABEL_COLUMNS
-                                       + VARIANCE_COLUMNS),
-        }
-        log.info(f"{env}: {kept.num_rows} samples (" + ", ".join(f"{s} {n}" for s, n in
-                                                          counts.items()) + ")"
-                 + (f"; {rows_card['extracted']} rows before de-duplication"
-                    if cfg.dataset.dedupe else ""))
-        if cfg.dataset.split == "random":
-            log.warning(f"{env}: {in_sample_line(held)}")
-    assert phi_cols is not None
-    assert v_cols is not None
-    _check_splits(env_cards, cfg)
+        card = _card(header, ext_hash, every, phi_cols, v_cols, env_cards, cfg)
+        finish_dataset(tmp, out.name, card, resolved)
+    return card
+
+
+def _card(header: dict[str, Any], ext_hash: str, every: list[_Folder], phi_cols: list[str],
+          v_cols: list[str], env_cards: dict[str, Any], cfg: PipelineConfig) -> dict[str, Any]:
     warnings: list[str] = []  # an empty split is refused; a random split is in-sample
     if cfg.dataset.split == "random":
         warnings += [f"{env}: {in_sample_line(c['held_out'])}" for env, c in env_cards.items()]
@@ -422,7 +383,7 @@ def _build_locked(out: Path, envs: Mapping[str, Sequence[str | Path]], cfg: Pipe
     contact_md = {k.decode(): v.decode() for k, v in
                   (read_table(every[0].samples_file, "samples").schema.metadata or {}).items()}
     card: dict[str, Any] = {
-        **card_header(out.name, resolved),
+        **header,
         "extraction_hash": ext_hash,
         "extracted_by_ctl": first_md.get("ctl_version"),
         "phi_columns": phi_cols,
@@ -440,5 +401,66 @@ def _build_locked(out: Path, envs: Mapping[str, Sequence[str | Path]], cfg: Pipe
         "envs": env_cards,
         "warnings": warnings,
     }
-    write_dataset(out, rows, card, resolved, phi_cols, v_cols)
     return card
+
+
+def _environment(env: str, fs: list[_Folder], every: list[_Folder], phi_cols: list[str] | None,
+                 v_cols: list[str] | None, cfg: PipelineConfig
+                 ) -> tuple[dict[str, pa.Table], dict[str, Any], list[str], list[str]]:
+    """One environment's rows, sorted, de-duplicated and split: the split tables, its card
+    entry, and the feature columns (checked against the other environments' so far)."""
+    parts = []
+    for f in fs:
+        t = f.table()
+        p, v = _columns(t, f.samples_file)
+        if phi_cols is None:
+            phi_cols, v_cols = p, v
+        elif (p, v) != (phi_cols, v_cols):
+            raise DatasetError(f"{f.samples_file}: feature columns differ from "
+                               f"{every[0].samples_file}")
+        if "views" not in t.column_names:  # samples schema 1.0: one view per row
+            t = t.append_column("views", pa.array(np.ones(t.num_rows, np.int32)))
+        parts.append(t.replace_schema_metadata(None))
+    # one column order and type for every part: an older extraction's (samples 1.0) views
+    # column was appended last and is nullable
+    first = parts[0].schema
+    table = pa.concat_tables([pt.select(first.names).cast(first) for pt in parts])
+    del parts
+    drops = _sum_stats([f.stats for f in fs])
+    if table.num_rows == 0:
+        reasons = ", ".join(f"{k}={v}" for k, v in drops.items() if k not in
+                            ("samples", "states_with_samples"))
+        raise DatasetError(f"environment {env}: 0 samples after drops (bags: "
+                           f"{', '.join(f.bag_id for f in fs)}; {reasons})")
+    idx = pc.sort_indices(table, [("bag_id", "ascending"), ("stamp", "ascending"),
+                                  ("snapshot_stamp", "ascending")])
+    table = table.take(idx)
+    assert phi_cols is not None
+    assert v_cols is not None
+    bag_names = sorted({f.bag_id for f in fs})
+    table, res, held, rows_card = _split_rows(table, bag_names, phi_cols, v_cols, cfg, env)
+    splits = {s: table.filter(pa.array(res.split == i)) for i, s in enumerate(SPLITS)}
+    counts = {s: int((res.split == i).sum()) for i, s in enumerate(SPLITS)}
+    stat_cols = phi_cols + v_cols + LABEL_COLUMNS + VARIANCE_COLUMNS
+    kept = table.select(stat_cols).filter(pa.array(res.split >= 0))
+    card = {
+        "bags": [{"bag_id": f.bag_id, "bag": f.manifest.get("bag"), "extracted": str(f.path),
+                  "fingerprint": f.manifest.get("fingerprint"),
+                  "samples": int(pc.sum(pc.equal(table.column("bag_id"), f.bag_id)).as_py()
+                                 or 0)} for f in fs],
+        "samples": counts,
+        "samples_total": int(kept.num_rows),
+        "rows": rows_card,
+        "held_out": held,
+        "drops": {**drops, **res.drops},
+        "blocks": res.blocks if cfg.dataset.split == "block" else {},
+        **({"split_bags": res.bags} if cfg.dataset.split == "bag" else {}),
+        "features": _feature_stats(kept, stat_cols),
+    }
+    log.info(f"{env}: {kept.num_rows} samples (" + ", ".join(f"{s} {n}" for s, n in
+                                                      counts.items()) + ")"
+             + (f"; {rows_card['extracted']} rows before de-duplication"
+                if cfg.dataset.dedupe else ""))
+    if cfg.dataset.split == "random":
+        log.warning(f"{env}: {in_sample_line(held)}")
+    return splits, card, phi_cols, v_cols

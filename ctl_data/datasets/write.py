@@ -35,16 +35,25 @@ from ctl_data.versions import FORMATS
 from ctl_data.yamlio import one_line
 
 
-def _validate_parts(root: Path, parts: Mapping[str, Mapping[str, pa.Table]]) -> None:
-    """Read every part back before the card marks the dataset complete: its schema (version)
-    and its rows must be what was meant to be written."""
-    for env, splits in parts.items():
-        for s in SPLITS:
-            path = partition_dir(root, env, s) / PART_FILE
-            got = read_table(path, "samples").num_rows  # decodes it whole: checks it too
-            if got != splits[s].num_rows:
-                raise DatasetError(f"{path}: {got} rows written, {splits[s].num_rows} meant; "
-                                   "the dataset is not published")
+def write_parts(root: Path, dataset: str, env: str, splits: Mapping[str, pa.Table],
+                pipeline_hash: str, phi_columns: list[str], v_columns: list[str]) -> None:
+    """Write one environment's parts (split -> samples rows) into the dataset folder being made
+    (``root``, the temporary one) and read each back: its schema (version) and its rows must be
+    what was meant to be written before the card marks the dataset complete. ``build-dataset``
+    writes an environment as soon as it is split, so that only one environment's rows are held
+    at a time."""
+    extra = [(c, "float32") for c in phi_columns] + [(c, "float64") for c in v_columns]
+    for s in SPLITS:
+        write_table(splits[s], partition_dir(root, env, s) / PART_FILE, "samples",
+                    {"env": env, "split": s, "dataset": dataset, "pipeline_hash": pipeline_hash,
+                     "phi_columns": phi_columns, "v_columns": v_columns},
+                    extra_fields=extra)
+    for s in SPLITS:
+        path = partition_dir(root, env, s) / PART_FILE
+        got = read_table(path, "samples").num_rows  # decodes it whole: checks it too
+        if got != splits[s].num_rows:
+            raise DatasetError(f"{path}: {got} rows written, {splits[s].num_rows} meant; "
+                               "the dataset is not published")
 
 
 PARTITIONING = "hive: env=<name>/split=<train|val|test>/part-0.parquet"
@@ -74,21 +83,22 @@ def write_dataset(out: str | Path, parts: Mapping[str, Mapping[str, pa.Table]],
     ``pipeline_file`` is false) and the card to ``out`` at once, replacing what is there (the
     caller decides whether it may)."""
     out = Path(out)
-    extra = [(c, "float32") for c in phi_columns] + [(c, "float64") for c in v_columns]
     with atomic_folder(out) as tmp:
         for env, splits in parts.items():
-            for s in SPLITS:
-                write_table(splits[s], partition_dir(tmp, env, s) / PART_FILE, "samples",
-                            {"env": env, "split": s, "dataset": out.name,
-                             "pipeline_hash": card["pipeline_hash"],
-                             "phi_columns": phi_columns, "v_columns": v_columns},
-                            extra_fields=extra)
-        _validate_parts(tmp, parts)
-        if pipeline_file:
-            atomic_write_text(tmp / PIPELINE_FILE,
-                              f"# Resolved pipeline of dataset {one_line(out.name)} (hash "
-                              f"{card['pipeline_hash']}).\n"
-                              + yaml.safe_dump(pipeline.to_dict(), sort_keys=False))
-        atomic_write_json(tmp / CARD_FILE, card)  # last: marks the dataset complete
-        write_manifest(tmp)  # the sha256 of the card, the pipeline and every part
+            write_parts(tmp, out.name, env, splits, card["pipeline_hash"], phi_columns,
+                        v_columns)
+        finish_dataset(tmp, out.name, card, pipeline, pipeline_file)
     return out
+
+
+def finish_dataset(root: Path, dataset: str, card: dict[str, Any], pipeline: PipelineConfig,
+                   pipeline_file: bool = True) -> None:
+    """After the parts: the pipeline (unless ``pipeline_file`` is false), the card (last of
+    the files it names: it marks the dataset complete) and the manifest, into ``root``."""
+    if pipeline_file:
+        atomic_write_text(root / PIPELINE_FILE,
+                          f"# Resolved pipeline of dataset {one_line(dataset)} (hash "
+                          f"{card['pipeline_hash']}).\n"
+                          + yaml.safe_dump(pipeline.to_dict(), sort_keys=False))
+    atomic_write_json(root / CARD_FILE, card)  # last: marks the dataset complete
+    write_manifest(root)  # the sha256 of the card, the pipeline and every part

@@ -41,6 +41,7 @@ from ctl_data.bags import clocks as clk
 from ctl_data.bags import decode as dec
 from ctl_data.config import TopicsConfig
 from ctl_data.errors import MessageError, StageError, TransformError
+from ctl_data.extract.series import Series
 from ctl_data.extract.views import GridmapsView
 from ctl_data.frames import PoseTrack, transform_matrix
 from ctl_data.tf import TransformBuffer, tf_topics
@@ -113,16 +114,13 @@ class BagPass:
         self.cmd_twist_frame = cmd_twist_frame  # of an Odometry as the command (traction's)
         self.maps, self.mapper = maps, mapper
         self.visual = maps is not None and maps.visual is not None
-        self.odom_ns: list[int] = []
-        self.odom: list[tuple[float, ...]] = []
-        self.cmd_ns: list[int] = []
-        self.cmd: list[tuple[float, float]] = []
+        # numpy chunks, not lists of tuples (ctl_data.extract.series: 5x less for long bags)
+        self.odom_ns, self.odom = Series(0, np.int64), Series(6, np.float64)
+        self.cmd_ns, self.cmd = Series(0, np.int64), Series(2, np.float64)
         # traction.measured_motion=imu: the IMU's yaw rates and the GPS fixes
         self.measured, self.imu_axis = measured, imu_axis
-        self.imu_ns: list[int] = []
-        self.imu_wz: list[float] = []
-        self.gps_ns: list[int] = []
-        self.gps: list[tuple[float, float, float, float]] = []
+        self.imu_ns, self.imu_wz = Series(0, np.int64), Series(0, np.float64)
+        self.gps_ns, self.gps = Series(0, np.int64), Series(4, np.float64)
         self.clocks: dict[str, clk.TopicClock] = {}  # where each topic's messages go in time
         self.track = PoseTrack()
         self.pending: list[tuple[int, int, dec.Cloud]] = []  # heap by stamp
@@ -148,6 +146,7 @@ class BagPass:
         self.counts_world_clouds = 0  # clouds registered in a world frame (odom, map)
         self.camera: dec.CameraModel | None = None
         self._seq = 0
+        self._frames: dict[str, Any] | None = None  # frames_used, kept once the pass is over
 
     # -- static inputs read before the main pass --------------------------------------------
     def read_static(self) -> None:
@@ -192,6 +191,8 @@ class BagPass:
 
     def frames_used(self) -> dict[str, Any]:
         """For the manifest: the frames the maps were made in and where the tree came from."""
+        if self._frames is not None:  # the pass is over (_release)
+            return self._frames
         return {"world": self.world, "robot": self.robot, "tf_static": self.tf_static_topic,
                 "tf": self.tf_topic, "tree": self.tf.describe(),
                 "dropped_tf_samples": dict(self.tf.dropped), **self.tf_misses,
@@ -275,6 +276,16 @@ class BagPass:
             self._drain(self.track.last_ns + SNAPSHOT_LATENCY_NS, final=True)
             self.counts["clouds_after_odom"] += len(self.pending)
             self.pending.clear()
+        if maps:
+            self._release()
+
+    def _release(self) -> None:
+        """The pass is over: keep what the manifest reads of the tree, drop the pose track and
+        the tree's samples (an hour of 50 Hz odometry is 20 to 35 MB of them) before the
+        traction stage runs."""
+        self._frames = self.frames_used()
+        self.track = PoseTrack()
+        self.tf = TransformBuffer(str(self.bag.path))
 
     def _pose(self, ns: int, pose: tuple[float, ...]) -> None:
         """One odometry pose: the track, the tree's edge world -> robot, then due clouds;
@@ -436,18 +447,11 @@ class BagPass:
 
 
 def odom_arrays(p: BagPass) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    odom_ns = np.asarray(p.odom_ns, dtype=np.int64)
-    odom = np.asarray(p.odom, dtype=np.float64).reshape(-1, 6)
-    cmd_ns = np.asarray(p.cmd_ns, dtype=np.int64)
-    cmd = np.asarray(p.cmd, dtype=np.float64).reshape(-1, 2)
-    return odom_ns, odom, cmd_ns, cmd
+    return p.odom_ns.array(), p.odom.array(), p.cmd_ns.array(), p.cmd.array()
 
 
 def sensor_arrays(p: BagPass) -> MotionSensors | None:
     """The IMU's yaw rates and the GPS fixes of the pass (None unless it read them)."""
     if not p.measured:
         return None
-    return MotionSensors(np.asarray(p.imu_ns, dtype=np.int64),
-                         np.asarray(p.imu_wz, dtype=np.float64),
-                         np.asarray(p.gps_ns, dtype=np.int64),
-                         np.asarray(p.gps, dtype=np.float64).reshape(-1, 4))
+    return MotionSensors(p.imu_ns.array(), p.imu_wz.array(), p.gps_ns.array(), p.gps.array())

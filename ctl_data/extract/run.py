@@ -251,8 +251,10 @@ def _mapper(view: GridmapsView, torch_threads: int | None) -> GridMapper:
             vis = vis.model_copy(update={"device": "cpu"})
         features = FeatureExtractor.from_config(vis)
     from ctl_data.maps import mapper  # looked up at run time: benchmarks put a probe there
+    from ctl_data.maps.snapshots import SPILL_ROWS
 
-    return mapper.GridMapper(view, features)
+    # a long bag's snapshots go to disk a row group at a time (issue 30: memory flat in length)
+    return mapper.GridMapper(view, features, spill_rows=SPILL_ROWS)
 
 
 def _has_cuda() -> bool:

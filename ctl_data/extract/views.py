@@ -29,6 +29,7 @@ from ctl_data.config import (
     Transform,
     VisualConfig,
 )
+from ctl_data.tables import SpilledTable
 
 if TYPE_CHECKING:
     from ctl_data.bags import Bag
@@ -103,7 +104,7 @@ class ProductContext:
 class StageOutput:
     """A product's table and what goes beside it: Parquet metadata and the manifest entry."""
 
-    table: pa.Table
+    table: pa.Table | SpilledTable  # spilled: a long bag's gridmaps (ctl_data.tables)
     stats: dict[str, Any]
     summary: str  # for the log line, e.g. "120 states"
     metadata: dict[str, Any] = field(default_factory=dict)

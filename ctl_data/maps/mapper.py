@@ -79,6 +79,7 @@ from ctl_data.maps.snapshots import (
     feature_layers,
     submap_cells,
 )
+from ctl_data.tables import SpilledTable
 
 if TYPE_CHECKING:
     from ctl_data.visual import FeatureExtractor
@@ -109,7 +110,9 @@ class MapperSections(Protocol):
 class MapResult:
     """What :meth:`GridMapper.finish` returns."""
 
-    table: pa.Table  # gridmaps rows (ctl_data/schemas/gridmaps.json + feat_* list<float32> columns)
+    # gridmaps rows (ctl_data/schemas/gridmaps.json + feat_* list<float32> columns); spilled
+    # to disk in row groups where the mapper was made with spill_rows and the bag is long
+    table: pa.Table | SpilledTable
     stats: dict[str, int]
     metadata: dict[str, Any] = field(default_factory=dict)
 
@@ -189,7 +192,10 @@ class _Crop:
 class GridMapper:
     """Elevation + visual-latent map of one bag, and its snapshots."""
 
-    def __init__(self, cfg: MapperSections, features: FeatureExtractor | None = None) -> None:
+    def __init__(self, cfg: MapperSections, features: FeatureExtractor | None = None,
+                 spill_rows: int | None = None) -> None:
+        """``spill_rows``: snapshots per row group spilled to disk as they are final
+        (:class:`~ctl_data.maps.snapshots.SnapshotStore`); None: all held until finish."""
         self.cfg = cfg
         self.features = features
         if features is not None and cfg.visual is None:
@@ -200,7 +206,7 @@ class GridMapper:
         self.fwin = _FeatureWindow(self.emap.n, self.p, self.emap.ix0, self.emap.iy0)
         self.cells = submap_cells(cfg.snapshots.size, cfg.elevation.resolution)
         self.layer_names = [*BASE_LAYERS, *feature_layers(self.p)]
-        self.store = SnapshotStore(self.layer_names)
+        self.store = SnapshotStore(self.layer_names, spill_rows=spill_rows)
         self._pending: list[_View] = []  # views not fused yet, in order
         self._unfused = 0  # views added since the last fusion point
         self._waiting = 0  # views the backbone has not seen (the last ones of _pending)
@@ -327,6 +333,7 @@ class GridMapper:
                 feat = self.fwin.crop(ev.ix_start, ev.iy_start, ev.snap.rows, ev.snap.cols)
                 for j, name in enumerate(feature_layers(self.p)):
                     ev.snap.layers[name] = feat[..., j]
+                self.store.filled(ev.snap)
             done += 1
         del self._events[:done]
 
@@ -373,7 +380,10 @@ class GridMapper:
     def snapshot(self, stamp_ns: int, odom_T_base: np.ndarray) -> None:
         """Store the submap centred on the robot (centre snapped to the lattice, see snapshots)."""
         x, y = float(odom_T_base[0, 3]), float(odom_T_base[1, 3])
-        self.store.add(self._submap(stamp_ns, x, y, self.cells, deferred=True))
+        snap = self._submap(stamp_ns, x, y, self.cells, deferred=True)
+        self.store.add(snap)
+        if not self.p:  # no feature layers to fill in: final now
+            self.store.filled(snap)
         self.counts["snapshots"] += 1
 
     def local_map(self, stamp_ns: int, x: float, y: float, cells: int) -> Snapshot:
@@ -439,7 +449,7 @@ class GridMapper:
         else:
             md["features"] = None
             md["features_absent"] = NO_FEATURES
-        return MapResult(self.store.table(), st, md)
+        return MapResult(self.store.result(), st, md)
 
 
 def _matrix(m: np.ndarray, name: str, cloud: Cloud) -> np.ndarray:

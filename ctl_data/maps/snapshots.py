@@ -35,6 +35,7 @@ import numpy as np
 import pyarrow as pa
 
 from ctl_data.errors import SchemaError, StageError
+from ctl_data.tables import SpilledTable
 
 BASE_LAYERS = ("elevation", "variance", "is_valid", "geo_trav")
 META_COLUMNS = ("stamp", "center_x", "center_y", "resolution", "rows", "cols")
@@ -146,19 +147,34 @@ def nearest_row(table: pa.Table, stamp_ns: int) -> int:
 #: the table is written, which copies them once more): 4 GB is 19 hours at the defaults
 #: (2 Hz, 12 x 12 cells, 7 layers).
 MAX_SNAPSHOT_BYTES = 4_000_000_000
+#: Snapshots per row group of gridmaps.parquet when extraction spills them (SnapshotStore):
+#: 1024 is 512 s at 2 Hz, 2.4 MB of geometric layers; a shorter bag's file is one row group,
+#: as before.
+SPILL_ROWS = 1024
 
 
 class SnapshotStore:
-    """Snapshots kept in memory until the table is built (small: 12 x 12 cells x layers)."""
+    """Snapshots kept in memory until the table is built (small: 12 x 12 cells x layers).
 
-    def __init__(self, layer_names: Sequence[str], max_bytes: int = MAX_SNAPSHOT_BYTES) -> None:
+    With ``spill_rows`` (extraction: :data:`SPILL_ROWS`), every ``spill_rows`` snapshots whose
+    layers are final go to a :class:`~ctl_data.tables.SpilledTable` as one row group, so an
+    hour-long bag holds one row group in memory, not 7,200 snapshots; :meth:`result` is then
+    that spilled table (the same rows; its file has a row group per ``spill_rows``). A
+    snapshot's layers are final once the mapper says so (:meth:`filled`: at once without
+    feature layers, after its feature crop is replayed with them)."""
+
+    def __init__(self, layer_names: Sequence[str], max_bytes: int = MAX_SNAPSHOT_BYTES,
+                 spill_rows: int | None = None) -> None:
         self.layer_names = list(layer_names)
         self.items: list[Snapshot] = []
         self.max_bytes = max_bytes
         self.nbytes = 0
+        self.spill_rows = spill_rows
+        self.ready = 0  # the first `ready` items are final (filled)
+        self.spilled: SpilledTable | None = None
 
     def __len__(self) -> int:
-        return len(self.items)
+        return len(self.items) + (self.spilled.num_rows if self.spilled is not None else 0)
 
     def add(self, snap: Snapshot) -> None:
         missing = [n for n in self.layer_names if n not in snap.layers]
@@ -174,9 +190,39 @@ class SnapshotStore:
         self.nbytes += size
         self.items.append(snap)
 
+    def filled(self, snap: Snapshot) -> None:
+        """``snap`` (the oldest stored one not final yet, else nothing happens) is final; with
+        ``spill_rows``, a full row group of final snapshots is spilled."""
+        if self.ready < len(self.items) and self.items[self.ready] is snap:
+            self.ready += 1
+            if self.spill_rows is not None and self.ready >= self.spill_rows:
+                self._spill(self.spill_rows)
+
+    def _spill(self, n: int) -> None:
+        if self.spilled is None:
+            self.spilled = SpilledTable()
+        self.spilled.append(self._table(self.items[:n]))
+        for s in self.items[:n]:
+            self.nbytes -= s.rows * s.cols * len(self.layer_names) * 4
+        del self.items[:n]
+        self.ready -= n
+
+    def result(self) -> pa.Table | SpilledTable:
+        """The gridmaps table: :meth:`table` where nothing was spilled, else the spilled table
+        with the snapshots still held as its last row group (every snapshot final by now)."""
+        if self.spilled is None:
+            return self.table()
+        if self.items:
+            self.ready = len(self.items)
+            self._spill(len(self.items))
+        return self.spilled
+
     def table(self) -> pa.Table:
-        """The gridmaps table: META_COLUMNS, then one list<float32> column per layer."""
-        items = self.items
+        """The gridmaps table of the snapshots held: META_COLUMNS, then one list<float32>
+        column per layer."""
+        return self._table(self.items)
+
+    def _table(self, items: Sequence[Snapshot]) -> pa.Table:
         cols: dict[str, pa.Array] = {
             "stamp": pa.array([s.stamp for s in items], pa.int64()),
             "center_x": pa.array([s.center_x for s in items], pa.float64()),

@@ -339,3 +339,33 @@ def test_release_free_heap_runs_here() -> None:
     assert release_free_heap() in (True, False)  # True on glibc, False elsewhere
     if platform.libc_ver()[0] == "glibc":
         assert release_free_heap() is True
+
+
+def test_spilled_snapshots_with_deferred_feature_crops_are_the_same_bits(tmp_path: Path) -> None:
+    """Issue 30: with ``spill_rows`` the snapshots go to disk in row groups once final; their
+    feature crops are replayed after the backbone's batch (of 4, on the worker thread), so a
+    row group waits for them: the file read back is the same bits as without spilling."""
+    import pyarrow.parquet as pq
+
+    cfg = cfg_with(visual__batch_size=4, elevation__size=3.0, visual__overlap=True)
+    tables = []
+    for spill in (None, 3):
+        rng = np.random.default_rng(5)
+        m = GridMapper(cfg, FakeExtractor(delay_s=0.02), spill_rows=spill)
+        for i in range(11):
+            img = uniform_image((40 * (i % 5), 255 - 20 * i, 90))
+            robot = pose(0.45 * np.sin(i / 2.0) + 0.08 * i, 0.1 * i, 0.2 * np.sin(i))
+            m.add_cloud(scene_cloud(rng, robot, i), robot, camera_mount(), img, CAMERA,
+                        camera_mount())
+            m.snapshot(i * 500_000_000, robot)
+        res = m.finish()
+        path = tmp_path / f"g{spill}.parquet"
+        write_table(res.table, path, "gridmaps", extra_fields=res.extra_fields)
+        tables.append(read_table(path, "gridmaps"))
+    assert pq.ParquetFile(tmp_path / "g3.parquet").metadata.num_row_groups == 4
+    assert tables[0].column_names == tables[1].column_names
+    for name in tables[0].column_names:
+        a, b = (t.column(name).combine_chunks() for t in tables)
+        flat = [x.values if hasattr(x, "values") else x for x in (a, b)]
+        assert flat[0].to_numpy().tobytes() == flat[1].to_numpy().tobytes(), name
+    assert np.isfinite(np.asarray(tables[1].column("feat_0").to_pylist(), float)).any()

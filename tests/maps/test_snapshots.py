@@ -203,3 +203,40 @@ def test_store_refuses_more_than_its_memory_bound() -> None:
         store.add(Snapshot(3, 0.0, 0.0, 0.25, 12, 12,
                            {"elevation": np.zeros((12, 12), np.float32)}))
     assert len(store) == 3
+
+
+def test_spilled_store_writes_the_table_of_the_whole_one(tmp_path: Path) -> None:
+    """Issue 30: a store that spills every 2 final snapshots to disk writes, row group by row
+    group, the table (values and metadata) the whole-table writer writes; the one snapshot
+    not final yet (a pending feature crop) waits."""
+    import pyarrow.parquet as pq
+
+    from ctl_data.tables import SpilledTable
+
+    layers = [*BASE_LAYERS, *feature_layers(2)]
+    snaps = [make_snapshot(stamp=i * 500_000_000, cx=0.25 * i, p=2) for i in range(5)]
+    for i, s in enumerate(snaps):
+        s.layers["geo_trav"][0, i % 4] = np.nan
+    whole, spilled = SnapshotStore(layers), SnapshotStore(layers, spill_rows=2)
+    for s in snaps:
+        whole.add(s)
+        spilled.add(s)
+    spilled.filled(snaps[1])  # not the oldest pending one: nothing happens
+    assert spilled.ready == 0
+    for s in snaps[:3]:
+        spilled.filled(s)
+    assert (len(spilled.items), spilled.ready, len(spilled)) == (3, 1, 5)
+    res = spilled.result()
+    assert isinstance(res, SpilledTable)
+    assert (res.num_rows, res.num_groups) == (5, 2)  # the rest: one last group
+    md = {"pipeline_hash": "abc", "map.layers": layers}
+    extra = [(n, "list<float32>") for n in feature_layers(2)]
+    write_table(whole.result(), tmp_path / "a.parquet", "gridmaps", md, extra_fields=extra)
+    write_table(res, tmp_path / "b.parquet", "gridmaps", md, extra_fields=extra)
+    a, b = (read_table(tmp_path / f, "gridmaps") for f in ("a.parquet", "b.parquet"))
+    assert pq.ParquetFile(tmp_path / "b.parquet").metadata.num_row_groups == 2
+    assert a.schema.equals(b.schema, check_metadata=True)
+    for name in a.column_names:  # the bits, NaN included
+        x, y = (t.column(name).combine_chunks() for t in (a, b))
+        flat = [v.values if hasattr(v, "values") else v for v in (x, y)]
+        assert flat[0].to_numpy().tobytes() == flat[1].to_numpy().tobytes(), name
