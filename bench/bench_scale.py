@@ -4,6 +4,7 @@
     python -m bench.bench_scale --only continual --rows 20000 200000 1000000
     python -m bench.bench_scale --only extract --seconds 120 3600
     python -m bench.bench_scale --only dataset --bags 1 10 50
+    python -m bench.bench_scale --only smoother --states 1200 6000 18000 36000
 
 Every point is its own child process (:func:`bench.bench_scaling.measure`: wall, CPU, peak
 RSS via ``os.wait4``), run with ``nice``; the machine is shared, so wall times are noisy and
@@ -17,6 +18,10 @@ the memory figures are the point.
 - ``extract``: ``ctl-data extract`` (geometry: ``traction,elevation,snapshots``) of simulated
   ``park`` bags of ``--seconds`` (camera 160x90): peak RSS of the longest against the shortest
   (target 1.2x).
+- ``smoother``: what the traction stage holds at once, the part of extraction that still grows
+  with the bag: ``run_ekf`` + ``rts_smooth`` on ``--states`` synthetic states (10 per second
+  of bag at the default ``traction.rate_hz``), each in a child: the bytes ``tracemalloc``
+  traces for the filter pass's arrays and at the smoother's peak, per state.
 - ``dataset``: ``ctl-data build-dataset`` (geometry, ``contacts.layers=[geo_trav]``, one
   worker) over ``--bags`` simulated 30 s bags (seeds 0, 1, ...; dealt over up to five
   environments) into an empty ``--work``: peak RSS against bags.
@@ -28,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -56,6 +62,23 @@ import sys
 from pathlib import Path
 from ctl_data.datasets.synthetic import make_synthetic_dataset
 make_synthetic_dataset(sys.argv[1], envs=2, n=int(sys.argv[2]) // 2, seed=0)
+"""
+
+
+SMOOTHER_CHILD = """
+import sys, time, tracemalloc
+import numpy as np
+from ctl_data.config import TractionConfig
+from ctl_data.traction.filter import run_ekf, rts_smooth
+n = int(sys.argv[1])
+rng = np.random.default_rng(0)
+meas = np.cumsum(rng.normal(size=(n, 5)) * 0.01, axis=0)
+cmd, obs = rng.uniform(-0.5, 0.5, size=(n, 2)), rng.random((n, 2)) > 0.2
+tracemalloc.start()
+fp = run_ekf(meas, cmd, obs, TractionConfig())
+held = tracemalloc.get_traced_memory()[0]
+xs, ps = rts_smooth(fp)
+print(held, tracemalloc.get_traced_memory()[1])
 """
 
 
@@ -131,10 +154,32 @@ def bench_extract(seconds: list[float]) -> dict[str, Any]:
               flush=True)
         _save("extract", {"runs": runs, "partial": True})
     by = sorted(runs, key=lambda r: r["bag_s"])
+    for r in runs:
+        r["peak_rss_ratio_to_shortest"] = round(r["peak_rss_mb"] / by[0]["peak_rss_mb"], 3)
     out = {"kind": "geometry (traction, elevation, snapshots)", "camera": [160, 90],
            "runs": runs, "peak_rss_ratio_longest_to_shortest":
                round(by[-1]["peak_rss_mb"] / by[0]["peak_rss_mb"], 3), "target": 1.2}
     _save("extract", out)
+    return out
+
+
+def bench_smoother(states: list[int]) -> dict[str, Any]:
+    import subprocess
+
+    runs = []
+    for n in states:
+        out = subprocess.run(_nice([PY, "-c", SMOOTHER_CHILD, str(n)]), cwd=ROOT, check=True,
+                             capture_output=True, text=True,
+                             env={**os.environ, "PYTHONPATH": str(ROOT)})
+        held, peak = (int(v) for v in out.stdout.split())
+        runs.append({"states": n, "bag_s_at_10_hz": n / 10,
+                     "filter_pass_mb": round(held / 1e6, 1), "peak_mb": round(peak / 1e6, 1),
+                     "peak_bytes_per_state": round(peak / n)})
+        print(f"smoother {n} states: filter pass {held / 1e6:.1f} MB, peak {peak / 1e6:.1f} MB",
+              flush=True)
+    out = {"what": "run_ekf + rts_smooth (tracemalloc, synthetic inputs, default traction "
+                   "config): the arrays of the whole series at once", "runs": runs}
+    _save("smoother", out)
     return out
 
 
@@ -170,15 +215,19 @@ def bench_dataset(counts: list[int]) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=["continual", "extract", "dataset"], required=True)
+    ap.add_argument("--only", choices=["continual", "extract", "dataset", "smoother"],
+                    required=True)
     ap.add_argument("--rows", type=int, nargs="+", default=[20000, 200000, 1000000])
     ap.add_argument("--seconds", type=float, nargs="+", default=[120, 3600])
     ap.add_argument("--bags", type=int, nargs="+", default=[1, 10, 50])
+    ap.add_argument("--states", type=int, nargs="+", default=[1200, 6000, 18000, 36000])
     a = ap.parse_args(argv)
     if a.only == "continual":
         bench_continual(a.rows)
     elif a.only == "extract":
         bench_extract(a.seconds)
+    elif a.only == "smoother":
+        bench_smoother(a.states)
     else:
         bench_dataset(a.bags)
 

@@ -36,3 +36,14 @@ def release_free_heap() -> bool:
         return False
     _trim(0)
     return True
+
+
+def release_free_memory() -> None:
+    """:func:`release_free_heap`, and pyarrow's memory pool (mimalloc or jemalloc) asked to give
+    its unused memory back too (``MemoryPool.release_unused``): between the bags of one process
+    and the environments of a dataset, so that their peaks do not stack (issue 30). It changes
+    no value."""
+    import pyarrow as pa
+
+    release_free_heap()
+    pa.default_memory_pool().release_unused()

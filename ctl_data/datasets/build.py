@@ -44,6 +44,7 @@ from ctl_data.datasets.inputs import (
 from ctl_data.datasets.splits import assign_splits
 from ctl_data.datasets.write import card_header, finish_dataset, write_parts
 from ctl_data.errors import ConfigError, DatasetError
+from ctl_data.heap import release_free_memory
 from ctl_data.layout import CARD_FILE, LABEL_COLUMNS, SPLITS, VARIANCE_COLUMNS
 from ctl_data.locks import output_lock
 from ctl_data.pipeline_file import pipeline_from_dict
@@ -367,6 +368,7 @@ def _build_locked(out: Path, envs: Mapping[str, Sequence[str | Path]], cfg: Pipe
             _check_splits({env: env_cards[env]}, cfg)
             write_parts(tmp, out.name, env, splits, header["pipeline_hash"], phi_cols, v_cols)
             del splits
+            release_free_memory()  # what the environment's rows took goes back to the OS
         assert phi_cols is not None
         assert v_cols is not None
         card = _card(header, ext_hash, every, phi_cols, v_cols, env_cards, cfg)

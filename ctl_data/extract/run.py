@@ -58,6 +58,7 @@ from ctl_data.extract.cache import (
 from ctl_data.extract.plan import plan_stages
 from ctl_data.extract.products import BY_NAME
 from ctl_data.extract.views import GridmapsView, ProductContext
+from ctl_data.heap import release_free_memory
 from ctl_data.locks import output_lock
 from ctl_data.tables import write_table
 
@@ -323,6 +324,7 @@ def _extract_worker(job: ExtractJob) -> ExtractResult:
     res = extract_bag(job.bag, cfg, job.out_dir, job.stages, progress=job.progress,
                       position=job.position, debug_mcap=job.debug_mcap,
                       torch_threads=job.torch_threads, overwrite=job.overwrite)
+    release_free_memory()  # the next bag of this process starts from a trimmed heap (issue 30)
     res.pipeline_line = line
     if text is not None:  # beside the outputs, as init-pipeline would have written it
         extra = "".join(f"# with --set {o}\n" for o in job.overrides)
