@@ -20,8 +20,8 @@ import pyarrow.parquet as pq
 
 from ctl_data import __version__
 from ctl_data.arrow_schemas import arrow_schema, schema_version
-from ctl_data.atomic import atomic_path
-from ctl_data.errors import SchemaError
+from ctl_data.atomic import atomic_path, no_space
+from ctl_data.errors import OutputError, SchemaError
 from ctl_data.versions import check_format
 
 
@@ -115,7 +115,21 @@ class SpilledTable:
         return list(self.schema.names) if self.schema is not None else []
 
     def append(self, group: pa.Table) -> None:
-        """One more row group (every group of one schema)."""
+        """One more row group (every group of one schema).
+
+        Raises:
+            OutputError: the temporary folder is full (one line naming it).
+        """
+        try:
+            self._append(group)
+        except OSError as err:
+            if no_space(err):
+                raise OutputError(f"{tempfile.gettempdir()}: cannot write the snapshots' "
+                                  "temporary file: no space left on the device (free some, or "
+                                  "set TMPDIR to a folder with room)") from err
+            raise
+
+    def _append(self, group: pa.Table) -> None:
         if self._writer is None:
             # closed by close(), which write_table calls once the groups are written
             self._file = tempfile.TemporaryFile(prefix="ctl-rows-")  # noqa: SIM115

@@ -240,3 +240,21 @@ def test_spilled_store_writes_the_table_of_the_whole_one(tmp_path: Path) -> None
         x, y = (t.column(name).combine_chunks() for t in (a, b))
         flat = [v.values if hasattr(v, "values") else v for v in (x, y)]
         assert flat[0].to_numpy().tobytes() == flat[1].to_numpy().tobytes(), name
+
+
+def test_a_full_temporary_folder_is_one_line_naming_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+
+    from ctl_data.errors import OutputError
+    from ctl_data.tables import SpilledTable
+
+    def full(self: SpilledTable, group: pa.Table) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(SpilledTable, "_append", full)
+    store = SnapshotStore(list(BASE_LAYERS), spill_rows=1)
+    snap = make_snapshot()
+    store.add(snap)
+    with pytest.raises(OutputError, match=r"cannot write the snapshots' temporary file: no "
+                       r"space left on the device .*TMPDIR"):
+        store.filled(snap)
