@@ -58,6 +58,7 @@ from ctl_data.extract.cache import (
 from ctl_data.extract.plan import plan_stages
 from ctl_data.extract.products import BY_NAME
 from ctl_data.extract.views import GridmapsView, ProductContext
+from ctl_data.heap import release_free_memory
 from ctl_data.locks import output_lock
 from ctl_data.tables import write_table
 
@@ -251,8 +252,10 @@ def _mapper(view: GridmapsView, torch_threads: int | None) -> GridMapper:
             vis = vis.model_copy(update={"device": "cpu"})
         features = FeatureExtractor.from_config(vis)
     from ctl_data.maps import mapper  # looked up at run time: benchmarks put a probe there
+    from ctl_data.maps.snapshots import SPILL_ROWS
 
-    return mapper.GridMapper(view, features)
+    # a long bag's snapshots go to disk a row group at a time (issue 30: memory flat in length)
+    return mapper.GridMapper(view, features, spill_rows=SPILL_ROWS)
 
 
 def _has_cuda() -> bool:
@@ -321,6 +324,7 @@ def _extract_worker(job: ExtractJob) -> ExtractResult:
     res = extract_bag(job.bag, cfg, job.out_dir, job.stages, progress=job.progress,
                       position=job.position, debug_mcap=job.debug_mcap,
                       torch_threads=job.torch_threads, overwrite=job.overwrite)
+    release_free_memory()  # the next bag of this process starts from a trimmed heap (issue 30)
     res.pipeline_line = line
     if text is not None:  # beside the outputs, as init-pipeline would have written it
         extra = "".join(f"# with --set {o}\n" for o in job.overrides)
