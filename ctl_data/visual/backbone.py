@@ -34,6 +34,8 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -94,11 +96,28 @@ def build_model(arch: VitArch, seed: int | None = None, layerscale: float = 1.0
     draw) and LayerScale parameters at ``layerscale``. The caller's global RNG is untouched."""
     from ctl_data.visual.vit import DinoVit, random_init
 
-    with torch.random.fork_rng(devices=[]):
+    with torch.random.fork_rng(devices=[]), one_thread():
         torch.manual_seed(0 if seed is None else seed)
         model = DinoVit(**_dims(arch, layerscale))
         random_init(model, layerscale)
     return model.eval()
+
+
+@contextmanager
+def one_thread() -> Iterator[None]:
+    """Run the block's torch operators on one intra-op thread, then restore the count.
+
+    For the start-up's element-wise work (the random init, the bfloat16 cast): the random draws
+    are serial anyway and the element-wise operators give the same bits on any thread count,
+    but on two or more threads each small operator is a parallel region whose OpenMP workers
+    spin at its barriers. On a busy machine that made the seeded init of ViT-S/14 cost about
+    2.5 CPU-s instead of 0.3 (bench/README.md, extraction start-up)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def empty_model(arch: VitArch) -> torch.nn.Module:
@@ -401,7 +420,8 @@ class Backbone:
         self.device = torch.device(cfg.device)
         self.model.to(self.device)
         if self.precision == "bf16":  # in place: the model given is the backbone's from here
-            _weights_to_bf16(self.model)
+            with one_thread():
+                _weights_to_bf16(self.model)
         torch.set_num_threads(cfg.num_threads)
 
     @property

@@ -14,6 +14,7 @@ import torch
 
 from ctl_data.config import VisualConfig
 from ctl_data.visual import backbone as bb
+from ctl_data.visual.vit import DinoVit, random_init
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -109,6 +110,38 @@ def test_bf16_weights_stored_once_are_autocasts_bits() -> None:
         want = ref(x)[:, 1 + TINY_REG.registers:].float()
     got = back.patch_tokens(imgs)
     np.testing.assert_array_equal(got, want.reshape(3, 4, 6, -1).numpy())
+
+
+# Wide enough that the init's element-wise operators are parallel regions on several threads
+# (torch splits work of more than 32768 elements): fc1 has 192 x 768 weights.
+WIDE = bb.VitArch(hidden=192, layers=1, heads=3, registers=4, pos_grid=5)
+
+
+def test_one_thread_init_and_cast_are_the_bits_of_several_threads() -> None:
+    """build_model and the bfloat16 cast run on one thread (start-up cost, backbone.py): the
+    same weights as the seeded init and the cast run directly on two threads, and the caller's
+    thread count comes back."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(4)
+            direct = DinoVit(**bb._dims(WIDE, bb.RANDOM_LAYERSCALE))
+            random_init(direct, bb.RANDOM_LAYERSCALE)
+        built = bb.build_model(WIDE, seed=4, layerscale=bb.RANDOM_LAYERSCALE)
+        assert torch.get_num_threads() == 2
+        for (key, a), (_, b) in zip(direct.state_dict().items(), built.state_dict().items(),
+                                    strict=True):
+            assert torch.equal(a, b), key
+        cfg = VisualConfig(backbone="random-vit", image_size=(56, 84), precision="bf16",
+                           num_threads=2)
+        cast = bb.Backbone(built, WIDE, cfg, {}).model.state_dict()
+        bb._weights_to_bf16(direct)  # on two threads
+        for key, a in direct.state_dict().items():
+            assert a.dtype == cast[key].dtype, key
+            assert torch.equal(a, cast[key]), key
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_weights_load_into_an_empty_model_without_an_init(tmp_path: Path) -> None:
