@@ -1,17 +1,20 @@
 """Extraction start-up: the whole ``ctl-data extract`` of one simulated bag with the visual stage,
 the code before (a git revision) and after (this checkout), alternating, in one run.
 
-    .venv/bin/python -m bench.bench_startup --bag BAG --encoder ENCODER_DIR [--before REV]
+    .venv/bin/python -m bench.bench_startup [--bag BAG] [--encoder ENCODER_DIR] [--before REV]
         [--rounds 3]
 
-Each run is the command a user types (``python -m ctl_data.cli extract BAG --out DIR --set
-visual.encoder=ENCODER``, a fresh output folder), ``--before``'s ``ctl_data`` (``git archive``)
-first on the path for the before side. Records per run the wall time, the real-time factor
-(bag seconds / wall), the CPU time of the process and its children (``wait4``) and the load
-average; then ``python -m tools.compare_outputs`` over the first before and after folders (the
-outputs must be the same). The machine may be shared: wall times then mean little on their own,
-the ratio of the alternating sides and the CPU times say more. Writes
-``bench/results/startup.json``.
+Without ``--bag`` it first simulates the 60 s park bag (``ctl-data simulate --env park --duration
+60``, seed 0) into a temporary folder (not timed); ``--encoder`` defaults to the demo's
+(``demo/encoders/mixed``, ``make demo`` trains it). Each run is the command a user types
+(``python -m ctl_data.cli extract BAG --out DIR --set visual.encoder=ENCODER``, a fresh output
+folder), ``--before``'s ``ctl_data`` (``git archive``) first on the path for the before side.
+Records per run the wall time, the real-time factor (bag seconds / wall), the CPU time of the
+process and its children (``wait4``) and the load average; then ``python -m
+tools.compare_outputs`` over the first before and after folders (the outputs must be the same).
+The machine may be shared: wall times then mean little on their own, the ratio of the
+alternating sides and the CPU times say more. Prints one line per side with the median
+real-time factor and writes ``bench/results/startup.json``.
 """
 
 from __future__ import annotations
@@ -52,16 +55,22 @@ def run_extract(src: Path, bag: Path, out: Path, encoder: Path) -> dict[str, Any
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--bag", type=Path, required=True)
-    ap.add_argument("--encoder", type=Path, required=True)
-    ap.add_argument("--before", default="02716b2", help="The revision before the change.")
+    ap.add_argument("--bag", type=Path, default=None,
+                    help="Default: simulate the 60 s park bag (seed 0) first.")
+    ap.add_argument("--encoder", type=Path, default=ROOT / "demo" / "encoders" / "mixed")
+    ap.add_argument("--before", default="7c3a3b5", help="The revision before the change.")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args()
-    info = bag_info(args.bag)
-    seconds = (info.end_ns - info.start_ns) / 1e9
     sides: dict[str, list[dict[str, Any]]] = {"before": [], "after": []}
     with tempfile.TemporaryDirectory() as tmp:
+        if args.bag is None:
+            args.bag = Path(tmp) / "park60.mcap"
+            subprocess.run([sys.executable, "-m", "ctl_data.cli", "-q", "simulate", "--env",
+                            "park", "--duration", "60", "--seed", "0", "--out", str(args.bag)],
+                           cwd=ROOT, check=True)
+        info = bag_info(args.bag)
+        seconds = (info.end_ns - info.start_ns) / 1e9
         srcs = {"before": export(args.before, Path(tmp) / "src"), "after": ROOT}
         for k in range(args.rounds):
             for side in (("before", "after") if k % 2 == 0 else ("after", "before")):
@@ -75,16 +84,25 @@ def main() -> None:
                              cwd=ROOT, capture_output=True, text=True)
     med = {s: statistics.median(r["wall_s"] for r in v) for s, v in sides.items()}
     cpu = {s: statistics.median(r["cpu_s"] for r in v) for s, v in sides.items()}
-    out = {"command": "python -m bench.bench_startup --bag BAG --encoder ENCODER "
-                      f"--before {args.before} --rounds {args.rounds}",
+    load = [x for v in sides.values() for r in v for x in r["loadavg_before_after"][::3]]
+    out = {"command": f"python -m bench.bench_startup --before {args.before} "
+                      f"--rounds {args.rounds}",
            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "cpus": os.cpu_count(),
-           "machine_shared": True, "bag_seconds": round(seconds, 1), "before": args.before,
+           "bag_seconds": round(seconds, 1), "before": args.before,
            "runs": sides, "median_wall_s": med, "median_cpu_s": cpu,
            "median_real_time_factor": {s: round(seconds / w, 2) for s, w in med.items()},
            "wall_ratio_before_over_after": round(med["before"] / med["after"], 3),
+           "cpu_ratio_before_over_after": round(cpu["before"] / cpu["after"], 3),
+           "loadavg_1min_range": [min(load), max(load)],
            "outputs_same": cmp.returncode == 0,
            "compare_outputs_tail": cmp.stdout.strip().splitlines()[-3:]}
     print(json.dumps(out, indent=1), flush=True)
+    for side in ("before", "after"):
+        print(f"{side:6s}: median wall {med[side]:.2f} s = {seconds / med[side]:.2f}x real time "
+              f"({seconds:.0f} s bag), median CPU {cpu[side]:.2f} s", flush=True)
+    print(f"before/after: wall {out['wall_ratio_before_over_after']}x, CPU "
+          f"{out['cpu_ratio_before_over_after']}x; load average {min(load)}-{max(load)}; "
+          f"outputs the same: {out['outputs_same']}", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1) + "\n")
 

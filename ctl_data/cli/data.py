@@ -188,6 +188,9 @@ def extract(
     ] = False,
 ) -> None:
     """Extract traction labels (states), gridmaps and wheel-contact samples from bags."""
+    from ctl_data.openmp import prefer_passive_wait
+
+    prefer_passive_wait()  # before torch loads (ctl_data/openmp.py)
     from ctl_data.extract import bag_id, extract_many, parse_stages
     from ctl_data.extract.run import result_line
     from ctl_data.pipeline_file import load_pipeline
@@ -241,6 +244,9 @@ def build_dataset_cmd(
     set_: SetOpt = None,
 ) -> None:
     """Extract (cached) and split wheel-contact samples into a Hive-partitioned dataset."""
+    from ctl_data.openmp import prefer_passive_wait
+
+    prefer_passive_wait()  # before torch loads (ctl_data/openmp.py)
     from ctl_data.datasets import build_dataset, load_envs_yaml, merge_envs, parse_env_args
     from ctl_data.pipeline_file import load_pipeline
 
