@@ -43,6 +43,7 @@ from typing import Any, Protocol
 import numpy as np
 import pyarrow as pa
 
+from ctl_data.arrow_arrays import arrow_array, numpy_values
 from ctl_data.arrow_schemas import arrow_schema
 from ctl_data.config import ContactConfig, FramesConfig, RobotConfig
 from ctl_data.errors import StageError
@@ -114,7 +115,7 @@ class _Grids:
             )
 
         def col(name: str, dtype: Any) -> np.ndarray:
-            a: np.ndarray = grids.column(name).to_numpy().astype(dtype)
+            a: np.ndarray = numpy_values(grids.column(name)).astype(dtype)
             return a
 
         order = np.argsort(col("stamp", np.int64), kind="stable")
@@ -126,14 +127,14 @@ class _Grids:
         self.start = np.zeros(0, dtype=np.int64)
         for name in [*dict.fromkeys(["is_valid", *layers])]:
             arr = grids.column(name).combine_chunks()
-            offsets = arr.offsets.to_numpy().astype(np.int64)
+            offsets = numpy_values(arr.offsets).astype(np.int64)
             lengths = np.diff(offsets)[order]
             bad = np.flatnonzero(lengths != self.rows * self.cols)
             if bad.size:
                 j = bad[0]
                 raise StageError(f"gridmaps: snapshot {self.stamp[j]} layer {name}: "
                                  f"{lengths[j]} values for {self.rows[j]}x{self.cols[j]} cells")
-            self.values[name] = arr.values.to_numpy(zero_copy_only=False).astype(np.float32)
+            self.values[name] = numpy_values(arr.values).astype(np.float32)
             self.start = offsets[:-1][order]  # same layout for every layer (checked above)
 
     def __len__(self) -> int:
@@ -206,7 +207,7 @@ def wheel_samples(states: pa.Table, gridmaps: pa.Table, cfg: ContactSections,
     missing = [c for c in need if c not in states.column_names]
     if missing:
         raise StageError(f"{bag_id}: states: missing column(s) {', '.join(missing)}")
-    st = {c: states.column(c).to_numpy(zero_copy_only=False) for c in need}
+    st = {c: numpy_values(states.column(c)) for c in need}
     order = np.argsort(st["stamp"].astype(np.int64), kind="stable")
     st = {c: a[order] for c, a in st.items()}
     t = st["stamp"].astype(np.int64)
@@ -228,7 +229,7 @@ def wheel_samples(states: pa.Table, gridmaps: pa.Table, cfg: ContactSections,
     keep = finite[si]
     stats["nan_label"] = int((~keep).sum())
     if "excluded" in states.column_names:  # traction.saturation=drop: not a label
-        excluded = states.column("excluded").to_numpy(zero_copy_only=False)[order].astype(bool)
+        excluded = numpy_values(states.column("excluded"))[order].astype(bool)
         stats["excluded"] = int((keep & excluded[si]).sum())
         keep &= ~excluded[si]
     inside, valid, _, vals = _valid(grids, layers, sj, wx_all[si], wy_all[si])
@@ -252,7 +253,7 @@ def wheel_samples(states: pa.Table, gridmaps: pa.Table, cfg: ContactSections,
     stats["states_with_samples"] = int(np.unique(i).size)
 
     cols: dict[str, Any] = {
-        "bag_id": pa.array([bag_id] * k.size, pa.string()),
+        "bag_id": arrow_array([bag_id] * k.size, pa.string()),
         "stamp": t[i],
         "snapshot_stamp": grids.stamp[j],
         "segment": st["segment"][i].astype(np.int32),
@@ -273,11 +274,11 @@ def wheel_samples(states: pa.Table, gridmaps: pa.Table, cfg: ContactSections,
     cols["observable_x"] = st["observable_x"][i].astype(bool)
     cols["observable_z"] = st["observable_z"][i].astype(bool)
     cols["views"] = np.ones(k.size, np.int32)  # one (state, snapshot) pair each
-    cols["pipeline_hash"] = pa.array([pipeline_hash] * k.size, pa.string())
+    cols["pipeline_hash"] = arrow_array([pipeline_hash] * k.size, pa.string())
 
     extra = [(c, "float32") for c in phi_cols] + [(c, "float64") for c in inputs]
     schema = arrow_schema("samples", extra)
-    table = pa.table({f.name: pa.array(cols[f.name], f.type) for f in schema}, schema=schema)
+    table = pa.table({f.name: arrow_array(cols[f.name], f.type) for f in schema}, schema=schema)
     metadata = {
         "phi_columns": json.dumps(phi_cols),
         "v_columns": json.dumps(inputs),

@@ -80,4 +80,7 @@ def read_table(path: str | Path, name: str) -> pa.Table:
         raise SchemaError(f"{path}: is a {md.get('ctl.schema', 'foreign')!r} table, "
                           f"expected {name!r}")
     check_format(name, md.get("ctl.schema_version", "0.0"), str(path))
-    return pq.read_table(path)
+    # one file: ParquetFile, not pq.read_table, whose dataset module imports pandas (0.2 s;
+    # ctl_data/arrow_arrays.py); the same table
+    with pq.ParquetFile(path) as f:
+        return f.read()

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from ctl_data.arrow_arrays import arrow_array
 from ctl_data.errors import SchemaError, StageError
 
 BASE_LAYERS = ("elevation", "variance", "is_valid", "geo_trav")
@@ -178,17 +179,17 @@ class SnapshotStore:
         """The gridmaps table: META_COLUMNS, then one list<float32> column per layer."""
         items = self.items
         cols: dict[str, pa.Array] = {
-            "stamp": pa.array([s.stamp for s in items], pa.int64()),
-            "center_x": pa.array([s.center_x for s in items], pa.float64()),
-            "center_y": pa.array([s.center_y for s in items], pa.float64()),
-            "resolution": pa.array([s.resolution for s in items], pa.float64()),
-            "rows": pa.array([s.rows for s in items], pa.int32()),
-            "cols": pa.array([s.cols for s in items], pa.int32()),
+            "stamp": arrow_array([s.stamp for s in items], pa.int64()),
+            "center_x": arrow_array([s.center_x for s in items], pa.float64()),
+            "center_y": arrow_array([s.center_y for s in items], pa.float64()),
+            "resolution": arrow_array([s.resolution for s in items], pa.float64()),
+            "rows": arrow_array([s.rows for s in items], pa.int32()),
+            "cols": arrow_array([s.cols for s in items], pa.int32()),
         }
         sizes = np.array([s.rows * s.cols for s in items], dtype=np.int64)
-        offsets = pa.array(np.r_[0, np.cumsum(sizes)].astype(np.int32), pa.int32())
+        offsets = arrow_array(np.r_[0, np.cumsum(sizes)].astype(np.int32), pa.int32())
         for name in self.layer_names:
             flat = (np.concatenate([s.layers[name].reshape(-1) for s in items]).astype(np.float32)
                     if items else np.zeros(0, np.float32))
-            cols[name] = pa.ListArray.from_arrays(offsets, pa.array(flat, pa.float32()))
+            cols[name] = pa.ListArray.from_arrays(offsets, arrow_array(flat, pa.float32()))
         return pa.table(cols)

@@ -14,6 +14,7 @@ from typing import Any, Protocol
 import numpy as np
 import pyarrow as pa
 
+from ctl_data.arrow_arrays import arrow_array
 from ctl_data.arrow_schemas import arrow_schema
 from ctl_data.config import OdometryConfig, TopicsConfig, TractionConfig
 from ctl_data.errors import StageError
@@ -237,7 +238,8 @@ def estimate_traction(
     cols["segment"] = np.concatenate(
         [np.full(len(p["stamp"]), i, np.int32) for i, p in enumerate(parts)]
     )
-    table = pa.Table.from_arrays([pa.array(cols[f.name], f.type) for f in schema], schema=schema)
+    table = pa.Table.from_arrays([arrow_array(cols[f.name], f.type) for f in schema],
+                                 schema=schema)
     n = len(cols["stamp"])
     stats.update(
         n_states=n,
