@@ -88,7 +88,7 @@ def main() -> None:
     out = {"command": f"python -m bench.bench_startup --before {args.before} "
                       f"--rounds {args.rounds}",
            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "cpus": os.cpu_count(),
-           "bag_seconds": round(seconds, 1), "before": args.before,
+           "nice": os.nice(0), "bag_seconds": round(seconds, 1), "before": args.before,
            "runs": sides, "median_wall_s": med, "median_cpu_s": cpu,
            "median_real_time_factor": {s: round(seconds / w, 2) for s, w in med.items()},
            "wall_ratio_before_over_after": round(med["before"] / med["after"], 3),
