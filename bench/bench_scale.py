@@ -18,10 +18,11 @@ the memory figures are the point.
 - ``extract``: ``ctl-data extract`` (geometry: ``traction,elevation,snapshots``) of simulated
   ``park`` bags of ``--seconds`` (camera 160x90): peak RSS of the longest against the shortest
   (target 1.2x).
-- ``smoother``: what the traction stage holds at once, the part of extraction that still grows
-  with the bag: ``run_ekf`` + ``rts_smooth`` on ``--states`` synthetic states (10 per second
-  of bag at the default ``traction.rate_hz``), each in a child: the bytes ``tracemalloc``
-  traces for the filter pass's arrays and at the smoother's peak, per state.
+- ``smoother``: what the traction stage holds at once: ``run_ekf`` + ``rts_smooth`` (the
+  whole series in memory) against ``filter_and_smooth`` (the same bits, bounded: the filter
+  pass and the cyclic reduction on temporary files) on ``--states`` synthetic states (10 per
+  second of bag at the default ``traction.rate_hz``), each in a child: the bytes
+  ``tracemalloc`` traces at the peak (and held after the filter pass / the result), per state.
 - ``dataset``: ``ctl-data build-dataset`` (geometry, ``contacts.layers=[geo_trav]``, one
   worker) over ``--bags`` simulated 30 s bags (seeds 0, 1, ...; dealt over up to five
   environments) into an empty ``--work``: peak RSS against bags.
@@ -70,15 +71,21 @@ import sys, time, tracemalloc
 import numpy as np
 from ctl_data.config import TractionConfig
 from ctl_data.traction.filter import run_ekf, rts_smooth
-n = int(sys.argv[1])
+from ctl_data.traction.smoother import filter_and_smooth
+n, how = int(sys.argv[1]), sys.argv[2]
 rng = np.random.default_rng(0)
 meas = np.cumsum(rng.normal(size=(n, 5)) * 0.01, axis=0)
 cmd, obs = rng.uniform(-0.5, 0.5, size=(n, 2)), rng.random((n, 2)) > 0.2
 tracemalloc.start()
-fp = run_ekf(meas, cmd, obs, TractionConfig())
-held = tracemalloc.get_traced_memory()[0]
-xs, ps = rts_smooth(fp)
-print(held, tracemalloc.get_traced_memory()[1])
+t0 = time.process_time()
+if how == "in_memory":
+    fp = run_ekf(meas, cmd, obs, TractionConfig())
+    held = tracemalloc.get_traced_memory()[0]
+    xs, ps = rts_smooth(fp)
+else:
+    fs = filter_and_smooth(meas, cmd, obs, TractionConfig())
+    held = tracemalloc.get_traced_memory()[0]  # the result: 4 arrays (n, 7)
+print(held, tracemalloc.get_traced_memory()[1], time.process_time() - t0)
 """
 
 
@@ -168,17 +175,22 @@ def bench_smoother(states: list[int]) -> dict[str, Any]:
 
     runs = []
     for n in states:
-        out = subprocess.run(_nice([PY, "-c", SMOOTHER_CHILD, str(n)]), cwd=ROOT, check=True,
-                             capture_output=True, text=True,
-                             env={**os.environ, "PYTHONPATH": str(ROOT)})
-        held, peak = (int(v) for v in out.stdout.split())
-        runs.append({"states": n, "bag_s_at_10_hz": n / 10,
-                     "filter_pass_mb": round(held / 1e6, 1), "peak_mb": round(peak / 1e6, 1),
-                     "peak_bytes_per_state": round(peak / n)})
-        print(f"smoother {n} states: filter pass {held / 1e6:.1f} MB, peak {peak / 1e6:.1f} MB",
-              flush=True)
-    out = {"what": "run_ekf + rts_smooth (tracemalloc, synthetic inputs, default traction "
-                   "config): the arrays of the whole series at once", "runs": runs}
+        run: dict[str, Any] = {"states": n, "bag_s_at_10_hz": n / 10}
+        for how in ("in_memory", "bounded"):  # alternating, each in its own child
+            out = subprocess.run(_nice([PY, "-c", SMOOTHER_CHILD, str(n), how]), cwd=ROOT,
+                                 check=True, capture_output=True, text=True,
+                                 env={**os.environ, "PYTHONPATH": str(ROOT)})
+            held, peak, cpu = (float(v) for v in out.stdout.split())
+            run[how] = {"held_mb": round(held / 1e6, 1), "peak_mb": round(peak / 1e6, 1),
+                        "peak_bytes_per_state": round(peak / n), "cpu_s": round(cpu, 2)}
+            print(f"smoother {n} states, {how}: held {held / 1e6:.1f} MB, peak "
+                  f"{peak / 1e6:.1f} MB, cpu {cpu:.2f} s", flush=True)
+        runs.append(run)
+    out = {"what": "tracemalloc peak of the traction filter + smoother on synthetic inputs "
+                   "(default traction config); in_memory: run_ekf + rts_smooth, the whole "
+                   "series at once (held: the filter pass); bounded: "
+                   "traction.smoother.filter_and_smooth, the same bits (held: its result, "
+                   "4 arrays (n, 7))", "runs": runs}
     _save("smoother", out)
     return out
 

@@ -18,7 +18,7 @@ from ctl_data.arrow_schemas import arrow_schema
 from ctl_data.config import OdometryConfig, TopicsConfig, TractionConfig
 from ctl_data.errors import StageError
 from ctl_data.traction.command import DriveModel
-from ctl_data.traction.filter import XI_X, XI_Z, FilterPass, rts_smooth, run_ekf
+from ctl_data.traction.filter import XI_X, XI_Z
 from ctl_data.traction.inputs import (
     NS,
     Segment,
@@ -31,6 +31,7 @@ from ctl_data.traction.inputs import (
 )
 from ctl_data.traction.measured import MotionSensors, describe, measured_motion
 from ctl_data.traction.quality import drive_warnings, measure_drive
+from ctl_data.traction.smoother import filter_and_smooth
 
 
 @dataclass(frozen=True)
@@ -155,12 +156,9 @@ def _filter_segment(seg: Segment, cfg: TractionSections, sensors: MotionSensors 
                 counts[k] = counts.get(k, 0) + v
     if t.clip_reverse:
         meas[:, 3] = np.maximum(meas[:, 3], 0.0)
-    fp: FilterPass = run_ekf(meas, seg.actuated, observable, t, measured=measured,
-                             r_motion=r_motion)
-    if t.smoother:
-        xs, ps = rts_smooth(fp)
-    else:
-        xs, ps = fp.x_post, fp.p_post
+    # bounded memory, the bits of run_ekf + rts_smooth (ctl_data.traction.smoother)
+    fs = filter_and_smooth(meas, seg.actuated, observable, t, smooth=t.smoother,
+                           measured=measured, r_motion=r_motion)
     yaw = (seg.pose[:, 2] + np.pi) % (2 * np.pi) - np.pi
     return {
         "stamp": seg.stamp,
@@ -171,14 +169,14 @@ def _filter_segment(seg: Segment, cfg: TractionSections, sensors: MotionSensors 
         "wz": seg.body_vel[:, 1] if sensors is None else meas[:, 4],
         "v_cmd": seg.cmd[:, 0],
         "w_cmd": seg.cmd[:, 1],
-        "xi_x": xs[:, XI_X],
-        "xi_z": xs[:, XI_Z],
-        "xi_x_var": np.maximum(ps[:, XI_X, XI_X], 0.0),
-        "xi_z_var": np.maximum(ps[:, XI_Z, XI_Z], 0.0),
-        "xi_x_filt": fp.x_post[:, XI_X],
-        "xi_z_filt": fp.x_post[:, XI_Z],
-        "xi_x_filt_var": fp.p_post[:, XI_X, XI_X],
-        "xi_z_filt_var": fp.p_post[:, XI_Z, XI_Z],
+        "xi_x": fs.x_smooth[:, XI_X],
+        "xi_z": fs.x_smooth[:, XI_Z],
+        "xi_x_var": np.maximum(fs.var_smooth[:, XI_X], 0.0),
+        "xi_z_var": np.maximum(fs.var_smooth[:, XI_Z], 0.0),
+        "xi_x_filt": fs.x_filt[:, XI_X],
+        "xi_z_filt": fs.x_filt[:, XI_Z],
+        "xi_x_filt_var": fs.var_filt[:, XI_X],
+        "xi_z_filt_var": fs.var_filt[:, XI_Z],
         "observable_x": observable[:, 0],
         "observable_z": observable[:, 1],
         "cmd_stale": seg.cmd_stale,

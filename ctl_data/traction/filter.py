@@ -33,6 +33,7 @@ recursion is solved by cyclic reduction in batched numpy.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -223,6 +224,22 @@ def run_ekf(
     first state starts from ``meas[0]`` whatever is measured (its pose, its velocities).
 
     ``reference=True`` calls filterpy's own generic ``update`` (slower; same numbers)."""
+    return next(filter_blocks(meas, cmd, observable, cfg, max(len(meas), 1), reference,
+                              measured, r_motion))
+
+
+def filter_blocks(
+    meas: np.ndarray,
+    cmd: np.ndarray,
+    observable: np.ndarray,
+    cfg: TractionConfig,
+    block: int,
+    reference: bool = False,
+    measured: np.ndarray | None = None,
+    r_motion: tuple[float, ...] | None = None,
+) -> Iterator[FilterPass]:
+    """:func:`run_ekf`'s pass, ``block`` states at a time (the last block may be shorter): the
+    same filter, the same numbers; each block's arrays are new (a consumer may keep them)."""
     n = len(meas)
     dt = 1.0 / cfg.rate_hz
     ekf = TractionEKF(dt)
@@ -237,46 +254,51 @@ def run_ekf(
     base = _base_jacobian()
     cases: dict[tuple[bool, ...], _Rows] = {}
     mask = (np.ones((n, 5), bool) if measured is None else np.asarray(measured, bool)).tolist()
-
-    x_prior = np.empty((n, N_STATE))
-    x_post = np.empty((n, N_STATE))
-    p_prior = np.empty((n, N_STATE, N_STATE))
-    p_post = np.empty((n, N_STATE, N_STATE))
-    jac = np.empty((n, N_STATE, N_STATE))
-    x_prior[0] = x_post[0] = ekf.x[:, 0]
-    p_prior[0] = p_post[0] = ekf.P
-    jac[0] = np.eye(N_STATE)
     cmd_list = cmd.tolist()
     obs_list = observable.tolist()
-    for k in range(1, n):
-        u = cmd_list[k]
-        ekf.F = jac[k]  # written in place: the stored Jacobian is the one used
-        ekf.F[...] = base
-        ekf.set_jacobian(u[0], u[1])
-        if walk_first:
-            ekf.P[XI_X, XI_X] += q_xi[0]
-            ekf.P[XI_Z, XI_Z] += q_xi[1]
-        ekf.predict(u=u)
-        x_prior[k] = ekf.x[:, 0]
-        p_prior[k] = ekf.P
-        key = (obs_list[k][0], obs_list[k][1], *mask[k])
-        rows = cases.get(key)
-        if rows is None:
-            rows = cases[key] = _Rows(cfg, key[0], key[1], tuple(mask[k]), r_motion)
-        z = rows.z
-        z[:rows.n_motion, 0] = meas[k, rows.motion]
-        for i, state, pull in rows.pseudo:
-            z[i, 0] = 1.0 if pull else ekf.x[state, 0]
-        if not len(rows.r_diag):  # nothing measured at this state: the prior stands
-            pass
-        elif reference:
-            ExtendedKalmanFilter.update(ekf, z, rows.jac, rows.hx, R=rows.r,
-                                        residual=rows.residual)
-        else:
-            ekf.update_rows(z, rows)
-        x_post[k] = ekf.x[:, 0]
-        p_post[k] = ekf.P
-    return FilterPass(x_prior, p_prior, x_post, p_post, jac)
+    for start in range(0, n, block):
+        size = min(block, n - start)
+        x_prior = np.empty((size, N_STATE))
+        x_post = np.empty((size, N_STATE))
+        p_prior = np.empty((size, N_STATE, N_STATE))
+        p_post = np.empty((size, N_STATE, N_STATE))
+        jac = np.empty((size, N_STATE, N_STATE))
+        first = 0
+        if start == 0:
+            x_prior[0] = x_post[0] = ekf.x[:, 0]
+            p_prior[0] = p_post[0] = ekf.P
+            jac[0] = np.eye(N_STATE)
+            first = 1
+        for j in range(first, size):
+            k = start + j
+            u = cmd_list[k]
+            ekf.F = jac[j]  # written in place: the stored Jacobian is the one used
+            ekf.F[...] = base
+            ekf.set_jacobian(u[0], u[1])
+            if walk_first:
+                ekf.P[XI_X, XI_X] += q_xi[0]
+                ekf.P[XI_Z, XI_Z] += q_xi[1]
+            ekf.predict(u=u)
+            x_prior[j] = ekf.x[:, 0]
+            p_prior[j] = ekf.P
+            key = (obs_list[k][0], obs_list[k][1], *mask[k])
+            rows = cases.get(key)
+            if rows is None:
+                rows = cases[key] = _Rows(cfg, key[0], key[1], tuple(mask[k]), r_motion)
+            z = rows.z
+            z[:rows.n_motion, 0] = meas[k, rows.motion]
+            for i, state, pull in rows.pseudo:
+                z[i, 0] = 1.0 if pull else ekf.x[state, 0]
+            if not len(rows.r_diag):  # nothing measured at this state: the prior stands
+                pass
+            elif reference:
+                ExtendedKalmanFilter.update(ekf, z, rows.jac, rows.hx, R=rows.r,
+                                            residual=rows.residual)
+            else:
+                ekf.update_rows(z, rows)
+            x_post[j] = ekf.x[:, 0]
+            p_post[j] = ekf.P
+        yield FilterPass(x_prior, p_prior, x_post, p_post, jac)
 
 
 def rts_smooth(fp: FilterPass) -> tuple[np.ndarray, np.ndarray]:
