@@ -27,7 +27,9 @@ The filter itself is filterpy's :class:`~filterpy.kalman.ExtendedKalmanFilter` d
 its own ``predict`` / ``update``; we only precompute the per-case H and R matrices and keep the
 callbacks allocation-free. The smoother is Rauch-Tung-Striebel with the stored Jacobians
 ``F_k`` and priors: the gains are solved for all steps at once, the backward
-recursion is solved by cyclic reduction in batched numpy.
+recursion is solved by cyclic reduction in batched numpy. These two hold the whole series in
+memory; :mod:`ctl_data.traction.smoother` (what the stage runs) gives the same bits in bounded
+memory, from :func:`filter_blocks`.
 """
 
 from __future__ import annotations
