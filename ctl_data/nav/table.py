@@ -68,6 +68,12 @@ def group_rows(methods: list[MethodResult], seed: int = 0) -> list[GroupRow]:
     return rows
 
 
+def _p(p: float) -> float:
+    """A p-value to 3 significant digits (rounding to decimals wrote 24 vs 0 discordant pairs,
+    p = 1.2e-7, as 0)."""
+    return float(f"{p:.3g}")
+
+
 def comparisons(methods: list[MethodResult], focus: str = FOCUS, seed: int = 0
                 ) -> list[Comparison]:
     """``focus`` against every other group on the same (seed, pair) trials: exact McNemar on
@@ -86,14 +92,14 @@ def comparisons(methods: list[MethodResult], focus: str = FOCUS, seed: int = 0
             out.append(Comparison(a=focus, b=g, measure=measure, pairs=int(a.size),
                                   a_mean=round(float(a.mean()), 4),
                                   b_mean=round(float(b.mean()), 4), a_only=n10, b_only=n01,
-                                  test="exact McNemar (two-sided)", p=round(p, 5)))
+                                  test="exact McNemar (two-sided)", p=_p(p)))
         a, b = stats.paired(fa["ood"], o["ood"])
         p = stats.sign_flip(a - b, seed)
         out.append(Comparison(a=focus, b=g, measure="ood_fraction", pairs=int(a.size),
                               a_mean=round(float(a.mean()), 4), b_mean=round(float(b.mean()), 4),
                               a_only=None, b_only=None,
                               test="sign-flip permutation of the mean difference (two-sided)",
-                              p=round(p, 5)))
+                              p=_p(p)))
     return out
 
 

@@ -95,6 +95,10 @@ def test_rows_comparisons_and_ranking_of_a_small_table() -> None:
     goal_wvn = next(c for c in comps if c.b == "wvn" and c.measure == "goal")
     assert (goal_wvn.a_only, goal_wvn.b_only, goal_wvn.pairs) == (16, 0, 20)
     assert goal_wvn.p == pytest.approx(2 / 2**16, abs=1e-5)
+    ood_wvn = next(c for c in comps if c.b == "wvn" and c.measure == "ood_avoided")
+    assert ood_wvn.a_only == 20  # 2 / 2**20 = 1.9e-6: kept to 3 significant digits, not 0
+    assert ood_wvn.p == pytest.approx(2 / 2**20, rel=1e-2)
+    assert ood_wvn.p > 0
     oracle = next(c for c in comps if c.b == "oracle" and c.measure == "goal")
     assert oracle.pairs == 20
     assert oracle.p == 1.0
