@@ -44,6 +44,25 @@ class PoseTrack:
         self._ns = np.zeros(capacity, dtype=np.int64)
         self._pose = np.zeros((capacity, 7), dtype=np.float64)  # x, y, z, qx, qy, qz, qw
         self._n = 0
+        self._first: int | None = None  # the first pose's stamp, once some are forgotten
+        self._kept_ns: int | None = None  # the first pose kept then
+
+    def forget_before(self, ns: int, least: int = 4096) -> None:
+        """Drop the poses before the last one at or before ``ns``, once at least ``least`` can
+        go, so that the arrays stop growing over a long bag; :meth:`at` is unchanged from
+        ``ns`` on and refuses the stamps before (:attr:`first_ns` stays the first pose's)."""
+        if self._n < 2:
+            return
+        i = int(np.searchsorted(self._ns[: self._n], ns, side="right")) - 1
+        if i < max(1, least):
+            return
+        if self._first is None:
+            self._first = int(self._ns[0])
+        k = self._n - i
+        self._ns[:k] = self._ns[i : self._n].copy()
+        self._pose[:k] = self._pose[i : self._n].copy()
+        self._n = k
+        self._kept_ns = int(self._ns[0])
 
     def append(self, ns: int, pose: tuple[float, ...]) -> None:
         if self._n and ns <= self._ns[self._n - 1]:
@@ -60,7 +79,7 @@ class PoseTrack:
 
     @property
     def first_ns(self) -> int:
-        return int(self._ns[0])
+        return int(self._ns[0]) if self._first is None else self._first
 
     @property
     def last_ns(self) -> int:
@@ -73,6 +92,9 @@ class PoseTrack:
         """4x4 ``odom_T_base`` at ``ns``, clamped to the track's span."""
         if self._n == 0:
             raise StageError("no odometry pose yet")
+        if self._kept_ns is not None and ns < self._kept_ns:
+            raise StageError(f"the odometry pose at {ns} ns was forgotten (poses are kept from "
+                             f"{self._kept_ns} ns)")
         if self._n == 1:
             return transform_matrix(self._pose[0, :3], self._pose[0, 3:])
         stamps = self._ns[: self._n]

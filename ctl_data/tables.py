@@ -35,10 +35,28 @@ def conform(table: pa.Table, name: str, extra_fields: list[tuple[str, str]] | No
         raise SchemaError(f"{where}: missing column(s) {sorted(want - have)} of schema {name}")
     if have - want:
         raise SchemaError(f"{where}: column(s) {sorted(have - want)} are not in schema {name}")
+    table = table.select(schema.names)
+    if table.schema.equals(schema, check_metadata=False):
+        # already the schema's types: no cast (and no copy of every column); the metadata is
+        # the schema's, as a cast gives it
+        return table.replace_schema_metadata(schema.metadata)
     try:
-        return table.select(schema.names).cast(schema)
+        return table.cast(schema)
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as err:
         raise SchemaError(f"{where}: does not fit schema {name}: {err}") from err
+
+
+def parquet_options(schema: pa.Schema) -> dict[str, Any]:
+    """How every table is written: zstd, and dictionary pages only for the flat columns that are
+    not floating point (stamps, counts, flags). Floating-point values (scalars and lists) are
+    written plain: continuous values rarely repeat, so a dictionary makes the file larger (a
+    120 s bag's states 194 -> 163 kB, its gridmaps 229 -> 126 kB) and its writer holds up to a
+    megabyte of dictionary per column while the row group is open, memory that grows with the
+    rows (issue 30: +34 MB for an hour's states, 3 MB plain). The values read back are the same
+    bits either way."""
+    flat = [f.name for f in schema
+            if not pa.types.is_floating(f.type) and not pa.types.is_nested(f.type)]
+    return {"compression": "zstd", "use_dictionary": flat}
 
 
 def write_table(
@@ -68,7 +86,7 @@ def write_table(
     table = conform(table, name, extra_fields, where=str(path))
     table = table.replace_schema_metadata({**(table.schema.metadata or {}), **meta})
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, compression="zstd")
+        pq.write_table(table, tmp, **parquet_options(table.schema))
     return path
 
 
@@ -82,7 +100,7 @@ def _write_groups(table: SpilledTable, path: Path, name: str, meta: dict[str, st
                 group = conform(group, name, extra_fields, where=str(path))
                 group = group.replace_schema_metadata({**(group.schema.metadata or {}), **meta})
                 if writer is None:
-                    writer = pq.ParquetWriter(tmp, group.schema, compression="zstd")
+                    writer = pq.ParquetWriter(tmp, group.schema, **parquet_options(group.schema))
                 writer.write_table(group, row_group_size=max(1, group.num_rows))
         finally:
             if writer is not None:

@@ -129,6 +129,8 @@ class _Samples:
     n: int = 0
     in_order: bool = True
     _sorted: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    forgotten: int = 0  # samples dropped from the front by forget_before (named in messages)
+    first_ever: int | None = None  # the first sample's stamp, once some are forgotten
 
     def append(self, ns: np.ndarray, t: np.ndarray, q: np.ndarray) -> None:
         if self.in_order and len(ns):  # the usual case: drop repeats here, sort never
@@ -150,6 +152,24 @@ class _Samples:
         self.q[self.n : self.n + k] = q / np.linalg.norm(q, axis=1, keepdims=True)
         self.n += k
         self._sorted = None
+
+    def forget_before(self, ns: int, least: int) -> None:
+        """Drop the samples before the last one at or before ``ns``, so that a lookup at ``ns``
+        or later interpolates exactly as before, once at least ``least`` of them can go (the
+        arrays keep their capacity: a long recording's edge stops growing). Samples that
+        arrived out of order are kept (they are sorted on demand)."""
+        if not self.in_order or self.n < 2:
+            return
+        i = int(np.searchsorted(self.ns[: self.n], ns, side="right")) - 1
+        if i < max(1, least):
+            return
+        if self.first_ever is None:
+            self.first_ever = int(self.ns[0])
+        k = self.n - i
+        self.ns[:k] = self.ns[i : self.n].copy()
+        self.t[:k] = self.t[i : self.n].copy()
+        self.q[:k] = self.q[i : self.n].copy()
+        self.n, self.forgotten, self._sorted = k, self.forgotten + i, None
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Samples by stamp (a repeated stamp keeps its first sample)."""
@@ -404,6 +424,15 @@ class TransformBuffer:
         span = self.span(target, source)
         return float("inf") if span is None else float(span[1])
 
+    def forget_before(self, ns: int, least: int = 4096) -> None:
+        """Every dynamic edge drops its samples before the last one at or before ``ns`` (once
+        ``least`` can go): lookups at ``ns`` or later are unchanged, earlier ones are refused
+        as outside the samples. The extraction's pass calls it as it goes (issue 30: an hour
+        of 50 Hz odometry is 180 000 samples)."""
+        for edge in self._edges.values():
+            if isinstance(edge, _Samples):
+                edge.forget_before(ns, least)
+
     # -- lookups ----------------------------------------------------------------------------
     def _up(self, frames: list[str], stamps: np.ndarray | None) -> np.ndarray:
         """``ancestor_T_frames[0]`` along ``frames`` (a list from :meth:`path`), static: (4, 4)
@@ -460,14 +489,16 @@ class TransformBuffer:
         i = int(np.searchsorted(ns, t))
         before = f"{int(ns[i - 1])} ns" if i > 0 else "none"
         after = f"{int(ns[i])} ns" if i < len(ns) else "none"
-        side = (f"{(ns[0] - t) / NS:.3f} s before the first" if t < ns[0]
+        first = int(ns[0]) if edge.first_ever is None else edge.first_ever
+        side = (f"{(first - t) / NS:.3f} s before the first" if t < first
+                else f"{(ns[0] - t) / NS:.3f} s before the first kept" if t < ns[0]
                 else f"{(t - ns[-1]) / NS:.3f} s after the last")
         many = f" ({int(bad.sum())} of {len(ts)} stamps are outside)" if len(ts) > 1 else ""
         raise TransformError(
             f"{self._where()}no transform from frame {target!r} to {source!r} at stamp {t} ns: "
-            f"it is {side} sample of {edge.parent} -> {child} ({edge.origin}, {len(ns)} samples "
-            f"{int(ns[0])}..{int(ns[-1])} ns; nearest before: {before}, after: {after}); tf does "
-            f"not extrapolate{many}")
+            f"it is {side} sample of {edge.parent} -> {child} ({edge.origin}, "
+            f"{len(ns) + edge.forgotten} samples {first}..{int(ns[-1])} ns; nearest before: "
+            f"{before}, after: {after}); tf does not extrapolate{many}")
 
     def can_transform(self, target: str, source: str, stamp: int) -> bool:
         try:

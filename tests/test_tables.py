@@ -72,3 +72,27 @@ def test_wrong_table_kind_refused(schema_dir: Path, tmp_path: Path) -> None:
     with pytest.raises(SchemaError, match="is a 'foreign' table"):
         tables.read_table(p, "demo")
 
+
+
+def test_floats_are_written_plain_the_rest_with_a_dictionary(tmp_path: Path) -> None:
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=5000)
+    x[::7] = np.nan
+    t = pa.table({"stamp": np.repeat(np.arange(50), 100), "x": x,
+                  "h": pa.array([list(rng.random(4).astype(np.float32)) for _ in range(5000)],
+                                pa.list_(pa.float32())), "ok": x > 0})
+    opts = tables.parquet_options(t.schema)
+    assert opts["use_dictionary"] == ["stamp", "ok"]
+    pq.write_table(t, tmp_path / "a.parquet", **opts)
+    md = pq.ParquetFile(tmp_path / "a.parquet").metadata.row_group(0)
+    enc = {md.column(i).path_in_schema: md.column(i).encodings for i in range(md.num_columns)}
+    assert "RLE_DICTIONARY" in enc["stamp"]
+    assert "RLE_DICTIONARY" not in enc["x"]
+    assert "RLE_DICTIONARY" not in enc["h.list.element"]
+    back = pq.read_table(tmp_path / "a.parquet")
+    assert back.column("x").to_numpy().tobytes() == x.tobytes()  # NaNs included: the same bits
+    assert back.column("h").combine_chunks().flatten().equals(t.column("h").combine_chunks()
+                                                              .flatten())

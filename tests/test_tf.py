@@ -186,3 +186,28 @@ def test_tf_topics_beside_tf_static() -> None:
     with pytest.raises(TopicError, match=r"b\.bag: topic /tf \(/tf_static without _static\) has "
                        r"type std_msgs/msg/String"):
         tf_topics("/tf_static", {"/tf": SimpleNamespace(msgtype="std_msgs/msg/String")}, "b.bag")
+
+
+def test_forgotten_samples_leave_later_lookups_unchanged() -> None:
+    full, kept = TransformBuffer("bag.mcap"), TransformBuffer("bag.mcap")
+    ns = np.arange(0, 10_000, 10)
+    t = np.c_[np.arange(len(ns)) * 0.01, np.zeros(len(ns)), np.zeros(len(ns))]
+    q = np.array([_q(0.001 * i) for i in range(len(ns))])
+    for tf in (full, kept):
+        tf.add_samples("odom", "base", ns, t, q)
+        tf.set_static("base", "cam", transform_matrix((0.5, 0, 1), _q(0.3)))
+        tf.add_samples("odom", "late", np.array([5, 3]), np.zeros((2, 3)),
+                       np.array([_q(0), _q(0)]))  # out of order: kept whole
+    kept.forget_before(7_005, least=16)
+    at = np.array([7_000, 7_005, 8_123, 9_990])
+    np.testing.assert_array_equal(kept.lookup("odom", "cam", at), full.lookup("odom", "cam", at))
+    # before what is kept: refused, naming the first kept and every sample the edge had
+    with pytest.raises(TransformError, match=r"at stamp 6000 ns: it is 0\.000 s before the "
+                       r"first kept sample of odom -> base \(/tf, 1000 samples 0\.\.9990 ns"):
+        kept.lookup("odom", "cam", 6_000)
+    with pytest.raises(TransformError, match=r"before the first sample of odom -> base"):
+        kept.lookup("odom", "cam", -5)
+    np.testing.assert_array_equal(kept.lookup("odom", "late", 4), full.lookup("odom", "late", 4))
+    kept.forget_before(7_010, least=16)  # fewer than `least` more: nothing changes
+    np.testing.assert_array_equal(kept.lookup("odom", "cam", 7_000),
+                                  full.lookup("odom", "cam", 7_000))

@@ -63,6 +63,13 @@ IMAGE_BUFFER = 8
 # A cloud whose frame the tree has not reached by its stamp waits; once the odometry is this far
 # past it the tree is taken to have stopped there (the cloud is counted, not fused).
 TF_WAIT_NS = 2_000_000_000
+# The pose track and the tree's dynamic samples keep the last KEEP_POSES_NS of odometry (and what
+# a waiting cloud or the next snapshot needs); older ones are dropped as the pass goes, every
+# FORGET_EVERY poses, so that their memory does not grow with the bag (issue 30: an hour of
+# 50 Hz odometry is 180 000 poses, twice: 25-35 MB in doubling arrays). A cloud stamped before
+# what is kept (logged more than this long after its stamp) is counted as ``clouds_late``.
+KEEP_POSES_NS = 30_000_000_000
+FORGET_EVERY = 1024
 
 
 class BagProgress:
@@ -135,7 +142,7 @@ class BagPass:
         self.next_snap: int | None = None
         self.counts = {"clouds": 0, "clouds_before_odom": 0, "clouds_after_odom": 0,
                        "images": 0, "images_failed": 0, "clouds_with_image": 0, "snapshots": 0,
-                       "odom_gaps": 0, "clouds_in_odom_gap": 0}
+                       "odom_gaps": 0, "clouds_in_odom_gap": 0, "clouds_late": 0}
         self.tf = TransformBuffer(str(bag.path))
         self.tf_static_topic, self.tf_topic = tf_topics(topics.tf_static, bag.topics,
                                                         str(bag.path))
@@ -147,6 +154,8 @@ class BagPass:
         self.camera: dec.CameraModel | None = None
         self._seq = 0
         self._frames: dict[str, Any] | None = None  # frames_used, kept once the pass is over
+        self.forgot_ns = -(2**62)  # poses and tree samples before this stamp are dropped
+        self._poses_since_forget = 0
 
     # -- static inputs read before the main pass --------------------------------------------
     def read_static(self) -> None:
@@ -313,6 +322,26 @@ class BagPass:
         if self.next_snap is None:
             self.next_snap = ns + self.period_ns
         self._drain(self.track.last_ns)
+        self._poses_since_forget += 1
+        if self._poses_since_forget >= FORGET_EVERY:
+            self._forget()
+
+    def _forget(self) -> None:
+        """Drop the poses and tree samples no cloud or snapshot can still ask for: older than
+        KEEP_POSES_NS before the last pose, the first waiting cloud and the next snapshot (less
+        the image pairing window, for the camera of the oldest cloud)."""
+        self._poses_since_forget = 0
+        cut = self.track.last_ns - KEEP_POSES_NS
+        if self.pending:
+            cut = min(cut, self.pending[0][0])
+        if self.next_snap is not None:
+            cut = min(cut, self.next_snap)
+        cut -= IMAGE_PAIRING_NS
+        if cut <= self.forgot_ns:
+            return
+        self.forgot_ns = cut
+        self.track.forget_before(cut, least=FORGET_EVERY)
+        self.tf.forget_before(cut, least=FORGET_EVERY)
 
     def _end_stretch(self, resume_ns: int) -> None:
         """An odometry gap up to ``resume_ns``: finish the snapshots of the stretch before it,
@@ -367,6 +396,9 @@ class BagPass:
     def _integrate(self, cloud: dec.Cloud) -> None:
         if cloud.stamp_ns < self.track.first_ns:
             self.counts["clouds_before_odom"] += 1
+            return
+        if cloud.stamp_ns < self.forgot_ns + IMAGE_PAIRING_NS:  # its poses are gone
+            self.counts["clouds_late"] += 1
             return
         if self.gaps and self._in_gap(cloud.stamp_ns):  # no pose there to put it at
             self.counts["clouds_in_odom_gap"] += 1

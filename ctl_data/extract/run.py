@@ -188,11 +188,15 @@ def _extract_locked(bag_path: str | Path, cfg: PipelineConfig, out: Path, bid: s
         ctx = ProductContext(out, bid, str(bag_path), "")
         if any(BY_NAME[n].reads_bag for n in todo):
             ctx = _bag_pass(bag, views, todo, ctx, progress, position, torch_threads, timing)
+            release_free_memory()  # what the pass freed, before the products allocate theirs
     products: dict[str, Any] = base["products"]
     for name in todo:
         product = BY_NAME[name]
         t0 = time.perf_counter()
         res = product.run(views[name], dataclasses.replace(ctx, pipeline_hash=hashes[name]))
+        # what the product's arrays freed goes back to the OS before Arrow's allocator (not the
+        # C heap's) takes the pages the writer needs
+        release_free_memory()
         write_table(res.table, out / product.file, product.schema,
                     {"pipeline_hash": hashes[name], "stage_key": keys[name], "bag_id": bid,
                      **res.metadata}, extra_fields=res.extra_fields)
@@ -204,6 +208,8 @@ def _extract_locked(bag_path: str | Path, cfg: PipelineConfig, out: Path, bid: s
             write_manifest(out, base, timing, where())
         log.info("%s: %s: %s -> %s", bid, name, res.summary, out / product.file)
         log.debug("%s: %s took %.2f s", bid, name, timing[name])
+        del res  # the table is written: the next product does not stack on it
+        release_free_memory()
     base["complete"] = True
     write_manifest(out, base, timing, where())
     if debug_mcap and "gridmaps" in plan:

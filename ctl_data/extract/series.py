@@ -23,6 +23,7 @@ class Series:
                  chunk: int = CHUNK_ROWS) -> None:
         self.width, self.dtype, self.chunk = width, np.dtype(dtype), chunk
         self._full: list[np.ndarray] = []
+        self._done = 0  # rows in self._full
         self._cur = self._new()
         self._n = 0  # rows in the current chunk
 
@@ -33,15 +34,20 @@ class Series:
     def append(self, row: float | int | Sequence[float]) -> None:
         if self._n == self.chunk:
             self._full.append(self._cur)
+            self._done += self._n
             self._cur = self._new()
             self._n = 0
         self._cur[self._n] = row
         self._n += 1
 
     def __len__(self) -> int:
-        return len(self._full) * self.chunk + self._n
+        return self._done + self._n
 
     def array(self) -> np.ndarray:
-        """Every row so far, one array: (n,) or (n, width)."""
+        """Every row so far, one array: (n,) or (n, width). The chunks are let go: the series
+        holds this array from then on (rows appended later follow it), so the rows are not in
+        memory twice while the traction stage uses them. The caller does not write into it."""
         out: np.ndarray = np.concatenate([*self._full, self._cur[:self._n]])
+        self._full, self._done = [out], len(out)
+        self._cur, self._n = self._new(), 0
         return out

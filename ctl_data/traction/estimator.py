@@ -230,12 +230,14 @@ def estimate_traction(
     counts: dict[str, int] = {}
     parts = [_filter_segment(seg, cfg, sensors, counts) for seg in segments]
     schema = arrow_schema("states")
-    cols: dict[str, np.ndarray] = {
+    # one segment (the usual case) is its own columns: no copy of every column of a long bag
+    cols: dict[str, np.ndarray] = dict(parts[0]) if len(parts) == 1 else {
         name: np.concatenate([p[name] for p in parts]) for name in parts[0]
     }
     cols["segment"] = np.concatenate(
         [np.full(len(p["stamp"]), i, np.int32) for i, p in enumerate(parts)]
     )
+    del parts
     table = pa.Table.from_arrays([arrow_array(cols[f.name], f.type) for f in schema],
                                  schema=schema)
     n = len(cols["stamp"])

@@ -73,6 +73,8 @@ def finite_rows(
             f"values (first at stamp {first} ns), more than traction.max_bad_fraction="
             f"{max_bad_fraction:g}"
         )
+    if not n_bad:
+        return ns, rows, 0  # nothing to drop: no copy of a long series
     return ns[good], rows[good], n_bad
 
 
@@ -99,6 +101,8 @@ def ordered(
     keep = np.ones(len(ns), bool)
     keep[1:] = ns[1:] != ns[:-1]
     counts["duplicates"] = int((~keep).sum())
+    if not counts["duplicates"]:
+        return ns, rows, counts  # nothing to drop: no copy of a long series
     return ns[keep], rows[keep], counts
 
 
