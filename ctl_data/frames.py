@@ -17,7 +17,7 @@ import numpy as np
 
 from ctl_data.bags.decode import quaternion_to_matrix
 from ctl_data.errors import StageError
-from ctl_data.tf import slerp as _slerp
+from ctl_data.rotations import slerp as _slerp
 
 
 def transform_matrix(translation: Iterable[float], quaternion: Iterable[float]) -> np.ndarray:
