@@ -3,7 +3,11 @@
 Each sample pairs one traction state (time ``t``: pose, velocity, label ``xi``) with one stored
 snapshot (time ``s``) and reads every configured layer (``contacts.layers``) in the snapshot's
 cell under each of the four wheels. ``phi`` = 4 wheels x layers, named ``phi_<wheel>_<layer>``
-in wheel order front-left, front-right, rear-left, rear-right (``fl, fr, rl, rr``).
+in wheel order front-left, front-right, rear-left, rear-right (``fl, fr, rl, rr``). A layer
+``<base>_rel`` reads the map layer ``<base>`` and keeps each wheel's value less the four wheels'
+mean (:data:`ctl_data.layout.RELATIVE_SUFFIX`; ``elevation_rel``: heights relative to the
+footprint, so the slope along the heading and the roll; its cells are valid where ``<base>``'s
+are).
 
 Association (``contacts.association``, ``contacts.window``):
 
@@ -47,10 +51,10 @@ from ctl_data.arrow_arrays import arrow_array, numpy_values
 from ctl_data.arrow_schemas import arrow_schema
 from ctl_data.config import ContactConfig, FramesConfig, RobotConfig
 from ctl_data.errors import StageError
-from ctl_data.layout import LABEL_COLUMNS, WHEELS, phi_columns
+from ctl_data.layout import LABEL_COLUMNS, WHEELS, is_relative, layer_base, map_layers, phi_columns
 
-__all__ = ["WHEELS", "ContactResult", "ContactSections", "phi_columns", "wheel_positions",
-           "wheel_samples"]
+__all__ = ["WHEELS", "ContactResult", "ContactSections", "phi_columns", "relative_to_wheels",
+           "wheel_positions", "wheel_samples"]
 
 LABELS = {
     "smoothed": ("xi_x", "xi_z", "xi_x_var", "xi_z_var"),
@@ -105,11 +109,12 @@ class _Grids:
         missing = [c for c in GRID_COLUMNS if c not in grids.column_names]
         if missing:
             raise StageError(f"gridmaps: missing column(s) {', '.join(missing)}")
-        absent = [layer for layer in layers if layer not in grids.column_names]
+        absent = [layer for layer in layers if layer_base(layer) not in grids.column_names]
         if absent:
             have = [c for c in grids.column_names if c not in GRID_COLUMNS[:6]]
+            read = [f"{a} (reads {layer_base(a)})" if is_relative(a) else a for a in absent]
             raise StageError(
-                f"gridmaps: no layer(s) {', '.join(absent)} for contacts.layers (the maps have: "
+                f"gridmaps: no layer(s) {', '.join(read)} for contacts.layers (the maps have: "
                 f"{', '.join(have)}; without a camera there are no feat_* layers: set e.g. "
                 "--set contacts.layers=[geo_trav])"
             )
@@ -125,7 +130,7 @@ class _Grids:
         self.rows, self.cols = col("rows", np.int64)[order], col("cols", np.int64)[order]
         self.values: dict[str, np.ndarray] = {}
         self.start = np.zeros(0, dtype=np.int64)
-        for name in [*dict.fromkeys(["is_valid", *layers])]:
+        for name in [*dict.fromkeys(["is_valid", *map_layers(layers)])]:
             arr = grids.column(name).combine_chunks()
             offsets = numpy_values(arr.offsets).astype(np.int64)
             lengths = np.diff(offsets)[order]
@@ -156,6 +161,13 @@ class _Grids:
         return out
 
 
+def relative_to_wheels(values: np.ndarray) -> np.ndarray:
+    """Values (p, 4) under the four wheels less their mean (float64 sums, the input's dtype)."""
+    v = values.astype(np.float64)
+    out: np.ndarray = (v - v.mean(axis=1, keepdims=True)).astype(values.dtype)
+    return out
+
+
 def _pairs(t: np.ndarray, s: np.ndarray, window_ns: int, mode: str, where: str = "contacts"
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(state index, snapshot index) of every pair in the window; and per state: any pair.
@@ -182,13 +194,18 @@ def _pairs(t: np.ndarray, s: np.ndarray, window_ns: int, mode: str, where: str =
 
 def _valid(grids: _Grids, layers: list[str], j: np.ndarray, wx: np.ndarray, wy: np.ndarray
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-    """inside-all, valid-all (is_valid and finite layers), values per layer (p, 4)."""
+    """inside-all, valid-all (is_valid and finite layers), values per layer (p, 4); a relative
+    layer's from its base's four values (NaN where a wheel's is)."""
     flat, inside = grids.cells(j, wx, wy)
     ok = grids.read("is_valid", flat) > 0.5
+    base = {}
+    for name in map_layers(layers):
+        base[name] = grids.read(name, flat)
+        ok &= np.isfinite(base[name])
     vals = {}
     for layer in layers:
-        vals[layer] = grids.read(layer, flat)
-        ok &= np.isfinite(vals[layer])
+        b = base[layer_base(layer)]
+        vals[layer] = relative_to_wheels(b) if is_relative(layer) else b
     all_inside = np.asarray(inside.all(axis=1))
     return all_inside, all_inside & np.asarray((ok | ~inside).all(axis=1)), flat, vals
 

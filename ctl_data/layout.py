@@ -29,6 +29,31 @@ IGNORE_PREFIXES = [".", "_"]
 PART_FILE = "part-0.parquet"
 
 
+#: A layer named ``<base>_rel`` (in ``contacts.layers``, so in phi) is derived, not a map layer:
+#: under each wheel the map layer ``<base>`` less the mean of its values under the four wheels
+#: (all read in the same snapshot). ``elevation_rel`` is each wheel's height relative to the
+#: robot's footprint: front minus rear is the slope along the heading, left minus right the roll,
+#: and neither moves with the map's height datum (docs/method.md section 3).
+RELATIVE_SUFFIX = "_rel"
+
+
+def layer_base(layer: str) -> str:
+    """The map layer a phi layer reads: ``<base>`` for ``<base>_rel``, else the layer itself."""
+    if layer.endswith(RELATIVE_SUFFIX) and len(layer) > len(RELATIVE_SUFFIX):
+        return layer[: -len(RELATIVE_SUFFIX)]
+    return layer
+
+
+def is_relative(layer: str) -> bool:
+    """Whether a phi layer is relative to the four wheels' mean (:data:`RELATIVE_SUFFIX`)."""
+    return layer_base(layer) != layer
+
+
+def map_layers(layers: list[str]) -> list[str]:
+    """The map layers phi layers read, in first-use order, without repeats."""
+    return list(dict.fromkeys(layer_base(layer) for layer in layers))
+
+
 def phi_columns(layers: list[str]) -> list[str]:
     """``phi_<wheel>_<layer>``, wheel-major (all layers of FL, then FR, RL, RR)."""
     return [f"phi_{w}_{layer}" for w in WHEELS for layer in layers]

@@ -50,3 +50,10 @@ traction:
   # (ctl_data/sim/robot.py). Without them the labels read acceleration as slip (RMSE ~0.1).
   actuator_tau_v: 0.25
   actuator_tau_w: 0.15
+
+contacts:
+  # The paper's phi (geo_trav and the latents) plus each wheel's height relative to the four
+  # wheels' mean (elevation_rel: the slope along the heading and the roll). The simulator's
+  # traction falls with the signed slope along the heading, which geo_trav cannot carry: with it,
+  # held-out test NLL on world 0's park drives 1.51 -> 1.20 (docs/train.md, issue 26).
+  layers: [geo_trav, elevation_rel, feat_0, feat_1, feat_2]

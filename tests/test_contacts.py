@@ -11,6 +11,7 @@ import pytest
 from ctl_data.arrow_schemas import arrow_schema
 from ctl_data.config import PipelineConfig
 from ctl_data.contacts import phi_columns, wheel_positions, wheel_samples
+from ctl_data.layout import WHEELS
 from ctl_data.errors import StageError
 from ctl_data.tables import read_table, write_table
 
@@ -276,3 +277,57 @@ def test_pairs_counted_before_they_are_allocated(monkeypatch: pytest.MonkeyPatch
     with pytest.raises(StageError, match=r"bagX: contacts: 200 states x 40 snapshots give \d+ "
                        r"pairs within contacts.window=10 s, more than 100; lower"):
         wheel_samples(states, grids, cfg, "bagX", "h")
+
+
+def tilted(k: int, layers: dict, rows: int = 12, cols: int = 12, res: float = 0.25,
+           datum: float = 0.0) -> None:
+    """elevation = 0.2 x - 0.1 y + datum on the snapshot's cells (centre (0, 0))."""
+    r, c = np.mgrid[0:rows, 0:cols]
+    x, y = (c - (cols - 1) / 2) * res, (r - (rows - 1) / 2) * res
+    layers["elevation"] = (0.2 * x - 0.1 * y + datum).astype(np.float32).ravel()
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7, np.pi])
+def test_relative_layer_is_each_wheel_less_the_four_wheels_mean(yaw: float) -> None:
+    states = make_states(np.arange(5) * 0.1, 0.1, -0.05, yaw)
+    cfg = cfg_with(layers=["elevation", "elevation_rel", "geo_trav"])
+    res = wheel_samples(states, make_grids([0.5], [(0.0, 0.0)], layer_fn=tilted), cfg, "b", "h")
+    assert res.table.num_rows == 4
+    e = np.stack([res.table.column(f"phi_{w}_elevation").to_numpy() for w in WHEELS], 1)
+    rel = np.stack([res.table.column(f"phi_{w}_elevation_rel").to_numpy() for w in WHEELS], 1)
+    np.testing.assert_allclose(rel, e - e.mean(1, keepdims=True), atol=1e-6)
+    # front minus rear: the slope along the heading times the 0.3 m wheelbase (nearest cells)
+    slope = (rel[:, :2].mean(1) - rel[:, 2:].mean(1)) / 0.3
+    assert np.all(np.abs(slope - (0.2 * np.cos(yaw) - 0.1 * np.sin(yaw))) < 0.2)
+    assert json.loads(res.metadata["layers"]) == ["elevation", "elevation_rel", "geo_trav"]
+    # the height datum does not reach it
+    up = make_grids([0.5], [(0.0, 0.0)], layer_fn=lambda k, lay: tilted(k, lay, datum=40.0))
+    moved = wheel_samples(states, up, cfg, "b", "h").table
+    for w in WHEELS:
+        np.testing.assert_allclose(moved.column(f"phi_{w}_elevation_rel").to_numpy(),
+                                   res.table.column(f"phi_{w}_elevation_rel").to_numpy(),
+                                   atol=2e-5)
+
+
+def test_relative_layer_needs_its_base_seen_under_every_wheel() -> None:
+    states = make_states(np.arange(5) * 0.1, 0.0, 0.0, 0.0)
+    cfg = cfg_with(layers=["elevation_rel"], require_next_valid=False)
+
+    full = wheel_samples(states, make_grids([0.5], [(0.0, 0.0)], layer_fn=tilted), cfg, "b", "h")
+    assert full.stats["samples"] == 5 and full.stats["invalid_cell"] == 0
+    row = make_grids([0.5], [(0.0, 0.0)], layer_fn=tilted).to_pylist()[0]
+    wx, wy = wheel_positions(np.zeros(1), np.zeros(1), np.zeros(1), cfg.robot.wheel_offsets)
+    from ctl_data.maps import lookup
+
+    value = lookup(row, "elevation", wx, wy)[0, 0]  # the front-left wheel's cell
+
+    def nan_there(k: int, layers: dict) -> None:
+        tilted(k, layers)
+        layers["elevation"][np.flatnonzero(layers["elevation"] == value)] = np.nan
+
+    holed = wheel_samples(states, make_grids([0.5], [(0.0, 0.0)], layer_fn=nan_there), cfg,
+                          "b", "h")
+    assert holed.stats["samples"] == 0 and holed.stats["invalid_cell"] == 5
+    grids = make_grids([0.5], [(0.0, 0.0)]).drop_columns(["elevation"])
+    with pytest.raises(StageError, match=r"no layer\(s\) elevation_rel \(reads elevation\)"):
+        wheel_samples(states, grids, cfg, "b", "h")

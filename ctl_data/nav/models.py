@@ -180,15 +180,12 @@ class EnsembleTraction:
         fused rollout's first-layer tables, and price unseen cells (:meth:`risk`)."""
         self.local = local
         self.z_map = self.core.z_map(local)  # (P, n)
-        # Per wheel w, cell c: that wheel's features' share of the first layer; the first
-        # layer's constant in wheel 0's block (every state reads one cell per wheel).
-        n, w0 = local.n_cells, self.ens.w0
-        blocks = []
-        for w in range(4):
-            rows = (self.wheel_idx == w).nonzero().flatten()
-            part = self.z_map[rows].T @ w0[rows] if len(rows) else torch.zeros(n, w0.shape[1])
-            blocks.append(part + self.v_bias if w == 0 else part)
-        self.table = torch.cat(blocks).contiguous()  # (4 n, M * H0)
+        # Per wheel w, cell c: phi's share of the first layer read from that wheel's cell; the
+        # first layer's constant in wheel 0's block (every state reads one cell per wheel).
+        n = local.n_cells
+        tables, const = self.core.wheel_tables(self.z_map, self.ens.w0)
+        tables[0] += self.v_bias + const
+        self.table = tables.reshape(4 * n, -1).contiguous()  # (4 n, M * H0)
         self.unseen_cell = (~local.seen).float().repeat(4) / 4.0  # (4 n,)
         self.wheel_base = torch.arange(4) * n
         # Unseen cells are priced as the most uncertain seen cell of this map: the model's

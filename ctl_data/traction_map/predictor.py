@@ -16,7 +16,10 @@ EnsembleTraction`) read phi through :class:`LocalMap` and predict with :class:`M
 
 A wheel on an unseen cell (not ``is_valid``, a read layer NaN, or outside the map) reads 0 in
 z-units, the training mean; the caller decides what that is worth (navigate prices it, the
-traction map leaves such placements empty).
+traction map leaves such placements empty). A relative layer (``<base>_rel``, the four wheels'
+values less their mean, :data:`ctl_data.layout.RELATIVE_SUFFIX`) counts an unseen wheel's
+``<base>`` as the mean of the map's seen cells (so the relative values stay linear in the four
+cells and the fused rollout's tables hold them, :meth:`MapPredictor.wheel_tables`).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from torch import Tensor
 from torch.nn import functional as F
 
 from ctl_data.errors import CheckpointError
-from ctl_data.layout import WHEELS
+from ctl_data.layout import WHEELS, is_relative, layer_base
 from ctl_data.maps.snapshots import Snapshot
 from ctl_data.train.checkpoints import StageCheckpoint
 from ctl_data.train.ensemble import VectorEnsemble
@@ -80,20 +83,30 @@ class LocalMap:
         return self.values[:, flat], self.seen[flat]
 
 
-def phi_layout(phi_columns: list[str]) -> tuple[list[str], list[int], list[int]]:
-    """Layers read, and per phi column (``phi_<wheel>_<layer>``) its layer and wheel index."""
+def phi_layout(phi_columns: list[str]) -> tuple[list[str], list[int], list[int], list[bool]]:
+    """Map layers read, and per phi column (``phi_<wheel>_<layer>``) its map layer's index, its
+    wheel's index and whether it is relative (``<base>_rel`` reads ``<base>``, with all four
+    wheels in phi)."""
     layers: list[str] = []
-    li, wi = [], []
+    li, wi, rel = [], [], []
+    wheels: dict[str, set[str]] = {}
     for col in phi_columns:
         parts = col.split("_", 2)
         if len(parts) != 3 or parts[0] != "phi" or parts[1] not in WHEELS:
             raise CheckpointError(f"phi column {col!r} is not phi_<wheel>_<layer> with a wheel "
                                   f"of {', '.join(WHEELS)}")
-        if parts[2] not in layers:
-            layers.append(parts[2])
-        li.append(layers.index(parts[2]))
+        base = layer_base(parts[2])
+        if base not in layers:
+            layers.append(base)
+        li.append(layers.index(base))
         wi.append(WHEELS.index(parts[1]))
-    return layers, li, wi
+        rel.append(is_relative(parts[2]))
+        wheels.setdefault(parts[2], set()).add(parts[1])
+    partial = [name for name, w in wheels.items() if is_relative(name) and len(w) != len(WHEELS)]
+    if partial:
+        raise CheckpointError(f"relative layer(s) {', '.join(partial)} need a phi column for "
+                              f"each of the wheels {', '.join(WHEELS)}")
+    return layers, li, wi, rel
 
 
 class MemberStack:
@@ -163,8 +176,13 @@ class MapPredictor:
         cols = ck.columns
         self.v_columns = list(cols["v_columns"])
         self.label_columns = list(cols["label_columns"])
-        self.layers, li, wi = phi_layout(list(cols["phi_columns"]))
+        self.layers, li, wi, rel = phi_layout(list(cols["phi_columns"]))
         self.layer_idx, self.wheel_idx = torch.tensor(li), torch.tensor(wi)
+        self.relative = torch.tensor(rel, dtype=torch.bool)  # (P,)
+        # a relative column's value under the four wheels (K, 4) -> its own wheel's less the
+        # mean: the (P, 4) coefficients (delta_wu - 1/4) of each column's four reads
+        eye = torch.eye(len(WHEELS))[self.wheel_idx]
+        self.rel_coef = torch.where(self.relative[:, None], eye - 1.0 / len(WHEELS), eye)
         self.ens = MemberStack(ck.ensemble)
         n = ck.norm
         self.x_mean, self.x_std = torch.from_numpy(n.x_mean), torch.from_numpy(n.x_std)
@@ -172,10 +190,24 @@ class MapPredictor:
         self.tau = float(ck.config.method.tau)
 
     def z_map(self, local: LocalMap) -> Tensor:
-        """The map z-scored once per phi column (P, n cells), unseen cells 0 (the mean)."""
+        """The map once per phi column (P, n cells): an absolute column z-scored, unseen cells 0
+        (the mean); a relative one its base less the mean of the map's seen cells (unseen: 0),
+        over the column's std: :meth:`inputs` subtracts the four wheels' mean and the column's
+        mean (the datum cancels in the difference)."""
         p = len(self.layer_idx)
-        z = (local.values[self.layer_idx] - self.x_mean[:p, None]) / self.x_std[:p, None]
+        raw = local.values[self.layer_idx]
+        n_seen = local.seen.sum()
+        fill = torch.where(local.seen, raw, torch.zeros_like(raw)).sum(1, keepdim=True)
+        fill = fill / n_seen.clamp(min=1)
+        z = (raw - torch.where(self.relative[:, None], fill, self.x_mean[:p, None]))
+        z = z / self.x_std[:p, None]
         return torch.where(local.seen, z, torch.zeros_like(z))
+
+    def rel_offset(self) -> Tensor:
+        """What a relative column subtracts after its four reads are combined (P,): its mean
+        over its std; 0 for an absolute column (z_map has subtracted its mean)."""
+        p = len(self.layer_idx)
+        return torch.where(self.relative, self.x_mean[:p] / self.x_std[:p], 0.0)
 
     def inputs(self, z_map: Tensor, flat: Tensor, v: Tensor) -> Tensor:
         """The z-scored inputs (K, D) of K placements: ``flat`` (K, 4) the (padded) cell of each
@@ -183,8 +215,28 @@ class MapPredictor:
         physical units."""
         p = len(self.layer_idx)
         z_phi = torch.gather(z_map, 1, flat[:, self.wheel_idx].T).T  # (K, P)
+        if bool(self.relative.any()):
+            cols = self.relative.nonzero().flatten()
+            reads = z_map[cols][:, flat]  # (R, K, 4): each relative column at the four wheels
+            comb = (reads * self.rel_coef[cols][:, None, :]).sum(-1)  # (R, K)
+            z_phi[:, cols] = comb.T - self.rel_offset()[cols]
         z_v = (v - self.x_mean[p:]) / self.x_std[p:]
         return torch.cat([z_phi, z_v], 1)
+
+    def wheel_tables(self, z_map: Tensor, w0: Tensor) -> tuple[Tensor, Tensor]:
+        """phi's share of a linear first layer ``w0`` (D, H), per wheel and cell: tables
+        (4, n, H) and a constant (H,), so that the share at a placement is the sum of its four
+        wheels' rows plus the constant (relative columns are linear in the four cells:
+        coefficients :attr:`rel_coef`)."""
+        p, n = len(self.layer_idx), z_map.shape[1]
+        tables = torch.zeros(len(WHEELS), n, w0.shape[1])
+        for u in range(len(WHEELS)):
+            coef = self.rel_coef[:, u]  # (P,): how much each column takes from wheel u's cell
+            rows = coef.nonzero().flatten()
+            if len(rows):
+                tables[u] = z_map[rows].T @ (coef[rows, None] * w0[rows])
+        const = -(self.rel_offset()[:, None] * w0[:p]).sum(0)
+        return tables, const
 
     @torch.no_grad()
     def moments(self, x: Tensor) -> WheelMoments:

@@ -111,7 +111,8 @@ def test_stage_selection_and_skips(bag: Path, tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"--stages: unknown stage\(s\) maps"):
         parse_stages("traction,maps")
     # a bag whose camera topic is not configured: visual skipped with the reason
-    cfg = load_pipeline("sim", ["topics.image=null", *GEO_ONLY])
+    sim_geo = ["geo_trav", "elevation_rel"]  # the sim pipeline's geometric layers
+    cfg = load_pipeline("sim", ["topics.image=null", f"contacts.layers=[{','.join(sim_geo)}]"])
     res = extract_bag(bag, cfg, tmp_path / "nocam", parse_stages("traction,elevation"))
     assert "visual" not in res.skipped  # not asked for
     res = extract_bag(bag, cfg, tmp_path / "nocam2", None)
@@ -122,11 +123,11 @@ def test_stage_selection_and_skips(bag: Path, tmp_path: Path) -> None:
     res = extract_bag(bag, load_pipeline("sim", ["topics.image=null"]), tmp_path / "n3", None)
     assert res.ran == ["traction", "gridmaps", "contacts"]
     manifest = json.loads((tmp_path / "n3" / "manifest.json").read_text())
-    assert manifest["adjusted"]["contacts.layers"]["value"] == ["geo_trav"]
+    assert manifest["adjusted"]["contacts.layers"]["value"] == sim_geo
     assert manifest["adjusted"]["contacts.layers"]["why"].startswith("topics.image is not set")
     samples = pq.read_table(tmp_path / "n3" / "samples.parquet")
     assert [c for c in samples.column_names if c.startswith("phi_")] == [
-        f"phi_{w}_geo_trav" for w in ("fl", "fr", "rl", "rr")]
+        f"phi_{w}_{layer}" for w in ("fl", "fr", "rl", "rr") for layer in sim_geo]
     # the same products as asking for geometry only (the same sections handed, the same hashes)
     geo = json.loads((tmp_path / "nocam2" / "manifest.json").read_text())
     assert {n: p["pipeline_hash"] for n, p in manifest["products"].items()} == {

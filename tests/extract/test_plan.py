@@ -70,15 +70,15 @@ def test_bag_without_camera(no_camera: Path) -> None:
     assert plan.products == ["traction", "gridmaps", "contacts"]
     assert plan.stages == {"traction", "elevation", "snapshots", "contacts"}
     assert plan.skipped == {"visual": NO_FEATURES}
-    # the default layers (geo_trav + feat_*) without the camera: the contacts read geometry
-    # only, and the plan says why (the manifest records it as "adjusted")
+    # the sim pipeline's layers (geo_trav, elevation_rel, feat_*) without the camera: the
+    # contacts read geometry only, and the plan says why (the manifest records it as "adjusted")
     plan = _plan(no_camera)
     assert plan.products == ["traction", "gridmaps", "contacts"]
     assert plan.config is not None
-    assert plan.config.contacts.layers == ["geo_trav"]
+    assert plan.config.contacts.layers == ["geo_trav", "elevation_rel"]
     assert plan.adjusted == {"contacts.layers": {
-        "value": ["geo_trav"],
-        "why": f"{NO_FEATURES}; the wheel contacts read geo_trav only"}}
+        "value": ["geo_trav", "elevation_rel"],
+        "why": f"{NO_FEATURES}; the wheel contacts read geo_trav, elevation_rel only"}}
     # feature layers only: nothing geometric to fall back to, refused with the reason
     with pytest.raises(StageError, match=rf"^{re.escape(str(no_camera))}: contacts\.layers has "
                        rf"feat_0 but {re.escape(NO_FEATURES)}{FIX}"):
