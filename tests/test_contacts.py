@@ -11,8 +11,8 @@ import pytest
 from ctl_data.arrow_schemas import arrow_schema
 from ctl_data.config import PipelineConfig
 from ctl_data.contacts import phi_columns, wheel_positions, wheel_samples
-from ctl_data.layout import WHEELS
 from ctl_data.errors import StageError
+from ctl_data.layout import WHEELS
 from ctl_data.tables import read_table, write_table
 
 NS = 1_000_000_000
@@ -314,7 +314,8 @@ def test_relative_layer_needs_its_base_seen_under_every_wheel() -> None:
     cfg = cfg_with(layers=["elevation_rel"], require_next_valid=False)
 
     full = wheel_samples(states, make_grids([0.5], [(0.0, 0.0)], layer_fn=tilted), cfg, "b", "h")
-    assert full.stats["samples"] == 5 and full.stats["invalid_cell"] == 0
+    assert full.stats["samples"] == 5
+    assert full.stats["invalid_cell"] == 0
     row = make_grids([0.5], [(0.0, 0.0)], layer_fn=tilted).to_pylist()[0]
     wx, wy = wheel_positions(np.zeros(1), np.zeros(1), np.zeros(1), cfg.robot.wheel_offsets)
     from ctl_data.maps import lookup
@@ -327,7 +328,8 @@ def test_relative_layer_needs_its_base_seen_under_every_wheel() -> None:
 
     holed = wheel_samples(states, make_grids([0.5], [(0.0, 0.0)], layer_fn=nan_there), cfg,
                           "b", "h")
-    assert holed.stats["samples"] == 0 and holed.stats["invalid_cell"] == 5
+    assert holed.stats["samples"] == 0
+    assert holed.stats["invalid_cell"] == 5
     grids = make_grids([0.5], [(0.0, 0.0)]).drop_columns(["elevation"])
     with pytest.raises(StageError, match=r"no layer\(s\) elevation_rel \(reads elevation\)"):
         wheel_samples(states, grids, cfg, "b", "h")

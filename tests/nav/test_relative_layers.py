@@ -62,7 +62,9 @@ def test_the_layout_reads_the_base_layer() -> None:
     phi = [f"phi_{w}_{layer}" for w in ("fl", "fr", "rl", "rr") for layer in LAYERS]
     layers, li, wi, rel = phi_layout(phi)
     assert layers == ["geo_trav", "elevation", "feat_0"]
-    assert li[:3] == [0, 1, 2] and wi[3:6] == [1, 1, 1] and rel[:3] == [False, True, False]
+    assert li[:3] == [0, 1, 2]
+    assert wi[3:6] == [1, 1, 1]
+    assert rel[:3] == [False, True, False]
     with pytest.raises(CheckpointError, match="elevation_rel need a phi column for each"):
         phi_layout([c for c in phi if c != "phi_rr_elevation_rel"])
 
@@ -118,4 +120,5 @@ def test_fused_rollout_equals_the_generic_one_with_relative_heights(
     for name in ("pos", "mu", "s2", "unseen", "s2_epi"):
         torch.testing.assert_close(getattr(fused, name), getattr(generic, name),
                                    atol=5e-5, rtol=1e-5)
-    assert bool((generic.unseen == 0).any()) and bool((generic.unseen >= 0.5).any())
+    assert bool((generic.unseen == 0).any())
+    assert bool((generic.unseen >= 0.5).any())
