@@ -152,7 +152,7 @@ class EnsembleTraction:
             raise CheckpointError(f"{ck.folder}: tau {tau} must be positive and finite")
         self.tau = float(tau)
         core = self.core
-        self.layers, self.layer_idx, self.wheel_idx = core.layers, core.layer_idx, core.wheel_idx
+        self.layers, self.layer_idx = core.layers, core.layer_idx
         self.ens = core.ens
         self.x_mean, self.x_std = core.x_mean, core.x_std
         self.y_mean, self.y_std = core.y_mean, core.y_std
