@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import time
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,37 @@ def _time(f: Any, repeats: int) -> float:
         for _ in range(repeats):
             f()
     return (time.perf_counter() - t) / repeats
+
+
+def _in_model(q64: torch.Tensor, k64: torch.Tensor, v64: torch.Tensor, ref: torch.Tensor,
+              scale: float, threads: int, repeats: int) -> list[dict[str, Any]]:
+    """The same two ways on q, k, v laid out as the ViT hands them over: (B, heads, N, d)
+    views of the projections' (B, N, heads * d) outputs (not contiguous), under bf16 autocast,
+    as ``ctl_data/visual/vit.py`` calls them. Each way timed ``rounds`` times, alternating; the
+    median is kept, the spread beside it."""
+    b, h, n, d = q64.shape
+
+    def as_model(t: torch.Tensor) -> torch.Tensor:
+        return t.transpose(1, 2).reshape(b, n, h * d).to(torch.bfloat16).view(b, n, h, d) \
+            .transpose(1, 2)
+
+    q, k, v = as_model(q64), as_model(k64), as_model(v64)
+    ways = {
+        "sdpa_in_model": lambda: F.scaled_dot_product_attention(q, k, v, scale=scale),
+        "written_out_in_model": lambda: torch.softmax((q @ k.transpose(-1, -2)) * scale,
+                                                      -1) @ v,
+    }
+    times: dict[str, list[float]] = {name: [] for name in ways}
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        for _ in range(5):
+            for name, f in ways.items():
+                times[name].append(_time(f, repeats) * 1e3)
+        errs = {name: (f().double() - ref).abs() for name, f in ways.items()}
+    return [{"threads": threads, "dtype": "bfloat16", "op": name,
+             "ms": round(statistics.median(ts), 3), "ms_rounds": [round(t, 2) for t in ts],
+             "max_abs_error": float(errs[name].max()),
+             "rms_error_rel": float(errs[name].pow(2).mean().sqrt() / ref.pow(2).mean().sqrt())}
+            for name, ts in times.items()]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -74,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
                              "max_abs_error": float(err.max()),
                              "rms_error_rel": float(err.pow(2).mean().sqrt()
                                                     / ref.pow(2).mean().sqrt())})
+            if dt == torch.bfloat16:
+                rows.extend(_in_model(q64, k64, v64, ref, scale, threads, a.repeats))
             rows.append({"threads": threads, "dtype": str(dt).split(".")[1], "op": "mlp",
                          "ms": round(_time(lambda x=x, fc1=fc1, fc2=fc2: fc2(F.gelu(fc1(x))),
                                            a.repeats) * 1e3, 3)})
