@@ -93,7 +93,10 @@ def digest(metrics: dict[str, Any]) -> dict[str, Any]:
             out["recall"][m] = {k: s[k] for k in ("kept_fraction", "recall_reconstruction",
                                                   "recall_mean_reference", "recall_spread",
                                                   "recall_mmd2", "recall_mmd2_threshold",
-                                                  "recall_mmd_p") if k in s}
+                                                  "recall_mmd_p", "recall_seen_spread",
+                                                  "recall_seen_mmd2",
+                                                  "recall_seen_mmd2_threshold",
+                                                  "recall_seen_mmd_p") if k in s}
     out["paired"] = {name: {"fm_d1_after_last": p["fm"][0][last] if p["fm"] else None,
                             "fm_mean_after_last": p["fm_mean_last"]}
                      for name, p in metrics["paired"].items()}

@@ -116,6 +116,13 @@ RECALL_KEYS = {
     "recall_mmd2": ("heldout", "mmd2"),
     "recall_mmd2_threshold": ("heldout", "mmd2_threshold"),
     "recall_mmd_p": ("heldout", "mmd_p"),
+    # the same on every seen environment's val rows, pooled alike (recall.seen_quality)
+    "recall_seen_reconstruction": ("heldout_seen", "reconstruction"),
+    "recall_seen_mean_reference": ("heldout_seen", "mean_reference"),
+    "recall_seen_spread": ("heldout_seen", "spread"),
+    "recall_seen_mmd2": ("heldout_seen", "mmd2"),
+    "recall_seen_mmd2_threshold": ("heldout_seen", "mmd2_threshold"),
+    "recall_seen_mmd_p": ("heldout_seen", "mmd_p"),
 }
 
 

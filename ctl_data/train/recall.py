@@ -257,6 +257,25 @@ def recall_quality(model: RecallCVAE, phi: Tensor, v: Tensor,
     return out
 
 
+def equal_pool(xs: Sequence[Tensor], generator: torch.Generator | None = None) -> Tensor:
+    """The rows of ``xs`` pooled with the same count from each (the smallest one's), drawn
+    without replacement: the environments seen, weighted alike."""
+    n = min(len(x) for x in xs)
+    return torch.cat([x[torch.randperm(len(x), generator=generator)[:n]] for x in xs])
+
+
+@torch.no_grad()
+def seen_quality(model: RecallCVAE, xs: Sequence[Tensor], p: int,
+                 generator: torch.Generator | None = None) -> dict[str, float | bool]:
+    """:func:`recall_quality` on the held-out (phi, v) of every environment seen, pooled by
+    :func:`equal_pool` (``xs``: one z-scored (phi | v) array per environment; ``p``: phi's
+    width). R^i is trained to recall d^1..d^i, not d^i alone: at a v driven in several
+    environments the real phi of one environment is a part of what R^i should draw, so the
+    spread and the two-sample test against d^i's rows alone penalise remembering."""
+    pool = equal_pool(xs, generator)
+    return recall_quality(model, pool[:, :p], pool[:, p:], generator)
+
+
 @dataclass
 class VelocitySampler:
     """Draws v^r in z-scored units (``mode``):

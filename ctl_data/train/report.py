@@ -298,6 +298,10 @@ def _recall_section(metrics: dict[str, Any]) -> list[str]:
                                  strict=False)]
         rows.append([m, "reconstruction / mean", *ratio, *["–"] * (len(envs) - len(ratio))])
         rows += _two_sample_rows(m, s, len(envs))
+        seen = [stats.fmt(v, interval=False) for v in s.get("recall_seen_spread") or []]
+        if any(c != "–" for c in seen):  # runs from before heldout_seen have none
+            rows.append([m, "spread, seen envs", *seen, *["–"] * (len(envs) - len(seen))])
+            rows += _two_sample_rows(m, s, len(envs), "recall_seen_", ", seen envs")
     md += _table(["method", "quantity", *envs], rows)
     md += [TWO_SAMPLE_NOTE, ""]
     return [*md, ""]
@@ -310,14 +314,19 @@ TWO_SAMPLE_NOTE = (
     "Gaussian kernel (median-heuristic bandwidth), threshold the 95% quantile of 200 label "
     "permutations (at most 300 rows per sample). MMD² above its threshold (p < 0.05): the "
     "recalls can be told from the data. Criteria: spread within [0.7, 1.5] and MMD² <= "
-    "threshold.")
+    "threshold. \"seen envs\": the same on the val rows of every environment seen so far, "
+    "the same count from each: what R^i was trained to recall (d^i's rows alone are only "
+    "part of it, so from stage 2 on the current-environment rows over-count a recall that "
+    "remembers). With a held-out drive as val even real training rows can fail the MMD "
+    "criterion (experiments/recall_seen.py compares with them).")
 
 
-def _two_sample_rows(m: str, s: dict[str, Any], n_envs: int) -> list[list[str]]:
+def _two_sample_rows(m: str, s: dict[str, Any], n_envs: int, prefix: str = "recall_",
+                     label: str = "") -> list[list[str]]:
     """Rows of the recall table for R's two-sample test per stage: MMD² and its threshold,
-    and the p value (means over seeds)."""
-    mmd, thr, p = (s.get(k) or [] for k in ("recall_mmd2", "recall_mmd2_threshold",
-                                             "recall_mmd_p"))
+    and the p value (means over seeds); ``prefix`` ``recall_seen_``: on the seen environments'
+    pooled val rows, rows named with ``label``."""
+    mmd, thr, p = (s.get(prefix + k) or [] for k in ("mmd2", "mmd2_threshold", "mmd_p"))
 
     def mean(v: stats.Stat | None) -> float | None:
         return None if not v else v.get("mean")
@@ -328,8 +337,8 @@ def _two_sample_rows(m: str, s: dict[str, Any], n_envs: int) -> list[list[str]]:
         cells.append("–" if ma is None or mb is None else f"{ma:.3f} / {mb:.3f}")
     p_cells = [stats.fmt(v, interval=False) for v in p]
     pad = ["–"] * n_envs
-    return [[m, "MMD² / threshold", *cells, *pad[len(cells):]],
-            [m, "two-sample p", *p_cells, *pad[len(p_cells):]]]
+    return [[m, f"MMD² / threshold{label}", *cells, *pad[len(cells):]],
+            [m, f"two-sample p{label}", *p_cells, *pad[len(p_cells):]]]
 
 
 def _ratio(a: stats.Stat | None, b: stats.Stat | None) -> str:

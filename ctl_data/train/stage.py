@@ -39,7 +39,13 @@ from ctl_data.train.fit import (
     update_memory,
 )
 from ctl_data.train.metrics import test_nll
-from ctl_data.train.recall import RecallCVAE, RecallStack, VelocitySampler, recall_quality
+from ctl_data.train.recall import (
+    RecallCVAE,
+    RecallStack,
+    VelocitySampler,
+    recall_quality,
+    seen_quality,
+)
 from ctl_data.train.registry import Method
 from ctl_data.train.terms import Previous, StageTensors
 
@@ -309,7 +315,9 @@ def _recall_quality(rec: RecallCVAE, sampler: VelocitySampler, norm: Normaliser,
                     gen: torch.Generator, env: str, vals: dict[str, Split]) -> dict[str, Any]:
     """R^i's held-out quality on the val split of every environment seen (z-scored in stage 1's
     units; :func:`ctl_data.train.recall.recall_quality`), the current one's at the top level,
-    and ``spread_sampler``: recalled phi std with v^r from the recall sampler over the current
+    the seen environments' pooled alike as ``heldout_seen``
+    (:func:`ctl_data.train.recall.seen_quality`; the current one's at stage 1), and
+    ``spread_sampler``: recalled phi std with v^r from the recall sampler over the current
     environment's real phi std. Own generator: the training draws do not depend on it."""
     per_env = {}
     for e, s in vals.items():
@@ -320,4 +328,8 @@ def _recall_quality(rec: RecallCVAE, sampler: VelocitySampler, norm: Normaliser,
     v_r = sampler.sample(len(x), x[:, p:], gen)
     fake = rec.decode(v_r, torch.randn(len(v_r), rec.latent, generator=gen))
     spread_sampler = float((fake.std(0) / x[:, :p].std(0).clamp_min(1e-8)).mean())
-    return {"heldout": current, "spread_sampler": spread_sampler, "heldout_per_env": per_env}
+    # last: the draws above are those of runs before heldout_seen existed
+    seen = current if len(vals) == 1 else seen_quality(
+        rec, [norm.x(s.x) for s in vals.values()], p, gen)
+    return {"heldout": current, "spread_sampler": spread_sampler, "heldout_per_env": per_env,
+            "heldout_seen": seen}

@@ -157,6 +157,11 @@ def test_proposed_and_ngr_differ_after_stage_2_when_the_filter_removed_something
                          "mmd2_threshold", "mmd_p", "mmd_rows", "indistinguishable"}
     assert 0.0 < held["mmd_p"] <= 1.0
     assert set(metas["proposed"]["recall"]["heldout_per_env"]) == {"d1", "d2"}
+    # R^2 against d1 and d2's val rows pooled alike: neither environment's own numbers
+    seen = metas["proposed"]["recall"]["heldout_seen"]
+    assert set(seen) == set(held)
+    per_env = metas["proposed"]["recall"]["heldout_per_env"]
+    assert seen["mean_reference"] not in {q["mean_reference"] for q in per_env.values()}
 
 
 def test_recalled_states_are_physically_possible(data: Path) -> None:

@@ -84,6 +84,9 @@ def test_run_layout_and_metrics(run: Path) -> None:
     assert "Table III" in report
     assert "What this shows" in report
     assert "MMD² / threshold" in report  # R's two-sample test per stage (issue 26)
+    assert "spread, seen envs" in report  # ... and on every environment seen, pooled
+    assert "MMD² / threshold, seen envs" in report
+    assert s["recall_seen_spread"][1] is not None
     assert "Split: synthetic dataset" in report  # held out or in-sample, said up front
     assert (run / "nll_heatmap.png").exists()
     assert (run / "recall_pca.png").exists()
