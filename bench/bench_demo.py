@@ -1,4 +1,4 @@
-"""`make demo` on a fresh clone, setup included, against the 15-minute target (issue 17).
+"""`make demo` on a fresh clone, setup included, against the 10-minute target (issue 31; issue 17 set 15).
 
     python -m bench.bench_demo [--dest $TMPDIR/ctl-demo-clone] [--make-args 'DEMO_ARGS=...']
 
@@ -25,7 +25,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results"
-TARGET_S = 15 * 60
+TARGET_S = 10 * 60
 
 
 def main() -> int:

@@ -56,18 +56,22 @@ def join(parts: list[Split]) -> Split:
 
 def parse_variant(text: str) -> tuple[str, list[str], dict[str, str]]:
     """``NAME=KEY=VALUE;...``: the ``train.*`` overrides and the options ``val`` (indrive or
-    heldout), ``budget`` (a preset, default ``--budget``) and ``train_drives`` (use only the
-    first N drives of the training environment's train split)."""
+    heldout), ``budget`` (a preset, default ``--budget``), ``train_drives`` (use only the
+    first N drives of the training environment's train split) and ``train_splits`` (``all``:
+    train on the training drives' every split, whole drives as the claim check's ``bag`` split
+    does; with ``val=heldout`` only: their in-drive val/test then are training rows)."""
     name, _, rest = text.partition("=")
     sets = [s for s in rest.split(";") if s]
     opts = {"val": "indrive"}
     for s in list(sets):
         key, _, value = s.partition("=")
-        if key in ("val", "budget", "train_drives"):
+        if key in ("val", "budget", "train_drives", "train_splits"):
             opts[key] = value
             sets.remove(s)
     if opts["val"] not in ("indrive", "heldout"):
         raise SystemExit(f"--variant {text!r}: val must be indrive or heldout")
+    if opts.get("train_splits", "train") not in ("train", "all"):
+        raise SystemExit(f"--variant {text!r}: train_splits must be train or all")
     return name, sets, opts
 
 
@@ -94,7 +98,9 @@ def run_variant(data: Path, args: argparse.Namespace, sets: list[str], opts: dic
         return distinct(join([read_training_split(data, e, n, card, cols)
                               for e in envs for n in names]))
 
-    train = read(train_envs, ("train",))
+    if opts.get("train_splits") == "all" and val_from != "heldout":
+        raise SystemExit("train_splits=all needs val=heldout (the in-drive val is trained on)")
+    train = read(train_envs, SPLITS if opts.get("train_splits") == "all" else ("train",))
     evals = {"train": train, "val_indrive": read(train_envs, ("val",)),
              "test_indrive": read(train_envs, ("test",)),
              "val_heldout": read([val_env], SPLITS), "test_heldout": read([test_env], SPLITS)}
