@@ -1,4 +1,4 @@
-"""`make demo` on a fresh clone, setup included, against the 10-minute target (issue 31; issue 17 set 15).
+"""`make demo` on a fresh clone, setup included, against the 10-minute target (issue 31).
 
     python -m bench.bench_demo [--dest $TMPDIR/ctl-demo-clone] [--make-args 'DEMO_ARGS=...']
 
@@ -22,6 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+from experiments.paths import shown
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results"
@@ -47,7 +49,8 @@ def main() -> int:
     wall = time.perf_counter() - t0
     rc = os.waitstatus_to_exitcode(status)
     res: dict[str, Any] = {
-        "command": f"git clone -q {ROOT} {args.dest} && cd {args.dest} && {' '.join(cmd)}",
+        "command": f"git clone -q . {shown(args.dest)} && cd {shown(args.dest)} && "
+                   f"{' '.join(cmd)}",
         "bench_command": "python -m bench.bench_demo " + " ".join(sys.argv[1:]),
         "commit": head, "exit_code": rc, "wall_s": round(wall, 1),
         "wall_min": round(wall / 60, 2), "target_min": TARGET_S / 60,
