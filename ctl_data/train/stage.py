@@ -319,17 +319,16 @@ def _recall_quality(rec: RecallCVAE, sampler: VelocitySampler, norm: Normaliser,
     (:func:`ctl_data.train.recall.seen_quality`; the current one's at stage 1), and
     ``spread_sampler``: recalled phi std with v^r from the recall sampler over the current
     environment's real phi std. Own generator: the training draws do not depend on it."""
-    per_env = {}
+    per_env, xs = {}, {}
     for e, s in vals.items():
-        x = norm.x(s.x)
+        x = xs[e] = norm.x(s.x)
         per_env[e] = recall_quality(rec, x[:, :p], x[:, p:], gen)
     current = per_env[env]
-    x = norm.x(vals[env].x)
+    x = xs[env]
     v_r = sampler.sample(len(x), x[:, p:], gen)
     fake = rec.decode(v_r, torch.randn(len(v_r), rec.latent, generator=gen))
     spread_sampler = float((fake.std(0) / x[:, :p].std(0).clamp_min(1e-8)).mean())
     # last: the draws above are those of runs before heldout_seen existed
-    seen = current if len(vals) == 1 else seen_quality(
-        rec, [norm.x(s.x) for s in vals.values()], p, gen)
+    seen = current if len(vals) == 1 else seen_quality(rec, list(xs.values()), p, gen)
     return {"heldout": current, "spread_sampler": spread_sampler, "heldout_per_env": per_env,
             "heldout_seen": seen}
